@@ -1,0 +1,1 @@
+"""Rerun dashboard fed by Zenoh telemetry or a saved run record."""
