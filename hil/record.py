@@ -19,7 +19,18 @@ RUN_STATE_APPROACH = 0
 RUN_STATE_TRACK = 1
 RUN_STATE_HOLD = 2
 RUN_STATE_RAMP_DOWN = 3
-RUN_STATE_STOPPING = 4  # safety stop in progress
+RUN_STATE_STOPPING = 4  # category 1 safety stop in progress (hold, then ramp)
+RUN_STATE_ENABLE = 5  # walking the drives to Operation enabled, zero torque
+RUN_STATE_DISABLE = 6  # torque off, drives being disabled (end of run or category 0 stop)
+RUN_STATE_NAMES = {
+    RUN_STATE_APPROACH: "approach",
+    RUN_STATE_TRACK: "track",
+    RUN_STATE_HOLD: "hold",
+    RUN_STATE_RAMP_DOWN: "ramp_down",
+    RUN_STATE_STOPPING: "stopping",
+    RUN_STATE_ENABLE: "enable",
+    RUN_STATE_DISABLE: "disable",
+}
 
 _V3 = (np.float64, (3,))
 
