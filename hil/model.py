@@ -776,11 +776,16 @@ def singularity_margins(params: DeltaParams, q: object) -> np.ndarray:
 
 
 def workspace_check(params: DeltaParams, x: object, min_margin: float = 0.05) -> np.ndarray:
-    """IK of x, refusing points closer to a singularity than `min_margin`. Returns q."""
-    q = ik(params, x)
+    """IK of x, refusing points above the base plane or closer to a singularity than
+    `min_margin` (see `singularity_margins`). Returns q."""
+    xv = _vec3("x", x)
+    if not xv[2] < 0.0:
+        raise UnreachableError(
+            f"point x = ({xv[0]:.6g}, {xv[1]:.6g}, {xv[2]:.6g}) m is not below the base plane z = 0"
+        )
+    q = ik(params, xv)
     m = singularity_margins(params, q)
     if m.min() < min_margin:
-        xv = _vec3("x", x)
         kinds = []
         if m[:3].min() < min_margin:
             kinds.append("serial (a forearm aligned with its rear arm)")

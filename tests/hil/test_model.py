@@ -293,6 +293,10 @@ def test_singularity_margins_and_workspace_check():
     # at z = -0.715 the elbow is within 10 deg of straight, sin(9.3 deg) = 0.16
     q_str = m.ik(P, [0.0, 0.0, -0.715])
     assert m.singularity_margins(P, q_str)[:3].max() < 0.2
+    # the elbow-out IK reaches points above the base, but the plate cannot go there
+    m.ik(P, [0.0, 0.0, 0.1])
+    with pytest.raises(m.UnreachableError, match="below the base plane"):
+        m.workspace_check(P, [0.0, 0.0, 0.1])
     with pytest.raises(m.UnreachableError, match="serial"):
         m.workspace_check(P, [0.0, 0.0, -0.715], min_margin=0.2)
 
