@@ -294,9 +294,9 @@ def test_singularity_margins_and_workspace_check():
     q_str = m.ik(P, [0.0, 0.0, -0.715])
     assert m.singularity_margins(P, q_str)[:3].max() < 0.2
     # the elbow-out IK reaches points above the base, but the plate cannot go there
-    m.ik(P, [0.0, 0.0, 0.1])
+    m.ik(P, [0.0, 0.0, 0.3])
     with pytest.raises(m.UnreachableError, match="below the base plane"):
-        m.workspace_check(P, [0.0, 0.0, 0.1])
+        m.workspace_check(P, [0.0, 0.0, 0.3])
     with pytest.raises(m.UnreachableError, match="serial"):
         m.workspace_check(P, [0.0, 0.0, -0.715], min_margin=0.2)
 
