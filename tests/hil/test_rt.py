@@ -1,0 +1,202 @@
+"""hil.rt: what configure_realtime applies, how refusals are reported, and restore.
+
+Steps that change the scheduler or lock memory run in a child process, so the test runner
+itself never becomes a SCHED_FIFO process.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from hil.config import ConfigError, load_section
+from hil.rt import RtOptions, configure_realtime, gc_paused, get_timer_slack_ns
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# The child prints the state before, the report, and the state after restore().
+_PROBE = textwrap.dedent(
+    """
+    import json, os, sys
+    sys.path.insert(0, {root!r})
+    from hil.rt import configure_realtime, get_timer_slack_ns, vm_locked_kb
+    {prelude}
+    def state():
+        return {{"policy": os.sched_getscheduler(0), "prio": os.sched_getparam(0).sched_priority,
+                 "cpus": sorted(os.sched_getaffinity(0)), "locked_kb": vm_locked_kb(),
+                 "slack": get_timer_slack_ns(), "switch": sys.getswitchinterval()}}
+    before = state()
+    rep = configure_realtime(**{kwargs})
+    during = state()
+    problems = rep.restore()
+    after = state()
+    print(json.dumps({{"before": before, "during": during, "after": after,
+                       "report": rep.as_dict(), "restore_problems": problems}}))
+    """
+)
+
+
+def _probe(kwargs: dict, prelude: str = "") -> dict:
+    code = _PROBE.format(root=str(ROOT), prelude=prelude, kwargs=repr(kwargs))
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert res.returncode == 0, res.stderr  # refusals must never raise
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _can_rt() -> bool:
+    try:
+        import resource
+
+        return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 80
+    except (ImportError, OSError):
+        return False
+
+
+def test_every_step_is_applied_or_reported():
+    out = _probe({"priority": 80, "cpu": 0, "lock_memory": True, "timer_slack_ns": 1,
+                  "switch_interval_s": 2e-4})  # fmt: skip
+    rep = out["report"]
+    steps = ("SCHED_FIFO", "CPU affinity", "mlockall", "timer slack", "switch interval")
+    for step in steps:
+        applied = any(a.startswith(step) for a in rep["applied"])
+        refused = any(w.startswith(step) and "refused" in w for w in rep["warnings"])
+        assert applied != refused, (step, rep)
+    assert rep["switch_interval_s"] == pytest.approx(2e-4)
+    assert out["during"]["switch"] == pytest.approx(2e-4)
+
+
+@pytest.mark.skipif(not _can_rt(), reason="needs root or RLIMIT_RTPRIO >= 80 for SCHED_FIFO")
+def test_report_and_restore_with_privileges():
+    out = _probe({"priority": 80, "cpu": 0, "lock_memory": True, "timer_slack_ns": 1,
+                  "switch_interval_s": 1e-4})  # fmt: skip
+    rep, before, during, after = out["report"], out["before"], out["during"], out["after"]
+    assert rep["warnings"] == []
+    assert rep["policy"] == "SCHED_FIFO" and rep["priority"] == 80
+    assert during["policy"] == os.SCHED_FIFO and during["prio"] == 80
+    assert during["cpus"] == [0] and rep["cpus"] == [0]
+    assert rep["memory_locked"] and during["locked_kb"] > 0
+    assert during["switch"] == pytest.approx(1e-4)
+    # restore: everything back as before
+    assert out["restore_problems"] == []
+    assert after == before
+    assert after["locked_kb"] == 0 and after["policy"] == os.SCHED_OTHER
+
+
+_UNPRIVILEGED = """
+import os, resource
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+resource.setrlimit(resource.RLIMIT_MEMLOCK, (0, 0))
+if os.geteuid() == 0:
+    os.setgroups([])
+    os.setgid(65534)
+    os.setuid(65534)
+"""
+
+
+def test_refusals_are_warnings_naming_step_and_errno():
+    bad_cpu = (os.cpu_count() or 1) + 64
+    out = _probe({"priority": 80, "cpu": bad_cpu, "lock_memory": True, "timer_slack_ns": 1,
+                  "switch_interval_s": 1e-4}, prelude=_UNPRIVILEGED)  # fmt: skip
+    rep = out["report"]
+    warnings = "\n".join(rep["warnings"])
+    assert "SCHED_FIFO priority 80 refused: EPERM" in warnings
+    assert f"CPU affinity {{{bad_cpu}}} refused: EINVAL" in warnings
+    assert "mlockall(MCL_CURRENT|MCL_FUTURE) refused: EPERM" in warnings
+    assert rep["policy"] == "SCHED_OTHER" and not rep["memory_locked"]
+    # what is allowed was still applied, and restore undoes it
+    assert "timer slack 1 ns" in rep["applied"]
+    assert out["during"]["slack"] == 1
+    assert out["after"] == out["before"]
+
+
+def test_invalid_priority_is_a_warning_not_an_exception():
+    # Only the scheduler step: nothing else of the test process changes.
+    policy = os.sched_getscheduler(0)
+    rep = configure_realtime(priority=500, lock_memory=False, timer_slack_ns=None,
+                             switch_interval_s=None)  # fmt: skip
+    assert len(rep.warnings) == 1 and "SCHED_FIFO priority 500 refused: EINVAL" in rep.warnings[0]
+    assert not rep.ok and rep.applied == []
+    assert os.sched_getscheduler(0) == policy
+    assert rep.restore() == []
+
+
+def test_timer_slack_and_switch_interval_restore_in_process():
+    slack0, switch0 = get_timer_slack_ns(), sys.getswitchinterval()
+    rep = configure_realtime(priority=None, lock_memory=False, timer_slack_ns=1000,
+                             switch_interval_s=5e-4)  # fmt: skip
+    try:
+        assert rep.ok and get_timer_slack_ns() == 1000 == rep.timer_slack_ns
+        assert sys.getswitchinterval() == pytest.approx(5e-4)
+    finally:
+        assert rep.restore() == []
+    assert get_timer_slack_ns() == slack0 and sys.getswitchinterval() == switch0
+    assert rep.restore() == []  # idempotent
+
+
+def test_gc_paused_freezes_disables_and_restores():
+    assert gc.isenabled()
+    with gc_paused():
+        assert not gc.isenabled()
+        assert gc.get_freeze_count() > 0
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    gc.disable()
+    try:
+        with gc_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # was disabled before: stays disabled
+    finally:
+        gc.enable()
+
+
+def test_gc_paused_restores_on_exception():
+    with pytest.raises(RuntimeError), gc_paused():
+        raise RuntimeError("loop failed")
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_realtime_context_restores_on_exception():
+    code = textwrap.dedent(
+        f"""
+        import gc, json, os, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from hil.rt import RtOptions, realtime, vm_locked_kb
+        before = (os.sched_getscheduler(0), sys.getswitchinterval(), gc.isenabled())
+        try:
+            with realtime(RtOptions(priority=10, switch_interval_s=3e-4)) as rep:
+                inside = (os.sched_getscheduler(0), sys.getswitchinterval(), gc.isenabled())
+                raise ValueError("boom")
+        except ValueError:
+            pass
+        after = (os.sched_getscheduler(0), sys.getswitchinterval(), gc.isenabled())
+        print(json.dumps({{"before": before, "inside": inside, "after": after,
+                           "fifo": "SCHED_FIFO priority 10" in rep.applied,
+                           "locked_kb": vm_locked_kb()}}))
+        """
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=False)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["inside"][1] == pytest.approx(3e-4) and out["inside"][2] is False
+    if out["fifo"]:
+        assert out["inside"][0] == os.SCHED_FIFO
+    assert out["after"] == out["before"]
+    assert out["locked_kb"] == 0
+
+
+def test_rt_options_from_config_name_the_key_and_range():
+    assert load_section(RtOptions, {"priority": 50, "cpu": 1}, "realtime") == RtOptions(priority=50, cpu=1)
+    with pytest.raises(ConfigError) as ei:
+        load_section(RtOptions, {"priority": 120, "lock_memroy": False}, "realtime")
+    msg = str(ei.value)
+    assert "realtime.priority: 120 is out of range" in msg and "[1, 99]" in msg
+    assert "realtime.lock_memroy: unknown key; did you mean 'lock_memory'?" in msg
