@@ -1,0 +1,181 @@
+"""Print the summary of a run record and write its plots (errors, torques, gains, timing)."""
+
+from __future__ import annotations
+
+import argparse
+
+NAME = "report"
+HELP = "summarise a run record (RUN.parquet) and write its plots"
+
+PLOTS = ("errors", "torques", "gains", "timing")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="the run record, RUN.parquet")
+    parser.add_argument(
+        "--out", metavar="DIR", help="folder for the PNG plots (default: next to the run file)"
+    )
+    parser.add_argument("--no-plots", action="store_true", help="print the summary only")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def format_summary(summary: dict, meta: dict) -> str:
+    """The human-readable summary printed by `hil report`."""
+    t = summary["timing"]
+    n = summary["cycles"]
+    lines = [
+        f"run {meta.get('run_id')}: {n} cycles, end reason: {meta.get('end_reason')}",
+        f"  started {meta.get('start_time_utc')}, software {meta.get('software_version')}"
+        + (f" ({meta['git_describe']})" if meta.get("git_describe") else ""),
+        f"  RMSE_x   {_fmt(summary.get('rmse_x_mm'), '.4f')} mm   (eq. 43, "
+        f"{summary['metrics_cycles']} {summary['metrics_scope']} cycles)",
+        f"  RMSE_J   {_fmt(summary.get('rmse_j_deg'), '.4f')} deg  (eq. 44)",
+        f"  E_Gamma  {_fmt(summary.get('e_gamma_nm'), '.1f')} N m  (eq. 45, applied torque)",
+        "  timing [us]     median       p99       max",
+    ]
+    for key, label in (("period_s", "period"), ("lateness_s", "lateness"), ("compute_s", "compute")):
+        s = t[key]
+        lines.append(
+            f"    {label:<10} {_fmt(s['median_us'], '9.1f')} {_fmt(s['p99_us'], '9.1f')} "
+            f"{_fmt(s['max_us'], '9.1f')}"
+        )
+    lines.append(f"  missed deadlines {t['missed']} ({t['missed_pct']:.3f} %)")
+    for err in summary.get("metrics_errors", []):
+        lines.append(f"  note: {err}")
+    return "\n".join(lines)
+
+
+def _envelope(x, y, max_points: int = 20_000):
+    """Min/max decimation: a long run keeps its spikes in a plot of max_points points."""
+    import numpy as np
+
+    n = y.shape[0]
+    if n <= max_points:
+        return x, y
+    k = int(np.ceil(n / (max_points // 2)))
+    m = n // k
+    yb = y[: m * k].reshape(m, k)
+    xb = x[: m * k].reshape(m, k)[:, 0]
+    xs = np.repeat(xb, 2)
+    ys = np.empty(2 * m, dtype=y.dtype)
+    ys[0::2] = yb.min(axis=1)
+    ys[1::2] = yb.max(axis=1)
+    return xs, ys
+
+
+def write_plots(records, meta: dict, out_dir, stem: str) -> list:
+    """Write STEM_errors/torques/gains/timing.png into out_dir; return the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    t = records["t_s"]
+    paths = []
+    title = f"{stem} ({meta.get('end_reason')})"
+
+    def save(fig, name):
+        p = out_dir / f"{stem}_{name}.png"
+        fig.suptitle(f"{title}: {name}")
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for i, ax_name in enumerate("xyz"):
+        axes[0].plot(*_envelope(t, records["e_x"][:, i] * 1e3), lw=0.7, label=f"e_{ax_name}")
+    axes[0].set_ylabel("Cartesian error [mm]")
+    for i in range(3):
+        axes[1].plot(*_envelope(t, np.degrees(records["e1"][:, i])), lw=0.7, label=f"e_q{i + 1}")
+    axes[1].set_ylabel("joint error [deg]")
+    axes[1].set_xlabel("t [s]")
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    save(fig, "errors")
+
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(*_envelope(t, records["tau_cmd_nm"][:, i]), lw=0.7, label="commanded")
+        ax.plot(*_envelope(t, records["tau_applied_nm"][:, i]), lw=0.7, label="applied")
+        ax.set_ylabel(f"tau_{i + 1} [N m]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    save(fig, "torques")
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for i in range(3):
+        axes[0].plot(*_envelope(t, records["gain_ks"][:, i]), lw=0.8, label=f"joint {i + 1}")
+        axes[1].plot(*_envelope(t, records["gain_alpha"][:, i]), lw=0.8, label=f"joint {i + 1}")
+    axes[0].set_ylabel("K_s + 1 (eq. 19a)")
+    axes[1].set_ylabel("(k_s0+1) alpha_2 (eq. 19b)")
+    axes[1].set_xlabel("t [s]")
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    save(fig, "gains")
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    cyc = records["cycle"].astype(np.float64)
+    axes[0, 0].plot(*_envelope(cyc[1:], records["period_s"][1:] * 1e3), lw=0.5)
+    axes[0, 0].set_ylabel("period [ms]")
+    axes[0, 1].plot(*_envelope(cyc, records["lateness_s"] * 1e6), lw=0.5, color="C1")
+    axes[0, 1].set_ylabel("lateness [us]")
+    axes[1, 0].plot(*_envelope(cyc, records["compute_s"] * 1e6), lw=0.5, color="C2")
+    axes[1, 0].set_ylabel("compute [us]")
+    missed = np.flatnonzero(records["missed"])
+    if missed.size:
+        axes[0, 1].plot(cyc[missed], records["lateness_s"][missed] * 1e6, "rx", ms=4, label="missed")
+        axes[0, 1].legend(fontsize=8)
+    for ax in (axes[0, 0], axes[0, 1], axes[1, 0]):
+        ax.set_xlabel("cycle")
+        ax.grid(alpha=0.3)
+    late_us = records["lateness_s"] * 1e6
+    late_us = late_us[np.isfinite(late_us)]
+    if late_us.size:
+        axes[1, 1].hist(np.clip(late_us, 0, None), bins=100, log=True, color="C1")
+    axes[1, 1].set_xlabel("lateness [us]")
+    axes[1, 1].set_ylabel("cycles")
+    save(fig, "timing")
+    return paths
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from hil.cli import CliError
+    from hil.runlog import RunLogError, read_run, summarize
+
+    try:
+        records, meta = read_run(args.run)
+    except RunLogError as exc:
+        raise CliError(str(exc)) from exc
+    if records.shape[0] == 0:
+        raise CliError(f"{args.run}: the run record holds no cycles (end reason: "
+                       f"{meta.get('end_reason')})")  # fmt: skip
+    summary = summarize(records)
+    if args.json:
+        print(json.dumps({"run_id": meta.get("run_id"), "end_reason": meta.get("end_reason"),
+                          **summary}, indent=2))  # fmt: skip
+    else:
+        print(format_summary(summary, meta))
+    if not args.no_plots:
+        run_path = Path(args.run)
+        out = Path(args.out) if args.out else run_path.parent
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CliError(f"cannot create the output folder {out}: {exc.strerror}") from exc
+        stem = run_path.name.removesuffix(".parquet")
+        paths = write_plots(records, meta, out, stem)
+        if not args.json:
+            print("plots: " + ", ".join(str(p) for p in paths))
+    return 0

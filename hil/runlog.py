@@ -1,0 +1,571 @@
+"""The complete run record: every cycle of a run, kept even when the process is killed.
+
+During the run the rows (`hil.record.CYCLE_DTYPE`) go into a preallocated memory-mapped file
+`RUN.live.npy`, sized for the run's maximum number of cycles, so that recording a cycle is a
+store into memory: no syscall, no allocation, no I/O wait in the 1 kHz path. The kernel
+writes the pages back in its own time; a process that dies (SIGKILL, a crash) leaves all its
+committed rows in the page cache and so in the file. The number of committed rows lives in a
+16-byte trailer after the rows of the same file (`magic, count`), stored by `commit` after
+the row itself, so a reader never sees a half-written committed row. A JSON sidecar
+`RUN.live.json` holds the metadata written at start.
+
+`finalize(end_reason, summary)` writes `RUN.parquet` (one row per cycle, vector fields
+flattened to `<name>_0.._2`, the run metadata as JSON in the schema metadata under
+`delta_hil.run`) and removes the live files. `recover(live_path)` does the same for the live
+file of a process that was killed, with end reason "recovered". `read_run` reads a Parquet
+run back into records and refuses, with `RunLogError`, a file that is not one of ours.
+
+The live .npy is a standard .npy file (np.load reads it; numpy ignores the trailer). A
+machine crash (not a process crash) may lose the last seconds that were not written back.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import datetime as _dt
+import errno
+import json
+import os
+import re
+import subprocess
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil import __version__
+from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, RUN_STATE_TRACK, schema_json
+
+RUN_FORMAT = "delta-hil.run"
+RUN_FORMAT_VERSION = 1
+META_KEY = b"delta_hil.run"
+TRAILER_MAGIC = 0x31544E43_4C494844  # b"DHILCNT1" little-endian
+TRAILER_BYTES = 16
+LIVE_SUFFIX = ".live.npy"
+SIDECAR_SUFFIX = ".live.json"
+
+END_COMPLETED = "completed"
+END_RECOVERED = "recovered"
+
+_RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+class RunLogError(Exception):
+    """A run record that cannot be created, written, read or recovered (message says why)."""
+
+
+# --------------------------------------------------------------------------------------
+# helpers
+def _utc_now_iso() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="microseconds")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (_dt.datetime, _dt.date, _dt.time)):
+        return o.isoformat()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "__dataclass_fields__"):
+        import dataclasses
+
+        return dataclasses.asdict(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def _dumps(doc: Any) -> str:
+    try:
+        return json.dumps(doc, default=_json_default, allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        raise RunLogError(f"run metadata is not JSON serialisable: {exc}") from exc
+
+
+_GIT_DESCRIBE: list[str | None] = []
+
+
+def git_describe() -> str | None:
+    """`git describe --always --dirty --tags` of the source tree, None outside a checkout."""
+    if not _GIT_DESCRIBE:
+        here = Path(__file__).resolve().parent
+        try:
+            out = subprocess.run(
+                ["git", "describe", "--always", "--dirty", "--tags"],
+                cwd=here,
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=False,
+            )
+            _GIT_DESCRIBE.append(out.stdout.strip() or None if out.returncode == 0 else None)
+        except (OSError, subprocess.SubprocessError):
+            _GIT_DESCRIBE.append(None)
+    return _GIT_DESCRIBE[0]
+
+
+def _header_len(path: Path) -> int:
+    """Byte offset of the data in a .npy file."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            np.lib.format.read_array_header_1_0(f)
+        else:
+            np.lib.format.read_array_header_2_0(f)
+        return f.tell()
+
+
+def _live_paths(live_path: Path) -> tuple[str, Path, Path]:
+    name = live_path.name
+    if not name.endswith(LIVE_SUFFIX):
+        raise RunLogError(f"{live_path}: not a live run file (expected a name ending {LIVE_SUFFIX})")
+    run_id = name[: -len(LIVE_SUFFIX)]
+    return run_id, live_path, live_path.with_name(run_id + SIDECAR_SUFFIX)
+
+
+def _flatten(records: np.ndarray) -> dict[str, np.ndarray]:
+    """Columns of a record array: scalar fields by name, vector fields as name_0.. name_n."""
+    cols: dict[str, np.ndarray] = {}
+    for name in CYCLE_DTYPE.names:
+        shape = CYCLE_DTYPE[name].shape
+        col = records[name]
+        if shape == ():
+            cols[name] = np.ascontiguousarray(col)
+        else:
+            for i in range(shape[0]):
+                cols[f"{name}_{i}"] = np.ascontiguousarray(col[:, i])
+    return cols
+
+
+def _column_names() -> list[str]:
+    names = []
+    for name in CYCLE_DTYPE.names:
+        shape = CYCLE_DTYPE[name].shape
+        names.extend([name] if shape == () else [f"{name}_{i}" for i in range(shape[0])])
+    return names
+
+
+# --------------------------------------------------------------------------------------
+class RunLog:
+    """Writer of one run's record. Create it before the loop; `row`/`commit` in the loop.
+
+    log = RunLog.create(out_dir, "run-0001", n_max=n_cycles + margin, metadata={...})
+    r = log.row(k)            # structured row view into the memory map
+    r["q"] = q; r["t_s"] = t  # ... fill every field
+    log.commit(k)             # k must be log.count: rows are committed in order
+    path = log.finalize("completed", summary)
+    """
+
+    def __init__(self, *_a: Any, **_k: Any):
+        raise TypeError("use RunLog.create(dir, run_id, n_max, metadata)")
+
+    @classmethod
+    def create(
+        cls,
+        directory: str | os.PathLike,
+        run_id: str,
+        n_max: int,
+        metadata: dict | None = None,
+    ) -> RunLog:
+        """Allocate the live file for up to `n_max` cycles and write the JSON sidecar.
+
+        `metadata` keys with a meaning: `config_toml` (the config text; parsed into `config`
+        if that is not given), `config` (parsed, JSON-able). Anything else JSON-able is kept
+        under `metadata`. Disk space is reserved now (posix_fallocate): a full disk is an
+        error here, not a SIGBUS in the middle of the run.
+        """
+        if not isinstance(run_id, str) or not _RUN_ID_RE.match(run_id):
+            raise RunLogError(
+                f"run_id {run_id!r} is not a valid file stem: letters, digits, '.', '_', '-', "
+                "starting with a letter or digit, at most 128 characters"
+            )
+        if run_id.endswith(".live"):
+            raise RunLogError(f"run_id {run_id!r} must not end with '.live'")
+        if isinstance(n_max, bool) or not isinstance(n_max, (int, np.integer)) or n_max < 1:
+            raise RunLogError(f"n_max must be a positive integer number of cycles, got {n_max!r}")
+        n_max = int(n_max)
+        meta = dict(metadata or {})
+        config_toml = meta.pop("config_toml", None)
+        config = meta.pop("config", None)
+        if config_toml is not None and not isinstance(config_toml, str):
+            raise RunLogError("metadata['config_toml'] must be the TOML text (str)")
+        if config is None and config_toml is not None:
+            try:
+                config = tomllib.loads(config_toml)
+            except tomllib.TOMLDecodeError as exc:
+                raise RunLogError(f"metadata['config_toml'] is not valid TOML: {exc}") from exc
+        doc = {
+            "format": RUN_FORMAT,
+            "run_format_version": RUN_FORMAT_VERSION,
+            "record_schema_version": RECORD_SCHEMA_VERSION,
+            "record_dtype": json.loads(schema_json()),
+            "run_id": run_id,
+            "software_version": __version__,
+            "git_describe": git_describe(),
+            "start_time_utc": _utc_now_iso(),
+            "n_max": n_max,
+            "pid": os.getpid(),
+            "config_toml": config_toml,
+            "config": config,
+            "metadata": meta,
+        }
+        sidecar_text = _dumps(doc)  # refuse bad metadata before anything is created
+
+        d = Path(directory)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunLogError(f"cannot create the run directory {d}: {exc.strerror}") from exc
+        live = d / (run_id + LIVE_SUFFIX)
+        sidecar = d / (run_id + SIDECAR_SUFFIX)
+        final = d / (run_id + ".parquet")
+        for p in (live, sidecar, final):
+            if p.exists():
+                raise RunLogError(f"{p} already exists: choose another run id (never overwrite a run)")
+
+        try:
+            arr = np.lib.format.open_memmap(live, mode="w+", dtype=CYCLE_DTYPE, shape=(n_max,))
+            header = arr.offset
+            del arr
+            data_end = header + n_max * CYCLE_DTYPE.itemsize
+            with open(live, "r+b") as f:
+                f.truncate(data_end + TRAILER_BYTES)
+                try:
+                    os.posix_fallocate(f.fileno(), 0, data_end + TRAILER_BYTES)
+                except OSError as exc:
+                    if exc.errno != errno.EOPNOTSUPP:  # a filesystem that cannot: sparse then
+                        raise
+            tmp = sidecar.with_suffix(".json.tmp")
+            tmp.write_text(sidecar_text)
+            os.replace(tmp, sidecar)
+        except OSError as exc:
+            for p in (live, sidecar):
+                p.unlink(missing_ok=True)
+            raise RunLogError(f"cannot create the live run file {live}: {exc}") from exc
+
+        self = object.__new__(cls)
+        self._open(live, sidecar, final, doc, header, n_max, count=0)
+        self._write_trailer_magic()
+        return self
+
+    # -- internals -----------------------------------------------------------------------
+    def _open(self, live, sidecar, final, doc, header, n_max, count):
+        self.run_id = doc["run_id"]
+        self.path_live = live
+        self.path_sidecar = sidecar
+        self.path_final = final
+        self.doc = doc
+        self.n_max = n_max
+        self._header = header
+        self.rows = np.memmap(live, dtype=CYCLE_DTYPE, mode="r+", offset=header, shape=(n_max,))
+        self._trailer = np.memmap(
+            live, dtype="<u8", mode="r+", offset=header + n_max * CYCLE_DTYPE.itemsize, shape=(2,)
+        )
+        # ctypes view of the count: storing it is a plain 8-byte store, no numpy dispatch.
+        self._count_c = ctypes.c_uint64.from_buffer(self._trailer, 8)
+        self._count = count
+        self._finalized = False
+
+    def _write_trailer_magic(self) -> None:
+        self._trailer[0] = TRAILER_MAGIC
+        self._count_c.value = 0
+
+    # -- hot path ------------------------------------------------------------------------
+    @property
+    def count(self) -> int:
+        """Number of committed rows."""
+        return self._count
+
+    def row(self, k: int) -> np.void:
+        """Structured row k of the memory map, a view: assigning its fields writes the file."""
+        return self.rows[k]
+
+    def commit(self, k: int) -> None:
+        """Row k is complete: count it (rows are committed in order, each once)."""
+        if k != self._count:
+            raise RunLogError(
+                f"commit({k}) out of order: the next row to commit is {self._count}"
+                if k < self.n_max
+                else f"run log full: {self.n_max} rows allocated, commit({k})"
+            )
+        if k >= self.n_max:
+            raise RunLogError(f"run log full: {self.n_max} rows allocated, commit({k})")
+        self._count = k + 1
+        self._count_c.value = k + 1  # after the row: a reader never sees a partial row
+
+    def append(self, rec: np.ndarray) -> int:
+        """Copy one filled record (0-d or 1-element CYCLE_DTYPE array) as the next row."""
+        k = self._count
+        if k >= self.n_max:
+            raise RunLogError(f"run log full: {self.n_max} rows allocated")
+        self.rows[k] = rec
+        self.commit(k)
+        return k
+
+    # -- end of run ----------------------------------------------------------------------
+    def finalize(self, end_reason: str, summary: dict | None = None) -> Path:
+        """Write RUN.parquet with the committed rows, remove the live files; return the path."""
+        if self._finalized:
+            raise RunLogError(f"run {self.run_id} is already finalized ({self.path_final})")
+        if not isinstance(end_reason, str) or not end_reason:
+            raise RunLogError("end_reason must be a non-empty string")
+        doc = dict(self.doc)
+        doc["end_reason"] = end_reason
+        doc["end_time_utc"] = _utc_now_iso()
+        doc["n_cycles"] = self._count
+        doc["summary"] = summary if summary is not None else {}
+        meta_text = _dumps(doc)
+        self.rows.flush()
+        self._trailer.flush()
+        _write_parquet(self.path_final, np.asarray(self.rows[: self._count]), meta_text)
+        self._finalized = True
+        self.close()
+        for p in (self.path_live, self.path_sidecar):
+            p.unlink(missing_ok=True)
+        return self.path_final
+
+    def close(self) -> None:
+        """Flush and release the maps (if not finalized the live files stay: `recover` them)."""
+        self._count_c = None  # drop the ctypes export first, then the maps
+        for name in ("rows", "_trailer"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.flush()
+                setattr(self, name, None)
+
+    def __enter__(self) -> RunLog:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # Never lose a sample: an exception out of the loop still writes the Parquet file.
+        if not self._finalized:
+            reason = "error: " + f"{exc_type.__name__}: {exc}"[:200] if exc_type else "closed"
+            self.finalize(reason)
+
+
+def _write_parquet(path: Path, records: np.ndarray, meta_text: str) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = _flatten(records)
+    table = pa.table(cols).replace_schema_metadata({META_KEY: meta_text.encode()})
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        pq.write_table(table, tmp, compression="zstd", compression_level=1)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RunLogError(f"cannot write {path}: {exc}") from exc
+
+
+# --------------------------------------------------------------------------------------
+def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
+    """Read RUN.parquet back: (records of CYCLE_DTYPE, metadata dict). RunLogError if the
+    file is missing, truncated, not Parquet, or not a Delta HIL run of this schema version."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if not p.is_file():
+        raise RunLogError(f"{p}: no such run file")
+    try:
+        pf = pq.ParquetFile(p)
+    except (pa.ArrowException, OSError) as exc:
+        raise RunLogError(f"{p}: not a readable Parquet file (truncated or another format): {exc}") from exc
+    raw_meta = pf.schema_arrow.metadata or {}
+    if META_KEY not in raw_meta:
+        raise RunLogError(
+            f"{p}: a Parquet file but not a Delta HIL run record (no {META_KEY.decode()} metadata)"
+        )
+    try:
+        meta = json.loads(raw_meta[META_KEY])
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RunLogError(f"{p}: the run metadata is not valid JSON: {exc}") from exc
+    if not isinstance(meta, dict) or meta.get("format") != RUN_FORMAT:
+        raise RunLogError(f"{p}: not a Delta HIL run record (format is not {RUN_FORMAT!r})")
+    if meta.get("run_format_version") != RUN_FORMAT_VERSION:
+        raise RunLogError(
+            f"{p}: run format version {meta.get('run_format_version')!r}, this software reads "
+            f"version {RUN_FORMAT_VERSION}"
+        )
+    if meta.get("record_schema_version") != RECORD_SCHEMA_VERSION:
+        raise RunLogError(
+            f"{p}: record schema version {meta.get('record_schema_version')!r}, this software "
+            f"reads version {RECORD_SCHEMA_VERSION}"
+        )
+    names = set(pf.schema_arrow.names)
+    missing = [c for c in _column_names() if c not in names]
+    if missing:
+        raise RunLogError(f"{p}: columns missing from the run record: {', '.join(missing[:8])}")
+    try:
+        table = pf.read(columns=_column_names())
+    except (pa.ArrowException, OSError) as exc:
+        raise RunLogError(f"{p}: the data pages cannot be read (corrupted file): {exc}") from exc
+    n = table.num_rows
+    if isinstance(meta.get("n_cycles"), int) and meta["n_cycles"] != n:
+        raise RunLogError(f"{p}: {n} rows but the metadata says {meta['n_cycles']} cycles")
+    rec = np.zeros(n, dtype=CYCLE_DTYPE)
+    try:
+        for name in CYCLE_DTYPE.names:
+            shape = CYCLE_DTYPE[name].shape
+            if shape == ():
+                rec[name] = table.column(name).to_numpy()
+            else:
+                for i in range(shape[0]):
+                    rec[name][:, i] = table.column(f"{name}_{i}").to_numpy()
+    except (pa.ArrowException, ValueError, TypeError) as exc:
+        raise RunLogError(f"{p}: a column has the wrong type: {exc}") from exc
+    return rec, meta
+
+
+def read_live(live_path: str | os.PathLike) -> tuple[np.ndarray, dict]:
+    """The committed rows and the sidecar metadata of a live (or orphan) run file."""
+    live_path = Path(live_path)
+    _, live, sidecar = _live_paths(live_path)
+    if not live.is_file():
+        raise RunLogError(f"{live}: no such live run file")
+    try:
+        doc = json.loads(sidecar.read_text())
+    except FileNotFoundError as exc:
+        raise RunLogError(f"{live}: its metadata sidecar {sidecar.name} is missing") from exc
+    except (OSError, ValueError) as exc:
+        raise RunLogError(f"{sidecar}: unreadable metadata sidecar: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
+        raise RunLogError(f"{sidecar}: not a Delta HIL run sidecar")
+    if doc.get("record_schema_version") != RECORD_SCHEMA_VERSION:
+        raise RunLogError(
+            f"{sidecar}: record schema version {doc.get('record_schema_version')!r}, this "
+            f"software reads version {RECORD_SCHEMA_VERSION}"
+        )
+    try:
+        header = _header_len(live)
+        arr = np.load(live, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise RunLogError(f"{live}: not a readable .npy live run file: {exc}") from exc
+    if arr.dtype != CYCLE_DTYPE or arr.ndim != 1:
+        raise RunLogError(f"{live}: dtype or shape is not the cycle record's")
+    n_max = arr.shape[0]
+    size = live.stat().st_size
+    end = header + n_max * CYCLE_DTYPE.itemsize
+    if size < end + TRAILER_BYTES:
+        raise RunLogError(f"{live}: truncated ({size} bytes, expected {end + TRAILER_BYTES})")
+    trailer = np.fromfile(live, dtype="<u8", count=2, offset=end)
+    if int(trailer[0]) != TRAILER_MAGIC:
+        raise RunLogError(f"{live}: no committed-row counter (bad trailer magic)")
+    count = int(trailer[1])
+    if count > n_max:
+        raise RunLogError(f"{live}: counter says {count} rows but only {n_max} are allocated")
+    return np.array(arr[:count]), doc
+
+
+def recover(live_path: str | os.PathLike, *, force: bool = False) -> Path:
+    """Turn an orphan live file (its process was killed) into RUN.parquet, end reason
+    "recovered"; remove the live files. Refuses a file whose writer is still alive unless
+    `force`. If RUN.parquet already exists and reads back, only the live files are removed."""
+    live_path = Path(live_path)
+    run_id, live, sidecar = _live_paths(live_path)
+    final = live.with_name(run_id + ".parquet")
+    records, doc = read_live(live)
+    pid = doc.get("pid")
+    if not force and isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid):
+        raise RunLogError(f"{live}: process {pid} that writes it is still running (force=True to override)")
+    if final.exists():
+        try:
+            read_run(final)
+        except RunLogError:
+            final = live.with_name(run_id + ".recovered.parquet")
+        else:
+            live.unlink(missing_ok=True)
+            sidecar.unlink(missing_ok=True)
+            return final
+    doc = dict(doc)
+    doc["end_reason"] = END_RECOVERED
+    doc["end_time_utc"] = None
+    doc["recovered_time_utc"] = _utc_now_iso()
+    doc["n_cycles"] = int(records.shape[0])
+    doc["summary"] = {}
+    _write_parquet(final, records, _dumps(doc))
+    live.unlink(missing_ok=True)
+    sidecar.unlink(missing_ok=True)
+    return final
+
+
+def find_orphans(directory: str | os.PathLike) -> list[Path]:
+    """Live run files in a directory whose writer process is gone (candidates for recover)."""
+    out = []
+    for live in sorted(Path(directory).glob("*" + LIVE_SUFFIX)):
+        try:
+            doc = json.loads(live.with_name(live.name[: -len(LIVE_SUFFIX)] + SIDECAR_SUFFIX).read_text())
+            pid = doc.get("pid")
+        except (OSError, ValueError, AttributeError):
+            pid = None
+        if not (isinstance(pid, int) and _pid_alive(pid)):
+            out.append(live)
+    return out
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+    # a zombie is not alive for our purpose
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+# --------------------------------------------------------------------------------------
+def _pct(x: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(x, q)) if x.size else None
+
+
+def summarize(records: np.ndarray) -> dict:
+    """The run summary: RMSE_x [mm], RMSE_J [deg], E_Gamma [N m] over the tracking cycles
+    (run_state TRACK; all cycles if there are none), and timing statistics over all cycles."""
+    from hil import metrics
+
+    n = int(records.shape[0])
+    out: dict[str, Any] = {"cycles": n}
+    track = records[records["run_state"] == RUN_STATE_TRACK]
+    scope = "track"
+    if track.shape[0] == 0:
+        track, scope = records, "all"
+    out["metrics_scope"] = scope
+    out["metrics_cycles"] = int(track.shape[0])
+    for key, fn, field_name in (
+        ("rmse_x_mm", metrics.rmse_x_mm, "e_x"),
+        ("rmse_j_deg", metrics.rmse_j_deg, "e1"),
+        ("e_gamma_nm", metrics.energy_nm, "tau_applied_nm"),
+    ):
+        try:
+            out[key] = fn(track[field_name]) if track.shape[0] else None
+        except metrics.MetricsError as exc:
+            out[key] = None
+            out.setdefault("metrics_errors", []).append(f"{key}: {exc}")
+    timing: dict[str, Any] = {}
+    for name in ("period_s", "lateness_s", "compute_s"):
+        col = records[name][1:] if name == "period_s" else records[name]
+        col = col[np.isfinite(col)]
+        timing[name] = {
+            "median_us": None if not col.size else _pct(col, 50) * 1e6,
+            "p99_us": None if not col.size else _pct(col, 99) * 1e6,
+            "max_us": None if not col.size else float(col.max()) * 1e6,
+        }
+    missed = int(np.count_nonzero(records["missed"]))
+    timing["missed"] = missed
+    timing["missed_pct"] = 100.0 * missed / n if n else 0.0
+    out["timing"] = timing
+    return out
