@@ -54,6 +54,7 @@ __all__ = [
     "ik",
     "ik_derivatives_kernel",
     "ik_kernel",
+    "integrate_kernel",
     "inverse_dynamics",
     "inverse_dynamics_kernel",
     "jacobian",
@@ -240,6 +241,8 @@ ST_FK_FAIL = 4  # the three spheres do not intersect: angles cannot be assembled
 ST_PARALLEL = 5  # forearms (nearly) coplanar: J cannot be formed
 ST_SERIAL = 6  # a forearm (nearly) aligned with its rear arm: J cannot be inverted
 ST_NONFINITE = 7
+ST_JOINT_RANGE = 8  # a joint left the range given to the integrator
+ST_RUNAWAY = 9  # a joint speed above the bound given to the integrator
 
 _DET_EPS = 1e-9  # |det(s_i / l)| below this is treated as a parallel singularity
 _SER_EPS = 1e-9  # |b_i| / (L l) below this is treated as a serial singularity
@@ -598,6 +601,163 @@ def margins_kernel(p, q, out):
     return ST_OK
 
 
+@njit(cache=True)
+def _fd_friction(p, q0, q1, q2, v0, v1, v2, t0, t1, t2, viscous, coulomb, coulomb_vel):
+    """Forward dynamics with joint friction tau_f = b qd + c tanh(qd / v_c) opposing motion
+    (the tanh keeps the right-hand side smooth, which RK4 needs)."""
+    if coulomb > 0.0:
+        t0 -= viscous * v0 + coulomb * math.tanh(v0 / coulomb_vel)
+        t1 -= viscous * v1 + coulomb * math.tanh(v1 / coulomb_vel)
+        t2 -= viscous * v2 + coulomb * math.tanh(v2 / coulomb_vel)
+    else:
+        t0 -= viscous * v0
+        t1 -= viscous * v1
+        t2 -= viscous * v2
+    return _fd_core(p, q0, q1, q2, v0, v1, v2, t0, t1, t2)
+
+
+# The integrator lives here, not in hil.plant, on purpose: numba's on-disk cache is keyed on
+# the defining file only, so a kernel in another module that inlines these helpers would
+# keep running stale model code after an edit of this file.
+@njit(cache=True)
+def integrate_kernel(
+    p, q, qd, tau, viscous, coulomb, coulomb_vel, h, n, q_min, q_max, min_parallel, max_speed
+):
+    """n classical RK4 steps of size h with tau held constant (zero-order hold, as a drive
+    applies it over a period) and joint friction. Updates q, qd in place.
+
+    After every step the state is checked, so that a robot driven out of its range fails
+    cleanly instead of integrating through a singularity into garbage: every q_i within
+    [q_min, q_max], the parallel margin |det(s_0, s_1, s_2)| / l^3 at least `min_parallel`,
+    every |qd_i| at most `max_speed`. Returns 0, or a status (ST_*); on a failed check q, qd
+    hold the offending state, on a failed evaluation the last good one.
+    """
+    if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
+        return ST_NONFINITE
+    t0 = tau[0]
+    t1 = tau[1]
+    t2 = tau[2]
+    q0 = q[0]
+    q1 = q[1]
+    q2 = q[2]
+    v0 = qd[0]
+    v1 = qd[1]
+    v2 = qd[2]
+    hh = 0.5 * h
+    for _ in range(n):
+        st, a10, a11, a12 = _fd_friction(p, q0, q1, q2, v0, v1, v2, t0, t1, t2, viscous, coulomb, coulomb_vel)
+        if st != ST_OK:
+            return st
+        w10, w11, w12 = v0 + hh * a10, v1 + hh * a11, v2 + hh * a12
+        st, a20, a21, a22 = _fd_friction(
+            p,
+            q0 + hh * v0,
+            q1 + hh * v1,
+            q2 + hh * v2,
+            w10,
+            w11,
+            w12,
+            t0,
+            t1,
+            t2,
+            viscous,
+            coulomb,
+            coulomb_vel,
+        )
+        if st != ST_OK:
+            return st
+        w20, w21, w22 = v0 + hh * a20, v1 + hh * a21, v2 + hh * a22
+        st, a30, a31, a32 = _fd_friction(
+            p,
+            q0 + hh * w10,
+            q1 + hh * w11,
+            q2 + hh * w12,
+            w20,
+            w21,
+            w22,
+            t0,
+            t1,
+            t2,
+            viscous,
+            coulomb,
+            coulomb_vel,
+        )
+        if st != ST_OK:
+            return st
+        w30, w31, w32 = v0 + h * a30, v1 + h * a31, v2 + h * a32
+        st, a40, a41, a42 = _fd_friction(
+            p,
+            q0 + h * w20,
+            q1 + h * w21,
+            q2 + h * w22,
+            w30,
+            w31,
+            w32,
+            t0,
+            t1,
+            t2,
+            viscous,
+            coulomb,
+            coulomb_vel,
+        )
+        if st != ST_OK:
+            return st
+        s6 = h / 6.0
+        q0 += s6 * (v0 + 2.0 * w10 + 2.0 * w20 + w30)
+        q1 += s6 * (v1 + 2.0 * w11 + 2.0 * w21 + w31)
+        q2 += s6 * (v2 + 2.0 * w12 + 2.0 * w22 + w32)
+        v0 += s6 * (a10 + 2.0 * a20 + 2.0 * a30 + a40)
+        v1 += s6 * (a11 + 2.0 * a21 + 2.0 * a31 + a41)
+        v2 += s6 * (a12 + 2.0 * a22 + 2.0 * a32 + a42)
+        st = _check_state(p, q0, q1, q2, v0, v1, v2, q_min, q_max, min_parallel, max_speed)
+        if st != ST_OK:
+            _store(q, qd, q0, q1, q2, v0, v1, v2)
+            return st
+    _store(q, qd, q0, q1, q2, v0, v1, v2)
+    return ST_OK
+
+
+@njit(cache=True)
+def _store(q, qd, q0, q1, q2, v0, v1, v2):
+    q[0] = q0
+    q[1] = q1
+    q[2] = q2
+    qd[0] = v0
+    qd[1] = v1
+    qd[2] = v2
+
+
+@njit(cache=True)
+def _check_state(p, q0, q1, q2, v0, v1, v2, q_min, q_max, min_parallel, max_speed):
+    if not (
+        math.isfinite(q0)
+        and math.isfinite(q1)
+        and math.isfinite(q2)
+        and math.isfinite(v0)
+        and math.isfinite(v1)
+        and math.isfinite(v2)
+    ):
+        return ST_NONFINITE
+    if not (q_min <= q0 <= q_max and q_min <= q1 <= q_max and q_min <= q2 <= q_max):
+        return ST_JOINT_RANGE
+    if abs(v0) > max_speed or abs(v1) > max_speed or abs(v2) > max_speed:
+        return ST_RUNAWAY
+    if min_parallel > 0.0:
+        st, x0, x1, x2 = _fk_core(p, q0, q1, q2)
+        if st != ST_OK:
+            return st
+        # s_i = x - c_i; the parallel margin is |s_0 . (s_1 x s_2)| / l^3 (see margins_kernel)
+        c0 = _center(p, 0, q0)
+        c1 = _center(p, 1, q1)
+        c2 = _center(p, 2, q2)
+        k0, k1, k2 = _cross(x0 - c1[0], x1 - c1[1], x2 - c1[2], x0 - c2[0], x1 - c2[1], x2 - c2[2])
+        l_f = p[P_LF]
+        det = _dot(x0 - c0[0], x1 - c0[1], x2 - c0[2], k0, k1, k2)
+        if abs(det) < min_parallel * l_f * l_f * l_f:
+            return ST_PARALLEL
+    return ST_OK
+
+
 # ---------------------------------------------------------------------------------------
 # Python API
 # ---------------------------------------------------------------------------------------
@@ -846,5 +1006,7 @@ def warmup() -> None:
     forward_dynamics_kernel(p, q, qd, qd, v)
     inverse_dynamics_kernel(p, q, qd, qd, v)
     margins_kernel(p, q, np.empty(4))
+    integrate_kernel(p, q.copy(), qd.copy(), np.zeros(3), 0.0, 0.0, 0.01, 1e-4, 1, -9.0, 9.0, 0.0, 1e3)
+    integrate_kernel(p, q.copy(), qd.copy(), np.zeros(3), 0.1, 0.1, 0.01, 1e-4, 1, -9.0, 9.0, 1e-3, 1e3)
     X = x.reshape(1, 3).copy()
     ik_derivatives_kernel(p, X, X * 0.0, X * 0.0, X.copy(), X.copy(), X.copy())
