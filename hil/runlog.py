@@ -15,6 +15,12 @@ flattened to `<name>_0.._2`, the run metadata as JSON in the schema metadata und
 file of a process that was killed, with end reason "recovered". `read_run` reads a Parquet
 run back into records and refuses, with `RunLogError`, a file that is not one of ours.
 
+Hot path, measured (benchmarks/bench_runlog.py): `append(scratch)` of a 0-d record that the
+loop filled in place (the out= buffers of controller and plant being views of its fields)
+costs ~0.3 us a cycle; `commit` alone ~0.1 us. Filling the row view field by field (`r[name] =
+...`, 25 numpy assignments) costs ~10 us, as it would in an ordinary in-memory array: the
+memory map itself adds ~10 %.
+
 The live .npy is a standard .npy file (np.load reads it; numpy ignores the trailer). A
 machine crash (not a process crash) may lose the last seconds that were not written back.
 """
@@ -308,7 +314,14 @@ class RunLog:
 
     # -- end of run ----------------------------------------------------------------------
     def finalize(self, end_reason: str, summary: dict | None = None) -> Path:
-        """Write RUN.parquet with the committed rows, remove the live files; return the path."""
+        """Write RUN.parquet with the committed rows, remove the live files; return the path.
+
+        Call it after leaving `hil.rt.realtime()`: while mlockall(MCL_FUTURE) is in force every
+        page pyarrow allocates is locked and pre-faulted (measured ~3 s instead of ~0.2 s for
+        a 60 s run). Measured VmLck under mlockall: ~140 MB with numpy, ~330 MB once pyarrow
+        is imported, ~1.4 GB once it has written a file: keep pyarrow out of the loop process
+        until the loop is over (this module imports it lazily).
+        """
         if self._finalized:
             raise RunLogError(f"run {self.run_id} is already finalized ({self.path_final})")
         if not isinstance(end_reason, str) or not end_reason:
