@@ -93,7 +93,7 @@ def test_non_loopback_allowed_explicitly_but_never_all_interfaces():
 
 
 def test_non_loopback_connect_refused():
-    with pytest.raises(ZenohConfigError, match="connecting to|not a loopback"):
+    with pytest.raises(ZenohConfigError, match=r"not a loopback address\. Connecting to it"):
         ZenohOptions.client_of("tcp/10.0.0.5:7447")
     assert ZenohOptions.client_of("tcp/10.0.0.5:7447", allow_non_loopback=True).connect == (
         "tcp/10.0.0.5:7447",
