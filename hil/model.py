@@ -28,6 +28,7 @@ preallocated outputs; the Python wrappers (`ik`, `fk`, ...) validate and raise.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -167,7 +168,7 @@ class DeltaParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise ModelError(f"DeltaParams.{f.name} must be a number, got {type(value).__name__}")
             if not math.isfinite(value):
                 raise ModelError(f"DeltaParams.{f.name} must be finite, got {value!r}")

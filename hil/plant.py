@@ -17,6 +17,7 @@ integration is one numba kernel call.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -104,9 +105,9 @@ class PlantOptions:
             if f.name == "torque_limit_nm" and v is None:
                 continue
             is_int_field = f.type in ("int", int)
-            if isinstance(v, bool) or not isinstance(v, int | float):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
                 raise PlantError(f"PlantOptions.{f.name} must be a number, got {v!r}")
-            if is_int_field and not isinstance(v, int):
+            if is_int_field and not isinstance(v, numbers.Integral):
                 raise PlantError(f"PlantOptions.{f.name} must be an integer, got {v!r}")
             if not math.isfinite(v):
                 raise PlantError(f"PlantOptions.{f.name} must be finite, got {v!r}")
