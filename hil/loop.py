@@ -1,0 +1,399 @@
+"""The 1 kHz control loop: read -> update -> write, with the safety supervisor and the record.
+
+One cycle k (the CiA 402 synchronous pattern, identical in realtime and lockstep):
+  wait for the deadline (the clock) -> begin_cycle (SYNC k) -> read the drives' samples of
+  t_k -> forward kinematics, feedback checks -> controller (or the stop/hold law) -> command
+  checks, saturation -> write (the drives apply it from SYNC k+1) -> record row k ->
+  telemetry (a copy per ~20 cycles, never blocking).
+
+Phases (`run_state` of the record): enable (zero torque while the drives are walked to
+Operation enabled) -> approach + settle -> track -> hold -> ramp down -> disable. A
+category 1 stop (see `hil.safety`) replaces the phases by stopping (hold, then ramp) ->
+disable; a category 0 stop goes straight to disable with quick stop.
+
+Nothing here reads the time except through the injected clock; nothing allocates per cycle
+except what the IO layer needs to send frames.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from hil import io as hio
+from hil import model, safety
+from hil.plan import Plan
+from hil.record import (
+    RUN_STATE_APPROACH,
+    RUN_STATE_DISABLE,
+    RUN_STATE_ENABLE,
+    RUN_STATE_HOLD,
+    RUN_STATE_NAMES,
+    RUN_STATE_RAMP_DOWN,
+    RUN_STATE_STOPPING,
+    RUN_STATE_TRACK,
+)
+from hil.safety import Reason
+
+_CONTROLLER_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    mode: Literal["realtime", "lockstep"] = field(
+        default="realtime", metadata={"choices": ("realtime", "lockstep"), "help": "timing mode"}
+    )
+    period_s: float = field(default=1e-3, metadata={"range": (1e-4, 0.1), "help": "control period [s]"})
+    read_budget_s: float = field(
+        default=0.6e-3,
+        metadata={
+            "range": (1e-5, 0.1),
+            "help": "realtime: collect the drives' samples until SYNC + this [s]",
+        },
+    )
+    lockstep_timeout_s: float = field(
+        default=0.2,
+        metadata={
+            "range": (1e-3, 10.0),
+            "help": "lockstep: wall time to wait for the samples of a cycle [s]",
+        },
+    )
+    enable_timeout_s: float = field(
+        default=2.0, metadata={"range": (0.01, 60.0), "help": "time allowed to reach Operation enabled [s]"}
+    )
+    disable_timeout_s: float = field(
+        default=0.2, metadata={"range": (0.0, 10.0), "help": "cycles spent disabling at the end [s]"}
+    )
+    settle_s: float = field(
+        default=0.5, metadata={"range": (0.0, 60.0), "help": "rest at the start pose before tracking [s]"}
+    )
+    hold_s: float = field(default=0.3, metadata={"range": (0.0, 60.0), "help": "hold the last pose [s]"})
+    approach_speed_rad_s: float = field(
+        default=0.5, metadata={"range": (0.01, 10.0), "help": "peak joint speed of the approach [rad/s]"}
+    )
+
+
+@dataclass
+class RunResult:
+    end_reason: str  # "completed" or the stop description
+    stop_flags: int
+    stop_category: int | None
+    exit_code: int
+    cycles: int
+    counters: dict[str, Any]
+
+
+class ControlLoop:
+    """Owns one run. Construct everything before `run()`: buffers, plan arrays, views."""
+
+    def __init__(
+        self,
+        *,
+        io: hio.RobotIO,
+        clock: Any,  # hil.clock.RealtimeClock | LockstepClock
+        controller: Any,  # hil.controllers.Controller
+        params: model.DeltaParams,
+        limits: safety.SafetyLimits,
+        options: LoopOptions,
+        rows: np.ndarray,  # CYCLE_DTYPE buffer (the run log's memory map), len >= max cycles
+        commit: Callable[[int], None],
+        plan_builder: Callable[[np.ndarray], Plan],
+        telemetry: Any = None,  # hil.telemetry_zenoh.TelemetryPublisher or None
+        on_event: Callable[[str, dict], None] | None = None,
+    ) -> None:
+        self.io = io
+        self.clock = clock
+        self.controller = controller
+        self.params = params
+        self.limits = limits
+        self.opt = options
+        self.rows = rows
+        self.commit = commit
+        self.plan_builder = plan_builder
+        self.telemetry = telemetry
+        self.on_event = on_event
+        self.supervisor = safety.SafetySupervisor(limits)
+        self._p = params.as_array()
+        self.fb = hio.Feedback()
+        self._x = np.zeros(3)
+        self._tau = np.zeros(3)
+        self._tau_cmd = np.zeros(3)
+        self._grav = np.zeros(3)
+        self._q_hold = np.zeros(3)
+        self._zero3 = np.zeros(3)
+        self._tau_prev = np.zeros(3)
+        self._offset = np.zeros(3)
+        self._M = np.zeros((3, 3))
+        self._cqd = np.zeros(3)
+        self.plan: Plan | None = None
+        # Column views: one store per field per cycle, no lookup of field names in the path.
+        self._c = {name: rows[name] for name in rows.dtype.names}
+        self.stop_requested = False
+        self.stop_detail = ""
+        self.state = RUN_STATE_ENABLE
+        self.k = 0
+        self._sum_sq_x = 0.0
+        self._sum_sq_j = 0.0
+        self._n_track = 0
+        self.max_cycles = len(rows)
+
+    # ------------------------------------------------------------------ public
+    def request_stop(self, detail: str = "operator stop") -> None:
+        """Ask for a controlled stop (signal handlers call this; it only sets a flag)."""
+        self.stop_requested = True
+        self.stop_detail = detail
+
+    def status(self) -> dict[str, Any]:
+        """What `hil/<rig>/status` answers: cheap, built on demand."""
+        n = max(self._n_track, 1)
+        return {
+            "state": RUN_STATE_NAMES.get(self.state, str(self.state)),
+            "cycle": self.k,
+            "rmse_x_mm_running": 1e3 * math.sqrt(self._sum_sq_x / n) if self._n_track else None,
+            "rmse_j_deg_running": math.degrees(math.sqrt(self._sum_sq_j / n)) if self._n_track else None,
+            "overruns": int(getattr(self.clock, "overruns", 0)),
+            "saturated_cycles": self.supervisor.saturated_cycles,
+            "statusword": [int(s) for s in self.fb.statusword],
+            "enabled_mask": int(self.fb.enabled_mask),
+            "stop_flags": safety.describe(int(self.supervisor.latched)),
+        }
+
+    def run(self) -> RunResult:
+        opt = self.opt
+        period = opt.period_s
+        clock = self.clock
+        io = self.io
+        fb = self.fb
+        sup = self.supervisor
+        c = self._c
+        p = self._p
+        x = self._x
+        tau = self._tau
+        lockstep = opt.mode == "lockstep"
+        budget_ns = int((opt.lockstep_timeout_s if lockstep else opt.read_budget_s) * 1e9)
+        enable_cycles = max(1, round(opt.enable_timeout_s / period))
+        disable_cycles = max(1, round(opt.disable_timeout_s / period))
+        ramp_cycles = max(1, round(self.limits.ramp_s / period))
+        hold_cycles = round(self.limits.hold_s / period)
+        blend_cycles = max(1, round(self.limits.blend_s / period))
+
+        io.request(hio.TARGET_ENABLED)
+        self._emit("state", state="enable")
+        clock.start()
+        prev_wake_ns = None
+        plan_i = 0  # row of the plan for the current cycle
+        phase_k0 = 0  # first cycle of the current phase
+        category: int | None = None
+        end_reason = "completed"
+        k = 0
+        plan = None
+        controller = self.controller
+        while True:
+            if k >= self.max_cycles:
+                end_reason = "record full"
+                sup.latch(k, Reason.OPERATOR_STOP, f"cycle {k}: run record full")
+                break
+            now_ns, late_ns = clock.wait_next()
+            io.begin_cycle()
+            t0 = time.monotonic_ns()
+            deadline = (t0 if lockstep else now_ns) + budget_ns
+            io.read(deadline, fb)
+            if model.fk_kernel(p, fb.q, x) != 0:
+                x[:] = math.nan
+            flags = sup.check_feedback(k, fb.q, fb.qd, x, fb.fresh_mask)
+            for ev in io.poll_events():
+                flags |= ev.reason
+                sup.latch(k, ev.reason, f"cycle {k}: {ev.text}")
+                self._emit("io", reason=safety.describe(ev.reason), text=ev.text, node=ev.node)
+            flags |= sup.check_timing(k, bool(clock.missed))
+            if self.stop_requested:
+                flags |= Reason.OPERATOR_STOP
+            state = self.state
+            enabled_all = fb.enabled_mask == (1 << io.n_drives) - 1
+            if state not in (RUN_STATE_ENABLE, RUN_STATE_DISABLE) and not enabled_all:
+                flags |= Reason.DRIVE_DISABLED
+                sup._note(k, f"a drive left Operation enabled (statusword {fb.statusword.tolist()})")
+
+            # ---------------- update
+            if category is None and flags & safety.STOP_REASONS:
+                category, state = self._start_stop(k, flags, state, fb.q)
+                phase_k0 = k
+            elif category == 1 and flags & safety.IMMEDIATE_STOP_REASONS:
+                # A controlled stop that loses its feedback or a drive: escalate to torque off.
+                category, state = self._start_stop(k, flags, RUN_STATE_ENABLE, fb.q)
+                phase_k0 = k
+            ref_row = -1
+            if state == RUN_STATE_ENABLE:
+                tau[:] = 0.0
+                if enabled_all:
+                    plan = self.plan = self.plan_builder(fb.q.copy())
+                    if plan.n + k + ramp_cycles + disable_cycles + 8 > self.max_cycles:
+                        raise RuntimeError("run record too small for the plan")
+                    state = int(plan.run_state[0])
+                    plan_i = 0
+                    controller.reset(plan.q_d[0], plan.qd_d[0], fb.q, fb.qd)
+                    self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
+                elif k >= enable_cycles:
+                    flags |= Reason.DRIVE_DISABLED
+                    sup._note(k, f"drives not in Operation enabled after {k} cycles")
+                    category, state = self._start_stop(k, flags, state, fb.q)
+                    phase_k0 = k
+            row_state = state
+            if state in _CONTROLLER_STATES:
+                ref_row = plan_i
+                tau_c = controller.step(plan.q_d[plan_i], plan.qd_d[plan_i], fb.q, fb.qd, period)
+                tau[:] = tau_c
+                self._tau_cmd[:] = tau_c
+                flags |= sup.check_command(k, controller.diag.e1, tau, state == RUN_STATE_TRACK)
+                if flags & safety.STOP_REASONS and category is None:
+                    category, state = self._start_stop(k, flags, state, fb.q)
+                    phase_k0 = k
+                    if category == 0:
+                        tau[:] = 0.0
+                else:
+                    if state == RUN_STATE_TRACK:
+                        e1 = controller.diag.e1
+                        self._sum_sq_j += e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]
+                        xd = plan.x_d[plan_i]
+                        ex0, ex1, ex2 = xd[0] - x[0], xd[1] - x[1], xd[2] - x[2]
+                        self._sum_sq_x += ex0 * ex0 + ex1 * ex1 + ex2 * ex2
+                        self._n_track += 1
+                    plan_i += 1
+                    if plan_i >= plan.n:
+                        state = RUN_STATE_RAMP_DOWN
+                        self._q_hold[:] = plan.q_d[-1]
+                        phase_k0 = k + 1
+                        self._emit("state", state="ramp_down", cycle=k)
+                    elif plan.run_state[plan_i] != state:
+                        state = int(plan.run_state[plan_i])
+                        self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
+            elif state in (RUN_STATE_STOPPING, RUN_STATE_RAMP_DOWN):
+                row_state = state
+                model.dynamics_terms_kernel(p, fb.q, self._zero3, self._M, self._cqd, self._grav)
+                j = k - phase_k0
+                if j == 0:
+                    # Blend from the last torque into the hold law: no step at the switch.
+                    safety.hold_torque(self.limits, self._q_hold, fb.q, fb.qd, self._grav, 1.0, tau)
+                    np.subtract(self._tau_prev, tau, out=self._offset)
+                rest = max(hold_cycles, blend_cycles) if state == RUN_STATE_STOPPING else blend_cycles
+                scale = 1.0 if j < rest else max(0.0, 1.0 - (j - rest) / ramp_cycles)
+                w = max(0.0, 1.0 - j / blend_cycles)
+                safety.hold_torque(self.limits, self._q_hold, fb.q, fb.qd, self._grav, scale, tau)
+                tau += w * self._offset
+                np.clip(tau, -self.limits.torque_limit_nm, self.limits.torque_limit_nm, out=tau)
+                self._tau_cmd[:] = tau
+                if not np.all(np.isfinite(tau)):
+                    tau[:] = 0.0
+                if scale <= 0.0:
+                    state = RUN_STATE_DISABLE
+                    phase_k0 = k
+                    io.request(hio.TARGET_DISABLED)
+                    self._emit("state", state="disable", cycle=k)
+            elif state == RUN_STATE_DISABLE:
+                tau[:] = 0.0
+                self._tau_cmd[:] = 0.0
+            # ---------------- write
+            io.write(tau)
+            self._tau_prev[:] = tau
+            t1 = time.monotonic_ns()
+
+            # ---------------- record (row k), off the critical path
+            c["cycle"][k] = k
+            c["t_s"][k] = k * period
+            c["run_state"][k] = row_state
+            if ref_row >= 0:
+                c["q_d"][k] = plan.q_d[ref_row]
+                c["qd_d"][k] = plan.qd_d[ref_row]
+                c["qdd_d"][k] = plan.qdd_d[ref_row]
+                c["x_d"][k] = plan.x_d[ref_row]
+                d = controller.diag
+                c["e1"][k] = d.e1
+                c["e2"][k] = d.e2
+                c["int_e2"][k] = d.int_e2
+                c["gain_ks"][k] = d.gain_ks
+                c["gain_alpha"][k] = d.gain_alpha
+                np.subtract(plan.x_d[ref_row], x, out=c["e_x"][k])
+            else:
+                for name in ("q_d", "x_d", "e_x", "e1"):
+                    c[name][k] = math.nan
+            c["q"][k] = fb.q
+            c["qd"][k] = fb.qd
+            c["x"][k] = x
+            c["tau_cmd_nm"][k] = self._tau_cmd
+            c["tau_applied_nm"][k] = tau
+            c["period_s"][k] = (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period
+            c["lateness_s"][k] = late_ns * 1e-9
+            c["compute_s"][k] = (t1 - t0) * 1e-9
+            c["missed"][k] = 1 if clock.missed else 0
+            c["fresh_mask"][k] = fb.fresh_mask
+            c["statusword"][k] = fb.statusword
+            c["safety_flags"][k] = int(flags) | int(sup.latched)
+            self.commit(k)
+            prev_wake_ns = now_ns
+            self.state = state
+            self.k = k
+            tel = self.telemetry
+            if tel is not None:
+                tel.publish_cycle(self.rows, k)
+                tel.poll(self.status)
+            k += 1
+            if state == RUN_STATE_DISABLE and k - phase_k0 >= disable_cycles and fb.enabled_mask == 0:
+                break
+            if state == RUN_STATE_DISABLE and k - phase_k0 >= 10 * disable_cycles:
+                break  # drives did not confirm: leave anyway, the record says so
+        self.k = k
+        flags = int(sup.latched)
+        if flags:
+            end_reason = f"safety stop (category {category}): {safety.describe(flags)}"
+            if sup.detail:
+                end_reason += f" [{sup.detail}]"
+        if fb.enabled_mask:
+            end_reason += "; drives did not confirm disable"
+        counters = dict(io.counters())
+        counters.update(
+            overruns=int(getattr(clock, "overruns", 0)),
+            saturated_cycles=sup.saturated_cycles,
+            stale_samples=sup.stale_samples,
+        )
+        self._emit("end", reason=end_reason, cycles=k)
+        return RunResult(
+            end_reason=end_reason,
+            stop_flags=flags,
+            stop_category=category,
+            exit_code=safety.exit_code(flags),
+            cycles=k,
+            counters=counters,
+        )
+
+    def _start_stop(self, k: int, flags: int, state: int, q: np.ndarray) -> tuple[int, int]:
+        """Latch the reasons and pick the reaction: (category, next state)."""
+        sup = self.supervisor
+        category = safety.stop_category(flags)
+        sup.latch(k, flags, self.stop_detail if flags & Reason.OPERATOR_STOP else "")
+        if state == RUN_STATE_ENABLE or category == 0:
+            # Nothing to hold with: torque off now (quick stop, then disable voltage).
+            category = 0
+            next_state = RUN_STATE_DISABLE
+            self.io.request(hio.TARGET_QUICK_STOP)
+        else:
+            next_state = RUN_STATE_STOPPING
+            self._q_hold[:] = q
+        self._emit(
+            "safety_stop",
+            category=category,
+            reasons=safety.describe(int(sup.latched)),
+            detail=sup.detail,
+            cycle=k,
+        )
+        return category, next_state
+
+    def _emit(self, kind: str, **fields: Any) -> None:
+        if self.telemetry is not None:
+            self.telemetry.event(kind, **fields)
+        if self.on_event is not None:
+            self.on_event(kind, fields)

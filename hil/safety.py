@@ -1,0 +1,238 @@
+"""Safety supervisor of the control loop: limits checked every cycle, reactions as data.
+
+Stop categories (IEC 60204-1), chosen for a Delta robot without brakes, where removing the
+torque lets the arms and the plate drop to their rest (hanging) position:
+
+- Category 1, controlled stop : used whenever the feedback is still
+  trustworthy. The supervisor's own hold law (PD on the pose where the stop began, with the
+  model's gravity compensation; independent of the controller under test, which may be the
+  cause) brakes the robot to rest for `hold_s`, then the torque is ramped to zero over
+  `ramp_s` so that the plate sinks slowly instead of falling, then the drives are disabled.
+  Reasons: joint range, Cartesian workspace, tracking error, a non-finite value in the
+  controller, too many consecutive overruns, an operator stop (Ctrl-C, SIGTERM).
+- Category 0, immediate torque off : when the loop can no longer see or
+  command the robot safely: feedback loss, heartbeat loss, a drive fault (EMCY: that drive
+  has already cut its torque), a bus error or bus-off, a non-finite measurement. Every
+  drive gets Quick stop then Disable voltage at once: the plate drops, which for this light
+  robot is the lesser harm than acting on stale or missing feedback.
+
+Torque saturation at the motor limit is not a stop: it is applied and counted.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Reason(enum.IntFlag):
+    """Bits of `safety_flags` in the run record."""
+
+    NONE = 0
+    TORQUE_SATURATED = 1 << 0  # counted, no stop
+    FEEDBACK_STALE = 1 << 1  # a drive's TPDO missing this cycle, below the threshold: no stop
+    JOINT_RANGE = 1 << 2
+    WORKSPACE = 1 << 3
+    TRACKING_ERROR = 1 << 4
+    NON_FINITE_COMMAND = 1 << 5
+    OVERRUNS = 1 << 6
+    OPERATOR_STOP = 1 << 7
+    FEEDBACK_LOSS = 1 << 8
+    HEARTBEAT_LOSS = 1 << 9
+    DRIVE_FAULT = 1 << 10
+    BUS_ERROR = 1 << 11
+    NON_FINITE_FEEDBACK = 1 << 12
+    DRIVE_DISABLED = 1 << 13  # a drive left Operation enabled without an EMCY
+
+
+CONTROLLED_STOP_REASONS = (
+    Reason.JOINT_RANGE
+    | Reason.WORKSPACE
+    | Reason.TRACKING_ERROR
+    | Reason.NON_FINITE_COMMAND
+    | Reason.OVERRUNS
+    | Reason.OPERATOR_STOP
+)
+IMMEDIATE_STOP_REASONS = (
+    Reason.FEEDBACK_LOSS
+    | Reason.HEARTBEAT_LOSS
+    | Reason.DRIVE_FAULT
+    | Reason.BUS_ERROR
+    | Reason.NON_FINITE_FEEDBACK
+    | Reason.DRIVE_DISABLED
+)
+STOP_REASONS = CONTROLLED_STOP_REASONS | IMMEDIATE_STOP_REASONS
+
+
+def describe(flags: int) -> str:
+    names = [r.name.lower() for r in Reason if r and flags & r]
+    return ", ".join(names) if names else "none"
+
+
+def stop_category(flags: int) -> int | None:
+    """0 or 1 for a stop, None if no stop is needed. Category 0 wins over 1."""
+    if flags & IMMEDIATE_STOP_REASONS:
+        return 0
+    if flags & CONTROLLED_STOP_REASONS:
+        return 1
+    return None
+
+
+# Exit codes of `hil run`: 0 success; one per stop family so scripts can tell them apart.
+EXIT_OK = 0
+EXIT_CONFIG = 2
+EXIT_BRINGUP = 3
+EXIT_CONTROLLED_STOP = 4
+EXIT_IMMEDIATE_STOP = 5
+EXIT_OPERATOR_STOP = 130
+
+
+def exit_code(flags: int) -> int:
+    if not flags & STOP_REASONS:
+        return EXIT_OK
+    if flags & IMMEDIATE_STOP_REASONS:
+        return EXIT_IMMEDIATE_STOP
+    if flags & ~Reason.OPERATOR_STOP & CONTROLLED_STOP_REASONS:
+        return EXIT_CONTROLLED_STOP
+    return EXIT_OPERATOR_STOP
+
+
+def _r(lo: float, hi: float, help_: str, default: float) -> object:
+    return field(default=default, metadata={"range": (lo, hi), "help": help_})
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    torque_limit_nm: float = _r(0.0, 1000.0, "saturate each motor torque at +- this [N m]", 23.0)
+    joint_min_rad: float = _r(-math.pi, math.pi, "lowest rear-arm angle (up) [rad]", -0.70)
+    joint_max_rad: float = _r(-math.pi, math.pi, "highest rear-arm angle (down) [rad]", 1.50)
+    workspace_radius_m: float = _r(0.0, 2.0, "max horizontal distance of the plate from the axis [m]", 0.30)
+    workspace_z_min_m: float = _r(-3.0, 0.0, "lowest plate height [m]", -0.70)
+    workspace_z_max_m: float = _r(-3.0, 0.0, "highest plate height [m]", -0.20)
+    tracking_error_limit_rad: float = _r(0.0, 3.2, "max |q_d - q| of any joint [rad]", 0.15)
+    feedback_loss_cycles: int = field(
+        default=3, metadata={"range": (1, 1000), "help": "consecutive cycles without a fresh TPDO -> stop"}
+    )
+    overrun_limit_cycles: int = field(
+        default=20, metadata={"range": (1, 100000), "help": "consecutive missed deadlines -> stop"}
+    )
+    hold_s: float = _r(0.0, 10.0, "controlled stop: time holding the pose before the ramp [s]", 0.3)
+    ramp_s: float = _r(0.0, 10.0, "controlled stop and end of run: torque ramp to zero [s]", 0.5)
+    blend_s: float = _r(0.0, 10.0, "blend from the last torque into the hold law, no step [s]", 0.1)
+    hold_kp_nm_rad: float = _r(0.0, 1e4, "stop hold law: stiffness [N m/rad]", 120.0)
+    hold_kd_nm_s_rad: float = _r(0.0, 1e3, "stop hold law: damping [N m s/rad]", 3.0)
+
+    def __post_init__(self) -> None:
+        if self.joint_min_rad >= self.joint_max_rad:
+            raise ValueError(
+                f"safety.joint_min_rad ({self.joint_min_rad}) must be < joint_max_rad ({self.joint_max_rad})"
+            )
+        if self.workspace_z_min_m >= self.workspace_z_max_m:
+            raise ValueError("safety.workspace_z_min_m must be < workspace_z_max_m")
+
+
+class SafetySupervisor:
+    """Checks one cycle; saturates the torque in place; keeps counters. No allocation per cycle."""
+
+    def __init__(self, limits: SafetyLimits, n: int = 3) -> None:
+        self.limits = limits
+        self._stale = np.zeros(n, dtype=np.int64)
+        self.saturated_cycles = 0
+        self.stale_samples = 0
+        self.consecutive_overruns = 0
+        self.latched = Reason.NONE  # first stop reasons, kept for the record and the exit code
+        self.latched_cycle = -1
+        self.detail = ""
+
+    def check_feedback(self, k: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray, fresh_mask: int) -> int:
+        """Feedback checks, before the controller runs."""
+        lim = self.limits
+        flags = 0
+        for i in range(self._stale.shape[0]):
+            if fresh_mask & (1 << i):
+                self._stale[i] = 0
+            else:
+                self._stale[i] += 1
+                self.stale_samples += 1
+                flags |= Reason.FEEDBACK_STALE
+                if self._stale[i] >= lim.feedback_loss_cycles:
+                    flags |= Reason.FEEDBACK_LOSS
+                    self._note(k, f"no fresh feedback from drive {i} for {self._stale[i]} cycles")
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            self._note(k, "non-finite measurement")
+            return flags | Reason.NON_FINITE_FEEDBACK
+        if q.min() < lim.joint_min_rad or q.max() > lim.joint_max_rad:
+            flags |= Reason.JOINT_RANGE
+            self._note(k, f"joint range: q = {np.round(q, 4).tolist()} rad")
+        if np.all(np.isfinite(x)):
+            if math.hypot(x[0], x[1]) > lim.workspace_radius_m or not (
+                lim.workspace_z_min_m <= x[2] <= lim.workspace_z_max_m
+            ):
+                flags |= Reason.WORKSPACE
+                self._note(k, f"workspace: x = {np.round(x, 4).tolist()} m")
+        else:
+            flags |= Reason.WORKSPACE  # FK failed: the pose is outside the assembly domain
+            self._note(k, "workspace: forward kinematics has no solution")
+        return flags
+
+    def check_command(self, k: int, e1: np.ndarray, tau_nm: np.ndarray, tracking: bool) -> int:
+        """Command checks after the controller; saturates tau_nm in place."""
+        lim = self.limits
+        flags = 0
+        if not np.all(np.isfinite(tau_nm)):
+            tau_nm[:] = 0.0
+            self._note(k, "non-finite controller output")
+            return Reason.NON_FINITE_COMMAND
+        if tracking and np.abs(e1).max() > lim.tracking_error_limit_rad:
+            flags |= Reason.TRACKING_ERROR
+            self._note(k, f"tracking error {np.abs(e1).max():.4f} rad > {lim.tracking_error_limit_rad}")
+        if np.abs(tau_nm).max() > lim.torque_limit_nm:
+            np.clip(tau_nm, -lim.torque_limit_nm, lim.torque_limit_nm, out=tau_nm)
+            self.saturated_cycles += 1
+            flags |= Reason.TORQUE_SATURATED
+        return flags
+
+    def check_timing(self, k: int, missed: bool) -> int:
+        if not missed:
+            self.consecutive_overruns = 0
+            return 0
+        self.consecutive_overruns += 1
+        if self.consecutive_overruns >= self.limits.overrun_limit_cycles:
+            self._note(k, f"{self.consecutive_overruns} consecutive missed deadlines")
+            return Reason.OVERRUNS
+        return 0
+
+    def latch(self, k: int, flags: int, detail: str = "") -> None:
+        """Remember the first stop reasons (later ones are added, the first cycle kept)."""
+        stop = flags & STOP_REASONS
+        if not stop:
+            return
+        if self.latched_cycle < 0:
+            self.latched_cycle = k
+            if detail:
+                self.detail = detail
+        self.latched |= Reason(stop)
+
+    def _note(self, k: int, text: str) -> None:
+        if self.latched_cycle < 0 and not self.detail:
+            self.detail = f"cycle {k}: {text}"
+
+
+def hold_torque(
+    limits: SafetyLimits,
+    q_hold: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    gravity_nm: np.ndarray,
+    scale: float,
+    out: np.ndarray,
+) -> np.ndarray:
+    """The stop hold law: tau = scale * (G(q) + kp (q_hold - q) - kd qd), saturated."""
+    for i in range(out.shape[0]):
+        v = gravity_nm[i] + limits.hold_kp_nm_rad * (q_hold[i] - q[i]) - limits.hold_kd_nm_s_rad * qd[i]
+        v *= scale
+        out[i] = max(-limits.torque_limit_nm, min(limits.torque_limit_nm, v))
+    return out

@@ -1,0 +1,177 @@
+"""The control loop over the in-process SimIO: phases, record, and each safety reaction.
+
+The same reactions are checked against the CAN emulator in tests/integration; here they run
+in a fraction of a second so every branch of the loop is covered.
+"""
+
+import numpy as np
+import pytest
+
+from hil import controllers, model, plan, safety, trajectory
+from hil.clock import LockstepClock
+from hil.loop import ControlLoop, LoopOptions
+from hil.plant import DeltaPlant, PlantOptions
+from hil.record import (
+    RUN_STATE_APPROACH,
+    RUN_STATE_DISABLE,
+    RUN_STATE_ENABLE,
+    RUN_STATE_STOPPING,
+    RUN_STATE_TRACK,
+    allocate,
+)
+from hil.safety import Reason
+from hil.sim_io import SimIO
+
+PERIOD = 1e-3
+PARAMS = model.DeltaParams()
+
+
+def make_loop(q0_offset=0.0, limits=None, kind="tvf_rise", accel_g=2.5, cycles=1, opts=None):
+    traj = trajectory.PickAndPlace(PARAMS, accel_g, cycles=cycles, dwell_s=0.05)
+    ref = traj.tabulate(PERIOD)
+    plant = DeltaPlant(PARAMS, PlantOptions())
+    q0 = ref.q_d[0] + q0_offset
+    plant.reset(q0, np.zeros(3))
+    io = SimIO(plant, PERIOD)
+    rows = allocate(6000)
+    committed = []
+    loop = ControlLoop(
+        io=io,
+        clock=LockstepClock(PERIOD),
+        controller=controllers.make_controller(kind),
+        params=PARAMS,
+        limits=limits or safety.SafetyLimits(),
+        options=opts or LoopOptions(mode="lockstep", settle_s=0.3, hold_s=0.1),
+        rows=rows,
+        commit=committed.append,
+        plan_builder=lambda q: plan.build_plan(PARAMS, ref, q, PERIOD, settle_s=0.3, hold_s=0.1),
+    )
+    return loop, io, rows, committed
+
+
+def test_completed_run_goes_through_every_phase_and_records_every_cycle():
+    loop, _io, rows, committed = make_loop(q0_offset=0.05)
+    res = loop.run()
+    assert res.exit_code == 0 and res.end_reason == "completed", res.end_reason
+    assert committed == list(range(res.cycles))  # every cycle, in order
+    states = rows["run_state"][: res.cycles]
+    seen = list(dict.fromkeys(states.tolist()))
+    assert seen == [RUN_STATE_ENABLE, RUN_STATE_APPROACH, RUN_STATE_TRACK, 2, 3, RUN_STATE_DISABLE]
+    track = rows[: res.cycles][states == RUN_STATE_TRACK]
+    assert len(track) == len(loop.plan.q_d[loop.plan.track])
+    rmse_mm = 1e3 * np.sqrt(np.mean(np.sum(track["e_x"] ** 2, axis=1)))
+    assert 0.01 < rmse_mm < 5.0  # a controlled run, neither perfect nor lost
+    # ramp down: torque goes to zero smoothly, never a step larger than the ramp slope allows
+    tau = rows["tau_applied_nm"][: res.cycles]
+    assert np.all(tau[states == RUN_STATE_DISABLE] == 0.0)
+    ramp = tau[states == 3]
+    assert np.abs(np.diff(ramp, axis=0)).max() < 0.2
+
+
+def test_first_torque_is_zero_u0():
+    loop, _io, rows, _ = make_loop(q0_offset=0.0)
+    res = loop.run()
+    first = np.flatnonzero(rows["run_state"][: res.cycles] != RUN_STATE_ENABLE)[0]
+    assert np.allclose(rows["tau_cmd_nm"][first], 0.0)
+
+
+@pytest.mark.parametrize("drive", [0, 2])
+def test_feedback_loss_leads_to_immediate_stop_within_the_threshold(drive):
+    limits = safety.SafetyLimits(feedback_loss_cycles=3)
+    loop, io, rows, _ = make_loop(limits=limits)
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 800:
+            io.drop(drive, 50)
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert res.stop_flags & Reason.FEEDBACK_LOSS and res.stop_category == 0
+    assert res.exit_code == safety.EXIT_IMMEDIATE_STOP
+    first_disable = np.flatnonzero(rows["run_state"][: res.cycles] == RUN_STATE_DISABLE)[0]
+    assert first_disable == 800 + 3 - 1  # the 3rd missing sample stops it
+    assert np.all(rows["tau_applied_nm"][first_disable : res.cycles] == 0.0)
+
+
+def test_isolated_losses_below_threshold_do_not_stop():
+    loop, io, _rows, _ = make_loop(limits=safety.SafetyLimits(feedback_loss_cycles=3))
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle in (700, 900, 1100):
+            io.drop(1, 2)
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert res.exit_code == 0, res.end_reason
+    assert res.counters["stale_samples"] == 6
+
+
+def test_tracking_error_limit_leads_to_controlled_stop_then_disable():
+    limits = safety.SafetyLimits(tracking_error_limit_rad=0.002)
+    loop, _io, rows, _ = make_loop(limits=limits, accel_g=5.0)
+    res = loop.run()
+    assert res.stop_flags & Reason.TRACKING_ERROR and res.stop_category == 1
+    assert res.exit_code == safety.EXIT_CONTROLLED_STOP
+    states = rows["run_state"][: res.cycles]
+    assert RUN_STATE_STOPPING in states and states[-1] == RUN_STATE_DISABLE
+    stop = rows[: res.cycles][states == RUN_STATE_STOPPING]
+    # the hold law brings the robot to rest: speed at the end of the stop is small
+    assert np.abs(stop["qd"][-1]).max() < np.abs(stop["qd"][0]).max() + 1e-9
+    assert "tracking error" in res.end_reason
+
+
+def test_drive_fault_event_stops_at_once():
+    loop, io, rows, _ = make_loop()
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 600:
+            io.inject(Reason.DRIVE_FAULT, "EMCY 0x2310 overcurrent", node=2, fault_drive=1)
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert res.stop_flags & Reason.DRIVE_FAULT and res.stop_category == 0
+    assert np.flatnonzero(rows["run_state"][: res.cycles] == RUN_STATE_DISABLE)[0] == 600
+    assert "overcurrent" in res.end_reason
+
+
+def test_non_finite_feedback_stops_at_once():
+    loop, io, _rows, _ = make_loop()
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 650:
+            io.nan_feedback(1)
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert res.stop_flags & Reason.NON_FINITE_FEEDBACK and res.stop_category == 0
+
+
+def test_operator_stop_is_controlled_and_exit_130():
+    loop, io, rows, _ = make_loop()
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 900:
+            loop.request_stop("SIGTERM")
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert res.stop_flags == Reason.OPERATOR_STOP and res.stop_category == 1
+    assert res.exit_code == safety.EXIT_OPERATOR_STOP
+    tau = rows["tau_applied_nm"][: res.cycles]
+    assert np.abs(np.diff(tau[890:], axis=0)).max() < 1.0  # no torque step on the way down
+
+
+def test_joint_range_violation_is_a_controlled_stop():
+    loop, _io, _rows, _ = make_loop(limits=safety.SafetyLimits(joint_max_rad=0.3))
+    res = loop.run()
+    assert res.stop_flags & Reason.JOINT_RANGE
