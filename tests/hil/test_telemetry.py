@@ -1,0 +1,460 @@
+"""hil.telemetry_zenoh with real Zenoh sessions on 127.0.0.1 (random free ports).
+
+A second session in this process plays the subscriber (ring/fifo channels, no callbacks).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, allocate, dtype_from_json, schema_json  # noqa: E402
+from hil.telemetry_zenoh import (  # noqa: E402
+    ENCODING_TELEMETRY,
+    HEADER,
+    TelemetryPublisher,
+    keys_for,
+    pack_header,
+    unpack_header,
+)
+from hil.zenoh_config import ZenohOptions, build_config_json5  # noqa: E402
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client_session(port: int):
+    opts = ZenohOptions.client_of(f"tcp/127.0.0.1:{port}")
+    return zenoh.open(zenoh.Config.from_json5(build_config_json5(opts)))
+
+
+def make_record(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    rec = allocate(n)
+    rec["cycle"] = np.arange(n)
+    rec["t_s"] = np.arange(n) * 1e-3
+    for name in CYCLE_DTYPE.names:
+        if CYCLE_DTYPE[name].base == np.float64 and name not in ("t_s",):
+            rec[name] = rng.normal(size=rec[name].shape)
+    rec["statusword"] = 0x1237
+    rec["fresh_mask"] = 7
+    return rec
+
+
+def wait_until(cond, timeout: float, pub: TelemetryPublisher | None = None) -> bool:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pub is not None:
+            pub.poll(dict)
+        if cond():
+            return True
+        time.sleep(0.005)
+    return cond()
+
+
+def drain(sub) -> list:
+    out = []
+    while (s := sub.try_recv()) is not None:
+        out.append(s)
+    return out
+
+
+@pytest.fixture
+def peer_pub():
+    port = free_port()
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t1")
+    assert pub.enabled, pub.off_reason
+    yield pub, port
+    pub.close()
+
+
+# ---------------------------------------------------------------------------- wire format
+def test_header_golden_bytes():
+    raw = pack_header(1, 413, 20, 7, 140)
+    assert raw == bytes.fromhex("44485442010001009d0100001400000007000000000000008c00000000000000")
+    assert HEADER.size == 32
+    assert unpack_header(raw) == {"schema_version": 1, "itemsize": 413, "rows": 20, "seq": 7, "first_k": 140}
+    with pytest.raises(ValueError, match="magic"):
+        unpack_header(b"XXXX" + raw[4:])
+    with pytest.raises(ValueError, match="32"):
+        unpack_header(raw[:-1])
+
+
+def test_dashboard_decoder_agrees_with_publisher_header():
+    from dashboards.telemetry_decode import parse_header
+
+    assert parse_header(pack_header(RECORD_SCHEMA_VERSION, 413, 5, 99, -3)) == (
+        RECORD_SCHEMA_VERSION,
+        413,
+        5,
+        99,
+        -3,
+    )
+
+
+def test_keys():
+    assert keys_for("r") == {
+        "telemetry": "hil/r/telemetry",
+        "schema": "hil/r/schema",
+        "events": "hil/r/events",
+        "status": "hil/r/status",
+    }
+
+
+# ---------------------------------------------------------------------------- data path
+def test_batches_equal_the_rows_with_no_gap(peer_pub):
+    pub, port = peer_pub
+    n = 1010  # 50 full batches and a partial one sent at close
+    rec = make_record(n)
+    with client_session(port) as s:
+        sub = s.declare_subscriber(pub.keys["telemetry"], zenoh.handlers.FifoChannel(1000))
+        assert wait_until(pub.has_subscribers, 5.0)
+        for k in range(n):
+            pub.publish_cycle(rec, k)
+            if k % 200 == 0:
+                time.sleep(0.01)  # let the link drain a little, as a paced loop would
+        assert pub.batches_sent == 50 and pub.rows_sent == 1000
+        pub.flush()  # the last 10 rows
+        got = []
+        assert wait_until(lambda: (got.extend(drain(sub)) or True) and len(got) >= 51, 5.0)
+    heads = [unpack_header(smp.attachment.to_bytes()) for smp in got]
+    assert [h["seq"] for h in heads] == list(range(51))
+    assert [h["first_k"] for h in heads] == list(range(0, 1001, 20))
+    assert [h["rows"] for h in heads] == [20] * 50 + [10]
+    assert all(h["itemsize"] == CYCLE_DTYPE.itemsize for h in heads)
+    assert str(got[0].encoding) == ENCODING_TELEMETRY
+    rows = np.concatenate([np.frombuffer(smp.payload.to_bytes(), dtype=CYCLE_DTYPE) for smp in got])
+    assert rows.tobytes() == rec.tobytes()
+    assert pub.failed_puts == 0
+
+
+def test_only_a_completed_batch_copies(peer_pub):
+    pub, _ = peer_pub
+    rec = make_record(40)
+    for k in range(19):
+        pub.publish_cycle(rec, k)
+    assert pub.seq == 0  # nothing sent, nothing staged: the loop's row 0..18 may still change
+    rec["e1"][:19] = 123.0  # rows changed after their publish_cycle call
+    pub.publish_cycle(rec, 19)
+    assert pub.seq == 1
+    staged = np.frombuffer(pub._buf, dtype=CYCLE_DTYPE)
+    assert np.all(staged["e1"][:19] == 123.0)
+    assert staged[19].tobytes() == rec[19].tobytes()
+
+
+def test_ring_buffer_record_and_restart():
+    port = free_port()
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=4), "t2")
+    ring = make_record(10)  # a 10-row ring: k indexes it mod 10
+    try:
+        with client_session(port) as s:
+            sub = s.declare_subscriber(pub.keys["telemetry"], zenoh.handlers.FifoChannel(100))
+            assert wait_until(pub.has_subscribers, 5.0)
+            for k in range(12):  # batches k 0-3, 4-7, 8-11 (wraps: rows 8, 9, 0, 1)
+                ring["cycle"][k % 10] = k
+                pub.publish_cycle(ring, k)
+            for k in range(4):  # the loop restarts its numbering: a new stream at k = 0
+                pub.publish_cycle(ring, k)
+            got = []
+            assert wait_until(lambda: (got.extend(drain(sub)) or True) and len(got) >= 4, 5.0)
+    finally:
+        pub.close()
+    cycles = [np.frombuffer(g.payload.to_bytes(), dtype=CYCLE_DTYPE)["cycle"].tolist() for g in got]
+    assert cycles[:3] == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9, 10, 11]]
+    assert [unpack_header(g.attachment.to_bytes())["first_k"] for g in got] == [0, 4, 8, 0]
+
+
+def test_schema_is_put_at_open_and_queryable_later():
+    port = free_port()
+    # a subscriber that is there before the rig starts gets the put at open
+    opts = ZenohOptions(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",))
+    early = zenoh.open(zenoh.Config.from_json5(build_config_json5(opts)))
+    try:
+        sub = early.declare_subscriber(keys_for("t3")["schema"], zenoh.handlers.FifoChannel(8))
+        pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t3")
+        try:
+            got = []
+            # the early peer connects within its retry period; the put at open may come
+            # before the link is up, so also ask the queryable, as the dashboard does
+            assert wait_until(lambda: pub._n_links() > 0, 10.0)
+            late = early.get(pub.keys["schema"], zenoh.handlers.FifoChannel(4), timeout=5.0)
+            reply = None
+
+            def answered() -> bool:
+                nonlocal reply
+                got.extend(drain(sub))
+                reply = reply or late.try_recv()
+                return reply is not None
+
+            assert wait_until(answered, 5.0, pub)
+            text = reply.ok.payload.to_string()
+            assert text == schema_json()
+            assert dtype_from_json(text) == CYCLE_DTYPE
+            assert json.loads(text)["version"] == RECORD_SCHEMA_VERSION
+            assert pub.queries_answered >= 1
+        finally:
+            pub.close()
+    finally:
+        early.close()
+
+
+def test_schema_put_reaches_a_subscriber_connected_before_open():
+    port = free_port()
+    # the subscriber listens, the rig connects to it: the link exists before the put
+    lst = ZenohOptions(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
+    s = zenoh.open(zenoh.Config.from_json5(build_config_json5(lst)))
+    try:
+        sub = s.declare_subscriber(keys_for("t4")["schema"], zenoh.handlers.FifoChannel(8))
+        pub = TelemetryPublisher.open(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "t4")
+        try:
+            got = []
+            assert wait_until(lambda: (got.extend(drain(sub)) or True) and len(got) > 0, 5.0, pub)
+            assert dtype_from_json(got[0].payload.to_string()) == CYCLE_DTYPE
+        finally:
+            pub.close()
+    finally:
+        s.close()
+
+
+def test_status_answered_while_publishing(peer_pub):
+    pub, port = peer_pub
+    calls = {"n": 0}
+
+    def provider() -> dict:
+        calls["n"] += 1
+        return {"state": "track", "cycle": pub._last_k, "rmse_x_mm": float("nan"), "q": np.zeros(3)}
+
+    rec = make_record(3000)
+    with client_session(port) as s:
+        assert wait_until(lambda: pub._n_links() > 0, 5.0)
+        replies = None
+        answer = None
+        nxt = time.perf_counter()
+        for k in range(3000):  # 3 s at 1 kHz, polling every cycle as the loop does
+            nxt += 1e-3
+            while time.perf_counter() < nxt:
+                pass
+            pub.publish_cycle(rec, k)
+            pub.poll(provider)
+            if k == 500:
+                replies = s.get(pub.keys["status"], zenoh.handlers.FifoChannel(4), timeout=3.0)
+            if replies is not None and answer is None:
+                answer = replies.try_recv()
+            if answer is not None and k > 700:
+                break
+        assert answer is not None and answer.ok is not None, "status not answered during the run"
+    doc = json.loads(answer.ok.payload.to_string())
+    assert doc["state"] == "track"
+    assert 500 <= doc["cycle"] < 3000
+    assert doc["rmse_x_mm"] is None  # NaN is not JSON: sent as null
+    assert doc["q"] == [0.0, 0.0, 0.0]
+    assert doc["rig"] == "t1"
+    assert doc["telemetry"]["enabled"] is True
+    assert doc["telemetry"]["batches_sent"] >= 25
+    assert calls["n"] == 1  # the provider runs only when a query waits
+
+
+def test_broken_status_provider_does_not_stop_the_loop(peer_pub):
+    pub, port = peer_pub
+
+    def provider() -> dict:
+        raise RuntimeError("drive 2 offline")
+
+    with client_session(port) as s:
+        assert wait_until(lambda: pub._n_links() > 0, 5.0)
+        replies = s.get(pub.keys["status"], zenoh.handlers.FifoChannel(4), timeout=3.0)
+        r = None
+
+        def got() -> bool:
+            nonlocal r
+            pub.poll(provider)
+            r = r or replies.try_recv()
+            return r is not None
+
+        assert wait_until(got, 5.0)
+    assert r.err is not None
+    assert "drive 2 offline" in r.err.payload.to_string()
+    assert pub.status_errors == 1
+
+
+def test_events(peer_pub):
+    pub, port = peer_pub
+    rec = make_record(40)
+    with client_session(port) as s:
+        sub = s.declare_subscriber(pub.keys["events"], zenoh.handlers.FifoChannel(16))
+        assert wait_until(lambda: pub._n_links() > 0, 5.0)
+        time.sleep(0.2)  # the events subscriber's declaration reaches the publisher
+        for k in range(40):
+            pub.publish_cycle(rec, k)
+        pub.event("state", state="track")
+        pub.event("safety", reason="torque_limit", joint=np.int64(2), tau=np.float64(23.5))
+        got = []
+        assert wait_until(lambda: (got.extend(drain(sub)) or True) and len(got) >= 2, 5.0)
+    docs = [json.loads(g.payload.to_string()) for g in got]
+    assert docs[0]["kind"] == "state" and docs[0]["state"] == "track" and docs[0]["k"] == 39
+    assert docs[0]["t_s"] == pytest.approx(0.039)
+    assert docs[1] == {
+        **docs[1],
+        "kind": "safety",
+        "reason": "torque_limit",
+        "joint": 2,
+        "tau": 23.5,
+        "seq": 1,
+    }
+    assert pub.stats()["events_sent"] == 2
+
+
+# ---------------------------------------------------------------------------- telemetry off
+def _cost_us(fn, n: int = 20000) -> np.ndarray:
+    ts = np.empty(n)
+    pc = time.perf_counter
+    for i in range(n):
+        t = pc()
+        fn(i)
+        ts[i] = pc() - t
+    return ts * 1e6
+
+
+def test_no_router_means_telemetry_off_and_a_cheap_no_op(caplog):
+    port = free_port()  # nothing listens there
+    rec = make_record(100)
+    with caplog.at_level(logging.WARNING, logger="hil.telemetry"):
+        pub = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "off1")
+    assert not pub.enabled
+    assert pub.off_reason.startswith(f"no Zenoh router reachable at tcp/127.0.0.1:{port}")
+    assert any(r.getMessage().startswith("telemetry off: no Zenoh router") for r in caplog.records)
+
+    def cycle(i: int) -> None:
+        pub.publish_cycle(rec, i % 100)
+        pub.poll(dict)
+
+    cost = _cost_us(cycle)
+    pub.event("state", state="track")
+    pub.close()
+    assert pub.stats()["batches_sent"] == 0 and pub.failed_puts == 0
+    # a no-op: two method calls that return at once
+    assert np.median(cost) < 2.0, f"off publisher costs {np.median(cost):.2f} us a cycle"
+
+
+def test_off_publisher_costs_no_more_than_an_idle_cycle_of_a_live_one(peer_pub):
+    pub, _ = peer_pub
+    off = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{free_port()}"), "off2")
+    rec = make_record(100)
+    off_cost = _cost_us(lambda i: off.publish_cycle(rec, i % 100))
+    # the live publisher's calls between batches (19 of 20): rows staged only on the 20th
+    on_cost = _cost_us(lambda i: pub.publish_cycle(rec, i % 19) if i % 19 else pub.publish_cycle(rec, 0))
+    assert np.median(off_cost) <= np.median(on_cost) * 1.5 + 0.2
+
+
+def test_port_in_use_means_telemetry_off(peer_pub):
+    _pub, port = peer_pub
+    other = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t1")
+    assert not other.enabled
+    assert "could not open" in other.off_reason and str(port) in other.off_reason
+    other.publish_cycle(make_record(30), 25)  # still callable
+
+
+def test_disabled_and_bad_record():
+    pub = TelemetryPublisher.open(ZenohOptions(enabled=False), "t5")
+    assert not pub.enabled and "disabled" in pub.off_reason
+    port = free_port()
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=2), "t6")
+    try:
+        wrong = np.zeros(10, dtype=[("a", np.float64)])
+        pub.publish_cycle(wrong, 0)
+        pub.publish_cycle(wrong, 1)  # completes a batch: the copy fails, telemetry goes off
+        assert not pub.enabled and "cannot be copied" in pub.off_reason
+        pub.publish_cycle(wrong, 2)  # and stays callable
+    finally:
+        pub.close()
+
+
+# ---------------------------------------------------------------------------- reconnection
+def _router(port: int) -> subprocess.Popen:
+    code = "import sys; from hil.cli import main; sys.exit(main())"
+    p = subprocess.Popen(
+        [sys.executable, "-c", code, "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    line = p.stderr.readline()
+    assert "listening on" in line, line
+    return p
+
+
+def _stop(p: subprocess.Popen) -> None:
+    p.terminate()
+    p.wait(timeout=10)
+
+
+def _flows(pub: TelemetryPublisher, sub, rec: np.ndarray, timeout: float) -> bool:
+    """Publish paced batches until the subscriber receives some (or the timeout)."""
+    t_end = time.monotonic() + timeout
+    k = pub._last_k + 1
+    while time.monotonic() < t_end:
+        for _ in range(20):
+            pub.publish_cycle(rec, k % len(rec))
+            k += 1
+        if drain(sub):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_client_resumes_when_the_router_comes_back():
+    port = free_port()
+    router = _router(port)
+    rec = make_record(2000)
+    pub = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "rc1")
+    sub_s = client_session(port)
+    try:
+        assert pub.enabled, pub.off_reason
+        sub = sub_s.declare_subscriber(pub.keys["telemetry"], zenoh.handlers.RingChannel(1000))
+        assert _flows(pub, sub, rec, 5.0)
+        _stop(router)
+        time.sleep(0.3)
+        drain(sub)  # samples in flight when the router went away
+        assert not _flows(pub, sub, rec, 0.5)  # nothing gets through, and nothing raises
+        router = _router(port)
+        assert _flows(pub, sub, rec, 10.0), "telemetry did not resume after the router came back"
+        assert pub.failed_puts == 0
+    finally:
+        pub.close()
+        sub_s.close()
+        _stop(router)
+
+
+def test_peer_reaches_a_router_that_starts_later():
+    port = free_port()
+    rec = make_record(2000)
+    # peer mode with a connect endpoint opens without the router and keeps retrying
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "rc2")
+    router = None
+    sub_s = None
+    try:
+        assert pub.enabled, pub.off_reason
+        assert not _flows(pub, type("S", (), {"try_recv": staticmethod(lambda: None)}), rec, 0.2)
+        router = _router(port)
+        sub_s = client_session(port)
+        sub = sub_s.declare_subscriber(pub.keys["telemetry"], zenoh.handlers.RingChannel(1000))
+        assert _flows(pub, sub, rec, 10.0), "the peer never reached the router"
+    finally:
+        pub.close()
+        if sub_s is not None:
+            sub_s.close()
+        if router is not None:
+            _stop(router)
