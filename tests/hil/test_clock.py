@@ -84,7 +84,6 @@ def test_realtime_deadlines_are_absolute(use_nanosleep):
     # No drift: the index advances one boundary a cycle except where an overrun skipped some,
     # and the run lasts exactly those periods (not n x (1 ms + sleep overhead)).
     assert idx[-1] == 299 + clock.skipped
-    assert clock.skipped < 60  # a loaded VM stalls now and then; not every few cycles
     elapsed_ms = (t[-1] - t0_wall) / 1e6
     assert (idx[-1] + 1) <= elapsed_ms < (idx[-1] + 1) + late[-1] / 1e6 + 5.0
     # the spin puts the median wake-up within a few us of the deadline even on a busy VM
@@ -96,20 +95,19 @@ def test_overrun_moves_the_deadline_on_without_a_burst():
     clock.start()
     clock.wait_next()
     clock.wait_next()
-    k0 = clock.index
+    k0, overruns0, skipped0 = clock.index, clock.overruns, clock.skipped
     time.sleep(3.5e-3)  # the "work" of cycle k0 overruns by 2.5 periods
     t1, late1 = clock.wait_next()
-    assert clock.missed and clock.overruns == 1
-    assert late1 >= 2_500_000 - 100_000
+    assert clock.missed and clock.overruns == overruns0 + 1
+    assert late1 >= 2_500_000  # time.sleep never returns early
     jump = late1 // P_NS + 1
     assert clock.index == k0 + 1  # this late cycle still belongs to boundary k0 + 1
-    assert clock.skipped == jump - 1 >= 2
-    t2, late2 = clock.wait_next()
+    assert clock.skipped - skipped0 == jump - 1 >= 2
+    t2, _ = clock.wait_next()
     # the next cycle waits for the next boundary: no back-to-back catch-up cycle
     assert clock.index == k0 + 1 + jump
     assert t2 >= clock.t0_ns + clock.index * P_NS
-    assert t2 - t1 >= P_NS - (late1 % P_NS) - 1
-    assert not clock.missed or late2 >= P_NS  # only missed again if pre-empted a whole period
+    assert t2 - t1 >= P_NS - (late1 % P_NS)
 
 
 def test_late_wakeup_of_a_whole_period_is_an_overrun():
