@@ -1,0 +1,247 @@
+"""Opening a python-can bus from configuration, for every python-can interface.
+
+`open_bus(BusConfig(...))` calls `can.Bus(**kwargs)`, so socketcan (can0, vcan0), virtual,
+udp_multicast, pcan, kvaser and the rest all work with the same code; `extra` passes
+interface-specific options through untouched (udp_multicast `port`, pcan `data_bitrate`
+timings, virtual `rx_queue_size`, ...). Every failure to open becomes a `BusOpenError` that
+names the interface, the channel and the cause, with a hint where the cause is common.
+
+udp_multicast, two rules of this project:
+- Only interface-local IPv6 groups (scope nibble 1, e.g. `LOCAL_MULTICAST_GROUP`) are allowed
+  by default: python-can's default groups (ff15::/IPv4 239.x) reach the LAN. Set
+  `allow_non_local_multicast` to use them deliberately.
+- A udp_multicast socket receives its own datagrams (multicast loopback), and python-can
+  refuses `receive_own_messages`. The bus returned here is wrapped in `OwnFrameFilterBus`,
+  which tags each sent frame with a per-bus sender tag (carried in the message's `channel`
+  field, which python-can's udp_multicast packs) and drops frames that come back with that
+  tag; `receive_own_messages=True` delivers them instead, with `is_rx=False`, as socketcan
+  and virtual do.
+"""
+
+from __future__ import annotations
+
+import errno
+import ipaddress
+import os
+import secrets
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from drivers.errors import BusConfigError, BusOpenError
+
+LOCAL_MULTICAST_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"  # interface-local scope
+
+# Keys that BusConfig sets itself; `extra` must not override them silently.
+_OWN_KEYS = frozenset({"interface", "channel", "bitrate", "fd", "data_bitrate", "receive_own_messages"})
+
+
+@dataclass
+class BusConfig:
+    interface: str = field(
+        default="virtual",
+        metadata={"help": "python-can interface: socketcan, virtual, udp_multicast, pcan, kvaser, ..."},
+    )
+    channel: str | int = field(
+        default="",
+        metadata={
+            "help": "python-can channel: can0 / vcan0 (socketcan), a name (virtual; empty: "
+            "'delta-hil'), a multicast group (udp_multicast; empty: the interface-local group), "
+            "PCAN_USBBUS1, 0 (kvaser); empty elsewhere: python-can's own configuration"
+        },
+    )
+    bitrate: int = field(
+        default=1_000_000, metadata={"range": (10_000, 1_000_000), "help": "nominal bit rate [bit/s]"}
+    )
+    fd: bool = field(default=False, metadata={"help": "CAN FD (the drives must support it)"})
+    data_bitrate: int = field(
+        default=0,
+        metadata={"range": (0, 12_000_000), "help": "CAN FD data phase bit rate [bit/s]; 0: not set"},
+    )
+    receive_own_messages: bool = field(
+        default=False, metadata={"help": "deliver frames this bus sent back to it (is_rx=False)"}
+    )
+    allow_non_local_multicast: bool = field(
+        default=False,
+        metadata={"help": "udp_multicast: allow groups that leave the host (ff15::, IPv4 239.x ...)"},
+    )
+    extra: dict[str, str | int | float | bool] = field(
+        default_factory=dict, metadata={"help": "further keyword arguments passed to can.Bus"}
+    )
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.interface, str) or not self.interface:
+            raise BusConfigError(f"interface must be a non-empty string, got {self.interface!r}")
+        if not 10_000 <= self.bitrate <= 1_000_000:
+            raise BusConfigError(f"bitrate must be 10000..1000000 bit/s, got {self.bitrate}")
+        if self.data_bitrate and not self.fd:
+            raise BusConfigError("data_bitrate is set but fd is false: set fd = true for CAN FD")
+        clash = _OWN_KEYS & set(self.extra)
+        if clash:
+            raise BusConfigError(
+                f"extra sets {sorted(clash)}, which are BusConfig fields: set them there instead"
+            )
+
+
+def _channel_of(cfg: BusConfig) -> str | int | None:
+    if cfg.channel != "":
+        return cfg.channel
+    if cfg.interface == "udp_multicast":
+        return LOCAL_MULTICAST_GROUP
+    if cfg.interface == "virtual":
+        return "delta-hil"
+    return None  # python-can takes it from its config file / environment
+
+
+def check_multicast_group(group: str, allow_non_local: bool = False) -> None:
+    """Refuse a udp_multicast group whose datagrams would leave this host."""
+    try:
+        addr = ipaddress.ip_address(str(group).split("%")[0])
+    except ValueError as exc:
+        raise BusConfigError(
+            f"udp_multicast channel {group!r} is not an IP address: use the interface-local "
+            f"group {LOCAL_MULTICAST_GROUP}"
+        ) from exc
+    if not addr.is_multicast:
+        raise BusConfigError(f"udp_multicast channel {group} is not a multicast address")
+    if allow_non_local:
+        return
+    # IPv6 multicast: ffXS::, S = scope; 1 = interface-local (never sent on any link).
+    if addr.version == 6 and (int(addr) >> 112) & 0xF == 1:
+        return
+    raise BusConfigError(
+        f"udp_multicast group {group} is not interface-local: its datagrams leave this host "
+        f"(IPv4 and ff12/ff15 groups go out on the network interface, hop limit or not). Use "
+        f"{LOCAL_MULTICAST_GROUP}, or set allow_non_local_multicast = true to use it on purpose"
+    )
+
+
+def bus_kwargs(cfg: BusConfig) -> dict[str, Any]:
+    """The keyword arguments `open_bus` passes to `can.Bus` (udp_multicast: before wrapping)."""
+    kwargs: dict[str, Any] = {
+        "interface": cfg.interface,
+        "channel": _channel_of(cfg),
+        "bitrate": cfg.bitrate,
+        "fd": cfg.fd,
+        # udp_multicast refuses True; OwnFrameFilterBus provides the semantics there.
+        "receive_own_messages": cfg.receive_own_messages and cfg.interface != "udp_multicast",
+    }
+    if cfg.fd and cfg.data_bitrate:
+        kwargs["data_bitrate"] = cfg.data_bitrate
+    kwargs.update(cfg.extra)
+    return kwargs
+
+
+def _hint(cfg: BusConfig, channel: object, exc: BaseException) -> str:
+    text = f"{type(exc).__name__}: {exc}"
+    if isinstance(exc, can.CanInterfaceNotImplementedError) and "msgpack" in str(exc):
+        return f"{text}; the udp_multicast interface needs the msgpack package (pip install msgpack)"
+    if isinstance(exc, can.CanInterfaceNotImplementedError) and "Unknown interface" in str(exc):
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        return f"{text}; python-can knows: {known}"
+    if isinstance(exc, OSError) and cfg.interface == "socketcan":
+        if exc.errno == errno.EAFNOSUPPORT:
+            return (
+                f"{text}; this kernel has no SocketCAN (CONFIG_CAN off or the can/can_raw modules "
+                "not loaded): use a Linux host with SocketCAN, or run scripts/setup-vcan.sh there "
+                "for a virtual vcan0"
+            )
+        if exc.errno == errno.ENODEV:
+            return (
+                f"{text}; there is no network interface {channel!r}: for a virtual one run "
+                "scripts/setup-vcan.sh, for an adapter check `ip -details link`"
+            )
+        if exc.errno == errno.ENETDOWN:
+            return f"{text}; the interface is down: ip link set up {channel}"
+    if isinstance(exc, OSError) and "library not found" in str(exc):
+        return f"{text}; the vendor driver library of {cfg.interface} is not installed"
+    return text
+
+
+def open_bus(cfg: BusConfig) -> can.BusABC:
+    """Open the configured bus with `can.Bus(**kwargs)`; `BusOpenError` if it cannot be opened.
+
+    udp_multicast buses come back wrapped in `OwnFrameFilterBus` (see the module docstring)."""
+    channel = _channel_of(cfg)
+    if cfg.interface == "udp_multicast":
+        check_multicast_group(str(channel), cfg.allow_non_local_multicast)
+    kwargs = bus_kwargs(cfg)
+    try:
+        bus = can.Bus(**kwargs)
+    except Exception as exc:  # python-can raises CanError, OSError, even NameError (kvaser)
+        raise BusOpenError(cfg.interface, channel, _hint(cfg, channel, exc)) from exc
+    if cfg.interface == "udp_multicast":
+        return OwnFrameFilterBus(bus, receive_own_messages=cfg.receive_own_messages, channel=channel)
+    return bus
+
+
+class OwnFrameFilterBus(can.BusABC):
+    """Wraps a bus whose socket hears its own frames (udp_multicast) and filters them out.
+
+    Each sent message carries `channel = <sender tag>` on the wire (the message object is
+    restored after sending); a received message with our tag is ours. Counting is exact, and
+    identical frames from another sender are not mistaken for ours (unlike content matching).
+    Received messages get `channel` set to the inner bus's channel info.
+    """
+
+    def __init__(
+        self, inner: can.BusABC, *, receive_own_messages: bool = False, channel: object = None
+    ) -> None:
+        self._inner = inner
+        self._receive_own = receive_own_messages
+        self._tag = f"hil:{os.getpid()}:{secrets.token_hex(6)}"
+        self.own_frames_dropped = 0
+        self._inner_channel = channel if channel is not None else inner.channel_info
+        self.channel_info = f"{type(inner).__name__} {self._inner_channel} (own frames filtered)"
+        self._can_protocol = getattr(inner, "_can_protocol", can.CanProtocol.CAN_20)
+        super().__init__(channel=self._inner_channel)
+
+    @property
+    def inner(self) -> can.BusABC:
+        return self._inner
+
+    @property
+    def sender_tag(self) -> str:
+        return self._tag
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        end = None if timeout is None else time.monotonic() + timeout
+        remaining = timeout
+        while True:
+            msg = self._inner.recv(remaining)
+            if msg is None:
+                return None, False
+            if msg.channel == self._tag:
+                if self._receive_own:
+                    msg.is_rx = False
+                    msg.channel = self._inner_channel
+                    return msg, False
+                self.own_frames_dropped += 1
+                if end is not None:
+                    remaining = end - time.monotonic()
+                    if remaining <= 0:
+                        return None, False
+                continue
+            msg.channel = self._inner_channel
+            return msg, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        saved = msg.channel
+        msg.channel = self._tag
+        try:
+            self._inner.send(msg, timeout)
+        finally:
+            msg.channel = saved
+
+    def fileno(self) -> int:
+        return self._inner.fileno()
+
+    @property
+    def state(self) -> can.BusState:
+        return self._inner.state
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._inner.shutdown()
