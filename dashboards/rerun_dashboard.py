@@ -1,0 +1,462 @@
+"""`hil dashboard`: the rig's Zenoh telemetry (or a saved run) logged to Rerun.
+
+Columnar logging: rows are gathered for `flush_s` (0.1 s by default) and each multi-series
+entity gets one `send_columns` per flush, so the cost is per flush, not per sample. The
+robot pose is drawn every `pose_every` cycles (50 Hz by default). The dashboard is its own
+process, so it may block: its Zenoh subscribers are ring channels drained in a loop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dashboards import blueprint as bp
+from dashboards.robot3d import DeltaDrawing
+from dashboards.telemetry_decode import BatchDecoder, TelemetryDecodeError, keys_for
+from hil.model import DeltaParams
+
+APP_ID = "delta-hil"
+SCHEMA_RETRY_S = 0.5
+OPEN_RETRY_S = 0.5
+
+
+class DashboardError(Exception):
+    """A dashboard that cannot start (sinks, Zenoh); the message says what to change."""
+
+
+# --------------------------------------------------------------------------------------
+# Rerun side
+class RerunLogger:
+    """Logs record rows, events and link statistics to one Rerun recording stream."""
+
+    def __init__(self, rec: Any, params: DeltaParams | None = None, pose_every: int = 20) -> None:
+        if pose_every < 1:
+            raise ValueError(f"pose_every must be >= 1, got {pose_every}")
+        self.rec = rec
+        self.params = params if params is not None else DeltaParams()
+        self.limit_nm = float(self.params.torque_limit_nm)
+        self.drawing = DeltaDrawing(self.params)
+        self.pose_every = pose_every
+        self.rows_logged = 0
+        self.events_logged = 0
+        self.poses_logged = 0
+
+    def log_static(self) -> None:
+        import rerun as rr
+
+        rec = self.rec
+        colors = [list(c) for c in bp.JOINT_COLORS]
+        joint = [f"{n}" for n in bp.JOINT_NAMES]
+        for path, names in (
+            (bp.JOINT_ERRORS, [f"e1 {n} (deg)" for n in joint]),
+            (bp.CART_ERRORS, [f"e_{a} (mm)" for a in bp.AXIS_NAMES]),
+            (bp.TAU_CMD, [f"tau_cmd {n} (N m)" for n in joint]),
+            (bp.TAU_APPLIED, [f"tau {n} (N m)" for n in joint]),
+            (bp.GAIN_KS, [f"Ks+1 {n}" for n in joint]),
+            (bp.GAIN_ALPHA, [f"(ks0+1) alpha2 {n}" for n in joint]),
+        ):
+            rec.log(path, rr.SeriesLines(names=names, colors=colors), static=True)
+        rec.log(
+            bp.TAU_LIMIT,
+            rr.SeriesLines(
+                names=[f"+{self.limit_nm:g} N m limit", f"-{self.limit_nm:g} N m limit"],
+                colors=[[120, 120, 120], [120, 120, 120]],
+                widths=[1.0, 1.0],
+            ),
+            static=True,
+        )
+        rec.log(
+            bp.TIMING,
+            rr.SeriesLines(
+                names=[f"{n} (ms)" for n in bp.TIMING_NAMES],
+                colors=[[90, 90, 230], [230, 120, 40], [60, 170, 80]],
+            ),
+            static=True,
+        )
+        rec.log(bp.LOST_ROWS, rr.SeriesLines(names=["rows lost"], colors=[[230, 60, 60]]), static=True)
+        for path in bp.SCATTERS:
+            # the 2D views draw y downwards: mirror so that a larger gain is drawn higher
+            rec.log(path, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+            rec.log(path, rr.Points2D.from_fields(colors=colors, radii=[-2.0]), static=True)
+        self.drawing.log_static(rec)
+
+    def _series(self, path: str, idx: list, values: np.ndarray) -> None:
+        import rerun as rr
+
+        n, m = values.shape
+        self.rec.send_columns(
+            path, indexes=idx, columns=rr.Scalars.columns(scalars=values.reshape(-1)).partition([m] * n)
+        )
+
+    def log_rows(self, rows: np.ndarray) -> None:
+        """Log a block of consecutive record rows (any number), columnar."""
+        import rerun as rr
+
+        n = len(rows)
+        if n == 0:
+            return
+        names = set(rows.dtype.names or ())
+        t = np.ascontiguousarray(rows["t_s"], dtype=np.float64)
+        cyc = np.ascontiguousarray(rows["cycle"], dtype=np.int64)
+        idx = [rr.TimeColumn("t", duration=t), rr.TimeColumn("cycle", sequence=cyc)]
+        rec = self.rec
+
+        def have(*fields: str) -> bool:
+            return all(f in names for f in fields)
+
+        if have("e1"):
+            self._series(bp.JOINT_ERRORS, idx, np.degrees(rows["e1"]))
+        if have("e_x"):
+            self._series(bp.CART_ERRORS, idx, rows["e_x"] * 1e3)
+        if have("tau_cmd_nm"):
+            self._series(bp.TAU_CMD, idx, np.ascontiguousarray(rows["tau_cmd_nm"]))
+        if have("tau_applied_nm"):
+            self._series(bp.TAU_APPLIED, idx, np.ascontiguousarray(rows["tau_applied_nm"]))
+        if have("gain_ks"):
+            self._series(bp.GAIN_KS, idx, np.ascontiguousarray(rows["gain_ks"]))
+        if have("gain_alpha"):
+            self._series(bp.GAIN_ALPHA, idx, np.ascontiguousarray(rows["gain_alpha"]))
+        if have("period_s", "lateness_s", "compute_s"):
+            timing = np.column_stack([rows["period_s"], rows["lateness_s"], rows["compute_s"]]) * 1e3
+            self._series(bp.TIMING, idx, timing)
+        # the limits as two flat lines over the span of this block
+        ends = [0, n - 1] if n > 1 else [0]
+        lim_idx = [rr.TimeColumn("t", duration=t[ends]), rr.TimeColumn("cycle", sequence=cyc[ends])]
+        self._series(bp.TAU_LIMIT, lim_idx, np.tile([self.limit_nm, -self.limit_nm], (len(ends), 1)))
+        if have("e2", "gain_ks"):
+            pts = np.stack([rows["e2"], rows["gain_ks"]], axis=-1).reshape(-1, 2)
+            rec.send_columns(
+                bp.KS_VS_E2, indexes=idx, columns=rr.Points2D.columns(positions=pts).partition([3] * n)
+            )
+        if have("int_e2", "gain_alpha"):
+            pts = np.stack([rows["int_e2"], rows["gain_alpha"]], axis=-1).reshape(-1, 2)
+            rec.send_columns(
+                bp.ALPHA_VS_INT, indexes=idx, columns=rr.Points2D.columns(positions=pts).partition([3] * n)
+            )
+        if have("x_d"):
+            rec.send_columns(bp.PATH_DESIRED, indexes=idx, columns=rr.Points3D.columns(positions=rows["x_d"]))
+        if have("x"):
+            rec.send_columns(bp.PATH_ACTUAL, indexes=idx, columns=rr.Points3D.columns(positions=rows["x"]))
+        if have("q", "x"):
+            self._log_poses(rows, t, cyc)
+        self.rows_logged += n
+
+    def _log_poses(self, rows: np.ndarray, t: np.ndarray, cyc: np.ndarray) -> None:
+        import rerun as rr
+
+        sel = np.flatnonzero(cyc % self.pose_every == 0)
+        if sel.size == 0:
+            return
+        arms, fore, plate = [], [], []
+        for i in sel:
+            p = self.drawing.pose(rows["q"][i], rows["x"][i])
+            arms.extend(p["arms"])
+            fore.extend(p["forearms"])
+            plate.append(p["plate"])
+        m = len(sel)
+        pidx = [rr.TimeColumn("t", duration=t[sel]), rr.TimeColumn("cycle", sequence=cyc[sel])]
+        send = self.rec.send_columns
+        send(bp.ROBOT_ARMS, indexes=pidx, columns=rr.LineStrips3D.columns(strips=arms).partition([3] * m))
+        send(bp.ROBOT_FOREARMS, indexes=pidx, columns=rr.LineStrips3D.columns(strips=fore).partition([3] * m))
+        send(bp.ROBOT_PLATE, indexes=pidx, columns=rr.LineStrips3D.columns(strips=plate).partition([1] * m))
+        self.poses_logged += m
+
+    def log_pose_styles(self) -> None:
+        """Colors and radii of the pose strips (static, joined to every pose)."""
+        import rerun as rr
+
+        from dashboards import robot3d as r3
+
+        for path, color, radius in (
+            (bp.ROBOT_ARMS, r3.ARM_COLOR, 0.006),
+            (bp.ROBOT_FOREARMS, r3.FOREARM_COLOR, 0.003),
+            (bp.ROBOT_PLATE, r3.PLATE_COLOR, 0.004),
+        ):
+            self.rec.log(path, rr.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True)
+
+    def log_event(self, doc: dict) -> None:
+        """One event (the JSON of hil/<rig>/events) as a text log line at its cycle/time."""
+        import rerun as rr
+
+        kind = str(doc.get("kind", "event"))
+        rest = {k: v for k, v in doc.items() if k not in ("kind", "seq", "k", "t_s", "wall_time")}
+        text = kind + (": " + json.dumps(rest, separators=(", ", "=")) if rest else "")
+        level = rr.TextLogLevel.INFO
+        lowered = kind.lower()
+        if any(w in lowered for w in ("fault", "error", "emcy")):
+            level = rr.TextLogLevel.ERROR
+        elif any(w in lowered for w in ("safety", "stop", "warn", "limit", "overrun")):
+            level = rr.TextLogLevel.WARN
+        rec = self.rec
+        rec.reset_time()
+        if isinstance(doc.get("t_s"), (int, float)):
+            rec.set_time("t", duration=float(doc["t_s"]))
+        if isinstance(doc.get("k"), int) and doc["k"] >= 0:
+            rec.set_time("cycle", sequence=int(doc["k"]))
+        rec.log(bp.EVENTS, rr.TextLog(text, level=level))
+        rec.reset_time()
+        self.events_logged += 1
+
+    def log_lost(self, t_s: float, cycle: int, lost_rows: int) -> None:
+        import rerun as rr
+
+        self.rec.send_columns(
+            bp.LOST_ROWS,
+            indexes=[rr.TimeColumn("t", duration=[t_s]), rr.TimeColumn("cycle", sequence=[cycle])],
+            columns=rr.Scalars.columns(scalars=[float(lost_rows)]),
+        )
+
+
+# --------------------------------------------------------------------------------------
+# sinks
+@dataclass
+class SinkOptions:
+    save: str | None = None
+    serve: bool = False
+    port: int = 9876
+    connect_url: str | None = None
+    spawn_allowed: bool = True
+    serve_memory_limit: str = "1GiB"
+    described: list[str] = field(default_factory=list)
+
+
+def display_available() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def open_recording(opts: SinkOptions, recording_name: str) -> Any:
+    """A recording stream with the requested sinks and the dashboard's blueprint."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(APP_ID, recording_id=None)
+    sinks = []
+    if opts.save:
+        sinks.append(rr.FileSink(opts.save))
+        opts.described.append(f"file {opts.save}")
+    if opts.serve:
+        server = rr.GrpcServerSink(
+            bind_ip="127.0.0.1", port=opts.port, server_memory_limit=opts.serve_memory_limit
+        )
+        sinks.append(server)
+        opts.described.append(f"gRPC server {server.uri} (open with: rerun --connect {server.uri})")
+    if opts.connect_url:
+        sinks.append(rr.GrpcSink(opts.connect_url))
+        opts.described.append(f"viewer at {opts.connect_url}")
+    blueprint = bp.build_blueprint()
+    if sinks:
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
+    elif opts.spawn_allowed and display_available() and "PYTEST_CURRENT_TEST" not in os.environ:
+        rec.spawn(default_blueprint=blueprint)
+        opts.described.append("native viewer (spawned)")
+    else:
+        raise DashboardError(
+            "no sink: there is no display here for the native viewer; give --save FILE.rrd, "
+            "--serve or --connect URL"
+        )
+    rec.send_recording_name(recording_name)
+    return rec
+
+
+def close_recording(rec: Any) -> None:
+    try:
+        rec.flush(timeout_sec=10.0)
+    finally:
+        rec.disconnect()
+
+
+# --------------------------------------------------------------------------------------
+# live: Zenoh -> Rerun
+@dataclass
+class LiveOptions:
+    rig: str
+    zenoh_json5: str
+    endpoint_text: str
+    duration_s: float | None = None
+    flush_s: float = 0.1
+    pose_every: int = 20
+    ring_capacity: int = 4096
+    quiet: bool = False
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, *_: object) -> None:
+        self.flag = True
+
+
+def _say(msg: str, quiet: bool = False) -> None:
+    if not quiet:
+        print(f"hil dashboard: {msg}", file=sys.stderr, flush=True)
+
+
+def _open_zenoh(opts: LiveOptions, stop: _Stop, t_end: float | None) -> Any:
+    import zenoh
+
+    cfg_text = opts.zenoh_json5
+    warned = False
+    while True:
+        try:
+            return zenoh.open(zenoh.Config.from_json5(cfg_text))
+        except Exception as exc:  # client mode raises at once when nothing listens
+            if not warned:
+                _say(
+                    f"waiting for the rig at {opts.endpoint_text} ({str(exc).split(' at /')[0]})", opts.quiet
+                )
+                warned = True
+        if stop.flag or (t_end is not None and time.monotonic() >= t_end):
+            return None
+        time.sleep(OPEN_RETRY_S)
+
+
+def run_live(opts: LiveOptions, sinks: SinkOptions, params: DeltaParams | None = None) -> dict:
+    """Subscribe to hil/<rig>/ and log to Rerun until the duration elapses or SIGINT/SIGTERM."""
+    import zenoh
+
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    t0 = time.monotonic()
+    t_end = None if opts.duration_s is None else t0 + opts.duration_s
+    keys = keys_for(opts.rig)
+    rec = open_recording(sinks, f"rig {opts.rig} (live)")
+    logger = RerunLogger(rec, params, opts.pose_every)
+    logger.log_static()
+    logger.log_pose_styles()
+    _say(f"logging to {', '.join(sinks.described)}", opts.quiet)
+    decoder = BatchDecoder()
+    session = None
+    summary: dict[str, Any] = {}
+    try:
+        session = _open_zenoh(opts, stop, t_end)
+        if session is None:
+            raise DashboardError(f"no Zenoh session: nothing answered at {opts.endpoint_text}")
+        ring = zenoh.handlers.RingChannel
+        sub_tel = session.declare_subscriber(keys["telemetry"], ring(opts.ring_capacity))
+        sub_ev = session.declare_subscriber(keys["events"], ring(1024))
+        sub_schema = session.declare_subscriber(keys["schema"], ring(8))
+        _say(f"subscribed to hil/{opts.rig}/ via {opts.endpoint_text}", opts.quiet)
+        summary = _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts, stop, t_end)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if session is not None:
+            session.close()
+        close_recording(rec)
+    summary.update(
+        rows=logger.rows_logged,
+        poses=logger.poses_logged,
+        events=logger.events_logged,
+        batches=decoder.batches,
+        lost_batches=decoder.lost_batches,
+        lost_rows=decoder.lost_rows,
+        restarts=decoder.restarts,
+        bad_samples=decoder.bad_samples,
+        wall_s=round(time.monotonic() - t0, 3),
+    )
+    return summary
+
+
+def _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts, stop, t_end) -> dict:
+    import zenoh
+
+    pending: list[np.ndarray] = []
+    early: deque = deque(maxlen=512)  # batches that came before the schema
+    schema_query = None
+    next_query = 0.0
+    last_flush = time.monotonic()
+    last_lost = 0
+    last_t, last_cycle = 0.0, 0
+    while not stop.flag:
+        now = time.monotonic()
+        if t_end is not None and now >= t_end:
+            break
+        busy = False
+        # schema: from the key (put at open) or from the queryable (a late start)
+        s = sub_schema.try_recv()
+        if s is None and schema_query is not None:
+            r = schema_query.try_recv()
+            s = r.ok if r is not None else None
+        if s is not None:
+            try:
+                decoder.set_schema(s.payload.to_bytes())
+                schema_query = None
+            except TelemetryDecodeError as exc:
+                _say(f"ignoring a schema: {exc}", opts.quiet)
+        if decoder.schema is None and now >= next_query:
+            schema_query = session.get(keys["schema"], zenoh.handlers.FifoChannel(4), timeout=SCHEMA_RETRY_S)
+            next_query = now + SCHEMA_RETRY_S
+        # telemetry
+        while True:
+            sample = sub_tel.try_recv()
+            if sample is None:
+                break
+            busy = True
+            att = sample.attachment
+            item = (sample.payload.to_bytes(), att.to_bytes() if att is not None else None)
+            if decoder.schema is None:
+                early.append(item)
+                continue
+            while early:
+                _decode_into(decoder, early.popleft(), pending, opts)
+            _decode_into(decoder, item, pending, opts)
+        if decoder.schema is not None:
+            while early:
+                _decode_into(decoder, early.popleft(), pending, opts)
+        # events
+        while True:
+            ev = sub_ev.try_recv()
+            if ev is None:
+                break
+            busy = True
+            try:
+                doc = json.loads(ev.payload.to_bytes())
+                if isinstance(doc, dict):
+                    logger.log_event(doc)
+            except ValueError:
+                decoder.bad_samples += 1
+        if pending and now - last_flush >= opts.flush_s:
+            rows = pending[0] if len(pending) == 1 else np.concatenate(pending)
+            pending.clear()
+            logger.log_rows(rows)
+            last_t, last_cycle = float(rows["t_s"][-1]), int(rows["cycle"][-1])
+            last_flush = now
+            if decoder.lost_rows != last_lost:
+                last_lost = decoder.lost_rows
+                logger.log_lost(last_t, last_cycle, last_lost)
+        if not busy:
+            time.sleep(0.002)
+    if pending:
+        logger.log_rows(np.concatenate(pending))
+    return {"schema_version": decoder.schema.version if decoder.schema else None}
+
+
+def _decode_into(decoder: BatchDecoder, item: tuple, pending: list, opts: LiveOptions) -> None:
+    try:
+        pending.append(decoder.decode(*item))
+    except TelemetryDecodeError as exc:
+        decoder.bad_samples += 1
+        if decoder.bad_samples <= 3:
+            _say(f"dropping a telemetry sample: {exc}", opts.quiet)
+
+
+def wait_for_stop(duration_s: float | None) -> None:
+    """Keep a gRPC server alive for its viewers until SIGINT/SIGTERM or the duration."""
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not stop.flag and (t_end is None or time.monotonic() < t_end):
+            time.sleep(0.05)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,0 +1,120 @@
+"""Decoding the rig's telemetry as documented in docs/telemetry.md.
+
+Written from the documented wire format, not by importing the publisher: the dashboard is
+"another tool" reading the published schema, so a drift between the doc, the publisher and
+this reader shows up in the tests (the golden header bytes are pinned on both sides).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.record import dtype_from_json
+
+HEADER = struct.Struct("<4sHHIIQq")  # magic, header v, schema v, row size, rows, seq, first k
+HEADER_MAGIC = b"DHTB"
+HEADER_VERSION = 1
+SCHEMA_NAME = "delta-hil.cycle"
+
+
+class TelemetryDecodeError(ValueError):
+    """A telemetry sample or schema that this reader cannot decode (message says why)."""
+
+
+def keys_for(rig: str) -> dict[str, str]:
+    base = f"hil/{rig}"
+    return {n: f"{base}/{n}" for n in ("telemetry", "schema", "events", "status")}
+
+
+@dataclass
+class Schema:
+    version: int
+    dtype: np.dtype
+    text: str
+
+
+def parse_schema(text: str | bytes) -> Schema:
+    """The JSON published on hil/<rig>/schema -> Schema; TelemetryDecodeError if unusable."""
+    try:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8")
+        doc = json.loads(text)
+        if doc.get("name") != SCHEMA_NAME:
+            raise TelemetryDecodeError(f"schema name {doc.get('name')!r}, expected {SCHEMA_NAME!r}")
+        if doc.get("byteorder") != "little":
+            raise TelemetryDecodeError(f"schema byte order {doc.get('byteorder')!r}, expected 'little'")
+        dtype = dtype_from_json(text)
+    except TelemetryDecodeError:
+        raise
+    except (ValueError, TypeError, KeyError, AttributeError, UnicodeDecodeError) as exc:
+        raise TelemetryDecodeError(f"schema is not a delta-hil record schema: {exc}") from exc
+    if dtype.itemsize != doc.get("itemsize"):
+        raise TelemetryDecodeError(
+            f"schema itemsize {doc.get('itemsize')} disagrees with its fields ({dtype.itemsize} bytes)"
+        )
+    return Schema(int(doc["version"]), dtype, text)
+
+
+def parse_header(buf: bytes | None) -> tuple[int, int, int, int, int]:
+    """(schema_version, itemsize, rows, seq, first_k) of a telemetry attachment."""
+    if buf is None:
+        raise TelemetryDecodeError("telemetry sample without its header attachment")
+    if len(buf) != HEADER.size:
+        raise TelemetryDecodeError(f"telemetry header of {len(buf)} bytes, expected {HEADER.size}")
+    magic, hv, sv, itemsize, rows, seq, first_k = HEADER.unpack(buf)
+    if magic != HEADER_MAGIC:
+        raise TelemetryDecodeError(f"telemetry header magic {magic!r}, expected {HEADER_MAGIC!r}")
+    if hv != HEADER_VERSION:
+        raise TelemetryDecodeError(f"telemetry header version {hv}, this reader knows {HEADER_VERSION}")
+    return sv, itemsize, rows, seq, first_k
+
+
+class BatchDecoder:
+    """Turns (payload, attachment) pairs into record rows and counts what was lost.
+
+    Lost batches are gaps in the sequence number; lost rows are gaps in k (the index of the
+    first row). A sequence number going backwards means a new publisher (a new run).
+    """
+
+    def __init__(self) -> None:
+        self.schema: Schema | None = None
+        self.next_seq: int | None = None
+        self.next_k: int | None = None
+        self.batches = 0
+        self.rows = 0
+        self.lost_batches = 0
+        self.lost_rows = 0
+        self.restarts = 0
+        self.bad_samples = 0
+
+    def set_schema(self, text: str | bytes) -> Schema:
+        self.schema = parse_schema(text)
+        return self.schema
+
+    def decode(self, payload: bytes, attachment: bytes | None) -> np.ndarray:
+        if self.schema is None:
+            raise TelemetryDecodeError("no schema yet: query hil/<rig>/schema first")
+        sv, itemsize, rows, seq, first_k = parse_header(attachment)
+        dt = self.schema.dtype
+        if sv != self.schema.version:
+            raise TelemetryDecodeError(f"batch of schema version {sv}, the schema is {self.schema.version}")
+        if itemsize != dt.itemsize or len(payload) != rows * itemsize:
+            raise TelemetryDecodeError(
+                f"batch of {len(payload)} bytes does not hold {rows} rows of {dt.itemsize} bytes"
+            )
+        if self.next_seq is not None and seq < self.next_seq:
+            self.restarts += 1  # a new publisher: its numbering starts again
+            self.next_k = None
+        elif self.next_seq is not None and seq > self.next_seq:
+            self.lost_batches += seq - self.next_seq
+        if self.next_k is not None and first_k > self.next_k:
+            self.lost_rows += first_k - self.next_k
+        self.next_seq = seq + 1
+        self.next_k = first_k + rows
+        self.batches += 1
+        self.rows += rows
+        return np.frombuffer(payload, dtype=dt)

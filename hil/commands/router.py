@@ -1,0 +1,85 @@
+"""A Zenoh router for rigs and dashboards on several hosts (there is no zenohd package here).
+
+Opens a Python Zenoh session in router mode on the given endpoints, with multicast scouting
+and gossip off, and runs until SIGINT or SIGTERM. Rigs connect to it as clients (or peers);
+dashboards must connect as clients: with gossip off a router does not broker between two
+peers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+
+NAME = "router"
+HELP = "run a Zenoh router (Python session in router mode) until Ctrl-C"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hil.zenoh_config import DEFAULT_ROUTER_PORT
+
+    parser.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        help=f"endpoint to listen on, repeatable (default tcp/127.0.0.1:{DEFAULT_ROUTER_PORT})",
+    )
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="another router to join, repeatable",
+    )
+    parser.add_argument(
+        "--allow-non-loopback",
+        action="store_true",
+        help="accept non-loopback endpoints (the router is then reachable from the network)",
+    )
+    parser.add_argument("--duration", metavar="S", type=float, help="stop after S seconds")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.cli import CliError
+    from hil.zenoh_config import DEFAULT_ROUTER_PORT, ZenohConfigError, router_config_json5
+
+    listen = tuple(args.listen or (f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}",))
+    try:
+        text = router_config_json5(listen, tuple(args.connect), args.allow_non_loopback)
+    except ZenohConfigError as exc:
+        raise CliError(str(exc)) from exc
+    if args.duration is not None and not args.duration > 0:
+        raise CliError(f"--duration {args.duration}: give a positive number of seconds")
+
+    import zenoh
+
+    stop = {"flag": False}
+
+    def on_signal(*_: object) -> None:
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            session = zenoh.open(zenoh.Config.from_json5(text))
+        except Exception as exc:
+            msg = str(exc).split(" at /")[0]
+            raise CliError(f"cannot open a router on {', '.join(listen)}: {msg}") from exc
+        try:
+            print(
+                f"hil router: listening on {', '.join(listen)} (zid {session.zid()}); Ctrl-C to stop",
+                file=sys.stderr,
+                flush=True,
+            )
+            t_end = None if args.duration is None else time.monotonic() + args.duration
+            while not stop["flag"] and (t_end is None or time.monotonic() < t_end):
+                time.sleep(0.1)
+        finally:
+            session.close()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    print("hil router: stopped", file=sys.stderr, flush=True)
+    return 0
