@@ -1,0 +1,82 @@
+"""`RobotIO` over CANopen CiA 402 drives: the adapter between the loop and drivers.cyclic.
+
+This is part of the composition root (it imports the CAN driver layer); the loop itself
+only knows the `hil.io.RobotIO` protocol.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.cia402 import State
+from drivers.cyclic import CyclicMaster
+from drivers.supervision import EventKind
+from hil import io as hio
+from hil.safety import Reason
+
+# Which supervision events stop the run, and how (the loop picks the stop category).
+EVENT_REASONS: dict[EventKind, int] = {
+    EventKind.EMCY: Reason.DRIVE_FAULT,
+    EventKind.BOOTUP: Reason.DRIVE_FAULT,  # a drive rebooted under us
+    EventKind.HEARTBEAT_LOST: Reason.HEARTBEAT_LOSS,
+    EventKind.BUS_OFF: Reason.BUS_ERROR,
+    EventKind.SEND_ERROR: Reason.BUS_ERROR,
+    EventKind.RECV_ERROR: Reason.BUS_ERROR,
+    EventKind.WALK_TIMEOUT: Reason.DRIVE_DISABLED,
+    EventKind.DRIVE_DROPPED: Reason.DRIVE_DISABLED,
+    EventKind.TORQUE_INVALID: Reason.NON_FINITE_COMMAND,
+}
+HB_OPERATIONAL = 0x05
+
+
+class CanRobotIO:
+    """Three CiA 402 drives in cyclic synchronous torque, as the loop's RobotIO."""
+
+    def __init__(self, master: CyclicMaster) -> None:
+        self.master = master
+        self.n_drives = master.n
+
+    def begin_cycle(self) -> None:
+        self.master.send_sync()
+
+    def read(self, deadline_ns: int, fb: hio.Feedback) -> None:
+        f = self.master.collect(deadline_ns)
+        fb.q[:] = f.q_rad
+        fb.qd[:] = f.qd_rad_s
+        fb.fresh_mask = f.fresh_mask
+        fb.statusword[:] = f.statusword
+        fb.enabled_mask = f.enabled_mask
+
+    def write(self, tau_nm: np.ndarray) -> None:
+        self.master.send_torques(tau_nm)
+
+    def request(self, target: str) -> None:
+        if target == hio.TARGET_ENABLED:
+            self.master.enable()
+        elif target == hio.TARGET_QUICK_STOP:
+            self.master.quick_stop()
+        elif target == hio.TARGET_DISABLED:
+            self.master.disable(target=State.SWITCH_ON_DISABLED)
+        else:
+            raise ValueError(f"unknown drive target {target!r}")
+
+    def poll_events(self) -> list[hio.IoEvent]:
+        events = self.master.supervisor.drain()
+        if not events:
+            return _NONE
+        out = []
+        for ev in events:
+            reason = EVENT_REASONS.get(ev.kind, 0)
+            if ev.kind is EventKind.NMT_STATE and ev.code != HB_OPERATIONAL:
+                reason = Reason.DRIVE_FAULT  # a drive left NMT operational: no more PDOs
+            out.append(hio.IoEvent(int(reason), str(ev), ev.node_id))
+        return out
+
+    def counters(self) -> dict:
+        return self.master.counters.as_dict()
+
+    def close(self) -> None:
+        pass
+
+
+_NONE: list = []

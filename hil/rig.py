@@ -1,0 +1,370 @@
+"""Composition root of a run: config -> bus -> target (emulator or drives) -> bring-up ->
+loop -> record. `hil run` and `hil demo` are thin shells over `run_rig`.
+
+Everything that can be checked before anything moves is checked first: the config, the
+trajectory against the workspace and the torque limits, the bus load of the layout.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil import controllers, model, plan, trajectory
+from hil.loop import ControlLoop, RunResult
+from hil.record import CYCLE_DTYPE
+from hil.rigconfig import RigConfig
+
+
+class RigError(RuntimeError):
+    """A run that cannot start: the message says what and why; nothing has moved."""
+
+    def __init__(self, message: str, exit_code: int = 3) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+@dataclass
+class RunOutcome:
+    result: RunResult
+    record_path: Path
+    summary: dict[str, Any]
+    telemetry: dict[str, Any]
+    rt_warnings: list[str]
+    busload: str
+
+
+# ----------------------------------------------------------------------------- checks
+def reference_for(cfg: RigConfig) -> trajectory.Reference:
+    """The tabulated trajectory, refused (RigError) if it leaves the workspace or needs more
+    torque than the motors have (inverse dynamics of the exact reference, with the payload)."""
+    t = cfg.trajectory
+    try:
+        traj = trajectory.PickAndPlace(
+            cfg.robot,
+            t.accel_g,
+            length_m=t.length_m,
+            height_m=t.height_m,
+            z_m=t.z_m,
+            center_xy=t.center_xy,
+            dwell_s=t.dwell_s,
+            cycles=t.cycles,
+        )
+        ref = traj.tabulate(cfg.loop.period_s)
+    except (trajectory.TrajectoryError, model.ModelError) as exc:
+        raise RigError(f"trajectory refused before anything moves: {exc}", 2) from exc
+    params = cfg.robot.with_payload(max(cfg.robot.payload_kg, cfg.emulator.payload_kg))
+    p = params.as_array()
+    tau = np.zeros(3)
+    peak = 0.0
+    for i in range(0, len(ref.q_d), 5):
+        model.inverse_dynamics_kernel(p, ref.q_d[i], ref.qd_d[i], ref.qdd_d[i], tau)
+        peak = max(peak, float(np.abs(tau).max()))
+    if peak > cfg.safety.torque_limit_nm:
+        raise RigError(
+            f"trajectory refused before anything moves: at {t.accel_g} G with a "
+            f"{params.payload_kg} kg payload it needs {peak:.1f} N m, above the "
+            f"{cfg.safety.torque_limit_nm} N m torque limit (safety.torque_limit_nm)",
+            2,
+        )
+    return ref
+
+
+def busload_text(cfg: RigConfig) -> str:
+    from drivers.bringup import check_bus_load
+
+    try:
+        load = check_bus_load(cfg.drives.to_layout(), cfg.can.bitrate, cfg.drives.period_s)
+    except ValueError as exc:  # BusLoadError and layout errors
+        raise RigError(f"PDO layout refused: {exc}", 2) from exc
+    return load.summary()
+
+
+def make_controller(cfg: RigConfig) -> controllers.Controller:
+    return controllers.make_controller(cfg.controller.kind, **dataclasses.asdict(cfg.controller.gains()))
+
+
+# ----------------------------------------------------------------------------- target
+@contextlib.contextmanager
+def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
+    """Start what stands in for the robot (or nothing, for real drives) for the run."""
+    target = cfg.rig.target
+    if target == "drives":
+        yield None
+        return
+    if target == "embedded":
+        from drivers.bus import open_bus
+        from sim_target.emulator import DeltaEmulator
+
+        bus = open_bus(cfg.can)
+        emu = DeltaEmulator(bus, cfg.emulator)
+        try:
+            emu.start()
+            log(f"emulator: in-process on {cfg.can.interface} {cfg.can.channel or ''}".rstrip())
+            yield emu
+        finally:
+            emu.stop()
+            bus.shutdown()
+        return
+    # sim-target: a child process with the same bus and emulator sections.
+    with tempfile.TemporaryDirectory(prefix="hil-sim-target-") as tmp:
+        path = Path(tmp) / "sim-target.toml"
+        path.write_text(sim_target_toml(cfg))
+        cmd = [sys.executable, "-m", "sim_target", "--config", str(path)]
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+        )
+        try:
+            _wait_ready(proc, timeout_s=30.0)
+            log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.interface}")
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> None:
+    """Wait for sim-target's 'ready' line (it prints one when its drives have booted)."""
+    deadline = time.monotonic() + timeout_s
+    assert proc.stdout is not None
+    os.set_blocking(proc.stdout.fileno(), False)
+    buf = b""
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            rest = proc.stdout.read() or b""
+            raise RigError(f"sim-target exited with code {proc.returncode}: {(buf + rest).decode()[-2000:]}")
+        chunk = proc.stdout.read() or b""
+        buf += chunk
+        if b"ready" in buf:
+            return
+        time.sleep(0.02)
+    raise RigError(f"sim-target did not report ready within {timeout_s} s: {buf.decode()[-2000:]}")
+
+
+def sim_target_toml(cfg: RigConfig) -> str:
+    """The [can] and [emulator] sections of cfg as a sim-target config file."""
+    from hil.config import as_jsonable
+
+    def toml_value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(toml_value(x) for x in v) + "]"
+        raise TypeError(f"cannot write {v!r} to TOML")
+
+    def table(name: str, d: dict) -> list[str]:
+        lines = [f"[{name}]"]
+        nested = []
+        for k, v in d.items():
+            if v is None:
+                continue
+            if isinstance(v, dict):
+                nested.append((f"{name}.{k}", v))
+            else:
+                lines.append(f"{k} = {toml_value(v)}")
+        for n, sub in nested:
+            lines += ["", *table(n, sub)]
+        return lines
+
+    out = [*table("can", as_jsonable(cfg.can)), "", *table("emulator", as_jsonable(cfg.emulator))]
+    return "\n".join(out) + "\n"
+
+
+# ----------------------------------------------------------------------------- run
+def _n_max(cfg: RigConfig, ref: trajectory.Reference) -> int:
+    lo, lim = cfg.loop, cfg.safety
+    approach_worst_s = 1.875 * 2 * math.pi / lo.approach_speed_rad_s + 0.2
+    seconds = (
+        lo.enable_timeout_s
+        + approach_worst_s
+        + lo.settle_s
+        + ref.duration_s
+        + lo.hold_s
+        + max(lim.hold_s, lim.blend_s)
+        + lim.ramp_s
+        + 10 * lo.disable_timeout_s
+        + cfg.record.margin_s
+    )
+    return math.ceil(seconds / lo.period_s) + 16
+
+
+def default_run_id(cfg: RigConfig) -> str:
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S")
+    return f"{cfg.rig.name}-{cfg.controller.kind}-{now}-{os.getpid()}"
+
+
+def run_rig(
+    cfg: RigConfig,
+    *,
+    out_dir: str | Path | None = None,
+    run_id: str | None = None,
+    log: Callable[[str], None] = print,
+    install_signals: bool = True,
+    on_loop: Callable[[ControlLoop], None] | None = None,
+) -> RunOutcome:
+    """One complete run. Raises RigError (nothing moved) or returns the outcome; the run
+    record is finalized whatever happens once the loop has started."""
+    from drivers.bringup import bring_up_from_config
+    from drivers.bus import open_bus
+    from drivers.cyclic import CyclicMaster
+    from drivers.errors import CyclicConfigError, DriverError
+    from hil import runlog
+    from hil.can_io import CanRobotIO
+    from hil.clock import LockstepClock, RealtimeClock
+    from hil.rt import configure_realtime, gc_paused
+    from hil.telemetry_zenoh import TelemetryPublisher
+
+    ref = reference_for(cfg)
+    load_text = busload_text(cfg)
+    controller = make_controller(cfg)
+    model.warmup()
+    out = Path(out_dir or cfg.record.out_dir)
+    rid = run_id or cfg.record.run_id or default_run_id(cfg)
+    period = cfg.loop.period_s
+
+    try:
+        bus = open_bus(cfg.can)
+    except DriverError as exc:
+        raise RigError(f"cannot open the CAN bus: {exc}") from exc
+    try:
+        with target_running(cfg, log):
+            try:
+                infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
+                d = cfg.drives
+                master = CyclicMaster.from_bring_up(
+                    bus,
+                    d.to_layout(),
+                    infos,
+                    heartbeat_timeout_ms=d.heartbeat_timeout_ms,
+                    state_timeout_cycles=d.state_timeout_cycles,
+                    controlword_refresh_cycles=d.controlword_refresh_cycles,
+                    master_heartbeat=d.master_heartbeat(),
+                )
+            except (DriverError, CyclicConfigError) as exc:
+                raise RigError(f"drive bring-up failed: {exc}") from exc
+            log("drives: " + "; ".join(str(i.identity) if hasattr(i, "identity") else str(i) for i in infos))
+            io = CanRobotIO(master)
+            clock = LockstepClock(period) if cfg.loop.mode == "lockstep" else RealtimeClock(period)
+            telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name)
+            if telemetry.enabled:
+                log(f"telemetry: on, keys hil/{cfg.rig.name}/ ({cfg.telemetry.mode})")
+            else:
+                log(f"telemetry off: {telemetry.off_reason}")
+            log_rl = runlog.RunLog.create(
+                out,
+                rid,
+                _n_max(cfg, ref),
+                metadata={
+                    "config_toml": cfg.text or None,
+                    "config": _jsonable_config(cfg),
+                    "rig": cfg.rig.name,
+                    "controller": cfg.controller.kind,
+                    "busload": load_text,
+                },
+            )
+            loop = ControlLoop(
+                io=io,
+                clock=clock,
+                controller=controller,
+                params=cfg.robot,
+                limits=cfg.safety,
+                options=cfg.loop,
+                rows=log_rl.rows,
+                commit=log_rl.commit,
+                plan_builder=lambda q0: plan.build_plan(
+                    cfg.robot,
+                    ref,
+                    q0,
+                    period,
+                    settle_s=cfg.loop.settle_s,
+                    hold_s=cfg.loop.hold_s,
+                    approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
+                ),
+                telemetry=telemetry,
+            )
+            if on_loop is not None:
+                on_loop(loop)
+            rt_warnings: list[str] = []
+            old_handlers = {}
+            if install_signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    old_handlers[sig] = signal.signal(
+                        sig, lambda s, _f: loop.request_stop(f"{signal.Signals(s).name} received")
+                    )
+            result = None
+            try:
+                rt_report = None
+                if cfg.loop.mode == "realtime":
+                    r = cfg.realtime
+                    rt_report = configure_realtime(
+                        r.priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s
+                    )
+                    rt_warnings = list(rt_report.warnings)
+                    for w in rt_warnings:
+                        log(f"realtime: {w}")
+                try:
+                    with gc_paused():
+                        result = loop.run()
+                finally:
+                    if rt_report is not None:
+                        rt_report.restore()
+            finally:
+                for sig, h in old_handlers.items():
+                    signal.signal(sig, h)
+                telemetry.flush()
+                records = log_rl.rows[: log_rl.count]
+                summary = runlog.summarize(np.asarray(records))
+                if result is not None:
+                    summary["counters"] = result.counters
+                    summary["exit_code"] = result.exit_code
+                    end_reason = result.end_reason
+                else:
+                    exc = sys.exc_info()[1]
+                    end_reason = f"aborted by an error: {type(exc).__name__}: {exc}"
+                summary["telemetry"] = telemetry.stats()
+                summary["rt_warnings"] = rt_warnings
+                path = log_rl.finalize(end_reason, summary)
+                tel_stats = telemetry.stats()
+                telemetry.close()
+                # Leave the drives without torque whatever happened (idempotent on a clean end).
+                with contextlib.suppress(Exception):
+                    master.send_torques(np.zeros(master.n))
+            return RunOutcome(result, path, summary, tel_stats, rt_warnings, load_text)
+    finally:
+        bus.shutdown()
+
+
+def _jsonable_config(cfg: RigConfig) -> dict:
+    from hil.config import as_jsonable
+
+    return {
+        f.name: as_jsonable(getattr(cfg, f.name))
+        for f in dataclasses.fields(cfg)
+        if f.name not in ("source", "text")
+    }
+
+
+assert CYCLE_DTYPE.names  # the record schema this module fills

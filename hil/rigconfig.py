@@ -1,0 +1,174 @@
+"""The rig configuration: which sections a `hil run` TOML file has, and their option types.
+
+Each section is the option dataclass of the module that uses it; `hil.config` validates
+them generically (types, ranges, choices, unknown keys with suggestions, key paths). This
+module only composes them and checks what spans sections. It imports no CAN or Zenoh
+library: the dataclasses of drivers/ and sim_target/ are plain data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from drivers.bringup import DrivesConfig
+from drivers.bus import BusConfig
+from hil import config as cfgmod
+from hil.controllers import PDGains, RISEGains, TVFRISEGains
+from hil.loop import LoopOptions
+from hil.model import DeltaParams
+from hil.rt import RtOptions
+from hil.safety import SafetyLimits
+from hil.zenoh_config import ZenohOptions
+from sim_target.options import EmulatorOptions
+
+Target = Literal["embedded", "sim-target", "drives"]
+
+
+@dataclass(frozen=True)
+class RigOptions:
+    name: str = field(default="delta", metadata={"help": "rig name: telemetry keys hil/<name>/, run ids"})
+    target: Target = field(
+        default="embedded",
+        metadata={
+            "choices": ("embedded", "sim-target", "drives"),
+            "help": "embedded: emulator in this process; sim-target: the emulator as a child process "
+            "on the configured bus; drives: real (or externally started) drives, nothing is spawned",
+        },
+    )
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", self.name):
+            raise ValueError(f"rig.name {self.name!r}: letters, digits, '_', '.', '-' (at most 64)")
+
+
+@dataclass(frozen=True)
+class TrajectoryOptions:
+    """The semi-ellipse pick-and-place of section 5.1 (hil.trajectory.PickAndPlace)."""
+
+    accel_g: float = field(default=2.5, metadata={"range": (0.1, 20.0), "help": "peak acceleration [G]"})
+    length_m: float = field(default=0.20, metadata={"range": (1e-3, 1.0), "help": "pick to place [m]"})
+    height_m: float = field(default=0.05, metadata={"range": (0.0, 0.5), "help": "semi-ellipse height [m]"})
+    z_m: float = field(default=-0.40, metadata={"range": (-1.5, 0.0), "help": "pick/place height [m]"})
+    center_xy: tuple[float, float] = field(default=(0.0, 0.0), metadata={"range": (-1.0, 1.0)})
+    dwell_s: float = field(default=0.10, metadata={"range": (0.0, 60.0), "help": "rest at each end [s]"})
+    cycles: int = field(default=2, metadata={"range": (1, 10000), "help": "go-and-return cycles"})
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    kind: Literal["rise", "tvf_rise", "pd"] = field(
+        default="tvf_rise", metadata={"choices": ("rise", "tvf_rise", "pd"), "help": "control law"}
+    )
+    rise: RISEGains = field(default_factory=RISEGains, metadata={"help": "eq. 9 gains (Table 2)"})
+    tvf_rise: TVFRISEGains = field(default_factory=TVFRISEGains, metadata={"help": "eq. 18-19 gains"})
+    pd: PDGains = field(default_factory=PDGains, metadata={"help": "PD baseline gains"})
+
+    def gains(self) -> Any:
+        return getattr(self, self.kind)
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    out_dir: str = field(default="runs", metadata={"help": "folder of the run records"})
+    run_id: str = field(default="", metadata={"help": "file stem of the run; empty: <rig>-<UTC time>"})
+    margin_s: float = field(
+        default=5.0, metadata={"range": (0.0, 3600.0), "help": "record space beyond the plan [s]"}
+    )
+
+
+SCHEMA: dict[str, type] = {
+    "rig": RigOptions,
+    "robot": DeltaParams,
+    "trajectory": TrajectoryOptions,
+    "controller": ControllerOptions,
+    "loop": LoopOptions,
+    "realtime": RtOptions,
+    "can": BusConfig,
+    "drives": DrivesConfig,
+    "emulator": EmulatorOptions,
+    "safety": SafetyLimits,
+    "telemetry": ZenohOptions,
+    "record": RecordOptions,
+}
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    rig: RigOptions
+    robot: DeltaParams
+    trajectory: TrajectoryOptions
+    controller: ControllerOptions
+    loop: LoopOptions
+    realtime: RtOptions
+    can: BusConfig
+    drives: DrivesConfig
+    emulator: EmulatorOptions
+    safety: SafetyLimits
+    telemetry: ZenohOptions
+    record: RecordOptions
+    source: str = "<defaults>"
+    text: str = ""  # the TOML text as read, kept in the run record
+
+    def replace(self, **changes: Any) -> RigConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _cross_checks(c: dict[str, Any]) -> list[str]:
+    problems = []
+    loop, drives, emu, tel, rig = c["loop"], c["drives"], c["emulator"], c["telemetry"], c["rig"]
+    if abs(loop.period_s - drives.period_s) > 1e-12:
+        problems.append(
+            f"drives.period_s ({drives.period_s}) must equal loop.period_s ({loop.period_s}): the SYNC "
+            "period is the control period"
+        )
+    if rig.target != "drives" and tuple(emu.node_ids) != tuple(drives.node_ids):
+        problems.append(
+            f"emulator.node_ids {tuple(emu.node_ids)} must equal drives.node_ids {tuple(drives.node_ids)}"
+        )
+    if tel.rig not in ("delta", rig.name):
+        problems.append(
+            f"telemetry.rig ({tel.rig!r}) differs from rig.name ({rig.name!r}): set rig.name only"
+        )
+    return problems
+
+
+def build(table: dict[str, Any], source: str = "<dict>", text: str = "") -> RigConfig:
+    """A validated RigConfig from a parsed TOML table (ConfigError on any problem)."""
+    sections = cfgmod.load_config(table, SCHEMA)
+    problems = _cross_checks(sections)
+    if problems:
+        raise cfgmod.ConfigError(problems, source)
+    # The emulator's timing follows the master's: a lockstep emulator under a realtime master
+    # (or the reverse) would not model the robot's time.
+    emu = sections["emulator"]
+    if emu.timing != sections["loop"].mode:
+        sections["emulator"] = dataclasses.replace(emu, timing=sections["loop"].mode)
+    tel = sections["telemetry"]
+    if tel.rig != sections["rig"].name:
+        sections["telemetry"] = dataclasses.replace(tel, rig=sections["rig"].name)
+    return RigConfig(**sections, source=source, text=text)
+
+
+def load(path: str | Path) -> RigConfig:
+    """Read and validate a rig config file; ConfigError names the file, key and accepted range."""
+    p = Path(path)
+    table = cfgmod.load_toml(p)
+    try:
+        text = p.read_text()
+    except OSError:
+        text = ""
+    try:
+        return build(table, source=str(p), text=text)
+    except cfgmod.ConfigError as exc:
+        if exc.source is None:
+            exc = cfgmod.ConfigError(exc.problems, str(p))
+        raise exc from None
+
+
+def default(**sections: dict[str, Any]) -> RigConfig:
+    """The built-in defaults (embedded emulator, realtime), with optional section overrides."""
+    return build(dict(sections), source="<defaults>")
