@@ -140,6 +140,9 @@ class SafetySupervisor:
     def __init__(self, limits: SafetyLimits, n: int = 3) -> None:
         self.limits = limits
         self._stale = np.zeros(n, dtype=np.int64)
+        # Loss detection of a drive starts with its first sample: before it, the enable
+        # timeout of the loop is what catches a drive that never answers.
+        self._armed = np.zeros(n, dtype=bool)
         self.saturated_cycles = 0
         self.stale_samples = 0
         self.consecutive_overruns = 0
@@ -154,7 +157,8 @@ class SafetySupervisor:
         for i in range(self._stale.shape[0]):
             if fresh_mask & (1 << i):
                 self._stale[i] = 0
-            else:
+                self._armed[i] = True
+            elif self._armed[i]:
                 self._stale[i] += 1
                 self.stale_samples += 1
                 flags |= Reason.FEEDBACK_STALE

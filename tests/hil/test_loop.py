@@ -175,3 +175,22 @@ def test_joint_range_violation_is_a_controlled_stop():
     loop, _io, _rows, _ = make_loop(limits=safety.SafetyLimits(joint_max_rad=0.3))
     res = loop.run()
     assert res.stop_flags & Reason.JOINT_RANGE
+
+
+def test_a_drive_that_never_answers_ends_at_the_enable_timeout():
+    opts = LoopOptions(mode="lockstep", settle_s=0.3, hold_s=0.1, enable_timeout_s=0.05)
+    loop, io, rows, _ = make_loop(opts=opts)
+    io.drop(2, 10**6)
+    io._sw[2] = 0x0000  # stays "not ready to switch on"
+    orig = io.read
+
+    def read(deadline, fb):
+        orig(deadline, fb)
+        io._sw[2] = 0x0000
+
+    io.read = read
+    res = loop.run()
+    assert res.stop_flags & Reason.DRIVE_DISABLED and not res.stop_flags & Reason.FEEDBACK_LOSS
+    assert res.stop_category == 0 and res.exit_code == safety.EXIT_IMMEDIATE_STOP
+    assert np.all(rows["run_state"][: res.cycles] != RUN_STATE_TRACK)
+    assert "not in Operation enabled after 50 cycles" in res.end_reason

@@ -1,0 +1,107 @@
+"""Run the controller on the robot of a rig config: bring the drives up, approach, track the
+trajectory, hold, ramp the torque down, disable, and write the complete run record."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+NAME = "run"
+HELP = "run a controller on real or emulated drives (realtime or lockstep)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="rig config (TOML), e.g. configs/demo.toml")
+    p.add_argument(
+        "--lockstep", action="store_true", help="lockstep timing (deterministic, faster than real time)"
+    )
+    p.add_argument("--out", help="folder of the run record (default: record.out_dir of the config)")
+    p.add_argument("--run-id", help="file stem of the run record")
+    p.add_argument("--controller", choices=("rise", "tvf_rise", "pd"), help="override controller.kind")
+    p.add_argument("--cycles", type=int, help="override trajectory.cycles")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
+
+
+def apply_overrides(cfg, args):
+    import dataclasses
+
+    from hil.config import ConfigError
+
+    if args.lockstep:
+        cfg = cfg.replace(
+            loop=dataclasses.replace(cfg.loop, mode="lockstep"),
+            emulator=dataclasses.replace(cfg.emulator, timing="lockstep"),
+        )
+    if args.controller:
+        cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, kind=args.controller))
+    if args.cycles is not None:
+        if not 1 <= args.cycles <= 10000:
+            raise ConfigError(f"--cycles: {args.cycles} is outside [1, 10000]")
+        cfg = cfg.replace(trajectory=dataclasses.replace(cfg.trajectory, cycles=args.cycles))
+    return cfg
+
+
+def print_summary(outcome, stream=sys.stdout) -> None:
+    s = outcome.summary
+    r = outcome.result
+
+    def f(v, fmt):
+        return "n/a" if v is None else format(v, fmt)
+
+    t = s.get("timing", {})
+    print(f"end: {r.end_reason} (exit code {r.exit_code})", file=stream)
+    print(
+        f"tracking ({s.get('metrics_cycles')} cycles): RMSE_x {f(s.get('rmse_x_mm'), '.4f')} mm, "
+        f"RMSE_J {f(s.get('rmse_j_deg'), '.4f')} deg, E_Gamma {f(s.get('e_gamma_nm'), '.5g')} N m",
+        file=stream,
+    )
+    for name in ("period_s", "lateness_s", "compute_s"):
+        d = t.get(name) or {}
+        print(
+            f"  {name[:-2]:9s} median {f(d.get('median_us'), '.1f')} us, p99 {f(d.get('p99_us'), '.1f')} us, "
+            f"max {f(d.get('max_us'), '.1f')} us",
+            file=stream,
+        )
+    c = r.counters
+    print(
+        f"  cycles {r.cycles}, missed deadlines {t.get('missed', c.get('overruns'))}, "
+        f"missing TPDOs {sum(c.get('missing', [0]))}, saturated cycles {c.get('saturated_cycles')}",
+        file=stream,
+    )
+    tel = outcome.telemetry
+    if tel:
+        print(
+            f"  telemetry: {'on' if tel.get('enabled') else 'off'}, batches {tel.get('batches_sent')}, "
+            f"failed puts {tel.get('failed_puts')}",
+            file=stream,
+        )
+    print(f"run record: {outcome.record_path}", file=stream)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil import rig, rigconfig
+    from hil.cli import CliError
+    from hil.config import ConfigError
+
+    try:
+        cfg = apply_overrides(rigconfig.load(args.config), args)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        outcome = rig.run_rig(cfg, out_dir=args.out, run_id=args.run_id)
+    except rig.RigError as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return exc.exit_code
+    print_summary(outcome)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "record": str(outcome.record_path),
+                    "exit_code": outcome.result.exit_code,
+                    **{k: outcome.summary.get(k) for k in ("rmse_x_mm", "rmse_j_deg", "e_gamma_nm")},
+                }
+            )
+        )
+    return outcome.result.exit_code
