@@ -1,0 +1,182 @@
+"""Options of the emulated drives and of the emulator, as dataclasses with validation metadata.
+
+`hil.config.load_section(EmulatorOptions, table, "emulator")` builds them from TOML; the
+`range` / `choices` / `help` metadata of each field is what it checks and reports.
+`__post_init__` checks the same ranges, so an options object built in code is checked too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Literal
+
+from drivers import objects as obj
+from hil.plant import PlantOptions
+
+__all__ = ["DriveOptions", "EmulatorOptions", "OptionsError", "check_ranges"]
+
+
+class OptionsError(ValueError):
+    """An emulator or drive option out of its range, or an inconsistent combination."""
+
+
+def check_ranges(instance: object) -> None:
+    """Check every field of a dataclass against its `range` / `choices` metadata."""
+    cls = type(instance).__name__
+    for f in fields(instance):  # type: ignore[arg-type]
+        value = getattr(instance, f.name)
+        rng = f.metadata.get("range")
+        choices = f.metadata.get("choices")
+        if choices is not None and value not in choices:
+            raise OptionsError(f"{cls}.{f.name} = {value!r}: must be one of {', '.join(map(repr, choices))}")
+        if rng is None or value is None:
+            continue
+        values = value if isinstance(value, tuple) else (value,)
+        lo, hi = rng
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise OptionsError(f"{cls}.{f.name} = {value!r}: must be a number")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise OptionsError(f"{cls}.{f.name} = {value!r}: must be finite")
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise OptionsError(f"{cls}.{f.name} = {value!r}: outside [{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class DriveOptions:
+    """Power-on values and monitoring thresholds of one emulated drive (all three share them)."""
+
+    heartbeat_ms: int = field(
+        default=100,
+        metadata={"range": (0, 65535), "help": "power-on producer heartbeat time 0x1017 [ms], 0 = off"},
+    )
+    sync_timeout_cycles: int = field(
+        default=10,
+        metadata={
+            "range": (1, 1000),
+            "help": "SYNC loss: fault after this many communication cycle periods (0x1006) "
+            "without SYNC, or this many consecutive SYNCs missing from the counter",
+        },
+    )
+    rpdo_timeout_cycles: int = field(
+        default=10,
+        metadata={
+            "range": (1, 1000),
+            "help": "RPDO timeout: fault after this many SYNCs in a row without a torque RPDO "
+            "while in Operation enabled",
+        },
+    )
+    lockstep_sync_timeout_s: float = field(
+        default=1.0,
+        metadata={
+            "range": (0.01, 3600.0),
+            "help": "lockstep: wall-clock SYNC-loss timeout (the master may run slower than "
+            "real time, so N periods of wall time would be a false alarm)",
+        },
+    )
+    quick_stop_damping_nm_s: float = field(
+        default=2.0,
+        metadata={"range": (0.0, 1000.0), "help": "quick stop: braking torque per rad/s [N m s]"},
+    )
+    quick_stop_standstill_rad_s: float = field(
+        default=0.05,
+        metadata={
+            "range": (0.0, 100.0),
+            "help": "quick stop (codes 1-4) ends in Switch on disabled below this speed [rad/s]",
+        },
+    )
+    quick_stop_timeout_s: float = field(
+        default=0.5,
+        metadata={
+            "range": (0.0, 60.0),
+            "help": "quick stop (codes 1-4) ends in Switch on disabled after this time at the latest [s]",
+        },
+    )
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+
+Timing = Literal["lockstep", "realtime"]
+TIMING_CHOICES = ("lockstep", "realtime")
+
+# The start of the default pick-and-place (hil.trajectory.PickAndPlace: centre (0, 0),
+# length 0.20 m, z = -0.40 m, left end). Repeated here because sim_target does not import
+# hil.trajectory (ARCHITECTURE.md); the master's approach move starts from wherever this is.
+DEFAULT_INITIAL_X_M = (-0.10, 0.0, -0.40)
+
+
+@dataclass(frozen=True)
+class EmulatorOptions:
+    """The virtual Delta robot: three drives (joint i = node_ids[i]) over one DeltaPlant."""
+
+    node_ids: tuple[int, int, int] = field(
+        default=(1, 2, 3),
+        metadata={"range": (obj.NODE_ID_MIN, obj.NODE_ID_MAX), "help": "node id of the drive of arm 1, 2, 3"},
+    )
+    timing: Timing = field(
+        default="lockstep",
+        metadata={
+            "choices": TIMING_CHOICES,
+            "help": "lockstep: each SYNC advances the plant by 0x1006 (deterministic); "
+            "realtime: by the wall time measured since the previous SYNC",
+        },
+    )
+    period_s: float = field(
+        default=1e-3,
+        metadata={
+            "range": (1e-4, 0.1),
+            "help": "power-on communication cycle period 0x1006 [s]; lockstep uses 0x1006 as "
+            "the master sets it, this value if it is 0",
+        },
+    )
+    payload_kg: float = field(
+        default=0.0, metadata={"range": (0.0, 100.0), "help": "payload on the plate (paper: 0.225 kg)"}
+    )
+    initial_x_m: tuple[float, float, float] = field(
+        default=DEFAULT_INITIAL_X_M,
+        metadata={
+            "range": (-5.0, 5.0),
+            "help": "initial plate position [m] (default: start of the default pick-and-place)",
+        },
+    )
+    initial_q_rad: tuple[float, float, float] | None = field(
+        default=None,
+        metadata={"range": (-math.pi, math.pi), "help": "initial joint angles [rad]; overrides initial_x_m"},
+    )
+    seed: int | None = field(
+        default=None,
+        metadata={
+            "range": (0, 2**63 - 1),
+            "help": "seed of every random stream of the emulator (plant noise, fault injection); "
+            "unset: plant.seed",
+        },
+    )
+    eds_path: str = field(default="", metadata={"help": "EDS of the drives; empty: the shipped one"})
+    drive: DriveOptions = field(default_factory=DriveOptions, metadata={"help": "drive settings"})
+    plant: PlantOptions = field(default_factory=PlantOptions, metadata={"help": "plant settings"})
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        ids = self.node_ids
+        if len(ids) != 3:
+            raise OptionsError(f"EmulatorOptions.node_ids needs 3 node ids (one per arm), got {ids!r}")
+        if len(set(ids)) != 3:
+            raise OptionsError(f"EmulatorOptions.node_ids must be distinct, got {ids!r}")
+        for name in ("initial_x_m", "initial_q_rad"):
+            v = getattr(self, name)
+            if v is not None and len(v) != 3:
+                raise OptionsError(f"EmulatorOptions.{name} needs 3 values, got {v!r}")
+        for name, cls in (("drive", DriveOptions), ("plant", PlantOptions)):
+            v = getattr(self, name)
+            if not isinstance(v, cls):
+                raise OptionsError(f"EmulatorOptions.{name} must be a {cls.__name__}, got {type(v).__name__}")
+
+    @property
+    def period_us(self) -> int:
+        return round(self.period_s * 1e6)
+
+    @property
+    def lockstep(self) -> bool:
+        return self.timing == "lockstep"
