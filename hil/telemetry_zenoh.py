@@ -156,6 +156,12 @@ class TelemetryPublisher:
         self._stage = np.frombuffer(self._buf, dtype=self.dtype)
         self._big = bytearray(self._max_rows * self.dtype.itemsize)
         self._stage_big = np.frombuffer(self._big, dtype=self.dtype)
+        self._void = np.dtype((np.void, self.dtype.itemsize))
+        self._stage_v = self._stage.view(self._void)
+        self._stage_big_v = self._stage_big.view(self._void)
+        self._src: np.ndarray | None = None  # raw-row view of the last record array seen
+        self._src_of: np.ndarray | None = None
+        self._src_t: np.ndarray | None = None
         self._att = bytearray(HEADER.size)
         self._start: int | None = None  # k of the first row not yet sent
         self._last_k = -1
@@ -287,21 +293,31 @@ class TelemetryPublisher:
             self.rows_skipped += rows - self._max_rows
             k0 = k1 - self._max_rows
             rows = self._max_rows
-        stage = self._stage if rows == self._batch else self._stage_big
-        n = len(record)
-        try:
-            i0 = k0 % n
-            i1 = i0 + rows
-            if i1 <= n:
-                stage[:rows] = record[i0:i1]
-            else:  # wraps around a ring buffer
-                m = n - i0
-                stage[:m] = record[i0:]
-                stage[m:rows] = record[: rows - m]
-            self._last_t = float(stage[rows - 1]["t_s"]) if self._has_t else float(k1 - 1)
-        except (TypeError, ValueError, IndexError, ZeroDivisionError) as exc:
-            self._go_off(f"record rows cannot be copied as {self.dtype.itemsize}-byte rows: {exc}")
-            return
+        stage = self._stage_v if rows == self._batch else self._stage_big_v
+        if record is not self._src_of:  # a new record array: check it once, view it as raw rows
+            if record.dtype != self.dtype:
+                self._go_off(f"record dtype {record.dtype} is not the published schema {self.dtype}")
+                return
+            try:
+                self._src = record.view(self._void)
+            except (ValueError, TypeError, AttributeError) as exc:  # e.g. a strided slice
+                self._go_off(f"record array cannot be viewed as contiguous rows: {exc}")
+                return
+            self._src_t = record["t_s"] if self._has_t else None
+            self._src_of = record
+        src = self._src
+        n = len(src)
+        # raw row copies (np.void of itemsize): a structured assignment costs ~20x more
+        i0 = k0 % n
+        i1 = i0 + rows
+        if i1 <= n:
+            stage[:rows] = src[i0:i1]
+        else:  # wraps around a ring buffer
+            m = n - i0
+            stage[:m] = src[i0:]
+            stage[m:rows] = src[: rows - m]
+        last = (k1 - 1) % n
+        self._last_t = float(self._src_t[last]) if self._src_t is not None else float(k1 - 1)
         HEADER.pack_into(
             self._att, 0, HEADER_MAGIC, HEADER_VERSION, RECORD_SCHEMA_VERSION,
             self.dtype.itemsize, rows, self.seq, k0,

@@ -151,7 +151,7 @@ def test_only_a_completed_batch_copies(peer_pub):
     rec["e1"][:19] = 123.0  # rows changed after their publish_cycle call
     pub.publish_cycle(rec, 19)
     assert pub.seq == 1
-    staged = np.frombuffer(pub._buf, dtype=CYCLE_DTYPE)
+    staged = np.frombuffer(bytes(pub._buf), dtype=CYCLE_DTYPE)
     assert np.all(staged["e1"][:19] == 123.0)
     assert staged[19].tobytes() == rec[19].tobytes()
 
@@ -377,7 +377,7 @@ def test_disabled_and_bad_record():
         wrong = np.zeros(10, dtype=[("a", np.float64)])
         pub.publish_cycle(wrong, 0)
         pub.publish_cycle(wrong, 1)  # completes a batch: the copy fails, telemetry goes off
-        assert not pub.enabled and "cannot be copied" in pub.off_reason
+        assert not pub.enabled and "not the published schema" in pub.off_reason
         pub.publish_cycle(wrong, 2)  # and stays callable
     finally:
         pub.close()
