@@ -31,6 +31,12 @@ from hil.record import CYCLE_DTYPE, allocate
 from hil.rt import RtOptions, realtime
 from hil.runlog import RunLog, read_run
 
+# The loops below pause (untimed) every 50 rows: a SCHED_FIFO task that runs flat out for
+# 0.95 s of a second is throttled for 50 ms by the kernel (sched_rt_runtime_us), a stall the
+# real loop, asleep most of each period, never sees.
+PAUSE_S = 5e-4
+sleep = time.sleep
+
 VEC = [n for n in CYCLE_DTYPE.names if CYCLE_DTYPE[n].shape == (3,)]
 SCALARS = [n for n in CYCLE_DTYPE.names if CYCLE_DTYPE[n].shape == ()]
 
@@ -75,6 +81,8 @@ def fill_rows(rows_row, commit, n: int) -> np.ndarray:
         r["safety_flags"] = 0
         commit(k)
         dt[k] = clock() - t0
+        if k % 50 == 49:
+            sleep(PAUSE_S)
     return dt
 
 
@@ -107,6 +115,8 @@ def fill_columns(log: RunLog, n: int) -> np.ndarray:
         c_flags[k] = 0
         commit(k)
         dt[k] = clock() - t0
+        if k % 50 == 49:
+            sleep(PAUSE_S)
     return dt
 
 
@@ -122,6 +132,8 @@ def fill_append(log: RunLog, n: int) -> np.ndarray:
         scratch["cycle"] = k
         append(scratch)
         dt[k] = clock() - t0
+        if k % 50 == 49:
+            sleep(PAUSE_S)
     return dt
 
 
@@ -133,6 +145,8 @@ def commit_only(log: RunLog, n: int) -> np.ndarray:
         t0 = clock()
         commit(k)
         dt[k] = clock() - t0
+        if k % 50 == 49:
+            sleep(PAUSE_S)
     return dt
 
 
