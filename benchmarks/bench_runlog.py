@@ -183,6 +183,12 @@ def main() -> int:
     finally:
         if ctx:
             ctx.__exit__(None, None, None)
+    # Realistic content for the Parquet writer: noisy floats compress like measurements do,
+    # not like the constants the fill loops wrote.
+    rng = np.random.default_rng(1)
+    for name in CYCLE_DTYPE.names:
+        if CYCLE_DTYPE[name].base.kind == "f":
+            log_row.rows[name] = rng.normal(size=log_row.rows[name].shape)
     t0 = time.perf_counter()
     path = log_row.finalize("completed", {"bench": True})
     res["finalize_s"] = time.perf_counter() - t0
