@@ -128,6 +128,7 @@ class ControlLoop:
         self._zero3 = np.zeros(3)
         self._tau_prev = np.zeros(3)
         self._offset = np.zeros(3)
+        self._blend_pending = False
         self._M = np.zeros((3, 3))
         self._cqd = np.zeros(3)
         self.plan: Plan | None = None
@@ -267,7 +268,7 @@ class ControlLoop:
                     if plan_i >= plan.n:
                         state = RUN_STATE_RAMP_DOWN
                         self._q_hold[:] = plan.q_d[-1]
-                        phase_k0 = k + 1
+                        self._blend_pending = True
                         self._emit("state", state="ramp_down", cycle=k)
                     elif plan.run_state[plan_i] != state:
                         state = int(plan.run_state[plan_i])
@@ -275,11 +276,14 @@ class ControlLoop:
             elif state in (RUN_STATE_STOPPING, RUN_STATE_RAMP_DOWN):
                 row_state = state
                 model.dynamics_terms_kernel(p, fb.q, self._zero3, self._M, self._cqd, self._grav)
-                j = k - phase_k0
-                if j == 0:
-                    # Blend from the last torque into the hold law: no step at the switch.
+                if self._blend_pending:
+                    # First cycle of the hold law: blend into it from the last torque sent,
+                    # so that the switch is no torque step.
+                    self._blend_pending = False
+                    phase_k0 = k
                     safety.hold_torque(self.limits, self._q_hold, fb.q, fb.qd, self._grav, 1.0, tau)
                     np.subtract(self._tau_prev, tau, out=self._offset)
+                j = k - phase_k0
                 rest = max(hold_cycles, blend_cycles) if state == RUN_STATE_STOPPING else blend_cycles
                 scale = 1.0 if j < rest else max(0.0, 1.0 - (j - rest) / ramp_cycles)
                 w = max(0.0, 1.0 - j / blend_cycles)
@@ -383,6 +387,7 @@ class ControlLoop:
         else:
             next_state = RUN_STATE_STOPPING
             self._q_hold[:] = q
+            self._blend_pending = True
         self._emit(
             "safety_stop",
             category=category,

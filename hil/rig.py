@@ -224,9 +224,13 @@ def run_rig(
     log: Callable[[str], None] = print,
     install_signals: bool = True,
     on_loop: Callable[[ControlLoop], None] | None = None,
+    on_target: Callable[[Any], None] | None = None,
+    controller: controllers.Controller | None = None,
 ) -> RunOutcome:
     """One complete run. Raises RigError (nothing moved) or returns the outcome; the run
-    record is finalized whatever happens once the loop has started."""
+    record is finalized whatever happens once the loop has started. `on_target` gets the
+    emulator (embedded) or the sim-target process; `on_loop` the loop before it runs;
+    `controller` replaces the one of the config (tests, custom control laws)."""
     from drivers.bringup import bring_up_from_config
     from drivers.bus import open_bus
     from drivers.cyclic import CyclicMaster
@@ -239,7 +243,7 @@ def run_rig(
 
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
-    controller = make_controller(cfg)
+    controller = controller or make_controller(cfg)
     model.warmup()
     out = Path(out_dir or cfg.record.out_dir)
     rid = run_id or cfg.record.run_id or default_run_id(cfg)
@@ -250,7 +254,9 @@ def run_rig(
     except DriverError as exc:
         raise RigError(f"cannot open the CAN bus: {exc}") from exc
     try:
-        with target_running(cfg, log):
+        with target_running(cfg, log) as target:
+            if on_target is not None:
+                on_target(target)
             try:
                 infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
                 d = cfg.drives
