@@ -474,6 +474,9 @@ def alpha2_gain(int_e2: np.ndarray, gains: TVFRISEGains = PAPER_TVF_RISE) -> np.
 def warmup() -> None:
     """Compile (or load from cache) the kernels for every kind, off the control path."""
     z = np.zeros(3)
+    ro = np.zeros(3)
+    ro.flags.writeable = False  # rows of a tabulated Reference are read-only
     for ctl in (RISE(), TVFRISE(), PD()):
         ctl.reset(z, z, z, z)
         ctl.step(z, z, z, z, 1e-3)
+        ctl.step(ro, ro, z, z, 1e-3)
