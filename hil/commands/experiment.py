@@ -1,0 +1,118 @@
+"""Run the paper's experiments on the simulated robot and write results.json, report.md and
+the figures. `hil experiment paper --out DIR` runs scenario 1 (no payload, 2.5 G), scenario 2
+(225 g, 7.5 G) and the sweep 2.5/5/7.5/10 G with and without the payload, for RISE and
+TVF-RISE with the paper's Table 2 gains, plus an ablation of the TVF-RISE gains and a
+sensitivity check. `--quick` is a small version for CI.
+
+Plant effects (--plant-effects): ideal (default: rigid body, saturation, encoder
+quantisation; no friction, no noise), friction (viscous 0.02 N m s/rad, Coulomb 0.1 N m),
+noise (2 counts position, 1000 counts/s velocity), realistic (both). The values are assumed
+orders of magnitude; the paper gives none. --viscous-nms etc. override single values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+NAME = "experiment"
+HELP = "run the paper's experiments (scenarios 1-2, the acceleration sweep) and write a report"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("which", choices=["paper"], help="the experiment set (paper: section 5 of the paper)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    parser.add_argument(
+        "--accels", type=float, nargs="+", metavar="G", help="sweep accelerations in G (default 2.5 5 7.5 10)"
+    )
+    parser.add_argument(
+        "--payload-kg", type=float, help="payload of scenario 2 and the sweep (default 0.225)"
+    )
+    parser.add_argument("--cycles", type=int, help="pick-and-place cycles per run (default 2)")
+    parser.add_argument("--hold-s", type=float, help="hold at the start before tracking (default 0.5 s)")
+    parser.add_argument(
+        "--plant-effects",
+        choices=["ideal", "friction", "noise", "realistic"],
+        help="plant effects preset (default ideal)",
+    )
+    parser.add_argument("--viscous-nms", type=float, help="viscous friction [N m s/rad]")
+    parser.add_argument("--coulomb-nm", type=float, help="Coulomb friction [N m]")
+    parser.add_argument("--position-noise-counts", type=float, help="position noise std [counts]")
+    parser.add_argument("--velocity-noise-counts-s", type=float, help="velocity noise std [counts/s]")
+    parser.add_argument("--elbow-share", type=float, help="forearm mass share at the elbow (default 0.5)")
+    parser.add_argument("--torque-quantum-nm", type=float, help="wire torque quantum [N m] (default 0: none)")
+    parser.add_argument("--seed", type=int, help="noise seed (default 0)")
+    parser.add_argument("--workers", type=int, help="processes (default 2)")
+    parser.add_argument("--no-ablation", action="store_true", help="skip the ablation of the TVF-RISE gains")
+    parser.add_argument("--no-sensitivity", action="store_true", help="skip the sensitivity check")
+    parser.add_argument("--no-figures", action="store_true", help="write results.json and report.md only")
+    parser.add_argument("--no-runs", action="store_true", help="do not save the scenario run logs")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="small version for CI: sweep 2.5 and 7.5 G, 1 cycle, 0.2 s hold, no ablation/sensitivity",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.cli import CliError
+    from hil.experiments import ExperimentError, ExperimentOptions, run_paper, write_outputs
+
+    kw: dict = {}
+    if args.quick:
+        kw.update(accels_g=(2.5, 7.5), cycles=1, hold_s=0.2, ablation=False, sensitivity=False)
+    mapping = {
+        "accels": "accels_g",
+        "payload_kg": "payload_kg",
+        "cycles": "cycles",
+        "hold_s": "hold_s",
+        "plant_effects": "plant_effects",
+        "viscous_nms": "viscous_nms",
+        "coulomb_nm": "coulomb_nm",
+        "position_noise_counts": "position_noise_counts",
+        "velocity_noise_counts_s": "velocity_noise_counts_s",
+        "elbow_share": "forearm_elbow_share",
+        "torque_quantum_nm": "torque_quantum_nm",
+        "seed": "seed",
+        "workers": "workers",
+    }
+    for arg, key in mapping.items():
+        v = getattr(args, arg)
+        if v is not None:
+            kw[key] = tuple(v) if key == "accels_g" else v
+    if args.no_ablation:
+        kw["ablation"] = False
+    if args.no_sensitivity:
+        kw["sensitivity"] = False
+    command = (
+        "hil " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["experiment"] else None
+    )
+    try:
+        opts = ExperimentOptions(**kw)
+        doc, records = run_paper(opts, progress=not args.no_progress, command=command)
+        paths = write_outputs(args.out, doc, records, figures=not args.no_figures, save_runs=not args.no_runs)
+    except ExperimentError as exc:
+        raise CliError(str(exc)) from exc
+    sc = doc["scenarios"]
+    print(f"wrote {paths['results']} and {paths['report']} ({len(paths['figures'])} figures)")
+    for name in ("nominal", "payload_high_speed"):
+        s = sc[name]
+        cells = []
+        for c in ("rise", "tvf_rise"):
+            r = s[c]
+            if r["rmse_x_mm"] is None:
+                cells.append(f"{c}: failed")
+            else:
+                cells.append(
+                    f"{c}: RMSE_x {r['rmse_x_mm']:.4f} mm, RMSE_J {r['rmse_j_deg']:.4f} deg, "
+                    f"E {r['energy_nm']:.4g} N m"
+                )
+        imp = s["improvement_pct"]["rmse_x_mm"]
+        print(f"  {name}: " + "; ".join(cells) + ("" if imp is None else f"; improvement {imp:+.1f} %"))
+    for e in doc["meta"]["errors"]:
+        print(f"  run failed: {e}")
+    print(f"  {doc['meta']['runs']} runs in {doc['meta']['wall_time_s']:.1f} s")
+    return 0

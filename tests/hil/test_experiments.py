@@ -1,0 +1,121 @@
+"""`hil experiment paper`: the results.json contract, the report, determinism, bad options."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from hil import cli, runlog
+from hil.experiments import ExperimentError, ExperimentOptions, plan_runs, run_paper
+
+SCEN_KEYS = {"rmse_x_mm", "rmse_j_deg", "energy_nm", "peak_error_mm", "saturated_fraction"}
+SWEEP_KEYS = {"accel_g", "payload_kg", "controller", "rmse_x_mm", "rmse_j_deg", "energy_nm"}
+
+
+def _quick(**kw) -> ExperimentOptions:
+    base = dict(accels_g=(2.5, 7.5), cycles=1, hold_s=0.2, ablation=False, sensitivity=False)
+    base.update(kw)
+    return ExperimentOptions(**base)
+
+
+@pytest.fixture(scope="module")
+def quick_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    rc = cli.main(["experiment", "paper", "--quick", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    return out
+
+
+def test_results_json_shape(quick_out):
+    doc = json.loads((quick_out / "results.json").read_text())
+    assert set(doc["scenarios"]) == {"nominal", "payload_high_speed"}
+    for name in ("nominal", "payload_high_speed"):
+        s = doc["scenarios"][name]
+        assert set(s) == {"rise", "tvf_rise", "improvement_pct"}
+        for c in ("rise", "tvf_rise"):
+            assert set(s[c]) == SCEN_KEYS
+            for k in SCEN_KEYS:
+                assert isinstance(s[c][k], float) and math.isfinite(s[c][k]), (name, c, k)
+            assert s[c]["rmse_x_mm"] > 0 and 0.0 <= s[c]["saturated_fraction"] <= 1.0
+        r, t = s["rise"]["rmse_x_mm"], s["tvf_rise"]["rmse_x_mm"]
+        assert s["improvement_pct"]["rmse_x_mm"] == pytest.approx(100 * (r - t) / r)
+    rows = doc["sweep"]
+    assert len(rows) == 2 * 2 * 2  # accelerations x payloads x controllers
+    assert all(set(r) == SWEEP_KEYS for r in rows)
+    assert {(r["accel_g"], r["payload_kg"], r["controller"]) for r in rows} == {
+        (a, p, c) for a in (2.5, 7.5) for p in (0.0, 0.225) for c in ("rise", "tvf_rise")
+    }
+    # the scenario entries are the matching sweep runs
+    nom = next(r for r in rows if (r["accel_g"], r["payload_kg"], r["controller"]) == (2.5, 0.0, "rise"))
+    assert nom["rmse_x_mm"] == doc["scenarios"]["nominal"]["rise"]["rmse_x_mm"]
+
+
+def test_report_tables_and_figures(quick_out):
+    md = (quick_out / "report.md").read_text()
+    assert "Table 3" in md and "Table 4" in md and "Assumptions" in md
+    for paper_figure in ("0.993", "0.2341", "0.8129", "0.192", "5.3985", "1.2577", "3.7542", "0.9012"):
+        assert paper_figure in md, paper_figure
+    assert "1.7692e4" in md and "1.4318e4" in md
+    assert "run length" in md.lower()
+    pngs = sorted(p.name for p in quick_out.glob("*.png"))
+    for name in (
+        "s1_path_3d.png",
+        "s1_errors.png",
+        "s1_gain_ks.png",
+        "s2_gain_alpha.png",
+        "sweep_payload.png",
+    ):
+        assert name in pngs
+        assert (quick_out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({name})" in md
+
+
+def test_scenario_runs_saved_as_run_logs(quick_out):
+    rec, meta = runlog.read_run(quick_out / "runs" / "nominal_tvf_rise.parquet")
+    doc = json.loads((quick_out / "results.json").read_text())
+    s = runlog.summarize(rec)
+    assert s["rmse_x_mm"] == pytest.approx(doc["scenarios"]["nominal"]["tvf_rise"]["rmse_x_mm"], rel=1e-12)
+    assert meta["metadata"]["scenario"] == "nominal"
+
+
+def test_deterministic_across_reruns_and_worker_counts():
+    opts = _quick(plant_effects="noise", workers=2)
+    a, _ = run_paper(opts, progress=False)
+    b, _ = run_paper(opts, progress=False)
+    c, _ = run_paper(_quick(plant_effects="noise", workers=1), progress=False)
+    assert a["scenarios"] == b["scenarios"] == c["scenarios"]
+    assert a["sweep"] == b["sweep"] == c["sweep"]
+    d, _ = run_paper(_quick(plant_effects="noise", seed=7, workers=1), progress=False)
+    assert d["scenarios"] != a["scenarios"]  # the seed reaches the noise
+
+
+def test_plan_has_ablation_and_sensitivity():
+    runs = plan_runs(ExperimentOptions())
+    groups = {r.group for r in runs}
+    assert {"main", "ablation", "sensitivity:realistic"} <= groups
+    main = [r for r in runs if r.group == "main"]
+    assert len(main) == 4 * 2 * 2 and sum(r.keep_record for r in main) == 4
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"accels_g": ()}, "accels_g"),
+        ({"accels_g": (2.5, 2.5)}, "duplicates"),
+        ({"accels_g": (50.0,)}, "outside"),
+        ({"plant_effects": "wind"}, "plant_effects"),
+        ({"cycles": 1.5}, "integer"),
+        ({"payload_kg": -1.0}, "outside"),
+    ],
+)
+def test_bad_options(kw, match):
+    with pytest.raises(ExperimentError, match=match):
+        ExperimentOptions(**kw)
+
+
+def test_cli_reports_bad_options(tmp_path, capsys):
+    rc = cli.main(["experiment", "paper", "--out", str(tmp_path), "--accels", "99", "--no-progress"])
+    assert rc == 2
+    assert "accels_g" in capsys.readouterr().err
