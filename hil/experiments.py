@@ -155,6 +155,7 @@ class RunSpec:
     keep_record: bool = False
     plant_effects: str | None = None  # None: the experiment's
     forearm_elbow_share: float | None = None  # None: the experiment's
+    hold_s: float | None = None  # None: the experiment's
 
 
 def plant_options_for(opts: ExperimentOptions, effects: str | None, seed: int):
@@ -212,6 +213,8 @@ def plan_runs(opts: ExperimentOptions) -> list[RunSpec]:
                         f"sensitivity:elbow_share={share:.3g}", c, a, p, label=name, forearm_elbow_share=share
                     )
                 )
+                if opts.hold_s > 0:
+                    runs.append(RunSpec("sensitivity:hold_s=0", c, a, p, label=name, hold_s=0.0))
     return runs
 
 
@@ -234,7 +237,8 @@ def run_one(spec: RunSpec, opts: ExperimentOptions) -> dict[str, Any]:
         dwell_s=opts.dwell_s,
         cycles=opts.cycles,
     )
-    ref, states = sim.hold_then(traj.tabulate(opts.dt_s), opts.hold_s)
+    hold_s = opts.hold_s if spec.hold_s is None else spec.hold_s
+    ref, states = sim.hold_then(traj.tabulate(opts.dt_s), hold_s)
     ctl = make_controller(spec.controller, **dict(spec.gains))
     po = plant_options_for(opts, spec.plant_effects, _noise_seed(opts.seed, spec.accel_g, spec.payload_kg))
     so = sim.SimOptions(torque_quantum_nm=opts.torque_quantum_nm)

@@ -366,6 +366,8 @@ def _sensitivity_table(sens: Mapping[str, Mapping[str, Any]]) -> list[str]:
     for key in sens:
         if key.startswith("elbow_share="):
             what[key] = f"forearm mass share at the elbow {key.split('=', 1)[1]}"
+        if key == "hold_s=0":
+            what[key] = "no hold before tracking (start at t0 with u(0) = 0, gravity not yet held)"
     lines = [
         "| check | scenario | RISE RMSE_x [mm] | TVF-RISE RMSE_x [mm] | improvement RMSE_x "
         "| improvement E_Γ |",
@@ -480,7 +482,7 @@ def write_markdown(
         L += _ablation_table(results["ablation"])
         L += [""]
     if results.get("sensitivity"):
-        L += ["## Sensitivity (ours): the two scenarios under other plant assumptions", ""]
+        L += ["## Sensitivity (ours): the two scenarios under other assumptions", ""]
         L += _sensitivity_table(results["sensitivity"])
         L += [""]
 
