@@ -510,11 +510,21 @@ def _findings(doc: dict[str, Any]) -> list[str]:
                 f"{d['mean_gain_alpha']:.3f} (RISE {d['rise_gain_alpha']:.3f}), "
                 f"∫e2 in [{lo:.3g}, {hi:.3g}] rad"
             )
+        small_int = all(
+            max(abs(d["int_e2_range"][0]), abs(d["int_e2_range"][1])) < 1.0 for d in diag.values()
+        )
+        alpha_txt = (
+            "with eps2 > 1 and |∫e2| below 1 rad throughout, alpha_2(.) stays below alpha_20, a weaker "
+            "integral action than the RISE's. "
+            if small_int
+            else "with eps2 > 1, alpha_2(.) exceeds alpha_20 only where |∫e2| > 1 rad. "
+        )
         out.append(
             "The gains of eq. 19 during the runs: with eps1 < 1, K_s(.) falls as |e2| grows, so at "
-            "high speed the TVF-RISE loses the extra proportional gain it has near zero error; with "
-            "eps2 > 1 and |∫e2| below 1 rad, alpha_2(.) stays below alpha_20, a weaker integral action "
-            "than the RISE's. " + "; ".join(parts) + "."
+            "high speed the TVF-RISE loses the extra proportional gain it has near zero error; "
+            + alpha_txt
+            + "; ".join(parts)
+            + "."
         )
     return out
 
