@@ -1,0 +1,139 @@
+"""`sim-target --config FILE [--can-log FILE]`: the virtual Delta robot as its own process.
+
+The config file has two sections, both optional: `[can]` (`drivers.bus.BusConfig`: any
+python-can interface; udp_multicast only on interface-local groups unless allowed) and
+`[emulator]` (`sim_target.options.EmulatorOptions`, with `[emulator.drive]` and
+`[emulator.plant]`). The process prints one line with "ready" once its drives have booted,
+runs until SIGINT or SIGTERM, then stops, closes the bus and the CAN log, prints its
+counters and exits with 0. Bad configuration, an unopenable bus or log: a message naming the
+problem and exit code 2; the bus failing while running: exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
+LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".txt")
+
+
+class CliError(Exception):
+    """A user error: printed without a traceback, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sim-target",
+        description="Virtual Delta robot: three emulated CiA 402 drives over the rigid-body plant.",
+    )
+    p.add_argument("--config", required=True, type=Path, help="TOML file with [can] and [emulator]")
+    p.add_argument(
+        "--can-log",
+        type=Path,
+        default=None,
+        help="log every frame with python-can's logger for the suffix: .log (candump), .asc, .blf",
+    )
+    p.add_argument(
+        "--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level"
+    )
+    return p
+
+
+def _load(path: Path):
+    from drivers.bus import BusConfig
+    from hil.config import ConfigError, load_config
+    from sim_target.options import EmulatorOptions
+
+    try:
+        cfg = load_config(path, {"can": BusConfig, "emulator": EmulatorOptions})
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    return cfg["can"], cfg["emulator"]
+
+
+def _open_log(path: Path):
+    import can
+
+    name = path.name.lower().removesuffix(".gz")
+    if not name.endswith(LOG_SUFFIXES):
+        raise CliError(f"--can-log {path}: unknown log format; use one of {', '.join(LOG_SUFFIXES)}")
+    if not path.parent.is_dir():
+        raise CliError(f"--can-log {path}: directory {path.parent} does not exist")
+    try:
+        return can.Logger(path)
+    except (OSError, ValueError) as exc:
+        raise CliError(f"--can-log {path}: cannot write the log: {exc}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers.bus import open_bus
+    from drivers.errors import DriverError
+    from sim_target.emulator import DeltaEmulator
+
+    bus_cfg, options = _load(args.config)
+    can_log = _open_log(args.can_log) if args.can_log else None
+    try:
+        bus = open_bus(bus_cfg)
+    except DriverError as exc:
+        if can_log is not None:
+            can_log.stop()
+        raise CliError(str(exc)) from None
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    emulator = None
+    try:
+        emulator = DeltaEmulator(bus, options, can_log=can_log)
+        can_log = None  # the emulator closes it
+
+        def ready() -> None:
+            ids = ", ".join(str(n) for n in options.node_ids)
+            print(
+                f"sim-target: ready: nodes {ids} on {bus_cfg.interface} {bus.channel_info}, "
+                f"{options.timing}, period {options.period_s * 1e3:g} ms",
+                flush=True,
+            )
+
+        try:
+            emulator.serve(stop, on_ready=ready)
+        except Exception as exc:
+            print(f"sim-target: error: the bus failed: {exc}", file=sys.stderr)
+            return EXIT_RUNTIME
+        return EXIT_OK
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if emulator is not None:
+            emulator.stop()
+            counters = {k: v for k, v in dataclasses.asdict(emulator.stats).items() if v}
+            print(f"sim-target: stopped: {counters}", flush=True)
+        if can_log is not None:
+            can_log.stop()
+        bus.shutdown()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="sim-target %(levelname)s %(name)s: %(message)s")
+    try:
+        return run(args)
+    except CliError as exc:
+        print(f"sim-target: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ValueError as exc:  # options the loader accepts but the model refuses (IK, plant)
+        print(f"sim-target: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

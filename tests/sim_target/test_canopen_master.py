@@ -1,0 +1,268 @@
+"""The canopen library's own CiA 402 master (`canopen.BaseNode402`, our EDS, a
+`canopen.Network` on a python-can `virtual` bus) against the emulator running in its thread:
+an independent peer for SDO, NMT, PDO configuration, the 402 walk and the PDO data.
+
+FIELD-NOTES traps handled here: the state / op_mode setters are blocking polls (start-up
+only); a synchronous RPDO (type 1) is never sent by the controlword setter, so a cycle thread
+sends RPDO1 and SYNC by hand; `setup_pdos` asserts with a substring test, so the node must
+be in PRE-OPERATIONAL (or OPERATIONAL) when it is called.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import statistics
+import threading
+import time
+
+import can
+import canopen
+import pytest
+
+from drivers import objects as obj
+from drivers.eds import EDS_PATH
+from sim_target.emulator import DeltaEmulator
+from sim_target.options import DriveOptions, EmulatorOptions
+
+from ._raw_master import channel_name
+
+COUNTS_PER_RAD = 2**20 / (2 * math.pi)
+
+
+class Rig:
+    def __init__(self, options: EmulatorOptions | None = None) -> None:
+        ch = channel_name("bn402")
+        self.emu_bus = can.Bus(interface="virtual", channel=ch)
+        self.emu = DeltaEmulator(self.emu_bus, options or EmulatorOptions())
+        self.net = canopen.Network(can.Bus(interface="virtual", channel=ch))
+        self.net.connect()
+        self.nodes = [canopen.BaseNode402(n, str(EDS_PATH)) for n in self.emu.options.node_ids]
+        for n in self.nodes:
+            self.net.add_node(n)
+        self._stop = threading.Event()
+        self._cycler: threading.Thread | None = None
+        self.emu.start()
+
+    def cycle_in_background(self, period_s: float = 0.002) -> None:
+        def run() -> None:
+            while not self._stop.is_set():
+                for n in self.nodes:
+                    n.rpdo[1].transmit()  # type 1: the library never sends it by itself
+                self.net.sync.transmit()
+                time.sleep(period_s)
+
+        self._cycler = threading.Thread(target=run, daemon=True)
+        self._cycler.start()
+
+    def stop_cycling(self) -> None:
+        self._stop.set()
+        if self._cycler is not None:
+            self._cycler.join()
+        self._cycler = None
+        self._stop.clear()
+
+    def close(self) -> None:
+        self.stop_cycling()
+        self.net.disconnect()
+        self.emu.stop()
+        self.emu_bus.shutdown()
+
+    def bring_up(self) -> None:
+        for n in self.nodes:
+            n.nmt.state = "PRE-OPERATIONAL"
+            n.setup_402_state_machine()  # reads every PDO parameter over SDO
+            n.sdo[obj.PRODUCER_HEARTBEAT_TIME].raw = 50
+            n.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+            n.rpdo[1]["Target torque"].raw = 0
+            n.rpdo[1]["Controlword"].raw = 0
+        for n in self.nodes:
+            n.nmt.state = "OPERATIONAL"
+        self.cycle_in_background()
+        for n in self.nodes:
+            n.state = "OPERATION ENABLED"
+
+
+def _wait_emcy(node: canopen.BaseNode402, code: int, timeout: float = 1.0):
+    """The library's EMCY consumer log entry with this code (its wait() misses a frame that
+    arrived before the call)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for e in node.emcy.log:
+            if e.code == code:
+                return e
+        time.sleep(0.002)
+    return None
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def test_base_node_402_brings_the_emulator_to_operation_enabled_in_mode_10(rig: Rig) -> None:
+    rig.bring_up()
+    for n, d in zip(rig.nodes, rig.emu.drives, strict=True):
+        assert n.state == "OPERATION ENABLED"
+        assert n.sdo[obj.MODES_OF_OPERATION_DISPLAY].raw == 10  # the op_mode setter swallows errors
+        assert n.sdo[obj.STATUSWORD].raw == 0x1237
+        assert n.nmt.state == "OPERATIONAL"
+        assert d.state.name == "OPERATION_ENABLED"
+    # What the library read back from the PDO parameters is the EDS layout.
+    n1 = rig.nodes[0]
+    assert n1.rpdo[1].cob_id == 0x201 and n1.rpdo[1].trans_type == 1
+    assert [v.index for v in n1.rpdo[1]] == [obj.TARGET_TORQUE, obj.CONTROLWORD]
+    assert [v.index for v in n1.tpdo[1]] == [obj.POSITION_ACTUAL_VALUE, obj.VELOCITY_ACTUAL_VALUE]
+
+
+def test_its_tpdos_carry_the_plant_state(rig: Rig) -> None:
+    rig.bring_up()
+    rig.stop_cycling()
+    time.sleep(0.05)
+    before = [n.tpdo[1].timestamp for n in rig.nodes]
+    rig.net.sync.transmit()  # one SYNC by hand: one TPDO1 from each drive
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        if all(n.tpdo[1].timestamp != t for n, t in zip(rig.nodes, before, strict=True)):
+            break
+        time.sleep(0.002)
+    assert all(n.tpdo[1].timestamp != t for n, t in zip(rig.nodes, before, strict=True))
+    q, _ = rig.emu.plant.state
+    for i, n in enumerate(rig.nodes):
+        pos = n.tpdo[1]["Position actual value"].raw
+        assert pos == math.floor(q[i] * COUNTS_PER_RAD + 0.5)
+        assert n.tpdo_values[obj.POSITION_ACTUAL_VALUE] == pos  # BaseNode402's own cache
+    assert rig.emu.stats.handler_errors == 0
+
+
+def test_torque_through_its_rpdo_map_is_applied(rig: Rig) -> None:
+    rig.bring_up()
+    for n, t in zip(rig.nodes, (120, -80, 40), strict=True):
+        n.rpdo[1]["Target torque"].raw = t
+    time.sleep(0.05)
+    rig.stop_cycling()
+    assert [d.torque_actual_permille for d in rig.emu.drives] == [120, -80, 40]
+    assert [n.sdo[obj.TORQUE_ACTUAL_VALUE].raw for n in rig.nodes] == [120, -80, 40]
+
+
+def test_quick_stop_disable_and_fault_reset_through_the_library(rig: Rig) -> None:
+    rig.bring_up()
+    n2 = rig.nodes[1]
+    n2.state = "QUICK STOP ACTIVE"
+    # 0x605A = 2: brake, then Switch on disabled at standstill or after the timeout.
+    deadline = time.monotonic() + 2.0
+    while n2.state != "SWITCH ON DISABLED" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert n2.state == "SWITCH ON DISABLED"
+    n2.state = "OPERATION ENABLED"
+    rig.emu.inject_fault(2, obj.EMCY_OVERCURRENT_DEVICE_OUTPUT)
+    err = _wait_emcy(n2, obj.EMCY_OVERCURRENT_DEVICE_OUTPUT)
+    assert err is not None and err.register == 0x03
+    deadline = time.monotonic() + 1.0
+    while n2.state != "FAULT" and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert n2.state == "FAULT"
+    assert n2.sdo[obj.ERROR_CODE].raw == obj.EMCY_OVERCURRENT_DEVICE_OUTPUT
+    n2.reset_from_fault()  # the library does not confirm the reset: check it ourselves
+    assert n2.sdo[obj.ERROR_CODE].raw == 0
+    assert n2.state == "OPERATION ENABLED"
+    assert n2.emcy.active == []  # the error-reset EMCY cleared the library's list
+
+
+def test_heartbeat_at_the_configured_rate_and_nmt_reset(rig: Rig) -> None:
+    n1 = rig.nodes[0]
+    n1.sdo[obj.PRODUCER_HEARTBEAT_TIME].raw = 20
+    n1.nmt.wait_for_heartbeat(1.0)
+    stamps = []
+    t_end = time.monotonic() + 0.5
+    while time.monotonic() < t_end:
+        n1.nmt.wait_for_heartbeat(0.2)
+        stamps.append(n1.nmt.timestamp)
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert statistics.median(gaps) == pytest.approx(0.020, abs=0.003)
+    assert n1.nmt.state == "PRE-OPERATIONAL"
+    n1.nmt.state = "OPERATIONAL"
+    assert n1.nmt.wait_for_heartbeat(1.0) == "OPERATIONAL"
+    n1.nmt.state = "STOPPED"
+    assert n1.nmt.wait_for_heartbeat(1.0) == "STOPPED"
+    # Boot-up frames come back faster than the library's wait_for_bootup() starts
+    # waiting: collect them with heartbeat callbacks registered beforehand.
+    seen: dict[int, list[int]] = {n.id: [] for n in rig.nodes}
+    for n in rig.nodes:
+        n.nmt.add_heartbeat_callback(seen[n.id].append)
+
+    def booted(node_ids: list[int]) -> bool:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            if all(0 in seen[i] for i in node_ids):
+                return True
+            time.sleep(0.005)
+        return False
+
+    n1.nmt.state = "RESET"
+    assert booted([1])
+    assert 0 not in seen[2] and 0 not in seen[3]  # reset node 1 only
+    assert n1.sdo[obj.PRODUCER_HEARTBEAT_TIME].raw == 100  # power-on value back
+    assert n1.nmt.state == "PRE-OPERATIONAL"
+    for v in seen.values():
+        v.clear()
+    rig.net.nmt.send_command(obj.NMT_RESET_COMMUNICATION)  # node id 0: all nodes
+    assert booted([1, 2, 3])
+
+
+def test_pdo_layout_written_by_the_library_is_honoured(rig: Rig) -> None:
+    """The shared-torque layout through the library's own PDO API (`pdo.read`, `clear`,
+    `add_variable` with dummy entries, `save`): each drive takes its slot."""
+    for slot, n in enumerate(rig.nodes):
+        n.nmt.state = "PRE-OPERATIONAL"
+        n.pdo.read()
+        rpdo = n.rpdo[1]
+        rpdo.clear()
+        for k in range(3):
+            rpdo.add_variable(obj.TARGET_TORQUE if k == slot else obj.DUMMY_INTEGER16)
+        rpdo.cob_id = obj.SHARED_TORQUE_COB_ID
+        rpdo.trans_type = 1
+        rpdo.enabled = True
+        n.rpdo[2].trans_type = 255
+        n.rpdo[2].enabled = True
+        n.tpdo[1].trans_type = 1
+        n.pdo.save()
+        n.sdo[obj.MODES_OF_OPERATION].raw = 10
+        n.nmt.state = "OPERATIONAL"
+    for n in rig.nodes:
+        for cw in (0x06, 0x07, 0x0F):
+            n.rpdo[2]["Controlword"].raw = cw
+            n.rpdo[2].transmit()
+    shared = rig.nodes[0].rpdo[1]  # any node's map encodes the same 6 bytes
+    rig.net.send_message(obj.SHARED_TORQUE_COB_ID, bytes.fromhex("6400c8002c01"))  # 100, 200, 300
+    rig.net.sync.transmit()
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline and [d.torque_actual_permille for d in rig.emu.drives] != [
+        100,
+        200,
+        300,
+    ]:
+        time.sleep(0.005)
+    assert [d.torque_actual_permille for d in rig.emu.drives] == [100, 200, 300]
+    assert len(shared) == 3
+    assert all(d.state.name == "OPERATION_ENABLED" for d in rig.emu.drives)
+
+
+def test_realtime_sync_loss_faults_and_the_library_gets_the_emcy() -> None:
+    rig = Rig(EmulatorOptions(timing="realtime", period_s=0.005, drive=DriveOptions(sync_timeout_cycles=10)))
+    try:
+        rig.bring_up()
+        time.sleep(0.05)
+        rig.stop_cycling()
+        t_stop = time.monotonic()
+        for n in rig.nodes:
+            assert _wait_emcy(n, obj.EMCY_SYNC_ERROR) is not None, n.id
+        elapsed = time.monotonic() - t_stop
+        # 10 periods of 5 ms after the last SYNC, plus loop and thread slack.
+        assert 0.045 <= elapsed < 0.2
+        assert all(d.state.name == "FAULT" for d in rig.emu.drives)
+        assert all(d.tau_applied_nm == 0.0 for d in rig.emu.drives)
+    finally:
+        rig.close()
