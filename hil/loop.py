@@ -118,6 +118,7 @@ class ControlLoop:
         self.telemetry = telemetry
         self.on_event = on_event
         self.supervisor = safety.SafetySupervisor(limits)
+        self.supervisor.period_s = options.period_s
         self._p = params.as_array()
         self.fb = hio.Feedback()
         self._x = np.zeros(3)

@@ -46,6 +46,7 @@ class Reason(enum.IntFlag):
     BUS_ERROR = 1 << 11
     NON_FINITE_FEEDBACK = 1 << 12
     DRIVE_DISABLED = 1 << 13  # a drive left Operation enabled without an EMCY
+    IMPLAUSIBLE_FEEDBACK = 1 << 14  # an encoder sample that breaks the plausibility limits
 
 
 CONTROLLED_STOP_REASONS = (
@@ -63,6 +64,7 @@ IMMEDIATE_STOP_REASONS = (
     | Reason.BUS_ERROR
     | Reason.NON_FINITE_FEEDBACK
     | Reason.DRIVE_DISABLED
+    | Reason.IMPLAUSIBLE_FEEDBACK
 )
 STOP_REASONS = CONTROLLED_STOP_REASONS | IMMEDIATE_STOP_REASONS
 
@@ -116,6 +118,13 @@ class SafetyLimits:
     feedback_loss_cycles: int = field(
         default=3, metadata={"range": (1, 1000), "help": "consecutive cycles without a fresh TPDO -> stop"}
     )
+    max_sample_jump_rad: float = _r(
+        0.0,
+        10.0,
+        "plausibility: max |q_k - q_k-1 - dt (qd_k + qd_k-1)/2| between fresh samples [rad]",
+        0.02,
+    )
+    max_speed_rad_s: float = _r(0.0, 1000.0, "plausibility: max |qd| of any joint [rad/s]", 40.0)
     overrun_limit_cycles: int = field(
         default=20, metadata={"range": (1, 100000), "help": "consecutive missed deadlines -> stop"}
     )
@@ -143,6 +152,10 @@ class SafetySupervisor:
         # Loss detection of a drive starts with its first sample: before it, the enable
         # timeout of the loop is what catches a drive that never answers.
         self._armed = np.zeros(n, dtype=bool)
+        self._q_prev = np.zeros(n)
+        self._qd_prev = np.zeros(n)
+        self._prev_ok = np.zeros(n, dtype=bool)  # the previous cycle had a fresh sample
+        self.period_s = 1e-3
         self.saturated_cycles = 0
         self.stale_samples = 0
         self.consecutive_overruns = 0
@@ -158,7 +171,21 @@ class SafetySupervisor:
             if fresh_mask & (1 << i):
                 self._stale[i] = 0
                 self._armed[i] = True
+                if self._prev_ok[i]:
+                    # Position must follow the velocities (trapezoid over one period).
+                    pred = self._q_prev[i] + 0.5 * self.period_s * (self._qd_prev[i] + qd[i])
+                    if abs(q[i] - pred) > lim.max_sample_jump_rad or abs(qd[i]) > lim.max_speed_rad_s:
+                        flags |= Reason.IMPLAUSIBLE_FEEDBACK
+                        self._note(
+                            k,
+                            f"implausible sample of drive {i}: q {q[i]:.5f} rad where {pred:.5f} was "
+                            f"expected, qd {qd[i]:.3f} rad/s",
+                        )
+                self._q_prev[i] = q[i]
+                self._qd_prev[i] = qd[i]
+                self._prev_ok[i] = True
             elif self._armed[i]:
+                self._prev_ok[i] = False
                 self._stale[i] += 1
                 self.stale_samples += 1
                 flags |= Reason.FEEDBACK_STALE

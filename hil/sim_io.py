@@ -36,6 +36,7 @@ class SimIO:
         self._drop = np.zeros(3, dtype=np.int64)  # cycles of feedback still to drop
         self._events: list[hio.IoEvent] = []
         self._nan_cycles = 0
+        self._glitch = np.zeros(3)
         self.cycle = -1
         self.missing = 0
 
@@ -50,6 +51,10 @@ class SimIO:
 
     def nan_feedback(self, cycles: int = 1) -> None:
         self._nan_cycles = cycles
+
+    def glitch(self, drive: int, delta_rad: float) -> None:
+        """The next sample of one drive is off by delta_rad (an encoder spike)."""
+        self._glitch[drive] = delta_rad
 
     # ----------------------------------------------------------- RobotIO
     def begin_cycle(self) -> None:
@@ -68,7 +73,8 @@ class SimIO:
                 self._drop[i] -= 1
                 self.missing += 1
                 continue
-            fb.q[i] = self._q[i]
+            fb.q[i] = self._q[i] + self._glitch[i]
+            self._glitch[i] = 0.0
             fb.qd[i] = self._qd[i]
             mask |= 1 << i
         if self._nan_cycles > 0:

@@ -194,3 +194,31 @@ def test_a_drive_that_never_answers_ends_at_the_enable_timeout():
     assert res.stop_category == 0 and res.exit_code == safety.EXIT_IMMEDIATE_STOP
     assert np.all(rows["run_state"][: res.cycles] != RUN_STATE_TRACK)
     assert "not in Operation enabled after 50 cycles" in res.end_reason
+
+
+def test_encoder_glitch_beyond_plausibility_stops_at_once():
+    loop, io, rows, _ = make_loop()
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 750:
+            io.glitch(1, 0.05)  # a 2.9 deg spike in one sample
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert res.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK and res.stop_category == 0
+    assert np.flatnonzero(rows["run_state"][: res.cycles] == RUN_STATE_DISABLE)[0] == 750
+
+
+def test_small_glitch_within_plausibility_is_tolerated():
+    loop, io, _rows, _ = make_loop()
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 750:
+            io.glitch(1, 0.002)
+
+    io.begin_cycle = begin
+    assert loop.run().exit_code == 0
