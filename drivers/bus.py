@@ -20,10 +20,12 @@ udp_multicast, two rules of this project:
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import ipaddress
 import os
 import secrets
+import socket
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -173,8 +175,24 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
     except Exception as exc:  # python-can raises CanError, OSError, even NameError (kvaser)
         raise BusOpenError(cfg.interface, channel, _hint(cfg, channel, exc)) from exc
     if cfg.interface == "udp_multicast":
+        _enlarge_receive_buffer(bus)
         return OwnFrameFilterBus(bus, receive_own_messages=cfg.receive_own_messages, channel=channel)
     return bus
+
+
+UDP_RECEIVE_BUFFER_BYTES = 1 << 20
+
+
+def _enlarge_receive_buffer(bus: can.BusABC, size: int = UDP_RECEIVE_BUFFER_BYTES) -> None:
+    """Give a udp_multicast socket room for bursts: it also queues its own looped-back
+    datagrams, and the default (~200 kB, a loopback datagram takes ~1-2 kB of it) overflows
+    after ~100 unread frames, e.g. while the process is preempted. python-can has no option
+    for it, so this reaches its socket; if that attribute moves, the default stays."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    with contextlib.suppress(OSError):  # capped at net.core.rmem_max without privileges
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
 
 class OwnFrameFilterBus(can.BusABC):

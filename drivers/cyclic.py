@@ -341,6 +341,8 @@ class CyclicMaster:
         bus_state_poll_cycles: int = 100,
         max_drain: int = 256,
         event_capacity: int = 256,
+        spin_ns: int = 200_000,
+        send_timeout_s: float = 0.0,
     ) -> None:
         n = len(layout.node_ids)
         check_layout_ids(layout, master_heartbeat[0] if master_heartbeat else None)
@@ -363,6 +365,9 @@ class CyclicMaster:
         self.controlwords = [w.controlword for w in self.walkers]
         self._socketcan = "socketcan" in type(bus).__name__.lower()
         self._max_drain = max_drain
+        self._spin_ns = max(0, int(spin_ns))
+        # 0: never wait for room in the transmit queue; a full queue is a counted send error.
+        self._send_timeout = send_timeout_s
         self._bus_state_poll = max(1, bus_state_poll_cycles)
         self._last_bus_state = None
         self._refresh = controlword_refresh_cycles
@@ -505,18 +510,30 @@ class CyclicMaster:
         fb.t_sync_ns = time.monotonic_ns()
         self._send(self._sync_msg)
 
+    def poll(self) -> None:
+        """Take what is queued now (statuswords, EMCY, heartbeats, late or duplicate TPDO1s)
+        without starting a cycle: for idle periods between runs; `send_sync` does it too."""
+        now = time.monotonic_ns()
+        self._drain(now)
+        self.supervisor.check(now)
+
     def collect(self, deadline_ns: int) -> Feedback:
         """Poll the bus until every drive's TPDO1 of this cycle is in or `deadline_ns`
-        (CLOCK_MONOTONIC) passes; never blocks past it. Returns the (reused) Feedback."""
+        (CLOCK_MONOTONIC) passes; never blocks past it. Returns the (reused) Feedback.
+
+        A blocking recv wakes up late by the OS timer slack and scheduling (~50-100 us on a
+        VM), so it waits only until `spin_ns` before the deadline and polls without blocking
+        from there (CPU is spent only in cycles where a frame is missing)."""
         recv = self.bus.recv
         mono = time.monotonic_ns
+        spin = self._spin_ns
         while self._pending > 0:
             now = mono()
             remaining = deadline_ns - now
             if remaining <= 0:
                 break
             try:
-                msg = recv(remaining * 1e-9)
+                msg = recv((remaining - spin) * 1e-9 if remaining > spin else 0.0)
             except Exception as exc:  # a broken frame or socket: report, keep the cycle
                 self.counters.recv_errors += 1
                 self.supervisor.on_recv_error(exc, now)
@@ -796,7 +813,7 @@ class CyclicMaster:
     # ------------------------------------------------------------------ send
     def _send(self, msg: can.Message) -> bool:
         try:
-            self.bus.send(msg)
+            self.bus.send(msg, self._send_timeout)
         except _SEND_ERRORS as exc:
             self.counters.send_errors += 1
             self._send_failures += 1

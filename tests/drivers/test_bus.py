@@ -1,0 +1,185 @@
+from __future__ import annotations
+
+import random
+import socket
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from drivers.bus import (
+    LOCAL_MULTICAST_GROUP,
+    UDP_RECEIVE_BUFFER_BYTES,
+    BusConfig,
+    OwnFrameFilterBus,
+    bus_kwargs,
+    check_multicast_group,
+    open_bus,
+)
+from drivers.errors import BusConfigError, BusOpenError
+
+
+def udp(**kw) -> BusConfig:
+    return BusConfig(interface="udp_multicast", extra={"port": random.randint(20_000, 60_000)}, **kw)
+
+
+def msg(can_id=0x181, data=b"\x01\x02"):
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def test_config_validation_names_the_problem():
+    with pytest.raises(BusConfigError, match="bitrate must be"):
+        BusConfig(bitrate=5_000_000)
+    with pytest.raises(BusConfigError, match="set fd = true"):
+        BusConfig(data_bitrate=2_000_000)
+    with pytest.raises(BusConfigError, match=r"extra sets \['bitrate'\]"):
+        BusConfig(extra={"bitrate": 1})
+
+
+def test_kwargs_passed_through_to_python_can():
+    cfg = BusConfig(
+        interface="pcan",
+        channel="PCAN_USBBUS1",
+        bitrate=500_000,
+        fd=True,
+        data_bitrate=2_000_000,
+        extra={"f_clock_mhz": 80},
+    )
+    assert bus_kwargs(cfg) == {
+        "interface": "pcan",
+        "channel": "PCAN_USBBUS1",
+        "bitrate": 500_000,
+        "fd": True,
+        "data_bitrate": 2_000_000,
+        "receive_own_messages": False,
+        "f_clock_mhz": 80,
+    }
+    assert bus_kwargs(BusConfig(interface="udp_multicast"))["channel"] == LOCAL_MULTICAST_GROUP
+    assert bus_kwargs(BusConfig(interface="socketcan"))["channel"] is None  # python-can's config
+    # udp_multicast refuses receive_own_messages=True: we give the semantics ourselves
+    assert (
+        bus_kwargs(BusConfig(interface="udp_multicast", receive_own_messages=True))["receive_own_messages"]
+        is False
+    )
+
+
+def test_virtual_opens_and_honours_receive_own_messages():
+    channel = uuid.uuid4().hex
+    a = open_bus(BusConfig(interface="virtual", channel=channel, receive_own_messages=True))
+    b = open_bus(BusConfig(interface="virtual", channel=channel))
+    try:
+        a.send(msg())
+        assert b.recv(0.5).arbitration_id == 0x181
+        assert a.recv(0.5).arbitration_id == 0x181
+        b.send(msg(0x182))
+        assert b.recv(0.05) is None  # not its own
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize(
+    "group",
+    ["ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", "ff12::1234", "239.74.163.2", "224.0.0.1"],
+)
+def test_multicast_groups_that_leave_the_host_are_refused(group):
+    with pytest.raises(BusConfigError, match="leave this host") as ei:
+        open_bus(BusConfig(interface="udp_multicast", channel=group))
+    assert group in str(ei.value) and LOCAL_MULTICAST_GROUP in str(ei.value)
+    check_multicast_group(group, allow_non_local=True)  # deliberate use is possible (not opened here)
+
+
+def test_non_multicast_channels_are_refused():
+    with pytest.raises(BusConfigError, match="not a multicast address"):
+        check_multicast_group("::1")
+    with pytest.raises(BusConfigError, match="not an IP address"):
+        check_multicast_group("vcan0")
+    check_multicast_group("ff01::1")  # another interface-local group: stays on the host
+
+
+def test_udp_own_frames_are_filtered_and_identical_foreign_frames_kept():
+    cfg = udp()
+    a, b = open_bus(cfg), open_bus(cfg)
+    try:
+        assert isinstance(a, OwnFrameFilterBus)
+        m = msg()
+        m.channel = "mine"
+        a.send(m)
+        assert m.channel == "mine"  # the message object is left as it was
+        got = b.recv(1.0)
+        assert got is not None and (got.arbitration_id, bytes(got.data)) == (0x181, b"\x01\x02")
+        assert got.channel == LOCAL_MULTICAST_GROUP
+        assert a.recv(0.05) is None and a.own_frames_dropped == 1
+        b.send(msg())  # the very same frame, from another sender: a must get it
+        got = a.recv(1.0)
+        assert got is not None and bytes(got.data) == b"\x01\x02" and got.is_rx
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_udp_receive_own_messages_semantics():
+    cfg = udp(receive_own_messages=True)
+    a = open_bus(cfg)
+    try:
+        a.send(msg(0x201))
+        got = a.recv(1.0)
+        assert got.arbitration_id == 0x201 and got.is_rx is False
+    finally:
+        a.shutdown()
+
+
+def test_udp_timeout_holds_while_own_frames_are_dropped():
+    a = open_bus(udp())
+    try:
+        for k in range(20):
+            a.send(msg(data=bytes([k])))
+        t0 = time.monotonic()
+        assert a.recv(0.05) is None
+        dt = time.monotonic() - t0
+        assert 0.049 <= dt < 0.2 and a.own_frames_dropped == 20
+    finally:
+        a.shutdown()
+
+
+def test_udp_socket_has_room_for_bursts():
+    a = open_bus(udp())
+    try:
+        sock = a.inner._multicast._socket
+        # Linux reports twice the requested size (bookkeeping overhead), capped at rmem_max.
+        rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= min(UDP_RECEIVE_BUFFER_BYTES, rmem_max)
+    finally:
+        a.shutdown()
+
+
+def test_unknown_interface_is_a_bus_open_error():
+    with pytest.raises(BusOpenError) as ei:
+        open_bus(BusConfig(interface="nope", channel="x"))
+    e = ei.value
+    assert (e.interface, e.channel) == ("nope", "x")
+    assert (
+        "interface='nope' channel='x'" in str(e) and "python-can knows:" in str(e) and "socketcan" in str(e)
+    )
+
+
+def test_socketcan_without_kernel_support_or_device_is_explained():
+    with pytest.raises(BusOpenError) as ei:
+        open_bus(BusConfig(interface="socketcan", channel="nocan9"))
+    text = str(ei.value)
+    assert "interface='socketcan' channel='nocan9'" in text
+    if Path("/proc/net/can").exists():  # a kernel with SocketCAN: the device is missing
+        assert "there is no network interface 'nocan9'" in text and "setup-vcan.sh" in text
+    else:
+        assert "this kernel has no SocketCAN" in text and "setup-vcan.sh" in text
+
+
+def test_missing_msgpack_is_explained(monkeypatch):
+    # msgpack is installed here; python-can checks for it through this module global.
+    import can.interfaces.udp_multicast.utils as utils
+
+    monkeypatch.setattr(utils, "msgpack", None)
+    with pytest.raises(BusOpenError, match="needs the msgpack package"):
+        open_bus(udp())

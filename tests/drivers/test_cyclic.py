@@ -1,0 +1,340 @@
+"""The cyclic master frame by frame, on a real python-can virtual bus; the drive side is the
+test itself, writing and checking bytes spelled out from CiA 301 / CiA 402 by hand."""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+import tracemalloc
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from drivers.cia402 import State
+from drivers.cyclic import CyclicMaster, DriveStateWalker, WalkMode, check_layout_ids
+from drivers.errors import CyclicConfigError
+from drivers.pdo import Layout
+from drivers.supervision import EventKind
+from drivers.units import Scaling
+
+NODES = (1, 2, 3)
+SW_SOD, SW_RTSO, SW_SO, SW_OE, SW_QSA, SW_FAULT = 0x0240, 0x0221, 0x0223, 0x0237, 0x0207, 0x0208
+
+
+@pytest.fixture
+def buses():
+    channel = f"cyclic-{uuid.uuid4().hex}"
+    master_bus = can.Bus(interface="virtual", channel=channel)
+    drive_bus = can.Bus(interface="virtual", channel=channel)
+    yield master_bus, drive_bus
+    master_bus.shutdown()
+    drive_bus.shutdown()
+
+
+def frames(bus, timeout=0.0):
+    out = []
+    msg = bus.recv(timeout)
+    while msg is not None:
+        out.append((msg.arbitration_id, bytes(msg.data)))
+        msg = bus.recv(0.0)
+    return out
+
+
+def send(bus, can_id, data, **kw):
+    bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=can_id > 0x7FF, **kw))
+
+
+def tpdo1(bus, node, pos, vel):
+    send(bus, 0x180 + node, struct.pack("<ii", pos, vel))
+
+
+def statusword(bus, node, sw):
+    send(bus, 0x280 + node, struct.pack("<H", sw))
+
+
+def enable_all(master, drive_bus):
+    for n in master.node_ids:
+        statusword(drive_bus, n, SW_OE)
+    master.poll()
+    assert master.fb.enabled_mask == (1 << master.n) - 1
+
+
+def far():
+    return time.monotonic_ns() + 200_000_000
+
+
+# --- walker
+def test_walker_takes_one_transition_per_statusword():
+    w = DriveStateWalker(1, timeout_cycles=10)
+    w.request(State.OPERATION_ENABLED)
+    assert w.step(SW_SOD) == 0x0006  # shutdown
+    assert w.step(SW_SOD) == 0x0006  # waits, same command
+    assert w.step(SW_RTSO) == 0x0007  # switch on
+    assert w.step(SW_SO) == 0x000F  # enable operation
+    assert w.step(SW_OE) == 0x000F and w.done and w.mode is WalkMode.HOLDING
+    assert w.event[0] is EventKind.WALK_DONE
+
+
+def test_walker_times_out_naming_the_state_and_drop_is_reported():
+    w = DriveStateWalker(2, timeout_cycles=5)
+    w.request(State.OPERATION_ENABLED)
+    for _ in range(6):
+        w.step(SW_RTSO)
+    assert w.mode is WalkMode.FAILED
+    assert w.error == (
+        "stuck in 'Ready to switch on' for 5 cycles on the way to 'Operation enabled' "
+        "(controlword 0x0007 sent)"
+    )
+    w = DriveStateWalker(3, timeout_cycles=5)
+    w.request(State.OPERATION_ENABLED)
+    for _ in range(6):
+        w.step(None)
+    assert w.mode is WalkMode.FAILED and "no statusword received" in w.error
+    w.request(State.OPERATION_ENABLED)
+    w.step(SW_OE)
+    assert w.done
+    assert w.step(SW_FAULT) == 0x000F  # nothing automatic once held
+    assert w.mode is WalkMode.DROPPED and "now 'Fault'" in w.error
+
+
+def test_walker_fault_reset_edges_then_gives_up():
+    w = DriveStateWalker(1, timeout_cycles=100, max_fault_resets=2, reset_hold_cycles=2)
+    w.request(State.OPERATION_ENABLED)
+    words = [w.step(SW_FAULT) for _ in range(12)]
+    # edge (0x80), held 2 more cycles, dropped for one (so the next is an edge), twice; then 0
+    assert words[:8] == [0x80, 0x80, 0x80, 0x00, 0x80, 0x80, 0x80, 0x00]
+    assert w.fault_resets == 2 and w.mode is WalkMode.FAILED and "fault persists after 2" in w.error
+    w = DriveStateWalker(1, reset_hold_cycles=2)
+    w.request(State.OPERATION_ENABLED)
+    assert w.step(SW_FAULT) == 0x80
+    assert w.step(SW_SOD) == 0x0006  # reset worked: on up from Switch on disabled
+
+
+def test_walker_quick_stop_and_disable():
+    w = DriveStateWalker(1)
+    w.request(State.QUICK_STOP_ACTIVE)
+    assert w.step(SW_OE) == 0x0002 and not w.done
+    assert w.step(SW_QSA) == 0x0002 and w.done
+    w.request(State.SWITCH_ON_DISABLED)
+    assert w.step(SW_QSA) == 0x0000  # transition 12
+    assert w.step(SW_SOD) == 0x0000 and w.done
+    w.request(State.OPERATION_ENABLED)
+    assert w.step(0x0000) == 0x0000  # Not ready to switch on: the drive moves by itself
+    with pytest.raises(CyclicConfigError):
+        w.request(State.FAULT)
+
+
+# --- frames on the wire
+def test_sync_bytes_and_counter_overflow(buses):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(master_bus, Layout(node_ids=NODES, sync_overflow=3), [Scaling()] * 3)
+    got = []
+    for _ in range(5):
+        m.send_sync()
+        got += frames(drive_bus)
+        m.collect(time.monotonic_ns())  # deadline now: returns at once
+    assert got == [(0x080, b"\x01"), (0x080, b"\x02"), (0x080, b"\x03"), (0x080, b"\x01"), (0x080, b"\x02")]
+    m = CyclicMaster(master_bus, Layout(node_ids=NODES, sync_counter=False), [Scaling()] * 3)
+    m.send_sync()
+    assert frames(drive_bus) == [(0x080, b"")]
+
+
+def test_torque_rpdo_bytes_saturation_and_masking(buses):
+    master_bus, drive_bus = buses
+    scalings = [Scaling(), Scaling(), Scaling(direction=-1)]
+    m = CyclicMaster(master_bus, Layout(node_ids=NODES), scalings, max_torque_nm=[23.0, None, 23.0])
+    m.send_torques([1.0, -2.5, 1.0], controlwords=[0x000F, 0x0006, 0x0007])
+    # not enabled yet: zero torque whatever was asked
+    assert frames(drive_bus) == [
+        (0x201, bytes.fromhex("00 00 0F 00")),
+        (0x202, bytes.fromhex("00 00 06 00")),
+        (0x203, bytes.fromhex("00 00 07 00")),
+    ]
+    enable_all(m, drive_bus)
+    m.send_torques([30.0, 1e6, 1.234], controlwords=[0x000F] * 3)
+    assert frames(drive_bus) == [
+        (0x201, bytes.fromhex("FC 08 0F 00")),  # 30 N m clipped to 23 N m = 2300 per mille
+        (0x202, bytes.fromhex("FF 7F 0F 00")),  # INTEGER16 limit 32767
+        (0x203, bytes.fromhex("85 FF 0F 00")),  # direction -1: -123 per mille
+    ]
+    assert m.counters.saturated == 2
+    assert list(m.torque_nm_sent()) == pytest.approx([23.0, 327.67, 1.23])
+    m.send_torques(np.array([math.nan, -0.006, -23.004]), controlwords=[0x000F] * 3)
+    assert frames(drive_bus) == [
+        (0x201, bytes.fromhex("00 00 0F 00")),
+        (0x202, bytes.fromhex("FF FF 0F 00")),  # -0.6 per mille rounds to -1
+        (0x203, bytes.fromhex("FC 08 0F 00")),  # -(-23.004 N m) clipped: +2300
+    ]
+    assert m.counters.invalid_torques == 1
+    assert any(e.kind is EventKind.TORQUE_INVALID for e in m.supervisor.drain())
+
+
+def test_shared_torque_frame_and_controlword_on_change(buses):
+    master_bus, drive_bus = buses
+    layout = Layout(node_ids=NODES, kind="shared_torque")
+    m = CyclicMaster(master_bus, layout, [Scaling()] * 3, controlword_refresh_cycles=3)
+    enable_all(m, drive_bus)
+    m.send_torques([0.01, -0.02, 3.0], controlwords=[0x000F, 0x000F, 0x0007])
+    assert frames(drive_bus) == [
+        (0x200, bytes.fromhex("01 00 FE FF 2C 01")),
+        (0x301, bytes.fromhex("0F 00")),
+        (0x302, bytes.fromhex("0F 00")),
+        (0x303, bytes.fromhex("07 00")),
+    ]
+    m.send_torques([0.0, 0.0, 0.0], controlwords=[0x000F, 0x000F, 0x0007])
+    assert frames(drive_bus) == [(0x200, bytes(6))]  # no change: no RPDO2
+    m.send_torques([0.0, 0.0, 0.0], controlwords=[0x000F, 0x000F, 0x000F])
+    assert frames(drive_bus) == [(0x200, bytes(6)), (0x303, bytes.fromhex("0F 00"))]
+    m.send_torques([0.0, 0.0, 0.0], controlwords=[0x000F, 0x000F, 0x000F])
+    # refresh: nodes 1 and 2 were last sent 3 cycles ago
+    assert frames(drive_bus) == [(0x200, bytes(6)), (0x301, b"\x0f\x00"), (0x302, b"\x0f\x00")]
+
+
+def test_collect_decodes_with_the_scaling_and_holds_missing_values(buses):
+    master_bus, drive_bus = buses
+    scalings = [Scaling(), Scaling(position_offset_counts=1000), Scaling(direction=-1)]
+    m = CyclicMaster(master_bus, Layout(node_ids=NODES), scalings)
+    m.send_sync()
+    frames(drive_bus)
+    tpdo1(drive_bus, 1, 2**18, -(2**20))
+    tpdo1(drive_bus, 2, 1000 + 2**19, 5)
+    send(drive_bus, 0x183, bytes.fromhex("00 00 04 00 00 00 F0 FF"))  # 2**18, -2**20
+    fb = m.collect(far())
+    assert fb.all_fresh and fb.fresh_mask == 0b111
+    assert list(fb.pos_counts) == [2**18, 1000 + 2**19, 2**18]
+    assert list(fb.vel_counts) == [-(2**20), 5, -(2**20)]
+    assert fb.q_rad == pytest.approx([math.pi / 2, math.pi, -math.pi / 2])
+    assert fb.qd_rad_s == pytest.approx([-2 * math.pi, 5 * 2 * math.pi / 2**20, 2 * math.pi])
+    m.send_sync()
+    tpdo1(drive_bus, 1, 7, 7)
+    fb = m.collect(time.monotonic_ns() + 5_000_000)
+    assert list(fb.fresh) == [True, False, False] and fb.fresh_mask == 0b001 and not fb.all_fresh
+    assert list(fb.pos_counts) == [7, 1000 + 2**19, 2**18]  # held
+    assert m.counters.missing == [0, 1, 1] and m.counters.incomplete_cycles == 1
+
+
+def test_late_duplicate_malformed_unexpected_are_counted_never_raised(buses):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(master_bus, Layout(node_ids=NODES), [Scaling()] * 3)
+    m.send_sync()
+    tpdo1(drive_bus, 1, 1, 1)
+    tpdo1(drive_bus, 2, 2, 2)
+    m.collect(time.monotonic_ns() + 2_000_000)  # node 3 missing
+    tpdo1(drive_bus, 3, 33, 0)  # after the deadline
+    tpdo1(drive_bus, 1, 11, 0)  # node 1 twice in that cycle
+    send(drive_bus, 0x182, bytes(7))  # malformed: 7 bytes
+    send(drive_bus, 0x282, bytes(3))  # malformed statusword
+    send(drive_bus, 0x181, b"", is_remote_frame=True)  # RTR on a TPDO
+    send(drive_bus, 0x083, bytes(5))  # EMCY of the wrong length
+    send(drive_bus, 0x6E1, b"\x00")  # nobody's id
+    send(drive_bus, 0x1ABCDE, b"\x00")  # extended id
+    send(drive_bus, 0x080, b"\x05")  # another SYNC producer
+    send(drive_bus, 0x203, bytes(4))  # another master on our RPDO
+    send(drive_bus, 0x583, bytes(8))  # a stray SDO answer
+    error = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
+    drive_bus.send(error)  # bus off (SocketCAN coding; this bus is not socketcan)
+    m.send_sync()
+    c = m.counters
+    assert c.late == [0, 0, 1] and c.duplicate == [1, 0, 0]
+    assert c.malformed == [1, 2, 1]
+    assert c.unexpected == 4 and c.sdo == 1 and c.error_frames == 1
+    assert m.fb.pos_counts[2] == 0 and m._pos[2] == 33  # late value held for the next cycle
+    events = m.supervisor.drain()
+    foreign = sorted(e.code for e in events if e.kind is EventKind.FOREIGN_FRAME)
+    assert foreign == [0x080, 0x203]
+    assert [e.kind for e in events if e.kind is EventKind.BUS_ERROR] == [EventKind.BUS_ERROR]
+
+
+def test_statusword_state_events_and_walk_through_the_master(buses):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(master_bus, Layout(node_ids=(5,)), [Scaling()], initial_statuswords=[SW_SOD])
+    assert m.fb.state == [State.SWITCH_ON_DISABLED]
+    m.enable()
+    drive = {0x0006: SW_RTSO, 0x0007: SW_SO, 0x000F: SW_OE}  # the drive side, by hand
+    for _ in range(10):
+        m.send_sync()
+        m.collect(time.monotonic_ns())
+        m.send_torques([0.0])
+        for can_id, data in frames(drive_bus):
+            if can_id == 0x205:
+                cw = struct.unpack("<hH", data)[1]
+                if cw in drive:
+                    statusword(drive_bus, 5, drive[cw])
+    assert m.all_enabled and m.walkers[0].done
+    events = m.supervisor.drain()
+    states = [e.text for e in events if e.kind is EventKind.DRIVE_STATE]
+    assert states == [
+        "'Unknown' -> 'Switch on disabled' (statusword 0x0240)",  # from bring-up's SDO read
+        "'Switch on disabled' -> 'Ready to switch on' (statusword 0x0221)",
+        "'Ready to switch on' -> 'Switched on' (statusword 0x0223)",
+        "'Switched on' -> 'Operation enabled' (statusword 0x0237)",
+    ]
+    assert events[-1].kind is EventKind.WALK_DONE and events[-1].node_id == 5
+
+
+def test_send_errors_are_events_not_exceptions(buses):
+    master_bus, _drive_bus = buses
+    # A receiver with a one-frame queue that nobody reads: python-can's virtual bus then
+    # refuses the send (CanOperationError), as a full transmit queue would.
+    full = can.Bus(interface="virtual", channel=master_bus.channel_id, rx_queue_size=1)
+    try:
+        m = CyclicMaster(master_bus, Layout(node_ids=NODES), [Scaling()] * 3)
+        for _ in range(3):
+            m.send_sync()  # never blocks, never raises
+        assert m.counters.send_errors == 2
+        sends = [e for e in m.supervisor.drain() if e.kind is EventKind.SEND_ERROR]
+        assert len(sends) == 1 and "0x080" in sends[0].text
+        full.recv(0.0)  # room again
+        full.shutdown()
+        m.send_sync()
+        assert [e.kind for e in m.supervisor.drain()] == [EventKind.SEND_RECOVERED]
+    finally:
+        full.shutdown()
+
+
+def test_layout_id_collisions_are_refused():
+    with pytest.raises(CyclicConfigError, match=r"0x181: TPDO1 node 1 and shared torque RPDO"):
+        check_layout_ids(Layout(node_ids=NODES, kind="shared_torque", shared_cob_id=0x181))
+    with pytest.raises(CyclicConfigError, match="heartbeat node 2"):
+        check_layout_ids(Layout(node_ids=NODES), master_node_id=2)
+    check_layout_ids(Layout(node_ids=NODES, kind="shared_torque"))
+
+
+def test_the_cycle_retains_no_memory(buses):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(master_bus, Layout(node_ids=NODES), [Scaling()] * 3)
+    enable_all(m, drive_bus)
+    tau = np.array([1.0, 2.0, 3.0])
+    payloads = [struct.pack("<ii", k, -k) for k in range(3)]
+
+    def cycle():
+        m.send_sync()
+        for n in NODES:
+            drive_bus.send(can.Message(arbitration_id=0x180 + n, data=payloads[n - 1], is_extended_id=False))
+        m.collect(far())
+        m.send_torques(tau)
+        while drive_bus.recv(0.0) is not None:
+            pass
+
+    for _ in range(200):
+        cycle()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.take_snapshot()
+        for _ in range(2000):
+            cycle()
+        after = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    flt = [
+        tracemalloc.Filter(True, "*drivers/cyclic.py"),
+        tracemalloc.Filter(True, "*drivers/supervision.py"),
+    ]
+    growth = sum(
+        s.size_diff for s in after.filter_traces(flt).compare_to(before.filter_traces(flt), "filename")
+    )
+    assert growth < 1024, growth
+    assert m.counters.missing == [0, 0, 0] and m.counters.cycles == 2200
