@@ -259,6 +259,7 @@ class _Rpdo:
 class _Tpdo:
     __slots__ = (
         "cob_id",
+        "event_driven",
         "event_s",
         "get",
         "inhibit_s",
@@ -268,6 +269,7 @@ class _Tpdo:
         "pending",
         "st",
         "sync_count",
+        "synchronous",
         "timer",
         "trans_type",
     )
@@ -285,6 +287,8 @@ class _Tpdo:
         self.n = n
         self.cob_id = cob_id
         self.trans_type = trans_type
+        self.synchronous = trans_type <= 240
+        self.event_driven = trans_type >= 254
         self.inhibit_s = inhibit_s
         self.event_s = event_s
         self.st = st
@@ -302,14 +306,6 @@ class _Tpdo:
         self.sync_count = 0
         self.timer: list[Any] | None = None
         self.pending: list[Any] | None = None  # a send deferred by the inhibit time
-
-    @property
-    def event_driven(self) -> bool:
-        return self.trans_type >= 254
-
-    @property
-    def synchronous(self) -> bool:
-        return self.trans_type <= 240
 
 
 def _network_for(drive: EmulatedDrive):
@@ -436,7 +432,17 @@ class EmulatedDrive:
     @property
     def scaling(self) -> Scaling:
         """Counts and per mille <-> SI from 0x608F and 0x6076 as they are now."""
-        return Scaling(counts_per_rev=self._counts_per_rev, rated_torque_mnm=self._rated_mnm)
+        return self._scaling
+
+    def _rescale(self) -> None:
+        """The hot path's factors, from `drivers.units.Scaling` (the one place of the
+        formulas) built on 0x608F and 0x6076."""
+        sc = Scaling(counts_per_rev=self._counts_per_rev, rated_torque_mnm=self._rated_mnm)
+        self._scaling = sc
+        self._rad_per_count = sc.rad_per_count
+        self.counts_per_rad = 1.0 / sc.rad_per_count
+        self._nm_per_pm = sc.nm_per_permille
+        self.tau_applied_nm = self._live[L_TORQUE_ACTUAL] * self._nm_per_pm
 
     @property
     def period_us(self) -> int:
@@ -1064,8 +1070,7 @@ class EmulatedDrive:
         inc = self._value(obj.POSITION_ENCODER_RESOLUTION, 1)
         rev = self._value(obj.POSITION_ENCODER_RESOLUTION, 2)
         self._counts_per_rev = inc // rev
-        self._rad_per_count = 2.0 * math.pi * rev / inc
-        self._nm_per_pm = self._rated_mnm * 1e-6
+        self._rescale()
         self._pos_min = self._value(obj.SOFTWARE_POSITION_LIMIT, 1)
         self._pos_max = self._value(obj.SOFTWARE_POSITION_LIMIT, 2)
         self._limits_active = self._pos_min < self._pos_max  # min >= max: limits off
@@ -1105,9 +1110,10 @@ class EmulatedDrive:
         elif index == obj.RATED_TORQUE:
             if value == 0:
                 raise _sdo_abort(ABORT_VALUE_TOO_LOW)
+            if self.on_torque_change is not None and self._live[L_TORQUE_ACTUAL]:
+                self.on_torque_change(now)
             self._rated_mnm = value
-            self._nm_per_pm = value * 1e-6
-            self.tau_applied_nm = self._live[L_TORQUE_ACTUAL] * self._nm_per_pm
+            self._rescale()
         elif index == obj.POSITION_ENCODER_RESOLUTION:
             inc = value if subindex == 1 else self._value(index, 1)
             rev = value if subindex == 2 else self._value(index, 2)
@@ -1116,7 +1122,7 @@ class EmulatedDrive:
             if inc % rev:
                 raise _sdo_abort(ABORT_PARAM_INCOMPATIBLE)  # Scaling needs whole counts/rev
             self._counts_per_rev = inc // rev
-            self._rad_per_count = 2.0 * math.pi * rev / inc
+            self._rescale()
         elif index == obj.SOFTWARE_POSITION_LIMIT:
             if subindex == 1:
                 self._pos_min = value

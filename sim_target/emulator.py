@@ -531,6 +531,6 @@ class DeltaEmulator:
         pos = self._pos
         vel = self._vel
         for i, d in enumerate(self.drives):
-            cpr = 1.0 / d.rad_per_count
+            cpr = d.counts_per_rad
             pos[i] = math.floor(q[i] * cpr + 0.5)
             vel[i] = math.floor(qd[i] * cpr + 0.5)

@@ -175,3 +175,14 @@ def test_bad_can_log_and_missing_config(tmp_path: Path) -> None:
         )
         assert r.returncode == 2, r.stderr
         assert message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_shipped_config_loads_and_stays_on_the_host() -> None:
+    from drivers.bus import BusConfig
+    from hil.config import load_config
+    from sim_target.options import EmulatorOptions
+
+    cfg = load_config(ROOT / "configs" / "sim-target.toml", {"can": BusConfig, "emulator": EmulatorOptions})
+    assert cfg["can"].interface == "udp_multicast"
+    assert cfg["can"].channel == LOCAL_MULTICAST_GROUP
+    assert cfg["emulator"].node_ids == (1, 2, 3)

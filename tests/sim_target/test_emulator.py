@@ -129,6 +129,26 @@ def test_realtime_fault_between_syncs_integrates_up_to_the_fault_first() -> None
         m.close()
 
 
+def test_units_follow_0x608f_and_0x6076_as_the_master_writes_them(master: RawMaster) -> None:
+    m = master
+    for node in m.nodes:
+        m.sdo_write(node, obj.POSITION_ENCODER_RESOLUTION, 1, 4 * 65536, 4)
+        m.sdo_write(node, obj.POSITION_ENCODER_RESOLUTION, 2, 4, 4)  # 65536 counts per rev
+        m.sdo_write(node, obj.RATED_TORQUE, 0, 5000, 4)  # 5 N m: 1 per mille = 5 mN m
+    # A ratio that is not a whole number of counts per revolution is refused.
+    assert m.sdo_write(1, obj.POSITION_ENCODER_RESOLUTION, 2, 3, 4)[0] == 0x80
+    m.bring_up()
+    m.cycle((1000, 0, 0))
+    replies = m.cycle((1000, 0, 0))
+    q, _ = m.emu.plant.state
+    pv = m.pos_vel(replies)
+    for i, node in enumerate(m.nodes):
+        d = m.emu.by_node[node]
+        assert pv[node][0] == math.floor(q[i] * 65536 / (2 * math.pi) + 0.5)
+        assert d.scaling.q_rad(pv[node][0]) == pytest.approx(q[i], abs=2 * math.pi / 65536)
+    assert m.emu.plant.calls[-1][0][0] == pytest.approx(5.0)  # 1000 per mille of 5 N m
+
+
 def test_torque_reaches_the_plant_saturated_and_moves_the_robot(master: RawMaster) -> None:
     m = master
     m.bring_up()
