@@ -125,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="sim-target %(levelname)s %(name)s: %(message)s")
+    if args.log_level != "DEBUG":
+        # The library's SDO server logs every malformed request at ERROR: a babbling node
+        # would flood stderr and slow the loop. The drives count them (stats.sdo_*).
+        logging.getLogger("canopen.sdo.server").setLevel(logging.CRITICAL)
     try:
         return run(args)
     except CliError as exc:

@@ -64,7 +64,9 @@ class FrameTap(Protocol):
     other bytes (corruption, wrong length), several times, or never (loss)."""
 
     def attach(self, emulator: DeltaEmulator) -> None:
-        """Called once when installed: the tap may keep `emulator.scheduler`, `.rng`, drives."""
+        """Called once when installed: the tap may keep `emulator.scheduler` (delays),
+        `.rng` (seeded), `.clock`, `.stats.syncs` (the cycle), `.drives` / `.inject_fault`,
+        `.sample_hook` (encoder glitches) and `.send_frame` (foreign frames, babbling)."""
 
     def rx(self, node_id: int, can_id: int, data: bytes, now: float, deliver: Handler) -> None:
         """A frame from the bus to drive `node_id`."""
@@ -124,6 +126,7 @@ class DeltaEmulator:
         self.options = options
         self._bus = bus
         self._clock = clock
+        self.clock = clock  # the loop's clock, for taps and timers
         self._log = can_log
         self.stats = EmulatorStats()
         seed = options.plant.seed if options.seed is None else options.seed
@@ -393,8 +396,18 @@ class DeltaEmulator:
         else:
             tap.tx(node_id, can_id, data, now, self._send)
 
+    def send_frame(self, can_id: int, data: bytes, *, extended: bool = False, fd: bool = False) -> None:
+        """Put any frame on the bus from the emulator (fault injection: unknown ids, a
+        babbling node). Loop thread only (from a tap, a timer or call_soon)."""
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=extended, is_fd=fd, is_rx=False)
+        self._send_msg(msg)
+
     def _send(self, can_id: int, data: bytes) -> None:
-        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False, check=False)
+        self._send_msg(
+            can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False, check=False)
+        )
+
+    def _send_msg(self, msg: can.Message) -> None:
         try:
             self._bus.send(msg)
         except can.CanError:

@@ -112,6 +112,9 @@ def test_base_node_402_brings_the_emulator_to_operation_enabled_in_mode_10(rig: 
         assert d.state.name == "OPERATION_ENABLED"
     # What the library read back from the PDO parameters is the EDS layout.
     n1 = rig.nodes[0]
+    assert n1.sdo[obj.MANUFACTURER_DEVICE_NAME].raw == "Delta HIL direct drive"  # segmented
+    assert n1.sdo[obj.IDENTITY][obj.IDENTITY_VENDOR_ID].raw == 0x00D17A00
+    assert n1.sdo[obj.DEVICE_TYPE].raw == obj.DEVICE_TYPE_SERVO_402
     assert n1.rpdo[1].cob_id == 0x201 and n1.rpdo[1].trans_type == 1
     assert [v.index for v in n1.rpdo[1]] == [obj.TARGET_TORQUE, obj.CONTROLWORD]
     assert [v.index for v in n1.tpdo[1]] == [obj.POSITION_ACTUAL_VALUE, obj.VELOCITY_ACTUAL_VALUE]

@@ -11,6 +11,8 @@ import time
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers import objects as obj
 from hil import model
@@ -125,6 +127,23 @@ def test_realtime_fault_between_syncs_integrates_up_to_the_fault_first() -> None
         (tau_a, dt_a), (tau_b, dt_b) = m.emu.plant.calls[-2:]
         assert dt_a == pytest.approx(0.0003) and tau_a == pytest.approx([4.0, 4.0, 4.0])
         assert dt_b == pytest.approx(0.0007) and tau_b == pytest.approx([0.0, 4.0, 4.0])
+    finally:
+        m.close()
+
+
+def test_other_node_ids_and_foreign_frames_sent_by_the_emulator() -> None:
+    m = RawMaster(EmulatorOptions(node_ids=(10, 11, 12)))
+    try:
+        m.bring_up()
+        pv = m.pos_vel(m.cycle())
+        assert sorted(pv) == [10, 11, 12]
+        m.emu.send_frame(0x7FF, b"\xde\xad")  # what a babbling-node injector would do
+        m.emu.send_frame(0x1FFFFFFF, bytes(8), extended=True)
+        got = m.pump()
+        assert [(g.arbitration_id, bytes(g.data)) for g in got] == [
+            (0x7FF, b"\xde\xad"),
+            (0x1FFFFFFF, bytes(8)),
+        ]
     finally:
         m.close()
 
@@ -358,3 +377,32 @@ def test_bad_options_are_refused_with_clear_errors() -> None:
         DriveOptions(sync_timeout_cycles=0)
     with pytest.raises(EmulatorError, match="EmulatorOptions"):
         DeltaEmulator(can.Bus(interface="virtual", channel=channel_name("bad")), PlantOptions())  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def fuzz_master():
+    m = RawMaster(tag="fuzz")
+    m.bring_up()
+    yield m
+    m.close()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    frames=st.lists(
+        st.tuples(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8), st.booleans()),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_any_classic_frame_sequence_never_breaks_the_emulator(fuzz_master, frames) -> None:
+    m = fuzz_master
+    m.nmt(obj.NMT_START)  # operational: the RPDO handlers are live too
+    for cid, data, rtr in frames:
+        m.send(cid, b"" if rtr else data, is_remote_frame=rtr)
+    m.pump()
+    assert m.emu.stats.handler_errors == 0
+    # NMT frames in the mix may legally reset or stop the nodes; either way the emulator
+    # still answers a reset-communication and an SDO read afterwards.
+    m.nmt(obj.NMT_RESET_COMMUNICATION)
+    assert m.sdo_read(2, obj.DEVICE_TYPE) == obj.DEVICE_TYPE_SERVO_402
