@@ -16,7 +16,9 @@ Figures (medians over the cycles, microseconds):
 Ratios: sync_handler / plant (what the CAN emulation adds on top of the physics) and
 codec canopen / ours (what hand-packing saves), with and without the virtual bus sends.
 
-    python benchmarks/bench_emulator.py [--cycles N]
+    python benchmarks/bench_emulator.py [--cycles N] [--udp]
+--udp adds the lockstep round trip (3 RPDOs + SYNC out, 3 TPDO1 back) to a `sim-target`
+process on udp_multicast (interface-local group): udp_round_trip_us, its rate.
 The last line is one JSON object.
 """
 
@@ -245,9 +247,79 @@ def bench_codec_canopen(cycles: int, send_frames: bool) -> list[float]:
     return out
 
 
+def bench_udp(cycles: int) -> list[float]:
+    """Across processes: a `sim-target` child on udp_multicast (interface-local group, a port
+    of our own), lockstep; the time from sending 3 RPDOs + SYNC to having the 3 TPDO1 back."""
+    import os
+    import random
+    import subprocess
+    import tempfile
+
+    from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
+
+    port = random.Random(os.getpid()).randrange(41000, 60000)
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "sim-target.toml"
+        cfg.write_text(
+            f'[can]\ninterface = "udp_multicast"\nchannel = "{LOCAL_MULTICAST_GROUP}"\n'
+            f'extra = {{ port = {port} }}\n[emulator]\ntiming = "lockstep"\n'
+        )
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "sim_target", "--config", str(cfg)],
+            cwd=root,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        bus = open_bus(
+            BusConfig(interface="udp_multicast", channel=LOCAL_MULTICAST_GROUP, extra={"port": port})
+        )
+        try:
+            assert proc.stdout is not None and "ready" in proc.stdout.readline()
+
+            def send(cid: int, data: bytes) -> None:
+                bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+
+            mode10 = bytes((0x2F,)) + struct.pack("<HB", obj.MODES_OF_OPERATION, 0) + bytes((10, 0, 0, 0))
+            for n in NODES:
+                send(obj.SDO_RX_BASE + n, mode10)
+            send(obj.NMT_COB_ID, bytes((obj.NMT_START, 0)))
+            time.sleep(0.3)
+            tpdo = {obj.TPDO1_BASE + n for n in NODES}
+            out = []
+            pc = time.perf_counter
+            lost = 0
+            for k in range(cycles + 200):
+                cw = (0x06, 0x07, 0x0F)[min(k, 2)]
+                t0 = pc()
+                for n in NODES:
+                    send(obj.RPDO1_BASE + n, struct.pack("<hH", 0, cw))
+                send(obj.SYNC_COB_ID, b"")
+                got = set()
+                deadline = t0 + 0.05
+                while got != tpdo and pc() < deadline:
+                    m = bus.recv(0.01)
+                    if m is not None and m.arbitration_id in tpdo:
+                        got.add(m.arbitration_id)
+                t1 = pc()
+                if got != tpdo:
+                    lost += 1
+                elif k >= 200:
+                    out.append(t1 - t0)
+        finally:
+            bus.shutdown()
+            proc.terminate()
+            proc.wait(10)
+    if lost:
+        print(f"udp: {lost} cycles without all 3 TPDOs within 50 ms", file=sys.stderr)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=5000)
+    ap.add_argument("--udp", action="store_true", help="also: round trip to a sim-target process on udp")
     args = ap.parse_args()
     n = args.cycles
     full = bench_emulator(n)
@@ -279,6 +351,11 @@ def main() -> int:
     res["ratio_codec_canopen_to_ours"] = res["codec_canopen_us"] / res["codec_ours_us"]
     res["ratio_codec_canopen_to_ours_nobus"] = res["codec_canopen_nobus_us"] / res["codec_ours_nobus_us"]
     res["max_sync_rate_hz"] = 1e6 / res["cycle_us"]
+    if args.udp:
+        rt = bench_udp(min(n, 3000))
+        res["udp_round_trip_us"] = statistics.median(rt) * us
+        res["udp_round_trip_p99_us"] = _pct(rt, 0.99) * us
+        res["udp_lockstep_rate_hz"] = 1e6 / res["udp_round_trip_us"]
     for k, v in res.items():
         print(f"{k:34s} {v:10.2f}" if isinstance(v, float) else f"{k:34s} {v:10d}")
     print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in res.items()}))
