@@ -42,7 +42,7 @@ import numpy as np
 from drivers import objects as obj
 from hil import model
 from hil.model import DeltaParams
-from hil.plant import DeltaPlant, PlantError
+from hil.plant import DeltaPlant, PlantError, warmup
 from sim_target.drive import TORQUE_STATES, EmulatedDrive, Handler, Scheduler
 from sim_target.options import EmulatorOptions, OptionsError
 
@@ -133,6 +133,7 @@ class DeltaEmulator:
         self.rng = np.random.default_rng(seed + 1)  # fault injection's stream, not the plant's
         self.params = DeltaParams().with_payload(options.payload_kg)
         if plant is None:
+            warmup()  # numba kernels loaded now, not on the first SYNC (~6 ms otherwise)
             plant = DeltaPlant(self.params, dataclasses.replace(options.plant, seed=seed))
         self.plant = plant
         self.q0 = self._initial_q()
