@@ -386,12 +386,11 @@ def _per_drive_float(value: float | Sequence[float] | None, count: int) -> list[
 
 
 def check_bus_load(layout: Layout, bitrate: int, period_s: float) -> busload.BusLoad:
-    """Refuse a layout that cannot fit the cycle; warn (BusLoadWarning) above 80 %."""
+    """The layout's cycle load; `drivers.busload.BusLoadError` (a ValueError) if it cannot
+    fit the cycle, a `BusLoadWarning` above 80 % (`bring_up` turns the error into a
+    BringUpError at its step "bus load")."""
     load = busload.cycle_load(layout, bitrate, period_s)
-    try:
-        warning = busload.check_fits(load)
-    except busload.BusLoadError as exc:
-        raise BringUpError("bus load", str(exc)) from exc
+    warning = busload.check_fits(load)
     if warning:
         warnings.warn(warning, BusLoadWarning, stacklevel=3)
         log.warning("%s", warning)
@@ -436,7 +435,10 @@ def bring_up(
         check_layout_ids(layout, master_heartbeat[0] if master_heartbeat else None)
     except CyclicConfigError as exc:
         raise BringUpError("layout", str(exc)) from exc
-    check_bus_load(layout, bitrate, period_s)
+    try:
+        check_bus_load(layout, bitrate, period_s)
+    except busload.BusLoadError as exc:
+        raise BringUpError("bus load", str(exc)) from exc
     nodes = layout.node_ids
     scalings = _scalings_per_drive(scaling_expected, len(nodes))
     max_torques = _per_drive_float(max_torque_nm, len(nodes))

@@ -238,9 +238,9 @@ class OwnFrameFilterBus(can.BusABC):
                     return msg, False
                 self.own_frames_dropped += 1
                 if end is not None:
-                    remaining = end - time.monotonic()
-                    if remaining <= 0:
-                        return None, False
+                    # Past the end, one more non-blocking read: frames queued behind ours
+                    # are still returned by a recv(0) (it returns None only when empty).
+                    remaining = max(0.0, end - time.monotonic())
                 continue
             msg.channel = self._inner_channel
             return msg, False

@@ -107,6 +107,7 @@ class DriveStateWalker:
         self.error: str | None = None
         self.event: tuple[EventKind, str] | None = None  # taken (and cleared) by the master
         self._seen_statusword = False
+        self._last_statusword: int | None = None
         self._reset_phase = 0
 
     def request(self, target: State) -> None:
@@ -133,8 +134,11 @@ class DriveStateWalker:
     def step(self, statusword: int | None) -> int:
         if statusword is None:
             state = State.UNKNOWN
+        elif statusword == self._last_statusword:
+            state = self.state  # the common case: no decoding
         else:
             self._seen_statusword = True
+            self._last_statusword = statusword
             state = cia402.decode_state(statusword)
         if state is self.state:
             self.cycles_in_state += 1

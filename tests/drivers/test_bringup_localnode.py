@@ -23,6 +23,7 @@ from canopen.sdo import SdoAbortedError
 
 from drivers import objects as o
 from drivers.bringup import BusLoadWarning, ExpectedIdentity, bring_up, check_bus_load
+from drivers.busload import BusLoadError
 from drivers.cia402 import State
 from drivers.cyclic import CyclicMaster, WalkMode
 from drivers.eds import load_od
@@ -494,3 +495,5 @@ def test_bus_load_is_checked_before_anything_is_sent(rig):
     assert seen == []
     with pytest.warns(BusLoadWarning, match="above 80%"):
         check_bus_load(Layout(node_ids=NODES), 1_000_000, 0.0009)
+    with pytest.raises(BusLoadError, match="raise the bitrate"):
+        check_bus_load(Layout(node_ids=NODES), 500_000, 0.001)

@@ -120,6 +120,22 @@ def test_udp_own_frames_are_filtered_and_identical_foreign_frames_kept():
         b.shutdown()
 
 
+def test_udp_nonblocking_recv_reads_past_own_frames():
+    cfg = udp()
+    a, b = open_bus(cfg), open_bus(cfg)
+    try:
+        for k in range(3):
+            a.send(msg(0x201, bytes([k])))
+        b.send(msg(0x181, b"\x07"))
+        time.sleep(0.1)  # all four queued at a
+        got = a.recv(0.0)  # three own frames first, then the peer's: returned, not None
+        assert got is not None and (got.arbitration_id, bytes(got.data)) == (0x181, b"\x07")
+        assert a.own_frames_dropped == 3 and a.recv(0.0) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_udp_receive_own_messages_semantics():
     cfg = udp(receive_own_messages=True)
     a = open_bus(cfg)
@@ -183,3 +199,33 @@ def test_missing_msgpack_is_explained(monkeypatch):
     monkeypatch.setattr(utils, "msgpack", None)
     with pytest.raises(BusOpenError, match="needs the msgpack package"):
         open_bus(udp())
+
+
+# --- `hil busload --config FILE` (hil/commands/busload.py) reads [can] and [drives]
+def _busload(tmp_path, text, capsys):
+    from hil.cli import main
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(text)
+    rc = main(["busload", "--config", str(cfg)])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_busload_command_prints_both_layouts(tmp_path, capsys):
+    rc, out, _ = _busload(tmp_path, '[can]\nbitrate = 1000000\n[drives]\nlayout = "per_drive"\n', capsys)
+    assert rc == 0
+    # 65 (SYNC + counter) + 3 x 135 (8 bytes) + 3 x 95 (4 bytes), worst-case stuffing
+    assert "per cycle: 755 bits worst case, 625 without stuffing" in out
+    assert "load: 75.5% worst case, 62.5% without stuffing" in out
+    assert "the shared torque RPDO saves 170 bits per cycle (17.0% of the bus)" in out
+    assert "warning" not in out
+
+
+def test_busload_command_warns_and_refuses(tmp_path, capsys):
+    rc, out, _ = _busload(tmp_path, "[drives]\nperiod_s = 0.0009\n", capsys)
+    assert rc == 0 and "warning: bus load 84% in the worst case is above 80%" in out
+    rc, out, err = _busload(tmp_path, "[can]\nbitrate = 500000\n", capsys)
+    assert rc == 2 and "151.0% worst case" in out and "the layout does not fit" in err
+    rc, _, err = _busload(tmp_path, '[drives]\nlayout = "shared"\n', capsys)
+    assert rc == 2 and "drives.layout" in err

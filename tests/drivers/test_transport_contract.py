@@ -272,6 +272,8 @@ def test_late_and_duplicate_frames_are_counted(peer):
     for _ in range(6):
         master.send_sync()
         master.collect(time.monotonic_ns() + 40_000_000)
+        # (on udp_multicast these come back to us, queued before the late frame)
+        master.send_torques([0.0, 0.0, 0.0])
         time.sleep(0.07)  # the late frame arrives before the next cycle starts
     master.poll()
     c = master.counters
