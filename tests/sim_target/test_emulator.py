@@ -148,6 +148,19 @@ def test_other_node_ids_and_foreign_frames_sent_by_the_emulator() -> None:
         m.close()
 
 
+def test_sync_cob_id_written_by_the_master_is_followed(master: RawMaster) -> None:
+    m = master
+    for node in m.nodes:
+        m.sdo_write(node, obj.COB_ID_SYNC, 0, 0x90, 4)
+    assert m.sdo_write(1, obj.COB_ID_SYNC, 0, 0x4000_0090, 4)[0] == 0x80  # producer bit: refused
+    m.nmt(obj.NMT_START)
+    m.send(obj.SYNC_COB_ID, b"")
+    assert m.frames(obj.TPDO1_BASE + 1, m.pump()) == []  # 0x080 is no SYNC any more
+    m.send(0x90, b"")
+    assert len(m.frames(obj.TPDO1_BASE + 1, m.pump())) == 1
+    assert m.emu.stats.syncs == 1
+
+
 def test_units_follow_0x608f_and_0x6076_as_the_master_writes_them(master: RawMaster) -> None:
     m = master
     for node in m.nodes:
