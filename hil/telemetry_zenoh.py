@@ -16,29 +16,49 @@ The loop's side of the contract (hil/loop.py):
     on change:  pub.event("state", state="track")
     at the end: pub.close()
 
-No Python callback of Zenoh ever runs in this process: the queryables use Zenoh ring channels
-that `poll()` empties with `try_recv()`, so no Zenoh thread takes the GIL behind the loop's
-back. Puts use congestion control DROP, so a slow, stalled or killed subscriber cannot block
-the loop; the run log on disk, not Zenoh, is the complete record. Zenoh gives the publisher
-no count of the samples its queues drop: subscribers see a drop as a gap in the batch
-sequence number. The publisher counts what it can see: puts that raised, rows skipped.
+Two ways to reach Zenoh, both without any Python callback of Zenoh:
 
-If Zenoh cannot open (a port in use, no router in client mode, bad options), `open` logs
+- `relay = true` (the default): the control process does not touch Zenoh at all. A helper
+  process (`python -m hil.telemetry_zenoh relay ...`, started by `open`) owns the session;
+  the loop copies each completed batch into a ring of slots in shared memory (/dev/shm) and
+  bumps a counter, and answers status requests that the relay leaves there. A put to a live
+  subscriber costs the calling thread 30-150 us and, now and then, milliseconds (measured on
+  this 2-vCPU VM: the put waits for Zenoh's transmit thread when the scheduler has parked
+  it); through the relay the loop pays about a microsecond per batch and no syscall.
+- `relay = false`: the same Zenoh calls made in the control process itself: puts with
+  congestion control DROP and queryables on ring channels emptied by `poll()` with
+  `try_recv()`. This is also what the relay process runs.
+
+Puts use congestion control DROP, so a slow, stalled or killed subscriber cannot block the
+publisher; the run log on disk, not Zenoh, is the complete record. Zenoh gives no count of
+the samples its queues drop: subscribers see a drop as a gap in the batch sequence number.
+The publisher counts what it can see: puts that raised, ring slots the relay missed, rows
+skipped.
+
+If Zenoh cannot open (a port in use, no router in client mode, bad options) `open` logs
 "telemetry off: <reason>" and returns a publisher whose methods return at once: the loop
 calls it exactly as before and goes on. Reconnection is Zenoh's own: a client whose router
-goes away reconnects when the router is back (about 1-2 s later, checked with zenoh 1.10.2);
-a peer with `connect` endpoints keeps retrying them, even if nothing was there at open.
+goes away reconnects when the router is back (1-2 s later, zenoh 1.10.2); a peer with
+`connect` endpoints keeps retrying them, even if nothing was there at open.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
+import mmap
+import os
+import signal
 import struct
+import subprocess
+import sys
+import tempfile
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -70,6 +90,17 @@ ENCODING_TELEMETRY = f"application/octet-stream;delta-hil.cycle.v{RECORD_SCHEMA_
 ENCODING_EVENTS = "application/json"
 MAX_BATCH_FACTOR = 4  # rows per sample at most, as a multiple of batch_cycles (after a gap)
 EVENTS_KEPT = 64  # recent events included in the status reply
+
+# relay: shared-memory layout and timing
+RELAY_SLOTS = 64  # batch slots: 1.3 s of telemetry at 50 batches/s
+RELAY_EVENT_SLOTS = 64
+RELAY_EVENT_BYTES = 4096 - 16
+RELAY_REPLY_BYTES = 256 * 1024
+RELAY_START_TIMEOUT_S = 20.0
+RELAY_STATUS_TIMEOUT_S = 2.0
+RELAY_IDLE_SLEEP_S = 0.001
+RELAY_CLOSE_TIMEOUT_S = 5.0
+RELAY_CHECK_EVERY = 1000  # poll() calls between liveness checks of the relay (one waitpid)
 
 
 def keys_for(rig: str) -> dict[str, str]:
@@ -130,6 +161,220 @@ def _dumps_lenient(doc: Any) -> str:
     return json.dumps(clean(doc), default=_json_default)
 
 
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    # zenoh errors end with " at /root/.cargo/...rs:447." : the source location helps no user
+    cut = text.find(" at /")
+    if cut > 0:
+        text = text[:cut]
+    return text.splitlines()[0][:300]
+
+
+def _off_reason(options: ZenohOptions, exc: BaseException) -> str:
+    where = ", ".join(options.connect or options.listen)
+    if options.mode == "client":
+        return f"no Zenoh router reachable at {where} ({_short(exc)})"
+    return f"Zenoh peer could not open on {where} ({_short(exc)})"
+
+
+# ======================================================================================
+# The Zenoh side: used in the control process (relay = false) or in the relay process
+class _ZenohLink:
+    """One session, two DROP publishers, two queryables on ring channels; no callbacks."""
+
+    def __init__(self, options: ZenohOptions, keys: dict[str, str], schema_text: str) -> None:
+        import zenoh
+
+        self.keys = keys
+        self.schema_text = schema_text
+        self.session = zenoh.open(zenoh.Config.from_json5(build_config_json5(options)))
+        try:
+            s = self.session
+            drop = zenoh.CongestionControl.DROP
+            self.pub_tel = s.declare_publisher(
+                keys["telemetry"],
+                encoding=zenoh.Encoding(ENCODING_TELEMETRY),
+                congestion_control=drop,
+                priority=zenoh.Priority.DATA,
+            )
+            # events are rare and matter more: their own, higher priority queue, still DROP
+            self.pub_ev = s.declare_publisher(
+                keys["events"],
+                encoding=zenoh.Encoding(ENCODING_EVENTS),
+                congestion_control=drop,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
+            )
+            # ring channels: a late poller loses old queries, never blocks Zenoh's receive thread
+            self.q_status = s.declare_queryable(keys["status"], zenoh.handlers.RingChannel(16))
+            self.q_schema = s.declare_queryable(keys["schema"], zenoh.handlers.RingChannel(16))
+            s.put(
+                keys["schema"], schema_text, encoding=zenoh.Encoding(ENCODING_EVENTS), congestion_control=drop
+            )
+        except Exception:
+            self.close()
+            raise
+
+    def serve_schema(self) -> int:
+        n = 0
+        q = self.q_schema.try_recv()
+        while q is not None:
+            try:
+                q.reply(self.keys["schema"], self.schema_text, encoding=ENCODING_EVENTS)
+            except Exception:
+                pass  # the querier went away
+            finally:
+                q.drop()
+            n += 1
+            q = self.q_schema.try_recv()
+        return n
+
+    def reply_status(self, q: Any, text: str | None, error: str | None) -> None:
+        try:
+            if error is None:
+                q.reply(self.keys["status"], text, encoding=ENCODING_EVENTS)
+            else:
+                q.reply_err(error)
+        except Exception:
+            pass  # the querier went away
+        finally:
+            q.drop()
+
+    def links(self) -> int:
+        # transports, not peers_zid/routers_zid: a client connected to this peer is neither
+        try:
+            return len(self.session.info.transports())
+        except Exception:
+            return 0
+
+    def subscribers(self) -> bool:
+        try:
+            return bool(self.pub_tel.matching_status.matching)
+        except Exception:
+            return False
+
+    def close(self) -> None:
+        for name in ("q_status", "q_schema", "pub_tel", "pub_ev"):
+            obj = getattr(self, name, None)
+            setattr(self, name, None)
+            if obj is not None:
+                with contextlib.suppress(Exception):
+                    obj.undeclare()
+        s, self.session = getattr(self, "session", None), None
+        if s is not None:
+            with contextlib.suppress(Exception):
+                s.close()
+
+
+# ======================================================================================
+# Shared memory between the control process (single writer of batches, events, replies)
+# and the relay (single writer of requests and counters). Stores of aligned 8-byte words
+# are ordered on x86-64 (TSO); a slot is invalidated before it is rewritten and checked
+# again after it is read, so a reader never keeps a slot that changed under it.
+C_MAGIC, C_VERSION, C_STATE, C_CLOSING = 0, 1, 2, 3
+C_BATCH_W, C_BATCH_R, C_EV_W, C_EV_R = 4, 5, 6, 7
+C_REQ, C_ANS, C_ANS_LEN, C_ANS_ERR = 8, 9, 10, 11
+C_SENT, C_FAILED, C_LOST, C_LINKS, C_SUBS, C_BEAT = 12, 13, 14, 15, 16, 17
+C_EV_SENT, C_QUERIES, C_TIMEOUTS, C_REASON_LEN, C_ROWS_SENT, C_PID = 18, 19, 20, 21, 22, 23
+SHM_MAGIC = 0x594C4552_4C494844  # b"DHILRELY" little-endian
+SHM_VERSION = 1
+STATE_STARTING, STATE_ON, STATE_OFF = 0, 1, 2
+CTRL_BYTES = 4096
+REASON_OFF, REASON_BYTES = 2048, 2048
+SLOT_HDR = 64  # int64 words: seq, rows, first_k
+
+
+class _Shm:
+    """Views on the mapped relay file."""
+
+    def __init__(self, path: Path, itemsize: int, max_rows: int, create: bool) -> None:
+        self.path = path
+        self.itemsize = itemsize
+        self.max_rows = max_rows
+        self.slot_bytes = SLOT_HDR + max_rows * itemsize
+        self.slot_bytes += (-self.slot_bytes) % 64
+        ev_slot = 16 + RELAY_EVENT_BYTES
+        self.off_slots = CTRL_BYTES
+        self.off_events = self.off_slots + RELAY_SLOTS * self.slot_bytes
+        self.off_reply = self.off_events + RELAY_EVENT_SLOTS * ev_slot
+        size = self.off_reply + RELAY_REPLY_BYTES
+        flags = os.O_RDWR | (os.O_CREAT | os.O_EXCL if create else 0)
+        fd = os.open(path, flags, 0o600)
+        try:
+            if create:
+                os.ftruncate(fd, size)
+            elif os.fstat(fd).st_size != size:
+                raise ValueError(f"{path}: {os.fstat(fd).st_size} bytes, expected {size}")
+            self.mm = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        buf = self.mm
+        self.ctrl = np.frombuffer(buf, dtype=np.int64, count=CTRL_BYTES // 8)
+        self.reason = np.frombuffer(buf, dtype=np.uint8, count=REASON_BYTES, offset=REASON_OFF)
+        void = np.dtype((np.void, itemsize))
+        self.slot_hdr = [
+            np.frombuffer(buf, dtype=np.int64, count=3, offset=self.off_slots + i * self.slot_bytes)
+            for i in range(RELAY_SLOTS)
+        ]
+        self.slot_rows = [
+            np.frombuffer(
+                buf, dtype=void, count=max_rows, offset=self.off_slots + i * self.slot_bytes + SLOT_HDR
+            )
+            for i in range(RELAY_SLOTS)
+        ]
+        self.slot_raw = [
+            np.frombuffer(
+                buf,
+                dtype=np.uint8,
+                count=max_rows * itemsize,
+                offset=self.off_slots + i * self.slot_bytes + SLOT_HDR,
+            )
+            for i in range(RELAY_SLOTS)
+        ]
+        self.ev_hdr = [
+            np.frombuffer(buf, dtype=np.int64, count=2, offset=self.off_events + i * ev_slot)
+            for i in range(RELAY_EVENT_SLOTS)
+        ]
+        self.ev_data = [
+            np.frombuffer(
+                buf, dtype=np.uint8, count=RELAY_EVENT_BYTES, offset=self.off_events + i * ev_slot + 16
+            )
+            for i in range(RELAY_EVENT_SLOTS)
+        ]
+        self.reply = np.frombuffer(buf, dtype=np.uint8, count=RELAY_REPLY_BYTES, offset=self.off_reply)
+        if create:
+            for h in self.slot_hdr:
+                h[0] = -1
+            for h in self.ev_hdr:
+                h[0] = -1
+            self.ctrl[C_VERSION] = SHM_VERSION
+            self.ctrl[C_MAGIC] = SHM_MAGIC
+        elif self.ctrl[C_MAGIC] != SHM_MAGIC or self.ctrl[C_VERSION] != SHM_VERSION:
+            raise ValueError(f"{path}: not a telemetry relay file of version {SHM_VERSION}")
+
+    def set_reason(self, text: str) -> None:
+        raw = text.encode("utf-8")[:REASON_BYTES]
+        self.reason[: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+        self.ctrl[C_REASON_LEN] = len(raw)
+
+    def get_reason(self) -> str:
+        n = int(self.ctrl[C_REASON_LEN])
+        return self.reason[:n].tobytes().decode("utf-8", "replace")
+
+    def close(self) -> None:
+        # drop every view before the map (numpy holds exports of it)
+        for name in ("ctrl", "reason", "slot_hdr", "slot_rows", "slot_raw", "ev_hdr", "ev_data", "reply"):
+            setattr(self, name, None)
+        with contextlib.suppress(BufferError, ValueError):
+            self.mm.close()
+
+
+def _shm_dir() -> str:
+    return (
+        "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+    )
+
+
+# ======================================================================================
 class TelemetryPublisher:
     """Publishes a run's records, events and status; see the module docstring."""
 
@@ -137,44 +382,45 @@ class TelemetryPublisher:
         # use TelemetryPublisher.open(); __init__ only sets up the "off" state
         self.rig = rig
         self.options = options
-        self.keys = keys_for(rig)
+        self.keys = keys_for(rig) if rig != "invalid" else {}
         self.dtype = np.dtype(dtype)
         self.enabled = False
         self.off_reason: str | None = "not opened"
         self._off = True
-        self._session: Any = None
-        self._pub_tel: Any = None
-        self._pub_ev: Any = None
-        self._q_status: Any = None
-        self._q_schema: Any = None
+        self._relay = False
+        self._link: _ZenohLink | None = None
+        self._shm: _Shm | None = None
+        self._proc: subprocess.Popen | None = None
         self._schema_text = schema_json()
         self._batch = options.batch_cycles
         self._max_rows = options.batch_cycles * MAX_BATCH_FACTOR
-        # preallocated, filled in place: the rows of a regular batch (the exact bytearray
-        # handed to put), a larger buffer for irregular batches, and the attachment
-        self._buf = bytearray(self._batch * self.dtype.itemsize)
-        self._stage = np.frombuffer(self._buf, dtype=self.dtype)
-        self._big = bytearray(self._max_rows * self.dtype.itemsize)
-        self._stage_big = np.frombuffer(self._big, dtype=self.dtype)
-        self._void = np.dtype((np.void, self.dtype.itemsize))
-        self._stage_v = self._stage.view(self._void)
-        self._stage_big_v = self._stage_big.view(self._void)
+        isz = self.dtype.itemsize
+        # preallocated, filled in place (relay = false): the rows of a regular batch (the
+        # exact bytearray handed to put), a larger buffer for irregular batches, the header
+        self._void = np.dtype((np.void, isz))
+        self._buf = bytearray(self._batch * isz)
+        self._big = bytearray(self._max_rows * isz)
+        self._stage_v = np.frombuffer(self._buf, dtype=self._void)
+        self._stage_big_v = np.frombuffer(self._big, dtype=self._void)
+        self._att = bytearray(HEADER.size)
         self._src: np.ndarray | None = None  # raw-row view of the last record array seen
         self._src_of: np.ndarray | None = None
         self._src_t: np.ndarray | None = None
-        self._att = bytearray(HEADER.size)
+        self._has_t = "t_s" in (self.dtype.names or ())
         self._start: int | None = None  # k of the first row not yet sent
         self._last_k = -1
         self._last_t = float("nan")
         self._rec: np.ndarray | None = None
-        self._has_t = "t_s" in (self.dtype.names or ())
         self._events: deque[dict] = deque(maxlen=EVENTS_KEPT)
+        self._ans = 0  # relay: the last status request answered
+        self._polls = 0
         self.seq = 0
-        self.batches_sent = 0
+        self.batches_sent = 0  # relay = false: puts done; relay: batches handed to the relay
         self.rows_sent = 0
         self.failed_puts = 0
         self.rows_skipped = 0
         self.events_sent = 0
+        self.events_too_long = 0
         self.queries_answered = 0
         self.status_errors = 0
         self.last_error: str | None = None
@@ -184,7 +430,8 @@ class TelemetryPublisher:
     def open(
         cls, options: ZenohOptions | None = None, rig: str | None = None, *, dtype: np.dtype = CYCLE_DTYPE
     ) -> TelemetryPublisher:
-        """Open the session and declare everything; never raises for a Zenoh or option problem."""
+        """Open Zenoh (here or in the relay) and declare everything; never raises for a Zenoh or
+        option problem: the publisher is then off and says why."""
         options = options if options is not None else ZenohOptions()
         try:
             rig_name = validate_rig_name(rig if rig is not None else options.rig)
@@ -199,69 +446,74 @@ class TelemetryPublisher:
         if self.dtype.itemsize == 0 or self.dtype.names is None:
             self._go_off(f"record dtype {self.dtype} is not a structured row type")
             return self
-        try:
-            self._open_session()
-        except Exception as exc:  # ZError and friends: the loop must go on without telemetry
-            self._close_session()
-            where = ", ".join(options.connect or options.listen)
-            if options.mode == "client":
-                why = f"no Zenoh router reachable at {where} ({_short(exc)})"
-            else:
-                why = f"Zenoh peer could not open on {where} ({_short(exc)})"
-            self._go_off(why)
+        reason = self._start_relay() if options.relay else self._start_direct()
+        if reason is not None:
+            self._go_off(reason)
             return self
         self.enabled = True
         self.off_reason = None
         self._off = False
-        n_links = self._n_links()
         where = f"listening on {', '.join(options.listen)}" if options.listen else ""
         if options.connect:
             where += ("; " if where else "") + f"connecting to {', '.join(options.connect)}"
-        log.info("telemetry on: %s %s, key prefix hil/%s/", options.mode, where, rig_name)
-        if options.connect and n_links == 0:
+        how = "relay process" if options.relay else "in process"
+        log.info("telemetry on (%s): %s %s, key prefix hil/%s/", how, options.mode, where, rig_name)
+        if options.connect and self._n_links() == 0:
             log.warning(
-                "telemetry: nothing reachable at %s yet; zenoh keeps retrying",
-                ", ".join(options.connect),
+                "telemetry: nothing reachable at %s yet; zenoh keeps retrying", ", ".join(options.connect)
             )
         return self
 
-    def _open_session(self) -> None:
-        import zenoh
+    def _start_direct(self) -> str | None:
+        try:
+            self._link = _ZenohLink(self.options, self.keys, self._schema_text)
+        except Exception as exc:  # ZError and friends: the loop must go on without telemetry
+            return _off_reason(self.options, exc)
+        return None
 
-        cfg = zenoh.Config.from_json5(build_config_json5(self.options))
-        self._session = zenoh.open(cfg)
-        s = self._session
-        drop = zenoh.CongestionControl.DROP
-        self._pub_tel = s.declare_publisher(
-            self.keys["telemetry"],
-            encoding=zenoh.Encoding(ENCODING_TELEMETRY),
-            congestion_control=drop,
-            priority=zenoh.Priority.DATA,
-        )
-        # events are rare and matter more: their own, higher priority queue, still DROP
-        self._pub_ev = s.declare_publisher(
-            self.keys["events"],
-            encoding=zenoh.Encoding(ENCODING_EVENTS),
-            congestion_control=drop,
-            priority=zenoh.Priority.INTERACTIVE_HIGH,
-        )
-        # ring channels: if the loop is late to poll, old queries are dropped, never a
-        # blocked Zenoh receive thread
-        self._q_status = s.declare_queryable(self.keys["status"], zenoh.handlers.RingChannel(16))
-        self._q_schema = s.declare_queryable(self.keys["schema"], zenoh.handlers.RingChannel(16))
-        s.put(
-            self.keys["schema"],
-            self._schema_text,
-            encoding=zenoh.Encoding(ENCODING_EVENTS),
-            congestion_control=drop,
-        )
+    def _start_relay(self) -> str | None:
+        fd, name = tempfile.mkstemp(prefix=f"hil-telemetry-{self.rig}-", suffix=".shm", dir=_shm_dir())
+        os.close(fd)
+        path = Path(name)
+        path.unlink()
+        try:
+            self._shm = _Shm(path, self.dtype.itemsize, self._max_rows, create=True)
+        except (OSError, ValueError) as exc:
+            return f"cannot create the relay's shared memory {path}: {exc}"
+        self._relay = True
+        opts = dataclasses.asdict(self.options)
+        opts.update(rig=self.rig, relay=False)
+        argv = [sys.executable, "-m", "hil.telemetry_zenoh", "relay", str(path), json.dumps(opts)]
+        argv.append(json.dumps(self.dtype.descr))
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        try:
+            self._proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
+        except OSError as exc:
+            self._close_relay()
+            return f"cannot start the relay process: {exc}"
+        t_end = time.monotonic() + RELAY_START_TIMEOUT_S
+        ctrl = self._shm.ctrl
+        while ctrl[C_STATE] == STATE_STARTING:
+            if self._proc.poll() is not None:
+                code = self._proc.returncode
+                self._close_relay()
+                return f"the relay process exited at start (code {code})"
+            if time.monotonic() > t_end:
+                self._close_relay()
+                return f"the relay process did not open Zenoh within {RELAY_START_TIMEOUT_S:.0f} s"
+            time.sleep(0.005)
+        if ctrl[C_STATE] != STATE_ON:
+            reason = self._shm.get_reason() or "the relay could not open Zenoh"
+            self._close_relay()
+            return reason
+        return None
 
     def _n_links(self) -> int:
-        # transports, not peers_zid/routers_zid: a client connected to this peer is neither
-        try:
-            return len(self._session.info.transports())
-        except Exception:
-            return 0
+        if self._relay and self._shm is not None:
+            return int(self._shm.ctrl[C_LINKS])
+        return self._link.links() if self._link is not None else 0
 
     def _go_off(self, reason: str) -> None:
         self.enabled = False
@@ -274,8 +526,8 @@ class TelemetryPublisher:
         """Row k of `record` is complete. Sends rows start..k once a batch is full.
 
         `record` is the run's preallocated record array (or a ring buffer, indexed k mod len).
-        Between batches this is a few attribute operations; the copy and the put happen on the
-        call that completes a batch.
+        Between batches this is a few attribute operations; the copy and the hand-over happen
+        on the call that completes a batch.
         """
         if self._off:
             return
@@ -293,7 +545,6 @@ class TelemetryPublisher:
             self.rows_skipped += rows - self._max_rows
             k0 = k1 - self._max_rows
             rows = self._max_rows
-        stage = self._stage_v if rows == self._batch else self._stage_big_v
         if record is not self._src_of:  # a new record array: check it once, view it as raw rows
             if record.dtype != self.dtype:
                 self._go_off(f"record dtype {record.dtype} is not the published schema {self.dtype}")
@@ -307,6 +558,15 @@ class TelemetryPublisher:
             self._src_of = record
         src = self._src
         n = len(src)
+        seq = self.seq
+        if self._relay:
+            shm = self._shm
+            slot = seq % RELAY_SLOTS
+            hdr = shm.slot_hdr[slot]
+            hdr[0] = -1  # invalid while rewritten: the relay drops a slot it catches here
+            stage = shm.slot_rows[slot]
+        else:
+            stage = self._stage_v if rows == self._batch else self._stage_big_v
         # raw row copies (np.void of itemsize): a structured assignment costs ~20x more
         i0 = k0 % n
         i1 = i0 + rows
@@ -316,53 +576,71 @@ class TelemetryPublisher:
             m = n - i0
             stage[:m] = src[i0:]
             stage[m:rows] = src[: rows - m]
-        last = (k1 - 1) % n
-        self._last_t = float(self._src_t[last]) if self._src_t is not None else float(k1 - 1)
-        HEADER.pack_into(
-            self._att, 0, HEADER_MAGIC, HEADER_VERSION, RECORD_SCHEMA_VERSION,
-            self.dtype.itemsize, rows, self.seq, k0,
-        )  # fmt: skip
-        if rows == self._batch:
-            payload: bytes | bytearray = self._buf
-        else:  # a short last batch or a catch-up after skipped calls: rare, may allocate
-            payload = bytes(memoryview(self._big)[: rows * self.dtype.itemsize])
-        try:
-            self._pub_tel.put(payload, attachment=self._att)
+        self._last_t = float(self._src_t[(k1 - 1) % n]) if self._src_t is not None else float(k1 - 1)
+        if self._relay:
+            hdr[1] = rows
+            hdr[2] = k0
+            hdr[0] = seq
+            shm.ctrl[C_BATCH_W] = seq + 1
             self.batches_sent += 1
             self.rows_sent += rows
-        except Exception as exc:
-            self.failed_puts += 1
-            self.last_error = _short(exc)
-        self.seq += 1
+        else:
+            HEADER.pack_into(
+                self._att, 0, HEADER_MAGIC, HEADER_VERSION, RECORD_SCHEMA_VERSION,
+                self.dtype.itemsize, rows, seq, k0,
+            )  # fmt: skip
+            if rows == self._batch:
+                payload: bytes | bytearray = self._buf
+            else:  # a short last batch or a catch-up after skipped calls: rare, may allocate
+                payload = bytes(memoryview(self._big)[: rows * self.dtype.itemsize])
+            try:
+                self._link.pub_tel.put(payload, attachment=self._att)
+                self.batches_sent += 1
+                self.rows_sent += rows
+            except Exception as exc:
+                self.failed_puts += 1
+                self.last_error = _short(exc)
+        self.seq = seq + 1
         self._start = k1
 
     def poll(self, status_provider: Callable[[], dict] | None = None) -> int:
-        """Answer pending `status` and `schema` queries; returns how many were answered.
-
-        `status_provider` is called only when a status query is waiting.
-        """
+        """Answer a pending `status` query (and, in process, `schema` queries); returns how
+        many were answered. `status_provider` is called only when a status query waits."""
         if self._off:
             return 0
+        if self._relay:
+            ctrl = self._shm.ctrl
+            req = int(ctrl[C_REQ])
+            self._polls += 1
+            if self._polls >= RELAY_CHECK_EVERY:
+                self._polls = 0
+                self._check_relay()
+            if req == self._ans:
+                return 0
+            text, err = self._status_text(status_provider)
+            raw = (text if err is None else err).encode("utf-8")
+            if len(raw) > RELAY_REPLY_BYTES:
+                err, raw = "status reply too large", b"status reply too large"
+            self._shm.reply[: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+            ctrl[C_ANS_LEN] = len(raw)
+            ctrl[C_ANS_ERR] = 0 if err is None else 1
+            ctrl[C_ANS] = req
+            self._ans = req
+            self.queries_answered += 1
+            return 1
+        link = self._link
         answered = 0
-        q = self._q_status.try_recv()
+        q = link.q_status.try_recv()
         while q is not None:
-            self._answer_status(q, status_provider)
+            text, err = self._status_text(status_provider)
+            link.reply_status(q, text, err)
             answered += 1
-            q = self._q_status.try_recv()
-        q = self._q_schema.try_recv()
-        while q is not None:
-            try:
-                q.reply(self.keys["schema"], self._schema_text, encoding=ENCODING_EVENTS)
-            except Exception as exc:
-                self.last_error = _short(exc)
-            finally:
-                q.drop()
-            answered += 1
-            q = self._q_schema.try_recv()
+            q = link.q_status.try_recv()
+        answered += link.serve_schema()
         self.queries_answered += answered
         return answered
 
-    def _answer_status(self, q: Any, status_provider: Callable[[], dict] | None) -> None:
+    def _status_text(self, status_provider: Callable[[], dict] | None) -> tuple[str | None, str | None]:
         try:
             doc: dict[str, Any] = {}
             if status_provider is not None:
@@ -374,14 +652,18 @@ class TelemetryPublisher:
             doc.setdefault("schema_version", RECORD_SCHEMA_VERSION)
             doc["telemetry"] = self.stats()
             doc["recent_events"] = list(self._events)
-            q.reply(self.keys["status"], _dumps(doc), encoding=ENCODING_EVENTS)
+            return _dumps(doc), None
         except Exception as exc:  # a broken provider must not stop the loop
             self.status_errors += 1
             self.last_error = _short(exc)
-            with contextlib.suppress(Exception):
-                q.reply_err(f"status provider failed: {_short(exc)}")
-        finally:
-            q.drop()
+            return None, f"status provider failed: {_short(exc)}"
+
+    def _check_relay(self) -> None:
+        proc = self._proc
+        if proc is not None and proc.poll() is not None:
+            self._go_off(
+                f"the relay process exited (code {proc.returncode}); the run goes on without telemetry"
+            )
 
     def event(self, kind: str, **fields: Any) -> None:
         """Publish one event (JSON): {"kind", "seq", "k", "t_s", "wall_time", **fields}."""
@@ -400,11 +682,27 @@ class TelemetryPublisher:
         except Exception as exc:
             text = json.dumps({**{k: doc[k] for k in ("kind", "seq", "k", "t_s")}, "error": _short(exc)})
         self._events.append(json.loads(text))
-        try:
-            self._pub_ev.put(text)
-        except Exception as exc:
-            self.failed_puts += 1
-            self.last_error = _short(exc)
+        if self._relay:
+            raw = text.encode("utf-8")
+            if len(raw) > RELAY_EVENT_BYTES:
+                self.events_too_long += 1
+                short = {k: doc[k] for k in ("kind", "seq", "k", "t_s")}
+                raw = json.dumps({**short, "error": f"event of {len(raw)} bytes truncated"}).encode()
+            shm = self._shm
+            i = self.events_sent
+            slot = i % RELAY_EVENT_SLOTS
+            hdr = shm.ev_hdr[slot]
+            hdr[0] = -1
+            shm.ev_data[slot][: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+            hdr[1] = len(raw)
+            hdr[0] = i
+            shm.ctrl[C_EV_W] = i + 1
+        else:
+            try:
+                self._link.pub_ev.put(text)
+            except Exception as exc:
+                self.failed_puts += 1
+                self.last_error = _short(exc)
         self.events_sent += 1
 
     # ------------------------------------------------------------------ info, closing
@@ -412,16 +710,16 @@ class TelemetryPublisher:
         """Whether a subscriber matches hil/<rig>/telemetry now (not for the 1 kHz path)."""
         if self._off:
             return False
-        try:
-            return bool(self._pub_tel.matching_status.matching)
-        except Exception:
-            return False
+        if self._relay:
+            return bool(self._shm.ctrl[C_SUBS])
+        return self._link.subscribers()
 
     def stats(self) -> dict[str, Any]:
-        return {
+        out = {
             "enabled": self.enabled,
             "off_reason": self.off_reason,
             "mode": self.options.mode,
+            "relay": self._relay,
             "batch_cycles": self._batch,
             "seq": self.seq,
             "batches_sent": self.batches_sent,
@@ -436,6 +734,20 @@ class TelemetryPublisher:
             "subscribers": self.has_subscribers(),
             "last_error": self.last_error,
         }
+        if self._relay and self._shm is not None:
+            c = self._shm.ctrl
+            out["relay_process"] = {
+                "pid": int(c[C_PID]),
+                "batches_put": int(c[C_SENT]),
+                "rows_put": int(c[C_ROWS_SENT]),
+                "failed_puts": int(c[C_FAILED]),
+                "slots_lost": int(c[C_LOST]),
+                "events_put": int(c[C_EV_SENT]),
+                "status_queries": int(c[C_QUERIES]),
+                "status_timeouts": int(c[C_TIMEOUTS]),
+                "events_too_long": self.events_too_long,
+            }
+        return out
 
     def flush(self) -> None:
         """Send the rows of a partial batch now (end of a run)."""
@@ -445,28 +757,40 @@ class TelemetryPublisher:
             self._send(self._rec, self._start, self._last_k + 1)
 
     def close(self) -> None:
-        """Send the last partial batch, undeclare everything and close the session."""
+        """Send the last partial batch, let the relay drain, close everything."""
         if not self._off:
             try:
                 self.flush()
             finally:
-                self._close_session()
                 self._off = True
                 self.enabled = False
                 self.off_reason = "closed"
+                if self._relay:
+                    self._close_relay()
+                elif self._link is not None:
+                    self._link.close()
+                    self._link = None
+        elif self._relay and self._shm is not None:
+            self._close_relay()
         self._rec = None
 
-    def _close_session(self) -> None:
-        for name in ("_q_status", "_q_schema", "_pub_tel", "_pub_ev"):
-            obj = getattr(self, name)
-            setattr(self, name, None)
-            if obj is not None:
-                with contextlib.suppress(Exception):
-                    obj.undeclare()
-        s, self._session = self._session, None
-        if s is not None:
-            with contextlib.suppress(Exception):
-                s.close()
+    def _close_relay(self) -> None:
+        shm, proc = self._shm, self._proc
+        if shm is not None:
+            shm.ctrl[C_CLOSING] = 1
+        if proc is not None:
+            try:
+                proc.wait(timeout=RELAY_CLOSE_TIMEOUT_S)  # it drains the rings, then exits
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            self._proc = None
+        if shm is not None:
+            self._shm = None
+            self._src = self._src_of = self._src_t = None
+            with contextlib.suppress(OSError):
+                shm.path.unlink()
+            shm.close()
 
     def __enter__(self) -> TelemetryPublisher:
         return self
@@ -479,10 +803,142 @@ class TelemetryPublisher:
         return f"TelemetryPublisher(rig={self.rig!r}, {state})"
 
 
-def _short(exc: BaseException) -> str:
-    text = str(exc).strip() or type(exc).__name__
-    # zenoh errors end with " at /root/.cargo/...rs:447." : the source location helps no user
-    cut = text.find(" at /")
-    if cut > 0:
-        text = text[:cut]
-    return text.splitlines()[0][:300]
+# ======================================================================================
+# the relay process
+def _relay_main(path: str, options_json: str, descr_json: str) -> int:
+    """Own the Zenoh session; move batches and events from shared memory to Zenoh."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the control process's to handle
+    stop = {"flag": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
+    parent = os.getppid()
+    doc = json.loads(options_json)
+    dtype = np.dtype([tuple(d) if len(d) == 2 else (d[0], d[1], tuple(d[2])) for d in json.loads(descr_json)])
+    options = ZenohOptions(**doc)
+    max_rows = options.batch_cycles * MAX_BATCH_FACTOR
+    shm = _Shm(Path(path), dtype.itemsize, max_rows, create=False)
+    ctrl = shm.ctrl
+    ctrl[C_PID] = os.getpid()
+    keys = keys_for(options.rig)
+    try:
+        link = _ZenohLink(options, keys, schema_json())
+    except Exception as exc:
+        shm.set_reason(_off_reason(options, exc))
+        ctrl[C_STATE] = STATE_OFF
+        return 0
+    ctrl[C_STATE] = STATE_ON
+    att = bytearray(HEADER.size)
+    isz = dtype.itemsize
+    r = int(ctrl[C_BATCH_R])
+    er = int(ctrl[C_EV_R])
+    req_id = 0
+    pending: list = []
+    req_t = 0.0
+    next_info = 0.0
+    try:
+        while True:
+            closing = bool(ctrl[C_CLOSING]) or stop["flag"] or os.getppid() != parent
+            busy = False
+            # batches
+            w = int(ctrl[C_BATCH_W])
+            if w - r > RELAY_SLOTS:  # we fell behind by a whole ring: those are gone
+                ctrl[C_LOST] += w - r - RELAY_SLOTS
+                r = w - RELAY_SLOTS
+            while r < w:
+                slot = r % RELAY_SLOTS
+                hdr = shm.slot_hdr[slot]
+                if int(hdr[0]) == r:
+                    rows, first_k = int(hdr[1]), int(hdr[2])
+                    payload = shm.slot_raw[slot][: rows * isz].tobytes()
+                    if int(hdr[0]) == r:  # not rewritten while we copied
+                        HEADER.pack_into(
+                            att, 0, HEADER_MAGIC, HEADER_VERSION, RECORD_SCHEMA_VERSION, isz, rows, r, first_k
+                        )
+                        try:
+                            link.pub_tel.put(payload, attachment=att)
+                            ctrl[C_SENT] += 1
+                            ctrl[C_ROWS_SENT] += rows
+                        except Exception:
+                            ctrl[C_FAILED] += 1
+                    else:
+                        ctrl[C_LOST] += 1
+                else:
+                    ctrl[C_LOST] += 1
+                r += 1
+                busy = True
+            ctrl[C_BATCH_R] = r
+            # events
+            ew = int(ctrl[C_EV_W])
+            if ew - er > RELAY_EVENT_SLOTS:
+                er = ew - RELAY_EVENT_SLOTS
+            while er < ew:
+                slot = er % RELAY_EVENT_SLOTS
+                hdr = shm.ev_hdr[slot]
+                if int(hdr[0]) == er:
+                    text = shm.ev_data[slot][: int(hdr[1])].tobytes()
+                    if int(hdr[0]) == er:
+                        try:
+                            link.pub_ev.put(text)
+                            ctrl[C_EV_SENT] += 1
+                        except Exception:
+                            ctrl[C_FAILED] += 1
+                er += 1
+                busy = True
+            ctrl[C_EV_R] = er
+            # status: forward to the control loop, reply when it has answered
+            q = link.q_status.try_recv()
+            while q is not None:
+                ctrl[C_QUERIES] += 1
+                pending.append(q)
+                if len(pending) == 1:
+                    req_id += 1
+                    req_t = time.monotonic()
+                    ctrl[C_REQ] = req_id
+                q = link.q_status.try_recv()
+            if pending:
+                busy = True
+                if int(ctrl[C_ANS]) == req_id:
+                    raw = shm.reply[: int(ctrl[C_ANS_LEN])].tobytes().decode("utf-8", "replace")
+                    err = raw if ctrl[C_ANS_ERR] else None
+                    for pq in pending:
+                        link.reply_status(pq, None if err else raw, err)
+                    pending.clear()
+                elif time.monotonic() - req_t > RELAY_STATUS_TIMEOUT_S:
+                    ctrl[C_TIMEOUTS] += 1
+                    for pq in pending:
+                        link.reply_status(
+                            pq, None, f"the control loop did not answer within {RELAY_STATUS_TIMEOUT_S:g} s"
+                        )
+                    pending.clear()
+            link.serve_schema()
+            now = time.monotonic()
+            if now >= next_info:
+                ctrl[C_LINKS] = link.links()
+                ctrl[C_SUBS] = 1 if link.subscribers() else 0
+                ctrl[C_BEAT] += 1
+                next_info = now + 0.1
+            if closing and not busy:
+                break
+            if not busy:
+                time.sleep(RELAY_IDLE_SLEEP_S)
+    finally:
+        for pq in pending:
+            link.reply_status(pq, None, "telemetry closed")
+        link.close()
+        shm.close()
+        if os.getppid() != parent:  # orphaned: nobody else will remove the file
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+    return 0
+
+
+def _main(argv: list[str]) -> int:
+    if len(argv) == 4 and argv[0] == "relay":
+        return _relay_main(argv[1], argv[2], argv[3])
+    print(
+        "usage: python -m hil.telemetry_zenoh relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON", file=sys.stderr
+    )
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

@@ -196,6 +196,11 @@ class ZenohOptions:
         range=(0, 100_000),
     )
     enabled: bool = _opt(True, "publish telemetry at all")
+    relay: bool = _opt(
+        True,
+        "publish from a helper process fed through shared memory, so that Zenoh's threads and "
+        "locks never stall the control loop (false: Zenoh calls in the loop's own process)",
+    )
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client"):
@@ -234,8 +239,9 @@ class ZenohOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise ZenohConfigError(f"{name}: {v!r} is not an integer in {lo}..{hi}")
-        if not isinstance(self.enabled, bool):
-            raise ZenohConfigError(f"enabled: expected true or false, got {self.enabled!r}")
+        for name in ("enabled", "relay"):
+            if not isinstance(getattr(self, name), bool):
+                raise ZenohConfigError(f"{name}: expected true or false, got {getattr(self, name)!r}")
 
     @classmethod
     def client_of(cls, endpoint: str, **kw: Any) -> ZenohOptions:

@@ -100,12 +100,13 @@ def test_live_dashboard_records_every_entity_without_gap(tmp_path):
     assert ev["cycle"].tolist() == [-1, n - 301]  # the first came before any cycle: no time
 
 
-def test_killing_the_dashboard_leaves_the_publisher_unaffected(tmp_path):
+@pytest.mark.parametrize("relay", [True, False], ids=["relay", "in-process"])
+def test_killing_the_dashboard_leaves_the_publisher_unaffected(tmp_path, relay):
     port = free_port()
     rig = "live2"
     rec = synthetic_run(1000, seed=2)
     ring = np.resize(rec, 1000)  # indexed k mod 1000 by the publisher
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=relay), rig)
     proc = start_dashboard(rig, port, tmp_path / "killed.rrd", "--quiet")
     try:
         wait_subscribed(pub, proc)
@@ -123,7 +124,9 @@ def test_killing_the_dashboard_leaves_the_publisher_unaffected(tmp_path):
         proc.wait(timeout=10)
         time.sleep(0.2)
         after_kill = paced(pub, ring, 42_000, 44_000)
-        assert pub.enabled and pub.failed_puts == 0, pub.stats()
+        st = pub.stats()
+        assert pub.enabled and pub.failed_puts == 0, st
+        assert st.get("relay_process", {}).get("failed_puts", 0) == 0, st
     finally:
         pub.close()
         if proc.poll() is None:

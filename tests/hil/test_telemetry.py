@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import signal
 import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -73,11 +76,12 @@ def drain(sub) -> list:
     return out
 
 
-@pytest.fixture
-def peer_pub():
+@pytest.fixture(params=[True, False], ids=["relay", "in-process"])
+def peer_pub(request):
     port = free_port()
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t1")
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=request.param), "t1")
     assert pub.enabled, pub.off_reason
+    assert pub.stats()["relay"] is request.param
     yield pub, port
     pub.close()
 
@@ -143,22 +147,30 @@ def test_batches_equal_the_rows_with_no_gap(peer_pub):
 
 
 def test_only_a_completed_batch_copies(peer_pub):
-    pub, _ = peer_pub
+    pub, port = peer_pub
     rec = make_record(40)
-    for k in range(19):
-        pub.publish_cycle(rec, k)
-    assert pub.seq == 0  # nothing sent, nothing staged: the loop's row 0..18 may still change
-    rec["e1"][:19] = 123.0  # rows changed after their publish_cycle call
-    pub.publish_cycle(rec, 19)
-    assert pub.seq == 1
-    staged = np.frombuffer(bytes(pub._buf), dtype=CYCLE_DTYPE)
-    assert np.all(staged["e1"][:19] == 123.0)
-    assert staged[19].tobytes() == rec[19].tobytes()
+    with client_session(port) as s:
+        sub = s.declare_subscriber(pub.keys["telemetry"], zenoh.handlers.FifoChannel(100))
+        assert wait_until(pub.has_subscribers, 5.0)
+        for k in range(19):
+            pub.publish_cycle(rec, k)
+        assert pub.seq == 0  # nothing sent yet
+        rec["e1"][:19] = 123.0  # rows changed after their publish_cycle call...
+        pub.publish_cycle(rec, 19)
+        assert pub.seq == 1
+        rec["e1"][:20] = -1.0  # ...and after the batch was handed over
+        got = []
+        assert wait_until(lambda: (got.extend(drain(sub)) or True) and len(got) >= 1, 5.0)
+    rows = np.frombuffer(got[0].payload.to_bytes(), dtype=CYCLE_DTYPE)
+    assert np.all(rows["e1"][:19] == 123.0)  # copied when the batch completed, not before
+    assert not np.any(rows["e1"] == -1.0)  # and not read again after
 
 
-def test_ring_buffer_record_and_restart():
+@pytest.mark.parametrize("relay", [True, False], ids=["relay", "in-process"])
+def test_ring_buffer_record_and_restart(relay):
     port = free_port()
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=4), "t2")
+    opts = ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=4, relay=relay)
+    pub = TelemetryPublisher.open(opts, "t2")
     ring = make_record(10)  # a 10-row ring: k indexes it mod 10
     try:
         with client_session(port) as s:
@@ -205,7 +217,6 @@ def test_schema_is_put_at_open_and_queryable_later():
             assert text == schema_json()
             assert dtype_from_json(text) == CYCLE_DTYPE
             assert json.loads(text)["version"] == RECORD_SCHEMA_VERSION
-            assert pub.queries_answered >= 1
         finally:
             pub.close()
     finally:
@@ -458,3 +469,89 @@ def test_peer_reaches_a_router_that_starts_later():
             sub_s.close()
         if router is not None:
             _stop(router)
+
+
+# ---------------------------------------------------------------------------- the relay process
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie is not alive
+        return f.read().split(")")[-1].split()[0] != "Z"
+
+
+def test_relay_owns_zenoh_and_the_control_process_does_not_import_it():
+    code = (
+        "import sys, json\n"
+        "from hil.telemetry_zenoh import TelemetryPublisher\n"
+        "from hil.zenoh_config import ZenohOptions\n"
+        f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_port()}',)), 'imp')\n"
+        "print(json.dumps([pub.enabled, 'zenoh' in sys.modules, pub.stats()['relay_process']['pid']]))\n"
+        "pub.close()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    enabled, imported, pid = json.loads(out.stdout.strip().splitlines()[-1])
+    assert enabled and not imported and pid > 0
+    assert not _alive(pid)  # close() stopped it
+
+
+def test_relay_killed_mid_run_the_loop_goes_on(caplog):
+    port = free_port()
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "rk")
+    rec = make_record(1000)
+    shm_path = pub._shm.path
+    try:
+        relay_pid = pub.stats()["relay_process"]["pid"]
+        os.kill(relay_pid, signal.SIGKILL)
+        time.sleep(0.2)
+        with caplog.at_level(logging.WARNING, logger="hil.telemetry"):
+            for k in range(3000):  # 3 liveness checks' worth of cycles
+                pub.publish_cycle(rec, k % 1000)
+                pub.poll(dict)
+        assert not pub.enabled and "relay process exited" in pub.off_reason
+        assert any("relay process exited" in r.getMessage() for r in caplog.records)
+    finally:
+        pub.close()
+    assert not shm_path.exists()
+
+
+def test_relay_ignores_ctrl_c_and_leaves_with_its_parent(tmp_path):
+    # a parent that opens a publisher, reports the relay's pid, then gets SIGKILLed
+    code = (
+        "import sys, time, json\n"
+        "from hil.telemetry_zenoh import TelemetryPublisher\n"
+        "from hil.zenoh_config import ZenohOptions\n"
+        f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_port()}',)), 'orph')\n"
+        "print(json.dumps([pub.stats()['relay_process']['pid'], str(pub._shm.path)]), flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    relay_pid, shm = json.loads(parent.stdout.readline())
+    os.kill(relay_pid, signal.SIGINT)  # Ctrl-C goes to the whole process group
+    time.sleep(0.3)
+    assert _alive(relay_pid), "the relay died of SIGINT before its parent could close it"
+    parent.kill()
+    parent.wait()
+    t_end = time.monotonic() + 5.0
+    while _alive(relay_pid) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert not _alive(relay_pid), "the relay outlived its parent"
+    assert not Path(shm).exists()
+
+
+def test_status_times_out_when_the_loop_does_not_poll():
+    port = free_port()
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "to")
+    try:
+        with client_session(port) as s:
+            assert wait_until(lambda: pub._n_links() > 0, 5.0)
+            t0 = time.monotonic()
+            replies = list(s.get(pub.keys["status"], timeout=5.0))  # nobody calls poll()
+            waited = time.monotonic() - t0
+        assert len(replies) == 1 and replies[0].err is not None
+        assert "did not answer" in replies[0].err.payload.to_string()
+        assert 1.5 < waited < 4.0
+        assert pub.stats()["relay_process"]["status_timeouts"] == 1
+    finally:
+        pub.close()

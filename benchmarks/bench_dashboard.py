@@ -1,0 +1,241 @@
+"""Dashboard CPU use at 1 kHz and the telemetry publisher's per-cycle cost.
+
+For each publisher mode (relay process, the default; and Zenoh in the control process), one
+process holds a TelemetryPublisher fed with a synthetic 1 kHz stream, paced like the control
+loop (sleep to 200 us before each deadline, then spin), and `hil dashboard --save` runs in
+its own process, on 127.0.0.1 with a random free port:
+
+1. publisher alone (no subscriber): per-cycle cost of publish_cycle + poll (the baseline);
+2. dashboard subscribed but idle: its CPU use (the dashboard's baseline);
+3. dashboard consuming the stream for --seconds (default 10): its CPU time / wall time, read
+   from /proc/<pid>/stat over exactly that window (and the relay's), and the publisher's
+   per-cycle cost with the subscriber;
+4. a stalled dashboard (SIGSTOP) and an unpaced publisher: per-call cost once the socket
+   buffers are full (congestion control DROP).
+
+Usage: python benchmarks/bench_dashboard.py [--seconds 10]
+The last line of output is one JSON object with the figures (medians, p99, ratios).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.record import allocate
+from hil.telemetry_zenoh import TelemetryPublisher
+from hil.zenoh_config import ZenohOptions
+
+CLI = "import sys; from hil.cli import main; sys.exit(main())"
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process [s], from /proc/<pid>/stat."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    fields = text[text.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / TICK  # fields 14 and 15 of stat(5)
+
+
+def synthetic(n: int) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    rec = allocate(n)
+    rec["cycle"] = np.arange(n)
+    rec["t_s"] = np.arange(n) * 1e-3
+    for name in ("e1", "e_x", "e2", "int_e2", "tau_cmd_nm", "tau_applied_nm", "qd", "q_d"):
+        rec[name] = rng.normal(scale=0.01, size=(n, 3))
+    rec["q"] = 0.5 + rng.normal(scale=0.01, size=(n, 3))
+    rec["x"] = [0.0, 0.0, -0.40]
+    rec["x_d"] = [0.0, 0.0, -0.40]
+    rec["gain_ks"] = 1.4 + rng.random((n, 3))
+    rec["gain_alpha"] = 0.3 + rng.random((n, 3))
+    rec["period_s"] = 1e-3
+    return rec
+
+
+def paced(pub: TelemetryPublisher, ring: np.ndarray, k0: int, n: int) -> np.ndarray:
+    """n cycles at 1 kHz, paced like the control loop (sleep to 200 us before the deadline,
+    then spin); cost of publish_cycle + poll per cycle [us]."""
+    cost = np.empty(n)
+    pc = time.perf_counter
+    nxt = pc()
+    for i in range(n):
+        nxt += 1e-3
+        d = nxt - pc() - 200e-6
+        if d > 0:
+            time.sleep(d)
+        while pc() < nxt:
+            pass
+        t = pc()
+        pub.publish_cycle(ring, k0 + i)
+        pub.poll(dict)
+        cost[i] = pc() - t
+    return cost * 1e6
+
+
+def stats(cost: np.ndarray, batch: int) -> dict:
+    b = cost[batch - 1 :: batch]
+    return {
+        "all_p50_us": round(float(np.median(cost)), 2),
+        "all_p99_us": round(float(np.percentile(cost, 99)), 2),
+        "all_max_us": round(float(cost.max()), 1),
+        "batch_call_p50_us": round(float(np.median(b)), 2),
+        "batch_call_p99_us": round(float(np.percentile(b, 99)), 2),
+        "mean_us_per_cycle": round(float(cost.mean()), 3),
+        "calls_over_500us": int((cost > 500.0).sum()),
+        "calls": len(cost),
+    }
+
+
+def run_mode(relay: bool, seconds: float, ring: np.ndarray) -> dict:
+    port = free_port()
+    rig = "bench"
+    opts = ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rig=rig, relay=relay)
+    pub = TelemetryPublisher.open(opts)
+    if not pub.enabled:
+        raise SystemExit(f"telemetry off: {pub.off_reason}")
+    out: dict = {}
+    b = opts.batch_cycles
+    k = 0
+    base = paced(pub, ring, k, 3000)
+    k += 3000
+    out["publisher_no_subscriber"] = stats(base, b)
+    tmp = tempfile.mkdtemp(prefix="bench_dashboard_")
+    rrd = os.path.join(tmp, "bench.rrd")
+    argv = [sys.executable, "-c", CLI, "dashboard", "--rig", rig, "--connect-zenoh", f"tcp/127.0.0.1:{port}"]
+    proc = subprocess.Popen(
+        [*argv, "--save", rrd, "--duration", str(seconds + 120), "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        t_end = time.monotonic() + 60
+        while not pub.has_subscribers():
+            if proc.poll() is not None or time.monotonic() > t_end:
+                raise SystemExit(f"dashboard did not subscribe: {proc.stderr.read() if proc.stderr else ''}")
+            time.sleep(0.01)
+        time.sleep(1.0)  # let its start-up finish
+        c0, w0 = cpu_s(proc.pid), time.monotonic()
+        time.sleep(3.0)
+        idle = (cpu_s(proc.pid) - c0) / (time.monotonic() - w0)
+        out["dashboard_idle_cpu_core"] = round(idle, 4)
+        n_stream = int(seconds * 1000)
+        relay_pid = pub.stats()["relay_process"]["pid"] if relay else None
+        r0 = cpu_s(relay_pid) if relay_pid else 0.0
+        c0, w0 = cpu_s(proc.pid), time.monotonic()
+        live = paced(pub, ring, k, n_stream)
+        k += n_stream
+        wall = time.monotonic() - w0
+        busy = (cpu_s(proc.pid) - c0) / wall
+        if relay_pid:
+            out["relay_cpu_core"] = round((cpu_s(relay_pid) - r0) / wall, 4)
+        out["dashboard_cpu_core"] = round(busy, 4)
+        out["dashboard_cpu_vs_idle_ratio"] = round(busy / idle, 2) if idle > 0 else None
+        out["publisher_with_dashboard"] = stats(live, b)
+        pub.flush()
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        so, _ = proc.communicate(timeout=60)
+        summary = json.loads(so.strip().splitlines()[-1])
+        out["dashboard_rows_logged"] = summary["rows"]
+        out["dashboard_lost_rows"] = summary["lost_rows"]
+        out["rows_streamed"] = n_stream
+        out["rrd_bytes"] = os.path.getsize(rrd)
+        # a stalled subscriber: another dashboard, SIGSTOPped, and an unpaced publisher that
+        # fills the socket buffers at once
+        proc = subprocess.Popen(
+            [*argv, "--save", os.path.join(tmp, "stalled.rrd"), "--duration", "120", "--quiet"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        while not pub.has_subscribers():
+            time.sleep(0.01)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGSTOP)
+        stalled = np.empty(60_000)
+        pc = time.perf_counter
+        for i in range(len(stalled)):
+            t = pc()
+            pub.publish_cycle(ring, k + i)
+            stalled[i] = pc() - t
+        k += len(stalled)
+        out["publisher_stalled_subscriber_unpaced"] = stats(stalled * 1e6, b)
+        proc.kill()
+        proc.wait()
+        st = pub.stats()
+        out["publisher_failed_puts"] = st["failed_puts"] + st.get("relay_process", {}).get("failed_puts", 0)
+        if relay:
+            out["relay_slots_lost"] = st["relay_process"]["slots_lost"]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        pub.close()
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of the 1 kHz stream (default 10)")
+    args = ap.parse_args()
+    ring = synthetic(10_000)
+    res = {}
+    for relay in (True, False):
+        name = "relay" if relay else "in_process"
+        res[name] = run_mode(relay, args.seconds, ring)
+        print(name, json.dumps(res[name]), flush=True)
+    r, d = res["relay"], res["in_process"]
+
+    def ratio(a: float, b: float) -> float | None:
+        return round(a / b, 2) if b else None
+
+    out = {
+        "seconds": args.seconds,
+        "dashboard_cpu_core": r["dashboard_cpu_core"],
+        "dashboard_cpu_core_in_process_run": d["dashboard_cpu_core"],
+        "dashboard_cpu_target_core": 0.5,
+        "dashboard_idle_cpu_core": r["dashboard_idle_cpu_core"],
+        "dashboard_rows_logged": r["dashboard_rows_logged"],
+        "dashboard_lost_rows": r["dashboard_lost_rows"],
+        "relay": r,
+        "in_process": d,
+        # the publisher's batch-completing call: with a dashboard against without one
+        "relay_batch_p99_with_vs_without": ratio(
+            r["publisher_with_dashboard"]["batch_call_p99_us"],
+            r["publisher_no_subscriber"]["batch_call_p99_us"],
+        ),
+        "in_process_batch_p99_with_vs_without": ratio(
+            d["publisher_with_dashboard"]["batch_call_p99_us"],
+            d["publisher_no_subscriber"]["batch_call_p99_us"],
+        ),
+        # relay against in-process, both with a live dashboard
+        "batch_p99_relay_vs_in_process": ratio(
+            r["publisher_with_dashboard"]["batch_call_p99_us"],
+            d["publisher_with_dashboard"]["batch_call_p99_us"],
+        ),
+        "max_relay_vs_in_process": ratio(
+            r["publisher_with_dashboard"]["all_max_us"], d["publisher_with_dashboard"]["all_max_us"]
+        ),
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
