@@ -194,7 +194,7 @@ class RerunLogger:
         lowered = kind.lower()
         if any(w in lowered for w in ("fault", "error", "emcy")):
             level = rr.TextLogLevel.ERROR
-        elif any(w in lowered for w in ("safety", "stop", "warn", "limit", "overrun")):
+        elif lowered == "io" or any(w in lowered for w in ("safety", "stop", "warn", "limit", "overrun")):
             level = rr.TextLogLevel.WARN
         rec = self.rec
         rec.reset_time()

@@ -144,6 +144,8 @@ def test_endpoint_round_trip():
         ({"drop_wait_us": -1}, "drop_wait_us"),
         ({"listen": "tcp/127.0.0.1:7448"}, "list of endpoints"),
         ({"allow_non_loopback": "yes"}, "allow_non_loopback"),
+        ({"relay": 1}, "relay"),
+        ({"enabled": "no"}, "enabled"),
     ],
 )
 def test_bad_options(kw, fragment):
