@@ -374,7 +374,7 @@ def _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts
     schema_query = None
     next_query = 0.0
     last_flush = time.monotonic()
-    last_lost = 0
+    last_lost = -1  # log the count at the first flush (0), then whenever it changes
     last_t, last_cycle = 0.0, 0
     while not stop.flag:
         now = time.monotonic()

@@ -20,7 +20,7 @@ pytest.importorskip("rerun")
 from dashboards import blueprint as bp
 from hil.telemetry_zenoh import TelemetryPublisher
 from hil.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import free_port, read_rrd, synthetic_run, texts
+from tests.dashboards.helpers import column, free_port, read_rrd, synthetic_run, texts
 from tests.dashboards.test_logger_and_replay import check_recording
 
 pytestmark = pytest.mark.timeout(90)
@@ -98,6 +98,8 @@ def test_live_dashboard_records_every_entity_without_gap(tmp_path):
     ev = ents[f"/{bp.EVENTS}"]
     assert texts(ev) == ['state: {"state"="track"}', 'safety: {"reason"="torque_limit", "joint"=1}']
     assert ev["cycle"].tolist() == [-1, n - 301]  # the first came before any cycle: no time
+    lost = column(ents[f"/{bp.LOST_ROWS}"], "Scalars:scalars", (1,))
+    assert lost.size >= 1 and np.all(lost == 0.0)
 
 
 @pytest.mark.parametrize("relay", [True, False], ids=["relay", "in-process"])
