@@ -220,6 +220,14 @@ class DeltaPlant:
             self._noise_k = len(self._noise)
         self._ready = True
 
+    def hold(self, dt: float) -> None:
+        """Holding brakes engaged for dt: the joints stand still, the plant's clock runs on."""
+        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt >= 0.0):
+            raise PlantError(f"hold: dt must be a finite number >= 0, got {dt!r}")
+        self._qd[:] = 0.0
+        self._tau_applied[:] = 0.0
+        self.time_s += float(dt)
+
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """True (q, qd), copies."""

@@ -505,13 +505,21 @@ class DeltaEmulator:
         if self.plant_failure is not None:
             return
         tau = self._tau
+        braked = False
         for i, d in enumerate(self.drives):
             tau[i] = d.tau_applied_nm
+            braked |= d.state not in TORQUE_STATES
         max_dt = self.plant.options.max_dt_s if hasattr(self.plant, "options") else 0.1
         if dt > max_dt:
             self.stats.clipped_advances += 1
             self.stats.clipped_time_s += dt - max_dt
             dt = max_dt
+        if braked and self.options.holding_brakes and hasattr(self.plant, "hold"):
+            # A Delta's arms drop when torque is off; with holding brakes (the default) they
+            # are held, as they are while the drives are walked to Operation enabled.
+            self.plant.hold(dt)
+            self.stats.plant_time_s += dt
+            return
         try:
             self.plant.advance(self._tau, dt)
         except PlantError as exc:

@@ -154,6 +154,13 @@ class EmulatorOptions:
         },
     )
     eds_path: str = field(default="", metadata={"help": "EDS of the drives; empty: the shipped one"})
+    holding_brakes: bool = field(
+        default=True,
+        metadata={
+            "help": "the joints are held still while any drive is out of Operation enabled / quick "
+            "stop (brakes engage when torque is off); false: the arms fall under gravity"
+        },
+    )
     drive: DriveOptions = field(default_factory=DriveOptions, metadata={"help": "drive settings"})
     plant: PlantOptions = field(default_factory=PlantOptions, metadata={"help": "plant settings"})
 

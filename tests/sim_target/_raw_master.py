@@ -23,7 +23,8 @@ def channel_name(tag: str) -> str:
 
 
 class RecordingPlant:
-    """The real DeltaPlant, with every advance() recorded (torque, dt)."""
+    """The real DeltaPlant, with every advance() recorded (torque, dt); a hold (brakes engaged
+    while the drives are not enabled) is recorded with a zero torque."""
 
     def __init__(self, plant) -> None:
         self._plant = plant
@@ -32,6 +33,10 @@ class RecordingPlant:
     def advance(self, tau_nm: np.ndarray, dt: float) -> None:
         self.calls.append((tau_nm.copy(), dt))
         self._plant.advance(tau_nm, dt)
+
+    def hold(self, dt: float) -> None:
+        self.calls.append((np.zeros(3), dt))
+        self._plant.hold(dt)
 
     def __getattr__(self, name: str):
         return getattr(self._plant, name)

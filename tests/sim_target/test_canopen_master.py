@@ -150,7 +150,17 @@ def test_torque_through_its_rpdo_map_is_applied(rig: Rig) -> None:
     assert [n.sdo[obj.TORQUE_ACTUAL_VALUE].raw for n in rig.nodes] == [120, -80, 40]
 
 
-def test_quick_stop_disable_and_fault_reset_through_the_library(rig: Rig) -> None:
+def test_quick_stop_disable_and_fault_reset_through_the_library() -> None:
+    # Without holding brakes the arms move under gravity, so the quick stop has a speed to
+    # brake and stays in Quick stop active long enough for the library's polling to see it.
+    rig = Rig(EmulatorOptions(holding_brakes=False))
+    try:
+        _quick_stop_disable_and_fault_reset(rig)
+    finally:
+        rig.close()
+
+
+def _quick_stop_disable_and_fault_reset(rig: Rig) -> None:
     rig.bring_up()
     n2 = rig.nodes[1]
     n2.state = "QUICK STOP ACTIVE"

@@ -115,7 +115,8 @@ def test_realtime_period_is_the_measured_time_since_the_previous_sync() -> None:
 
 def test_realtime_fault_between_syncs_integrates_up_to_the_fault_first() -> None:
     now = [100.0]
-    m = RawMaster(EmulatorOptions(timing="realtime"), record=True, clock=lambda: now[0])
+    # No brakes: with them, drive 1's fault would hold all three joints (see holding_brakes).
+    m = RawMaster(EmulatorOptions(timing="realtime", holding_brakes=False), record=True, clock=lambda: now[0])
     try:
         m.bring_up()
         m.cycle((400, 400, 400))  # actuated here, at t = 100
@@ -419,3 +420,24 @@ def test_any_classic_frame_sequence_never_breaks_the_emulator(fuzz_master, frame
     # still answers a reset-communication and an SDO read afterwards.
     m.nmt(obj.NMT_RESET_COMMUNICATION)
     assert m.sdo_read(2, obj.DEVICE_TYPE) == obj.DEVICE_TYPE_SERVO_402
+
+
+def test_holding_brakes_hold_the_robot_while_a_drive_is_not_enabled() -> None:
+    m = RawMaster(EmulatorOptions(), record=True)
+    try:
+        m.nmt(obj.NMT_START)
+        q0 = m.emu.q_true.copy()
+        for _ in range(50):
+            m.cycle(cw=0)  # switch on disabled: no torque, brakes on
+        assert np.array_equal(m.emu.q_true, q0)
+    finally:
+        m.close()
+    m = RawMaster(EmulatorOptions(holding_brakes=False), record=True)
+    try:
+        m.nmt(obj.NMT_START)
+        q0 = m.emu.q_true.copy()
+        for _ in range(50):
+            m.cycle(cw=0)
+        assert np.abs(m.emu.q_true - q0).max() > 1e-4  # the arms fall under gravity
+    finally:
+        m.close()
