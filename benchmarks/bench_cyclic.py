@@ -14,6 +14,9 @@ wall = CPU). udp_multicast: the peer is tests/drivers/can_peer.py in its own pro
 interface-local group; the master's CPU per cycle is measured with thread_time_ns (waiting
 for the peer's frames is not CPU), the round trip on the wall clock.
 
+Also: how late `collect` returns at its deadline when a drive is missing (with the 200 us
+spin before the deadline, and with plain blocking recv as the baseline).
+
 Prints one JSON object on its last line (medians in microseconds). Target (issue 3): <= 100
 us of CPU per cycle for the master's exchange.
 
@@ -119,6 +122,30 @@ def bench_ours_virtual(cycles: int, kind: str = "per_drive") -> dict:
         "send_torques_us": _q(t_send),
         "cycle_us": _q(t_total),
     }
+
+
+def bench_deadline_virtual(cycles: int, spin_ns: int) -> dict:
+    """How late `collect` returns when a drive is missing (node 2 never answers): the
+    deadline is 2 ms after SYNC; spin_ns=0 is the plain blocking-recv baseline."""
+    ch = f"bench-{uuid.uuid4().hex}"
+    mbus = can.Bus(interface="virtual", channel=ch)
+    pbus = can.Bus(interface="virtual", channel=ch)
+    peer = MiniPeer(pbus)
+    peer.msgs = [peer.msgs[0], peer.msgs[2]]  # node 2 is missing
+    master = CyclicMaster(mbus, Layout(node_ids=NODES), [Scaling()] * 3, spin_ns=spin_ns)
+    over = []
+    for k in range(cycles + 20):
+        master.send_sync()
+        deadline = time.monotonic_ns() + 2_000_000
+        peer.answer()
+        master.collect(deadline)
+        late = (time.monotonic_ns() - deadline) / 1e3
+        if k >= 20:
+            over.append(late)
+    assert master.counters.missing[1] == cycles + 20
+    mbus.shutdown()
+    pbus.shutdown()
+    return {"overshoot_us": _q(over)}
 
 
 def bench_canopen_virtual(cycles: int) -> dict:
@@ -298,6 +325,13 @@ def main() -> None:
     print(f"canopen PDO path, virtual: {canopen_path['cycle_us']['median']:.1f} us/cycle")
     floor = bench_floor_virtual(args.cycles)
     print(f"python-can floor, virtual: {floor['cycle_us']['median']:.1f} us/cycle")
+    n_dl = max(100, args.cycles // 10)
+    deadline = bench_deadline_virtual(n_dl, 200_000)
+    deadline_nospin = bench_deadline_virtual(n_dl, 0)
+    print(
+        f"collect with a drive missing, virtual: returns {deadline['overshoot_us']['median']:.1f} us after "
+        f"the deadline (median; plain blocking recv: {deadline_nospin['overshoot_us']['median']:.1f} us)"
+    )
     udp = bench_udp(args.udp_cycles) if args.udp_cycles else None
     udp_floor = bench_udp(args.udp_cycles, raw=True) if args.udp_cycles else None
     if udp:
@@ -314,6 +348,8 @@ def main() -> None:
         "virtual_shared_torque": shared,
         "virtual_canopen_pdo_path": canopen_path,
         "virtual_python_can_floor": floor,
+        "virtual_deadline_missing_drive": deadline,
+        "virtual_deadline_missing_drive_no_spin": deadline_nospin,
         "udp_multicast_per_drive": udp,
         "udp_multicast_python_can_floor": udp_floor,
         "ratio_ours_vs_canopen": med / canopen_path["cycle_us"]["median"],

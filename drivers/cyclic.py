@@ -325,7 +325,12 @@ class CyclicMaster:
     None: INTEGER16 only. `initial_statuswords` come from bring-up (the TPDO2 sent when the
     drive started was read by canopen's Notifier, not by us). `master_heartbeat` =
     (node id, period ms): the master produces its own heartbeat from the cycle (the drives
-    consume it via 0x1016 if bring-up configured them to).
+    consume it via 0x1016 if bring-up configured them to). `spin_ns`: how long before the
+    deadline `collect` stops blocking and polls (see `collect`). `send_timeout_s` is passed
+    to every `bus.send` (0: never wait for room in the transmit queue; a full queue is a
+    counted send error and an event, not a stall of the loop).
+
+    The bus must have no other reader (no python-can Notifier) while the master runs.
     """
 
     def __init__(
@@ -452,6 +457,8 @@ class CyclicMaster:
         self._sent_cw: list[int | None] = [None] * n
         self._cw_age = [0] * n
         self._send_failures = 0
+        self._nan_cycle = -2
+        self._recv_error_cycle = -1
 
         self._hb_msg = None
         self._hb_period_ns = 0
@@ -490,12 +497,12 @@ class CyclicMaster:
         """Start cycle k: take what arrived since the last collect (late TPDO1s, statuswords,
         EMCY, heartbeats...), then send SYNC with the next counter value."""
         now = time.monotonic_ns()
-        self._drain(now)
-        self.supervisor.check(now)
         c = self.counters
         c.cycles += 1
         cycle = c.cycles
-        self.supervisor.cycle = cycle
+        self.supervisor.cycle = cycle  # what the drain finds is seen in this cycle
+        self._drain(now)
+        self.supervisor.check(now)
         got = self._got
         for i in range(self.n):
             got[i] = False
@@ -539,8 +546,7 @@ class CyclicMaster:
             try:
                 msg = recv((remaining - spin) * 1e-9 if remaining > spin else 0.0)
             except Exception as exc:  # a broken frame or socket: report, keep the cycle
-                self.counters.recv_errors += 1
-                self.supervisor.on_recv_error(exc, now)
+                self._recv_failed(exc, now)
                 continue
             if msg is not None:
                 self._dispatch(msg, now)
@@ -606,10 +612,11 @@ class CyclicMaster:
             lim = limits[i]
             if x != x:  # NaN
                 c.invalid_torques += 1
-                if c.invalid_torques == 1:
+                if self._nan_cycle < c.cycles - 1:  # an event when it starts, not every cycle
                     self.supervisor.emit(
                         EventKind.TORQUE_INVALID, "NaN torque commanded: 0 sent", self.node_ids[i]
                     )
+                self._nan_cycle = c.cycles
                 tvals[i] = 0
             elif x > lim:
                 c.saturated += 1
@@ -698,9 +705,8 @@ class CyclicMaster:
             try:
                 msg = recv(0.0)
             except Exception as exc:
-                self.counters.recv_errors += 1
-                self.supervisor.on_recv_error(exc, now)
-                continue
+                self._recv_failed(exc, now)
+                return  # collect tries again, until its deadline
             if msg is None:
                 return
             self._dispatch(msg, now)
@@ -784,6 +790,13 @@ class CyclicMaster:
                 sup.on_foreign_frame(aid, "NMT command from another master", now)
             elif kind == _K_OWN_RPDO:
                 sup.on_foreign_frame(aid, "another node sends on one of our RPDO COB-IDs", now)
+
+    def _recv_failed(self, exc: BaseException, now: int) -> None:
+        c = self.counters
+        c.recv_errors += 1
+        if self._recv_error_cycle != c.cycles:  # one event per cycle at most
+            self._recv_error_cycle = c.cycles
+            self.supervisor.on_recv_error(exc, now)
 
     def _malformed_node(self, node: int) -> None:
         if node in self.node_ids:

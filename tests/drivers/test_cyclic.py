@@ -169,7 +169,11 @@ def test_torque_rpdo_bytes_saturation_and_masking(buses):
         (0x203, bytes.fromhex("FC 08 0F 00")),  # -(-23.004 N m) clipped: +2300
     ]
     assert m.counters.invalid_torques == 1
-    assert any(e.kind is EventKind.TORQUE_INVALID for e in m.supervisor.drain())
+    assert [e.kind for e in m.supervisor.drain()].count(EventKind.TORQUE_INVALID) == 1
+    for _ in range(3):  # NaN again in the next cycles: counted, one event when it starts
+        m.send_sync()
+        m.send_torques([math.nan, 0.0, 0.0], controlwords=[0x000F] * 3)
+    assert m.counters.invalid_torques == 4 and m.supervisor.drain() == []
 
 
 def test_shared_torque_frame_and_controlword_on_change(buses):
@@ -293,6 +297,28 @@ def test_send_errors_are_events_not_exceptions(buses):
         assert [e.kind for e in m.supervisor.drain()] == [EventKind.SEND_RECOVERED]
     finally:
         full.shutdown()
+
+
+def test_receive_errors_are_counted_once_an_event_per_cycle(buses):
+    master_bus, _ = buses
+
+    class Broken:
+        """A bus whose socket broke: every recv raises (as python-can does for a bad datagram)."""
+
+        def recv(self, timeout=None):
+            raise can.CanOperationError("could not unpack received message")
+
+        def send(self, msg, timeout=None):
+            master_bus.send(msg, timeout)
+
+    m = CyclicMaster(Broken(), Layout(node_ids=NODES), [Scaling()] * 3)
+    m.send_sync()
+    deadline = time.monotonic_ns() + 2_000_000
+    fb = m.collect(deadline)  # keeps trying until the deadline, raises nothing
+    assert time.monotonic_ns() >= deadline and not fb.fresh.any()
+    assert m.counters.recv_errors > 2
+    errors = [e for e in m.supervisor.drain() if e.kind is EventKind.RECV_ERROR]
+    assert len(errors) == 1 and "could not unpack" in errors[0].text
 
 
 def test_layout_id_collisions_are_refused():

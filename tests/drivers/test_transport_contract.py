@@ -238,10 +238,11 @@ def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval):
         assert calls and all(timeout is not None and timeout >= 0 for _, timeout in calls)
         assert all(t + timeout * 1e9 <= deadline - 150_000 for t, timeout in calls if timeout > 0)
     assert master.counters.missing == [0, 15, 0] and master.counters.incomplete_cycles == 15
-    # The wall clock: blocking recv stops 200 us early, then non-blocking polls; what is
-    # left is one poll and the scheduler (this VM: median ~5-25 us; a loaded machine can
-    # preempt us for milliseconds, which no code can prevent).
-    assert statistics.median(over_us) < 100, over_us
+    # The wall clock only as a sanity bound: a recv that outlived the deadline would overshoot
+    # by up to its whole 40 ms; what remains here is one poll and the scheduler (this VM,
+    # idle: median ~5-25 us; under the load of other test runs: a few hundred us). The figure
+    # itself is measured and reported by benchmarks/bench_cyclic.py.
+    assert statistics.median(over_us) < 1000, over_us
 
 
 class _Proxy:
@@ -269,13 +270,15 @@ def test_malformed_frames_are_counted_and_dropped(peer):
 def test_late_and_duplicate_frames_are_counted(peer):
     peer.configure(cp.MODE_LATE, node=1, delay_ms=60)
     master = _master(peer.bus)
-    for _ in range(6):
+    for k in range(6):
         master.send_sync()
         master.collect(time.monotonic_ns() + 40_000_000)
         # (on udp_multicast these come back to us, queued before the late frame)
         master.send_torques([0.0, 0.0, 0.0])
-        time.sleep(0.07)  # the late frame arrives before the next cycle starts
-    master.poll()
+        end = time.monotonic() + 2.0  # the late frame arrives between the cycles
+        while master.counters.late[0] <= k and time.monotonic() < end:
+            time.sleep(0.005)
+            master.poll()
     c = master.counters
     assert c.missing == [6, 0, 0] and c.late == [6, 0, 0] and c.duplicate == [0, 0, 0]
     peer.configure(cp.MODE_DUPLICATE, node=3)
