@@ -47,6 +47,17 @@ class CanRobotIO:
         fb.statusword[:] = f.statusword
         fb.enabled_mask = f.enabled_mask
 
+    def read_pose(self, timeout_s: float = 0.5) -> np.ndarray | None:
+        """One SYNC before the run: the drives' positions (TPDO1 flows in NMT operational
+        whatever the CiA 402 state), so the plan is built before the loop starts."""
+        import time
+
+        self.master.send_sync()
+        f = self.master.collect(time.monotonic_ns() + int(timeout_s * 1e9))
+        if not f.all_fresh:
+            return None
+        return f.q_rad.copy()
+
     def write(self, tau_nm: np.ndarray) -> None:
         self.master.send_torques(tau_nm)
 

@@ -54,4 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run through the imported module, so that `hil.cli.CliError` raised by the commands is
+    # the class caught here (under -m this file is also `__main__`, a second module object).
+    from hil.cli import main as _main
+
+    sys.exit(_main())

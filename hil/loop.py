@@ -50,7 +50,7 @@ class LoopOptions:
     )
     period_s: float = field(default=1e-3, metadata={"range": (1e-4, 0.1), "help": "control period [s]"})
     read_budget_s: float = field(
-        default=0.6e-3,
+        default=0.75e-3,
         metadata={
             "range": (1e-5, 0.1),
             "help": "realtime: collect the drives' samples until SYNC + this [s]",
@@ -205,6 +205,7 @@ class ControlLoop:
             t0 = time.monotonic_ns()
             deadline = (t0 if lockstep else now_ns) + budget_ns
             io.read(deadline, fb)
+            t_read = time.monotonic_ns()
             if model.fk_kernel(p, fb.q, x) != 0:
                 x[:] = math.nan
             flags = sup.check_feedback(k, fb.q, fb.qd, x, fb.fresh_mask)
@@ -333,7 +334,8 @@ class ControlLoop:
             c["tau_applied_nm"][k] = tau
             c["period_s"][k] = (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period
             c["lateness_s"][k] = late_ns * 1e-9
-            c["compute_s"][k] = (t1 - t0) * 1e-9
+            c["compute_s"][k] = (t1 - t_read) * 1e-9
+            c["read_s"][k] = (t_read - t0) * 1e-9
             c["missed"][k] = 1 if clock.missed else 0
             c["fresh_mask"][k] = fb.fresh_mask
             c["statusword"][k] = fb.statusword

@@ -78,12 +78,16 @@ def build_plan(
         states.append(np.full(n_hold, RUN_STATE_HOLD, np.int8))
     q_d = np.ascontiguousarray(np.concatenate(parts_q))
     x_d = np.empty_like(q_d)
+    # Cartesian reference: the trajectory's own where it exists (exact), FK elsewhere; the
+    # settle and hold rows are constant poses.
+    x_d[track_start:track_stop] = reference.x_d
+    x_d[track_stop:] = reference.x_d[-1]
+    n_move = track_start - n_settle
+    x_d[n_move:track_start] = reference.x_d[0]
     p = params.as_array()
-    for i in range(q_d.shape[0]):
+    for i in range(n_move):
         if model.fk_kernel(p, q_d[i], x_d[i]) != 0:
             raise model.AssemblyError(f"plan row {i}: no forward kinematics for q_d = {q_d[i]}")
-    # Track rows: use the trajectory's own Cartesian reference, exact rather than via FK.
-    x_d[track_start:track_stop] = reference.x_d
     return Plan(
         q_d=q_d,
         qd_d=np.ascontiguousarray(np.concatenate(parts_qd)),

@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 
-RECORD_SCHEMA_VERSION = 1
+RECORD_SCHEMA_VERSION = 2
 
 # Drive/run state codes stored in `run_state`.
 RUN_STATE_APPROACH = 0
@@ -56,7 +56,8 @@ CYCLE_DTYPE = np.dtype(
         ("tau_applied_nm", _V3),  # after the safety limits, as sent [N m]
         ("period_s", np.float64),  # measured time since the previous cycle start
         ("lateness_s", np.float64),  # wake-up time minus deadline
-        ("compute_s", np.float64),  # read -> write duration
+        ("compute_s", np.float64),  # samples in -> torques out (update + write) [s]
+        ("read_s", np.float64),  # SYNC sent -> samples in (the wait for the drives) [s]
         ("missed", np.uint8),  # 1 if this cycle overran its deadline
         ("fresh_mask", np.uint8),  # bit i set: a fresh TPDO arrived from drive i
         ("statusword", (np.uint16, (3,))),

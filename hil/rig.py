@@ -226,6 +226,7 @@ def run_rig(
     on_loop: Callable[[ControlLoop], None] | None = None,
     on_target: Callable[[Any], None] | None = None,
     controller: controllers.Controller | None = None,
+    wait_for_subscriber_s: float = 0.0,
 ) -> RunOutcome:
     """One complete run. Raises RigError (nothing moved) or returns the outcome; the run
     record is finalized whatever happens once the loop has started. `on_target` gets the
@@ -277,6 +278,12 @@ def run_rig(
             telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name)
             if telemetry.enabled:
                 log(f"telemetry: on, keys hil/{cfg.rig.name}/ ({cfg.telemetry.mode})")
+                deadline = time.monotonic() + wait_for_subscriber_s
+                while wait_for_subscriber_s > 0 and not telemetry.has_subscribers():
+                    if time.monotonic() > deadline:
+                        log(f"telemetry: no subscriber after {wait_for_subscriber_s} s, running anyway")
+                        break
+                    time.sleep(0.05)
             else:
                 log(f"telemetry off: {telemetry.off_reason}")
             log_rl = runlog.RunLog.create(
@@ -291,6 +298,28 @@ def run_rig(
                     "busload": load_text,
                 },
             )
+
+            def build(q_start: np.ndarray) -> plan.Plan:
+                return plan.build_plan(
+                    cfg.robot,
+                    ref,
+                    q_start,
+                    period,
+                    settle_s=cfg.loop.settle_s,
+                    hold_s=cfg.loop.hold_s,
+                    approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
+                )
+
+            # Build the plan from the pose before the loop (a 1 kHz cycle has no time for it);
+            # the loop rebuilds it only if the robot moved in between.
+            q_pre = io.read_pose()
+            prebuilt = build(q_pre) if q_pre is not None else None
+
+            def plan_builder(q_start: np.ndarray) -> plan.Plan:
+                if prebuilt is not None and np.abs(q_start - q_pre).max() <= 1e-3:
+                    return prebuilt
+                return build(q_start)
+
             loop = ControlLoop(
                 io=io,
                 clock=clock,
@@ -300,15 +329,7 @@ def run_rig(
                 options=cfg.loop,
                 rows=log_rl.rows,
                 commit=log_rl.commit,
-                plan_builder=lambda q0: plan.build_plan(
-                    cfg.robot,
-                    ref,
-                    q0,
-                    period,
-                    settle_s=cfg.loop.settle_s,
-                    hold_s=cfg.loop.hold_s,
-                    approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
-                ),
+                plan_builder=plan_builder,
                 telemetry=telemetry,
             )
             if on_loop is not None:

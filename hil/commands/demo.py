@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     dash = None
     if not args.no_dashboard:
         cmd = [
-            sys.executable, "-m", "hil.cli", "dashboard", "--rig", cfg.rig.name,
+            sys.executable, "-m", "hil", "dashboard", "--rig", cfg.rig.name,
             "--connect-zenoh", f"tcp/127.0.0.1:{args.zenoh_port}", "--save", str(rrd), "--quiet",
         ]  # fmt: skip
         dash = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         f"emulator {'as its own process on udp_multicast' if transport == 'udp_multicast' else 'in-process'}"
     )
     try:
-        outcome = rig.run_rig(cfg, run_id=run_id)
+        outcome = rig.run_rig(cfg, run_id=run_id, wait_for_subscriber_s=0.0 if dash is None else 15.0)
     except rig.RigError as exc:
         print(f"hil demo: {exc}", file=sys.stderr)
         return exc.exit_code
