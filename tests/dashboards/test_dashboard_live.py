@@ -14,6 +14,8 @@ import time
 import numpy as np
 import pytest
 
+from hil.record import RECORD_SCHEMA_VERSION
+
 pytest.importorskip("zenoh")
 pytest.importorskip("rerun")
 
@@ -92,7 +94,7 @@ def test_live_dashboard_records_every_entity_without_gap(tmp_path):
     assert proc.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["rows"] == n and summary["lost_rows"] == 0 and summary["lost_batches"] == 0, summary
-    assert summary["batches"] == 126 and summary["schema_version"] == 1
+    assert summary["batches"] == 126 and summary["schema_version"] == RECORD_SCHEMA_VERSION
     ents = read_rrd(rrd)
     check_recording(ents, rec)  # every blueprint entity, every cycle, the published values
     ev = ents[f"/{bp.EVENTS}"]

@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("zenoh")
 
 from dashboards.telemetry_decode import HEADER, parse_schema
-from hil.record import CYCLE_DTYPE, schema_json
+from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
 from hil.telemetry_zenoh import TelemetryPublisher, pack_header
 from hil.zenoh_config import ZenohOptions
 from tests.dashboards.helpers import free_port, synthetic_run
@@ -40,7 +40,9 @@ def test_example_is_about_ten_lines_and_uses_no_code_of_ours():
 def test_documented_golden_bytes_and_schema_match_the_code():
     text = DOC.read_text()
     golden = re.search(r"`((?:[0-9a-f]+ ){6}[0-9a-f]+)` \(hex\)", text).group(1)
-    assert bytes.fromhex(golden.replace(" ", "")) == pack_header(1, CYCLE_DTYPE.itemsize, 20, 7, 140)
+    assert bytes.fromhex(golden.replace(" ", "")) == pack_header(
+        RECORD_SCHEMA_VERSION, CYCLE_DTYPE.itemsize, 20, 7, 140
+    )
     assert HEADER.format == "<4sHHIIQq" and "`<4sHHIIQq`" in text
     assert f'"itemsize": {CYCLE_DTYPE.itemsize}' in text
     assert parse_schema(schema_json()).dtype == CYCLE_DTYPE
