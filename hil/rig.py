@@ -129,6 +129,8 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
             cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
         )
         try:
+            if cfg.loop.mode == "realtime":
+                _realtime_child(proc.pid, max(1, cfg.realtime.priority - 10), log)
             _wait_ready(proc, timeout_s=30.0)
             log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.interface}")
             yield proc
@@ -140,6 +142,15 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()
+
+
+def _realtime_child(pid: int, priority: int, log: Callable[[str], None]) -> None:
+    """SCHED_FIFO for the emulator process too: its wake-up latency is half the round trip
+    of a cycle. Threads it creates later inherit the policy."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        log(f"realtime: SCHED_FIFO for sim-target (pid {pid}) refused ({exc}); it runs at normal priority")
 
 
 def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> None:
@@ -246,6 +257,7 @@ def run_rig(
     load_text = busload_text(cfg)
     controller = controller or make_controller(cfg)
     model.warmup()
+    controllers.warmup()  # numba kernels compiled (or loaded) now, not in the first cycle
     out = Path(out_dir or cfg.record.out_dir)
     rid = run_id or cfg.record.run_id or default_run_id(cfg)
     period = cfg.loop.period_s

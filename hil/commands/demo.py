@@ -51,9 +51,15 @@ def demo_table(args: argparse.Namespace, transport: str) -> dict:
         "rig": {"name": "demo", "target": target},
         "loop": {"mode": mode},
         "can": can,
+        # One torque frame for the three drives: 58 % instead of 75 % of each 1 ms at 1 Mbit/s,
+        # and over udp_multicast two datagrams fewer per cycle on each side.
+        "drives": {"layout": "shared_torque"},
         "controller": {"kind": args.controller},
         "trajectory": {"accel_g": accel_g, "cycles": args.cycles},
-        "emulator": {"payload_kg": payload},
+        # The drives' SYNC watchdog at 50 periods: shared VMs stall a process for up to ~12 ms
+        # now and then (measured here, cyclictest sees the same), which 10 periods would
+        # turn into a drive fault. Real drives: keep the watchdog tight in your config.
+        "emulator": {"payload_kg": payload, "drive": {"sync_timeout_cycles": 50}},
         "telemetry": {
             "enabled": not args.no_dashboard,
             "listen": [f"tcp/127.0.0.1:{args.zenoh_port}"],
