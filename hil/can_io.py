@@ -6,6 +6,8 @@ only knows the `hil.io.RobotIO` protocol.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from drivers.cia402 import State
@@ -32,12 +34,21 @@ HB_OPERATIONAL = 0x05
 class CanRobotIO:
     """Three CiA 402 drives in cyclic synchronous torque, as the loop's RobotIO."""
 
-    def __init__(self, master: CyclicMaster) -> None:
+    def __init__(self, master: CyclicMaster, pump: Callable[[], object] | None = None) -> None:
         self.master = master
         self.n_drives = master.n
+        # Lockstep with the emulator in this process: run its loop right after SYNC (it
+        # handles the RPDOs of the last cycle, then the SYNC) instead of handing over to a
+        # thread; its TPDOs are then waiting when `read` collects.
+        self._pump = pump
+
+    def set_pump(self, pump: Callable[[], object] | None) -> None:
+        self._pump = pump
 
     def begin_cycle(self) -> None:
         self.master.send_sync()
+        if self._pump is not None:
+            self._pump()
 
     def read(self, deadline_ns: int, fb: hio.Feedback) -> None:
         f = self.master.collect(deadline_ns)

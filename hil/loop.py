@@ -41,6 +41,8 @@ from hil.record import (
 from hil.safety import Reason
 
 _CONTROLLER_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
+_STOP = int(safety.STOP_REASONS)  # plain ints in the cycle: IntFlag arithmetic is slow
+_IMMEDIATE = int(safety.IMMEDIATE_STOP_REASONS)
 
 
 @dataclass(frozen=True)
@@ -134,7 +136,9 @@ class ControlLoop:
         self._cqd = np.zeros(3)
         self.plan: Plan | None = None
         # Column views: one store per field per cycle, no lookup of field names in the path.
-        self._c = {name: rows[name] for name in rows.dtype.names}
+        # (as plain ndarrays: indexing a numpy.memmap subclass costs a microsecond each time)
+        plain = rows.view(np.ndarray)
+        self._c = {name: plain[name] for name in rows.dtype.names}
         self.stop_requested = False
         self.stop_detail = ""
         self.state = RUN_STATE_ENABLE
@@ -223,10 +227,10 @@ class ControlLoop:
                 sup._note(k, f"a drive left Operation enabled (statusword {fb.statusword.tolist()})")
 
             # ---------------- update
-            if category is None and flags & safety.STOP_REASONS:
+            if category is None and flags & _STOP:
                 category, state = self._start_stop(k, flags, state, fb.q)
                 phase_k0 = k
-            elif category == 1 and flags & safety.IMMEDIATE_STOP_REASONS:
+            elif category == 1 and flags & _IMMEDIATE:
                 # A controlled stop that loses its feedback or a drive: escalate to torque off.
                 category, state = self._start_stop(k, flags, RUN_STATE_ENABLE, fb.q)
                 phase_k0 = k
@@ -253,7 +257,7 @@ class ControlLoop:
                 tau[:] = tau_c
                 self._tau_cmd[:] = tau_c
                 flags |= sup.check_command(k, controller.diag.e1, tau, state == RUN_STATE_TRACK)
-                if flags & safety.STOP_REASONS and category is None:
+                if flags & _STOP and category is None:
                     category, state = self._start_stop(k, flags, state, fb.q)
                     phase_k0 = k
                     if category == 0:

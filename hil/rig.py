@@ -364,6 +364,11 @@ def run_rig(
                     rt_warnings = list(rt_report.warnings)
                     for w in rt_warnings:
                         log(f"realtime: {w}")
+                if cfg.rig.target == "embedded" and cfg.loop.mode == "lockstep":
+                    # Single-threaded lockstep from here on: deterministic and fast.
+                    target.detach()
+                    io.set_pump(target.pump)
+                master.supervisor.arm(time.monotonic_ns())  # heartbeat clocks start with the loop
                 try:
                     with gc_paused():
                         result = loop.run()

@@ -69,6 +69,19 @@ IMMEDIATE_STOP_REASONS = (
 STOP_REASONS = CONTROLLED_STOP_REASONS | IMMEDIATE_STOP_REASONS
 
 
+# Plain ints for the per-cycle checks (IntFlag arithmetic costs a microsecond per operation).
+_STALE = int(Reason.FEEDBACK_STALE)
+_LOSS = int(Reason.FEEDBACK_LOSS)
+_IMPLAUSIBLE = int(Reason.IMPLAUSIBLE_FEEDBACK)
+_NON_FINITE_FEEDBACK = int(Reason.NON_FINITE_FEEDBACK)
+_NON_FINITE_COMMAND = int(Reason.NON_FINITE_COMMAND)
+_JOINT_RANGE = int(Reason.JOINT_RANGE)
+_WORKSPACE = int(Reason.WORKSPACE)
+_TRACKING = int(Reason.TRACKING_ERROR)
+_SATURATED = int(Reason.TORQUE_SATURATED)
+_OVERRUNS = int(Reason.OVERRUNS)
+
+
 def describe(flags: int) -> str:
     names = [r.name.lower() for r in Reason if r and flags & r]
     return ", ".join(names) if names else "none"
@@ -148,13 +161,14 @@ class SafetySupervisor:
 
     def __init__(self, limits: SafetyLimits, n: int = 3) -> None:
         self.limits = limits
-        self._stale = np.zeros(n, dtype=np.int64)
+        self._n = n
+        self._stale = [0] * n
         # Loss detection of a drive starts with its first sample: before it, the enable
         # timeout of the loop is what catches a drive that never answers.
-        self._armed = np.zeros(n, dtype=bool)
-        self._q_prev = np.zeros(n)
-        self._qd_prev = np.zeros(n)
-        self._prev_ok = np.zeros(n, dtype=bool)  # the previous cycle had a fresh sample
+        self._armed = [False] * n
+        self._q_prev = [0.0] * n
+        self._qd_prev = [0.0] * n
+        self._prev_ok = [False] * n  # the previous cycle had a fresh sample
         self.period_s = 1e-3
         self.saturated_cycles = 0
         self.stale_samples = 0
@@ -164,48 +178,62 @@ class SafetySupervisor:
         self.detail = ""
 
     def check_feedback(self, k: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray, fresh_mask: int) -> int:
-        """Feedback checks, before the controller runs."""
+        """Feedback checks, before the controller runs. Plain floats and ints: this runs every
+        cycle and numpy reductions on 3-vectors cost more than the checks themselves."""
         lim = self.limits
         flags = 0
-        for i in range(self._stale.shape[0]):
+        stale, armed, q_prev, qd_prev, prev_ok = (
+            self._stale,
+            self._armed,
+            self._q_prev,
+            self._qd_prev,
+            self._prev_ok,
+        )
+        q0, q1, q2 = float(q[0]), float(q[1]), float(q[2])
+        qs = (q0, q1, q2)
+        qds = (float(qd[0]), float(qd[1]), float(qd[2]))
+        h = 0.5 * self.period_s
+        for i in range(self._n):
             if fresh_mask & (1 << i):
-                self._stale[i] = 0
-                self._armed[i] = True
-                if self._prev_ok[i]:
+                stale[i] = 0
+                armed[i] = True
+                qi, qdi = qs[i], qds[i]
+                if prev_ok[i]:
                     # Position must follow the velocities (trapezoid over one period).
-                    pred = self._q_prev[i] + 0.5 * self.period_s * (self._qd_prev[i] + qd[i])
-                    if abs(q[i] - pred) > lim.max_sample_jump_rad or abs(qd[i]) > lim.max_speed_rad_s:
-                        flags |= Reason.IMPLAUSIBLE_FEEDBACK
+                    pred = q_prev[i] + h * (qd_prev[i] + qdi)
+                    if abs(qi - pred) > lim.max_sample_jump_rad or abs(qdi) > lim.max_speed_rad_s:
+                        flags |= _IMPLAUSIBLE
                         self._note(
                             k,
-                            f"implausible sample of drive {i}: q {q[i]:.5f} rad where {pred:.5f} was "
-                            f"expected, qd {qd[i]:.3f} rad/s",
+                            f"implausible sample of drive {i}: q {qi:.5f} rad where {pred:.5f} was "
+                            f"expected, qd {qdi:.3f} rad/s",
                         )
-                self._q_prev[i] = q[i]
-                self._qd_prev[i] = qd[i]
-                self._prev_ok[i] = True
-            elif self._armed[i]:
-                self._prev_ok[i] = False
-                self._stale[i] += 1
+                q_prev[i] = qi
+                qd_prev[i] = qdi
+                prev_ok[i] = True
+            elif armed[i]:
+                prev_ok[i] = False
+                stale[i] += 1
                 self.stale_samples += 1
-                flags |= Reason.FEEDBACK_STALE
-                if self._stale[i] >= lim.feedback_loss_cycles:
-                    flags |= Reason.FEEDBACK_LOSS
-                    self._note(k, f"no fresh feedback from drive {i} for {self._stale[i]} cycles")
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+                flags |= _STALE
+                if stale[i] >= lim.feedback_loss_cycles:
+                    flags |= _LOSS
+                    self._note(k, f"no fresh feedback from drive {i} for {stale[i]} cycles")
+        if not all(math.isfinite(v) for v in qs + qds):
             self._note(k, "non-finite measurement")
-            return flags | Reason.NON_FINITE_FEEDBACK
-        if q.min() < lim.joint_min_rad or q.max() > lim.joint_max_rad:
-            flags |= Reason.JOINT_RANGE
-            self._note(k, f"joint range: q = {np.round(q, 4).tolist()} rad")
-        if np.all(np.isfinite(x)):
-            if math.hypot(x[0], x[1]) > lim.workspace_radius_m or not (
-                lim.workspace_z_min_m <= x[2] <= lim.workspace_z_max_m
+            return flags | _NON_FINITE_FEEDBACK
+        if min(qs) < lim.joint_min_rad or max(qs) > lim.joint_max_rad:
+            flags |= _JOINT_RANGE
+            self._note(k, f"joint range: q = {[round(v, 4) for v in qs]} rad")
+        x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
+        if math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2):
+            if math.hypot(x0, x1) > lim.workspace_radius_m or not (
+                lim.workspace_z_min_m <= x2 <= lim.workspace_z_max_m
             ):
-                flags |= Reason.WORKSPACE
-                self._note(k, f"workspace: x = {np.round(x, 4).tolist()} m")
+                flags |= _WORKSPACE
+                self._note(k, f"workspace: x = {[round(v, 4) for v in (x0, x1, x2)]} m")
         else:
-            flags |= Reason.WORKSPACE  # FK failed: the pose is outside the assembly domain
+            flags |= _WORKSPACE  # FK failed: the pose is outside the assembly domain
             self._note(k, "workspace: forward kinematics has no solution")
         return flags
 
@@ -213,17 +241,22 @@ class SafetySupervisor:
         """Command checks after the controller; saturates tau_nm in place."""
         lim = self.limits
         flags = 0
-        if not np.all(np.isfinite(tau_nm)):
+        t = (float(tau_nm[0]), float(tau_nm[1]), float(tau_nm[2]))
+        if not (math.isfinite(t[0]) and math.isfinite(t[1]) and math.isfinite(t[2])):
             tau_nm[:] = 0.0
             self._note(k, "non-finite controller output")
-            return Reason.NON_FINITE_COMMAND
-        if tracking and np.abs(e1).max() > lim.tracking_error_limit_rad:
-            flags |= Reason.TRACKING_ERROR
-            self._note(k, f"tracking error {np.abs(e1).max():.4f} rad > {lim.tracking_error_limit_rad}")
-        if np.abs(tau_nm).max() > lim.torque_limit_nm:
-            np.clip(tau_nm, -lim.torque_limit_nm, lim.torque_limit_nm, out=tau_nm)
+            return _NON_FINITE_COMMAND
+        if tracking:
+            e = max(abs(float(e1[0])), abs(float(e1[1])), abs(float(e1[2])))
+            if e > lim.tracking_error_limit_rad:
+                flags |= _TRACKING
+                self._note(k, f"tracking error {e:.4f} rad > {lim.tracking_error_limit_rad}")
+        tl = lim.torque_limit_nm
+        if max(abs(t[0]), abs(t[1]), abs(t[2])) > tl:
+            for i in range(3):
+                tau_nm[i] = max(-tl, min(tl, t[i]))
             self.saturated_cycles += 1
-            flags |= Reason.TORQUE_SATURATED
+            flags |= _SATURATED
         return flags
 
     def check_timing(self, k: int, missed: bool) -> int:
@@ -233,7 +266,7 @@ class SafetySupervisor:
         self.consecutive_overruns += 1
         if self.consecutive_overruns >= self.limits.overrun_limit_cycles:
             self._note(k, f"{self.consecutive_overruns} consecutive missed deadlines")
-            return Reason.OVERRUNS
+            return _OVERRUNS
         return 0
 
     def latch(self, k: int, flags: int, detail: str = "") -> None:

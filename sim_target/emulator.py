@@ -227,6 +227,27 @@ class DeltaEmulator:
                 log.warning("closing the CAN log failed", exc_info=True)
             self._log = None
 
+    def detach(self, timeout: float = 5.0) -> None:
+        """Stop the loop thread but keep the drives powered: the caller then drives the loop
+        itself with `pump()` (a lockstep master in the same process: one thread, no hand-over
+        between threads each cycle, and a run that is deterministic to the bit)."""
+        thread = self._thread
+        if thread is None:
+            return
+        self._stop.set()
+        thread.join(timeout)
+        if thread.is_alive():
+            raise EmulatorError("the emulator thread did not stop")
+        self._thread = None
+
+    def pump(self) -> int:
+        """Process every frame already received and the timers due, without waiting; returns
+        the number of frames processed."""
+        n = 0
+        while self.run_once(0.0):
+            n += 1
+        return n
+
     def __enter__(self) -> DeltaEmulator:
         self.start()
         return self
