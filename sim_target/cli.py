@@ -1,18 +1,23 @@
-"""`sim-target --config FILE [--can-log FILE]`: the virtual Delta robot as its own process.
+"""`sim-target --config FILE [--can-log FILE] [--fault SPEC ...]`: the virtual Delta robot as
+its own process.
 
 The config file has two sections, both optional: `[can]` (`drivers.bus.BusConfig`: any
 python-can interface; udp_multicast only on interface-local groups unless allowed) and
-`[emulator]` (`sim_target.options.EmulatorOptions`, with `[emulator.drive]` and
-`[emulator.plant]`). The process prints one line with "ready" once its drives have booted,
-runs until SIGINT or SIGTERM, then stops, closes the bus and the CAN log, prints its
-counters and exits with 0. Bad configuration, an unopenable bus or log: a message naming the
-problem and exit code 2; the bus failing while running: exit code 1.
+`[emulator]` (`sim_target.options.EmulatorOptions`, with `[emulator.drive]`,
+`[emulator.plant]` and `[emulator.faults]`). `--fault KIND:key=value,...` (repeatable) adds
+faults to those of the config (`sim_target.faults`; `--fault-seed` seeds them); a `kill`
+fault SIGKILLs this process. The process prints one line with "ready" once its drives have
+booted, runs until SIGINT or SIGTERM, then stops, closes the bus and the CAN log, prints its
+counters (and what each fault did) and exits with 0. Bad configuration or fault spec, an
+unopenable bus or log: a message naming the problem and exit code 2; the bus failing while
+running: exit code 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import signal
 import sys
@@ -29,9 +34,13 @@ class CliError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sim_target.faults import catalogue
+
     p = argparse.ArgumentParser(
         prog="sim-target",
         description="Virtual Delta robot: three emulated CiA 402 drives over the rigid-body plant.",
+        epilog=catalogue(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", required=True, type=Path, help="TOML file with [can] and [emulator]")
     p.add_argument(
@@ -39,6 +48,17 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="log every frame with python-can's logger for the suffix: .log (candump), .asc, .blf",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND:key=value,...",
+        help="inject a fault (repeatable), added to [emulator.faults]; e.g. "
+        "loss:node=2,frames=tpdo1,at_cycle=900,for_cycles=3 (kinds and keys below)",
+    )
+    p.add_argument(
+        "--fault-seed", type=int, default=None, metavar="N", help="seed of the faults (overrides the config)"
     )
     p.add_argument(
         "--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level"
@@ -58,6 +78,35 @@ def _load(path: Path):
     return cfg["can"], cfg["emulator"]
 
 
+def _with_faults(options, specs: Sequence[str], seed: int | None):
+    """The options with the --fault specs added (each checked, naming the argument)."""
+    from sim_target.faults import FaultSpec, FaultSpecError
+    from sim_target.options import FaultOptions, OptionsError
+
+    for text in specs:
+        try:
+            FaultSpec.parse(text)
+        except FaultSpecError as exc:
+            raise CliError(f"--fault {text!r}: {exc}") from None
+    if seed is not None and not 0 <= seed < 2**63:
+        raise CliError(f"--fault-seed {seed}: outside 0..2**63-1")
+    if not specs and seed is None:
+        return options
+    fo = options.faults
+    try:
+        faults = FaultOptions(inject=(*fo.inject, *specs), seed=fo.seed if seed is None else seed)
+        return dataclasses.replace(options, faults=faults)
+    except OptionsError as exc:
+        raise CliError(f"--fault: {exc}") from None
+
+
+def _kill_self() -> None:
+    """The `kill` fault in this process: die as abruptly as `kill -9` makes it."""
+    import os
+
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def _open_log(path: Path):
     import can
 
@@ -75,9 +124,11 @@ def _open_log(path: Path):
 def run(args: argparse.Namespace) -> int:
     from drivers.bus import open_bus
     from drivers.errors import DriverError
+    from sim_target import faults
     from sim_target.emulator import DeltaEmulator
 
     bus_cfg, options = _load(args.config)
+    options = _with_faults(options, args.fault, args.fault_seed)
     can_log = _open_log(args.can_log) if args.can_log else None
     try:
         bus = open_bus(bus_cfg)
@@ -92,9 +143,11 @@ def run(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     emulator = None
+    injector = None
     try:
         emulator = DeltaEmulator(bus, options, can_log=can_log)
         can_log = None  # the emulator closes it
+        injector = faults.install(emulator, on_kill=_kill_self)
 
         def ready() -> None:
             ids = ", ".join(str(n) for n in options.node_ids)
@@ -104,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
+        if injector is not None:
+            print(f"sim-target: faults: {'; '.join(str(f) for f in injector.specs)}", flush=True)
         try:
             emulator.serve(stop, on_ready=ready)
         except Exception as exc:
@@ -117,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
             emulator.stop()
             counters = {k: v for k, v in dataclasses.asdict(emulator.stats).items() if v}
             print(f"sim-target: stopped: {counters}", flush=True)
+            if injector is not None:
+                print(f"sim-target: faults: {json.dumps(injector.report())}", flush=True)
         if can_log is not None:
             can_log.stop()
         bus.shutdown()

@@ -13,8 +13,9 @@ from typing import Literal
 
 from drivers import objects as obj
 from hil.plant import PlantOptions
+from sim_target import faults as _faults
 
-__all__ = ["DriveOptions", "EmulatorOptions", "OptionsError", "check_ranges"]
+__all__ = ["DriveOptions", "EmulatorOptions", "FaultOptions", "OptionsError", "check_ranges"]
 
 
 class OptionsError(ValueError):
@@ -98,6 +99,37 @@ class DriveOptions:
         check_ranges(self)
 
 
+@dataclass(frozen=True)
+class FaultOptions:
+    """`[emulator.faults]`: the faults to inject (`sim_target.faults`), one spec string each,
+    the same syntax as `sim-target --fault`: "kind:key=value,...". Checked when built."""
+
+    inject: tuple[str, ...] = field(
+        default=(),
+        metadata={
+            "help": "fault specs 'kind:key=value,...' (kinds: " + ", ".join(_faults.KINDS) + "); "
+            "see sim-target --help or docs/faults.md"
+        },
+    )
+    seed: int | None = field(
+        default=None,
+        metadata={"range": (0, 2**63 - 1), "help": "seed of the faults' random draws; unset: the emulator's"},
+    )
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        if isinstance(self.inject, str):
+            raise OptionsError("inject must be a list of fault specs, got one string: put it in [ ]")
+        try:
+            _faults.parse_all(self.inject)
+        except _faults.FaultSpecError as exc:
+            raise OptionsError(str(exc)) from None
+
+    def specs(self) -> tuple[_faults.FaultSpec, ...]:
+        """The parsed specs (parsed again: the options stay plain data)."""
+        return _faults.parse_all(self.inject)
+
+
 Timing = Literal["lockstep", "realtime"]
 TIMING_CHOICES = ("lockstep", "realtime")
 
@@ -163,6 +195,9 @@ class EmulatorOptions:
     )
     drive: DriveOptions = field(default_factory=DriveOptions, metadata={"help": "drive settings"})
     plant: PlantOptions = field(default_factory=PlantOptions, metadata={"help": "plant settings"})
+    faults: FaultOptions = field(
+        default_factory=FaultOptions, metadata={"help": "fault injection (sim_target.faults)"}
+    )
 
     def __post_init__(self) -> None:
         check_ranges(self)
@@ -175,10 +210,15 @@ class EmulatorOptions:
             v = getattr(self, name)
             if v is not None and len(v) != 3:
                 raise OptionsError(f"EmulatorOptions.{name} needs 3 values, got {v!r}")
-        for name, cls in (("drive", DriveOptions), ("plant", PlantOptions)):
+        for name, cls in (("drive", DriveOptions), ("plant", PlantOptions), ("faults", FaultOptions)):
             v = getattr(self, name)
             if not isinstance(v, cls):
                 raise OptionsError(f"EmulatorOptions.{name} must be a {cls.__name__}, got {type(v).__name__}")
+        for i, spec in enumerate(self.faults.specs()):
+            if spec.node and spec.node not in ids:
+                raise OptionsError(
+                    f"faults.inject[{i}] {spec}: node {spec.node} is not one of node_ids {tuple(ids)}"
+                )
 
     @property
     def period_us(self) -> int:
