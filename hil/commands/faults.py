@@ -1,0 +1,70 @@
+"""Run the fault matrix: every fault of docs/faults.md injected into a complete lockstep run
+(virtual bus, emulator in-process; one case kills a sim-target process mid-run), the reaction
+measured from the run record; writes DIR/faults.md and DIR/faults.json and prints the table.
+Exit code 0 when every case reacted as expected, 1 otherwise."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+NAME = "faults"
+HELP = "run the fault matrix (lockstep) and write DIR/faults.md + faults.json"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR", help="folder of faults.md, faults.json, runs/")
+    parser.add_argument(
+        "--only", action="append", metavar="CASE", help="run only this case (repeatable); see --list"
+    )
+    parser.add_argument("--list", action="store_true", help="list the cases and exit")
+    parser.add_argument(
+        "--no-process", action="store_true", help="skip the case that kills a sim-target process"
+    )
+    parser.add_argument("--seed", type=int, default=1, help="seed of the faults' random draws (default 1)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil import faultmatrix as fm
+    from hil.cli import CliError
+
+    if args.list:
+        for c in fm.CASES:
+            print(f"{c.name:34s} {c.fault}")
+        return 0
+    if not 0 <= args.seed < 2**63:
+        raise CliError(f"--seed {args.seed}: outside 0..2**63-1")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a folder")
+    try:
+        cases = fm.select(args.only, process=not args.no_process)
+        out.mkdir(parents=True, exist_ok=True)
+    except fm.MatrixError as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"--out {out}: cannot create it: {exc.strerror}") from None
+
+    t0 = time.monotonic()
+
+    def progress(r: fm.CaseResult) -> None:
+        if not args.quiet:
+            mark = "ok" if r.ok else "NOT AS EXPECTED"
+            print(f"  {r.name}: {mark} ({r.wall_s:.1f} s)", file=sys.stderr, flush=True)
+
+    try:
+        results = fm.run_matrix(cases, out, seed=args.seed, progress=progress)
+    except fm.MatrixError as exc:
+        raise CliError(str(exc)) from None
+    command = "hil faults " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["faults"] else "hil faults"
+    md, js = fm.write_outputs(results, out, command)
+    print(fm.format_table(results))
+    bad = [r for r in results if not r.ok]
+    for r in bad:
+        print(f"NOT AS EXPECTED: {r.name}: " + "; ".join(p.splitlines()[0] for p in r.problems))
+    print(f"{len(results)} cases in {time.monotonic() - t0:.1f} s, {len(bad)} not as expected; {md}, {js}")
+    return 1 if bad else 0

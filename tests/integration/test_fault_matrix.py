@@ -1,0 +1,219 @@
+"""The fault matrix (hil.faultmatrix), reduced: each case is a complete lockstep run with a
+fault injected, its reaction read back from the run record and checked against the bound of
+docs/faults.md; the emulator process SIGKILLed mid-run; `hil faults` itself; and, marked
+xfail(strict), the reactions that are missing on the master side today (see the reasons)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil import faultmatrix as fm
+from hil import rig, rigconfig, runlog
+from hil.safety import EXIT_IMMEDIATE_STOP, EXIT_OK, Reason
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# (case, exact cycles from the fault to the stop or None for no stop, reason that must be there)
+REDUCED = [
+    ("baseline", None, None),
+    ("tpdo1 burst below threshold", None, None),
+    ("tpdo1 burst at threshold", 2, Reason.FEEDBACK_LOSS),  # the 3rd missing sample stops
+    ("late tpdo1 (one)", None, None),
+    ("corrupt tpdo1 (large)", 0, Reason.IMPLAUSIBLE_FEEDBACK),
+    ("babbling node", 2, Reason.FEEDBACK_LOSS),
+    ("drive fault (emcy)", 0, Reason.DRIVE_FAULT),
+    ("encoder glitch (large)", 0, Reason.IMPLAUSIBLE_FEEDBACK),
+    ("stuck drive", 2, Reason.FEEDBACK_LOSS),
+]
+
+
+def _check_record(r: fm.CaseResult, out: Path) -> None:
+    """The record of the case reads back: every cycle, and it says why the run ended."""
+    assert Path(r.record).parent == out
+    records, meta = runlog.read_run(r.record)
+    assert len(records) == r.cycles == r.rows and r.samples_lost == 0
+    assert meta["end_reason"] == r.end_reason
+    assert np.array_equal(records["cycle"], np.arange(len(records)))
+
+
+@pytest.mark.parametrize(("name", "cycles", "reason"), REDUCED, ids=[c[0] for c in REDUCED])
+def test_reduced_matrix_case_reacts_as_documented(tmp_path: Path, name: str, cycles, reason) -> None:
+    (case,) = fm.select([name])
+    r = fm.run_case(case, tmp_path)
+    assert r.ok, r.problems
+    assert r.clean_exit
+    _check_record(r, tmp_path)
+    if cycles is None:
+        assert r.stop_cycle is None and r.exit_code == EXIT_OK, r.end_reason
+    else:
+        assert r.stop_category == 0 and r.exit_code == EXIT_IMMEDIATE_STOP
+        assert r.stop_flags & reason, r.reasons
+        assert r.cycles_to_stop == cycles, r.end_reason
+        assert r.fault_cycle == case.at_cycle == fm.FAULT_CYCLE
+    if name == "tpdo1 burst below threshold":
+        assert r.counters["missing"] == [0, 2, 0]  # counted, held, tolerated
+    if name == "late tpdo1 (one)":
+        assert r.counters["missing"][1] == 1 and r.counters["duplicate"][1] == 1
+
+
+def test_sim_target_process_sigkilled_mid_run_is_a_feedback_loss_stop(tmp_path: Path) -> None:
+    (case,) = fm.select(["sim-target killed"])
+    r = fm.run_case(case, tmp_path)
+    assert r.ok, r.problems
+    assert r.counters["sim_target_returncode"] == -9  # it really was SIGKILLed
+    assert r.stop_flags & Reason.FEEDBACK_LOSS and r.stop_category == 0
+    assert 0 <= r.cycles_to_stop <= case.expect.max_cycles
+    _check_record(r, tmp_path)
+    assert "feedback_loss" in r.end_reason
+
+
+def test_hil_faults_command_writes_the_table(tmp_path: Path) -> None:
+    out = tmp_path / "m"
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil",
+            "faults",
+            "--out",
+            str(out),
+            "--only",
+            "baseline",
+            "--only",
+            "bus-off",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "bus-off" in p.stdout and "bus_error" in p.stdout
+    doc = json.loads((out / "faults.json").read_text())
+    assert doc["all_ok"] and [c["name"] for c in doc["cases"]] == ["baseline", "bus-off"]
+    off = doc["cases"][1]
+    assert off["samples_lost"] == 0 and off["cycles_to_stop"] == 0 and off["clean_exit"]
+    assert off["stop_category"] == 0 and "bus_error" in off["reasons"]
+    md = (out / "faults.md").read_text()
+    assert "| bus-off |" in md and "All 2 cases as expected." in md
+    bad = subprocess.run(
+        [sys.executable, "-m", "hil", "faults", "--out", str(out), "--only", "stuck drvie"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "did you mean 'stuck drive'?" in bad.stderr
+
+
+# --------------------------------------------------------------------------- missing reactions
+def _cfg(channel: str, **sections):
+    base = {
+        "loop": {"mode": "lockstep", "settle_s": 0.3, "hold_s": 0.1},
+        "can": {"interface": "virtual", "channel": channel},
+        "trajectory": {"cycles": 1},
+        "telemetry": {"enabled": False},
+    }
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return rigconfig.build(base)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hil/loop.py: after a category 0 stop the DISABLE phase waits up to 10 x disable_timeout_s "
+    "for drives that cannot answer, and in lockstep every such cycle waits lockstep_timeout_s: with "
+    "the defaults a lockstep run whose emulator died takes 2000 x 0.2 s = 400 s to end",
+)
+def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
+    """Fix expected: in DISABLE, once no drive has sent a fresh sample for feedback_loss_cycles
+    cycles, end the run (no one can confirm), with '; drives did not confirm disable' in the
+    end reason. Here lockstep_timeout_s is 0.05 s (a quarter of the default), disable_timeout_s
+    the default 0.2 s; the case is aborted as hung 2 s after the kill."""
+    case = fm.Case(
+        "dead target, default disable",
+        "the emulator dies at 900",
+        ("kill:at_cycle=900",),
+        overrides={"loop": {"lockstep_timeout_s": 0.05, "disable_timeout_s": 0.2}},
+        expect=fm.Expect(stop=True, reasons=int(Reason.FEEDBACK_LOSS), category=0, max_cycles=2),
+        hang_s=2.0,
+    )
+    r = fm.run_case(case, tmp_path)
+    assert r.ok, r.problems
+    assert "did not confirm" in r.end_reason
+
+
+class _SlowGC:
+    """hil.rt's view of the gc module with a start-up collection of 150 ms (this VM measured
+    ~60 ms in the small `hil faults` process; a long-lived process with a larger heap takes
+    longer)."""
+
+    def __init__(self):
+        import gc
+
+        self._gc = gc
+
+    def collect(self, *a):
+        time.sleep(0.15)
+        return self._gc.collect(*a)
+
+    def __getattr__(self, name):
+        return getattr(self._gc, name)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hil/rig.py arms the heartbeat consumer (supervisor.arm) before `gc_paused()` runs its "
+    "full collection; with the emulator in this process (lockstep pumped, or a thread starved by "
+    "the GIL) no heartbeat can come meanwhile, so a collection longer than the consumer time is "
+    "a false HEARTBEAT_LOSS in the first cycle",
+)
+def test_startup_collection_is_not_a_heartbeat_loss(vchannel: str, tmp_path: Path, monkeypatch) -> None:
+    """Fix expected: arm the heartbeat consumer after the collection, e.g. inside
+    `with gc_paused():` just before `loop.run()` (or from the loop's first cycle)."""
+    import hil.rt
+
+    monkeypatch.setattr(hil.rt, "gc", _SlowGC())
+    cfg = _cfg(vchannel, drives={"heartbeat_ms": 20, "heartbeat_timeout_ms": 100.0})
+    out = rig.run_rig(cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False)
+    assert out.result.exit_code == EXIT_OK, out.result.end_reason
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="sim_target/emulator.py: DeltaEmulator does not install options.faults (only sim-target's "
+    "CLI and hil faults do), so [emulator.faults] of an embedded `hil run` is silently ignored",
+)
+def test_embedded_emulator_applies_the_faults_of_its_config(vchannel: str, tmp_path: Path) -> None:
+    """Fix expected: at the end of DeltaEmulator.__init__, `sim_target.faults.install(self)`
+    (idempotent: sim-target's CLI then only sets its on_kill)."""
+    cfg = _cfg(vchannel, emulator={"faults": {"inject": ["glitch:node=1,rad=0.05,at_cycle=901"]}})
+    out = rig.run_rig(cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False)
+    assert out.result.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK, out.result.end_reason
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hil/safety.py check_feedback skips the plausibility check of the first fresh sample "
+    "after a missing one (prev_ok is False): a glitch there is used by the controller for a cycle "
+    "and the stop comes one cycle later, blaming the good sample that follows",
+)
+def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: Path) -> None:
+    """Fix expected: keep the last fresh sample and the cycles since it (n); after a gap predict
+    q_prev + n dt (qd_prev + qd) / 2 and allow n x max_sample_jump_rad, instead of no check."""
+    case = fm.Case(
+        "glitch after a loss",
+        "TPDO1 of node 1 lost at 900, its sample of 901 off by 0.05 rad",
+        ("loss:node=1,dir=tx,frames=tpdo1,at_cycle=900,for_cycles=1", "glitch:node=1,rad=0.05,at_cycle=901"),
+        expect=fm.Expect(stop=True, reasons=int(Reason.IMPLAUSIBLE_FEEDBACK), category=0),
+    )
+    r = fm.run_case(case, tmp_path)
+    assert r.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK
+    assert r.stop_cycle == 901, f"stopped at {r.stop_cycle}: {r.end_reason}"
