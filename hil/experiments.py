@@ -314,8 +314,15 @@ def _execute(
     else:
         import multiprocessing as mp
 
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        ctx = mp.get_context(method)
+        # forkserver, not fork: a process with threads (Zenoh, python-can notifiers, a test
+        # runner's leftovers) can fork a worker while one of its locks is held, and that
+        # worker then blocks forever (seen: the interpreter hung at exit joining it). The
+        # server is a fresh interpreter that loads the numba kernels once (preload).
+        if "forkserver" in mp.get_all_start_methods():
+            ctx = mp.get_context("forkserver")
+            ctx.set_forkserver_preload(["hil.sim", "hil.experiments"])
+        else:
+            ctx = mp.get_context("spawn")
         # Longest runs first (low accelerations last longer) so the two cores finish together.
         order = sorted(items, key=lambda it: it[1].accel_g)
         with ctx.Pool(workers, initializer=_worker_init, initargs=(opts,)) as pool:
