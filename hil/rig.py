@@ -238,6 +238,7 @@ def run_rig(
     on_target: Callable[[Any], None] | None = None,
     controller: controllers.Controller | None = None,
     wait_for_subscriber_s: float = 0.0,
+    can_log: str | Path | None = None,
 ) -> RunOutcome:
     """One complete run. Raises RigError (nothing moved) or returns the outcome; the run
     record is finalized whatever happens once the loop has started. `on_target` gets the
@@ -266,6 +267,14 @@ def run_rig(
         bus = open_bus(cfg.can)
     except DriverError as exc:
         raise RigError(f"cannot open the CAN bus: {exc}") from exc
+    if can_log is not None:
+        from drivers.canlog import LoggedBus, open_logger
+
+        try:
+            bus = LoggedBus(bus, open_logger(can_log))
+        except DriverError as exc:
+            bus.shutdown()
+            raise RigError(str(exc), 2) from exc
     try:
         with target_running(cfg, log) as target:
             if on_target is not None:

@@ -20,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", help="file stem of the run record")
     p.add_argument("--controller", choices=("rise", "tvf_rise", "pd"), help="override controller.kind")
     p.add_argument("--cycles", type=int, help="override trajectory.cycles")
+    p.add_argument("--can-log", help="log every CAN frame of the master (.log candump, .asc, .blf, ...)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
 
 
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     try:
-        outcome = rig.run_rig(cfg, out_dir=args.out, run_id=args.run_id)
+        outcome = rig.run_rig(cfg, out_dir=args.out, run_id=args.run_id, can_log=args.can_log)
     except rig.RigError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return exc.exit_code

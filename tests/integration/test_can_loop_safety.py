@@ -205,3 +205,24 @@ def test_trajectory_beyond_the_torque_limit_is_refused_before_anything_moves(vch
     with pytest.raises(rig.RigError, match="torque limit"):
         rig.run_rig(cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False)
     assert not list(tmp_path.iterdir())  # no record: nothing started
+
+
+def test_master_can_log_holds_every_frame_of_the_run(vchannel, tmp_path):
+    import can
+
+    log = tmp_path / "master.blf"
+    out = rig.run_rig(
+        config(vchannel),
+        out_dir=tmp_path,
+        run_id="log",
+        log=lambda s: None,
+        install_signals=False,
+        can_log=log,
+    )
+    assert out.result.exit_code == EXIT_OK
+    frames = list(can.LogReader(log))
+    syncs = [f for f in frames if f.arbitration_id == obj.SYNC_COB_ID and not f.is_rx]
+    tpdo1 = [f for f in frames if f.arbitration_id in (0x181, 0x182, 0x183) and f.is_rx]
+    assert len(syncs) >= out.result.cycles  # one SYNC per cycle (+ the pose read before the loop)
+    assert len(tpdo1) >= 3 * (out.result.cycles - 10)
+    assert any(f.arbitration_id == 0x601 for f in frames)  # the SDO of bring-up is in it too
