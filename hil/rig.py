@@ -26,7 +26,6 @@ import numpy as np
 
 from hil import controllers, model, plan, trajectory
 from hil.loop import ControlLoop, RunResult
-from hil.record import CYCLE_DTYPE
 from hil.rigconfig import RigConfig
 
 
@@ -419,5 +418,3 @@ def _jsonable_config(cfg: RigConfig) -> dict:
         if f.name not in ("source", "text")
     }
 
-
-assert CYCLE_DTYPE.names  # the record schema this module fills

@@ -13,7 +13,6 @@ from typing import Any
 import numpy as np
 
 from hil import io as hio
-from hil.safety import Reason
 
 # Statuswords reported (CiA 402 codings): switch on disabled ... operation enabled, fault.
 _SW_DISABLED, _SW_READY, _SW_ON, _SW_ENABLED, _SW_QUICK_STOP = 0x0250, 0x0231, 0x0233, 0x0237, 0x0217
@@ -116,4 +115,3 @@ class SimIO:
 
 
 _NO_EVENTS: list = []
-DRIVE_FAULT = Reason.DRIVE_FAULT
