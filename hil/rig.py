@@ -417,4 +417,3 @@ def _jsonable_config(cfg: RigConfig) -> dict:
         for f in dataclasses.fields(cfg)
         if f.name not in ("source", "text")
     }
-
