@@ -20,7 +20,13 @@ def test_shipped_rig_config_is_valid(path):
 
 def test_all_expected_configs_are_shipped():
     names = {p.name for p in RIG_CONFIGS}
-    assert {"demo.toml", "embedded.toml", "lockstep-virtual.toml", "vcan.toml", "real-drives.example.toml"} <= names
+    assert {
+        "demo.toml",
+        "embedded.toml",
+        "lockstep-virtual.toml",
+        "vcan.toml",
+        "real-drives.example.toml",
+    } <= names
 
 
 def test_unknown_key_in_a_config_names_the_key(tmp_path):
