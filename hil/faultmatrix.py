@@ -6,7 +6,7 @@ emulator in this process (pumped by the loop, so a case is deterministic); the f
 `sim_target.faults` specs installed as the emulator's frame tap, or master-side faults
 applied to the master's bus at a cycle (bus-off, the interface going away). One more case,
 `sim-target killed`, runs realtime across processes on udp_multicast (interface-local group)
-and SIGKILLs the emulator process mid-run.
+and SIGKILLs the emulator process at cycle 800.
 
 For each case: the reaction (stop category and reasons, end reason, exit code), the cycles
 and the wall time from the fault to the safe stop (the first cycle whose record carries a
@@ -261,7 +261,7 @@ CASES: tuple[Case, ...] = (
         "sim-target killed",
         "sim-target (its own process, udp_multicast, realtime) SIGKILLed mid-run",
         process=True,
-        at_cycle=1500,
+        at_cycle=800,
         expect=Expect(stop=True, reasons=L, category=0, max_cycles=PROCESS_LOSS_CYCLES + 3),
         note=f"realtime on a shared VM: feedback_loss_cycles = {PROCESS_LOSS_CYCLES} here (a few late "
         "samples in a row happen under load); the kill takes effect a cycle or two after the signal",

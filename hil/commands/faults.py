@@ -49,6 +49,12 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"--out {out}: cannot create it: {exc.strerror}") from None
 
+    # Each case's "telemetry off" warning and the SDO client's errors of the refused bring-up
+    # are expected here: the table says what happened.
+    import logging
+
+    logging.getLogger("hil.telemetry").setLevel(logging.ERROR)
+    logging.getLogger("canopen").setLevel(logging.CRITICAL)
     t0 = time.monotonic()
 
     def progress(r: fm.CaseResult) -> None:

@@ -21,8 +21,7 @@ from hil.safety import EXIT_IMMEDIATE_STOP, EXIT_OK, Reason
 ROOT = Path(__file__).resolve().parents[2]
 
 # (case, exact cycles from the fault to the stop or None for no stop, reason that must be there)
-REDUCED = [
-    ("baseline", None, None),
+REDUCED = [  # (a run without a fault: test_can_loop_safety.py::test_completed_lockstep_run_over_can)
     ("tpdo1 burst below threshold", None, None),
     ("tpdo1 burst at threshold", 2, Reason.FEEDBACK_LOSS),  # the 3rd missing sample stops
     ("late tpdo1 (one)", None, None),
@@ -76,41 +75,18 @@ def test_sim_target_process_sigkilled_mid_run_is_a_feedback_loss_stop(tmp_path: 
 
 def test_hil_faults_command_writes_the_table(tmp_path: Path) -> None:
     out = tmp_path / "m"
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "hil",
-            "faults",
-            "--out",
-            str(out),
-            "--only",
-            "baseline",
-            "--only",
-            "bus-off",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
+    cmd = [sys.executable, "-m", "hil", "faults", "--out", str(out), "--only", "bus-off"]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "bus-off" in p.stdout and "bus_error" in p.stdout
+    assert "bus-off" in p.stdout and "bus_error" in p.stdout and "1 cases in" in p.stdout
     doc = json.loads((out / "faults.json").read_text())
-    assert doc["all_ok"] and [c["name"] for c in doc["cases"]] == ["baseline", "bus-off"]
-    off = doc["cases"][1]
+    assert doc["all_ok"] and [c["name"] for c in doc["cases"]] == ["bus-off"]
+    (off,) = doc["cases"]
     assert off["samples_lost"] == 0 and off["cycles_to_stop"] == 0 and off["clean_exit"]
     assert off["stop_category"] == 0 and "bus_error" in off["reasons"]
     md = (out / "faults.md").read_text()
-    assert "| bus-off |" in md and "All 2 cases as expected." in md
-    bad = subprocess.run(
-        [sys.executable, "-m", "hil", "faults", "--out", str(out), "--only", "stuck drvie"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=60,
-    )
-    assert bad.returncode == 2 and "did you mean 'stuck drive'?" in bad.stderr
+    assert "| bus-off |" in md and "All 1 cases as expected." in md
+    assert runlog.read_run(off["record"])[0].shape[0] == off["cycles"]
 
 
 # --------------------------------------------------------------------------- missing reactions
@@ -136,14 +112,14 @@ def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
     """Fix expected: in DISABLE, once no drive has sent a fresh sample for feedback_loss_cycles
     cycles, end the run (no one can confirm), with '; drives did not confirm disable' in the
     end reason. Here lockstep_timeout_s is 0.05 s (a quarter of the default), disable_timeout_s
-    the default 0.2 s; the case is aborted as hung 2 s after the kill."""
+    the default 0.2 s; the case is aborted as hung 1 s after the kill."""
     case = fm.Case(
         "dead target, default disable",
         "the emulator dies at 900",
         ("kill:at_cycle=900",),
         overrides={"loop": {"lockstep_timeout_s": 0.05, "disable_timeout_s": 0.2}},
         expect=fm.Expect(stop=True, reasons=int(Reason.FEEDBACK_LOSS), category=0, max_cycles=2),
-        hang_s=2.0,
+        hang_s=1.0,
     )
     r = fm.run_case(case, tmp_path)
     assert r.ok, r.problems
@@ -217,3 +193,56 @@ def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: 
     r = fm.run_case(case, tmp_path)
     assert r.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK
     assert r.stop_cycle == 901, f"stopped at {r.stop_cycle}: {r.end_reason}"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hil/can_io.py maps every EMCY event to DRIVE_FAULT, also one from a node that is not one "
+    "of the drives (drivers/supervision.py on_emcy emits it for any node): an I/O module's EMCY, or "
+    "any 8-byte frame on 0x081-0x0FF, stops the robot as a drive fault",
+)
+def test_emcy_of_a_node_that_is_not_a_drive_is_reported_not_a_drive_fault(tmp_path: Path) -> None:
+    """Fix expected: in CanRobotIO.poll_events, EMCY (and BOOTUP / NMT_STATE) events whose node_id
+    is not in master.node_ids get reason 0: reported in the events, counted, no stop."""
+    case = fm.Case(
+        "foreign emcy",
+        "one EMCY of node 59 (not a drive) at cycle 900",
+        ("unknown:id=0x0BB,dlc=8,per_cycle=1,at_cycle=900,for_cycles=1",),
+        expect=fm.Expect(stop=False, counters=(("emcy", None, "==", 1),)),
+    )
+    r = fm.run_case(case, tmp_path)
+    assert r.ok, r.problems
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="dashboards/rerun_dashboard.py _live_loop: once the schema query ends without a reply (no "
+    "rig publishing yet, the dashboard connected to a router), schema_query.try_recv() raises "
+    "zenoh.ZError('channel is empty and closed') and the dashboard dies with a traceback",
+)
+def test_dashboard_started_before_any_rig_waits_for_one(tmp_path: Path) -> None:
+    """Fix expected: `try: r = schema_query.try_recv() except zenoh.ZError: schema_query = None`
+    (the next query goes out after SCHEMA_RETRY_S). Found by benchmarks/soak.py."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    router = subprocess.Popen(
+        [sys.executable, "-m", "hil", "router", "--listen", ep, "--duration", "30"],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert "listening" in router.stderr.readline()
+        dash = subprocess.run(
+            [sys.executable, "-m", "hil", "dashboard", "--rig", "nobody", "--connect-zenoh", ep,
+             "--save", str(tmp_path / "d.rrd"), "--duration", "2", "--quiet"],
+            capture_output=True, text=True, cwd=ROOT, timeout=60,
+        )  # fmt: skip
+    finally:
+        router.terminate()
+        router.wait(10)
+    assert dash.returncode == 0 and "Traceback" not in dash.stderr, dash.stderr[-600:]

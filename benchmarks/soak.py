@@ -1,0 +1,368 @@
+"""Soak: realtime control across processes, telemetry and dashboard on, runs back to back for
+N minutes; reports memory growth, missed deadlines and dropped telemetry. Not part of CI.
+
+    python benchmarks/soak.py [--minutes 10] [--run-cycles 10] [--out DIR] [--keep-runs]
+
+Processes (all on loopback): this monitor; `hil router` (Zenoh, tcp/127.0.0.1); `hil dashboard
+--save soak.rrd` (a client of the router); and the control process (this script with --child),
+which does `hil.rig.run_rig` again and again with `rig.target = "sim-target"` (a new emulator
+process per run, udp_multicast on the interface-local group, its own port), realtime 1 kHz,
+telemetry as a client of the router (relay process). The first run of the control process is
+the baseline: the same run with telemetry off. Each run's record is read back (every cycle
+must be there) and then deleted unless --keep-runs.
+
+Measured: RSS (VmRSS) of the control process at the end of every run and of the dashboard every
+`--sample-s` (growth: least-squares slope after the first runs / first minute, in MB per hour);
+missed deadlines and lateness per run (from the record); telemetry rows sent by the runs,
+rows the dashboard received, gaps it saw (lost rows), failed puts and relay slots lost. The
+last line is one JSON object; ratios are soak / baseline of the same session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"  # interface-local: never leaves the host
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def slope_per_hour(ts: list[float], ys: list[float]) -> float | None:
+    """Least-squares slope of y(t), per hour (t in seconds)."""
+    if len(ts) < 3:
+        return None
+    mt, my = statistics.fmean(ts), statistics.fmean(ys)
+    den = sum((t - mt) ** 2 for t in ts)
+    if den == 0:
+        return None
+    return 3600.0 * sum((t - mt) * (y - my) for t, y in zip(ts, ys, strict=True)) / den
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------- child
+def child(args: argparse.Namespace) -> int:
+    """The control process: run after run until the time is up; one JSON line per run."""
+    from hil import rig, rigconfig, runlog
+
+    end = time.monotonic() + args.minutes * 60.0
+
+    def table(telemetry: bool) -> dict:
+        return {
+            "rig": {"name": "soak", "target": "sim-target"},
+            "loop": {"mode": "realtime"},
+            "can": {"interface": "udp_multicast", "channel": GROUP, "extra": {"port": args.can_port}},
+            "drives": {"layout": "shared_torque"},
+            # shared VMs stall processes for milliseconds: the demo's drive SYNC watchdog
+            "emulator": {"drive": {"sync_timeout_cycles": 50}},
+            "trajectory": {"cycles": args.run_cycles},
+            "telemetry": {"enabled": telemetry, "mode": "client", "connect": [args.router], "listen": []},
+            "record": {"out_dir": str(Path(args.out) / "runs")},
+        }
+
+    i = 0
+    while True:
+        baseline = i == 0
+        if not baseline and time.monotonic() >= end:
+            break
+        cfg = rigconfig.build(table(telemetry=not baseline), source="soak")
+        t0 = time.monotonic()
+        line: dict = {"run": i, "phase": "baseline" if baseline else "soak"}
+
+        def log(text: str, i: int = i) -> None:
+            # the monitor starts the dashboard once the rig's schema queryable exists (a
+            # dashboard that starts earlier dies on its schema query: see the report)
+            if text.startswith("telemetry: on"):
+                print(json.dumps({"event": "telemetry-on", "run": i}), flush=True)
+
+        try:
+            out = rig.run_rig(
+                cfg,
+                run_id=f"soak-{i:04d}",
+                log=log,
+                install_signals=False,
+                wait_for_subscriber_s=15.0 if i == 1 else 0.0,
+            )
+        except rig.RigError as exc:
+            line.update(error=str(exc), wall_s=round(time.monotonic() - t0, 2))
+            print(json.dumps(line), flush=True)
+            i += 1
+            continue
+        r, s, tel = out.result, out.summary, out.telemetry
+        records, meta = runlog.read_run(out.record_path)
+        t = s.get("timing", {})
+        relay = tel.get("relay_process") or {}
+        line.update(
+            exit_code=r.exit_code,
+            end_reason=r.end_reason[:160],
+            cycles=r.cycles,
+            rows=len(records),
+            samples_lost=r.cycles - len(records),
+            record_says_why=meta.get("end_reason") == r.end_reason,
+            missed=t.get("missed"),
+            missed_pct=t.get("missed_pct"),
+            lateness_p99_us=(t.get("lateness_s") or {}).get("p99_us"),
+            lateness_max_us=(t.get("lateness_s") or {}).get("max_us"),
+            compute_p99_us=(t.get("compute_s") or {}).get("p99_us"),
+            rows_sent=tel.get("rows_sent"),
+            batches_sent=tel.get("batches_sent"),
+            failed_puts=(tel.get("failed_puts") or 0) + (relay.get("failed_puts") or 0),
+            rows_skipped=tel.get("rows_skipped"),
+            slots_lost=relay.get("slots_lost"),
+            rt_warnings=len(out.rt_warnings),
+            rss_mb=rss_mb(os.getpid()),
+            wall_s=round(time.monotonic() - t0, 2),
+        )
+        print(json.dumps(line), flush=True)
+        if not args.keep_runs:
+            with contextlib.suppress(OSError):
+                Path(out.record_path).unlink()
+        i += 1
+    return 0
+
+
+# ------------------------------------------------------------------------------- monitor
+def _spawn(cmd: list[str], **kw) -> subprocess.Popen:
+    return subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, text=True, **kw)
+
+
+def _wait_line(stream, needle: str, timeout: float) -> str:
+    deadline = time.monotonic() + timeout
+    buf = ""
+    while time.monotonic() < deadline:
+        line = stream.readline()
+        if not line:
+            time.sleep(0.05)
+            continue
+        buf += line
+        if needle in line:
+            return buf
+    raise RuntimeError(f"no {needle!r} within {timeout} s: {buf[-500:]}")
+
+
+def monitor(args: argparse.Namespace) -> int:
+    out = Path(args.out or tempfile.mkdtemp(prefix="hil-soak-"))
+    out.mkdir(parents=True, exist_ok=True)
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    can_port = random.Random(os.getpid() ^ time.monotonic_ns()).randrange(42000, 60000)
+    py = sys.executable
+    procs: list[subprocess.Popen] = []
+    samples: dict[str, list[tuple[float, float]]] = {"control": [], "dashboard": [], "router": []}
+    runs: list[dict] = []
+    try:
+        router = _spawn([py, "-m", "hil", "router", "--listen", router_ep], stderr=subprocess.PIPE)
+        procs.append(router)
+        _wait_line(router.stderr, "listening", 30)
+        rrd = out / "soak.rrd"
+        dash_box: list[subprocess.Popen] = []
+
+        def start_dashboard() -> None:
+            cmd = [py, "-m", "hil", "dashboard", "--rig", "soak", "--connect-zenoh", router_ep]
+            d = _spawn([*cmd, "--save", str(rrd), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            procs.append(d)
+            dash_box.append(d)
+
+        ctl = _spawn(
+            [
+                py, __file__, "--child", "--minutes", str(args.minutes), "--run-cycles", str(args.run_cycles),
+                "--out", str(out), "--router", router_ep, "--can-port", str(can_port),
+            ]
+            + (["--keep-runs"] if args.keep_runs else []),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )  # fmt: skip
+        procs.append(ctl)
+        print(
+            f"soak: {args.minutes:g} min, router {router_ep}, udp port {can_port}, files in {out}",
+            file=sys.stderr,
+        )
+
+        def read_runs() -> None:
+            for line in ctl.stdout:
+                line = line.strip()
+                if line.startswith("{"):
+                    d = json.loads(line)
+                    if d.get("event") == "telemetry-on":
+                        if not dash_box:
+                            start_dashboard()
+                        continue
+                    runs.append(d)
+                    print(
+                        f"  run {d['run']} ({d['phase']}): exit {d.get('exit_code')}, "
+                        f"cycles {d.get('cycles')}, missed {d.get('missed')}, "
+                        f"late p99 {d.get('lateness_p99_us') or 0:.0f} us, "
+                        f"rss {d.get('rss_mb') or 0:.0f} MB, "
+                        f"{d.get('end_reason', d.get('error'))[:70]}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+
+        reader = threading.Thread(target=read_runs, daemon=True)
+        reader.start()
+        t0 = time.monotonic()
+        while ctl.poll() is None:
+            t = time.monotonic() - t0
+            watched = [("control", ctl), ("router", router)] + [("dashboard", d) for d in dash_box[:1]]
+            for name, p in watched:
+                v = rss_mb(p.pid)
+                if v is not None:
+                    samples[name].append((t, v))
+            time.sleep(args.sample_s)
+        wall = time.monotonic() - t0
+        reader.join(5)
+        ctl_err = ctl.stderr.read()
+        time.sleep(1.0)  # the last batches reach the dashboard
+        dash_summary, dash_err, dash_rc = {}, "", None
+        if dash_box:
+            dash = dash_box[0]
+            dash_alive = dash.poll() is None
+            if dash_alive:
+                dash.send_signal(signal.SIGINT)
+            dash_out, dash_err = dash.communicate(timeout=60)
+            dash_rc = dash.returncode
+            dash_summary = next(
+                (json.loads(x) for x in reversed(dash_out.splitlines()) if x.startswith("{")), {}
+            )
+            dash_summary["alive_at_end"] = dash_alive
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+
+    base = [r for r in runs if r["phase"] == "baseline" and "cycles" in r]
+    soak = [r for r in runs if r["phase"] == "soak" and "cycles" in r]
+    errors = [r for r in runs if "error" in r]
+    cycles = sum(r["cycles"] for r in soak)
+    missed = sum(r["missed"] or 0 for r in soak)
+
+    def stats_of(rs: list[dict], key: str) -> float | None:
+        vals = [r[key] for r in rs if r.get(key) is not None]
+        return statistics.median(vals) if vals else None
+
+    # growth: control process from its own end-of-run RSS (same phase of every run), after
+    # two warm-up runs; dashboard from the samples after its first minute
+    ctl_pts = [(r["run"], r["rss_mb"]) for r in soak if r.get("rss_mb")]
+    ctl_t = [sum(x["wall_s"] for x in runs if x["run"] <= i) for i, _ in ctl_pts]
+    warm = 2 if len(ctl_pts) > 4 else 0
+    dash_pts = [(t, v) for t, v in samples["dashboard"] if t >= min(60.0, wall / 3)]
+
+    def mem(pts_t: list[float], pts_v: list[float]) -> dict:
+        if not pts_v:
+            return {}
+        return {
+            "first_mb": round(pts_v[0], 1),
+            "last_mb": round(pts_v[-1], 1),
+            "max_mb": round(max(pts_v), 1),
+            "growth_mb": round(pts_v[-1] - pts_v[0], 1),
+            "slope_mb_per_h": None if (s := slope_per_hour(pts_t, pts_v)) is None else round(s, 1),
+        }
+
+    rows_sent = sum(r.get("rows_sent") or 0 for r in soak)
+    rows_got = dash_summary.get("rows")
+    result = {
+        "benchmark": "soak",
+        "minutes_requested": args.minutes,
+        "wall_s": round(wall, 1),
+        "runs": len(soak),
+        "run_errors": [e["error"][:200] for e in errors],
+        "exit_codes": {
+            str(c): sum(1 for r in soak if r["exit_code"] == c)
+            for c in sorted({r["exit_code"] for r in soak})
+        },
+        "end_reasons_not_completed": [r["end_reason"] for r in soak if r["exit_code"] != 0][:10],
+        "cycles": cycles,
+        "samples_lost_in_records": sum(r["samples_lost"] for r in soak + base),
+        "missed_deadlines": missed,
+        "missed_pct": round(100.0 * missed / cycles, 4) if cycles else None,
+        "lateness_p99_us_median_of_runs": stats_of(soak, "lateness_p99_us"),
+        "lateness_max_us_max_of_runs": max((r["lateness_max_us"] or 0 for r in soak), default=None),
+        "compute_p99_us_median_of_runs": stats_of(soak, "compute_p99_us"),
+        "baseline_telemetry_off": {
+            "missed_pct": stats_of(base, "missed_pct"),
+            "lateness_p99_us": stats_of(base, "lateness_p99_us"),
+            "exit_code": base[0]["exit_code"] if base else None,
+        },
+        "control_rss": mem(ctl_t[warm:], [v for _, v in ctl_pts][warm:])
+        | {"per_run_mb": [round(v, 1) for _, v in ctl_pts]},
+        "dashboard_rss": mem([t for t, _ in dash_pts], [v for _, v in dash_pts]),
+        "router_rss": mem([t for t, _ in samples["router"]], [v for _, v in samples["router"]]),
+        "telemetry": {
+            "rows_sent": rows_sent,
+            "rows_received_by_dashboard": rows_got,
+            "rows_not_received": None if rows_got is None else rows_sent - rows_got,
+            "dashboard_lost_rows": dash_summary.get("lost_rows"),
+            "dashboard_lost_batches": dash_summary.get("lost_batches"),
+            "dashboard_restarts": dash_summary.get("restarts"),
+            "failed_puts": sum(r.get("failed_puts") or 0 for r in soak),
+            "relay_slots_lost": sum(r.get("slots_lost") or 0 for r in soak),
+            "rows_skipped": sum(r.get("rows_skipped") or 0 for r in soak),
+        },
+        "ratios_soak_over_baseline": {},
+        "files": str(out),
+        "control_stderr_tail": ctl_err[-400:] if ctl.returncode else "",
+        "dashboard_alive_at_end": dash_summary.get("alive_at_end"),
+        "dashboard_stderr_tail": (dash_err or "")[-400:] if dash_rc else "",
+    }
+    b = result["baseline_telemetry_off"]
+    for key, soak_v, base_v in (
+        ("lateness_p99", result["lateness_p99_us_median_of_runs"], b["lateness_p99_us"]),
+        ("missed_pct", result["missed_pct"], b["missed_pct"]),
+    ):
+        if soak_v is not None and base_v:
+            result["ratios_soak_over_baseline"][key] = round(soak_v / base_v, 2)
+    print(json.dumps(result))
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--minutes", type=float, default=10.0, help="how long to run (default 10)")
+    p.add_argument("--run-cycles", type=int, default=10, help="pick-and-place cycles per run (default 10)")
+    p.add_argument("--out", help="folder for the recording and run records (default: a temp folder)")
+    p.add_argument("--keep-runs", action="store_true", help="keep every run record")
+    p.add_argument("--sample-s", type=float, default=1.0, help="RSS sampling period (default 1 s)")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--router", help=argparse.SUPPRESS)
+    p.add_argument("--can-port", type=int, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if not 0 < args.minutes <= 24 * 60:
+        p.error(f"--minutes {args.minutes}: give 0 < minutes <= 1440")
+    if not 1 <= args.run_cycles <= 1000:
+        p.error(f"--run-cycles {args.run_cycles}: give 1..1000")
+    return child(args) if args.child else monitor(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
