@@ -13,7 +13,12 @@ SYNC watchdog 50 periods. Telemetry is off unless --telemetry (its cost is measu
 bench_telemetry_impact.py).
 
 `--rounds` blocks of the loop alternate with blocks of cyclictest of the same length, so a
-change of the machine's load (other users share it) hits both alike. `--seconds` is the total
+change of the machine's load (other users share it) hits both alike. A run that the safety
+supervisor stops early (on this VM: a stall of the machine starves the emulator for >= 3
+cycles, feedback loss) is followed by another until the block holds its cycles; the stops
+are counted and reported (stops per minute of loop), the supervisor's defaults unchanged.
+Other users' SCHED_FIFO processes seen during each block (a watcher process samples /proc)
+are reported with it. `--seconds` is the total
 time of the loop (and of cyclictest). Figures come from the run records read back with
 `hil.runlog.read_run`, over every cycle of each run (enable, approach, track, hold, ramp,
 disable: all of them are realtime cycles): lateness median/p99/p99.9/max, missed deadlines,
@@ -65,6 +70,8 @@ PERIOD_S = 1e-3
 # enable + approach (the emulator starts at the trajectory's start) + settle + hold + ramp +
 # disable of a run, measured: ~1.6 s besides the trajectory itself
 RUN_OVERHEAD_S = 1.6
+MIN_RUN_S = 3.0  # one pick-and-place cycle and the fixed phases
+MAX_RUNS_PER_BLOCK = 12
 TARGETS = {"lateness_p99_us": 100.0, "ratio_p99": 2.0, "missed_pct": 0.1, "compute_p99_us": 200.0}
 
 
@@ -232,6 +239,26 @@ def _watch_main(root_pid: int, path: str, interval_s: float) -> int:
             f.flush()
             time.sleep(interval_s)
     return 0
+
+
+def wait_quiet(seconds: float, quiet_for_s: float = 3.0) -> dict[str, Any]:
+    """Wait (up to `seconds`) until no other user's realtime process has been seen for
+    `quiet_for_s`; returns how long it waited and whether it got there. The block that
+    follows still reports what it met."""
+    t0 = time.monotonic()
+    calm_since = None
+    while True:
+        busy = foreign_rt_tasks(os.getpid())
+        now = time.monotonic()
+        if busy:
+            calm_since = None
+        elif calm_since is None:
+            calm_since = now
+        if calm_since is not None and now - calm_since >= quiet_for_s:
+            return {"waited_s": round(now - t0, 1), "quiet": True}
+        if now - t0 >= seconds:
+            return {"waited_s": round(now - t0, 1), "quiet": False}
+        time.sleep(0.5)
 
 
 def load_text() -> str:
@@ -551,12 +578,22 @@ def profile_run(seconds: float, out_dir: Path) -> dict[str, Any]:
         t.install(loop)
         holder["t"] = t
 
-    try:
-        rec, _meta, outcome = run_block(table, out_dir, f"profile-{os.getpid()}", on_loop=on_loop)
-    finally:
-        if "t" in holder:
-            holder["t"].restore()
-    res = breakdown(holder["t"], rec)
+    # one run, repeated (up to 3 times) while a stall stops it before half its cycles
+    best = None
+    for attempt in range(3):
+        try:
+            rec, _meta, outcome = run_block(
+                table, out_dir, f"profile{attempt}-{os.getpid()}", on_loop=on_loop
+            )
+        finally:
+            if "t" in holder:
+                holder["t"].restore()
+        if best is None or len(rec) > len(best[0]):
+            best = (rec, outcome, holder["t"])
+        if len(rec) >= 0.5 * seconds / PERIOD_S:
+            break
+    rec, outcome, timer = best
+    res = breakdown(timer, rec)
     res["end_reason"] = outcome.result.end_reason
     res["timing_of_the_profiled_run"] = record_stats(rec)
     return res
@@ -597,6 +634,12 @@ def main() -> int:
     ap.add_argument("--profile-seconds", type=float, default=10.0)
     ap.add_argument("--telemetry", action="store_true", help="telemetry on (relay process, no subscriber)")
     ap.add_argument("--no-cyclictest", action="store_true")
+    ap.add_argument(
+        "--wait-quiet",
+        type=float,
+        default=60.0,
+        help="before each block wait up to this long [s] for other users' realtime processes to end",
+    )
     ap.add_argument("--out", help="folder of the run records (default: a temporary folder)")
     args = ap.parse_args()
     if not args.seconds > 0 or args.rounds < 1 or not 1 <= args.priority <= 99:
@@ -623,28 +666,48 @@ def main() -> int:
     watch = RtWatch()
     rounds, recs, ct_parts, rt_warn, ends = [], [], [], [], []
     for r in range(args.rounds):
+        if args.wait_quiet > 0:
+            q = wait_quiet(args.wait_quiet)
+            if not q["quiet"]:
+                print(f"         (other users' realtime processes still running after {q['waited_s']} s)")
         t0 = time.monotonic()
-        rec, _meta, outcome = run_block(
-            rig_table(block_s, priority=args.priority, telemetry=tel), out_dir, f"round{r}-{os.getpid()}"
-        )
+        # A run that the supervisor stops early (a stall of this machine starves the emulator
+        # for >= 3 cycles: feedback loss) is followed by another until the block holds its
+        # cycles: the defaults of the safety supervisor stay as they are, and the stops are
+        # counted (a figure of their own).
+        block_recs, block_ends, n = [], [], 0
+        while n < block_s / PERIOD_S and len(block_ends) < MAX_RUNS_PER_BLOCK:
+            left_s = max(MIN_RUN_S, block_s - n * PERIOD_S)
+            rec, _meta, outcome = run_block(
+                rig_table(left_s, priority=args.priority, telemetry=tel),
+                out_dir,
+                f"round{r}-{len(block_ends)}-{os.getpid()}",
+            )
+            block_recs.append(rec)
+            block_ends.append(outcome.result.end_reason)
+            n += len(rec)
+            rt_warn = outcome.rt_warnings
+        rec = np.concatenate(block_recs)
         st = record_stats(rec)
         st["foreign_rt"] = watch.seen(t0, time.monotonic())
-        st["end_reason"] = outcome.result.end_reason
-        st["exit_code"] = outcome.result.exit_code
-        st["rmse_x_mm"] = outcome.summary.get("rmse_x_mm")
-        st["missing_tpdos"] = outcome.result.counters.get("missing")
+        st["runs"] = len(block_ends)
+        st["end_reasons"] = block_ends
+        st["stops"] = sum(e != "completed" for e in block_ends)
         rounds.append(st)
         recs.append(rec)
-        rt_warn = outcome.rt_warnings
-        ends.append(outcome.result.end_reason)
+        ends.extend(block_ends)
         la, cp = st["lateness"], st["compute"]
         print(
             f"round {r + 1}: loop       lateness median {la['median_us']:6.1f} p99 {la['p99_us']:7.1f} "
             f"p99.9 {la['p999_us']:7.1f} max {la['max_us']:8.1f} us; missed {st['missed']} "
             f"({st['missed_pct']:.3f} %); compute p99 {cp['p99_us']:.1f} us, read p99 "
-            f"{st['read']['p99_us']:.1f} us; {outcome.result.end_reason}",
+            f"{st['read']['p99_us']:.1f} us; {st['cycles']} cycles in {st['runs']} runs, "
+            f"{st['stops']} stopped early",
             flush=True,
         )
+        for e in block_ends:
+            if e != "completed":
+                print(f"         stop: {e}", flush=True)
         print_foreign(st["foreign_rt"])
         if ct_bin:
             t0 = time.monotonic()
@@ -681,7 +744,11 @@ def main() -> int:
             "read_p99_us": median_over(rounds, "read", "p99_us"),
         },
         "rounds_detail": rounds,
-        "all_completed": all(e == "completed" for e in ends),
+        "runs": len(ends),
+        "runs_stopped_early": sum(e != "completed" for e in ends),
+        "stops_per_minute_of_loop": 60.0
+        * sum(e != "completed" for e in ends)
+        / (pooled["cycles"] * PERIOD_S),
     }
     ratio = None
     if ct_parts:
@@ -738,6 +805,8 @@ def main() -> int:
     do_profile = args.profile == "on" or (args.profile == "auto" and not compute_ok)
     if do_profile:
         print(f"profiling one more run of {args.profile_seconds:.0f} s (compute window, call by call)")
+        if args.wait_quiet > 0:
+            wait_quiet(args.wait_quiet)
         t0 = time.monotonic()
         b = profile_run(args.profile_seconds, out_dir)
         b["foreign_rt"] = watch.seen(t0, time.monotonic())

@@ -7,7 +7,9 @@ lost.
 The rig is bench_loop_realtime.py's (realtime, sim-target as its own process on udp_multicast,
 interface-local group and a port of its own; TVF-RISE on the pick-and-place; the demo's
 layout). Runs alternate off, on, off, on, ... (`--runs` of each, `--seconds` of loop each),
-so that a change of the machine's load (other users share it) hits both alike.
+so that a change of the machine's load (other users share it) hits both alike. A rig run
+that the safety supervisor stops early (a stall of this VM starves the emulator) is followed
+by another of the same arm until the run holds its cycles; the stops are counted.
 
 "on" is what `hil demo` runs: telemetry enabled (Zenoh peer on 127.0.0.1 and a free port,
 published through the relay process, the default) and `hil dashboard --save FILE.rrd` in
@@ -39,10 +41,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_loop_realtime import (
+    MIN_RUN_S,
+    PERIOD_S,
     RtWatch,
     free_tcp_port,
     load_text,
@@ -51,6 +57,7 @@ from bench_loop_realtime import (
     record_stats,
     rig_table,
     run_block,
+    wait_quiet,
 )
 
 TICK = os.sysconf("SC_CLK_TCK")
@@ -132,11 +139,13 @@ def one_run(on: bool, seconds: float, out_dir: Path, run_id: str) -> tuple[dict[
     if on:
         wall = window["w1"] - window["w0"]
         st["loop_wall_s"] = round(wall, 3)
+        st["dashboard_cpu_s"] = window["dash1"] - window["dash0"] if "dash1" in window else None
+        st["relay_cpu_s"] = window["relay1"] - window["relay0"] if "relay1" in window else None
         st["dashboard_cpu_core"] = (
-            round((window["dash1"] - window["dash0"]) / wall, 4) if "dash1" in window else None
+            None if st["dashboard_cpu_s"] is None else round(st["dashboard_cpu_s"] / wall, 4)
         )
-        if "relay1" in window:
-            st["relay_cpu_core"] = round((window["relay1"] - window["relay0"]) / wall, 4)
+        if st["relay_cpu_s"] is not None:
+            st["relay_cpu_core"] = round(st["relay_cpu_s"] / wall, 4)
         relay = outcome.telemetry.get("relay_process") or {}
         st["relay"] = {k: relay.get(k) for k in ("rows_put", "failed_puts", "slots_lost")}
         st["dashboard"] = {k: dash_summary.get(k) for k in ("rows", "lost_rows", "lost_batches", "batches")}
@@ -145,6 +154,46 @@ def one_run(on: bool, seconds: float, out_dir: Path, run_id: str) -> tuple[dict[
         rows = dash_summary.get("rows")
         st["dashboard"]["cycles_not_logged"] = None if rows is None else len(rec) - rows
         st["rrd_bytes"] = rrd.stat().st_size if rrd.exists() else 0
+    return st, rec
+
+
+def filled_run(on: bool, seconds: float, out_dir: Path, run_id: str) -> tuple[dict[str, Any], Any]:
+    """`one_run`, followed by more while a stall of the machine stopped it early, until the
+    run holds `seconds` of cycles (at most 8 runs); the figures of the runs merged."""
+    parts = []
+    n = 0
+    while n < seconds / PERIOD_S and len(parts) < 8:
+        left = max(MIN_RUN_S, seconds - n * PERIOD_S)
+        st, rec = one_run(on, left, out_dir, f"{run_id}-{len(parts)}")
+        parts.append((st, rec))
+        n += len(rec)
+    rec = np.concatenate([r for _, r in parts])
+    st = record_stats(rec)
+    st["runs"] = len(parts)
+    st["end_reasons"] = [p["end_reason"] for p, _ in parts]
+    st["end_reason"] = (
+        "completed"
+        if all(e == "completed" for e in st["end_reasons"])
+        else (f"{sum(e != 'completed' for e in st['end_reasons'])} of {len(parts)} runs stopped early")
+    )
+    if on:
+        wall = sum(p["loop_wall_s"] for p, _ in parts)
+        cpu = [p["dashboard_cpu_s"] for p, _ in parts]
+        relay = [p["relay_cpu_s"] for p, _ in parts]
+        st["loop_wall_s"] = round(wall, 3)
+        st["dashboard_cpu_core"] = None if None in cpu else round(sum(cpu) / wall, 4)
+        st["relay_cpu_core"] = None if None in relay else round(sum(relay) / wall, 4)
+        d = [p["dashboard"] for p, _ in parts]
+
+        def total(key: str) -> int | None:
+            vals = [x.get(key) for x in d]
+            return None if None in vals else int(sum(vals))
+
+        st["dashboard"] = {
+            k: total(k) for k in ("rows", "lost_rows", "lost_batches", "batches", "cycles_not_logged")
+        }
+        st["relay"] = [p["relay"] for p, _ in parts]
+        st["rrd_bytes"] = sum(p["rrd_bytes"] for p, _ in parts)
     return st, rec
 
 
@@ -163,6 +212,8 @@ def arm_summary(runs: list[dict]) -> dict[str, Any]:
     return {
         "runs": len(runs),
         "completed": sum(r["end_reason"] == "completed" for r in runs),
+        "rig_runs": sum(r["runs"] for r in runs),
+        "rig_runs_stopped_early": sum(e != "completed" for r in runs for e in r["end_reasons"]),
         "lateness_median_us": med(runs, "lateness", "median_us"),
         "lateness_p99_us": med(runs, "lateness", "p99_us"),
         "lateness_p999_us": med(runs, "lateness", "p999_us"),
@@ -179,6 +230,12 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3, help="runs of each arm (alternating)")
     ap.add_argument("--seconds", type=float, default=12.0, help="loop time of each run [s]")
     ap.add_argument("--out", help="folder of the records and recordings (default: temporary)")
+    ap.add_argument(
+        "--wait-quiet",
+        type=float,
+        default=60.0,
+        help="before each run wait up to this long [s] for other users' realtime processes to end",
+    )
     args = ap.parse_args()
     if args.runs < 1 or not 4.0 <= args.seconds <= 600.0:
         ap.error("need --runs >= 1 and --seconds in 4..600")
@@ -192,8 +249,10 @@ def main() -> int:
     recs: dict[str, list] = {"off": [], "on": []}
     for i in range(args.runs):
         for name in ("off", "on"):
+            if args.wait_quiet > 0 and not wait_quiet(args.wait_quiet)["quiet"]:
+                print(f"         (other users' realtime processes still running after {args.wait_quiet} s)")
             t0 = time.monotonic()
-            st, rec = one_run(name == "on", args.seconds, out_dir, f"{name}{i}-{os.getpid()}")
+            st, rec = filled_run(name == "on", args.seconds, out_dir, f"{name}{i}-{os.getpid()}")
             recs[name].append(rec)
             st["foreign_rt"] = watch.seen(t0, time.monotonic())
             arms[name].append(st)
