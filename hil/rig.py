@@ -280,20 +280,9 @@ def run_rig(
                 on_target(target)
             try:
                 infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
-                d = cfg.drives
-                master = CyclicMaster.from_bring_up(
-                    bus,
-                    d.to_layout(),
-                    infos,
-                    heartbeat_timeout_ms=d.heartbeat_timeout_ms,
-                    state_timeout_cycles=d.state_timeout_cycles,
-                    controlword_refresh_cycles=d.controlword_refresh_cycles,
-                    master_heartbeat=d.master_heartbeat(),
-                )
             except (DriverError, CyclicConfigError) as exc:
                 raise RigError(f"drive bring-up failed: {exc}") from exc
             log("drives: " + "; ".join(str(i.identity) if hasattr(i, "identity") else str(i) for i in infos))
-            io = CanRobotIO(master)
             clock = LockstepClock(period) if cfg.loop.mode == "lockstep" else RealtimeClock(period)
             telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name)
             if telemetry.enabled:
@@ -318,6 +307,25 @@ def run_rig(
                     "busload": load_text,
                 },
             )
+
+            # The cyclic master arms the heartbeat consumer: built after the slow set-up above
+            # (telemetry, record file), so that no heartbeat goes unread for its timeout.
+            d = cfg.drives
+            try:
+                master = CyclicMaster.from_bring_up(
+                    bus,
+                    d.to_layout(),
+                    infos,
+                    heartbeat_timeout_ms=d.heartbeat_timeout_ms,
+                    state_timeout_cycles=d.state_timeout_cycles,
+                    controlword_refresh_cycles=d.controlword_refresh_cycles,
+                    master_heartbeat=d.master_heartbeat(),
+                )
+            except (DriverError, CyclicConfigError) as exc:
+                log_rl.finalize(f"not started: {exc}")
+                telemetry.close()
+                raise RigError(f"drive set-up failed: {exc}") from exc
+            io = CanRobotIO(master)
 
             def build(q_start: np.ndarray) -> plan.Plan:
                 return plan.build_plan(
@@ -376,9 +384,9 @@ def run_rig(
                     # Single-threaded lockstep from here on: deterministic and fast.
                     target.detach()
                     io.set_pump(target.pump)
-                master.supervisor.arm(time.monotonic_ns())  # heartbeat clocks start with the loop
                 try:
                     with gc_paused():
+                        master.supervisor.arm(time.monotonic_ns())  # heartbeat clocks start now
                         result = loop.run()
                 finally:
                     if rt_report is not None:
