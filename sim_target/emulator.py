@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import logging
 import math
 import threading
@@ -318,7 +319,20 @@ class DeltaEmulator:
         self._stop = stop
         self._booted.clear()
         self.loop_error = None
-        self._run(on_ready)
+        # A full garbage collection takes milliseconds with numba and canopen loaded: in
+        # realtime it would make the robot miss SYNCs (seen: 3 ms without TPDOs). Freeze what
+        # start-up allocated and collect only on the way out; the SYNC path makes no cycles.
+        paused = not self.lockstep and gc.isenabled()
+        if paused:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        try:
+            self._run(on_ready)
+        finally:
+            if paused:
+                gc.enable()
+                gc.unfreeze()
         if self.loop_error is not None:
             raise self.loop_error
 
