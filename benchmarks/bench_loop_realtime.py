@@ -18,7 +18,11 @@ supervisor stops early (on this VM: a stall of the machine starves the emulator 
 cycles, feedback loss) is followed by another until the block holds its cycles; the stops
 are counted and reported (stops per minute of loop), the supervisor's defaults unchanged.
 Other users' SCHED_FIFO processes seen during each block (a watcher process samples /proc)
-are reported with it. `--seconds` is the total
+are reported with it.
+
+`--probe-emulator RUNS` runs the rig RUNS times with the emulator started by this script,
+which records when each SYNC datagram reached its socket (kernel timestamp) and when it was
+handled: it shows who stalls when a run stops early (see docs/performance.md). `--seconds` is the total
 time of the loop (and of cyclictest). Figures come from the run records read back with
 `hil.runlog.read_run`, over every cycle of each run (enable, approach, track, hold, ramp,
 disable: all of them are realtime cycles): lateness median/p99/p99.9/max, missed deadlines,
@@ -293,6 +297,10 @@ def record_stats(rec: np.ndarray) -> dict[str, Any]:
     dev = np.abs(per - PERIOD_S * 1e6)
     missed = int(np.count_nonzero(rec["missed"]))
     track = rec["run_state"] == RUN_STATE_TRACK
+    # why a deadline was missed: the cycle before waited for a sample that did not come (read
+    # budget 0.75 ms + compute + record > 1 ms), or it did not (a stall of the loop itself)
+    m = np.flatnonzero(rec["missed"][1:]) + 1
+    after_wait = int(np.count_nonzero(rec["fresh_mask"][m - 1] != 7))
     return {
         "cycles": n,
         "track_cycles": int(track.sum()),
@@ -302,6 +310,7 @@ def record_stats(rec: np.ndarray) -> dict[str, Any]:
         ),
         "missed": missed,
         "missed_pct": 100.0 * missed / n,
+        "missed_after_a_cycle_missing_a_sample": after_wait,
         "compute": dist_us(rec["compute_s"]),
         "read": dist_us(rec["read_s"]),
         "period": {
@@ -624,6 +633,171 @@ def print_breakdown(b: dict[str, Any]) -> None:
             )
 
 
+# ----------------------------------------------------------------------------- emulator probe
+def _sim_probe_main(npz_path: str, argv: list[str]) -> int:
+    """`sim-target` with a record of every SYNC it handled: the kernel's receive timestamp
+    of the datagram (SO_TIMESTAMPNS, as python-can gives it), the time its handler started
+    and ended; saved at exit with the process's context switch counts (getrusage)."""
+    import atexit
+
+    from sim_target import emulator as em
+    from sim_target.cli import main as sim_main
+
+    n = 1_000_000
+    t_kernel = np.zeros(n)  # CLOCK_REALTIME [s]
+    t_seen = np.zeros(n)  # CLOCK_REALTIME [s], when the emulator took the SYNC
+    t_in = np.zeros(n, dtype=np.int64)  # CLOCK_MONOTONIC [ns], handler start
+    t_out = np.zeros(n, dtype=np.int64)
+    ks, kh = [0], [0]
+    orig_on = em.DeltaEmulator._on_message
+    orig_handler = em.DeltaEmulator._sync_handler
+
+    def on_message(self: Any, msg: Any) -> Any:
+        if msg.arbitration_id == 0x80 and ks[0] < n:
+            t_kernel[ks[0]] = msg.timestamp
+            t_seen[ks[0]] = time.time()
+            ks[0] += 1
+        return orig_on(self, msg)
+
+    def sync_handler(self: Any, group: Any, *, steps_plant: bool) -> Any:
+        h = orig_handler(self, group, steps_plant=steps_plant)
+        if not steps_plant:
+            return h
+        mono = time.monotonic_ns
+
+        def on_sync(data: bytes, now: float) -> None:
+            i = kh[0]
+            if i < n:
+                t_in[i] = mono()
+            h(data, now)
+            if i < n:
+                t_out[i] = mono()
+                kh[0] = i + 1
+
+        return on_sync
+
+    em.DeltaEmulator._on_message = on_message
+    em.DeltaEmulator._sync_handler = sync_handler
+
+    def save() -> None:
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        np.savez(
+            npz_path,
+            t_kernel=t_kernel[: ks[0]],
+            t_seen=t_seen[: ks[0]],
+            t_in=t_in[: kh[0]],
+            t_out=t_out[: kh[0]],
+            nivcsw=ru.ru_nivcsw,
+            nvcsw=ru.ru_nvcsw,
+        )
+
+    atexit.register(save)
+    return sim_main(argv)
+
+
+def probe_emulator(seconds: float, out_dir: Path, tag: str, priority: int = 80) -> dict[str, Any]:
+    """One run of the benchmark's rig with the emulator started by this script (the rig's
+    `target = "drives"`: nothing spawned by the rig), with its SYNC handling recorded, to
+    see who stalls when a run stops on feedback loss: the emulator (our loop on time) or our
+    loop. Same bus, priorities (SCHED_FIFO priority - 10 for the emulator) and options."""
+    table = rig_table(seconds, priority=priority)
+    cfg = rigconfig.build(table, source="bench_loop_realtime --probe-emulator")
+    tmp = Path(tempfile.mkdtemp(prefix="emu-probe-", dir=out_dir))
+    toml = tmp / "sim-target.toml"
+    toml.write_text(rig.sim_target_toml(cfg))
+    npz = tmp / "emulator.npz"
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--sim-target-probe", str(npz), "--config", str(toml)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(proc.pid, os.SCHED_FIFO, os.sched_param(max(1, priority - 10)))
+        buf, t_end = b"", time.monotonic() + 30
+        os.set_blocking(proc.stdout.fileno(), False)
+        while b"ready" not in buf:
+            if proc.poll() is not None or time.monotonic() > t_end:
+                raise RuntimeError(f"probe sim-target did not start: {buf.decode()[-500:]}")
+            buf += proc.stdout.read() or b""
+            time.sleep(0.02)
+        sync_mono = np.zeros(round(2 * seconds / PERIOD_S) + 20_000, dtype=np.int64)
+        sync_wall = np.zeros(len(sync_mono))
+        k = [0]
+
+        def on_loop(loop: Any) -> None:
+            io = loop.io
+            orig = io.begin_cycle
+
+            def begin_cycle() -> None:
+                j = k[0]
+                if j < len(sync_mono):
+                    sync_mono[j] = time.monotonic_ns()
+                    sync_wall[j] = time.time()
+                    k[0] = j + 1
+                orig()
+
+            io.begin_cycle = begin_cycle
+
+        drives = dict(table, rig=dict(table["rig"], target="drives"))
+        rec, _meta, outcome = run_block(drives, out_dir, f"probe{tag}-{os.getpid()}", on_loop=on_loop)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    d = np.load(npz)
+    return probe_figures(d, sync_mono[: k[0]], sync_wall[: k[0]], rec, outcome.result.end_reason)
+
+
+def probe_figures(d: Any, sync_mono: np.ndarray, sync_wall: np.ndarray, rec: np.ndarray, end: str) -> dict:
+    t_in = d["t_in"]
+    gaps_us = np.diff(t_in) / 1e3
+    wake_us = (d["t_seen"] - d["t_kernel"]) * 1e6  # datagram in the socket -> emulator takes it
+    per_us = np.diff(sync_mono) / 1e3  # our loop's SYNC to SYNC
+    stalls = []
+    for j in np.flatnonzero(gaps_us[1:] > 2500.0) + 1:  # the first gap is the start-up
+        # our loop's periods around the emulator's gap: was the loop on time meanwhile?
+        m = int(np.searchsorted(sync_mono, t_in[j]))
+        around = per_us[max(0, m - 6) : m + 2]
+        stalls.append(
+            {
+                "gap_us": round(float(gaps_us[j]), 0),
+                "loop_max_period_us_around": round(float(around.max()), 0) if around.size else None,
+                "wake_delay_us_after": round(float(wake_us[j]), 0) if j < len(wake_us) else None,
+            }
+        )
+    on_time = [
+        s
+        for s in stalls
+        if s["loop_max_period_us_around"] is not None and s["loop_max_period_us_around"] < 1100
+    ]
+    return {
+        "end_reason": end,
+        "cycles": len(rec),
+        "emulator_syncs": len(t_in),
+        "emulator_involuntary_switches": int(d["nivcsw"]),
+        "emulator_voluntary_switches": int(d["nvcsw"]),
+        "wake_delay_us": {
+            "median": float(np.median(wake_us)),
+            "p99": float(np.percentile(wake_us, 99)),
+            "max": float(wake_us.max()),
+        },
+        "handler_us": {
+            "median": float(np.median((d["t_out"] - t_in) / 1e3)),
+            "p99": float(np.percentile((d["t_out"] - t_in) / 1e3, 99)),
+        },
+        "emulator_gaps_over_2_5ms": len(stalls),
+        "emulator_gaps_with_our_loop_on_time": len(on_time),
+        "longest_gap_us": max((s["gap_us"] for s in stalls), default=0.0),
+        "gaps": stalls[:20],
+    }
+
+
 # ----------------------------------------------------------------------------- main
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -635,6 +809,14 @@ def main() -> int:
     ap.add_argument("--telemetry", action="store_true", help="telemetry on (relay process, no subscriber)")
     ap.add_argument("--no-cyclictest", action="store_true")
     ap.add_argument(
+        "--probe-emulator",
+        type=int,
+        default=0,
+        metavar="RUNS",
+        help="instead of the benchmark: RUNS runs of --seconds each with the emulator's SYNC handling "
+        "recorded (who stalls when a run stops early)",
+    )
+    ap.add_argument(
         "--wait-quiet",
         type=float,
         default=60.0,
@@ -644,12 +826,14 @@ def main() -> int:
     args = ap.parse_args()
     if not args.seconds > 0 or args.rounds < 1 or not 1 <= args.priority <= 99:
         ap.error("need --seconds > 0, --rounds >= 1, --priority 1..99")
-    block_s = args.seconds / args.rounds
+    block_s = args.seconds / (1 if args.probe_emulator else args.rounds)
     if block_s < RUN_OVERHEAD_S + 1.2:
         ap.error(f"--seconds / --rounds = {block_s:.1f} s: give >= {RUN_OVERHEAD_S + 1.2:.1f} s a block")
 
     tmp = tempfile.TemporaryDirectory(prefix="bench-loop-rt-")
     out_dir = Path(args.out) if args.out else Path(tmp.name)
+    if args.probe_emulator > 0:
+        return probe_main(args, out_dir, tmp)
     ct_bin, ct_msg = (None, "skipped (--no-cyclictest)")
     if not args.no_cyclictest:
         ct_bin, ct_msg = find_cyclictest(install=True)
@@ -823,6 +1007,48 @@ def main() -> int:
     return 0
 
 
+def probe_main(args: argparse.Namespace, out_dir: Path, tmp: tempfile.TemporaryDirectory) -> int:
+    up = load_text()
+    print(f"machine (shared with other users): {up}", flush=True)
+    watch = RtWatch()
+    runs = []
+    for i in range(args.probe_emulator):
+        if args.wait_quiet > 0:
+            wait_quiet(args.wait_quiet)
+        t0 = time.monotonic()
+        r = probe_emulator(args.seconds, out_dir, str(i), args.priority)
+        r["foreign_rt"] = watch.seen(t0, time.monotonic())
+        runs.append(r)
+        w = r["wake_delay_us"]
+        print(
+            f"run {i + 1}: {r['cycles']} cycles, {r['end_reason'][:70]}; emulator: wake-up after the SYNC "
+            f"datagram median {w['median']:.0f} p99 {w['p99']:.0f} max {w['max']:.0f} us, "
+            f"{r['emulator_gaps_over_2_5ms']} SYNC gaps > 2.5 ms ({r['emulator_gaps_with_our_loop_on_time']} "
+            f"with our loop on time), longest {r['longest_gap_us'] / 1e3:.1f} ms, involuntary switches "
+            f"{r['emulator_involuntary_switches']}",
+            flush=True,
+        )
+        print_foreign(r["foreign_rt"])
+    watch.close()
+    gaps = sum(r["emulator_gaps_over_2_5ms"] for r in runs)
+    result = {
+        "bench": "loop_realtime_probe_emulator",
+        "runs": runs,
+        "uptime_before": up,
+        "uptime_after": load_text(),
+        "runs_stopped_early": sum(r["end_reason"] != "completed" for r in runs),
+        "emulator_gaps_over_2_5ms": gaps,
+        "emulator_gaps_with_our_loop_on_time": sum(r["emulator_gaps_with_our_loop_on_time"] for r in runs),
+        "emulator_involuntary_switches_median": statistics.median(
+            r["emulator_involuntary_switches"] for r in runs
+        ),
+        "loop_minutes": sum(r["cycles"] for r in runs) * PERIOD_S / 60.0,
+    }
+    print(json.dumps(result))
+    tmp.cleanup()
+    return 0
+
+
 def over_period_pct(ct: dict, period_us: int = 1000) -> float:
     """Share of cyclictest's cycles that woke a whole period or more late (what our loop
     counts as a missed deadline), from its histogram and overflows [%]."""
@@ -850,6 +1076,8 @@ def free_tcp_port() -> int:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) > 2 and sys.argv[1] == "--sim-target-probe":
+        sys.exit(_sim_probe_main(sys.argv[2], sys.argv[3:]))
     if len(sys.argv) == 5 and sys.argv[1] == "--watch-rt":
         sys.exit(_watch_main(int(sys.argv[2]), sys.argv[3], float(sys.argv[4])))
     sys.exit(main())
