@@ -2,6 +2,8 @@
 N minutes; reports memory growth, missed deadlines and dropped telemetry. Not part of CI.
 
     python benchmarks/soak.py [--minutes 10] [--run-cycles 10] [--out DIR] [--keep-runs]
+                              [--feedback-loss-cycles N]
+    python benchmarks/soak.py --router-probe [--sessions 9] [--session-s 4]
 
 Processes (all on loopback): this monitor; `hil router` (Zenoh, tcp/127.0.0.1); `hil dashboard
 --save soak.rrd` (a client of the router); and the control process (this script with --child),
@@ -16,6 +18,9 @@ Measured: RSS (VmRSS) of the control process at the end of every run and of the 
 missed deadlines and lateness per run (from the record); telemetry rows sent by the runs,
 rows the dashboard received, gaps it saw (lost rows), failed puts and relay slots lost. The
 last line is one JSON object; ratios are soak / baseline of the same session.
+
+`--router-probe` measures what the soak showed: the router's RSS, with a dashboard subscribed,
+for one telemetry session against N short ones (a run opens a session of its own).
 """
 
 from __future__ import annotations
@@ -85,7 +90,11 @@ def child(args: argparse.Namespace) -> int:
             "trajectory": {"cycles": args.run_cycles},
             "telemetry": {"enabled": telemetry, "mode": "client", "connect": [args.router], "listen": []},
             "record": {"out_dir": str(Path(args.out) / "runs")},
-        }
+        } | (
+            {"safety": {"feedback_loss_cycles": args.feedback_loss_cycles}}
+            if args.feedback_loss_cycles
+            else {}
+        )
 
     i = 0
     while True:
@@ -189,12 +198,16 @@ def monitor(args: argparse.Namespace) -> int:
             procs.append(d)
             dash_box.append(d)
 
+        loss_arg = (
+            ["--feedback-loss-cycles", str(args.feedback_loss_cycles)] if args.feedback_loss_cycles else []
+        )
         ctl = _spawn(
             [
                 py, __file__, "--child", "--minutes", str(args.minutes), "--run-cycles", str(args.run_cycles),
                 "--out", str(out), "--router", router_ep, "--can-port", str(can_port),
             ]
-            + (["--keep-runs"] if args.keep_runs else []),
+            + (["--keep-runs"] if args.keep_runs else [])
+            + loss_arg,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
         )  # fmt: skip
@@ -294,6 +307,7 @@ def monitor(args: argparse.Namespace) -> int:
     result = {
         "benchmark": "soak",
         "minutes_requested": args.minutes,
+        "feedback_loss_cycles": args.feedback_loss_cycles or 3,
         "wall_s": round(wall, 1),
         "runs": len(soak),
         "run_errors": [e["error"][:200] for e in errors],
@@ -346,6 +360,65 @@ def monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def router_probe(args: argparse.Namespace) -> int:
+    """The router's RSS with a dashboard subscribed: one telemetry session of S x N seconds
+    against N sessions of S seconds each (1 kHz rows, as a run publishes them)."""
+    import numpy as np
+
+    from hil.record import allocate
+    from hil.telemetry_zenoh import TelemetryPublisher
+    from hil.zenoh_config import ZenohOptions
+
+    py = sys.executable
+    out: dict = {"benchmark": "soak-router-probe", "session_s": args.session_s, "sessions": args.sessions}
+    for mode in ("one", "many"):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        router = _spawn([py, "-m", "hil", "router", "--listen", ep], stderr=subprocess.PIPE)
+        _wait_line(router.stderr, "listening", 30)
+        dash = _spawn(
+            [py, "-m", "hil", "dashboard", "--rig", "probe", "--connect-zenoh", ep, "--save",
+             str(Path(tempfile.mkdtemp()) / "probe.rrd"), "--quiet"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        rows = allocate(int(args.session_s * args.sessions * 1000) + 10)
+        rows["t_s"] = np.arange(rows.shape[0]) * 1e-3
+        opts = ZenohOptions(mode="client", connect=(ep,), listen=())
+        total = args.session_s * args.sessions
+        length = total if mode == "one" else args.session_s
+        rss_series = []
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < total:
+                pub = TelemetryPublisher.open(opts, "probe")
+                if not rss_series:
+                    time.sleep(3.0)  # the dashboard subscribes (its schema query finds the rig)
+                t_start, k = time.monotonic(), 0
+                while time.monotonic() - t_start < length and time.monotonic() - t0 < total + 3:
+                    while time.monotonic() < t_start + k * 1e-3:
+                        pass
+                    pub.publish_cycle(rows, k)
+                    pub.poll(dict)
+                    k += 1
+                    if k % 1000 == 0:
+                        rss_series.append(rss_mb(router.pid))
+                pub.close()
+        finally:
+            for p in (dash, router):
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        vals = [v for v in rss_series if v is not None]
+        out[mode] = {"router_rss_first_mb": round(vals[0], 1), "router_rss_last_mb": round(vals[-1], 1)}
+    out["growth_per_session_mb"] = round(
+        (out["many"]["router_rss_last_mb"] - out["many"]["router_rss_first_mb"]) / max(1, args.sessions - 1),
+        1,
+    )
+    print(json.dumps(out))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--minutes", type=float, default=10.0, help="how long to run (default 10)")
@@ -353,6 +426,20 @@ def main() -> int:
     p.add_argument("--out", help="folder for the recording and run records (default: a temp folder)")
     p.add_argument("--keep-runs", action="store_true", help="keep every run record")
     p.add_argument("--sample-s", type=float, default=1.0, help="RSS sampling period (default 1 s)")
+    p.add_argument(
+        "--feedback-loss-cycles",
+        type=int,
+        default=None,
+        help="safety.feedback_loss_cycles of the runs (default: the product's, 3); a shared VM "
+        "makes a few late samples in a row, which 3 turns into stops",
+    )
+    p.add_argument(
+        "--router-probe",
+        action="store_true",
+        help="instead of the soak: the router's RSS for one long telemetry session vs many short ones",
+    )
+    p.add_argument("--sessions", type=int, default=9, help="--router-probe: short sessions (default 9)")
+    p.add_argument("--session-s", type=float, default=4.0, help="--router-probe: seconds each (default 4)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--router", help=argparse.SUPPRESS)
     p.add_argument("--can-port", type=int, help=argparse.SUPPRESS)
@@ -361,6 +448,10 @@ def main() -> int:
         p.error(f"--minutes {args.minutes}: give 0 < minutes <= 1440")
     if not 1 <= args.run_cycles <= 1000:
         p.error(f"--run-cycles {args.run_cycles}: give 1..1000")
+    if args.feedback_loss_cycles is not None and not 1 <= args.feedback_loss_cycles <= 1000:
+        p.error(f"--feedback-loss-cycles {args.feedback_loss_cycles}: give 1..1000")
+    if args.router_probe:
+        return router_probe(args)
     return child(args) if args.child else monitor(args)
 
 

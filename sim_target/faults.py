@@ -25,21 +25,24 @@ A fault is written as one line, the same in the config and on the command line:
 naming the problem; `KINDS` is the catalogue (what `--help` prints).
 
 Timing. A fault starts at `at_cycle` (the index of the SYNC the emulator receives, the first
-being 0: in lockstep the master's cycle number) or at `at_s` (seconds after the first SYNC:
-robot time, `at_cycle x period`, in lockstep; the emulator's clock in realtime), and lasts
-`for_cycles` SYNCs or `for_s` seconds. Without a start it is active from power-on (bring-up
-included); without a duration, until the end. Window faults (loss, delay, corrupt, dlc,
-sync_loss, stuck, babble starvation) are checked on every frame; triggers (emcy, kill) fire
-once, at the first SYNC of their window; floods (unknown, babble) send at every SYNC of it;
-glitches change the samples of the SYNCs of their window (default: one).
+being 0; `hil run` sends one SYNC before its loop, see `FaultInjector.origin`) or at `at_s`
+(seconds after the first SYNC: robot time, `at_cycle x period`, in lockstep; the emulator's
+clock in realtime), and lasts `for_cycles` SYNCs or `for_s` seconds. Without a start it is
+active from power-on (bring-up included); without a duration, until the end. Window faults
+(loss, delay, corrupt, dlc, sync_loss, stuck, babble starvation) are checked on every frame;
+triggers (emcy, kill) fire once, at the first SYNC of their window; floods (unknown, babble)
+send at every SYNC of it; glitches change the samples of the SYNCs of their window (default:
+one).
 
 Randomness. Each fault draws from its own `random.Random`, seeded from the faults' seed (or
 the emulator's) and the fault's position in the list, so a run is reproducible and adding a
 fault does not change the draws of another.
 
 Physical models, kept simple and stated:
-- `delay` holds a frame for `delay_s` + U(0, `jitter_s`) on the emulator's clock (frames of
-  one node may then overtake each other, which a single CAN controller would not do).
+- `delay` holds a frame for `delay_s` + U(0, `jitter_s`): in realtime on the emulator's clock;
+  in lockstep, where the robot's time moves only at SYNC, until the first SYNC at least that
+  much later (ceil(delay / period) cycles, at least one). Frames of one node may then overtake
+  each other, which a single CAN controller would not do.
 - `babble` floods `per_cycle` frames (or `rate_hz` x the period, at most `max_per_cycle`)
   on its id at every SYNC. On a real bus a babbler with a high-priority id wins every
   arbitration, so the frames of lower priority (a higher id) get the capacity left over:

@@ -144,16 +144,10 @@ class _SlowGC:
         return getattr(self._gc, name)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hil/rig.py arms the heartbeat consumer (supervisor.arm) before `gc_paused()` runs its "
-    "full collection; with the emulator in this process (lockstep pumped, or a thread starved by "
-    "the GIL) no heartbeat can come meanwhile, so a collection longer than the consumer time is "
-    "a false HEARTBEAT_LOSS in the first cycle",
-)
 def test_startup_collection_is_not_a_heartbeat_loss(vchannel: str, tmp_path: Path, monkeypatch) -> None:
-    """Fix expected: arm the heartbeat consumer after the collection, e.g. inside
-    `with gc_paused():` just before `loop.run()` (or from the loop's first cycle)."""
+    """The heartbeat consumer is armed after the start-up collection (rig.py since eea4cb6;
+    before, a collection longer than the consumer time was a false HEARTBEAT_LOSS at cycle 0
+    with the emulator in the same process, which cannot send heartbeats meanwhile)."""
     import hil.rt
 
     monkeypatch.setattr(hil.rt, "gc", _SlowGC())
@@ -246,3 +240,88 @@ def test_dashboard_started_before_any_rig_waits_for_one(tmp_path: Path) -> None:
         router.terminate()
         router.wait(10)
     assert dash.returncode == 0 and "Traceback" not in dash.stderr, dash.stderr[-600:]
+
+
+# A late cycle, modelled deterministically: the loop wakes up `extra` periods late (as a
+# realtime clock that moves its deadline on) and the robot has moved for all that time (the
+# realtime emulator integrates the wall time since the previous SYNC, as a real robot moves).
+class _LateOnceClock:
+    def __init__(self, period_s: float, at: int, extra: int) -> None:
+        from hil.clock import LockstepClock
+
+        self._c = LockstepClock(period_s)
+        self.at, self.extra = at, extra
+        self.missed = False
+        self.overruns = 0
+
+    def start(self, t0_ns: int | None = None) -> None:
+        self._c.start(t0_ns)
+
+    def wait_next(self) -> tuple[int, int]:
+        now, late = self._c.wait_next()
+        self.missed = self._c.index == self.at
+        if self.missed:
+            shift = self.extra * self._c.period_ns
+            self._c.t0_ns += shift
+            self._c.deadline_ns += shift
+            self.overruns += self.extra
+            return now + shift, late + shift
+        return now, late
+
+
+def _sim_loop(clock_for, late_at: int | None, extra: int):
+    from hil import controllers, model, plan, safety, trajectory
+    from hil.loop import ControlLoop, LoopOptions
+    from hil.plant import DeltaPlant, PlantOptions
+    from hil.record import allocate
+    from hil.sim_io import SimIO
+
+    period = 1e-3
+    params = model.DeltaParams()
+    ref = trajectory.PickAndPlace(params, 2.5, cycles=1, dwell_s=0.05).tabulate(period)
+    plant = DeltaPlant(params, PlantOptions())
+    plant.reset(ref.q_d[0], np.zeros(3))
+
+    class LateIO(SimIO):
+        def begin_cycle(self) -> None:
+            super().begin_cycle()
+            if self.cycle == late_at:  # the extra time the robot moved, then its sample
+                self.plant.advance(self._tau_now, extra * period)
+                self.plant.measure(self._q, self._qd)
+
+    io = LateIO(plant, period)
+    rows = allocate(6000)
+    loop = ControlLoop(
+        io=io,
+        clock=clock_for(period),
+        controller=controllers.make_controller("tvf_rise"),
+        params=params,
+        limits=safety.SafetyLimits(),
+        options=LoopOptions(mode="realtime", settle_s=0.3, hold_s=0.1),
+        rows=rows,
+        commit=lambda k: None,
+        plan_builder=lambda q: plan.build_plan(params, ref, q, period, settle_s=0.3, hold_s=0.1),
+    )
+    return loop.run(), rows
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hil/loop.py + hil/safety.py: the plausibility check predicts the position over the nominal "
+    "period (SafetySupervisor.period_s, set once); after a late cycle the sample truly moved for the "
+    "longer measured interval, so at speed it is flagged implausible: realtime runs of the soak ended "
+    "so ('q 0.16269 rad where 0.14258 was expected, qd 7.137 rad/s': 2.8 ms of motion)",
+)
+def test_a_late_cycle_is_not_an_implausible_sample() -> None:
+    """Fix expected: check_feedback takes the measured time between the two samples (the
+    cycle's period_s, now_ns - prev_wake_ns, or the SYNC times) and predicts over it."""
+    from hil.clock import LockstepClock
+
+    res, rows = _sim_loop(LockstepClock, None, 0)
+    assert res.exit_code == EXIT_OK, res.end_reason
+    k = int(np.argmax(np.abs(rows["qd"][: res.cycles]).max(axis=1)))  # the fastest cycle
+    assert np.abs(rows["qd"][k]).max() > 7.0
+    res, rows = _sim_loop(lambda p: _LateOnceClock(p, k, 4), k, 4)  # 5 ms between two samples
+    assert rows["period_s"][k] == pytest.approx(5e-3) and rows["missed"][k] == 1
+    assert not int(rows["safety_flags"][k]) & Reason.IMPLAUSIBLE_FEEDBACK, res.end_reason
+    assert res.exit_code == EXIT_OK, res.end_reason
