@@ -384,7 +384,11 @@ def _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts
         # schema: from the key (put at open) or from the queryable (a late start)
         s = sub_schema.try_recv()
         if s is None and schema_query is not None:
-            r = schema_query.try_recv()
+            try:
+                r = schema_query.try_recv()
+            except zenoh.ZError:  # the query ended without a reply: no rig yet, ask again later
+                r = None
+                schema_query = None
             s = r.ok if r is not None else None
         if s is not None:
             try:

@@ -29,6 +29,7 @@ EVENT_REASONS: dict[EventKind, int] = {
     EventKind.TORQUE_INVALID: Reason.NON_FINITE_COMMAND,
 }
 HB_OPERATIONAL = 0x05
+_NODE_EVENTS = frozenset((EventKind.EMCY, EventKind.BOOTUP, EventKind.NMT_STATE))
 
 
 class CanRobotIO:
@@ -37,6 +38,7 @@ class CanRobotIO:
     def __init__(self, master: CyclicMaster, pump: Callable[[], object] | None = None) -> None:
         self.master = master
         self.n_drives = master.n
+        self._drive_ids = frozenset(master.node_ids)
         # Lockstep with the emulator in this process: run its loop right after SYNC (it
         # handles the RPDOs of the last cycle, then the SYNC) instead of handing over to a
         # thread; its TPDOs are then waiting when `read` collects.
@@ -87,10 +89,13 @@ class CanRobotIO:
         if not events:
             return _NONE
         out = []
+        drives = self._drive_ids
         for ev in events:
             reason = EVENT_REASONS.get(ev.kind, 0)
             if ev.kind is EventKind.NMT_STATE and ev.code != HB_OPERATIONAL:
                 reason = Reason.DRIVE_FAULT  # a drive left NMT operational: no more PDOs
+            if ev.kind in _NODE_EVENTS and ev.node_id not in drives:
+                reason = 0  # another node's EMCY / boot-up (an I/O module...): reported, no stop
             out.append(hio.IoEvent(int(reason), str(ev), ev.node_id))
         return out
 

@@ -199,6 +199,7 @@ class ControlLoop:
         k = 0
         plan = None
         controller = self.controller
+        silent = 0  # consecutive cycles without a fresh sample from any drive, in disable
         while True:
             if k >= self.max_cycles:
                 end_reason = "record full"
@@ -212,7 +213,8 @@ class ControlLoop:
             t_read = time.monotonic_ns()
             if model.fk_kernel(p, fb.q, x) != 0:
                 x[:] = math.nan
-            flags = sup.check_feedback(k, fb.q, fb.qd, x, fb.fresh_mask)
+            dt_meas = (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period
+            flags = sup.check_feedback(k, fb.q, fb.qd, x, fb.fresh_mask, dt_meas)
             for ev in io.poll_events():
                 flags |= ev.reason
                 sup.latch(k, ev.reason, f"cycle {k}: {ev.text}")
@@ -355,6 +357,12 @@ class ControlLoop:
             k += 1
             if state == RUN_STATE_DISABLE and k - phase_k0 >= disable_cycles and fb.enabled_mask == 0:
                 break
+            if state == RUN_STATE_DISABLE and fb.fresh_mask == 0:
+                silent += 1
+                if silent >= self.limits.feedback_loss_cycles:
+                    break  # no drive answers any more: nobody can confirm the disable
+            else:
+                silent = 0
             if state == RUN_STATE_DISABLE and k - phase_k0 >= 10 * disable_cycles:
                 break  # drives did not confirm: leave anyway, the record says so
         self.k = k

@@ -134,7 +134,8 @@ class SafetyLimits:
     max_sample_jump_rad: float = _r(
         0.0,
         10.0,
-        "plausibility: max |q_k - q_k-1 - dt (qd_k + qd_k-1)/2| between fresh samples [rad]",
+        "plausibility: max |q_k - q_j - (t_k - t_j)(qd_k + qd_j)/2| between fresh samples j < k, "
+        "per period between them [rad]",
         0.02,
     )
     max_speed_rad_s: float = _r(0.0, 1000.0, "plausibility: max |qd| of any joint [rad/s]", 40.0)
@@ -168,7 +169,8 @@ class SafetySupervisor:
         self._armed = [False] * n
         self._q_prev = [0.0] * n
         self._qd_prev = [0.0] * n
-        self._prev_ok = [False] * n  # the previous cycle had a fresh sample
+        self._prev_ok = [False] * n  # a fresh sample of this drive has been seen
+        self._since = [0.0] * n  # time since the drive's last fresh sample [s]
         self.period_s = 1e-3
         self.saturated_cycles = 0
         self.stale_samples = 0
@@ -177,9 +179,13 @@ class SafetySupervisor:
         self.latched_cycle = -1
         self.detail = ""
 
-    def check_feedback(self, k: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray, fresh_mask: int) -> int:
-        """Feedback checks, before the controller runs. Plain floats and ints: this runs every
-        cycle and numpy reductions on 3-vectors cost more than the checks themselves."""
+    def check_feedback(
+        self, k: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray, fresh_mask: int, dt_s: float | None = None
+    ) -> int:
+        """Feedback checks, before the controller runs. `dt_s`: the measured time since the
+        previous cycle (the samples are that far apart; a late cycle is longer than the period).
+        Plain floats and ints: this runs every cycle and numpy reductions on 3-vectors cost
+        more than the checks themselves."""
         lim = self.limits
         flags = 0
         stale, armed, q_prev, qd_prev, prev_ok = (
@@ -192,16 +198,22 @@ class SafetySupervisor:
         q0, q1, q2 = float(q[0]), float(q[1]), float(q[2])
         qs = (q0, q1, q2)
         qds = (float(qd[0]), float(qd[1]), float(qd[2]))
-        h = 0.5 * self.period_s
+        dt = self.period_s if dt_s is None or not dt_s > 0.0 else dt_s
+        since = self._since
         for i in range(self._n):
+            since[i] += dt
             if fresh_mask & (1 << i):
                 stale[i] = 0
                 armed[i] = True
                 qi, qdi = qs[i], qds[i]
                 if prev_ok[i]:
-                    # Position must follow the velocities (trapezoid over one period).
-                    pred = q_prev[i] + h * (qd_prev[i] + qdi)
-                    if abs(qi - pred) > lim.max_sample_jump_rad or abs(qdi) > lim.max_speed_rad_s:
+                    # Position must follow the velocities: trapezoid over the time since this
+                    # drive's last fresh sample (one period, more after a late cycle or a lost
+                    # sample), with the tolerance growing with that time.
+                    span = since[i]
+                    pred = q_prev[i] + 0.5 * span * (qd_prev[i] + qdi)
+                    tol = lim.max_sample_jump_rad * max(1.0, span / self.period_s)
+                    if abs(qi - pred) > tol or abs(qdi) > lim.max_speed_rad_s:
                         flags |= _IMPLAUSIBLE
                         self._note(
                             k,
@@ -211,8 +223,8 @@ class SafetySupervisor:
                 q_prev[i] = qi
                 qd_prev[i] = qdi
                 prev_ok[i] = True
+                since[i] = 0.0
             elif armed[i]:
-                prev_ok[i] = False
                 stale[i] += 1
                 self.stale_samples += 1
                 flags |= _STALE

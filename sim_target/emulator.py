@@ -178,6 +178,11 @@ class DeltaEmulator:
         self.plant.reset(self.q0, np.zeros(3))
         self._sample_to_drives()
         self._rebuild_dispatch()
+        # The faults of the options ([emulator.faults]) apply wherever the emulator runs:
+        # in-process as in the sim-target process.
+        from sim_target import faults
+
+        faults.install(self)
 
     def _initial_q(self) -> np.ndarray:
         o = self.options
