@@ -849,6 +849,7 @@ def main() -> int:
 
     watch = RtWatch()
     rounds, recs, ct_parts, rt_warn, ends = [], [], [], [], []
+    rmse_runs: list[tuple[float, int]] = []
     for r in range(args.rounds):
         if args.wait_quiet > 0:
             q = wait_quiet(args.wait_quiet)
@@ -869,6 +870,8 @@ def main() -> int:
             )
             block_recs.append(rec)
             block_ends.append(outcome.result.end_reason)
+            if outcome.result.end_reason == "completed":
+                rmse_runs.append((outcome.summary.get("rmse_x_mm"), _meta["config"]["trajectory"]["cycles"]))
             n += len(rec)
             rt_warn = outcome.rt_warnings
         rec = np.concatenate(block_recs)
@@ -985,6 +988,25 @@ def main() -> int:
         )
     print("targets: " + ", ".join(f"{k} {v}" for k, v in result["targets"].items()), flush=True)
 
+    # tracking against the deterministic run: the same rig in lockstep, per trajectory length
+    ratios = []
+    for cycles in sorted({c for _, c in rmse_runs}):
+        ls = rig_table(3.0, mode="lockstep")
+        ls["trajectory"]["cycles"] = cycles
+        _r, _m, o = run_block(ls, out_dir, f"lockstep{cycles}-{os.getpid()}")
+        ratios += [x / o.summary["rmse_x_mm"] for x, c in rmse_runs if c == cycles and x is not None]
+    if ratios:
+        result["rmse_x_realtime_over_lockstep"] = {
+            "completed_runs": len(ratios),
+            "median": statistics.median(ratios),
+            "min": min(ratios),
+            "max": max(ratios),
+        }
+        print(
+            f"RMSE_x realtime / lockstep over {len(ratios)} completed runs: median "
+            f"{statistics.median(ratios):.3f}, range {min(ratios):.3f}..{max(ratios):.3f}",
+            flush=True,
+        )
     compute_ok = result["targets"]["compute_p99_le_200us"]
     do_profile = args.profile == "on" or (args.profile == "auto" and not compute_ok)
     if do_profile:
