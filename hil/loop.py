@@ -229,7 +229,9 @@ class ControlLoop:
                 sup._note(k, f"a drive left Operation enabled (statusword {fb.statusword.tolist()})")
 
             # ---------------- update
-            if category is None and flags & _STOP:
+            if state == RUN_STATE_DISABLE and category is None:
+                pass  # the end of a completed run: torque is already zero, nothing to stop
+            elif category is None and flags & _STOP:
                 category, state = self._start_stop(k, flags, state, fb.q)
                 phase_k0 = k
             elif category == 1 and flags & _IMMEDIATE:

@@ -60,6 +60,11 @@ def demo_table(args: argparse.Namespace, transport: str) -> dict:
         # now and then (measured here, cyclictest sees the same), which 10 periods would
         # turn into a drive fault. Real drives: keep the watchdog tight in your config.
         "emulator": {"payload_kg": payload, "drive": {"sync_timeout_cycles": 50}},
+        # For the same reason the virtual robot itself (a Python process on a shared vCPU)
+        # sometimes answers a SYNC 4-9 ms late (measured: docs/performance.md); the demo holds
+        # the last sample for up to 10 cycles before it stops. Real drives answer within the
+        # cycle: keep the default of 3 in a rig config.
+        "safety": {"feedback_loss_cycles": 10},
         "telemetry": {
             "enabled": not args.no_dashboard,
             "listen": [f"tcp/127.0.0.1:{args.zenoh_port}"],

@@ -222,3 +222,19 @@ def test_small_glitch_within_plausibility_is_tolerated():
 
     io.begin_cycle = begin
     assert loop.run().exit_code == 0
+
+
+def test_feedback_loss_while_disabling_at_the_end_of_a_completed_run_is_not_a_stop():
+    loop, io, _rows, _ = make_loop()
+    orig = io.begin_cycle
+    lost = []
+
+    def begin():
+        orig()
+        if loop.state == RUN_STATE_DISABLE and not lost:
+            lost.append(io.cycle)
+            io.drop(0, 50)  # torque is already zero: the run has completed
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert lost and res.exit_code == 0 and res.end_reason.startswith("completed"), res.end_reason
