@@ -204,6 +204,13 @@ CASES: tuple[Case, ...] = (
         expect=Expect(stop=False, counters=(("unexpected", None, ">=", 3 * 1000),)),
     ),
     Case(
+        "foreign node's emcy",
+        "one EMCY of node 59, which is not a drive (an 8-byte frame on 0x0BB)",
+        (f"unknown:id=0x0BB,dlc=8,per_cycle=1,at_cycle={F},for_cycles=1",),
+        expect=Expect(stop=False, counters=(("emcy", None, "==", 1),)),
+        note="reported in the events and counted; only the drives' EMCYs stop the run",
+    ),
+    Case(
         "babbling node",
         "a node floods id 0x001 with 20 frames a cycle for 30 cycles (saturates 1 Mbit/s)",
         (f"babble:id=0x001,per_cycle=20,at_cycle={F},for_cycles=30",),
@@ -220,6 +227,16 @@ CASES: tuple[Case, ...] = (
         "one position sample of joint 1 off by 0.05 rad (limit 0.02)",
         (f"glitch:node=1,rad=0.05,at_cycle={F}",),
         expect=Expect(stop=True, reasons=int(Reason.IMPLAUSIBLE_FEEDBACK), category=0, max_cycles=0),
+    ),
+    Case(
+        "glitch after a loss",
+        "node 1's TPDO1 lost at 900, its sample of 901 off by 0.05 rad",
+        (
+            f"loss:node=1,dir=tx,frames=tpdo1,at_cycle={F},for_cycles=1",
+            f"glitch:node=1,rad=0.05,at_cycle={F + 1}",
+        ),
+        expect=Expect(stop=True, reasons=int(Reason.IMPLAUSIBLE_FEEDBACK), category=0, max_cycles=1),
+        note="the sample after a gap is checked against the last fresh one over the time between them",
     ),
     Case(
         "encoder glitch (small)",

@@ -1,7 +1,7 @@
 """The fault matrix (hil.faultmatrix), reduced: each case is a complete lockstep run with a
 fault injected, its reaction read back from the run record and checked against the bound of
-docs/faults.md; the emulator process SIGKILLed mid-run; `hil faults` itself; and, marked
-xfail(strict), the reactions that are missing on the master side today (see the reasons)."""
+docs/faults.md; the emulator process SIGKILLed mid-run; `hil faults` itself; and the
+reactions this suite first found missing (each test's docstring says what is expected)."""
 
 from __future__ import annotations
 
@@ -89,7 +89,7 @@ def test_hil_faults_command_writes_the_table(tmp_path: Path) -> None:
     assert runlog.read_run(off["record"])[0].shape[0] == off["cycles"]
 
 
-# --------------------------------------------------------------------------- missing reactions
+# ------------------------------------------ reactions this suite found missing (fixed in d325af6)
 def _cfg(channel: str, **sections):
     base = {
         "loop": {"mode": "lockstep", "settle_s": 0.3, "hold_s": 0.1},
@@ -102,17 +102,12 @@ def _cfg(channel: str, **sections):
     return rigconfig.build(base)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hil/loop.py: after a category 0 stop the DISABLE phase waits up to 10 x disable_timeout_s "
-    "for drives that cannot answer, and in lockstep every such cycle waits lockstep_timeout_s: with "
-    "the defaults a lockstep run whose emulator died takes 2000 x 0.2 s = 400 s to end",
-)
 def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
-    """Fix expected: in DISABLE, once no drive has sent a fresh sample for feedback_loss_cycles
-    cycles, end the run (no one can confirm), with '; drives did not confirm disable' in the
-    end reason. Here lockstep_timeout_s is 0.05 s (a quarter of the default), disable_timeout_s
-    the default 0.2 s; the case is aborted as hung 1 s after the kill."""
+    """In DISABLE, once no drive has sent a fresh sample for feedback_loss_cycles cycles, the
+    run ends (no one can confirm), with '; drives did not confirm disable' in the end reason
+    (hil/loop.py since d325af6; before, 2000 x 0.2 s = 400 s with the defaults). Here
+    lockstep_timeout_s is 0.05 s (a quarter of the default), disable_timeout_s the default
+    0.2 s; the case is aborted as hung 1 s after the kill."""
     case = fm.Case(
         "dead target, default disable",
         "the emulator dies at 900",
@@ -156,28 +151,18 @@ def test_startup_collection_is_not_a_heartbeat_loss(vchannel: str, tmp_path: Pat
     assert out.result.exit_code == EXIT_OK, out.result.end_reason
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sim_target/emulator.py: DeltaEmulator does not install options.faults (only sim-target's "
-    "CLI and hil faults do), so [emulator.faults] of an embedded `hil run` is silently ignored",
-)
 def test_embedded_emulator_applies_the_faults_of_its_config(vchannel: str, tmp_path: Path) -> None:
-    """Fix expected: at the end of DeltaEmulator.__init__, `sim_target.faults.install(self)`
-    (idempotent: sim-target's CLI then only sets its on_kill)."""
+    """DeltaEmulator installs its options' faults (sim_target/emulator.py since d325af6; before,
+    [emulator.faults] of an embedded run were silently ignored)."""
     cfg = _cfg(vchannel, emulator={"faults": {"inject": ["glitch:node=1,rad=0.05,at_cycle=901"]}})
     out = rig.run_rig(cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False)
     assert out.result.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK, out.result.end_reason
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hil/safety.py check_feedback skips the plausibility check of the first fresh sample "
-    "after a missing one (prev_ok is False): a glitch there is used by the controller for a cycle "
-    "and the stop comes one cycle later, blaming the good sample that follows",
-)
 def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: Path) -> None:
-    """Fix expected: keep the last fresh sample and the cycles since it (n); after a gap predict
-    q_prev + n dt (qd_prev + qd) / 2 and allow n x max_sample_jump_rad, instead of no check."""
+    """After a gap the sample is checked against the last fresh one over the time between them
+    (hil/safety.py since d325af6; before, it was not checked and the stop came a cycle late,
+    blaming the good sample that followed)."""
     case = fm.Case(
         "glitch after a loss",
         "TPDO1 of node 1 lost at 900, its sample of 901 off by 0.05 rad",
@@ -189,15 +174,9 @@ def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: 
     assert r.stop_cycle == 901, f"stopped at {r.stop_cycle}: {r.end_reason}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hil/can_io.py maps every EMCY event to DRIVE_FAULT, also one from a node that is not one "
-    "of the drives (drivers/supervision.py on_emcy emits it for any node): an I/O module's EMCY, or "
-    "any 8-byte frame on 0x081-0x0FF, stops the robot as a drive fault",
-)
 def test_emcy_of_a_node_that_is_not_a_drive_is_reported_not_a_drive_fault(tmp_path: Path) -> None:
-    """Fix expected: in CanRobotIO.poll_events, EMCY (and BOOTUP / NMT_STATE) events whose node_id
-    is not in master.node_ids get reason 0: reported in the events, counted, no stop."""
+    """EMCY / boot-up / NMT state events of nodes that are not drives are reported and counted,
+    no stop (hil/can_io.py since d325af6; found by the live-bus fuzz)."""
     case = fm.Case(
         "foreign emcy",
         "one EMCY of node 59 (not a drive) at cycle 900",
@@ -208,15 +187,9 @@ def test_emcy_of_a_node_that_is_not_a_drive_is_reported_not_a_drive_fault(tmp_pa
     assert r.ok, r.problems
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="dashboards/rerun_dashboard.py _live_loop: once the schema query ends without a reply (no "
-    "rig publishing yet, the dashboard connected to a router), schema_query.try_recv() raises "
-    "zenoh.ZError('channel is empty and closed') and the dashboard dies with a traceback",
-)
 def test_dashboard_started_before_any_rig_waits_for_one(tmp_path: Path) -> None:
-    """Fix expected: `try: r = schema_query.try_recv() except zenoh.ZError: schema_query = None`
-    (the next query goes out after SCHEMA_RETRY_S). Found by benchmarks/soak.py."""
+    """The dashboard waits for a rig instead of dying on its schema query's closed channel
+    (dashboards/rerun_dashboard.py since d325af6; found by benchmarks/soak.py)."""
     import socket
 
     with socket.socket() as s:
@@ -305,16 +278,10 @@ def _sim_loop(clock_for, late_at: int | None, extra: int):
     return loop.run(), rows
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hil/loop.py + hil/safety.py: the plausibility check predicts the position over the nominal "
-    "period (SafetySupervisor.period_s, set once); after a late cycle the sample truly moved for the "
-    "longer measured interval, so at speed it is flagged implausible: realtime runs of the soak ended "
-    "so ('q 0.16269 rad where 0.14258 was expected, qd 7.137 rad/s': 2.8 ms of motion)",
-)
 def test_a_late_cycle_is_not_an_implausible_sample() -> None:
-    """Fix expected: check_feedback takes the measured time between the two samples (the
-    cycle's period_s, now_ns - prev_wake_ns, or the SYNC times) and predicts over it."""
+    """The plausibility check predicts over the measured time between the two samples (hil/loop.py
+    and hil/safety.py since d325af6; before, the nominal period: realtime soak runs stopped on
+    'q 0.16269 rad where 0.14258 was expected, qd 7.137 rad/s', 2.8 ms of motion)."""
     from hil.clock import LockstepClock
 
     res, rows = _sim_loop(LockstepClock, None, 0)
