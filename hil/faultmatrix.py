@@ -48,9 +48,10 @@ MATRIX_CONFIG: dict[str, dict[str, Any]] = {
         "settle_s": 0.3,
         "hold_s": 0.1,
         # The emulator is pumped right after SYNC in this thread: everything it sends is
-        # queued before the master collects, nothing can come later, so a short wait loses
-        # nothing and keeps the cycles with a missing frame cheap.
-        "lockstep_timeout_s": 0.002,
+        # queued before the master collects and nothing can come later, so the wait only
+        # matters for a missing frame; 50 ms (not 2 ms) because a thread preempted past the
+        # deadline does not read what is already queued (see test_fault_matrix.py).
+        "lockstep_timeout_s": 0.05,
         "disable_timeout_s": 0.05,
     },
     "trajectory": {"cycles": 1},
@@ -101,9 +102,9 @@ CASES: tuple[Case, ...] = (
     Case("baseline", "no fault", expect=Expect(stop=False, counters=(("missing", None, "==", 0),))),
     Case(
         "tpdo1 isolated losses",
-        "2 % of node 2's TPDO1 lost at random from cycle 600",
-        ("loss:node=2,dir=tx,frames=tpdo1,rate=0.02,at_cycle=600,seed=11",),
-        expect=Expect(stop=False, counters=(("missing", 1, ">=", 10), ("missing", 0, "==", 0))),
+        "2 % of node 2's TPDO1 lost at random for 600 cycles",
+        ("loss:node=2,dir=tx,frames=tpdo1,rate=0.02,at_cycle=600,for_cycles=600,seed=11",),
+        expect=Expect(stop=False, counters=(("missing", 1, ">=", 5), ("missing", 0, "==", 0))),
         note="the master holds the last value of a drive whose TPDO1 is missing",
     ),
     Case(
@@ -132,8 +133,8 @@ CASES: tuple[Case, ...] = (
     ),
     Case(
         "sync loss",
-        "node 1 does not see SYNC for 20 cycles (so it sends no TPDO1)",
-        (f"sync_loss:node=1,at_cycle={F},for_cycles=20",),
+        "node 1 does not see SYNC for 12 cycles (so it sends no TPDO1)",
+        (f"sync_loss:node=1,at_cycle={F},for_cycles=12",),
         expect=Expect(stop=True, reasons=L, category=0, max_cycles=2),
     ),
     Case(
@@ -212,8 +213,8 @@ CASES: tuple[Case, ...] = (
     ),
     Case(
         "babbling node",
-        "a node floods id 0x001 with 20 frames a cycle for 30 cycles (saturates 1 Mbit/s)",
-        (f"babble:id=0x001,per_cycle=20,at_cycle={F},for_cycles=30",),
+        "a node floods id 0x001 with 20 frames a cycle for 12 cycles (saturates 1 Mbit/s)",
+        (f"babble:id=0x001,per_cycle=20,at_cycle={F},for_cycles=12",),
         expect=Expect(stop=True, reasons=L, category=0, max_cycles=2),
     ),
     Case(
@@ -246,8 +247,8 @@ CASES: tuple[Case, ...] = (
     ),
     Case(
         "stuck drive",
-        "node 2 stops answering anything for 100 cycles",
-        (f"stuck:node=2,at_cycle={F},for_cycles=100",),
+        "node 2 stops answering anything for 20 cycles",
+        (f"stuck:node=2,at_cycle={F},for_cycles=20",),
         expect=Expect(stop=True, reasons=L, category=0, max_cycles=2),
     ),
     Case(

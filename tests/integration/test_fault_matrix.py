@@ -27,8 +27,7 @@ REDUCED = [  # (a run without a fault: test_can_loop_safety.py::test_completed_l
     ("late tpdo1 (one)", None, None),
     ("corrupt tpdo1 (large)", 0, Reason.IMPLAUSIBLE_FEEDBACK),
     ("babbling node", 2, Reason.FEEDBACK_LOSS),
-    ("drive fault (emcy)", 0, Reason.DRIVE_FAULT),
-    ("encoder glitch (large)", 0, Reason.IMPLAUSIBLE_FEEDBACK),
+    # (an EMCY and a large glitch: test_can_loop_safety.py and the glitch-after-a-loss test below)
     ("stuck drive", 2, Reason.FEEDBACK_LOSS),
 ]
 
@@ -292,3 +291,35 @@ def test_a_late_cycle_is_not_an_implausible_sample() -> None:
     assert rows["period_s"][k] == pytest.approx(5e-3) and rows["missed"][k] == 1
     assert not int(rows["safety_flags"][k]) & Reason.IMPLAUSIBLE_FEEDBACK, res.end_reason
     assert res.exit_code == EXIT_OK, res.end_reason
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="drivers/cyclic.py CyclicMaster.collect checks its deadline before reading: a thread "
+    "preempted past the deadline ends the cycle without taking the TPDOs already queued, so they "
+    "count as missing (then late) though they came in time: lockstep is not deterministic under "
+    "load, and in realtime a few preemptions in a row become a false FEEDBACK_LOSS",
+)
+def test_frames_queued_before_the_deadline_are_not_missing(vchannel: str, tmp_path: Path) -> None:
+    """Fix expected: when the deadline has passed, still take what is already queued with
+    non-blocking reads (recv(0)) until the queue is empty or every TPDO1 is in, then finish
+    the cycle: it never blocks past the deadline and no frame that arrived in time is lost."""
+    cfg = _cfg(vchannel, loop={"lockstep_timeout_s": 0.002})
+    state = {"k": 0}
+
+    def on_loop(loop):
+        orig = loop.io.read
+
+        def read(deadline_ns, fb):
+            if state["k"] == 900:
+                time.sleep(0.005)  # preempted between the emulator's run and the collect
+            state["k"] += 1
+            orig(deadline_ns, fb)
+
+        loop.io.read = read
+
+    out = rig.run_rig(
+        cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False, on_loop=on_loop
+    )
+    records, _ = runlog.read_run(out.record_path)
+    assert records["fresh_mask"][900] == 0b111, out.result.counters
