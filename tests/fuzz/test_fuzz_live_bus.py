@@ -92,13 +92,15 @@ def test_random_frames_on_the_live_bus_end_in_a_completed_run_or_a_safe_stop(
     channel = f"fuzz-live-{os.getpid()}-{next(_ch)}"
     cfg = rigconfig.build(
         {
-            # the emulator is pumped after SYNC: a short wait loses nothing; a dead drive then
-            # costs 2 ms a cycle, not 0.2 s (see the xfail'd lockstep wait in test_fault_matrix)
+            # the emulator is pumped after SYNC: nothing comes after the wait, which then only
+            # costs time in cycles where the garbage silenced a drive (50 ms, not less: a
+            # preempted thread does not read what is queued past its deadline, see
+            # test_fault_matrix.py)
             "loop": {
                 "mode": "lockstep",
                 "settle_s": 0.2,
                 "hold_s": 0.1,
-                "lockstep_timeout_s": 0.002,
+                "lockstep_timeout_s": 0.05,
                 "disable_timeout_s": 0.05,
             },
             "can": {"interface": "virtual", "channel": channel},
