@@ -550,6 +550,19 @@ class CyclicMaster:
                 continue
             if msg is not None:
                 self._dispatch(msg, now)
+        # Past the deadline, what is already queued arrived in time (the thread may have been
+        # pre-empted, not the drives late): take it without waiting, never blocking.
+        drained = 0
+        while self._pending > 0 and drained < self._max_drain:
+            try:
+                msg = recv(0.0)
+            except Exception as exc:
+                self._recv_failed(exc, mono())
+                break
+            if msg is None:
+                break
+            drained += 1
+            self._dispatch(msg, mono())
         self._in_cycle = False
         return self._finish_cycle()
 

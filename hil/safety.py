@@ -134,11 +134,14 @@ class SafetyLimits:
     max_sample_jump_rad: float = _r(
         0.0,
         10.0,
-        "plausibility: max |q_k - q_j - (t_k - t_j)(qd_k + qd_j)/2| between fresh samples j < k, "
-        "per period between them [rad]",
+        "plausibility: max |q_k - q_j - (t_k - t_j)(qd_k + qd_j)/2| between consecutive fresh "
+        "samples j < k one period apart [rad]",
         0.02,
     )
     max_speed_rad_s: float = _r(0.0, 1000.0, "plausibility: max |qd| of any joint [rad/s]", 40.0)
+    max_accel_rad_s2: float = _r(
+        0.0, 1e6, "plausibility: joint acceleration bound for samples further apart [rad/s^2]", 2000.0
+    )
     overrun_limit_cycles: int = field(
         default=20, metadata={"range": (1, 100000), "help": "consecutive missed deadlines -> stop"}
     )
@@ -212,7 +215,9 @@ class SafetySupervisor:
                     # sample), with the tolerance growing with that time.
                     span = since[i]
                     pred = q_prev[i] + 0.5 * span * (qd_prev[i] + qdi)
-                    tol = lim.max_sample_jump_rad * max(1.0, span / self.period_s)
+                    # The trapezoid is exact at constant acceleration; over a longer span a
+                    # change of acceleration adds at most ~ a_max span^2 / 2.
+                    tol = lim.max_sample_jump_rad + 0.5 * lim.max_accel_rad_s2 * span * span
                     if abs(qi - pred) > tol or abs(qdi) > lim.max_speed_rad_s:
                         flags |= _IMPLAUSIBLE
                         self._note(

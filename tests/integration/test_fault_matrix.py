@@ -293,13 +293,6 @@ def test_a_late_cycle_is_not_an_implausible_sample() -> None:
     assert res.exit_code == EXIT_OK, res.end_reason
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="drivers/cyclic.py CyclicMaster.collect checks its deadline before reading: a thread "
-    "preempted past the deadline ends the cycle without taking the TPDOs already queued, so they "
-    "count as missing (then late) though they came in time: lockstep is not deterministic under "
-    "load, and in realtime a few preemptions in a row become a false FEEDBACK_LOSS",
-)
 def test_frames_queued_before_the_deadline_are_not_missing(vchannel: str, tmp_path: Path) -> None:
     """Fix expected: when the deadline has passed, still take what is already queued with
     non-blocking reads (recv(0)) until the queue is empty or every TPDO1 is in, then finish
