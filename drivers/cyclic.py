@@ -552,8 +552,12 @@ class CyclicMaster:
                 self._dispatch(msg, now)
         # Past the deadline, what is already queued arrived in time (the thread may have been
         # pre-empted, not the drives late): take it without waiting, never blocking.
+        # Bounded: a few frames (this cycle's are near the head of the queue) and 200 us, so
+        # a busy bus cannot keep the cycle reading past its deadline.
         drained = 0
-        while self._pending > 0 and drained < self._max_drain:
+        limit = 3 * self.n + 3
+        give_up = mono() + 200_000
+        while self._pending > 0 and drained < limit and mono() < give_up:
             try:
                 msg = recv(0.0)
             except Exception as exc:
