@@ -307,6 +307,7 @@ def _open_zenoh(opts: LiveOptions, stop: _Stop, t_end: float | None) -> Any:
     warned = False
     while True:
         try:
+            # the config comes from hil.zenoh_config: multicast scouting and gossip off, loopback endpoints
             return zenoh.open(zenoh.Config.from_json5(cfg_text))
         except Exception as exc:  # client mode raises at once when nothing listens
             if not warned:

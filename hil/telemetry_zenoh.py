@@ -187,6 +187,7 @@ class _ZenohLink:
 
         self.keys = keys
         self.schema_text = schema_text
+        # the config comes from hil.zenoh_config: multicast scouting and gossip off, loopback endpoints
         self.session = zenoh.open(zenoh.Config.from_json5(build_config_json5(options)))
         try:
             s = self.session

@@ -42,6 +42,7 @@ def free_port() -> int:
 
 def client_session(port: int):
     opts = ZenohOptions.client_of(f"tcp/127.0.0.1:{port}")
+    # the config comes from hil.zenoh_config: multicast scouting and gossip off, loopback endpoints
     return zenoh.open(zenoh.Config.from_json5(build_config_json5(opts)))
 
 
