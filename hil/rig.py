@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import itertools
 import math
 import os
 import signal
@@ -221,9 +222,14 @@ def _n_max(cfg: RigConfig, ref: trajectory.Reference) -> int:
     return math.ceil(seconds / lo.period_s) + 16
 
 
+_run_counter = itertools.count(1)
+
+
 def default_run_id(cfg: RigConfig) -> str:
-    now = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S")
-    return f"{cfg.rig.name}-{cfg.controller.kind}-{now}-{os.getpid()}"
+    """<rig>-<controller>-<UTC time to the ms>-<pid>-<n>: unique for runs of one process."""
+    t = _dt.datetime.now(_dt.UTC)
+    now = t.strftime("%Y%m%dT%H%M%S") + f".{t.microsecond // 1000:03d}"
+    return f"{cfg.rig.name}-{cfg.controller.kind}-{now}-{os.getpid()}-{next(_run_counter)}"
 
 
 def run_rig(
