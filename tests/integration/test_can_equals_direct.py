@@ -18,11 +18,12 @@ from hil.trajectory import Reference
 TORQUE_QUANTUM_NM = 10_000 * 1e-6  # rated torque 0x6076 = 10 000 mN m, 1 per mille
 
 
-def run_both(vchannel, tmp_path, layout, kind):
+def run_both(vchannel, tmp_path, layout, kind, accel_g=5.0, payload_kg=0.0):
     cfg = rigconfig.build(
         {
             "loop": {"mode": "lockstep", "settle_s": 0.3, "hold_s": 0.1},
-            "trajectory": {"cycles": 1, "accel_g": 5.0},
+            "trajectory": {"cycles": 1, "accel_g": accel_g},
+            "emulator": {"payload_kg": payload_kg},
             "telemetry": {"enabled": False},
             "can": {"interface": "virtual", "channel": vchannel},
             "drives": {"layout": layout, "rated_torque_mnm": 10_000},
@@ -49,7 +50,7 @@ def run_both(vchannel, tmp_path, layout, kind):
         dt_s=1e-3,
     )
     direct = sim.simulate(
-        cfg.robot,
+        cfg.robot.with_payload(payload_kg),  # the plant carries the payload, the controller knows nothing
         direct_ref,
         controllers.make_controller(kind),
         cfg.emulator.plant,
@@ -59,9 +60,12 @@ def run_both(vchannel, tmp_path, layout, kind):
     return can, direct, plan
 
 
-@pytest.mark.parametrize("kind", ["tvf_rise", "rise"])
-def test_lockstep_over_can_equals_the_direct_loop(vchannel, tmp_path, kind):
-    can, direct, plan = run_both(vchannel, tmp_path, "per_drive", kind)
+@pytest.mark.parametrize(
+    ("kind", "accel_g", "payload_kg"),
+    [("tvf_rise", 5.0, 0.0), ("rise", 5.0, 0.0), ("tvf_rise", 7.5, 0.225)],  # the last: scenario 2
+)
+def test_lockstep_over_can_equals_the_direct_loop(vchannel, tmp_path, kind, accel_g, payload_kg):
+    can, direct, plan = run_both(vchannel, tmp_path, "per_drive", kind, accel_g, payload_kg)
     assert len(can) == len(direct) == plan.n
     for name in ("q", "qd", "e1", "e2", "int_e2", "gain_ks", "gain_alpha", "tau_cmd_nm", "e_x"):
         np.testing.assert_array_equal(can[name], direct[name], err_msg=name)
