@@ -238,6 +238,7 @@ class ControlLoop:
                 # A controlled stop that loses its feedback or a drive: escalate to torque off.
                 category, state = self._start_stop(k, flags, RUN_STATE_ENABLE, fb.q)
                 phase_k0 = k
+                sup.escalation = sup.last_note or f"cycle {k}: {safety.describe(flags & _IMMEDIATE)}"
             ref_row = -1
             if state == RUN_STATE_ENABLE:
                 tau[:] = 0.0
@@ -373,6 +374,8 @@ class ControlLoop:
             end_reason = f"safety stop (category {category}): {safety.describe(flags)}"
             if sup.detail:
                 end_reason += f" [{sup.detail}]"
+            if sup.escalation:
+                end_reason += f", then torque off: [{sup.escalation}]"
         if fb.enabled_mask:
             end_reason += "; drives did not confirm disable"
         counters = dict(io.counters())

@@ -181,6 +181,8 @@ class SafetySupervisor:
         self.latched = Reason.NONE  # first stop reasons, kept for the record and the exit code
         self.latched_cycle = -1
         self.detail = ""
+        self.last_note = ""
+        self.escalation = ""  # why a controlled stop became a torque-off stop
 
     def check_feedback(
         self, k: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray, fresh_mask: int, dt_s: float | None = None
@@ -298,8 +300,9 @@ class SafetySupervisor:
         self.latched |= Reason(stop)
 
     def _note(self, k: int, text: str) -> None:
+        self.last_note = f"cycle {k}: {text}"
         if self.latched_cycle < 0 and not self.detail:
-            self.detail = f"cycle {k}: {text}"
+            self.detail = self.last_note
 
 
 def hold_torque(

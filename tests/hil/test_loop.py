@@ -238,3 +238,25 @@ def test_feedback_loss_while_disabling_at_the_end_of_a_completed_run_is_not_a_st
     io.begin_cycle = begin
     res = loop.run()
     assert lost and res.exit_code == 0 and res.end_reason.startswith("completed"), res.end_reason
+
+
+def test_feedback_loss_during_a_controlled_stop_escalates_and_says_why():
+    loop, io, _rows, _ = make_loop()
+    orig = io.begin_cycle
+
+    def begin():
+        orig()
+        if io.cycle == 900:
+            loop.request_stop("SIGTERM received")
+        if io.cycle == 950:
+            io.drop(0, 50)
+
+    io.begin_cycle = begin
+    res = loop.run()
+    assert (
+        res.stop_category == 0
+        and res.stop_flags & Reason.OPERATOR_STOP
+        and res.stop_flags & Reason.FEEDBACK_LOSS
+    )
+    assert res.exit_code == safety.EXIT_IMMEDIATE_STOP
+    assert "[SIGTERM received], then torque off: [cycle 952: no fresh feedback from drive 0" in res.end_reason
