@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.record import CYCLE_DTYPE, RUN_STATE_NAMES
+from hil.record import RUN_STATE_NAMES
+from hil.runlog import column_names, records_from_table
 
 META_KEY = b"delta_hil.run"
 RUN_INFO = "events/run"
@@ -43,10 +44,7 @@ def read_parquet_records(path: str | Path) -> tuple[np.ndarray, dict]:
     except (pa.ArrowException, OSError) as exc:
         raise ReplayError(f"{p}: not a readable Parquet file: {exc}") from exc
     names = set(pf.schema_arrow.names)
-    wanted: list[str] = []
-    for name in CYCLE_DTYPE.names:
-        shape = CYCLE_DTYPE[name].shape
-        wanted.extend([name] if shape == () else [f"{name}_{i}" for i in range(shape[0])])
+    wanted = column_names()
     missing = [c for c in wanted if c not in names]
     if missing:
         raise ReplayError(
@@ -57,15 +55,8 @@ def read_parquet_records(path: str | Path) -> tuple[np.ndarray, dict]:
         table = pf.read(columns=wanted)
     except (pa.ArrowException, OSError) as exc:
         raise ReplayError(f"{p}: the data cannot be read: {exc}") from exc
-    rec = np.zeros(table.num_rows, dtype=CYCLE_DTYPE)
     try:
-        for name in CYCLE_DTYPE.names:
-            shape = CYCLE_DTYPE[name].shape
-            if shape == ():
-                rec[name] = table.column(name).to_numpy()
-            else:
-                for i in range(shape[0]):
-                    rec[name][:, i] = table.column(f"{name}_{i}").to_numpy()
+        rec = records_from_table(table)
     except (pa.ArrowException, ValueError, TypeError) as exc:
         raise ReplayError(f"{p}: a column has the wrong type: {exc}") from exc
     meta: dict = {}

@@ -147,7 +147,22 @@ def _flatten(records: np.ndarray) -> dict[str, np.ndarray]:
     return cols
 
 
-def _column_names() -> list[str]:
+def records_from_table(table: Any) -> np.ndarray:
+    """The record rows of a pyarrow table in the Parquet layout (the inverse of `_flatten`).
+    Raises what pyarrow/numpy raise for a column of the wrong type: callers name the file."""
+    rec = np.zeros(table.num_rows, dtype=CYCLE_DTYPE)
+    for name in CYCLE_DTYPE.names:
+        shape = CYCLE_DTYPE[name].shape
+        if shape == ():
+            rec[name] = table.column(name).to_numpy()
+        else:
+            for i in range(shape[0]):
+                rec[name][:, i] = table.column(f"{name}_{i}").to_numpy()
+    return rec
+
+
+def column_names() -> list[str]:
+    """The Parquet columns of a run record, in order (vector fields as name_0.. name_n)."""
     names = []
     for name in CYCLE_DTYPE.names:
         shape = CYCLE_DTYPE[name].shape
@@ -413,25 +428,18 @@ def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             f"reads version {RECORD_SCHEMA_VERSION}"
         )
     names = set(pf.schema_arrow.names)
-    missing = [c for c in _column_names() if c not in names]
+    missing = [c for c in column_names() if c not in names]
     if missing:
         raise RunLogError(f"{p}: columns missing from the run record: {', '.join(missing[:8])}")
     try:
-        table = pf.read(columns=_column_names())
+        table = pf.read(columns=column_names())
     except (pa.ArrowException, OSError) as exc:
         raise RunLogError(f"{p}: the data pages cannot be read (corrupted file): {exc}") from exc
     n = table.num_rows
     if isinstance(meta.get("n_cycles"), int) and meta["n_cycles"] != n:
         raise RunLogError(f"{p}: {n} rows but the metadata says {meta['n_cycles']} cycles")
-    rec = np.zeros(n, dtype=CYCLE_DTYPE)
     try:
-        for name in CYCLE_DTYPE.names:
-            shape = CYCLE_DTYPE[name].shape
-            if shape == ():
-                rec[name] = table.column(name).to_numpy()
-            else:
-                for i in range(shape[0]):
-                    rec[name][:, i] = table.column(f"{name}_{i}").to_numpy()
+        rec = records_from_table(table)
     except (pa.ArrowException, ValueError, TypeError) as exc:
         raise RunLogError(f"{p}: a column has the wrong type: {exc}") from exc
     return rec, meta
