@@ -21,6 +21,7 @@ udp_multicast, two rules of this project:
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import ipaddress
 import os
@@ -178,6 +179,37 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
         _enlarge_receive_buffer(bus)
         return OwnFrameFilterBus(bus, receive_own_messages=cfg.receive_own_messages, channel=channel)
     return bus
+
+
+class TxMessage(can.Message):
+    """A frame this stack sends (the cyclic SYNC/RPDO frames, the emulator's TPDOs).
+
+    python-can's `virtual` interface delivers a `copy.deepcopy` of every frame to each other
+    bus on the channel, and `can.Message.__deepcopy__` copies `data` through deepcopy's
+    generic reduce path: ~3 of the ~4.5 us that a delivery costs, seven times a cycle. This
+    makes the same copy (a plain `can.Message`, every field, its own bytearray) directly.
+    Every other interface just reads the fields, as from any `can.Message`."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        channel = self.channel
+        if not (channel is None or type(channel) is str or type(channel) is int):
+            channel = copy.deepcopy(channel, memo)
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=channel,
+            dlc=self.dlc,
+            data=bytearray(self.data),
+            is_fd=self.is_fd,
+            is_rx=self.is_rx,
+            bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+        )
 
 
 UDP_RECEIVE_BUFFER_BYTES = 1 << 20

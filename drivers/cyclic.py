@@ -40,6 +40,7 @@ import numpy as np
 
 from drivers import cia402, pdo
 from drivers import objects as obj
+from drivers.bus import TxMessage
 from drivers.cia402 import State
 from drivers.errors import CyclicConfigError
 from drivers.supervision import EventKind, Supervisor
@@ -432,7 +433,7 @@ class CyclicMaster:
 
         # Preallocated frames.
         self._sync_counter = 0
-        self._sync_msg = can.Message(
+        self._sync_msg = TxMessage(
             arbitration_id=obj.SYNC_COB_ID,
             is_extended_id=False,
             data=bytearray(1 if layout.sync_counter else 0),
@@ -441,15 +442,15 @@ class CyclicMaster:
         if self._shared:
             self._torques_struct = struct.Struct("<" + "h" * n)
             self._torque_msgs = [
-                can.Message(arbitration_id=layout.shared_cob_id, is_extended_id=False, data=bytearray(2 * n))
+                TxMessage(arbitration_id=layout.shared_cob_id, is_extended_id=False, data=bytearray(2 * n))
             ]
             self._cw_msgs = [
-                can.Message(arbitration_id=layout.rpdo2_cob_id(node), is_extended_id=False, data=bytearray(2))
+                TxMessage(arbitration_id=layout.rpdo2_cob_id(node), is_extended_id=False, data=bytearray(2))
                 for node in layout.node_ids
             ]
         else:
             self._torque_msgs = [
-                can.Message(arbitration_id=layout.rpdo1_cob_id(node), is_extended_id=False, data=bytearray(4))
+                TxMessage(arbitration_id=layout.rpdo1_cob_id(node), is_extended_id=False, data=bytearray(4))
                 for node in layout.node_ids
             ]
             self._cw_msgs = []
@@ -469,7 +470,7 @@ class CyclicMaster:
                 raise CyclicConfigError(f"master heartbeat node id {node} is invalid or used by a drive")
             if not period_ms > 0:
                 raise CyclicConfigError(f"master heartbeat period must be > 0 ms, got {period_ms}")
-            self._hb_msg = can.Message(
+            self._hb_msg = TxMessage(
                 arbitration_id=obj.HEARTBEAT_BASE + node,
                 is_extended_id=False,
                 data=bytearray([obj.HB_OPERATIONAL]),

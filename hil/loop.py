@@ -55,7 +55,7 @@ class LoopOptions:
         default=0.75e-3,
         metadata={
             "range": (1e-5, 0.1),
-            "help": "realtime: collect the drives' samples until SYNC + this [s]",
+            "help": "realtime: collect the drives' samples until the cycle's deadline + this [s]",
         },
     )
     lockstep_timeout_s: float = field(
@@ -208,7 +208,11 @@ class ControlLoop:
             now_ns, late_ns = clock.wait_next()
             io.begin_cycle()
             t0 = time.monotonic_ns()
-            deadline = (t0 if lockstep else now_ns) + budget_ns
+            # Realtime: the budget counts from the cycle's deadline, not from the wake-up, so
+            # that a cycle that starts late waits less and still ends in its period; waiting
+            # the whole budget after a late start is what made one overrun cascade into the
+            # next cycles. Lockstep has no deadline: wall time from the SYNC.
+            deadline = t0 + budget_ns if lockstep else now_ns - late_ns + budget_ns
             io.read(deadline, fb)
             t_read = time.monotonic_ns()
             if model.fk_kernel(p, fb.q, x) != 0:

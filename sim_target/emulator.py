@@ -41,6 +41,7 @@ import can
 import numpy as np
 
 from drivers import objects as obj
+from drivers.bus import TxMessage
 from hil import model
 from hil.model import DeltaParams
 from hil.plant import DeltaPlant, PlantError, warmup
@@ -137,6 +138,8 @@ class DeltaEmulator:
             warmup()  # numba kernels loaded now, not on the first SYNC (~6 ms otherwise)
             plant = DeltaPlant(self.params, dataclasses.replace(options.plant, seed=seed))
         self.plant = plant
+        self._max_dt = plant.options.max_dt_s if hasattr(plant, "options") else 0.1
+        self._brakes = options.holding_brakes and hasattr(plant, "hold")
         self.q0 = self._initial_q()
         self.scheduler = Scheduler()
         self.lockstep = options.lockstep
@@ -249,9 +252,19 @@ class DeltaEmulator:
     def pump(self) -> int:
         """Process every frame already received and the timers due, without waiting; returns
         the number of frames processed."""
+        if not self._powered:
+            self.power_on()
+        # Timers once before and once after the batch, not around every frame: the frames
+        # of a batch are handled within microseconds, and this is the lockstep hot path.
+        self._run_timers(self._clock())
+        recv = self._bus.recv
+        on_message = self._on_message
         n = 0
-        while self.run_once(0.0):
+        while (msg := recv(0.0)) is not None:
+            on_message(msg)
             n += 1
+        if n or self._calls:
+            self._run_timers(self._clock())
         return n
 
     def __enter__(self) -> DeltaEmulator:
@@ -433,7 +446,7 @@ class DeltaEmulator:
     def _transmit(self, node_id: int, can_id: int, data: bytes, now: float) -> None:
         tap = self.tap
         if tap is None:
-            self._send(can_id, data)
+            self._send_msg(TxMessage(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False))
         else:
             tap.tx(node_id, can_id, data, now, self._send)
 
@@ -444,9 +457,7 @@ class DeltaEmulator:
         self._send_msg(msg)
 
     def _send(self, can_id: int, data: bytes) -> None:
-        self._send_msg(
-            can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False, check=False)
-        )
+        self._send_msg(TxMessage(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False))
 
     def _send_msg(self, msg: can.Message) -> None:
         try:
@@ -548,13 +559,14 @@ class DeltaEmulator:
         braked = False
         for i, d in enumerate(self.drives):
             tau[i] = d.tau_applied_nm
-            braked |= d.state not in TORQUE_STATES
-        max_dt = self.plant.options.max_dt_s if hasattr(self.plant, "options") else 0.1
+            if d.state not in TORQUE_STATES:
+                braked = True
+        max_dt = self._max_dt
         if dt > max_dt:
             self.stats.clipped_advances += 1
             self.stats.clipped_time_s += dt - max_dt
             dt = max_dt
-        if braked and self.options.holding_brakes and hasattr(self.plant, "hold"):
+        if braked and self._brakes:
             # A Delta's arms drop when torque is off; with holding brakes (the default) they
             # are held, as they are while the drives are walked to Operation enabled.
             self.plant.hold(dt)
@@ -588,11 +600,12 @@ class DeltaEmulator:
         """Measure the plant (t_k) into each drive's units (its 0x608F)."""
         if self.plant_failure is None:
             self.plant.measure(self._q_meas, self._qd_meas)
-        q = self._q_meas
-        qd = self._qd_meas
+        q = self._q_meas.tolist()  # plain floats: indexing numpy costs more than the math
+        qd = self._qd_meas.tolist()
         pos = self._pos
         vel = self._vel
+        floor = math.floor
         for i, d in enumerate(self.drives):
             cpr = d.counts_per_rad
-            pos[i] = math.floor(q[i] * cpr + 0.5)
-            vel[i] = math.floor(qd[i] * cpr + 0.5)
+            pos[i] = floor(q[i] * cpr + 0.5)
+            vel[i] = floor(qd[i] * cpr + 0.5)

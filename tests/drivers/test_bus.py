@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import copy
 import random
 import socket
 import time
@@ -14,6 +15,7 @@ from drivers.bus import (
     UDP_RECEIVE_BUFFER_BYTES,
     BusConfig,
     OwnFrameFilterBus,
+    TxMessage,
     bus_kwargs,
     check_multicast_group,
     open_bus,
@@ -229,3 +231,46 @@ def test_busload_command_warns_and_refuses(tmp_path, capsys):
     assert rc == 2 and "151.0% worst case" in out and "the layout does not fit" in err
     rc, _, err = _busload(tmp_path, '[drives]\nlayout = "shared"\n', capsys)
     assert rc == 2 and "drives.layout" in err
+
+
+_FIELDS = (
+    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+    "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator",
+)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(arbitration_id=0x80, data=b"\x05", is_extended_id=False),
+        dict(arbitration_id=0x1ABCDE, data=bytes(range(12)), is_fd=True, bitrate_switch=True, channel="x"),
+        dict(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_rx=False, timestamp=12.5, channel=3),
+        dict(arbitration_id=0x20000080, is_error_frame=True, data=bytes(8), error_state_indicator=True),
+    ],
+)
+def test_tx_message_copies_like_python_cans_own_deepcopy(kw):
+    sent = TxMessage(**kw)
+    mine, theirs = copy.deepcopy(sent), copy.deepcopy(can.Message(**kw))
+    assert type(mine) is can.Message
+    assert {f: getattr(mine, f) for f in _FIELDS} == {f: getattr(theirs, f) for f in _FIELDS}
+    # Its own buffer: the master patches its preallocated frames in place after sending.
+    assert mine.data is not sent.data
+    if sent.data:
+        sent.data[0] ^= 0xFF
+        assert mine.data == bytearray(kw["data"])
+
+
+def test_tx_message_through_the_virtual_bus_arrives_intact_and_independent():
+    a = can.Bus(interface="virtual", channel="txmsg", receive_own_messages=False)
+    b = can.Bus(interface="virtual", channel="txmsg")
+    try:
+        m = TxMessage(arbitration_id=0x201, data=bytearray(b"\x01\x02\x03\x04"), is_extended_id=False)
+        a.send(m)
+        m.data[0] = 0xFF  # the next cycle's value, written in place
+        a.send(m)
+        first, second = b.recv(1.0), b.recv(1.0)
+        assert (bytes(first.data), bytes(second.data)) == (b"\x01\x02\x03\x04", b"\xff\x02\x03\x04")
+        assert first.arbitration_id == 0x201 and not first.is_extended_id and first.is_rx
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -260,3 +260,33 @@ def test_feedback_loss_during_a_controlled_stop_escalates_and_says_why():
     )
     assert res.exit_code == safety.EXIT_IMMEDIATE_STOP
     assert "[SIGTERM received], then torque off: [cycle 952: no fresh feedback from drive 0" in res.end_reason
+
+
+class _LateClock(LockstepClock):
+    """Realtime-mode stand-in: every 3rd cycle wakes 400 us after its deadline."""
+
+    def wait_next(self):
+        deadline, _ = super().wait_next()
+        late = 400_000 if self.cycles % 3 == 0 else 0
+        return deadline + late, late
+
+
+def test_realtime_read_budget_counts_from_the_deadline_not_the_wake_up():
+    budget_s = 0.6e-3
+    loop, io, rows, _ = make_loop(
+        opts=LoopOptions(mode="realtime", read_budget_s=budget_s, settle_s=0.3, hold_s=0.1)
+    )
+    clock = loop.clock = _LateClock(PERIOD)
+    seen = []
+    read = io.read
+
+    def spy(deadline_ns, fb):
+        seen.append((clock.deadline_ns - clock.period_ns, deadline_ns))  # this cycle's deadline
+        read(deadline_ns, fb)
+
+    io.read = spy
+    result = loop.run()
+    assert result.end_reason == "completed"
+    assert np.count_nonzero(rows["lateness_s"][: result.cycles] > 0) >= result.cycles // 3
+    # A late wake-up shortens the wait: the read ends at deadline + budget all the same.
+    assert [r for _, r in seen] == [d + round(budget_s * 1e9) for d, _ in seen]
