@@ -196,20 +196,24 @@ class TxMessage(can.Message):
         channel = self.channel
         if not (channel is None or type(channel) is str or type(channel) is int):
             channel = copy.deepcopy(channel, memo)
-        return can.Message(
-            timestamp=self.timestamp,
-            arbitration_id=self.arbitration_id,
-            is_extended_id=self.is_extended_id,
-            is_remote_frame=self.is_remote_frame,
-            is_error_frame=self.is_error_frame,
-            channel=channel,
-            dlc=self.dlc,
-            data=bytearray(self.data),
-            is_fd=self.is_fd,
-            is_rx=self.is_rx,
-            bitrate_switch=self.bitrate_switch,
-            error_state_indicator=self.error_state_indicator,
-        )
+        # Slot by slot, past Message.__init__ (its argument handling is half the cost).
+        m = _new_message(can.Message)
+        m.timestamp = self.timestamp
+        m.arbitration_id = self.arbitration_id
+        m.is_extended_id = self.is_extended_id
+        m.is_remote_frame = self.is_remote_frame
+        m.is_error_frame = self.is_error_frame
+        m.channel = channel
+        m.dlc = self.dlc
+        m.data = bytearray(self.data)
+        m.is_fd = self.is_fd
+        m.is_rx = self.is_rx
+        m.bitrate_switch = self.bitrate_switch
+        m.error_state_indicator = self.error_state_indicator
+        return m
+
+
+_new_message = can.Message.__new__
 
 
 UDP_RECEIVE_BUFFER_BYTES = 1 << 20

@@ -25,6 +25,7 @@ import enum
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 
@@ -166,14 +167,30 @@ class SafetySupervisor:
     def __init__(self, limits: SafetyLimits, n: int = 3) -> None:
         self.limits = limits
         self._n = n
-        self._stale = [0] * n
-        # Loss detection of a drive starts with its first sample: before it, the enable
-        # timeout of the loop is what catches a drive that never answers.
-        self._armed = [False] * n
-        self._q_prev = [0.0] * n
-        self._qd_prev = [0.0] * n
-        self._prev_ok = [False] * n  # a fresh sample of this drive has been seen
-        self._since = [0.0] * n  # time since the drive's last fresh sample [s]
+        # The feedback kernel's state, limits and outputs, allocated once. Loss detection of a
+        # drive starts with its first sample: before it, the enable timeout of the loop is what
+        # catches a drive that never answers.
+        # _fb_f[i] = q_prev, qd_prev, time since the last fresh sample [s];
+        # _fb_i[i] = consecutive stale samples, armed, a fresh sample seen;
+        # _fb_out[i] = 1 implausible (expected q in col 1) / 2 loss; _fb_out[n] = stale count,
+        # 1 if the workspace check failed on a valid pose.
+        self._fb_f = np.zeros((n, 3))
+        self._fb_i = np.zeros((n, 3), dtype=np.int64)
+        self._fb_out = np.zeros((n + 1, 2))
+        self._fb_lim = np.array(
+            [
+                limits.max_sample_jump_rad,
+                limits.max_accel_rad_s2,
+                limits.max_speed_rad_s,
+                limits.feedback_loss_cycles,
+                limits.joint_min_rad,
+                limits.joint_max_rad,
+                limits.workspace_radius_m,
+                limits.workspace_z_min_m,
+                limits.workspace_z_max_m,
+            ]
+        )
+        warmup()  # the first cycle must not compile it
         self.period_s = 1e-3
         self.saturated_cycles = 0
         self.stale_samples = 0
@@ -189,72 +206,40 @@ class SafetySupervisor:
     ) -> int:
         """Feedback checks, before the controller runs. `dt_s`: the measured time since the
         previous cycle (the samples are that far apart; a late cycle is longer than the period).
-        Plain floats and ints: this runs every cycle and numpy reductions on 3-vectors cost
-        more than the checks themselves."""
-        lim = self.limits
-        flags = 0
-        stale, armed, q_prev, qd_prev, prev_ok = (
-            self._stale,
-            self._armed,
-            self._q_prev,
-            self._qd_prev,
-            self._prev_ok,
-        )
-        q0, q1, q2 = float(q[0]), float(q[1]), float(q[2])
-        qs = (q0, q1, q2)
-        qds = (float(qd[0]), float(qd[1]), float(qd[2]))
+        The checks are one numba kernel (`_feedback_kernel`); the notes, which format text,
+        are made here and only when a check fails."""
         dt = self.period_s if dt_s is None or not dt_s > 0.0 else dt_s
-        since = self._since
-        for i in range(self._n):
-            since[i] += dt
-            if fresh_mask & (1 << i):
-                stale[i] = 0
-                armed[i] = True
-                qi, qdi = qs[i], qds[i]
-                if prev_ok[i]:
-                    # Position must follow the velocities: trapezoid over the time since this
-                    # drive's last fresh sample (one period, more after a late cycle or a lost
-                    # sample), with the tolerance growing with that time.
-                    span = since[i]
-                    pred = q_prev[i] + 0.5 * span * (qd_prev[i] + qdi)
-                    # The trapezoid is exact at constant acceleration; over a longer span a
-                    # change of acceleration adds at most ~ a_max span^2 / 2.
-                    tol = lim.max_sample_jump_rad + 0.5 * lim.max_accel_rad_s2 * span * span
-                    if abs(qi - pred) > tol or abs(qdi) > lim.max_speed_rad_s:
-                        flags |= _IMPLAUSIBLE
-                        self._note(
-                            k,
-                            f"implausible sample of drive {i}: q {qi:.5f} rad where {pred:.5f} was "
-                            f"expected, qd {qdi:.3f} rad/s",
-                        )
-                q_prev[i] = qi
-                qd_prev[i] = qdi
-                prev_ok[i] = True
-                since[i] = 0.0
-            elif armed[i]:
-                stale[i] += 1
-                self.stale_samples += 1
-                flags |= _STALE
-                if stale[i] >= lim.feedback_loss_cycles:
-                    flags |= _LOSS
-                    self._note(k, f"no fresh feedback from drive {i} for {stale[i]} cycles")
-        if not all(math.isfinite(v) for v in qs + qds):
-            self._note(k, "non-finite measurement")
-            return flags | _NON_FINITE_FEEDBACK
-        if min(qs) < lim.joint_min_rad or max(qs) > lim.joint_max_rad:
-            flags |= _JOINT_RANGE
-            self._note(k, f"joint range: q = {[round(v, 4) for v in qs]} rad")
-        x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
-        if math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2):
-            if math.hypot(x0, x1) > lim.workspace_radius_m or not (
-                lim.workspace_z_min_m <= x2 <= lim.workspace_z_max_m
-            ):
-                flags |= _WORKSPACE
-                self._note(k, f"workspace: x = {[round(v, 4) for v in (x0, x1, x2)]} m")
-        else:
-            flags |= _WORKSPACE  # FK failed: the pose is outside the assembly domain
-            self._note(k, "workspace: forward kinematics has no solution")
+        flags = _feedback_kernel(
+            q, qd, x, fresh_mask, dt, self._n, self._fb_f, self._fb_i, self._fb_lim, self._fb_out
+        )
+        if flags & _STALE:
+            self.stale_samples += int(self._fb_out[self._n, 0])
+        if flags & ~_STALE:
+            self._feedback_notes(k, flags, q, qd, x)
         return flags
+
+    def _feedback_notes(self, k: int, flags: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray) -> None:
+        """The notes of the failed checks, in the order they are checked."""
+        out = self._fb_out
+        for i in range(self._n):
+            if out[i, 0] == 1.0:
+                self._note(
+                    k,
+                    f"implausible sample of drive {i}: q {float(q[i]):.5f} rad where {out[i, 1]:.5f} was "
+                    f"expected, qd {float(qd[i]):.3f} rad/s",
+                )
+            elif out[i, 0] == 2.0:
+                self._note(k, f"no fresh feedback from drive {i} for {int(self._fb_i[i, 0])} cycles")
+        if flags & _NON_FINITE_FEEDBACK:
+            self._note(k, "non-finite measurement")
+            return
+        if flags & _JOINT_RANGE:
+            self._note(k, f"joint range: q = {[round(float(v), 4) for v in q]} rad")
+        if flags & _WORKSPACE:
+            if out[self._n, 1] == 1.0:
+                self._note(k, f"workspace: x = {[round(float(v), 4) for v in x]} m")
+            else:  # FK failed: the pose is outside the assembly domain
+                self._note(k, "workspace: forward kinematics has no solution")
 
     def check_command(self, k: int, e1: np.ndarray, tau_nm: np.ndarray, tracking: bool) -> int:
         """Command checks after the controller; saturates tau_nm in place."""
@@ -320,3 +305,75 @@ def hold_torque(
         v *= scale
         out[i] = max(-limits.torque_limit_nm, min(limits.torque_limit_nm, v))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _feedback_kernel(q, qd, x, fresh_mask, dt, n, st_f, st_i, lim, out):  # pragma: no cover - numba
+    """SafetySupervisor.check_feedback's checks; returns the flags (see the state layout there).
+    Comparisons with NaN are false, as in Python: a non-finite sample fails only the
+    finiteness check."""
+    flags = 0
+    stale_count = 0
+    finite = True
+    q_min = math.inf
+    q_max = -math.inf
+    for i in range(n):
+        out[i, 0] = 0.0
+        st_f[i, 2] += dt
+        qi = q[i]
+        qdi = qd[i]
+        if not (math.isfinite(qi) and math.isfinite(qdi)):
+            finite = False
+        q_min = min(q_min, qi)
+        q_max = max(q_max, qi)
+        if fresh_mask & (1 << i):
+            st_i[i, 0] = 0
+            st_i[i, 1] = 1
+            if st_i[i, 2]:
+                # Position must follow the velocities: trapezoid over the time since this
+                # drive's last fresh sample (one period, more after a late cycle or a lost
+                # sample), with the tolerance growing with that time.
+                span = st_f[i, 2]
+                pred = st_f[i, 0] + 0.5 * span * (st_f[i, 1] + qdi)
+                # The trapezoid is exact at constant acceleration; over a longer span a
+                # change of acceleration adds at most ~ a_max span^2 / 2.
+                tol = lim[0] + 0.5 * lim[1] * span * span
+                if abs(qi - pred) > tol or abs(qdi) > lim[2]:
+                    flags |= _IMPLAUSIBLE
+                    out[i, 0] = 1.0
+                    out[i, 1] = pred
+            st_f[i, 0] = qi
+            st_f[i, 1] = qdi
+            st_i[i, 2] = 1
+            st_f[i, 2] = 0.0
+        elif st_i[i, 1]:
+            st_i[i, 0] += 1
+            stale_count += 1
+            flags |= _STALE
+            if st_i[i, 0] >= lim[3]:
+                flags |= _LOSS
+                out[i, 0] = 2.0
+    out[n, 0] = stale_count
+    out[n, 1] = 0.0
+    if not finite:
+        return flags | _NON_FINITE_FEEDBACK
+    if q_min < lim[4] or q_max > lim[5]:
+        flags |= _JOINT_RANGE
+    x0 = x[0]
+    x1 = x[1]
+    x2 = x[2]
+    if math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2):
+        if math.hypot(x0, x1) > lim[6] or not (lim[7] <= x2 <= lim[8]):
+            flags |= _WORKSPACE
+            out[n, 1] = 1.0
+    else:
+        flags |= _WORKSPACE  # FK failed: the pose is outside the assembly domain
+    return flags
+
+
+def warmup() -> None:
+    """Compile (or load from the numba cache) the feedback kernel, off the control path."""
+    z = np.zeros(3)
+    _feedback_kernel(
+        z, z, z, 0, 1e-3, 3, np.zeros((3, 3)), np.zeros((3, 3), dtype=np.int64), np.zeros(9), np.zeros((4, 2))
+    )

@@ -233,10 +233,7 @@ def test_busload_command_warns_and_refuses(tmp_path, capsys):
     assert rc == 2 and "drives.layout" in err
 
 
-_FIELDS = (
-    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
-    "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator",
-)  # fmt: skip
+_FIELDS = tuple(f for f in can.Message.__slots__ if f != "__weakref__")  # all of them, new ones too
 
 
 @pytest.mark.parametrize(
