@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 
 from hil import io as hio
-from hil import model, safety
+from hil import model, record, safety
 from hil.plan import Plan
 from hil.record import (
     RUN_STATE_APPROACH,
@@ -43,6 +43,14 @@ from hil.safety import Reason
 _CONTROLLER_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
 _STOP = int(safety.STOP_REASONS)  # plain ints in the cycle: IntFlag arithmetic is slow
 _IMMEDIATE = int(safety.IMMEDIATE_STOP_REASONS)
+
+
+def _kernel_array(a: np.ndarray) -> np.ndarray:
+    """The plan's array as the record kernel was compiled for (float64, C order, writable):
+    another type would compile a new version of it in the middle of the run."""
+    if a.dtype == np.float64 and a.ndim == 2 and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
 
 
 @dataclass(frozen=True)
@@ -137,15 +145,14 @@ class ControlLoop:
         self.plan: Plan | None = None
         # Column views: one store per field per cycle, no lookup of field names in the path.
         # (as plain ndarrays: indexing a numpy.memmap subclass costs a microsecond each time)
-        plain = rows.view(np.ndarray)
-        self._c = {name: plain[name] for name in rows.dtype.names}
+        self._plain = rows.view(np.ndarray)
+        self._sums = np.zeros(3)  # tracking: sum |x_d - x|^2, sum |e1|^2, cycles
+        self._no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists
+        record.warmup()
         self.stop_requested = False
         self.stop_detail = ""
         self.state = RUN_STATE_ENABLE
         self.k = 0
-        self._sum_sq_x = 0.0
-        self._sum_sq_j = 0.0
-        self._n_track = 0
         self.max_cycles = len(rows)
 
     # ------------------------------------------------------------------ public
@@ -156,12 +163,13 @@ class ControlLoop:
 
     def status(self) -> dict[str, Any]:
         """What `hil/<rig>/status` answers: cheap, built on demand."""
-        n = max(self._n_track, 1)
+        ssx, ssj, n_track = self._sums.tolist()
+        n = max(n_track, 1)
         return {
             "state": RUN_STATE_NAMES.get(self.state, str(self.state)),
             "cycle": self.k,
-            "rmse_x_mm_running": 1e3 * math.sqrt(self._sum_sq_x / n) if self._n_track else None,
-            "rmse_j_deg_running": math.degrees(math.sqrt(self._sum_sq_j / n)) if self._n_track else None,
+            "rmse_x_mm_running": 1e3 * math.sqrt(ssx / n) if n_track else None,
+            "rmse_j_deg_running": math.degrees(math.sqrt(ssj / n)) if n_track else None,
             "overruns": int(getattr(self.clock, "overruns", 0)),
             "saturated_cycles": self.supervisor.saturated_cycles,
             "statusword": [int(s) for s in self.fb.statusword],
@@ -176,7 +184,10 @@ class ControlLoop:
         io = self.io
         fb = self.fb
         sup = self.supervisor
-        c = self._c
+        plain = self._plain
+        sums = self._sums
+        diag_buf = self.controller.diag.buf
+        plan_q_d = plan_qd_d = plan_qdd_d = plan_x_d = self._no_ref
         p = self._p
         x = self._x
         tau = self._tau
@@ -244,10 +255,14 @@ class ControlLoop:
                 phase_k0 = k
                 sup.escalation = sup.last_note or f"cycle {k}: {safety.describe(flags & _IMMEDIATE)}"
             ref_row = -1
+            track = False
             if state == RUN_STATE_ENABLE:
                 tau[:] = 0.0
                 if enabled_all:
                     plan = self.plan = self.plan_builder(fb.q.copy())
+                    plan_q_d, plan_qd_d, plan_qdd_d, plan_x_d = (
+                        _kernel_array(a) for a in (plan.q_d, plan.qd_d, plan.qdd_d, plan.x_d)
+                    )
                     if plan.n + k + ramp_cycles + disable_cycles + 8 > self.max_cycles:
                         raise RuntimeError("run record too small for the plan")
                     state = int(plan.run_state[0])
@@ -272,13 +287,7 @@ class ControlLoop:
                     if category == 0:
                         tau[:] = 0.0
                 else:
-                    if state == RUN_STATE_TRACK:
-                        e1 = controller.diag.e1
-                        self._sum_sq_j += e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]
-                        xd = plan.x_d[plan_i]
-                        ex0, ex1, ex2 = xd[0] - x[0], xd[1] - x[1], xd[2] - x[2]
-                        self._sum_sq_x += ex0 * ex0 + ex1 * ex1 + ex2 * ex2
-                        self._n_track += 1
+                    track = state == RUN_STATE_TRACK  # this cycle counts in the RMSE (the record adds it)
                     plan_i += 1
                     if plan_i >= plan.n:
                         state = RUN_STATE_RAMP_DOWN
@@ -321,38 +330,15 @@ class ControlLoop:
             self._tau_prev[:] = tau
             t1 = time.monotonic_ns()
 
-            # ---------------- record (row k), off the critical path
-            c["cycle"][k] = k
-            c["t_s"][k] = k * period
-            c["run_state"][k] = row_state
-            if ref_row >= 0:
-                c["q_d"][k] = plan.q_d[ref_row]
-                c["qd_d"][k] = plan.qd_d[ref_row]
-                c["qdd_d"][k] = plan.qdd_d[ref_row]
-                c["x_d"][k] = plan.x_d[ref_row]
-                d = controller.diag
-                c["e1"][k] = d.e1
-                c["e2"][k] = d.e2
-                c["int_e2"][k] = d.int_e2
-                c["gain_ks"][k] = d.gain_ks
-                c["gain_alpha"][k] = d.gain_alpha
-                np.subtract(plan.x_d[ref_row], x, out=c["e_x"][k])
-            else:
-                for name in ("q_d", "x_d", "e_x", "e1"):
-                    c[name][k] = math.nan
-            c["q"][k] = fb.q
-            c["qd"][k] = fb.qd
-            c["x"][k] = x
-            c["tau_cmd_nm"][k] = self._tau_cmd
-            c["tau_applied_nm"][k] = tau
-            c["period_s"][k] = (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period
-            c["lateness_s"][k] = late_ns * 1e-9
-            c["compute_s"][k] = (t1 - t_read) * 1e-9
-            c["read_s"][k] = (t_read - t0) * 1e-9
-            c["missed"][k] = 1 if clock.missed else 0
-            c["fresh_mask"][k] = fb.fresh_mask
-            c["statusword"][k] = fb.statusword
-            c["safety_flags"][k] = int(flags) | int(sup.latched)
+            # ---------------- record (row k), off the critical path: one kernel call
+            record.store_row_kernel(
+                plain, k, k * period, row_state, ref_row,
+                plan_q_d, plan_qd_d, plan_qdd_d, plan_x_d, diag_buf,
+                fb.q, fb.qd, x, self._tau_cmd, tau, fb.statusword,
+                (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period,
+                late_ns * 1e-9, (t1 - t_read) * 1e-9, (t_read - t0) * 1e-9,
+                1 if clock.missed else 0, int(fb.fresh_mask), int(flags) | int(sup.latched), track, sums,
+            )  # fmt: skip
             self.commit(k)
             prev_wake_ns = now_ns
             self.state = state

@@ -9,7 +9,9 @@ Version it: a change of fields bumps RECORD_SCHEMA_VERSION. Telemetry publishes
 from __future__ import annotations
 
 import json
+import math
 
+import numba
 import numpy as np
 
 RECORD_SCHEMA_VERSION = 2
@@ -90,3 +92,78 @@ def dtype_from_json(text: str) -> np.dtype:
 def allocate(n_cycles: int) -> np.ndarray:
     """A zeroed record buffer for n cycles, allocated before the loop starts."""
     return np.zeros(n_cycles, dtype=CYCLE_DTYPE)
+
+
+# Rows of the controller diagnostics buffer (hil.controllers.Diagnostics.buf).
+_DIAG_E1, _DIAG_E2, _DIAG_INT_E2, _DIAG_GAIN_KS, _DIAG_GAIN_ALPHA = range(5)
+
+
+@numba.njit(cache=True, nogil=True)
+def store_row_kernel(
+    rows, k, t_s, run_state, ref_row, q_d, qd_d, qdd_d, x_d, diag, q, qd, x, tau_cmd, tau, statusword,
+    period_s, lateness_s, compute_s, read_s, missed, fresh_mask, safety_flags, track, sums,
+):  # fmt: skip  # pragma: no cover - numba
+    """Row k of the record in one call (one store each from Python costs more than the
+    stores). `ref_row` < 0: no reference this cycle (q_d, x_d, e_x, e1 NaN, the other
+    controller fields left as they are). `track`: add this cycle to the running tracking
+    sums: sums[0] += |x_d - x|^2, sums[1] += |e1|^2, sums[2] += 1."""
+    r = rows[k]
+    r.cycle = k
+    r.t_s = t_s
+    r.run_state = run_state
+    if ref_row >= 0:
+        ssx = 0.0
+        ssj = 0.0
+        for j in range(3):
+            r.q_d[j] = q_d[ref_row, j]
+            r.qd_d[j] = qd_d[ref_row, j]
+            r.qdd_d[j] = qdd_d[ref_row, j]
+            r.x_d[j] = x_d[ref_row, j]
+            e1 = diag[_DIAG_E1, j]
+            r.e1[j] = e1
+            r.e2[j] = diag[_DIAG_E2, j]
+            r.int_e2[j] = diag[_DIAG_INT_E2, j]
+            r.gain_ks[j] = diag[_DIAG_GAIN_KS, j]
+            r.gain_alpha[j] = diag[_DIAG_GAIN_ALPHA, j]
+            ex = x_d[ref_row, j] - x[j]
+            r.e_x[j] = ex
+            ssx += ex * ex
+            ssj += e1 * e1
+        if track:
+            sums[0] += ssx
+            sums[1] += ssj
+            sums[2] += 1.0
+    else:
+        for j in range(3):
+            r.q_d[j] = math.nan
+            r.x_d[j] = math.nan
+            r.e_x[j] = math.nan
+            r.e1[j] = math.nan
+    for j in range(3):
+        r.q[j] = q[j]
+        r.qd[j] = qd[j]
+        r.x[j] = x[j]
+        r.tau_cmd_nm[j] = tau_cmd[j]
+        r.tau_applied_nm[j] = tau[j]
+        r.statusword[j] = statusword[j]
+    r.period_s = period_s
+    r.lateness_s = lateness_s
+    r.compute_s = compute_s
+    r.read_s = read_s
+    r.missed = missed
+    r.fresh_mask = fresh_mask
+    r.safety_flags = safety_flags
+
+
+def warmup() -> None:
+    """Compile (or load from the numba cache) `store_row_kernel` for the loop's argument
+    types, so that no cycle pays for it."""
+    rows = allocate(1)
+    ref = np.zeros((1, 3))
+    v = np.zeros(3)
+    sw = np.zeros(3, dtype=np.uint16)
+    for ref_row, track in ((0, True), (-1, False)):
+        store_row_kernel(
+            rows, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((5, 3)), v, v, v, v, v, sw,
+            0.0, 0.0, 0.0, 0.0, 0, 0, 0, track, np.zeros(3),
+        )  # fmt: skip
