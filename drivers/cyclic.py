@@ -133,6 +133,11 @@ class DriveStateWalker:
         return state is self.target
 
     def step(self, statusword: int | None) -> int:
+        if statusword == self._last_statusword and self.mode is WalkMode.HOLDING:
+            # The common case: holding, the same word as last time, so the same state, which
+            # was the target then (else the mode would have left HOLDING): nothing to do.
+            self.cycles_in_state += 1
+            return self.controlword
         if statusword is None:
             state = State.UNKNOWN
         elif statusword == self._last_statusword:

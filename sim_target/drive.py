@@ -45,6 +45,7 @@ Not emulated: heartbeat consumer 0x1016 (stored, not monitored), RTR-triggered T
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import logging
@@ -244,7 +245,9 @@ class DriveStats:
 
 
 class _Rpdo:
-    __slots__ = ("cob_id", "maps_torque", "n", "size", "slots", "st", "synchronous")
+    __slots__ = (
+        "cob_id", "i_cw", "i_mode", "i_target", "maps_torque", "n", "size", "slots", "st", "synchronous",
+    )  # fmt: skip
 
     def __init__(self, n: int, cob_id: int, synchronous: bool, st: struct.Struct, slots: tuple[int, ...]):
         self.n = n
@@ -254,6 +257,17 @@ class _Rpdo:
         self.size = st.size
         self.slots = slots
         self.maps_torque = L_TARGET_TORQUE in slots
+        # Where the latched values are in the unpacked tuple (-1: not mapped); an object
+        # mapped twice takes its last value, as a walk over the slots would.
+        self.i_target = _last_index(slots, L_TARGET_TORQUE)
+        self.i_cw = _last_index(slots, L_CONTROLWORD)
+        self.i_mode = max(
+            (i for i, slot in enumerate(slots) if slot not in (L_TARGET_TORQUE, L_CONTROLWORD)), default=-1
+        )
+
+
+def _last_index(slots: tuple[int, ...], slot: int) -> int:
+    return max((i for i, s in enumerate(slots) if s == slot), default=-1)
 
 
 class _Tpdo:
@@ -561,8 +575,7 @@ class EmulatedDrive:
 
     def _rpdo_handler(self, rpdos: list[_Rpdo]) -> Handler:
         if len(rpdos) == 1:
-            r = rpdos[0]
-            return lambda data, now: self._on_rpdo(r, data, now)
+            return functools.partial(self._on_rpdo, rpdos[0])
 
         def handler(data: bytes, now: float) -> None:
             for r in rpdos:
@@ -582,13 +595,12 @@ class EmulatedDrive:
         if r.maps_torque:
             self._torque_rx = True
         if r.synchronous:
-            for slot, v in zip(r.slots, values, strict=True):
-                if slot == L_TARGET_TORQUE:
-                    self._pending_target = v
-                elif slot == L_CONTROLWORD:
-                    self._pending_cw = v
-                else:
-                    self._pending_mode = v
+            if r.i_target >= 0:
+                self._pending_target = values[r.i_target]
+            if r.i_cw >= 0:
+                self._pending_cw = values[r.i_cw]
+            if r.i_mode >= 0:
+                self._pending_mode = values[r.i_mode]
             return
         self._now = now
         # Event RPDO: actuated at once, mode, then torque, then controlword.
