@@ -172,6 +172,7 @@ class DeltaEmulator:
         self.plant_failure: str | None = None
         self._dispatch: dict[int, list[tuple[int, Handler]]] = {}
         self._own_tx: set[int] = set()
+        self._tx_msgs: dict[int, can.Message] = {}
         self._calls: collections.deque = collections.deque()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -446,7 +447,19 @@ class DeltaEmulator:
     def _transmit(self, node_id: int, can_id: int, data: bytes, now: float) -> None:
         tap = self.tap
         if tap is None:
-            self._send_msg(TxMessage(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False))
+            # One message object per COB-ID, refilled: every python-can interface copies or
+            # packs a frame inside send(), so the object is free again when it returns. A CAN
+            # log gets frames of its own (a listener may keep them).
+            msg = self._tx_msgs.get(can_id)
+            if msg is None or msg.dlc != len(data) or self._log is not None:
+                msg = TxMessage(
+                    arbitration_id=can_id, data=bytearray(data), is_extended_id=False, is_rx=False
+                )
+                if self._log is None:
+                    self._tx_msgs[can_id] = msg
+            else:
+                msg.data[:] = data
+            self._send_msg(msg)
         else:
             tap.tx(node_id, can_id, data, now, self._send)
 
