@@ -298,7 +298,7 @@ def record_stats(rec: np.ndarray) -> dict[str, Any]:
     missed = int(np.count_nonzero(rec["missed"]))
     track = rec["run_state"] == RUN_STATE_TRACK
     # why a deadline was missed: the cycle before waited for a sample that did not come (read
-    # budget 0.75 ms + compute + record > 1 ms), or it did not (a stall of the loop itself)
+    # budget + compute + record > 1 ms), or it did not (a stall of the loop itself)
     m = np.flatnonzero(rec["missed"][1:]) + 1
     after_wait = int(np.count_nonzero(rec["fresh_mask"][m - 1] != 7))
     return {

@@ -60,10 +60,18 @@ class LoopOptions:
     )
     period_s: float = field(default=1e-3, metadata={"range": (1e-4, 0.1), "help": "control period [s]"})
     read_budget_s: float = field(
-        default=0.75e-3,
+        default=0.65e-3,
         metadata={
             "range": (1e-5, 0.1),
             "help": "realtime: collect the drives' samples until the cycle's deadline + this [s]",
+        },
+    )
+    read_spin_s: float = field(
+        default=0.65e-3,
+        metadata={
+            "range": (0.0, 0.1),
+            "help": "realtime: poll the bus without blocking for the last this much of the read "
+            "budget (a blocking wait pays the wake-up of an idle CPU when the samples come) [s]",
         },
     )
     lockstep_timeout_s: float = field(

@@ -326,6 +326,7 @@ def run_rig(
                     state_timeout_cycles=d.state_timeout_cycles,
                     controlword_refresh_cycles=d.controlword_refresh_cycles,
                     master_heartbeat=d.master_heartbeat(),
+                    spin_ns=round(cfg.loop.read_spin_s * 1e9),
                 )
             except (DriverError, CyclicConfigError) as exc:
                 log_rl.finalize(f"not started: {exc}")

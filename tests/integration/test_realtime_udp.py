@@ -38,6 +38,7 @@ import pytest
 
 from drivers.bus import LOCAL_MULTICAST_GROUP
 from hil import runlog
+from hil.loop import LoopOptions
 from hil.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
 from hil.safety import EXIT_OK, EXIT_OPERATOR_STOP
 
@@ -250,9 +251,9 @@ def check_timing_fields(rec: np.ndarray, period_s: float = 1e-3) -> None:
     # a cycle that did not overrun woke less than a period late; one that did is flagged
     assert np.all(late[rec["missed"] == 0] < period_s)
     assert np.all(rec["missed"][late >= period_s] == 1)
-    # most cycles: samples in within the read budget (0.75 ms after SYNC), compute within
+    # most cycles: samples in within the read budget (after the deadline), compute within
     # the period (medians: a shared VM stalls a few cycles in a thousand)
-    assert np.median(rec["read_s"]) < 0.75e-3
+    assert np.median(rec["read_s"]) < LoopOptions().read_budget_s
     assert np.median(rec["compute_s"]) < period_s
     assert np.median(late) < 50e-6
 
