@@ -78,6 +78,27 @@ def test_walker_takes_one_transition_per_statusword():
     assert w.event[0] is EventKind.WALK_DONE
 
 
+def test_walker_holding_with_the_same_statusword_keeps_holding_and_sees_every_change():
+    w = DriveStateWalker(1, timeout_cycles=3)
+    w.request(State.OPERATION_ENABLED)
+    for sw in (SW_SOD, SW_RTSO, SW_SO, SW_OE):
+        w.step(sw)
+    assert w.mode is WalkMode.HOLDING
+    w.event = None
+    for _ in range(50):  # far past the walk's timeout: holding has none
+        assert w.step(SW_OE) == 0x000F
+    assert w.mode is WalkMode.HOLDING and w.event is None and w.cycles_in_state == 50
+    assert w.step(SW_OE | 0x0080) == 0x000F  # another word, same state (warning bit): decoded
+    assert w.mode is WalkMode.HOLDING and w.cycles_in_state == 51
+    w.request(State.SWITCH_ON_DISABLED)  # a request with the word unchanged walks again
+    assert w.step(SW_OE | 0x0080) != 0x000F and w.mode is WalkMode.WALKING
+    w.request(State.OPERATION_ENABLED)
+    w.step(SW_OE)
+    assert w.done
+    assert w.step(SW_QSA) == 0x000F and w.mode is WalkMode.DROPPED  # a change ends holding
+    assert w.step(SW_QSA) == 0x000F and w.mode is WalkMode.DROPPED  # and it stays dropped
+
+
 def test_walker_times_out_naming_the_state_and_drop_is_reported():
     w = DriveStateWalker(2, timeout_cycles=5)
     w.request(State.OPERATION_ENABLED)
