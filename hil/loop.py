@@ -151,8 +151,8 @@ class ControlLoop:
         self._M = np.zeros((3, 3))
         self._cqd = np.zeros(3)
         self.plan: Plan | None = None
-        # Column views: one store per field per cycle, no lookup of field names in the path.
-        # (as plain ndarrays: indexing a numpy.memmap subclass costs a microsecond each time)
+        # The record (the run log's memory map) as a plain ndarray, the type the row kernel
+        # was compiled for (`hil.record.warmup`).
         self._plain = rows.view(np.ndarray)
         self._sums = np.zeros(3)  # tracking: sum |x_d - x|^2, sum |e1|^2, cycles
         self._no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists

@@ -500,14 +500,8 @@ class EmulatedDrive:
     def set_sample(self, pos_counts: int, vel_counts_s: int) -> None:
         """Position and velocity the drive measures (the emulator writes them before a SYNC)."""
         live = self._live
-        live[L_POSITION] = (
-            pos_counts if INT32_MIN <= pos_counts <= INT32_MAX else _clamp(pos_counts, INT32_MIN, INT32_MAX)
-        )
-        live[L_VELOCITY] = (
-            vel_counts_s
-            if INT32_MIN <= vel_counts_s <= INT32_MAX
-            else _clamp(vel_counts_s, INT32_MIN, INT32_MAX)
-        )
+        live[L_POSITION] = _clamp(pos_counts, INT32_MIN, INT32_MAX)
+        live[L_VELOCITY] = _clamp(vel_counts_s, INT32_MIN, INT32_MAX)
 
     @property
     def rad_per_count(self) -> float:

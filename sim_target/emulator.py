@@ -447,19 +447,7 @@ class DeltaEmulator:
     def _transmit(self, node_id: int, can_id: int, data: bytes, now: float) -> None:
         tap = self.tap
         if tap is None:
-            # One message object per COB-ID, refilled: every python-can interface copies or
-            # packs a frame inside send(), so the object is free again when it returns. A CAN
-            # log gets frames of its own (a listener may keep them).
-            msg = self._tx_msgs.get(can_id)
-            if msg is None or msg.dlc != len(data) or self._log is not None:
-                msg = TxMessage(
-                    arbitration_id=can_id, data=bytearray(data), is_extended_id=False, is_rx=False
-                )
-                if self._log is None:
-                    self._tx_msgs[can_id] = msg
-            else:
-                msg.data[:] = data
-            self._send_msg(msg)
+            self._send(can_id, data)
         else:
             tap.tx(node_id, can_id, data, now, self._send)
 
@@ -470,7 +458,17 @@ class DeltaEmulator:
         self._send_msg(msg)
 
     def _send(self, can_id: int, data: bytes) -> None:
-        self._send_msg(TxMessage(arbitration_id=can_id, data=data, is_extended_id=False, is_rx=False))
+        # One message object per COB-ID, refilled: every python-can interface copies or packs
+        # a frame inside send(), so the object is free again when it returns. A CAN log gets
+        # frames of its own (a listener may keep them).
+        msg = self._tx_msgs.get(can_id)
+        if msg is None or msg.dlc != len(data) or self._log is not None:
+            msg = TxMessage(arbitration_id=can_id, data=bytearray(data), is_extended_id=False, is_rx=False)
+            if self._log is None:
+                self._tx_msgs[can_id] = msg
+        else:
+            msg.data[:] = data
+        self._send_msg(msg)
 
     def _send_msg(self, msg: can.Message) -> None:
         try:
@@ -613,12 +611,11 @@ class DeltaEmulator:
         """Measure the plant (t_k) into each drive's units (its 0x608F)."""
         if self.plant_failure is None:
             self.plant.measure(self._q_meas, self._qd_meas)
-        q = self._q_meas.tolist()  # plain floats: indexing numpy costs more than the math
-        qd = self._qd_meas.tolist()
+        q = self._q_meas
+        qd = self._qd_meas
         pos = self._pos
         vel = self._vel
-        floor = math.floor
         for i, d in enumerate(self.drives):
             cpr = d.counts_per_rad
-            pos[i] = floor(q[i] * cpr + 0.5)
-            vel[i] = floor(qd[i] * cpr + 0.5)
+            pos[i] = math.floor(q[i] * cpr + 0.5)
+            vel[i] = math.floor(qd[i] * cpr + 0.5)
