@@ -1,11 +1,11 @@
-"""Wake-up lateness of hil.clock.RealtimeClock at 1 kHz, against cyclictest in the same run.
+"""Wake-up lateness of hil.control.clock.RealtimeClock at 1 kHz, against cyclictest in the same run.
 
     python benchmarks/bench_clock.py [--seconds 30] [--rounds 3] [--cpu N] [--no-rt]
 
 The measurement alternates `--rounds` blocks of ours and of cyclictest (Debian's rt-tests,
 installed with apt-get when missing and we are root; skipped with a message otherwise), so a
 change of the machine's load during the run hits both alike. Ours runs with
-`hil.rt.realtime()` (SCHED_FIFO, mlockall, timer slack, gc paused) where permitted, as the
+`hil.control.rt.realtime()` (SCHED_FIFO, mlockall, timer slack, gc paused) where permitted, as the
 control loop will. Targets: p99 lateness <= 100 us and <= 2x cyclictest's p99, missed
 deadlines <= 0.1 %. The last line is one JSON object with the figures.
 """
@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _cyclictest import find_cyclictest, merge_histograms, run_cyclictest
 
-from hil.clock import RealtimeClock
-from hil.rt import RtOptions, realtime
+from hil.control.clock import RealtimeClock
+from hil.control.rt import RtOptions, realtime
 
 
 def run_ours(

@@ -1,5 +1,5 @@
 """Real-time factor of the closed loop in lockstep through the whole CAN stack (master,
-CANopen PDOs, emulated CiA 402 drives, plant), against the direct loop of hil.sim measured in
+CANopen PDOs, emulated CiA 402 drives, plant), against the direct loop of hil.science.sim measured in
 the same run as the baseline.
 
 Cases: virtual bus with the emulator pumped in the same thread (the default of an embedded
@@ -18,7 +18,8 @@ import os
 import statistics
 import time
 
-from hil import rig, rigconfig
+from hil.rig import rigconfig
+from hil.rig import runner as rig
 
 
 def one_run(table: dict, pumped: bool = True) -> dict:
@@ -61,8 +62,10 @@ def one_run(table: dict, pumped: bool = True) -> dict:
 
 
 def direct_baseline(cycles: int) -> dict:
-    from hil import controllers, model, sim, trajectory
-    from hil.plant import PlantOptions
+    from hil.control import controllers
+    from hil.robot import model, trajectory
+    from hil.robot.plant import PlantOptions
+    from hil.science import sim
 
     p = model.DeltaParams()
     ref = trajectory.PickAndPlace(p, 2.5, cycles=cycles).tabulate(1e-3)

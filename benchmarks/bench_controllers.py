@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from hil.controllers import PAPER_RISE, PAPER_TVF_RISE, RISE, TVFRISE, warmup
+from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE, RISE, TVFRISE, warmup
 
 DT = 1e-3
 

@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.record import allocate
-from hil.telemetry_zenoh import TelemetryPublisher
-from hil.zenoh_config import ZenohOptions
+from hil.data.record import allocate
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.zenoh_config import ZenohOptions
 
 CLI = "import sys; from hil.cli import main; sys.exit(main())"
 TICK = os.sysconf("SC_CLK_TCK")

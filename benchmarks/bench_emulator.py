@@ -106,7 +106,7 @@ def _rig(tag: str, plant=None):
 def bench_emulator(cycles: int, plant=None, tag: str = "full") -> dict[str, list[float]]:
     """Closed loop, master side untimed: a PD around the initial pose plus the model's
     gravity torque, from the TPDOs of the previous SYNC (so the arms stay in range)."""
-    from hil import model
+    from hil.robot import model
 
     master, ebus, emu, send, _ = _rig(tag, plant)
     params = emu.params
@@ -152,9 +152,9 @@ def bench_emulator(cycles: int, plant=None, tag: str = "full") -> dict[str, list
 
 
 def bench_plant(cycles: int) -> list[float]:
-    from hil import model
-    from hil.model import DeltaParams
-    from hil.plant import DeltaPlant, PlantOptions
+    from hil.robot import model
+    from hil.robot.model import DeltaParams
+    from hil.robot.plant import DeltaPlant, PlantOptions
 
     plant = DeltaPlant(DeltaParams(), PlantOptions())
     plant.reset(model.ik(DeltaParams(), np.array([-0.1, 0.0, -0.4])))

@@ -1,6 +1,6 @@
 """Direct closed loop real-time factor and the wall time of `hil experiment paper`.
 
-1. Real-time factor of `hil.sim.simulate` (TVF-RISE, scenario 2: 225 g at 7.5 G, plus the
+1. Real-time factor of `hil.science.sim.simulate` (TVF-RISE, scenario 2: 225 g at 7.5 G, plus the
    nominal case), median of repeats, against a baseline measured in the same run: the same
    loop in plain numpy, the "plain numpy" loop of the issue (~0.2x real time): the
    bench_model.NumpyDelta plant (RK4, 4 substeps, np.linalg 3x3 solves) and the numpy
@@ -29,11 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_controllers import NumpyTVFRISE
 from bench_model import NumpyDelta
 
-from hil import sim
-from hil.controllers import make_controller
-from hil.model import DeltaParams
-from hil.plant import PlantOptions
-from hil.trajectory import PickAndPlace
+from hil.control.controllers import make_controller
+from hil.robot.model import DeltaParams
+from hil.robot.plant import PlantOptions
+from hil.robot.trajectory import PickAndPlace
+from hil.science import sim
 
 
 def _numpy_loop(params: DeltaParams, ref, n_cycles: int) -> tuple[float, float]:

@@ -3,7 +3,7 @@ against cyclictest (Debian's rt-tests) in the same run as the floor of this mach
 
     python benchmarks/bench_loop_realtime.py [--seconds 30] [--rounds 3] [--profile auto|on|off]
 
-What runs: `hil.rig.run_rig` in this process (the loop thread gets SCHED_FIFO, mlockall, the
+What runs: `hil.rig.runner.run_rig` in this process (the loop thread gets SCHED_FIFO, mlockall, the
 timer slack and the switch interval of `[realtime]`, as in `hil run`), `sim-target` as its own
 process on python-can udp_multicast (interface-local group ff11:...:6173, a free port of its
 own so that other users of the group on this host do not share the bus; SCHED_FIFO too),
@@ -24,7 +24,7 @@ are reported with it.
 which records when each SYNC datagram reached its socket (kernel timestamp) and when it was
 handled: it shows who stalls when a run stops early (see docs/performance.md). `--seconds` is the total
 time of the loop (and of cyclictest). Figures come from the run records read back with
-`hil.runlog.read_run`, over every cycle of each run (enable, approach, track, hold, ramp,
+`hil.data.runlog.read_run`, over every cycle of each run (enable, approach, track, hold, ramp,
 disable: all of them are realtime cycles): lateness median/p99/p99.9/max, missed deadlines,
 compute_s (samples in -> torques out) and read_s (SYNC -> samples in), period statistics;
 pooled over the rounds, and the median over rounds of each.
@@ -66,9 +66,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _cyclictest import find_cyclictest, merge_histograms, run_cyclictest
 
 from drivers.bus import LOCAL_MULTICAST_GROUP
-from hil import rig, rigconfig, runlog, trajectory
-from hil.model import DeltaParams
-from hil.record import RUN_STATE_TRACK
+from hil.data import runlog
+from hil.data.record import RUN_STATE_TRACK
+from hil.rig import rigconfig
+from hil.rig import runner as rig
+from hil.robot import trajectory
+from hil.robot.model import DeltaParams
 
 PERIOD_S = 1e-3
 # enable + approach (the emulator starts at the trajectory's start) + settle + hold + ramp +
@@ -427,7 +430,7 @@ class CallTimer:
         """Wrap what one cycle of `loop` calls between 'samples in' and 'torques out'."""
         import can.interfaces.udp_multicast.bus as udp_bus
 
-        from hil import model
+        from hil.robot import model
 
         io, master, sup = loop.io, loop.io.master, loop.supervisor
         me = self
@@ -465,7 +468,7 @@ class CallTimer:
         io.begin_cycle = begin_cycle
         io.read = read
         io.write = write
-        # top level of the compute window (hil/loop.py, between t_read and t1)
+        # top level of the compute window (hil/control/loop.py, between t_read and t1)
         self.wrap(model, "fk_kernel", "fk_kernel", module=True)
         self.wrap(sup, "check_feedback", "supervisor.check_feedback")
         self.wrap(io, "poll_events", "io.poll_events")

@@ -30,8 +30,8 @@ from numba import njit
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from hil import model, plant  # noqa: E402
-from hil.model import DeltaParams  # noqa: E402
+from hil.robot import model, plant  # noqa: E402
+from hil.robot.model import DeltaParams  # noqa: E402
 
 # ---------------------------------------------------------------------------------------
 # Plain numpy baseline: same equations, numpy arrays and np.linalg
@@ -190,8 +190,8 @@ def inside_us(loop, args, n: int, repeats: int) -> float:
 
 def startup_seconds(cache_dir: str) -> float:
     code = (
-        "import time; t = time.perf_counter(); import hil.plant as p; p.warmup(); "
-        "import hil.trajectory; print(time.perf_counter() - t)"
+        "import time; t = time.perf_counter(); import hil.robot.plant as p; p.warmup(); "
+        "import hil.robot.trajectory; print(time.perf_counter() - t)"
     )
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir, PYTHONPATH=str(ROOT))
     out = subprocess.run(

@@ -27,9 +27,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.record import CYCLE_DTYPE, allocate
-from hil.rt import RtOptions, realtime
-from hil.runlog import RunLog, read_run
+from hil.control.rt import RtOptions, realtime
+from hil.data.record import CYCLE_DTYPE, allocate
+from hil.data.runlog import RunLog, read_run
 
 # The loops below pause (untimed) every 50 rows: a SCHED_FIFO task that runs flat out for
 # 0.95 s of a second is throttled for 50 ms by the kernel (sched_rt_runtime_us), a stall the
@@ -153,7 +153,7 @@ def commit_only(log: RunLog, n: int) -> np.ndarray:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0, help="run length at 1 kHz [s]")
-    ap.add_argument("--rt", action="store_true", help="under hil.rt.realtime() (mlockall...)")
+    ap.add_argument("--rt", action="store_true", help="under hil.control.rt.realtime() (mlockall...)")
     ap.add_argument("--dir", default=None, help="where the files go (default: a temp dir)")
     args = ap.parse_args()
     n = round(args.seconds * 1000)

@@ -7,7 +7,7 @@ N minutes; reports memory growth, missed deadlines and dropped telemetry. Not pa
 
 Processes (all on loopback): this monitor; `hil router` (Zenoh, tcp/127.0.0.1); `hil dashboard
 --save soak.rrd` (a client of the router); and the control process (this script with --child),
-which does `hil.rig.run_rig` again and again with `rig.target = "sim-target"` (a new emulator
+which does `hil.rig.runner.run_rig` again and again with `rig.target = "sim-target"` (a new emulator
 process per run, udp_multicast on the interface-local group, its own port), realtime 1 kHz,
 telemetry as a client of the router (relay process). The first run of the control process is
 the baseline: the same run with telemetry off. Each run's record is read back (every cycle
@@ -75,7 +75,9 @@ def free_port() -> int:
 # ------------------------------------------------------------------------------- child
 def child(args: argparse.Namespace) -> int:
     """The control process: run after run until the time is up; one JSON line per run."""
-    from hil import rig, rigconfig, runlog
+    from hil.data import runlog
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
 
     end = time.monotonic() + args.minutes * 60.0
 
@@ -365,9 +367,9 @@ def router_probe(args: argparse.Namespace) -> int:
     against N sessions of S seconds each (1 kHz rows, as a run publishes them)."""
     import numpy as np
 
-    from hil.record import allocate
-    from hil.telemetry_zenoh import TelemetryPublisher
-    from hil.zenoh_config import ZenohOptions
+    from hil.data.record import allocate
+    from hil.telemetry.publisher import TelemetryPublisher
+    from hil.telemetry.zenoh_config import ZenohOptions
 
     py = sys.executable
     out: dict = {"benchmark": "soak-router-probe", "session_s": args.session_s, "sessions": args.sessions}

@@ -1,10 +1,10 @@
 """`hil dashboard --replay RUN.parquet`: a saved run logged to Rerun exactly as a live one.
 
-The run record (hil/runlog.py) has one row per cycle: scalar fields of CYCLE_DTYPE as
+The run record (hil/data/runlog.py) has one row per cycle: scalar fields of CYCLE_DTYPE as
 columns of the same name, vector fields as `<name>_0, <name>_1, <name>_2`, run metadata as
-JSON under the schema metadata key `delta_hil.run`. `hil.runlog.read_run` reads and checks
+JSON under the schema metadata key `delta_hil.run`. `hil.data.runlog.read_run` reads and checks
 it; `read_parquet_records` is this module's own reader of the same layout, used when
-`hil.runlog` is not importable and for Parquet files that have the columns but not the
+`hil.data.runlog` is not importable and for Parquet files that have the columns but not the
 metadata (another tool's export).
 
 Events are not stored in the run record: the replay derives them from the record itself
@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.record import RUN_STATE_NAMES
-from hil.runlog import column_names, records_from_table
+from hil.data.record import RUN_STATE_NAMES
+from hil.data.runlog import column_names, records_from_table
 
 META_KEY = b"delta_hil.run"
 RUN_INFO = "events/run"
@@ -71,15 +71,15 @@ def read_parquet_records(path: str | Path) -> tuple[np.ndarray, dict]:
 
 
 def load_run(path: str | Path) -> tuple[np.ndarray, dict, str]:
-    """(records, metadata, reader name): hil.runlog.read_run when it accepts the file."""
+    """(records, metadata, reader name): hil.data.runlog.read_run when it accepts the file."""
     try:
-        from hil.runlog import RunLogError, read_run
+        from hil.data.runlog import RunLogError, read_run
     except ImportError:
         rec, meta = read_parquet_records(path)
         return rec, meta, "dashboards.replay"
     try:
         rec, meta = read_run(path)
-        return rec, meta, "hil.runlog"
+        return rec, meta, "hil.data.runlog"
     except RunLogError as exc:
         # files with our columns but not our metadata still replay; anything else is refused
         try:

@@ -22,7 +22,7 @@ import numpy as np
 from dashboards import blueprint as bp
 from dashboards.robot3d import DeltaDrawing
 from dashboards.telemetry_decode import BatchDecoder, TelemetryDecodeError, keys_for
-from hil.model import DeltaParams
+from hil.robot.model import DeltaParams
 
 APP_ID = "delta-hil"
 SCHEMA_RETRY_S = 0.5
@@ -307,7 +307,7 @@ def _open_zenoh(opts: LiveOptions, stop: _Stop, t_end: float | None) -> Any:
     warned = False
     while True:
         try:
-            # the config comes from hil.zenoh_config: multicast scouting and gossip off, loopback endpoints
+            # hil.telemetry.zenoh_config: multicast scouting and gossip off, loopback endpoints
             return zenoh.open(zenoh.Config.from_json5(cfg_text))
         except Exception as exc:  # client mode raises at once when nothing listens
             if not warned:

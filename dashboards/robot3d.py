@@ -1,6 +1,6 @@
 """The Delta in 3D: base triangle, rear arms, forearms and plate from a record row.
 
-Geometry from `hil.model` (`base_joint_positions`, `elbow_positions`, `plate_joint_positions`):
+Geometry from `hil.robot.model` (`base_joint_positions`, `elbow_positions`, `plate_joint_positions`):
 arm i at azimuth 0/120/240 deg, q_i below the horizontal (positive down), z up, base plane
 z = 0, plate below. The plate centre is the record's `x` (FK of the measured q, computed by
 the loop), so the drawing follows the measured pose without solving FK again here.
@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from dashboards import blueprint as bp
-from hil.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions
+from hil.robot.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions
 
 BASE_COLOR = (150, 150, 150)
 ARM_COLOR = (240, 160, 40)

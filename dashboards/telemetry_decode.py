@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.record import dtype_from_json
+from hil.data.record import dtype_from_json
 
 HEADER = struct.Struct("<4sHHIIQq")  # magic, header v, schema v, row size, rows, seq, first k
 HEADER_MAGIC = b"DHTB"

@@ -18,12 +18,16 @@ class BusLoadError(ValueError):
     """The configured layout cannot fit the cycle."""
 
 
-def frame_bits(n_bytes: int, *, worst_case: bool = True) -> int:
+def frame_bits(n_bytes: int, *, worst_case: bool = True, extended: bool = False) -> int:
+    """Bits on the wire of one classic CAN data frame with the inter-frame space: an 11-bit id
+    frame is 47 + 8n bits, a 29-bit id frame 67 + 8n; worst-case bit stuffing adds one bit per
+    four of the stuffed span (34 + 8n bits, or 54 + 8n with a 29-bit id)."""
     if not 0 <= n_bytes <= 8:
         raise ValueError(f"classic CAN carries 0..8 data bytes, got {n_bytes}")
-    bits = 47 + 8 * n_bytes
+    fixed, stuffed = (67, 54) if extended else (47, 34)
+    bits = fixed + 8 * n_bytes
     if worst_case:
-        bits += (34 + 8 * n_bytes - 1) // 4
+        bits += (stuffed + 8 * n_bytes - 1) // 4
     return bits
 
 

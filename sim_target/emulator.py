@@ -42,9 +42,9 @@ import numpy as np
 
 from drivers import objects as obj
 from drivers.bus import TxMessage
-from hil import model
-from hil.model import DeltaParams
-from hil.plant import DeltaPlant, PlantError, warmup
+from hil.robot import model
+from hil.robot.model import DeltaParams
+from hil.robot.plant import DeltaPlant, PlantError, warmup
 from sim_target.drive import TORQUE_STATES, EmulatedDrive, Handler, Scheduler
 from sim_target.options import EmulatorOptions, OptionsError
 

@@ -69,6 +69,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers import objects as obj
+from drivers.busload import frame_bits
 
 __all__ = [
     "DIRECTIONS",
@@ -78,7 +79,6 @@ __all__ = [
     "FaultSpec",
     "FaultSpecError",
     "catalogue",
-    "frame_bits",
     "install",
 ]
 
@@ -99,13 +99,6 @@ _TX_BASES = {
 # Ids the CiA 301 pre-defined connection set leaves unused (0x100 is TIME: not used here).
 _UNKNOWN_POOL = (*range(0x001, 0x080), *range(0x101, 0x180))
 INT32 = (-(2**31), 2**31 - 1)
-
-
-def frame_bits(dlc: int, extended: bool = False) -> int:
-    """Bits of a classic CAN frame with worst-case stuffing and the inter-frame space."""
-    if extended:
-        return 67 + 8 * dlc + (54 + 8 * dlc - 1) // 4
-    return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
 # --------------------------------------------------------------------------------------
@@ -848,7 +841,7 @@ class FaultInjector:
             dlc = s.dlc if s.dlc is not None else (8 if babble else rng.randrange(9))
             data = bytes(rng.randrange(256) for _ in range(dlc))
             send(cid, data, extended=s.extended)
-            bits += frame_bits(dlc, s.extended)
+            bits += frame_bits(dlc, extended=s.extended)
         f.stats.sent += n
         self._effect(f)
         if babble and s.starve:

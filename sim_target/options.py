@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, fields
 from typing import Literal
 
 from drivers import objects as obj
-from hil.plant import PlantOptions
+from hil.robot.plant import PlantOptions
 from sim_target import faults as _faults
 
 __all__ = ["DriveOptions", "EmulatorOptions", "FaultOptions", "OptionsError", "check_ranges"]
@@ -133,9 +133,9 @@ class FaultOptions:
 Timing = Literal["lockstep", "realtime"]
 TIMING_CHOICES = ("lockstep", "realtime")
 
-# The start of the default pick-and-place (hil.trajectory.PickAndPlace: centre (0, 0),
+# The start of the default pick-and-place (hil.robot.trajectory.PickAndPlace: centre (0, 0),
 # length 0.20 m, z = -0.40 m, left end). Repeated here because sim_target does not import
-# hil.trajectory (ARCHITECTURE.md); the master's approach move starts from wherever this is.
+# hil.robot.trajectory (ARCHITECTURE.md); the master's approach move starts from wherever this is.
 DEFAULT_INITIAL_X_M = (-0.10, 0.0, -0.40)
 
 

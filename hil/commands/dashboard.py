@@ -20,7 +20,7 @@ HELP = "log a rig's telemetry (or a saved run) to Rerun: errors, torques, gains,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hil.zenoh_config import DEFAULT_PEER_PORT
+    from hil.telemetry.zenoh_config import DEFAULT_PEER_PORT
 
     parser.add_argument("--rig", default="delta", help="rig name: key prefix hil/<rig>/ (default delta)")
     parser.add_argument(
@@ -84,7 +84,12 @@ def _check_url(url: str, allow: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError
-    from hil.zenoh_config import ZenohConfigError, ZenohOptions, build_config_json5, validate_rig_name
+    from hil.telemetry.zenoh_config import (
+        ZenohConfigError,
+        ZenohOptions,
+        build_config_json5,
+        validate_rig_name,
+    )
 
     if args.duration is not None and not args.duration > 0:
         raise CliError(f"--duration {args.duration}: give a positive number of seconds")

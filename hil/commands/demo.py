@@ -102,10 +102,11 @@ def has_display() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil import rig, rigconfig
     from hil.cli import CliError
     from hil.commands.run import print_summary
     from hil.config import ConfigError
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
 
     if not 1 <= args.cycles <= 1000:
         raise CliError(f"--cycles {args.cycles}: give 1..1000")

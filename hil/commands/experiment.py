@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError
-    from hil.experiments import ExperimentError, ExperimentOptions, run_paper, write_outputs
+    from hil.science.experiments import ExperimentError, ExperimentOptions, run_paper, write_outputs
 
     kw: dict = {}
     if args.quick:

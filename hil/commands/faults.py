@@ -29,8 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from hil import faultmatrix as fm
     from hil.cli import CliError
+    from hil.science import faultmatrix as fm
 
     if args.list:
         for c in fm.CASES:

@@ -152,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from hil.cli import CliError
-    from hil.runlog import RunLogError, read_run, summarize
+    from hil.data.runlog import RunLogError, read_run, summarize
 
     try:
         records, meta = read_run(args.run)

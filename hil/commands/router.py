@@ -18,7 +18,7 @@ HELP = "run a Zenoh router (Python session in router mode) until Ctrl-C"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hil.zenoh_config import DEFAULT_ROUTER_PORT
+    from hil.telemetry.zenoh_config import DEFAULT_ROUTER_PORT
 
     parser.add_argument(
         "--listen",
@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError
-    from hil.zenoh_config import DEFAULT_ROUTER_PORT, ZenohConfigError, router_config_json5
+    from hil.telemetry.zenoh_config import DEFAULT_ROUTER_PORT, ZenohConfigError, router_config_json5
 
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}",))
     try:

@@ -81,9 +81,10 @@ def print_summary(outcome, stream=sys.stdout) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil import rig, rigconfig
     from hil.cli import CliError
     from hil.config import ConfigError
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
 
     try:
         cfg = apply_overrides(rigconfig.load(args.config), args)

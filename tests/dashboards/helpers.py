@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.model import DeltaParams, fk, ik
-from hil.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK, allocate
+from hil.data.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK, allocate
+from hil.robot.model import DeltaParams, fk, ik
 
 
 def free_port() -> int:

@@ -14,14 +14,14 @@ import time
 import numpy as np
 import pytest
 
-from hil.record import RECORD_SCHEMA_VERSION
+from hil.data.record import RECORD_SCHEMA_VERSION
 
 pytest.importorskip("zenoh")
 pytest.importorskip("rerun")
 
 from dashboards import blueprint as bp
-from hil.telemetry_zenoh import TelemetryPublisher
-from hil.zenoh_config import ZenohOptions
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.zenoh_config import ZenohOptions
 from tests.dashboards.helpers import column, free_port, read_rrd, synthetic_run, texts
 from tests.dashboards.test_logger_and_replay import check_recording
 

@@ -14,9 +14,9 @@ import pytest
 pytest.importorskip("zenoh")
 
 from dashboards.telemetry_decode import HEADER, parse_schema
-from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
-from hil.telemetry_zenoh import TelemetryPublisher, pack_header
-from hil.zenoh_config import ZenohOptions
+from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
+from hil.telemetry.publisher import TelemetryPublisher, pack_header
+from hil.telemetry.zenoh_config import ZenohOptions
 from tests.dashboards.helpers import free_port, synthetic_run
 
 pytestmark = pytest.mark.timeout(60)

@@ -14,8 +14,8 @@ from dashboards import blueprint as bp  # noqa: E402
 from dashboards.replay import derived_events, load_run, read_parquet_records  # noqa: E402
 from dashboards.rerun_dashboard import RerunLogger, SinkOptions, close_recording, open_recording  # noqa: E402
 from hil.cli import main as hil_main  # noqa: E402
-from hil.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions  # noqa: E402
-from hil.record import CYCLE_DTYPE  # noqa: E402
+from hil.data.record import CYCLE_DTYPE  # noqa: E402
+from hil.robot.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions  # noqa: E402
 from tests.dashboards.helpers import column, read_rrd, synthetic_run, texts  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
@@ -62,7 +62,7 @@ def check_recording(ents: dict, rec: np.ndarray, pose_every: int = 20) -> None:
         assert np.array_equal(e["cycle"], cyc)
         got = column(e, "Points3D:positions", (3,), np.float32)
         np.testing.assert_array_equal(got, rec[f].astype(np.float32), err_msg=path)
-    # the robot every pose_every cycles, built from hil.model's geometry helpers
+    # the robot every pose_every cycles, built from hil.robot.model's geometry helpers
     sel = rec[cyc % pose_every == 0]
     p = DeltaParams()
     b = base_joint_positions(p)
@@ -123,7 +123,7 @@ def test_derived_events():
 
 
 def _write_runlog(tmp_path, rec) -> str:
-    from hil.runlog import RunLog
+    from hil.data.runlog import RunLog
 
     log = RunLog.create(tmp_path, "run-test", n_max=len(rec) + 10, metadata={"note": "test"})
     for r in rec:
@@ -135,11 +135,11 @@ def test_replay_through_the_cli(tmp_path, capsys):
     rec = synthetic_run(N, seed=3)
     run = _write_runlog(tmp_path, rec)
     back, meta, reader = load_run(run)
-    assert reader == "hil.runlog" and back.tobytes() == rec.tobytes() and meta["run_id"] == "run-test"
+    assert reader == "hil.data.runlog" and back.tobytes() == rec.tobytes() and meta["run_id"] == "run-test"
     out = tmp_path / "replay.rrd"
     assert hil_main(["dashboard", "--replay", run, "--save", str(out), "--quiet"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["rows"] == N and summary["reader"] == "hil.runlog"
+    assert summary["rows"] == N and summary["reader"] == "hil.data.runlog"
     ents = read_rrd(out)
     check_recording(ents, rec)
     lines = texts(ents[f"/{bp.EVENTS}"])
@@ -165,7 +165,7 @@ def test_own_reader_matches_the_documented_layout(tmp_path):
     pq.write_table(pa.table(cols), path)  # no run metadata: another tool's export
     back, meta = read_parquet_records(path)
     assert back.tobytes() == rec.tobytes() and meta == {}
-    back2, _, reader = load_run(path)  # hil.runlog refuses it; our reader takes it
+    back2, _, reader = load_run(path)  # hil.data.runlog refuses it; our reader takes it
     assert reader == "dashboards.replay" and back2.tobytes() == rec.tobytes()
 
 

@@ -9,6 +9,13 @@ def test_frame_bits_of_field_notes():
     assert frame_bits(8, worst_case=False) == 111
 
 
+def test_frame_bits_of_a_29_bit_id_frame():
+    # 29-bit id: 67 + 8n bits, stuffing over 54 + 8n; the usual worst case of an 8-byte
+    # extended frame is 160 bits.
+    assert frame_bits(0, extended=True) == 80 and frame_bits(8, extended=True) == 160
+    assert frame_bits(8, extended=True, worst_case=False) == 131
+
+
 def test_design_figures_per_drive_and_shared():
     # DESIGN.md: SYNC + 3 x 8-byte TPDO + 3 x 4-byte RPDO ~ 75 %, shared torque RPDO ~ 58 %
     assert cycle_load(Layout(sync_counter=False), 1_000_000, 1e-3).bits_worst == 55 + 3 * 135 + 3 * 95

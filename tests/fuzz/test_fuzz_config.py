@@ -1,5 +1,5 @@
 """Fuzzing the configuration path: TOML text, random tables, and tables built from the real
-schema (every section and key of `hil.rigconfig.SCHEMA`, with values of any TOML type) through
+schema (every section and key of `hil.rig.rigconfig.SCHEMA`, with values of any TOML type) through
 `rigconfig.build`; the emulator's options; fault specs. Only `ConfigError` (and for fault
 specs `FaultSpecError`) may come out, and its message names a key path."""
 
@@ -15,7 +15,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hil import config as cfgmod
-from hil import rigconfig
+from hil.rig import rigconfig
 from sim_target import faults
 from sim_target.options import EmulatorOptions
 

@@ -1,5 +1,5 @@
 """Random frames on the live bus between master and emulator during a complete lockstep run
-(`hil.rig.run_rig`, virtual bus, emulator in-process): a third node on the same channel sends
+(`hil.rig.runner.run_rig`, virtual bus, emulator in-process): a third node on the same channel sends
 garbage every cycle, from harmless unknown ids to NMT commands, foreign SYNCs, SDO writes and
 RPDOs on the drives' own ids. Whatever it does, the run either completes or stops safely: a
 defined exit code, a record that reads back with every cycle and says why the run ended, an
@@ -16,8 +16,10 @@ import can
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hil import rig, rigconfig, runlog
-from hil.safety import EXIT_CONTROLLED_STOP, EXIT_IMMEDIATE_STOP, EXIT_OK
+from hil.control.safety import EXIT_CONTROLLED_STOP, EXIT_IMMEDIATE_STOP, EXIT_OK
+from hil.data import runlog
+from hil.rig import rigconfig
+from hil.rig import runner as rig
 
 from ._profile import fuzz
 

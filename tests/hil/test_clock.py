@@ -1,4 +1,4 @@
-"""hil.clock: absolute deadlines, overrun policy, lockstep time."""
+"""hil.control.clock: absolute deadlines, overrun policy, lockstep time."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from hil.clock import ClockError, LockstepClock, RealtimeClock
+from hil.control.clock import ClockError, LockstepClock, RealtimeClock
 
 P_NS = 1_000_000
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import cumulative_trapezoid
 
-from hil.controllers import (
+from hil.control.controllers import (
     PAPER_RISE,
     PAPER_TVF_RISE,
     PD,

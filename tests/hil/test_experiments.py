@@ -7,8 +7,9 @@ import math
 
 import pytest
 
-from hil import cli, runlog
-from hil.experiments import ExperimentError, ExperimentOptions, plan_runs, run_paper
+from hil import cli
+from hil.data import runlog
+from hil.science.experiments import ExperimentError, ExperimentOptions, plan_runs, run_paper
 
 SCEN_KEYS = {"rmse_x_mm", "rmse_j_deg", "energy_nm", "peak_error_mm", "saturated_fraction"}
 SWEEP_KEYS = {"accel_g", "payload_kg", "controller", "rmse_x_mm", "rmse_j_deg", "energy_nm"}

@@ -7,11 +7,12 @@ in a fraction of a second so every branch of the loop is covered.
 import numpy as np
 import pytest
 
-from hil import controllers, model, plan, safety, trajectory
-from hil.clock import LockstepClock
-from hil.loop import ControlLoop, LoopOptions
-from hil.plant import DeltaPlant, PlantOptions
-from hil.record import (
+from hil.control import controllers, plan, safety
+from hil.control.clock import LockstepClock
+from hil.control.loop import ControlLoop, LoopOptions
+from hil.control.safety import Reason
+from hil.control.sim_io import SimIO
+from hil.data.record import (
     RUN_STATE_APPROACH,
     RUN_STATE_DISABLE,
     RUN_STATE_ENABLE,
@@ -19,8 +20,8 @@ from hil.record import (
     RUN_STATE_TRACK,
     allocate,
 )
-from hil.safety import Reason
-from hil.sim_io import SimIO
+from hil.robot import model, trajectory
+from hil.robot.plant import DeltaPlant, PlantOptions
 
 PERIOD = 1e-3
 PARAMS = model.DeltaParams()

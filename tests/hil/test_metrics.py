@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.metrics import (
+from hil.data.metrics import (
     MetricsError,
     energy_nm,
     energy_per_s_nm,

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hil import model as m
+from hil.robot import model as m
 
 P = m.DeltaParams()
 
@@ -246,7 +246,7 @@ def test_inverse_forward_dynamics_round_trip():
         )
 
 
-# The plant's default fine step: 4 RK4 substeps per 1 ms period (hil.plant.PlantOptions).
+# The plant's default fine step: 4 RK4 substeps per 1 ms period (hil.robot.plant.PlantOptions).
 PLANT_STEP_S = 0.25e-3
 
 

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from hil import model
-from hil import plant as pl
-from hil import trajectory as tr
+from hil.robot import model
+from hil.robot import plant as pl
+from hil.robot import trajectory as tr
 
 P = model.DeltaParams()
 Q_CENTRE = model.ik(P, [0.0, 0.0, -0.4])

@@ -1,4 +1,4 @@
-"""hil.rt: what configure_realtime applies, how refusals are reported, and restore.
+"""hil.control.rt: what configure_realtime applies, how refusals are reported, and restore.
 
 Steps that change the scheduler or lock memory run in a child process, so the test runner
 itself never becomes a SCHED_FIFO process.
@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from hil.config import ConfigError, load_section
-from hil.rt import RtOptions, configure_realtime, gc_paused, get_timer_slack_ns
+from hil.control.rt import RtOptions, configure_realtime, gc_paused, get_timer_slack_ns
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -26,7 +26,7 @@ _PROBE = textwrap.dedent(
     """
     import json, os, sys
     sys.path.insert(0, {root!r})
-    from hil.rt import configure_realtime, get_timer_slack_ns, vm_locked_kb
+    from hil.control.rt import configure_realtime, get_timer_slack_ns, vm_locked_kb
     {prelude}
     def state():
         return {{"policy": os.sched_getscheduler(0), "prio": os.sched_getparam(0).sched_priority,
@@ -168,7 +168,7 @@ def test_realtime_context_restores_on_exception():
         f"""
         import gc, json, os, sys
         sys.path.insert(0, {str(ROOT)!r})
-        from hil.rt import RtOptions, realtime, vm_locked_kb
+        from hil.control.rt import RtOptions, realtime, vm_locked_kb
         before = (os.sched_getscheduler(0), sys.getswitchinterval(), gc.isenabled())
         try:
             with realtime(RtOptions(priority=10, switch_interval_s=3e-4)) as rep:

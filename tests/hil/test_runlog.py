@@ -1,4 +1,4 @@
-"""hil.runlog: the live memory-mapped record, the Parquet file, recovery, bad files, summary,
+"""hil.data.runlog: the live memory-mapped record, the Parquet file, recovery, bad files, summary,
 and `hil report`."""
 
 from __future__ import annotations
@@ -20,14 +20,14 @@ import pytest
 
 from hil import __version__
 from hil.cli import main as hil_main
-from hil.record import (
+from hil.data.record import (
     CYCLE_DTYPE,
     RECORD_SCHEMA_VERSION,
     RUN_STATE_APPROACH,
     RUN_STATE_TRACK,
     dtype_from_json,
 )
-from hil.runlog import (
+from hil.data.runlog import (
     META_KEY,
     RunLog,
     RunLogError,
@@ -217,7 +217,7 @@ _WRITER = textwrap.dedent(
     """
     import sys, time
     sys.path.insert(0, {root!r})
-    from hil.runlog import RunLog
+    from hil.data.runlog import RunLog
     log = RunLog.create({d!r}, "killed", n_max=100_000, metadata={{"config_toml": "a = 1"}})
     k = 0
     while True:

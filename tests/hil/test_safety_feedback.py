@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from hil import safety
-from hil.safety import SafetyLimits, SafetySupervisor
+from hil.control import safety
+from hil.control.safety import SafetyLimits, SafetySupervisor
 
 _STALE = int(safety.Reason.FEEDBACK_STALE)
 _LOSS = int(safety.Reason.FEEDBACK_LOSS)

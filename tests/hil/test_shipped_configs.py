@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from hil import rigconfig
+from hil.rig import rigconfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 RIG_CONFIGS = sorted(p for p in CONFIGS.glob("*.toml") if p.name != "sim-target.toml")

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil import model
-from hil.controllers import make_controller
-from hil.model import DeltaParams
-from hil.plant import DeltaPlant, PlantOptions
-from hil.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK
-from hil.sim import SimError, SimInputError, SimOptions, hold_then, simulate, warmup
-from hil.trajectory import PickAndPlace
+from hil.control.controllers import make_controller
+from hil.data.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.robot import model
+from hil.robot.model import DeltaParams
+from hil.robot.plant import DeltaPlant, PlantOptions
+from hil.robot.trajectory import PickAndPlace
+from hil.science.sim import SimError, SimInputError, SimOptions, hold_then, simulate, warmup
 
 PARAMS = DeltaParams()
 NOISY = PlantOptions(position_noise_counts=3.0, velocity_noise_counts_s=2000.0, seed=42)

@@ -1,4 +1,4 @@
-"""hil.telemetry_zenoh with real Zenoh sessions on 127.0.0.1 (random free ports).
+"""hil.telemetry.publisher with real Zenoh sessions on 127.0.0.1 (random free ports).
 
 A second session in this process plays the subscriber (ring/fifo channels, no callbacks).
 """
@@ -20,8 +20,8 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, allocate, dtype_from_json, schema_json  # noqa: E402
-from hil.telemetry_zenoh import (  # noqa: E402
+from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, allocate, dtype_from_json, schema_json  # noqa: E402
+from hil.telemetry.publisher import (  # noqa: E402
     ENCODING_TELEMETRY,
     HEADER,
     TelemetryPublisher,
@@ -29,7 +29,7 @@ from hil.telemetry_zenoh import (  # noqa: E402
     pack_header,
     unpack_header,
 )
-from hil.zenoh_config import ZenohOptions, build_config_json5  # noqa: E402
+from hil.telemetry.zenoh_config import ZenohOptions, build_config_json5  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -42,7 +42,7 @@ def free_port() -> int:
 
 def client_session(port: int):
     opts = ZenohOptions.client_of(f"tcp/127.0.0.1:{port}")
-    # the config comes from hil.zenoh_config: multicast scouting and gossip off, loopback endpoints
+    # the config comes from hil.telemetry.zenoh_config: multicast scouting and gossip off, loopback endpoints
     return zenoh.open(zenoh.Config.from_json5(build_config_json5(opts)))
 
 
@@ -485,8 +485,8 @@ def _alive(pid: int) -> bool:
 def test_relay_owns_zenoh_and_the_control_process_does_not_import_it():
     code = (
         "import sys, json\n"
-        "from hil.telemetry_zenoh import TelemetryPublisher\n"
-        "from hil.zenoh_config import ZenohOptions\n"
+        "from hil.telemetry.publisher import TelemetryPublisher\n"
+        "from hil.telemetry.zenoh_config import ZenohOptions\n"
         f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_port()}',)), 'imp')\n"
         "print(json.dumps([pub.enabled, 'zenoh' in sys.modules, pub.stats()['relay_process']['pid']]))\n"
         "pub.close()\n"
@@ -521,8 +521,8 @@ def test_relay_ignores_ctrl_c_and_leaves_with_its_parent(tmp_path):
     # a parent that opens a publisher, reports the relay's pid, then gets SIGKILLed
     code = (
         "import sys, time, json\n"
-        "from hil.telemetry_zenoh import TelemetryPublisher\n"
-        "from hil.zenoh_config import ZenohOptions\n"
+        "from hil.telemetry.publisher import TelemetryPublisher\n"
+        "from hil.telemetry.zenoh_config import ZenohOptions\n"
         f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_port()}',)), 'orph')\n"
         "print(json.dumps([pub.stats()['relay_process']['pid'], str(pub._shm.path)]), flush=True)\n"
         "time.sleep(60)\n"

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from hil import model
-from hil import trajectory as tr
+from hil.robot import model
+from hil.robot import trajectory as tr
 
 P = model.DeltaParams()
 G = tr.STANDARD_G_MPS2

@@ -1,4 +1,4 @@
-"""hil.zenoh_config: loopback-safe configs, refusal of bad or exposed endpoints."""
+"""hil.telemetry.zenoh_config: loopback-safe configs, refusal of bad or exposed endpoints."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from hil.config import ConfigError, load_section
-from hil.zenoh_config import (
+from hil.telemetry.zenoh_config import (
     DEFAULT_PEER_PORT,
     ZenohConfigError,
     ZenohOptions,
@@ -22,7 +22,7 @@ from hil.zenoh_config import (
 
 def test_module_is_pure():
     # importing the config builder must not import zenoh (the rig config and tools use it)
-    code = "import sys, hil.zenoh_config; print('zenoh' in sys.modules)"
+    code = "import sys, hil.telemetry.zenoh_config; print('zenoh' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

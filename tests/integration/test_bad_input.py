@@ -20,7 +20,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from hil import rig, rigconfig, runlog
+from hil.data import runlog
+from hil.rig import rigconfig
+from hil.rig import runner as rig
 
 ROOT = Path(__file__).resolve().parents[2]
 GOOD = "[telemetry]\nenabled = false\n[trajectory]\ncycles = 1\n[loop]\nsettle_s = 0.2\nhold_s = 0.1\n"

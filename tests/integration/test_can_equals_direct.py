@@ -1,5 +1,5 @@
 """The closed loop over CAN in lockstep (master, CANopen PDOs on a python-can virtual bus,
-emulated CiA 402 drives, plant) reproduces the direct loop of hil.sim sample for sample.
+emulated CiA 402 drives, plant) reproduces the direct loop of hil.science.sim sample for sample.
 
 The only difference allowed is the wire's: torques travel as INTEGER16 per mille of the
 rated torque (0.01 N m here), so the direct loop is run with that quantum, and the torque
@@ -10,10 +10,14 @@ a quantum. Position and velocity travel as encoder increments in both loops.
 import numpy as np
 import pytest
 
-from hil import controllers, rig, rigconfig, runlog, sim
-from hil import plan as planmod
-from hil.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
-from hil.trajectory import Reference
+from hil.control import controllers
+from hil.control import plan as planmod
+from hil.data import runlog
+from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.rig import rigconfig
+from hil.rig import runner as rig
+from hil.robot.trajectory import Reference
+from hil.science import sim
 
 TORQUE_QUANTUM_NM = 10_000 * 1e-6  # rated torque 0x6076 = 10 000 mN m, 1 per mille
 

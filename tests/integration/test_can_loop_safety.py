@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 
 from drivers import objects as obj
-from hil import controllers, rig, rigconfig, runlog
-from hil.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
-from hil.safety import EXIT_CONTROLLED_STOP, EXIT_IMMEDIATE_STOP, EXIT_OK, EXIT_OPERATOR_STOP, Reason
+from hil.control import controllers
+from hil.control.safety import EXIT_CONTROLLED_STOP, EXIT_IMMEDIATE_STOP, EXIT_OK, EXIT_OPERATOR_STOP, Reason
+from hil.data import runlog
+from hil.data.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
+from hil.rig import rigconfig
+from hil.rig import runner as rig
 
 
 def config(vchannel, **sections):

@@ -1,4 +1,4 @@
-"""The fault matrix (hil.faultmatrix), reduced: each case is a complete lockstep run with a
+"""The fault matrix (hil.science.faultmatrix), reduced: each case is a complete lockstep run with a
 fault injected, its reaction read back from the run record and checked against the bound of
 docs/faults.md; the emulator process SIGKILLed mid-run; `hil faults` itself; and the
 reactions this suite first found missing (each test's docstring says what is expected)."""
@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import faultmatrix as fm
-from hil import rig, rigconfig, runlog
-from hil.safety import EXIT_IMMEDIATE_STOP, EXIT_OK, Reason
+from hil.control.safety import EXIT_IMMEDIATE_STOP, EXIT_OK, Reason
+from hil.data import runlog
+from hil.rig import rigconfig
+from hil.rig import runner as rig
+from hil.science import faultmatrix as fm
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -104,7 +106,7 @@ def _cfg(channel: str, **sections):
 def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
     """In DISABLE, once no drive has sent a fresh sample for feedback_loss_cycles cycles, the
     run ends (no one can confirm), with '; drives did not confirm disable' in the end reason
-    (hil/loop.py since d325af6; before, 2000 x 0.2 s = 400 s with the defaults). Here
+    (hil/control/loop.py since d325af6; before, 2000 x 0.2 s = 400 s with the defaults). Here
     lockstep_timeout_s is 0.05 s (a quarter of the default), disable_timeout_s the default
     0.2 s; the case is aborted as hung 1 s after the kill."""
     case = fm.Case(
@@ -121,7 +123,7 @@ def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
 
 
 class _SlowGC:
-    """hil.rt's view of the gc module with a start-up collection of 150 ms (this VM measured
+    """hil.control.rt's view of the gc module with a start-up collection of 150 ms (this VM measured
     ~60 ms in the small `hil faults` process; a long-lived process with a larger heap takes
     longer)."""
 
@@ -142,9 +144,9 @@ def test_startup_collection_is_not_a_heartbeat_loss(vchannel: str, tmp_path: Pat
     """The heartbeat consumer is armed after the start-up collection (rig.py since eea4cb6;
     before, a collection longer than the consumer time was a false HEARTBEAT_LOSS at cycle 0
     with the emulator in the same process, which cannot send heartbeats meanwhile)."""
-    import hil.rt
+    import hil.control.rt
 
-    monkeypatch.setattr(hil.rt, "gc", _SlowGC())
+    monkeypatch.setattr(hil.control.rt, "gc", _SlowGC())
     cfg = _cfg(vchannel, drives={"heartbeat_ms": 20, "heartbeat_timeout_ms": 100.0})
     out = rig.run_rig(cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False)
     assert out.result.exit_code == EXIT_OK, out.result.end_reason
@@ -160,7 +162,7 @@ def test_embedded_emulator_applies_the_faults_of_its_config(vchannel: str, tmp_p
 
 def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: Path) -> None:
     """After a gap the sample is checked against the last fresh one over the time between them
-    (hil/safety.py since d325af6; before, it was not checked and the stop came a cycle late,
+    (hil/control/safety.py since d325af6; before, it was not checked and the stop came a cycle late,
     blaming the good sample that followed)."""
     case = fm.Case(
         "glitch after a loss",
@@ -175,7 +177,7 @@ def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: 
 
 def test_emcy_of_a_node_that_is_not_a_drive_is_reported_not_a_drive_fault(tmp_path: Path) -> None:
     """EMCY / boot-up / NMT state events of nodes that are not drives are reported and counted,
-    no stop (hil/can_io.py since d325af6; found by the live-bus fuzz)."""
+    no stop (hil/rig/can_io.py since d325af6; found by the live-bus fuzz)."""
     case = fm.Case(
         "foreign emcy",
         "one EMCY of node 59 (not a drive) at cycle 900",
@@ -219,7 +221,7 @@ def test_dashboard_started_before_any_rig_waits_for_one(tmp_path: Path) -> None:
 # realtime emulator integrates the wall time since the previous SYNC, as a real robot moves).
 class _LateOnceClock:
     def __init__(self, period_s: float, at: int, extra: int) -> None:
-        from hil.clock import LockstepClock
+        from hil.control.clock import LockstepClock
 
         self._c = LockstepClock(period_s)
         self.at, self.extra = at, extra
@@ -242,11 +244,12 @@ class _LateOnceClock:
 
 
 def _sim_loop(clock_for, late_at: int | None, extra: int):
-    from hil import controllers, model, plan, safety, trajectory
-    from hil.loop import ControlLoop, LoopOptions
-    from hil.plant import DeltaPlant, PlantOptions
-    from hil.record import allocate
-    from hil.sim_io import SimIO
+    from hil.control import controllers, plan, safety
+    from hil.control.loop import ControlLoop, LoopOptions
+    from hil.control.sim_io import SimIO
+    from hil.data.record import allocate
+    from hil.robot import model, trajectory
+    from hil.robot.plant import DeltaPlant, PlantOptions
 
     period = 1e-3
     params = model.DeltaParams()
@@ -278,10 +281,10 @@ def _sim_loop(clock_for, late_at: int | None, extra: int):
 
 
 def test_a_late_cycle_is_not_an_implausible_sample() -> None:
-    """The plausibility check predicts over the measured time between the two samples (hil/loop.py
-    and hil/safety.py since d325af6; before, the nominal period: realtime soak runs stopped on
+    """The plausibility check predicts over the measured time between the two samples (hil/control/loop.py
+    and hil/control/safety.py since d325af6; before, the nominal period: realtime soak runs stopped on
     'q 0.16269 rad where 0.14258 was expected, qd 7.137 rad/s', 2.8 ms of motion)."""
-    from hil.clock import LockstepClock
+    from hil.control.clock import LockstepClock
 
     res, rows = _sim_loop(LockstepClock, None, 0)
     assert res.exit_code == EXIT_OK, res.end_reason

@@ -37,13 +37,13 @@ import numpy as np
 import pytest
 
 from drivers.bus import LOCAL_MULTICAST_GROUP
-from hil import runlog
-from hil.loop import LoopOptions
-from hil.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
-from hil.safety import EXIT_OK, EXIT_OPERATOR_STOP
+from hil.control.loop import LoopOptions
+from hil.control.safety import EXIT_OK, EXIT_OPERATOR_STOP
+from hil.data import runlog
+from hil.data.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
 
 REPO = Path(__file__).resolve().parents[2]
-EMULATOR_PRIORITY = 70  # realtime.priority 80 - 10 (hil.rig)
+EMULATOR_PRIORITY = 70  # realtime.priority 80 - 10 (hil.rig.runner)
 
 # Realtime against lockstep, RMSE_x: realtime has the timing noise lockstep does not (the
 # plant integrates the wall time between SYNCs, now and then a sample arrives after the read

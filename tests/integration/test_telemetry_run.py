@@ -15,7 +15,9 @@ import time
 
 import numpy as np
 
-from hil import rig, rigconfig, runlog
+from hil.data import runlog
+from hil.rig import rigconfig
+from hil.rig import runner as rig
 from tests.dashboards.helpers import free_port, read_rrd
 from tests.dashboards.test_logger_and_replay import check_recording
 
@@ -136,7 +138,7 @@ def test_no_router_reachable_the_loop_runs_and_says_telemetry_is_off(vchannel, t
 def test_status_answers_during_a_run(vchannel, tmp_path):
     import zenoh
 
-    from hil.zenoh_config import ZenohOptions, build_config_json5
+    from hil.telemetry.zenoh_config import ZenohOptions, build_config_json5
 
     port = free_port()
     answers = []

@@ -15,9 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import objects as obj
-from hil import model
-from hil.model import DeltaParams
-from hil.plant import PlantOptions
+from hil.robot import model
+from hil.robot.model import DeltaParams
+from hil.robot.plant import PlantOptions
 from sim_target.emulator import DeltaEmulator, EmulatorError
 from sim_target.options import DriveOptions, EmulatorOptions, OptionsError
 

@@ -18,7 +18,7 @@ from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
 from hil.config import ConfigError, load_config, load_section
 from sim_target import faults
-from sim_target.faults import FaultInjector, FaultSpec, FaultSpecError, frame_bits
+from sim_target.faults import FaultInjector, FaultSpec, FaultSpecError
 from sim_target.options import EmulatorOptions, FaultOptions, OptionsError
 
 from ._raw_master import RawMaster
@@ -135,7 +135,8 @@ def test_config_errors_name_the_entry_and_the_key_path() -> None:
 
 def test_the_faults_section_goes_through_the_sim_target_config_writer() -> None:
     """`rig.target = "sim-target"` writes [emulator] for the child process: the specs survive."""
-    from hil import rig, rigconfig
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
 
     cfg = rigconfig.default(emulator={"faults": {"inject": EXAMPLES[:4], "seed": 9}})
     text = rig.sim_target_toml(cfg)
@@ -151,11 +152,6 @@ def test_catalogue_lists_every_kind_and_key() -> None:
         assert f"  {kind} " in text
         for k in keys:
             assert f"  {k} " in text
-
-
-def test_frame_bits_match_the_busload_arithmetic() -> None:
-    # FIELD-NOTES: SYNC (n=0) 55, n=4 95, n=8 135 bits with worst-case stuffing.
-    assert [frame_bits(0), frame_bits(4), frame_bits(8)] == [55, 95, 135]
 
 
 # ------------------------------------------------------------------------ on the wire

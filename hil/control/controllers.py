@@ -28,7 +28,7 @@ proportional term, so u(0) = 0 exactly (eq. 9 and 18).
 Each step is O(1) and allocation-free: one numba kernel (`controller_step`) writes into
 buffers allocated at construction. `Controller.step` returns a view of the torque buffer
 (copy it if you keep it). The same kernel is callable from other numba code (the direct
-closed loop of `hil.sim`) through `Controller.kernel_args()`.
+closed loop of `hil.science.sim`) through `Controller.kernel_args()`.
 """
 
 from __future__ import annotations

@@ -63,7 +63,7 @@ CYCLE_DTYPE = np.dtype(
         ("missed", np.uint8),  # 1 if this cycle overran its deadline
         ("fresh_mask", np.uint8),  # bit i set: a fresh TPDO arrived from drive i
         ("statusword", (np.uint16, (3,))),
-        ("safety_flags", np.uint32),  # bit set of hil.safety reasons active this cycle
+        ("safety_flags", np.uint32),  # bit set of hil.control.safety reasons active this cycle
     ]
 )
 
@@ -94,7 +94,7 @@ def allocate(n_cycles: int) -> np.ndarray:
     return np.zeros(n_cycles, dtype=CYCLE_DTYPE)
 
 
-# Rows of the controller diagnostics buffer (hil.controllers.Diagnostics.buf).
+# Rows of the controller diagnostics buffer (hil.control.controllers.Diagnostics.buf).
 _DIAG_E1, _DIAG_E2, _DIAG_INT_E2, _DIAG_GAIN_KS, _DIAG_GAIN_ALPHA = range(5)
 
 

@@ -2,7 +2,7 @@
 
 What a real drive and robot do over one period [t_k, t_k+1), and what this models:
 - the commanded torque is saturated at the motor limit and held constant (zero-order hold);
-- the robot moves by the lumped-mass dynamics of `hil.model` (eq. 41) with optional joint
+- the robot moves by the lumped-mass dynamics of `hil.robot.model` (eq. 41) with optional joint
   friction tau_f = b qd + c tanh(qd / v_c), integrated by classical RK4 at a fine step;
 - the encoder reports position in whole counts and velocity in whole multiples of a
   resolution (counts/s, as on the wire), with optional seeded Gaussian noise before the
@@ -23,8 +23,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from numba import njit
 
-from hil import model
-from hil.model import DeltaParams
+from hil.robot import model
+from hil.robot.model import DeltaParams
 
 __all__ = ["DeltaPlant", "PlantError", "PlantOptions", "warmup"]
 

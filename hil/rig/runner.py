@@ -25,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from hil import controllers, model, plan, trajectory
-from hil.loop import ControlLoop, RunResult
-from hil.rigconfig import RigConfig
+from hil.control import controllers, plan
+from hil.control.loop import ControlLoop, RunResult
+from hil.rig.rigconfig import RigConfig
+from hil.robot import model, trajectory
 
 
 class RigError(RuntimeError):
@@ -253,11 +254,11 @@ def run_rig(
     from drivers.bus import open_bus
     from drivers.cyclic import CyclicMaster
     from drivers.errors import CyclicConfigError, DriverError
-    from hil import runlog
-    from hil.can_io import CanRobotIO
-    from hil.clock import LockstepClock, RealtimeClock
-    from hil.rt import configure_realtime, gc_paused
-    from hil.telemetry_zenoh import TelemetryPublisher
+    from hil.control.clock import LockstepClock, RealtimeClock
+    from hil.control.rt import configure_realtime, gc_paused
+    from hil.data import runlog
+    from hil.rig.can_io import CanRobotIO
+    from hil.telemetry.publisher import TelemetryPublisher
 
     ref = reference_for(cfg)
     load_text = busload_text(cfg)

@@ -1,7 +1,7 @@
 """The paper-experiments report: PNG figures like the paper's and a markdown page.
 
-Inputs are what `hil.experiments.run_paper` produces: the results document (the content of
-results.json) and the cycle records (`hil.record.CYCLE_DTYPE`) of the two scenario runs.
+Inputs are what `hil.science.experiments.run_paper` produces: the results document (the content of
+results.json) and the cycle records (`hil.data.record.CYCLE_DTYPE`) of the two scenario runs.
 Figures use matplotlib's Agg backend (no display).
 """
 
@@ -55,7 +55,7 @@ def _save(fig, path: Path) -> Path:
 
 def _shade_hold(ax, rec: np.ndarray) -> None:
     """Grey band over the cycles before tracking (the hold at the start point)."""
-    from hil.record import RUN_STATE_TRACK
+    from hil.data.record import RUN_STATE_TRACK
 
     track = np.flatnonzero(rec["run_state"] == RUN_STATE_TRACK)
     if track.size and track[0] > 0:
@@ -215,7 +215,7 @@ def write_figures(
     out_dir: Path,
 ) -> dict[str, str]:
     """All PNG figures; returns {figure key: file name} (names relative to out_dir)."""
-    from hil.controllers import TVFRISEGains, alpha2_gain, ks_gain
+    from hil.control.controllers import TVFRISEGains, alpha2_gain, ks_gain
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """`RobotIO` over CANopen CiA 402 drives: the adapter between the loop and drivers.cyclic.
 
 This is part of the composition root (it imports the CAN driver layer); the loop itself
-only knows the `hil.io.RobotIO` protocol.
+only knows the `hil.control.io.RobotIO` protocol.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 from drivers.cia402 import State
 from drivers.cyclic import CyclicMaster
 from drivers.supervision import EventKind
-from hil import io as hio
-from hil.safety import Reason
+from hil.control import io as hio
+from hil.control.safety import Reason
 
 # Which supervision events stop the run, and how (the loop picks the stop category).
 EVENT_REASONS: dict[EventKind, int] = {

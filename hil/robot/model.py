@@ -617,7 +617,7 @@ def _fd_friction(p, q0, q1, q2, v0, v1, v2, t0, t1, t2, viscous, coulomb, coulom
     return _fd_core(p, q0, q1, q2, v0, v1, v2, t0, t1, t2)
 
 
-# The integrator lives here, not in hil.plant, on purpose: numba's on-disk cache is keyed on
+# The integrator lives here, not in hil.robot.plant, on purpose: numba's on-disk cache is keyed on
 # the defining file only, so a kernel in another module that inlines these helpers would
 # keep running stale model code after an edit of this file.
 @njit(cache=True)

@@ -8,7 +8,7 @@ One cycle k (the CiA 402 synchronous pattern, identical in realtime and lockstep
 
 Phases (`run_state` of the record): enable (zero torque while the drives are walked to
 Operation enabled) -> approach + settle -> track -> hold -> ramp down -> disable. A
-category 1 stop (see `hil.safety`) replaces the phases by stopping (hold, then ramp) ->
+category 1 stop (see `hil.control.safety`) replaces the phases by stopping (hold, then ramp) ->
 disable; a category 0 stop goes straight to disable with quick stop.
 
 Nothing here reads the time except through the injected clock; nothing allocates per cycle
@@ -25,10 +25,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil import io as hio
-from hil import model, record, safety
-from hil.plan import Plan
-from hil.record import (
+from hil.control import io as hio
+from hil.control import safety
+from hil.control.plan import Plan
+from hil.control.safety import Reason
+from hil.data import record
+from hil.data.record import (
     RUN_STATE_APPROACH,
     RUN_STATE_DISABLE,
     RUN_STATE_ENABLE,
@@ -38,7 +40,7 @@ from hil.record import (
     RUN_STATE_STOPPING,
     RUN_STATE_TRACK,
 )
-from hil.safety import Reason
+from hil.robot import model
 
 _CONTROLLER_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
 _STOP = int(safety.STOP_REASONS)  # plain ints in the cycle: IntFlag arithmetic is slow
@@ -113,15 +115,15 @@ class ControlLoop:
         self,
         *,
         io: hio.RobotIO,
-        clock: Any,  # hil.clock.RealtimeClock | LockstepClock
-        controller: Any,  # hil.controllers.Controller
+        clock: Any,  # hil.control.clock.RealtimeClock | LockstepClock
+        controller: Any,  # hil.control.controllers.Controller
         params: model.DeltaParams,
         limits: safety.SafetyLimits,
         options: LoopOptions,
         rows: np.ndarray,  # CYCLE_DTYPE buffer (the run log's memory map), len >= max cycles
         commit: Callable[[int], None],
         plan_builder: Callable[[np.ndarray], Plan],
-        telemetry: Any = None,  # hil.telemetry_zenoh.TelemetryPublisher or None
+        telemetry: Any = None,  # hil.telemetry.publisher.TelemetryPublisher or None
         on_event: Callable[[str, dict], None] | None = None,
     ) -> None:
         self.io = io
@@ -152,7 +154,7 @@ class ControlLoop:
         self._cqd = np.zeros(3)
         self.plan: Plan | None = None
         # The record (the run log's memory map) as a plain ndarray, the type the row kernel
-        # was compiled for (`hil.record.warmup`).
+        # was compiled for (`hil.data.record.warmup`).
         self._plain = rows.view(np.ndarray)
         self._sums = np.zeros(3)  # tracking: sum |x_d - x|^2, sum |e1|^2, cycles
         self._no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists

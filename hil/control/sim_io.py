@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from hil import io as hio
+from hil.control import io as hio
 
 # Statuswords reported (CiA 402 codings): switch on disabled ... operation enabled, fault.
 _SW_DISABLED, _SW_READY, _SW_ON, _SW_ENABLED, _SW_QUICK_STOP = 0x0250, 0x0231, 0x0233, 0x0237, 0x0217

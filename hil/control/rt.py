@@ -24,7 +24,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-log = logging.getLogger("hil.rt")
+log = logging.getLogger("hil.control.rt")
 
 # <sys/mman.h>, <linux/prctl.h>
 MCL_CURRENT = 1

@@ -1,7 +1,7 @@
 """The fault matrix: every fault of docs/faults.md injected into a complete run, its reaction
 measured from the run record and checked against what is expected.
 
-Each case is one `hil.rig.run_rig` in lockstep over a python-can `virtual` bus with the
+Each case is one `hil.rig.runner.run_rig` in lockstep over a python-can `virtual` bus with the
 emulator in this process (pumped by the loop, so a case is deterministic); the faults are
 `sim_target.faults` specs installed as the emulator's frame tap, or master-side faults
 applied to the master's bus at a cycle (bus-off, the interface going away). One more case,
@@ -37,8 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from hil import rigconfig, safety
-from hil.safety import Reason
+from hil.control import safety
+from hil.control.safety import Reason
+from hil.rig import rigconfig
 
 PROCESS_LOSS_CYCLES = 10  # the realtime cross-process case: see run_case
 FAULT_CYCLE = 900  # mid-track: the approach and settle of the default plan end near 700
@@ -504,7 +505,8 @@ def run_case(case: Case, out_dir: Path, *, seed: int = 1, channel: str | None = 
 
 def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None, attempt: int) -> CaseResult:
     """One attempt of a case (see run_case)."""
-    from hil import rig, runlog
+    from hil.data import runlog
+    from hil.rig import runner as rig
 
     res = CaseResult(case.name, case.fault, note=case.note, expected=_expected_text(case.expect))
     base = MATRIX_CONFIG

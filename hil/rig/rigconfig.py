@@ -17,12 +17,12 @@ from typing import Any, Literal
 from drivers.bringup import DrivesConfig
 from drivers.bus import BusConfig
 from hil import config as cfgmod
-from hil.controllers import PDGains, RISEGains, TVFRISEGains
-from hil.loop import LoopOptions
-from hil.model import DeltaParams
-from hil.rt import RtOptions
-from hil.safety import SafetyLimits
-from hil.zenoh_config import ZenohOptions
+from hil.control.controllers import PDGains, RISEGains, TVFRISEGains
+from hil.control.loop import LoopOptions
+from hil.control.rt import RtOptions
+from hil.control.safety import SafetyLimits
+from hil.robot.model import DeltaParams
+from hil.telemetry.zenoh_config import ZenohOptions
 from sim_target.options import EmulatorOptions
 
 Target = Literal["embedded", "sim-target", "drives"]
@@ -47,7 +47,7 @@ class RigOptions:
 
 @dataclass(frozen=True)
 class TrajectoryOptions:
-    """The semi-ellipse pick-and-place of section 5.1 (hil.trajectory.PickAndPlace)."""
+    """The semi-ellipse pick-and-place of section 5.1 (hil.robot.trajectory.PickAndPlace)."""
 
     accel_g: float = field(default=2.5, metadata={"range": (0.1, 20.0), "help": "peak acceleration [G]"})
     length_m: float = field(default=0.20, metadata={"range": (1e-3, 1.0), "help": "pick to place [m]"})

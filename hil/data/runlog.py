@@ -1,6 +1,6 @@
 """The complete run record: every cycle of a run, kept even when the process is killed.
 
-During the run the rows (`hil.record.CYCLE_DTYPE`) go into a preallocated memory-mapped file
+During the run the rows (`hil.data.record.CYCLE_DTYPE`) go into a preallocated memory-mapped file
 `RUN.live.npy`, sized for the run's maximum number of cycles, so that recording a cycle is a
 store into memory: no syscall, no allocation, no I/O wait in the 1 kHz path. The kernel
 writes the pages back in its own time; a process that dies (SIGKILL, a crash) leaves all its
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from hil import __version__
-from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, RUN_STATE_TRACK, schema_json
+from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, RUN_STATE_TRACK, schema_json
 
 RUN_FORMAT = "delta-hil.run"
 RUN_FORMAT_VERSION = 1
@@ -331,7 +331,7 @@ class RunLog:
     def finalize(self, end_reason: str, summary: dict | None = None) -> Path:
         """Write RUN.parquet with the committed rows, remove the live files; return the path.
 
-        Call it after leaving `hil.rt.realtime()`: while mlockall(MCL_FUTURE) is in force every
+        Call it after leaving `hil.control.rt.realtime()`: while mlockall(MCL_FUTURE) is in force every
         page pyarrow allocates is locked and pre-faulted (measured ~3 s instead of ~0.2 s for
         a 60 s run). Measured VmLck under mlockall: ~140 MB with numpy, ~330 MB once pyarrow
         is imported, ~1.4 GB once it has written a file: keep pyarrow out of the loop process
@@ -556,7 +556,7 @@ def _pct(x: np.ndarray, q: float) -> float | None:
 def summarize(records: np.ndarray) -> dict:
     """The run summary: RMSE_x [mm], RMSE_J [deg], E_Gamma [N m] over the tracking cycles
     (run_state TRACK; all cycles if there are none), and timing statistics over all cycles."""
-    from hil import metrics
+    from hil.data import metrics
 
     n = int(records.shape[0])
     out: dict[str, Any] = {"cycles": n}

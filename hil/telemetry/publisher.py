@@ -4,12 +4,12 @@ Keys, under `hil/<rig>/`:
 - `telemetry`: raw little-endian `CYCLE_DTYPE` rows, a batch of about 20 cycles per sample;
   the attachment is a 32-byte header (`HEADER`: magic, header version, schema version, row
   size, row count, batch sequence number, index k of the first row).
-- `schema`: `hil.record.schema_json()`, put once at open and answered as a queryable, so a
+- `schema`: `hil.data.record.schema_json()`, put once at open and answered as a queryable, so a
   subscriber that starts late gets it with a `get`.
 - `events`: JSON objects (state changes, faults, safety reactions).
 - `status`: a queryable answered with a JSON object built by the loop's status provider.
 
-The loop's side of the contract (hil/loop.py):
+The loop's side of the contract (hil/control/loop.py):
 
     pub = TelemetryPublisher.open(options, rig)
     per cycle:  pub.publish_cycle(record, k); pub.poll(status_provider)
@@ -19,7 +19,7 @@ The loop's side of the contract (hil/loop.py):
 Two ways to reach Zenoh, both without any Python callback of Zenoh:
 
 - `relay = true` (the default): the control process does not touch Zenoh at all. A helper
-  process (`python -m hil.telemetry_zenoh relay ...`, started by `open`) owns the session;
+  process (`python -m hil.telemetry.publisher relay ...`, started by `open`) owns the session;
   the loop copies each completed batch into a ring of slots in shared memory (/dev/shm) and
   bumps a counter, and answers status requests that the relay leaves there. A put to a live
   subscriber costs the calling thread 30-150 us and, now and then, milliseconds (measured on
@@ -63,8 +63,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
-from hil.zenoh_config import ZenohConfigError, ZenohOptions, build_config_json5, validate_rig_name
+from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
+from hil.telemetry.zenoh_config import ZenohConfigError, ZenohOptions, build_config_json5, validate_rig_name
 
 __all__ = [
     "ENCODING_EVENTS",
@@ -187,7 +187,7 @@ class _ZenohLink:
 
         self.keys = keys
         self.schema_text = schema_text
-        # the config comes from hil.zenoh_config: multicast scouting and gossip off, loopback endpoints
+        # hil.telemetry.zenoh_config: multicast scouting and gossip off, loopback endpoints
         self.session = zenoh.open(zenoh.Config.from_json5(build_config_json5(options)))
         try:
             s = self.session
@@ -484,7 +484,7 @@ class TelemetryPublisher:
         self._relay = True
         opts = dataclasses.asdict(self.options)
         opts.update(rig=self.rig, relay=False)
-        argv = [sys.executable, "-m", "hil.telemetry_zenoh", "relay", str(path), json.dumps(opts)]
+        argv = [sys.executable, "-m", "hil.telemetry.publisher", "relay", str(path), json.dumps(opts)]
         argv.append(json.dumps(self.dtype.descr))
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parent.parent)
@@ -936,7 +936,8 @@ def _main(argv: list[str]) -> int:
     if len(argv) == 4 and argv[0] == "relay":
         return _relay_main(argv[1], argv[2], argv[3])
     print(
-        "usage: python -m hil.telemetry_zenoh relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON", file=sys.stderr
+        "usage: python -m hil.telemetry.publisher relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON",
+        file=sys.stderr,
     )
     return 2
 

@@ -160,7 +160,7 @@ class RunSpec:
 
 def plant_options_for(opts: ExperimentOptions, effects: str | None, seed: int):
     """PlantOptions from the preset, the explicit overrides and the run's noise seed."""
-    from hil.plant import PlantOptions
+    from hil.robot.plant import PlantOptions
 
     name = opts.plant_effects if effects is None else effects
     kw: dict[str, Any] = dict(PLANT_EFFECTS[name])
@@ -220,11 +220,12 @@ def plan_runs(opts: ExperimentOptions) -> list[RunSpec]:
 
 def run_one(spec: RunSpec, opts: ExperimentOptions) -> dict[str, Any]:
     """One run: its indices and diagnostics, and its record if `spec.keep_record`."""
-    from hil import metrics, sim
-    from hil.controllers import make_controller
-    from hil.model import DeltaParams
-    from hil.record import RUN_STATE_TRACK
-    from hil.trajectory import PickAndPlace
+    from hil.control.controllers import make_controller
+    from hil.data import metrics
+    from hil.data.record import RUN_STATE_TRACK
+    from hil.robot.model import DeltaParams
+    from hil.robot.trajectory import PickAndPlace
+    from hil.science import sim
 
     share = opts.forearm_elbow_share if spec.forearm_elbow_share is None else spec.forearm_elbow_share
     params = DeltaParams(payload_kg=spec.payload_kg, forearm_elbow_share=share)
@@ -285,7 +286,7 @@ _WORK_OPTS: ExperimentOptions | None = None
 def _worker_init(opts: ExperimentOptions) -> None:
     global _WORK_OPTS
     _WORK_OPTS = opts
-    from hil import sim
+    from hil.science import sim
 
     sim.warmup()  # loads the cached kernels; a no-op cost when forked from a warm parent
 
@@ -300,7 +301,7 @@ def _execute(
     runs: Sequence[RunSpec], opts: ExperimentOptions, progress: Callable[[int], None] | None
 ) -> list[dict[str, Any]]:
     """Run every spec, on `opts.workers` processes; results in the order of `runs`."""
-    from hil import sim
+    from hil.science import sim
 
     sim.warmup()  # compile once in the parent: forked workers inherit it
     results: list[dict[str, Any] | None] = [None] * len(runs)
@@ -320,7 +321,7 @@ def _execute(
         # server is a fresh interpreter that loads the numba kernels once (preload).
         if "forkserver" in mp.get_all_start_methods():
             ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["hil.sim", "hil.experiments"])
+            ctx.set_forkserver_preload(["hil.science.sim", "hil.science.experiments"])
         else:
             ctx = mp.get_context("spawn")
         # Longest runs first (low accelerations last longer) so the two cores finish together.
@@ -347,8 +348,8 @@ def _improvement(rise: dict[str, Any], tvf: dict[str, Any]) -> dict[str, float |
 
 
 def _assumptions(opts: ExperimentOptions, peak_speeds: dict[float, float]) -> list[str]:
-    from hil.model import DeltaParams
-    from hil.plant import PlantOptions
+    from hil.robot.model import DeltaParams
+    from hil.robot.plant import PlantOptions
 
     p = DeltaParams(forearm_elbow_share=opts.forearm_elbow_share)
     po = plant_options_for(opts, None, 0)
@@ -486,7 +487,7 @@ def _sweep_finding(doc: dict[str, Any]) -> str | None:
 
 def _findings(doc: dict[str, Any]) -> list[str]:
     """Plain statements computed from the results (the report's 'Findings')."""
-    from hil.report import PAPER
+    from hil.science.report import PAPER
 
     out: list[str] = []
     for name, title in (
@@ -563,7 +564,7 @@ def run_paper(
 ) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
     """Run everything; returns (the results document, {scenario: {controller: record}})."""
     from hil import __version__
-    from hil.controllers import PAPER_RISE, PAPER_TVF_RISE
+    from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE
 
     opts = ExperimentOptions() if opts is None else opts
     runs = plan_runs(opts)
@@ -731,7 +732,7 @@ def write_outputs(
     import json
     from pathlib import Path
 
-    from hil import report
+    from hil.science import report
 
     out = Path(out_dir)
     try:
@@ -752,7 +753,7 @@ def write_outputs(
 
 
 def _save_runs(run_dir, doc: dict[str, Any], records: dict[str, dict[str, np.ndarray]]) -> list:
-    from hil import runlog
+    from hil.data import runlog
 
     saved = []
     for scen, recs in records.items():
@@ -765,7 +766,7 @@ def _save_runs(run_dir, doc: dict[str, Any], records: dict[str, dict[str, np.nda
                 run_id,
                 n_max=max(1, rec.shape[0]),
                 metadata={
-                    "source": "hil experiment paper (direct closed loop, hil.sim)",
+                    "source": "hil experiment paper (direct closed loop, hil.science.sim)",
                     "scenario": scen,
                     "controller": c,
                     "options": doc["meta"]["options"],

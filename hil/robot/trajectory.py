@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from hil import model
-from hil.model import DeltaParams
+from hil.robot import model
+from hil.robot.model import DeltaParams
 
 __all__ = [
     "STANDARD_G_MPS2",

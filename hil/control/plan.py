@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil import model, trajectory
-from hil.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.robot import model, trajectory
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class Plan:
 
 def build_plan(
     params: model.DeltaParams,
-    reference,  # hil.trajectory.Reference: arrays q_d, qd_d, qdd_d, x_d (N, 3)
+    reference,  # hil.robot.trajectory.Reference: arrays q_d, qd_d, qdd_d, x_d (N, 3)
     q_start: np.ndarray,
     period_s: float,
     *,

@@ -19,7 +19,7 @@ Nothing reads a clock: the run is a pure function of its inputs and the noise se
 lockstep loop over the emulator reproduces it up to the wire quantisation of position,
 velocity and torque.
 
-The record (`hil.record.CYCLE_DTYPE`) has one row per cycle; `tau_applied_nm` is the torque
+The record (`hil.data.record.CYCLE_DTYPE`) has one row per cycle; `tau_applied_nm` is the torque
 *sent* in cycle k (applied by the drives over the next period), `x` is FK of the measured q.
 Timing fields hold the nominal period and zero lateness/compute time (no clock is read).
 """
@@ -32,12 +32,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from hil import model
-from hil.controllers import Controller
-from hil.model import DeltaParams
-from hil.plant import DeltaPlant, PlantError, PlantOptions
-from hil.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK
-from hil.trajectory import Reference
+from hil.control.controllers import Controller
+from hil.data.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.robot import model
+from hil.robot.model import DeltaParams
+from hil.robot.plant import DeltaPlant, PlantError, PlantOptions
+from hil.robot.trajectory import Reference
 
 __all__ = ["SimError", "SimInputError", "SimOptions", "hold_then", "simulate", "warmup"]
 
@@ -255,7 +255,8 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
 
 def warmup() -> None:
     """Compile (or load) the kernels of the loop: model, plant, controllers and our own."""
-    from hil import controllers, plant
+    from hil.control import controllers
+    from hil.robot import plant
 
     plant.warmup()
     controllers.warmup()
