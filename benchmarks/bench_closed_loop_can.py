@@ -4,7 +4,7 @@ the same run as the baseline.
 
 Cases: virtual bus with the emulator pumped in the same thread (the default of an embedded
 lockstep run), virtual bus with the emulator in its own thread, udp_multicast with the
-emulator as a separate sim-target process. Targets (issue 3): >= 10x on virtual, >= 3x on
+emulator as a separate sim-target process. Targets: >= 10x on virtual, >= 3x on
 udp_multicast across processes. Prints one JSON object on its last line.
 
   python benchmarks/bench_closed_loop_can.py [--cycles 2] [--repeat 3]

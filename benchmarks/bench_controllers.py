@@ -2,7 +2,7 @@
 against a plain numpy implementation of the same discretised law, measured in the same run.
 
 Prints one JSON object on its last line; times are medians over repeats, in microseconds.
-Target (issue 2): controller step <= 20 us.
+Target: a controller step <= 20 us (2 % of the 1 ms period).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ for the peer's frames is not CPU), the round trip on the wall clock.
 Also: how late `collect` returns at its deadline when a drive is missing (with the 200 us
 spin before the deadline, and with plain blocking recv as the baseline).
 
-Prints one JSON object on its last line (medians in microseconds). Target (issue 3): <= 100
+Prints one JSON object on its last line (medians in microseconds). Target: <= 100
 us of CPU per cycle for the master's exchange.
 
     python benchmarks/bench_cyclic.py [--cycles 5000] [--udp-cycles 2000]

@@ -8,7 +8,7 @@
 2. Wall time of the whole `hil experiment paper --out TMP` as a user runs it (a fresh
    process: imports, numba cache load, 2 worker processes, figures), median of 3.
 
-Prints one JSON object on its last line. Targets (issue 2): closed loop >= 20x real time,
+Prints one JSON object on its last line. Targets: closed loop >= 20x real time,
 `hil experiment paper` <= 30 s.
 """
 

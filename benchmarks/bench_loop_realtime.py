@@ -29,7 +29,7 @@ disable: all of them are realtime cycles): lateness median/p99/p99.9/max, missed
 compute_s (samples in -> torques out) and read_s (SYNC -> samples in), period statistics;
 pooled over the rounds, and the median over rounds of each.
 
-Targets on the 2-core VM (issue 4): p99 lateness <= 100 us and <= 2x cyclictest's p99, missed
+Targets on the 2-core VM: p99 lateness <= 100 us and <= 2x cyclictest's p99, missed
 <= 0.1 %, compute p99 <= 200 us. With `--profile auto` (default), when compute p99 misses its
 target one more run is made with every call of the compute window timed
 (time.monotonic_ns around each call, by wrapping the objects of that run only; nothing in the
@@ -48,7 +48,6 @@ import math
 import os
 import resource
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -68,6 +67,7 @@ from _cyclictest import find_cyclictest, merge_histograms, run_cyclictest
 from drivers.bus import LOCAL_MULTICAST_GROUP
 from hil.data import runlog
 from hil.data.record import RUN_STATE_TRACK
+from hil.ports import free_tcp_port, free_udp_port
 from hil.rig import rigconfig
 from hil.rig import runner as rig
 from hil.robot import trajectory
@@ -83,13 +83,6 @@ TARGETS = {"lateness_p99_us": 100.0, "ratio_p99": 2.0, "missed_pct": 0.1, "compu
 
 
 # ----------------------------------------------------------------------------- set-up
-def free_udp_port() -> int:
-    """A UDP port nobody on this host has bound now: the bus of this run alone."""
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::1", 0))
-        return s.getsockname()[1]
-
-
 def trajectory_cycles(seconds: float, accel_g: float = 2.5) -> int:
     """Pick-and-place cycles (go and return) that fill `seconds` of loop time with the run's
     fixed phases around them."""
@@ -1093,11 +1086,6 @@ def print_foreign(seen: list[dict]) -> None:
             flush=True,
         )
 
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ empty numba cache, and the start-up time with the cache filled (both in fresh pr
     python benchmarks/bench_model.py [--quick]
 
 Last line: one JSON object with all figures (microseconds unless named otherwise).
-Target (issue 2): plant step <= 50 us per 1 ms period.
+Target: a plant step <= 50 us per 1 ms period (the emulator's budget).
 """
 
 from __future__ import annotations

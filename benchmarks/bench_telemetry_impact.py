@@ -17,8 +17,8 @@ its own process subscribed before the loop starts (the rig waits for it, as the 
 "off" is `[telemetry] enabled = false`.
 
 Figures, from the run records read back: lateness median / p99 / p99.9 / max, missed
-deadlines, compute p99, per run, and their medians over the runs of each arm. Criterion
-(issue 5): p99 with telemetry within 10 % (or 20 us) of p99 without. The dashboard's CPU use
+deadlines, compute p99, per run, and their medians over the runs of each arm. Criterion:
+p99 with telemetry within 10 % (or 20 us) of p99 without. The dashboard's CPU use
 is its utime + stime (/proc/<pid>/stat) over exactly the loop's wall time, in cores (target
 < 0.5), the relay's alike; rows: what the dashboard logged against the cycles of the run,
 and the rows it counted as lost (gaps in the batch sequence).

@@ -1,4 +1,5 @@
-"""`hil` command line: the composition root that wires hil, drivers, sim_target, dashboards."""
+"""hil: run the Delta robot's RISE and TVF-RISE controllers at 1 kHz over CANopen, against real drives
+or the virtual robot (sim-target); record, replay and report runs; the paper's experiments."""
 
 from __future__ import annotations
 
