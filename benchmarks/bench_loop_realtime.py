@@ -1087,7 +1087,6 @@ def print_foreign(seen: list[dict]) -> None:
         )
 
 
-
 if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "--sim-target-probe":
         sys.exit(_sim_probe_main(sys.argv[2], sys.argv[3:]))
