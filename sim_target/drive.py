@@ -322,18 +322,45 @@ class _Tpdo:
         self.pending: list[Any] | None = None  # a send deferred by the inhibit time
 
 
+class _IgnoredHeartbeatTask:
+    """What the library's NMT slave gets when it starts its heartbeat (on a 0x1017 write):
+    a task that sends nothing. The drive sends its heartbeat from its own `Scheduler`, on
+    the emulator's clock, with the NMT state it keeps itself."""
+
+    __slots__ = ()
+
+    def stop(self) -> None:
+        pass
+
+    def update(self, data: bytes) -> None:
+        pass
+
+
+_IGNORED_HEARTBEAT_TASK: Final = _IgnoredHeartbeatTask()
+
+
 def _network_for(drive: EmulatedDrive):
     """A canopen `Network` whose `send_message` goes through the drive's transmit path
-    (the documented way to plug the library onto another backend). It is never connected:
-    the emulator's own loop feeds the SDO server."""
+    (the library's way to run on another backend: override the sending, call the
+    receivers). It is never connected: the emulator's own loop feeds the SDO server.
+
+    `send_periodic` (python-can periodic tasks) has no place here: the heartbeat the
+    library's NMT slave asks for is answered with a task that sends nothing (the drive keeps
+    its own heartbeat timer), any other periodic frame is refused."""
     import canopen
+
+    heartbeat_cob = obj.HEARTBEAT_BASE + drive.node_id
 
     class _DriveNetwork(canopen.Network):
         def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
             drive._transmit(drive.node_id, can_id, bytes(data), drive._now)
 
-        def send_periodic(self, *args: Any, **kwargs: Any):
-            raise RuntimeError("the emulated drive keeps its own timers")
+        def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False):
+            if can_id == heartbeat_cob and not remote:
+                return _IGNORED_HEARTBEAT_TASK
+            raise RuntimeError(
+                f"periodic frame 0x{can_id:03X} refused: the emulated drive keeps its own timers"
+            )
 
     return _DriveNetwork(None)
 
@@ -382,11 +409,8 @@ class EmulatedDrive:
         except Exception as exc:  # canopen raises a variety of errors for a bad file
             raise DriveError(f"cannot read the EDS {eds_path}: {exc}") from exc
         self._node = canopen.LocalNode(node_id, od)
-        # The library's NMT slave would start python-can periodic tasks on a 0x1017 write;
-        # this drive keeps its own heartbeat timer, so its callback is dropped.
-        cbs = self._node._write_callbacks
-        if self._node.nmt.on_write in cbs:
-            cbs.remove(self._node.nmt.on_write)
+        # The library's NMT slave, a write callback of its own, starts a heartbeat task on a
+        # 0x1017 write: `_network_for`'s `send_periodic` answers it with one that sends nothing.
         self._node.add_read_callback(self._on_sdo_read)
         self._node.add_write_callback(self._on_sdo_write)
         self._network = _network_for(self)

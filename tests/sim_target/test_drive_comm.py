@@ -450,3 +450,26 @@ def test_statusword_decodes_for_the_master_tables() -> None:
         h.walk(target)
         seen.add(cia402.decode_state(h.drive.statusword))
     assert seen == {S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON, S.SWITCHED_ON, S.OPERATION_ENABLED}
+
+
+# --------------------------------------------------------------------------- canopen glue
+def test_heartbeat_writes_reach_the_library_and_only_the_drive_sends_heartbeats() -> None:
+    # The library's NMT slave starts a heartbeat task of its own on a 0x1017 write; the
+    # drive's network hands it one that sends nothing, so the beats are the drive's alone.
+    h = Harness(heartbeat_ms=0)
+    h.clear()
+    h.write(obj.PRODUCER_HEARTBEAT_TIME, 0, 10, 2)
+    assert h.read(obj.PRODUCER_HEARTBEAT_TIME) == 10
+    h.advance(0.1001)
+    assert h.frames(HB) == [bytes((obj.HB_PRE_OPERATIONAL,))] * 10
+    h.write(obj.PRODUCER_HEARTBEAT_TIME, 0, 0, 2)
+    h.clear()
+    h.advance(0.1)
+    assert h.frames(HB) == []
+    assert h.drive.stats.sdo_errors == 0
+
+
+def test_the_drives_network_refuses_periodic_frames_other_than_the_heartbeat() -> None:
+    network = Harness().drive.local_node.network
+    with pytest.raises(RuntimeError, match="0x181 refused"):
+        network.send_periodic(TPDO1, b"\x00", 0.01)
