@@ -178,13 +178,13 @@ RPDO_TRANS_OK: Final = frozenset((*range(0, 241), 254, 255))
 TPDO_TRANS_OK: Final = frozenset((*range(0, 241), 254, 255))
 COB_ID_FRAME_29BIT: Final = 1 << 29
 COB_ID_SYNC_GENERATE: Final = 1 << 30
+# (from, to) -> transition number of the standard, for `DriveStats.transitions`: the
+# commanded transitions and those the drive takes by itself (1, 14). Transition 13 (fault
+# detected) starts from any state, so it is the number of every way into Fault reaction active.
 TRANSITION_NUMBERS: Final = {pair: num for pair, (_, num) in cia402.TRANSITIONS.items()} | {
-    (S.NOT_READY_TO_SWITCH_ON, S.SWITCH_ON_DISABLED): 1,
-    (S.FAULT_REACTION_ACTIVE, S.FAULT): 14,
-    # the drive's own reactions not in the master's table: quick stop from these states
-    (S.READY_TO_SWITCH_ON, S.SWITCH_ON_DISABLED): 7,
-    (S.SWITCHED_ON, S.SWITCH_ON_DISABLED): 10,
+    (state, nxt): num for state, (nxt, num) in cia402.AUTOMATIC_TRANSITIONS.items()
 }
+TRANSITION_FAULT_DETECTED: Final = 13
 # The power states where the drive reports "voltage enabled" (statusword bit 4).
 VOLTAGE_STATES: Final = frozenset(
     (S.READY_TO_SWITCH_ON, S.SWITCHED_ON, S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE)
@@ -731,6 +731,7 @@ class EmulatedDrive:
             if cia402.is_fault_reset_edge(prev, cw):
                 self._fault_reset(now)
         elif state is not S.FAULT_REACTION_ACTIVE and state is not S.NOT_READY_TO_SWITCH_ON:
+            # (the states left by themselves, `cia402.AUTOMATIC_TRANSITIONS`, obey no command)
             command = cia402.decode_command(cw)
             if command is not None:
                 nxt = cia402.DRIVE_REACTIONS.get((state, command))
@@ -743,7 +744,9 @@ class EmulatedDrive:
         prev = self.state
         if nxt is prev:
             return
-        num = TRANSITION_NUMBERS.get((prev, nxt), 13 if nxt is S.FAULT_REACTION_ACTIVE else 0)
+        num = TRANSITION_NUMBERS.get(
+            (prev, nxt), TRANSITION_FAULT_DETECTED if nxt is S.FAULT_REACTION_ACTIVE else 0
+        )
         self.stats.transitions[num] = self.stats.transitions.get(num, 0) + 1
         self.state = nxt
         if nxt is S.OPERATION_ENABLED:
