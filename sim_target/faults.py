@@ -527,39 +527,53 @@ class FaultInjector:
             emulator.sample_hook = self._sample_hook
 
     def rx(self, node_id: int, can_id: int, data: bytes, now: float, deliver: Callable) -> None:
+        """A frame from the bus to drive `node_id`: `deliver(data, t)` now, later or never."""
         if self.dead:
             return
         faults = self._rx_faults
-        if not faults and not self._starvers:
-            deliver(data, now)
-            return
-        kind = self._rx_kind(node_id, can_id)
-        if self._starvers and self._starved(can_id, data, now, True):
-            return
-        delay = 0.0
-        for f in faults:
-            if not self._matches(f, node_id, kind, now):
-                continue
-            data, d, drop = self._apply(f, data)
-            if drop:
-                return
-            delay += d
-        if delay > 0.0:
-            self._hold(now, delay, lambda t: deliver(data, t))
+        if faults or self._starvers:
+            self._through(True, faults, node_id, can_id, data, now, deliver)
         else:
             deliver(data, now)
 
     def tx(
         self, node_id: int, can_id: int, data: bytes, now: float, send: Callable[[int, bytes], None]
     ) -> None:
+        """A frame from drive `node_id` to the bus: `send(can_id, data)` now, later or never."""
         if self.dead:
             return
         faults = self._tx_faults
-        if not faults and not self._starvers:
+        if faults or self._starvers:
+            self._through(False, faults, node_id, can_id, data, now, send)
+        else:
             send(can_id, data)
-            return
-        kind = self._tx_kind(node_id, can_id)
-        if self._starvers and self._starved(can_id, data, now, False):
+
+    def _through(
+        self,
+        rx: bool,
+        faults: list[_Fault],
+        node_id: int,
+        can_id: int,
+        data: bytes,
+        now: float,
+        out: Callable,
+    ) -> None:
+        """One frame through the window faults of its direction (`rx`: to the drive), in
+        their order: babble starvation first, then each matching fault may drop, change or
+        delay it (delays add up). `out` is the direction's way on: `deliver(data, t)` to the
+        drive, `send(can_id, data)` to the bus."""
+        # The frame's kind (inline: this runs for every frame while faults are installed).
+        if not rx:
+            kind = _TX_BASES.get(can_id - node_id, "other")
+        elif can_id == obj.NMT_COB_ID:
+            kind = "nmt"
+        elif (drive := self.emu.by_node.get(node_id)) is not None and can_id == drive.sync_cob_id:
+            kind = "sync"
+        elif can_id == obj.SDO_RX_BASE + node_id:
+            kind = "sdo"
+        else:
+            kind = "rpdo"  # everything else a drive consumes is one of its RPDOs
+        if self._starvers and self._starved(can_id, data, now, rx):
             return
         delay = 0.0
         for f in faults:
@@ -570,9 +584,11 @@ class FaultInjector:
                 return
             delay += d
         if delay > 0.0:
-            self._hold(now, delay, lambda t: send(can_id, data))
+            self._hold(now, delay, (lambda t: out(data, t)) if rx else (lambda t: out(can_id, data)))
+        elif rx:
+            out(data, now)
         else:
-            send(can_id, data)
+            out(can_id, data)
 
     def _hold(self, now: float, delay: float, release: Callable[[float], None]) -> None:
         """Realtime: release after `delay` on the emulator's clock (its timers). Lockstep: the
@@ -592,21 +608,6 @@ class FaultInjector:
             self._held = [(c, r) for c, r in self._held if c > cycle]
             for release in due:
                 release(now)
-
-    # -- classification ------------------------------------------------------------------
-    def _rx_kind(self, node: int, can_id: int) -> str:
-        if can_id == obj.NMT_COB_ID:
-            return "nmt"
-        drive = self.emu.by_node.get(node)
-        if drive is not None and can_id == drive.sync_cob_id:
-            return "sync"
-        if can_id == obj.SDO_RX_BASE + node:
-            return "sdo"
-        return "rpdo"  # everything else a drive consumes is one of its RPDOs
-
-    @staticmethod
-    def _tx_kind(node: int, can_id: int) -> str:
-        return _TX_BASES.get(can_id - node, "other")
 
     # -- window --------------------------------------------------------------------------
     def _cycle(self) -> int:

@@ -270,6 +270,21 @@ def test_lockstep_delay_is_whole_cycles_of_robot_time(cleanup) -> None:
     assert inj.report()[0]["delayed"] == 1
 
 
+def test_lockstep_delay_towards_a_drive_holds_its_requests(cleanup) -> None:
+    m, inj = _master("delay:node=1,dir=rx,frames=sdo,delay_s=0.0015,at_cycle=3")
+    cleanup.append(m)
+    m.bring_up()  # SYNC indices 0..2
+    m.cycle()  # 3: the window opens
+    read = bytes((0x40,)) + struct.pack("<HB", obj.STATUSWORD, 0) + bytes(4)
+    for node in (1, 2):
+        m.send(obj.SDO_RX_BASE + node, read)
+    assert _ids(m.pump()) == {obj.SDO_TX_BASE + 2}  # node 2 answers at once
+    replies = [m.frames(obj.SDO_TX_BASE + 1, m.cycle()) for _ in range(3)]  # SYNC 4..6
+    assert [len(r) for r in replies] == [0, 1, 0]  # held at 3, delivered with 5 (1.5 -> 2 periods)
+    assert replies[1][0][:4] == bytes((0x4B,)) + struct.pack("<HB", obj.STATUSWORD, 0)
+    assert inj.report()[0]["delayed"] == 1
+
+
 def test_realtime_delay_uses_the_emulator_clock() -> None:
     t = [100.0]
     m = RawMaster(EmulatorOptions(timing="realtime"), tag="faults-rt", clock=lambda: t[0])
