@@ -1,4 +1,5 @@
-"""hil.telemetry.publisher with real Zenoh sessions on 127.0.0.1 (random free ports).
+"""hil.telemetry (wire, shm, publisher, relay) with real Zenoh sessions on 127.0.0.1 (random
+free ports).
 
 A second session in this process plays the subscriber (ring/fifo channels, no callbacks).
 """
@@ -9,7 +10,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,27 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
-zenoh = pytest.importorskip("zenoh")
-
-from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, allocate, dtype_from_json, schema_json  # noqa: E402
-from hil.telemetry.publisher import (  # noqa: E402
-    ENCODING_TELEMETRY,
-    HEADER,
-    TelemetryPublisher,
-    keys_for,
-    pack_header,
-    unpack_header,
-)
-from hil.telemetry.zenoh_config import ZenohOptions, build_config_json5  # noqa: E402
+from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, allocate, dtype_from_json, schema_json
+from hil.ports import free_tcp_port
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.shm import RELAY_SLOTS, Ring
+from hil.telemetry.wire import ENCODING_TELEMETRY, HEADER, keys_for, pack_header, unpack_header
+from hil.telemetry.zenoh_config import ZenohOptions, build_config_json5
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def client_session(port: int):
@@ -70,6 +59,10 @@ def wait_until(cond, timeout: float, pub: TelemetryPublisher | None = None) -> b
     return cond()
 
 
+def linked(pub: TelemetryPublisher) -> bool:
+    return pub.stats()["links"] > 0
+
+
 def drain(sub) -> list:
     out = []
     while (s := sub.try_recv()) is not None:
@@ -79,10 +72,11 @@ def drain(sub) -> list:
 
 @pytest.fixture(params=[True, False], ids=["relay", "in-process"])
 def peer_pub(request):
-    port = free_port()
+    port = free_tcp_port()
     pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=request.param), "t1")
     assert pub.enabled, pub.off_reason
     assert pub.stats()["relay"] is request.param
+    assert (pub.ring_path is not None) is request.param
     yield pub, port
     pub.close()
 
@@ -118,6 +112,83 @@ def test_keys():
         "events": "hil/r/events",
         "status": "hil/r/status",
     }
+
+
+def test_only_the_link_and_the_relay_import_zenoh():
+    code = (
+        "import sys\n"
+        "import hil.telemetry.wire, hil.telemetry.shm, hil.telemetry.publisher\n"
+        "print('zenoh' in sys.modules)\n"
+        "import hil.telemetry.relay\n"
+        "print('zenoh' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=30)
+    assert out.stdout.split() == ["False", "True"]
+
+
+def test_relay_command_line_says_its_usage():
+    out = subprocess.run(
+        [sys.executable, "-m", "hil.telemetry.relay", "only-one-argument"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 2
+    assert "usage: python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON" in out.stderr
+
+
+# ---------------------------------------------------------------------------- the ring
+@pytest.fixture
+def ring_pair():
+    """The control process's ring and the relay's view of the same file (one process)."""
+    writer = Ring.create_temp("ring", CYCLE_DTYPE.itemsize, 8)
+    reader = Ring.attach(writer.path, CYCLE_DTYPE.itemsize, 8)
+    yield writer, reader
+    reader.close()
+    writer.unlink()
+    writer.close()
+
+
+def test_ring_batch_slot_is_read_only_while_it_holds_that_batch(ring_pair):
+    writer, reader = ring_pair
+    rec = make_record(8)
+    assert reader.read_batch(0) is None  # nothing written yet
+    hdr = writer.slot_hdr[0]  # the publisher's inline write of batch 0
+    hdr[0] = -1
+    writer.slot_rows[0][:5] = rec.view((np.void, CYCLE_DTYPE.itemsize))[:5]
+    hdr[1], hdr[2] = 5, 100
+    assert reader.read_batch(0) is None  # invalid while rewritten
+    hdr[0] = 0
+    rows, first_k, payload = reader.read_batch(0)
+    assert (rows, first_k) == (5, 100)
+    assert payload == rec[:5].tobytes()
+    hdr[0] = RELAY_SLOTS  # the same slot, one lap later: batch 0 is gone
+    assert reader.read_batch(0) is None
+
+
+def test_ring_events_and_status_replies(ring_pair):
+    writer, reader = ring_pair
+    writer.write_event(0, b'{"kind": "state"}')
+    writer.write_event(1, b'{"kind": "end"}')
+    assert reader.read_event(0) == b'{"kind": "state"}'
+    assert reader.read_event(1) == b'{"kind": "end"}'
+    assert reader.read_event(2) is None
+    reader.request_status(7)
+    assert reader.reply_to(7) is None  # not answered yet
+    writer.write_reply(7, b'{"state": "track"}', is_error=False)
+    assert reader.reply_to(7) == ('{"state": "track"}', None)
+    writer.write_reply(8, b"status provider failed: x", is_error=True)
+    assert reader.reply_to(8) == (None, "status provider failed: x")
+    assert reader.relay_counters()["status_queries"] == 0
+
+
+def test_ring_refuses_a_file_that_is_not_one(ring_pair):
+    writer, _ = ring_pair
+    with pytest.raises(ValueError, match="bytes, expected"):
+        Ring.attach(writer.path, CYCLE_DTYPE.itemsize, 9)  # another layout
+    writer.ctrl[0] = 0  # the magic word
+    with pytest.raises(ValueError, match="not a telemetry relay file"):
+        Ring.attach(writer.path, CYCLE_DTYPE.itemsize, 8)
 
 
 # ---------------------------------------------------------------------------- data path
@@ -169,7 +240,7 @@ def test_only_a_completed_batch_copies(peer_pub):
 
 @pytest.mark.parametrize("relay", [True, False], ids=["relay", "in-process"])
 def test_ring_buffer_record_and_restart(relay):
-    port = free_port()
+    port = free_tcp_port()
     opts = ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=4, relay=relay)
     pub = TelemetryPublisher.open(opts, "t2")
     ring = make_record(10)  # a 10-row ring: k indexes it mod 10
@@ -192,7 +263,7 @@ def test_ring_buffer_record_and_restart(relay):
 
 
 def test_schema_is_put_at_open_and_queryable_later():
-    port = free_port()
+    port = free_tcp_port()
     # a subscriber that is there before the rig starts gets the put at open
     opts = ZenohOptions(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",))
     early = zenoh.open(zenoh.Config.from_json5(build_config_json5(opts)))
@@ -203,7 +274,7 @@ def test_schema_is_put_at_open_and_queryable_later():
             got = []
             # the early peer connects within its retry period; the put at open may come
             # before the link is up, so also ask the queryable, as the dashboard does
-            assert wait_until(lambda: pub._n_links() > 0, 10.0)
+            assert wait_until(lambda: linked(pub), 10.0)
             late = early.get(pub.keys["schema"], zenoh.handlers.FifoChannel(4), timeout=5.0)
             reply = None
 
@@ -225,7 +296,7 @@ def test_schema_is_put_at_open_and_queryable_later():
 
 
 def test_schema_put_reaches_a_subscriber_connected_before_open():
-    port = free_port()
+    port = free_tcp_port()
     # the subscriber listens, the rig connects to it: the link exists before the put
     lst = ZenohOptions(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
     s = zenoh.open(zenoh.Config.from_json5(build_config_json5(lst)))
@@ -245,14 +316,15 @@ def test_schema_put_reaches_a_subscriber_connected_before_open():
 def test_status_answered_while_publishing(peer_pub):
     pub, port = peer_pub
     calls = {"n": 0}
+    cycle = {"k": -1}  # the loop's own count, as its status provider reports it
 
     def provider() -> dict:
         calls["n"] += 1
-        return {"state": "track", "cycle": pub._last_k, "rmse_x_mm": float("nan"), "q": np.zeros(3)}
+        return {"state": "track", "cycle": cycle["k"], "rmse_x_mm": float("nan"), "q": np.zeros(3)}
 
     rec = make_record(3000)
     with client_session(port) as s:
-        assert wait_until(lambda: pub._n_links() > 0, 5.0)
+        assert wait_until(lambda: linked(pub), 5.0)
         replies = None
         answer = None
         nxt = time.perf_counter()
@@ -261,6 +333,7 @@ def test_status_answered_while_publishing(peer_pub):
             while time.perf_counter() < nxt:
                 pass
             pub.publish_cycle(rec, k)
+            cycle["k"] = k
             pub.poll(provider)
             if k == 500:
                 replies = s.get(pub.keys["status"], zenoh.handlers.FifoChannel(4), timeout=3.0)
@@ -287,7 +360,7 @@ def test_broken_status_provider_does_not_stop_the_loop(peer_pub):
         raise RuntimeError("drive 2 offline")
 
     with client_session(port) as s:
-        assert wait_until(lambda: pub._n_links() > 0, 5.0)
+        assert wait_until(lambda: linked(pub), 5.0)
         replies = s.get(pub.keys["status"], zenoh.handlers.FifoChannel(4), timeout=3.0)
         r = None
 
@@ -308,7 +381,7 @@ def test_events(peer_pub):
     rec = make_record(40)
     with client_session(port) as s:
         sub = s.declare_subscriber(pub.keys["events"], zenoh.handlers.FifoChannel(16))
-        assert wait_until(lambda: pub._n_links() > 0, 5.0)
+        assert wait_until(lambda: linked(pub), 5.0)
         time.sleep(0.2)  # the events subscriber's declaration reaches the publisher
         for k in range(40):
             pub.publish_cycle(rec, k)
@@ -342,7 +415,7 @@ def _cost_us(fn, n: int = 20000) -> np.ndarray:
 
 
 def test_no_router_means_telemetry_off_and_a_cheap_no_op(caplog):
-    port = free_port()  # nothing listens there
+    port = free_tcp_port()  # nothing listens there
     rec = make_record(100)
     with caplog.at_level(logging.WARNING, logger="hil.telemetry"):
         pub = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "off1")
@@ -364,7 +437,7 @@ def test_no_router_means_telemetry_off_and_a_cheap_no_op(caplog):
 
 def test_off_publisher_costs_no_more_than_an_idle_cycle_of_a_live_one(peer_pub):
     pub, _ = peer_pub
-    off = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{free_port()}"), "off2")
+    off = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{free_tcp_port()}"), "off2")
     rec = make_record(100)
     off_cost = _cost_us(lambda i: off.publish_cycle(rec, i % 100))
     # the live publisher's calls between batches (19 of 20): rows staged only on the 20th
@@ -383,7 +456,7 @@ def test_port_in_use_means_telemetry_off(peer_pub):
 def test_disabled_and_bad_record():
     pub = TelemetryPublisher.open(ZenohOptions(enabled=False), "t5")
     assert not pub.enabled and "disabled" in pub.off_reason
-    port = free_port()
+    port = free_tcp_port()
     pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=2), "t6")
     try:
         wrong = np.zeros(10, dtype=[("a", np.float64)])
@@ -416,7 +489,7 @@ def _stop(p: subprocess.Popen) -> None:
 def _flows(pub: TelemetryPublisher, sub, rec: np.ndarray, timeout: float) -> bool:
     """Publish paced batches until the subscriber receives some (or the timeout)."""
     t_end = time.monotonic() + timeout
-    k = pub._last_k + 1
+    k = pub.stats()["last_k"] + 1
     while time.monotonic() < t_end:
         for _ in range(20):
             pub.publish_cycle(rec, k % len(rec))
@@ -428,7 +501,7 @@ def _flows(pub: TelemetryPublisher, sub, rec: np.ndarray, timeout: float) -> boo
 
 
 def test_client_resumes_when_the_router_comes_back():
-    port = free_port()
+    port = free_tcp_port()
     router = _router(port)
     rec = make_record(2000)
     pub = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "rc1")
@@ -451,7 +524,7 @@ def test_client_resumes_when_the_router_comes_back():
 
 
 def test_peer_reaches_a_router_that_starts_later():
-    port = free_port()
+    port = free_tcp_port()
     rec = make_record(2000)
     # peer mode with a connect endpoint opens without the router and keeps retrying
     pub = TelemetryPublisher.open(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "rc2")
@@ -487,7 +560,7 @@ def test_relay_owns_zenoh_and_the_control_process_does_not_import_it():
         "import sys, json\n"
         "from hil.telemetry.publisher import TelemetryPublisher\n"
         "from hil.telemetry.zenoh_config import ZenohOptions\n"
-        f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_port()}',)), 'imp')\n"
+        f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_tcp_port()}',)), 'imp')\n"
         "print(json.dumps([pub.enabled, 'zenoh' in sys.modules, pub.stats()['relay_process']['pid']]))\n"
         "pub.close()\n"
     )
@@ -498,10 +571,11 @@ def test_relay_owns_zenoh_and_the_control_process_does_not_import_it():
 
 
 def test_relay_killed_mid_run_the_loop_goes_on(caplog):
-    port = free_port()
+    port = free_tcp_port()
     pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "rk")
     rec = make_record(1000)
-    shm_path = pub._shm.path
+    shm_path = pub.ring_path
+    assert shm_path is not None and shm_path.exists()
     try:
         relay_pid = pub.stats()["relay_process"]["pid"]
         os.kill(relay_pid, signal.SIGKILL)
@@ -523,8 +597,8 @@ def test_relay_ignores_ctrl_c_and_leaves_with_its_parent(tmp_path):
         "import sys, time, json\n"
         "from hil.telemetry.publisher import TelemetryPublisher\n"
         "from hil.telemetry.zenoh_config import ZenohOptions\n"
-        f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_port()}',)), 'orph')\n"
-        "print(json.dumps([pub.stats()['relay_process']['pid'], str(pub._shm.path)]), flush=True)\n"
+        f"pub = TelemetryPublisher.open(ZenohOptions(listen=('tcp/127.0.0.1:{free_tcp_port()}',)), 'orph')\n"
+        "print(json.dumps([pub.stats()['relay_process']['pid'], str(pub.ring_path)]), flush=True)\n"
         "time.sleep(60)\n"
     )
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
@@ -542,11 +616,11 @@ def test_relay_ignores_ctrl_c_and_leaves_with_its_parent(tmp_path):
 
 
 def test_status_times_out_when_the_loop_does_not_poll():
-    port = free_port()
+    port = free_tcp_port()
     pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "to")
     try:
         with client_session(port) as s:
-            assert wait_until(lambda: pub._n_links() > 0, 5.0)
+            assert wait_until(lambda: linked(pub), 5.0)
             t0 = time.monotonic()
             replies = list(s.get(pub.keys["status"], timeout=5.0))  # nobody calls poll()
             waited = time.monotonic() - t0

@@ -1,0 +1,253 @@
+"""The relay process: owns the Zenoh session and moves what the control process leaves in
+the shared-memory ring (batches, events, status replies) to Zenoh.
+
+    python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON
+
+Started by `TelemetryPublisher.open` when `relay = true`; SHM_PATH is the ring it created,
+OPTIONS_JSON its `ZenohOptions` (as a dict, with `relay = false`), DTYPE_DESCR_JSON the
+record dtype's `descr`. The steps: attach to the ring, open the link (or write why not and
+exit), forward until the control process sets the closing flag, SIGTERM, or the parent
+goes away, then answer what is pending, close, and remove the ring if orphaned.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.data.record import RECORD_SCHEMA_VERSION, schema_json
+from hil.telemetry.link import ZenohLink, open_failure_reason
+from hil.telemetry.shm import (
+    C_BATCH_R,
+    C_BATCH_W,
+    C_BEAT,
+    C_CLOSING,
+    C_EV_R,
+    C_EV_SENT,
+    C_EV_W,
+    C_FAILED,
+    C_LINKS,
+    C_LOST,
+    C_PID,
+    C_QUERIES,
+    C_ROWS_SENT,
+    C_SENT,
+    C_STATE,
+    C_SUBS,
+    C_TIMEOUTS,
+    RELAY_EVENT_SLOTS,
+    RELAY_SLOTS,
+    STATE_OFF,
+    STATE_ON,
+    Ring,
+)
+from hil.telemetry.wire import HEADER, HEADER_MAGIC, HEADER_VERSION, MAX_BATCH_FACTOR, keys_for
+from hil.telemetry.zenoh_config import ZenohOptions
+
+__all__ = ["RELAY_STATUS_TIMEOUT_S", "Relay", "main"]
+
+RELAY_STATUS_TIMEOUT_S = 2.0  # a status query the control loop has not answered by then gets an error
+RELAY_IDLE_SLEEP_S = 0.001
+INFO_PERIOD_S = 0.1  # links, subscribers and the heartbeat written to the ring this often
+
+USAGE = "usage: python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON"
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, *_: object) -> None:
+        self.flag = True
+
+
+def _install_signals() -> _Stop:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the control process's to handle
+    stop = _Stop()
+    signal.signal(signal.SIGTERM, stop)
+    return stop
+
+
+def _dtype_from_descr(descr_json: str) -> np.dtype:
+    # JSON turned numpy's descr tuples (and subarray shapes) into lists
+    return np.dtype([tuple(d) if len(d) == 2 else (d[0], d[1], tuple(d[2])) for d in json.loads(descr_json)])
+
+
+def attach(path: str, options: ZenohOptions, dtype: np.dtype) -> Ring:
+    """Map the control process's ring and say who the relay is."""
+    ring = Ring.attach(Path(path), dtype.itemsize, options.batch_cycles * MAX_BATCH_FACTOR)
+    ring.ctrl[C_PID] = os.getpid()
+    return ring
+
+
+def open_link(ring: Ring, options: ZenohOptions) -> ZenohLink | None:
+    """The Zenoh link, with STATE_ON in the ring; None (and STATE_OFF with the reason) if it
+    cannot open: the control process then runs with telemetry off."""
+    try:
+        link = ZenohLink(options, keys_for(options.rig), schema_json())
+    except Exception as exc:
+        ring.set_reason(open_failure_reason(options, exc))
+        ring.ctrl[C_STATE] = STATE_OFF
+        return None
+    ring.ctrl[C_STATE] = STATE_ON
+    return link
+
+
+class Relay:
+    """The forwarding loop: ring -> Zenoh for batches and events, Zenoh -> ring -> Zenoh for
+    status queries. Each step returns whether it had work, so the loop sleeps only when idle
+    and, once closing, leaves only when everything written before has gone out."""
+
+    def __init__(self, ring: Ring, link: ZenohLink, itemsize: int) -> None:
+        self.ring = ring
+        self.link = link
+        self.ctrl = ring.ctrl
+        self.itemsize = itemsize
+        self.att = bytearray(HEADER.size)
+        self.batch_r = int(self.ctrl[C_BATCH_R])  # next batch to forward
+        self.event_r = int(self.ctrl[C_EV_R])
+        self.req_id = 0  # the status request the control loop is asked to answer
+        self.req_t = 0.0
+        self.pending: list[Any] = []  # status queries waiting for that answer
+        self.next_info = 0.0
+
+    def run(self, stopping: Callable[[], bool]) -> None:
+        """Forward until the ring's closing flag or `stopping()`, then drain and return."""
+        ctrl = self.ctrl
+        while True:
+            closing = bool(ctrl[C_CLOSING]) or stopping()
+            busy = self.forward_batches()
+            busy = self.forward_events() or busy
+            busy = self.serve_status() or busy
+            self.link.serve_schema()
+            self.write_info()
+            if closing and not busy:
+                break
+            if not busy:
+                time.sleep(RELAY_IDLE_SLEEP_S)
+
+    def forward_batches(self) -> bool:
+        ctrl, ring, isz = self.ctrl, self.ring, self.itemsize
+        w = int(ctrl[C_BATCH_W])
+        r = self.batch_r
+        if w - r > RELAY_SLOTS:  # we fell behind by a whole ring: those are gone
+            ctrl[C_LOST] += w - r - RELAY_SLOTS
+            r = w - RELAY_SLOTS
+        busy = r < w
+        while r < w:
+            got = ring.read_batch(r)
+            if got is None:
+                ctrl[C_LOST] += 1
+            else:
+                rows, first_k, payload = got
+                HEADER.pack_into(
+                    self.att, 0, HEADER_MAGIC, HEADER_VERSION, RECORD_SCHEMA_VERSION, isz, rows, r, first_k
+                )
+                try:
+                    self.link.pub_tel.put(payload, attachment=self.att)
+                    ctrl[C_SENT] += 1
+                    ctrl[C_ROWS_SENT] += rows
+                except Exception:
+                    ctrl[C_FAILED] += 1
+            r += 1
+        ctrl[C_BATCH_R] = r
+        self.batch_r = r
+        return busy
+
+    def forward_events(self) -> bool:
+        ctrl = self.ctrl
+        w = int(ctrl[C_EV_W])
+        r = self.event_r
+        if w - r > RELAY_EVENT_SLOTS:  # overwritten before we came to them
+            r = w - RELAY_EVENT_SLOTS
+        busy = r < w
+        while r < w:
+            text = self.ring.read_event(r)
+            if text is not None:
+                try:
+                    self.link.pub_ev.put(text)
+                    ctrl[C_EV_SENT] += 1
+                except Exception:
+                    ctrl[C_FAILED] += 1
+            r += 1
+        ctrl[C_EV_R] = r
+        self.event_r = r
+        return busy
+
+    def serve_status(self) -> bool:
+        """Forward status queries to the control loop (one request for all that wait) and
+        reply once it has answered, or with an error after RELAY_STATUS_TIMEOUT_S."""
+        q = self.link.q_status.try_recv()
+        while q is not None:
+            self.ctrl[C_QUERIES] += 1
+            self.pending.append(q)
+            if len(self.pending) == 1:
+                self.req_id += 1
+                self.req_t = time.monotonic()
+                self.ring.request_status(self.req_id)
+            q = self.link.q_status.try_recv()
+        if not self.pending:
+            return False
+        answer = self.ring.reply_to(self.req_id)
+        if answer is not None:
+            self._reply_all(*answer)
+        elif time.monotonic() - self.req_t > RELAY_STATUS_TIMEOUT_S:
+            self.ctrl[C_TIMEOUTS] += 1
+            self._reply_all(None, f"the control loop did not answer within {RELAY_STATUS_TIMEOUT_S:g} s")
+        return True
+
+    def _reply_all(self, text: str | None, error: str | None) -> None:
+        for q in self.pending:
+            self.link.reply_status(q, text, error)
+        self.pending.clear()
+
+    def write_info(self) -> None:
+        """Links, subscribers and a heartbeat into the ring, for the publisher's stats."""
+        now = time.monotonic()
+        if now >= self.next_info:
+            self.ctrl[C_LINKS] = self.link.links()
+            self.ctrl[C_SUBS] = 1 if self.link.subscribers() else 0
+            self.ctrl[C_BEAT] += 1
+            self.next_info = now + INFO_PERIOD_S
+
+    def close(self) -> None:
+        """Answer the queries still waiting, close the link and unmap the ring."""
+        self._reply_all(None, "telemetry closed")
+        self.link.close()
+        self.ring.close()
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 3:
+        print(USAGE, file=sys.stderr)
+        return 2
+    path, options_json, descr_json = argv
+    stop = _install_signals()
+    parent = os.getppid()
+    options = ZenohOptions(**json.loads(options_json))
+    ring = attach(path, options, _dtype_from_descr(descr_json))
+    link = open_link(ring, options)
+    if link is None:
+        return 0
+    relay = Relay(ring, link, ring.itemsize)
+    try:
+        relay.run(lambda: stop.flag or os.getppid() != parent)
+    finally:
+        relay.close()
+        if os.getppid() != parent:  # orphaned: nobody else will remove the file
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
