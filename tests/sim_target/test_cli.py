@@ -4,8 +4,6 @@ refuses bad input with a message and exit code 2."""
 
 from __future__ import annotations
 
-import os
-import random
 import signal
 import struct
 import subprocess
@@ -18,13 +16,9 @@ import pytest
 
 from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
+from hil.ports import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _port() -> int:
-    # Other test runs may use the same group at the same time: a port of our own.
-    return random.Random(os.getpid() ^ time.monotonic_ns()).randrange(41000, 60000)
 
 
 def _config(tmp_path: Path, port: int, timing: str = "lockstep") -> Path:
@@ -92,7 +86,7 @@ def _recv_until(bus: can.BusABC, want: set[int], timeout: float = 3.0) -> dict[i
 
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
 def test_process_answers_sdo_and_sync_exits_cleanly_and_logs(tmp_path: Path, suffix: str) -> None:
-    port = _port()
+    port = free_udp_port()
     log_path = tmp_path / f"traffic{suffix}"
     proc = Proc("--config", str(_config(tmp_path, port)), "--can-log", str(log_path))
     bus = open_bus(BusConfig(interface="udp_multicast", channel=LOCAL_MULTICAST_GROUP, extra={"port": port}))
@@ -131,7 +125,7 @@ def test_process_answers_sdo_and_sync_exits_cleanly_and_logs(tmp_path: Path, suf
 
 
 def test_sigint_exits_cleanly(tmp_path: Path) -> None:
-    proc = Proc("--config", str(_config(tmp_path, _port(), "realtime")))
+    proc = Proc("--config", str(_config(tmp_path, free_udp_port(), "realtime")))
     try:
         assert "realtime" in proc.wait_ready()
         code, out, _ = proc.finish(signal.SIGINT)
@@ -164,7 +158,7 @@ def test_bad_config_is_refused_with_exit_code_2(tmp_path: Path, text: str, messa
 
 
 def test_bad_can_log_and_missing_config(tmp_path: Path) -> None:
-    cfg = _config(tmp_path, _port())
+    cfg = _config(tmp_path, free_udp_port())
     for args, message in [
         (["--config", str(cfg), "--can-log", str(tmp_path / "x.pcap")], "unknown log format"),
         (["--config", str(cfg), "--can-log", str(tmp_path / "no" / "x.log")], "does not exist"),

@@ -17,12 +17,13 @@ import pytest
 from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
 from hil.config import ConfigError, load_config, load_section
+from hil.ports import free_udp_port
 from sim_target import faults
 from sim_target.faults import FaultInjector, FaultSpec, FaultSpecError
 from sim_target.options import EmulatorOptions, FaultOptions, OptionsError
 
 from ._raw_master import RawMaster
-from .test_cli import Proc, _port
+from .test_cli import Proc
 
 ROOT = Path(__file__).resolve().parents[2]
 TPDO1 = [obj.TPDO1_BASE + n for n in (1, 2, 3)]
@@ -473,7 +474,7 @@ def test_cli_refuses_a_bad_fault_with_exit_code_2(tmp_path: Path) -> None:
 
 
 def test_cli_faults_apply_and_a_kill_fault_sigkills_the_process(tmp_path: Path) -> None:
-    port = _port()
+    port = free_udp_port()
     cfg = tmp_path / "st.toml"
     cfg.write_text(
         f'[can]\ninterface = "udp_multicast"\nchannel = "{LOCAL_MULTICAST_GROUP}"\n'
