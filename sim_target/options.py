@@ -134,8 +134,10 @@ Timing = Literal["lockstep", "realtime"]
 TIMING_CHOICES = ("lockstep", "realtime")
 
 # The start of the default pick-and-place (hil.robot.trajectory.PickAndPlace: centre (0, 0),
-# length 0.20 m, z = -0.40 m, left end). Repeated here because sim_target does not import
-# hil.robot.trajectory (ARCHITECTURE.md); the master's approach move starts from wherever this is.
+# length 0.20 m, z = -0.40 m, left end), as numbers: PickAndPlace gives its start only once
+# built (robot parameters, a search for its peak acceleration), which a default should not do at
+# import. tests/sim_target/test_emulator.py checks that the two agree. The master's approach
+# move starts from wherever this is.
 DEFAULT_INITIAL_X_M = (-0.10, 0.0, -0.40)
 
 

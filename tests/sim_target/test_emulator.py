@@ -18,6 +18,7 @@ from drivers import objects as obj
 from hil.robot import model
 from hil.robot.model import DeltaParams
 from hil.robot.plant import PlantOptions
+from hil.robot.trajectory import PickAndPlace
 from sim_target.emulator import DeltaEmulator, EmulatorError
 from sim_target.options import DriveOptions, EmulatorOptions, OptionsError
 
@@ -391,6 +392,11 @@ def test_bad_options_are_refused_with_clear_errors() -> None:
         DriveOptions(sync_timeout_cycles=0)
     with pytest.raises(EmulatorError, match="EmulatorOptions"):
         DeltaEmulator(can.Bus(interface="virtual", channel=channel_name("bad")), PlantOptions())  # type: ignore[arg-type]
+
+
+def test_the_default_initial_pose_is_the_start_of_the_default_pick_and_place() -> None:
+    start = PickAndPlace(DeltaParams(), 1.0).start_x
+    assert EmulatorOptions().initial_x_m == pytest.approx(tuple(start), abs=1e-12)
 
 
 @pytest.fixture(scope="module")
