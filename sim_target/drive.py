@@ -412,6 +412,7 @@ class EmulatedDrive:
         # The library's NMT slave, a write callback of its own, starts a heartbeat task on a
         # 0x1017 write: `_network_for`'s `send_periodic` answers it with one that sends nothing.
         self._node.add_read_callback(self._on_sdo_read)
+        self._sdo_writers = self._make_sdo_writers()
         self._node.add_write_callback(self._on_sdo_write)
         self._network = _network_for(self)
         self._network.add_node(self._node)
@@ -1126,81 +1127,115 @@ class EmulatedDrive:
         return None
 
     def _on_sdo_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
-        """Check and apply a write before the library stores it; raise an SDO abort to refuse."""
-        value = od.decode_raw(data) if od.data_type in STRUCT_CODES else data
-        now = self._now
-        if index == obj.CONTROLWORD:
-            self._apply_input(L_CONTROLWORD, value, now)
-        elif index == obj.TARGET_TORQUE:
-            self._apply_input(L_TARGET_TORQUE, value, now)
-        elif index == obj.MODES_OF_OPERATION:
-            if value not in SUPPORTED_MODES:
-                raise _sdo_abort(ABORT_VALUE_RANGE)
-            self._apply_input(L_MODE, value, now)
-        elif index == obj.QUICK_STOP_OPTION_CODE:
-            if not 0 <= value <= 8:
-                raise _sdo_abort(ABORT_VALUE_RANGE)
-            self._qs_code = value
-        elif index == obj.MAX_TORQUE:
-            if value > INT16_MAX:
-                raise _sdo_abort(ABORT_VALUE_TOO_HIGH)
-            self._max_pm = value
-            self._set_torque(now)
-        elif index == obj.RATED_TORQUE:
-            if value == 0:
-                raise _sdo_abort(ABORT_VALUE_TOO_LOW)
-            if self.on_torque_change is not None and self._live[L_TORQUE_ACTUAL]:
-                self.on_torque_change(now)
-            self._rated_mnm = value
-            self._rescale()
-        elif index == obj.POSITION_ENCODER_RESOLUTION:
-            inc = value if subindex == 1 else self._value(index, 1)
-            rev = value if subindex == 2 else self._value(index, 2)
-            if inc == 0 or rev == 0:
-                raise _sdo_abort(ABORT_VALUE_TOO_LOW)
-            if inc % rev:
-                raise _sdo_abort(ABORT_PARAM_INCOMPATIBLE)  # Scaling needs whole counts/rev
-            self._counts_per_rev = inc // rev
-            self._rescale()
-        elif index == obj.SOFTWARE_POSITION_LIMIT:
-            if subindex == 1:
-                self._pos_min = value
-            elif subindex == 2:
-                self._pos_max = value
-            self._limits_active = self._pos_min < self._pos_max
-        elif index == obj.PRODUCER_HEARTBEAT_TIME:
-            self._hb_ms = value
-            self._restart_heartbeat(now)
-        elif index == obj.COMMUNICATION_CYCLE_PERIOD:
-            self._period_us = value
-            if self._monitoring:
-                self._arm_sync_watchdog(now)
-        elif index == obj.SYNC_COUNTER_OVERFLOW:
-            if value == 1 or value > wire.SYNC_COUNTER_MAX:
-                raise _sdo_abort(ABORT_VALUE_RANGE)
-            self._sync_overflow = value
-            self._last_counter = None
-        elif index == obj.COB_ID_SYNC:
-            if value & (COB_ID_SYNC_GENERATE | COB_ID_FRAME_29BIT) or value & 0x7FF == 0:
-                raise _sdo_abort(ABORT_VALUE_RANGE)  # a consumer, 11-bit ids only
-            self._sync_cob = value & 0x7FF
-            self._notify_table()
-        elif index == obj.COB_ID_EMCY:
-            if value & COB_ID_FRAME_29BIT:
-                raise _sdo_abort(ABORT_VALUE_RANGE)
-            self._emcy_cob = value
-        elif index == obj.PREDEFINED_ERROR_FIELD:
-            if subindex != 0 or value != 0:
-                raise _sdo_abort(ABORT_VALUE_RANGE)  # only 0 (clear the history) is allowed
-            self._history.clear()
-        elif obj.RPDO_COMM_BASE <= index < obj.RPDO_COMM_BASE + N_RPDO:
-            self._check_comm_write(index, subindex, value, rx=True)
-        elif obj.TPDO_COMM_BASE <= index < obj.TPDO_COMM_BASE + N_TPDO:
-            self._check_comm_write(index, subindex, value, rx=False)
-        elif obj.RPDO_MAP_BASE <= index < obj.RPDO_MAP_BASE + N_RPDO:
-            self._check_map_write(index, subindex, value, rx=True)
-        elif obj.TPDO_MAP_BASE <= index < obj.TPDO_MAP_BASE + N_TPDO:
-            self._check_map_write(index, subindex, value, rx=False)
+        """Check and apply a write before the library stores it; raise an SDO abort to refuse.
+        Objects without a rule in `_sdo_writers` are stored as written."""
+        writer = self._sdo_writers.get(index)
+        if writer is not None:
+            writer(index, subindex, od.decode_raw(data) if od.data_type in STRUCT_CODES else data)
+
+    def _make_sdo_writers(self) -> dict[int, Callable[[int, int, Any], None]]:
+        """Object index -> the rule of a write to it, `(index, subindex, value)`."""
+        writers: dict[int, Callable[[int, int, Any], None]] = {
+            obj.CONTROLWORD: self._write_controlword,
+            obj.TARGET_TORQUE: self._write_target_torque,
+            obj.MODES_OF_OPERATION: self._write_mode,
+            obj.QUICK_STOP_OPTION_CODE: self._write_quick_stop_code,
+            obj.MAX_TORQUE: self._write_max_torque,
+            obj.RATED_TORQUE: self._write_rated_torque,
+            obj.POSITION_ENCODER_RESOLUTION: self._write_encoder_resolution,
+            obj.SOFTWARE_POSITION_LIMIT: self._write_position_limit,
+            obj.PRODUCER_HEARTBEAT_TIME: self._write_heartbeat_time,
+            obj.COMMUNICATION_CYCLE_PERIOD: self._write_cycle_period,
+            obj.SYNC_COUNTER_OVERFLOW: self._write_sync_overflow,
+            obj.COB_ID_SYNC: self._write_sync_cob_id,
+            obj.COB_ID_EMCY: self._write_emcy_cob_id,
+            obj.PREDEFINED_ERROR_FIELD: self._write_error_history,
+        }
+        for n in range(N_RPDO):
+            writers[obj.RPDO_COMM_BASE + n] = functools.partial(self._check_comm_write, rx=True)
+            writers[obj.RPDO_MAP_BASE + n] = functools.partial(self._check_map_write, rx=True)
+        for n in range(N_TPDO):
+            writers[obj.TPDO_COMM_BASE + n] = functools.partial(self._check_comm_write, rx=False)
+            writers[obj.TPDO_MAP_BASE + n] = functools.partial(self._check_map_write, rx=False)
+        return writers
+
+    def _write_controlword(self, index: int, subindex: int, value: int) -> None:
+        self._apply_input(L_CONTROLWORD, value, self._now)
+
+    def _write_target_torque(self, index: int, subindex: int, value: int) -> None:
+        self._apply_input(L_TARGET_TORQUE, value, self._now)
+
+    def _write_mode(self, index: int, subindex: int, value: int) -> None:
+        if value not in SUPPORTED_MODES:
+            raise _sdo_abort(ABORT_VALUE_RANGE)
+        self._apply_input(L_MODE, value, self._now)
+
+    def _write_quick_stop_code(self, index: int, subindex: int, value: int) -> None:
+        if not 0 <= value <= 8:
+            raise _sdo_abort(ABORT_VALUE_RANGE)
+        self._qs_code = value
+
+    def _write_max_torque(self, index: int, subindex: int, value: int) -> None:
+        if value > INT16_MAX:
+            raise _sdo_abort(ABORT_VALUE_TOO_HIGH)
+        self._max_pm = value
+        self._set_torque(self._now)
+
+    def _write_rated_torque(self, index: int, subindex: int, value: int) -> None:
+        if value == 0:
+            raise _sdo_abort(ABORT_VALUE_TOO_LOW)
+        if self.on_torque_change is not None and self._live[L_TORQUE_ACTUAL]:
+            self.on_torque_change(self._now)  # the torque in N m changes: the plant catches up first
+        self._rated_mnm = value
+        self._rescale()
+
+    def _write_encoder_resolution(self, index: int, subindex: int, value: int) -> None:
+        inc = value if subindex == 1 else self._value(index, 1)
+        rev = value if subindex == 2 else self._value(index, 2)
+        if inc == 0 or rev == 0:
+            raise _sdo_abort(ABORT_VALUE_TOO_LOW)
+        if inc % rev:
+            raise _sdo_abort(ABORT_PARAM_INCOMPATIBLE)  # Scaling needs whole counts/rev
+        self._counts_per_rev = inc // rev
+        self._rescale()
+
+    def _write_position_limit(self, index: int, subindex: int, value: int) -> None:
+        if subindex == 1:
+            self._pos_min = value
+        elif subindex == 2:
+            self._pos_max = value
+        self._limits_active = self._pos_min < self._pos_max
+
+    def _write_heartbeat_time(self, index: int, subindex: int, value: int) -> None:
+        self._hb_ms = value
+        self._restart_heartbeat(self._now)
+
+    def _write_cycle_period(self, index: int, subindex: int, value: int) -> None:
+        self._period_us = value
+        if self._monitoring:
+            self._arm_sync_watchdog(self._now)
+
+    def _write_sync_overflow(self, index: int, subindex: int, value: int) -> None:
+        if value == 1 or value > wire.SYNC_COUNTER_MAX:
+            raise _sdo_abort(ABORT_VALUE_RANGE)
+        self._sync_overflow = value
+        self._last_counter = None
+
+    def _write_sync_cob_id(self, index: int, subindex: int, value: int) -> None:
+        if value & (COB_ID_SYNC_GENERATE | COB_ID_FRAME_29BIT) or value & 0x7FF == 0:
+            raise _sdo_abort(ABORT_VALUE_RANGE)  # a consumer, 11-bit ids only
+        self._sync_cob = value & 0x7FF
+        self._notify_table()
+
+    def _write_emcy_cob_id(self, index: int, subindex: int, value: int) -> None:
+        if value & COB_ID_FRAME_29BIT:
+            raise _sdo_abort(ABORT_VALUE_RANGE)
+        self._emcy_cob = value
+
+    def _write_error_history(self, index: int, subindex: int, value: int) -> None:
+        if subindex != 0 or value != 0:
+            raise _sdo_abort(ABORT_VALUE_RANGE)  # only 0 (clear the history) is allowed
+        self._history.clear()
 
     def _check_comm_write(self, index: int, subindex: int, value: int, *, rx: bool) -> None:
         if subindex == obj.PDO_COMM_COB_ID:

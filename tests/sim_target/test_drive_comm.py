@@ -255,6 +255,45 @@ def test_mapping_entries_only_while_the_map_is_empty_and_at_most_64_bits() -> No
     assert exc.value.code == 0x0604_0042
 
 
+@pytest.mark.parametrize(
+    ("index", "sub", "value", "size", "abort"),
+    [
+        (obj.MODES_OF_OPERATION, 0, 3, 1, 0x0609_0030),  # profile velocity: not emulated
+        (obj.QUICK_STOP_OPTION_CODE, 0, 9, 2, 0x0609_0030),
+        (obj.MAX_TORQUE, 0, 40_000, 2, 0x0609_0031),  # above INTEGER16 per mille
+        (obj.RATED_TORQUE, 0, 0, 4, 0x0609_0032),
+        (obj.POSITION_ENCODER_RESOLUTION, 1, 0, 4, 0x0609_0032),
+        (obj.SYNC_COUNTER_OVERFLOW, 0, 1, 1, 0x0609_0030),
+        (obj.COB_ID_SYNC, 0, 0x2000_0080, 4, 0x0609_0030),  # 29-bit id
+        (obj.COB_ID_EMCY, 0, 0x2000_0081, 4, 0x0609_0030),
+        (obj.PREDEFINED_ERROR_FIELD, 0, 1, 1, 0x0609_0030),  # only 0 clears it
+        (obj.RPDO_COMM_BASE + 1, obj.PDO_COMM_TRANSMISSION_TYPE, 252, 1, 0x0609_0030),  # RPDO2
+        (obj.TPDO_COMM_BASE + 1, obj.PDO_COMM_COB_ID, 0x0000_0000, 4, 0x0609_0030),  # TPDO2, id 0
+        (obj.TPDO_MAP_BASE + 1, 1, 0x6041_0010, 4, 0x0604_0043),  # TPDO2 map not emptied first
+    ],
+)
+def test_bad_parameter_writes_are_refused_and_leave_the_value(
+    index: int, sub: int, value: int, size: int, abort: int
+) -> None:
+    h = Harness()
+    before = h.read(index, sub)
+    with pytest.raises(SdoAbortError) as exc:
+        h.write(index, sub, value, size)
+    assert exc.value.code == abort
+    assert h.read(index, sub) == before
+
+
+def test_emcy_cob_id_moves_and_disables_the_emergency_frame() -> None:
+    h = Harness()
+    h.write(obj.COB_ID_EMCY, 0, 0x0FF, 4)
+    h.drive.inject_fault(obj.EMCY_GENERIC, h.t)
+    assert len(h.frames(0x0FF)) == 1 and h.frames(EMCY) == []
+    h.write(obj.COB_ID_EMCY, 0, obj.PDO_COB_ID_INVALID | EMCY, 4)  # bit 31: no EMCY
+    h.drive.inject_fault(obj.EMCY_GENERIC, h.t)
+    assert len(h.frames(0x0FF)) == 1 and h.frames(EMCY) == []
+    assert h.drive.stats.faults == 2
+
+
 @pytest.mark.parametrize(("index", "value"), [(obj.RPDO_COMM_BASE, 253), (obj.TPDO_COMM_BASE, 252)])
 def test_unsupported_transmission_types_are_refused(index: int, value: int) -> None:
     h = Harness()
