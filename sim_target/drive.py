@@ -50,6 +50,7 @@ import heapq
 import itertools
 import logging
 import math
+import operator
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -306,12 +307,12 @@ class _Tpdo:
         self.inhibit_s = inhibit_s
         self.event_s = event_s
         self.st = st
+        # `get(live)` -> the mapped values as a tuple, for `st.pack(*...)`; itemgetter of one
+        # item would give the item itself.
         if len(slots) == 1:
             s0 = slots[0]
             self.get = lambda live: (live[s0],)
         elif slots:
-            import operator
-
             self.get = operator.itemgetter(*slots)
         else:
             self.get = lambda live: ()
