@@ -215,6 +215,7 @@ KINDS: dict[str, tuple[tuple[str, ...], str]] = {
 }
 _TRIGGERS = frozenset(("emcy", "kill"))
 _FLOODS = frozenset(("unknown", "babble"))
+_NOT_ON_FRAMES = _TRIGGERS | _FLOODS | {"glitch"}
 
 
 def catalogue() -> str:
@@ -401,7 +402,6 @@ class FaultStats:
 class _Fault:
     __slots__ = (
         "burst_left",
-        "counts",
         "credit",
         "dir_rx",
         "dir_tx",
@@ -434,7 +434,6 @@ class _Fault:
         self.start_cycle: int | None = None
         self.start_t: float | None = None
         self.state = 0  # 0 not started, 1 active, 2 ended
-        self.counts = spec.counts
         # a glitch is one sample unless a duration is given
         self.for_cycles = spec.for_cycles
         if k == "glitch" and spec.for_cycles is None and spec.for_s is None:
@@ -469,10 +468,10 @@ class FaultInjector:
         self.dead = False
         self.emu: Any = None
         self._origin = 0
-        self._windows = [f for f in self.faults if f.spec.kind not in _TRIGGERS and f.spec.kind != "glitch"]
-        self._frame_faults = [f for f in self._windows if f.spec.kind not in _FLOODS]
-        self._rx_faults = [f for f in self._frame_faults if f.dir_rx]
-        self._tx_faults = [f for f in self._frame_faults if f.dir_tx]
+        # Faults that act on frames (the others fire, flood or change samples at a SYNC).
+        on_frames = [f for f in self.faults if f.spec.kind not in _NOT_ON_FRAMES]
+        self._rx_faults = [f for f in on_frames if f.dir_rx]
+        self._tx_faults = [f for f in on_frames if f.dir_tx]
         self._starvers = [f for f in self.faults if f.spec.kind == "babble" and f.spec.starve]
         self._glitches = [f for f in self.faults if f.spec.kind == "glitch"]
         self._last_syncs = -1
@@ -485,7 +484,6 @@ class FaultInjector:
         self._charged_lost = False
         self._held: list[tuple[int, Callable[[float], None]]] = []  # lockstep delays
         self._active_starver: _Fault | None = None
-        self._node_index: dict[int, int] = {}
         self._prev_hook = None
 
     @property
@@ -521,7 +519,6 @@ class FaultInjector:
             n = f.spec.node
             if n and n not in nodes:
                 raise FaultSpecError(f"{f.stats.spec}: node {n} is not one of the emulator's nodes {nodes}")
-        self._node_index = {n: i for i, n in enumerate(nodes)}
         if emulator.sample_hook is not self._sample_hook:
             self._prev_hook = emulator.sample_hook
             emulator.sample_hook = self._sample_hook
