@@ -1,21 +1,17 @@
-"""Shared helpers of the dashboard tests: synthetic runs, .rrd read-back, free ports."""
+"""Shared helpers of the dashboard tests: synthetic runs, .rrd read-back."""
 
 from __future__ import annotations
 
-import socket
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from hil.data.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK, allocate
+from hil.ports import free_tcp_port as free_port  # tests/integration imports it from here
 from hil.robot.model import DeltaParams, fk, ik
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+__all__ = ["column", "free_port", "read_rrd", "synthetic_run", "texts"]
 
 
 def synthetic_run(n: int, seed: int = 0) -> np.ndarray:

@@ -14,15 +14,12 @@ import time
 import numpy as np
 import pytest
 
-from hil.data.record import RECORD_SCHEMA_VERSION
-
-pytest.importorskip("zenoh")
-pytest.importorskip("rerun")
-
 from dashboards import blueprint as bp
+from hil.data.record import RECORD_SCHEMA_VERSION
+from hil.ports import free_tcp_port
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import column, free_port, read_rrd, synthetic_run, texts
+from tests.dashboards.helpers import column, read_rrd, synthetic_run, texts
 from tests.dashboards.test_logger_and_replay import check_recording
 
 pytestmark = pytest.mark.timeout(90)
@@ -52,24 +49,20 @@ def wait_subscribed(pub: TelemetryPublisher, proc: subprocess.Popen, timeout: fl
         time.sleep(0.005)
 
 
-def paced(pub: TelemetryPublisher, rec: np.ndarray, k0: int, k1: int) -> np.ndarray:
-    """Publish rows k0..k1-1 at 1 kHz on absolute deadlines; per-cycle cost in us."""
-    cost = np.empty(k1 - k0)
+def paced(pub: TelemetryPublisher, rec: np.ndarray, k0: int, k1: int) -> None:
+    """Publish rows k0..k1-1 at 1 kHz on absolute deadlines, polling every cycle as the loop does."""
     pc = time.perf_counter
     nxt = pc()
     for k in range(k0, k1):
         nxt += 1e-3
         while pc() < nxt:
             pass
-        t = pc()
         pub.publish_cycle(rec, k)
         pub.poll(dict)
-        cost[k - k0] = pc() - t
-    return cost * 1e6
 
 
 def test_live_dashboard_records_every_entity_without_gap(tmp_path):
-    port = free_port()
+    port = free_tcp_port()
     rig = "live1"
     n = 2510  # 125 full batches and a partial one sent at close
     rec = synthetic_run(n, seed=11)
@@ -104,64 +97,88 @@ def test_live_dashboard_records_every_entity_without_gap(tmp_path):
     assert lost.size >= 1 and np.all(lost == 0.0)
 
 
+def wait_until(cond, timeout: float, pub: TelemetryPublisher) -> bool:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        pub.poll(dict)
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
 @pytest.mark.parametrize("relay", [True, False], ids=["relay", "in-process"])
 def test_killing_the_dashboard_leaves_the_publisher_unaffected(tmp_path, relay):
-    port = free_port()
+    # what it costs per call is benchmarks/bench_dashboard.py's to measure; this test shows
+    # the behaviour: nothing fails, nothing stops, and only batch-completing calls send
+    port = free_tcp_port()
     rig = "live2"
     rec = synthetic_run(1000, seed=2)
     ring = np.resize(rec, 1000)  # indexed k mod 1000 by the publisher
+    batch = 20  # ZenohOptions().batch_cycles
     pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=relay), rig)
     proc = start_dashboard(rig, port, tmp_path / "killed.rrd", "--quiet")
     try:
         wait_subscribed(pub, proc)
-        with_dash = paced(pub, ring, 0, 2000)
-        # a stalled dashboard (SIGSTOP): publish unpaced to fill the socket buffers at once
+        assert wait_until(lambda: pub.stats()["links"] >= 1, 5.0, pub)
+        paced(pub, ring, 0, 2000)
+        # a stalled dashboard (SIGSTOP): publish unpaced to fill the socket buffers at once;
+        # with congestion control DROP every call returns and no put fails
         proc.send_signal(signal.SIGSTOP)
-        stalled = np.empty(40_000)
-        pc = time.perf_counter
         for k in range(2000, 42_000):
-            t = pc()
             pub.publish_cycle(ring, k)
-            stalled[k - 2000] = pc() - t
-        stalled *= 1e6
+        assert pub.enabled and pub.batches_sent == 42_000 // batch and pub.failed_puts == 0
         proc.kill()  # SIGKILL while stopped: the link drops mid-stream
         proc.wait(timeout=10)
-        time.sleep(0.2)
-        after_kill = paced(pub, ring, 42_000, 44_000)
+        assert wait_until(lambda: pub.stats()["links"] == 0 and not pub.has_subscribers(), 10.0, pub), (
+            pub.stats()
+        )
+        # with no route left, the calls between batches hand nothing on: the count of puts
+        # (or of batches handed to the relay) moves by one on each 20th call, and only there
+        sent = pub.batches_sent + pub.failed_puts
+        moved = {}
+        nxt = time.perf_counter()
+        for k in range(42_000, 44_000):
+            nxt += 1e-3
+            while time.perf_counter() < nxt:
+                pass
+            pub.publish_cycle(ring, k)
+            pub.poll(dict)
+            now = pub.batches_sent + pub.failed_puts
+            if now != sent:
+                moved[k] = now - sent
+                sent = now
+        assert moved == {k: 1 for k in range(42_000 + batch - 1, 44_000, batch)}
+        assert pub.seq == 44_000 // batch
         st = pub.stats()
-        assert pub.enabled and pub.failed_puts == 0, st
-        assert st.get("relay_process", {}).get("failed_puts", 0) == 0, st
+        assert pub.enabled and pub.failed_puts == 0 and st["rows_skipped"] == 0, st
+        if relay:  # every batch handed over is put by the relay or counted as a lost slot
+
+            def relay_done() -> bool:
+                rp = pub.stats()["relay_process"]
+                return rp["batches_put"] + rp["slots_lost"] == pub.batches_sent
+
+            assert wait_until(relay_done, 5.0, pub), pub.stats()
+            assert pub.stats()["relay_process"]["failed_puts"] == 0, pub.stats()
     finally:
         pub.close()
         if proc.poll() is None:
             proc.kill()
-    batch = slice(19, None, 20)  # the cycles that complete a batch (copy + put)
-
-    def q(a, p):
-        return float(np.percentile(a, p))
-
-    report = {
-        "with_dashboard": (q(with_dash[batch], 50), q(with_dash, 99)),
-        "stalled": (q(stalled[batch], 50), q(stalled[batch], 99), stalled.max()),
-        "after_kill": (q(after_kill[batch], 50), q(after_kill, 99)),
-    }
-    print(report)
-    # killed: the per-call cost is no higher than with a live dashboard (no route: cheaper)
-    assert q(after_kill[batch], 50) <= q(with_dash[batch], 50) * 1.5 + 20.0, report
-    assert q(after_kill, 99) <= q(with_dash, 99) * 1.5 + 50.0, report
-    # stalled: DROP bounds the put; a batch-completing call stays well under a cycle
-    assert q(stalled[batch], 99) < 1000.0, report
-    # calls between batches never touch Zenoh
-    between = np.delete(after_kill, np.s_[19::20])
-    assert q(between, 50) < 5.0, report
 
 
 def test_dashboard_waits_for_a_rig_that_starts_later(tmp_path):
-    port = free_port()
+    port = free_tcp_port()
     rig = "late"
     proc = start_dashboard(rig, port, tmp_path / "late.rrd")
     try:
-        time.sleep(1.5)  # the dashboard retries its client session meanwhile
+        # the rig starts only once the dashboard has found nobody there (however long its
+        # start-up takes on a busy machine); it retries its client session meanwhile
+        said = ""
+        while "waiting for the rig" not in said:
+            line = proc.stderr.readline()
+            assert line, f"the dashboard exited before waiting for the rig: {said}"
+            said += line
+        time.sleep(0.5)
         assert proc.poll() is None
         rec = synthetic_run(400, seed=4)
         pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
@@ -176,7 +193,7 @@ def test_dashboard_waits_for_a_rig_that_starts_later(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, err
-    assert "waiting for the rig" in err
+    assert proc.returncode == 0, said + err
+    assert "subscribed to hil/late/" in err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["rows"] == 400 and summary["lost_rows"] == 0

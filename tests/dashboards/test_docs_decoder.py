@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("zenoh")
-
 from dashboards.telemetry_decode import HEADER, parse_schema
 from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
-from hil.telemetry.publisher import TelemetryPublisher, pack_header
+from hil.ports import free_tcp_port
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.wire import pack_header
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import free_port, synthetic_run
+from tests.dashboards.helpers import synthetic_run
 
 pytestmark = pytest.mark.timeout(60)
 DOC = Path(__file__).resolve().parents[2] / "docs" / "telemetry.md"
@@ -51,7 +51,7 @@ def test_documented_golden_bytes_and_schema_match_the_code():
 
 
 def test_decoder_example_runs_against_a_live_publisher():
-    port = free_port()
+    port = free_tcp_port()
     code = example_code().replace("tcp/127.0.0.1:7448", f"tcp/127.0.0.1:{port}")
     code = code.replace("hil/delta/", "hil/doc1/")
     pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "doc1")

@@ -8,15 +8,13 @@ import os
 import numpy as np
 import pytest
 
-rr = pytest.importorskip("rerun")
-
-from dashboards import blueprint as bp  # noqa: E402
-from dashboards.replay import derived_events, load_run, read_parquet_records  # noqa: E402
-from dashboards.rerun_dashboard import RerunLogger, SinkOptions, close_recording, open_recording  # noqa: E402
-from hil.cli import main as hil_main  # noqa: E402
-from hil.data.record import CYCLE_DTYPE  # noqa: E402
-from hil.robot.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions  # noqa: E402
-from tests.dashboards.helpers import column, read_rrd, synthetic_run, texts  # noqa: E402
+from dashboards import blueprint as bp
+from dashboards.replay import derived_events, load_run, read_parquet_records
+from dashboards.rerun_dashboard import RerunLogger, SinkOptions, close_recording, open_recording
+from hil.cli import main as hil_main
+from hil.data.record import CYCLE_DTYPE
+from hil.robot.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions
+from tests.dashboards.helpers import column, read_rrd, synthetic_run, texts
 
 pytestmark = pytest.mark.timeout(120)
 N = 1234  # not a multiple of the 20-cycle pose step or of a flush

@@ -18,9 +18,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rerun")
-
-from tests.dashboards.helpers import free_port, read_rrd, synthetic_run
+from hil.ports import free_tcp_port
+from tests.dashboards.helpers import read_rrd, synthetic_run
 from tests.dashboards.test_logger_and_replay import _write_runlog, check_recording
 
 pytestmark = pytest.mark.timeout(90)
@@ -96,7 +95,7 @@ def wait_file(path: Path, proc: subprocess.Popen, timeout: float = 20.0) -> None
 
 def test_serve_binds_loopback_and_a_viewer_reads_the_recording(tmp_path, run):
     rec, parquet = run
-    port, viewer_port = free_port(), free_port()
+    port, viewer_port = free_tcp_port(), free_tcp_port()
     dash = subprocess.Popen(
         [*DASH, "--replay", parquet, "--serve", "--port", str(port), "--duration", "60", "--quiet"],
         stdout=subprocess.PIPE,
@@ -126,7 +125,7 @@ def test_serve_binds_loopback_and_a_viewer_reads_the_recording(tmp_path, run):
 
 def test_connect_streams_to_an_open_viewer(tmp_path, run):
     rec, parquet = run
-    port = free_port()
+    port = free_tcp_port()
     out = tmp_path / "proxy.rrd"
     viewer = subprocess.Popen(
         [RERUN, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)],

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+import zenoh
 
 from hil.config import ConfigError, load_section
 from hil.telemetry.zenoh_config import (
@@ -56,7 +57,6 @@ def test_router_config():
 
 
 def test_zenoh_accepts_the_generated_configs():
-    zenoh = pytest.importorskip("zenoh")
     for text in (
         build_config_json5(ZenohOptions()),
         build_config_json5(ZenohOptions.client_of("tcp/[::1]:7447")),
