@@ -11,7 +11,15 @@ its own process, on 127.0.0.1 with a random free port:
    from /proc/<pid>/stat over exactly that window (and the relay's), and the publisher's
    per-cycle cost with the subscriber;
 4. a stalled dashboard (SIGSTOP) and an unpaced publisher: per-call cost once the socket
-   buffers are full (congestion control DROP).
+   buffers are full (congestion control DROP);
+5. that dashboard killed (SIGKILL while stopped: its link drops mid-stream): the paced
+   per-cycle cost with no route left, against the cost with a live dashboard (3.), and the
+   cost of the calls between batches, which hand nothing to Zenoh or the relay.
+
+Targets (printed with the figures): the dashboard under half a core; a batch-completing call
+under 1 ms at p99 with a stalled dashboard; after the kill, the batch-completing call's p50
+within 1.5 x + 20 us and the p99 of all calls within 1.5 x + 50 us of those with a live
+dashboard; the calls between batches under 5 us at p50.
 
 Usage: python benchmarks/bench_dashboard.py [--seconds 10]
 The last line of output is one JSON object with the figures (medians, p99, ratios).
@@ -23,7 +31,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,17 +40,12 @@ from pathlib import Path
 import numpy as np
 
 from hil.data.record import allocate
+from hil.ports import free_tcp_port
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import ZenohOptions
 
 CLI = "import sys; from hil.cli import main; sys.exit(main())"
 TICK = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_s(pid: int) -> float:
@@ -91,12 +93,14 @@ def paced(pub: TelemetryPublisher, ring: np.ndarray, k0: int, n: int) -> np.ndar
 
 def stats(cost: np.ndarray, batch: int) -> dict:
     b = cost[batch - 1 :: batch]
+    between = np.delete(cost, np.s_[batch - 1 :: batch])
     return {
         "all_p50_us": round(float(np.median(cost)), 2),
         "all_p99_us": round(float(np.percentile(cost, 99)), 2),
         "all_max_us": round(float(cost.max()), 1),
         "batch_call_p50_us": round(float(np.median(b)), 2),
         "batch_call_p99_us": round(float(np.percentile(b, 99)), 2),
+        "between_batches_p50_us": round(float(np.median(between)), 2),
         "mean_us_per_cycle": round(float(cost.mean()), 3),
         "calls_over_500us": int((cost > 500.0).sum()),
         "calls": len(cost),
@@ -104,7 +108,7 @@ def stats(cost: np.ndarray, batch: int) -> dict:
 
 
 def run_mode(relay: bool, seconds: float, ring: np.ndarray) -> dict:
-    port = free_port()
+    port = free_tcp_port()
     rig = "bench"
     opts = ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rig=rig, relay=relay)
     pub = TelemetryPublisher.open(opts)
@@ -177,8 +181,12 @@ def run_mode(relay: bool, seconds: float, ring: np.ndarray) -> dict:
             stalled[i] = pc() - t
         k += len(stalled)
         out["publisher_stalled_subscriber_unpaced"] = stats(stalled * 1e6, b)
-        proc.kill()
+        proc.kill()  # SIGKILL while stopped: the link drops mid-stream
         proc.wait()
+        time.sleep(0.2)
+        after = paced(pub, ring, k, 3000)
+        k += 3000
+        out["publisher_after_kill"] = stats(after, b)
         st = pub.stats()
         out["publisher_failed_puts"] = st["failed_puts"] + st.get("relay_process", {}).get("failed_puts", 0)
         if relay:
@@ -232,6 +240,27 @@ def main() -> int:
         "max_relay_vs_in_process": ratio(
             r["publisher_with_dashboard"]["all_max_us"], d["publisher_with_dashboard"]["all_max_us"]
         ),
+        # a stalled dashboard: DROP bounds the put, a batch-completing call stays under a cycle
+        "stalled_batch_p99_target_us": 1000.0,
+        "relay_stalled_batch_p99_us": r["publisher_stalled_subscriber_unpaced"]["batch_call_p99_us"],
+        "in_process_stalled_batch_p99_us": d["publisher_stalled_subscriber_unpaced"]["batch_call_p99_us"],
+        # the dashboard killed: no dearer than with it live (no route left: cheaper)
+        "relay_batch_p50_after_kill_vs_with_dashboard": ratio(
+            r["publisher_after_kill"]["batch_call_p50_us"], r["publisher_with_dashboard"]["batch_call_p50_us"]
+        ),
+        "in_process_batch_p50_after_kill_vs_with_dashboard": ratio(
+            d["publisher_after_kill"]["batch_call_p50_us"], d["publisher_with_dashboard"]["batch_call_p50_us"]
+        ),
+        "relay_p99_after_kill_vs_with_dashboard": ratio(
+            r["publisher_after_kill"]["all_p99_us"], r["publisher_with_dashboard"]["all_p99_us"]
+        ),
+        "in_process_p99_after_kill_vs_with_dashboard": ratio(
+            d["publisher_after_kill"]["all_p99_us"], d["publisher_with_dashboard"]["all_p99_us"]
+        ),
+        # calls between batches hand nothing on
+        "between_batches_p50_target_us": 5.0,
+        "relay_between_batches_p50_us_after_kill": r["publisher_after_kill"]["between_batches_p50_us"],
+        "in_process_between_batches_p50_us_after_kill": d["publisher_after_kill"]["between_batches_p50_us"],
     }
     print(json.dumps(out))
     return 0

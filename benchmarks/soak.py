@@ -19,8 +19,9 @@ missed deadlines and lateness per run (from the record); telemetry rows sent by 
 rows the dashboard received, gaps it saw (lost rows), failed puts and relay slots lost. The
 last line is one JSON object; ratios are soak / baseline of the same session.
 
-`--router-probe` measures what the soak showed: the router's RSS, with a dashboard subscribed,
-for one telemetry session against N short ones (a run opens a session of its own).
+`--router-probe` measures the router's RSS, with a dashboard subscribed, for one telemetry
+session against N short ones (a run opens a session of its own): whether the router keeps
+memory per session.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ import json
 import os
 import random
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -40,8 +40,10 @@ import threading
 import time
 from pathlib import Path
 
+from drivers.bus import LOCAL_MULTICAST_GROUP
+from hil.ports import free_tcp_port
+
 ROOT = Path(__file__).resolve().parents[1]
-GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"  # interface-local: never leaves the host
 
 
 def rss_mb(pid: int) -> float | None:
@@ -66,12 +68,6 @@ def slope_per_hour(ts: list[float], ys: list[float]) -> float | None:
     return 3600.0 * sum((t - mt) * (y - my) for t, y in zip(ts, ys, strict=True)) / den
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 # ------------------------------------------------------------------------------- child
 def child(args: argparse.Namespace) -> int:
     """The control process: run after run until the time is up; one JSON line per run."""
@@ -85,7 +81,11 @@ def child(args: argparse.Namespace) -> int:
         return {
             "rig": {"name": "soak", "target": "sim-target"},
             "loop": {"mode": "realtime"},
-            "can": {"interface": "udp_multicast", "channel": GROUP, "extra": {"port": args.can_port}},
+            "can": {
+                "interface": "udp_multicast",
+                "channel": LOCAL_MULTICAST_GROUP,
+                "extra": {"port": args.can_port},
+            },
             "drives": {"layout": "shared_torque"},
             # shared VMs stall processes for milliseconds: the demo's drive SYNC watchdog
             "emulator": {"drive": {"sync_timeout_cycles": 50}},
@@ -108,8 +108,8 @@ def child(args: argparse.Namespace) -> int:
         line: dict = {"run": i, "phase": "baseline" if baseline else "soak"}
 
         def log(text: str, i: int = i) -> None:
-            # the monitor starts the dashboard once the rig's schema queryable exists (a
-            # dashboard that starts earlier dies on its schema query: see the report)
+            # the monitor starts the dashboard once the rig's schema queryable exists, so that
+            # its first schema query finds the rig
             if text.startswith("telemetry: on"):
                 print(json.dumps({"event": "telemetry-on", "run": i}), flush=True)
 
@@ -181,7 +181,7 @@ def _wait_line(stream, needle: str, timeout: float) -> str:
 def monitor(args: argparse.Namespace) -> int:
     out = Path(args.out or tempfile.mkdtemp(prefix="hil-soak-"))
     out.mkdir(parents=True, exist_ok=True)
-    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    router_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     can_port = random.Random(os.getpid() ^ time.monotonic_ns()).randrange(42000, 60000)
     py = sys.executable
     procs: list[subprocess.Popen] = []
@@ -374,7 +374,7 @@ def router_probe(args: argparse.Namespace) -> int:
     py = sys.executable
     out: dict = {"benchmark": "soak-router-probe", "session_s": args.session_s, "sessions": args.sessions}
     for mode in ("one", "many"):
-        ep = f"tcp/127.0.0.1:{free_port()}"
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
         router = _spawn([py, "-m", "hil", "router", "--listen", ep], stderr=subprocess.PIPE)
         _wait_line(router.stderr, "listening", 30)
         dash = _spawn(
