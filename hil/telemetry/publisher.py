@@ -24,9 +24,9 @@ Two ways to reach Zenoh, both without any Python callback of Zenoh:
   the session; the loop copies each completed batch into a ring of slots in shared memory
   (`hil.telemetry.shm`, in /dev/shm) and bumps a counter, and answers status requests that
   the relay leaves there. A put to a live subscriber costs the calling thread 30-150 us and,
-  now and then, milliseconds (measured on this 2-vCPU VM: the put waits for Zenoh's transmit
-  thread when the scheduler has parked it); through the relay the loop pays about a
-  microsecond per batch and no syscall.
+  now and then, milliseconds (benchmarks/bench_dashboard.py on a 2-vCPU VM: the put waits
+  for Zenoh's transmit thread when the scheduler has parked it); through the relay the loop
+  pays about a microsecond per batch and no syscall.
 - `relay = false`: the same Zenoh calls (`hil.telemetry.link`, imported only then) made in
   the control process itself: puts with congestion control DROP and queryables on ring
   channels emptied by `poll()` with `try_recv()`. This is also what the relay process runs.
