@@ -11,8 +11,13 @@ Operation enabled) -> approach + settle -> track -> hold -> ramp down -> disable
 category 1 stop (see `hil.control.safety`) replaces the phases by stopping (hold, then ramp) ->
 disable; a category 0 stop goes straight to disable with quick stop.
 
-Nothing here reads the time except through the injected clock; nothing allocates per cycle
-except what the IO layer needs to send frames.
+The supervisor (`hil.control.safety.SafetySupervisor`) makes every safety decision: the
+checks, the stop category, the escalation to torque off, the law that holds and ramps the
+torque down. The loop carries them out: it switches phases and asks the IO for drive states.
+
+The control law reads no time but the injected clock's (the monotonic stamps only fill the
+record's timing fields); nothing allocates per cycle except what the IO layer needs to send
+frames.
 """
 
 from __future__ import annotations
@@ -42,9 +47,8 @@ from hil.data.record import (
 )
 from hil.robot import model
 
-_CONTROLLER_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
 _STOP = int(safety.STOP_REASONS)  # plain ints in the cycle: IntFlag arithmetic is slow
-_IMMEDIATE = int(safety.IMMEDIATE_STOP_REASONS)
+_OPERATOR_STOP = int(Reason.OPERATOR_STOP)
 
 
 def _kernel_array(a: np.ndarray) -> np.ndarray:
@@ -109,7 +113,19 @@ class RunResult:
 
 
 class ControlLoop:
-    """Owns one run. Construct everything before `run()`: buffers, plan arrays, views."""
+    """Owns one run. Construct everything before `run()`: buffers, plan arrays, views.
+
+    A cycle is read -> update -> write -> record. The update asks the supervisor for its
+    checks and, on a stop reason, for its reaction (`_stop`), then runs the handler of the
+    current phase, looked up by run state in `_phase`:
+      `_enable` (zero torque while the drives are walked to Operation enabled),
+      `_control` (approach, track, hold: the controller under test on the plan),
+      `_stop_law` (stopping, ramp down: the supervisor's hold-then-ramp law),
+      `_disable` (torque off while the drives are disabled).
+    A handler takes (k, flags) and returns the flags with its own checks added; it writes the
+    torque buffers and the cycle's record fields (`_row_state`, `_ref_row`, `_track`) and sets
+    `state` when its phase ends. What the phases share lives in attributes allocated here.
+    """
 
     def __init__(
         self,
@@ -137,33 +153,55 @@ class ControlLoop:
         self.plan_builder = plan_builder
         self.telemetry = telemetry
         self.on_event = on_event
-        self.supervisor = safety.SafetySupervisor(limits)
-        self.supervisor.period_s = options.period_s
         self._p = params.as_array()
+        self.supervisor = safety.SafetySupervisor(limits, period_s=options.period_s, params=self._p)
         self.fb = hio.Feedback()
         self._x = np.zeros(3)
-        self._tau = np.zeros(3)
-        self._tau_cmd = np.zeros(3)
-        self._grav = np.zeros(3)
-        self._q_hold = np.zeros(3)
-        self._zero3 = np.zeros(3)
-        self._tau_prev = np.zeros(3)
-        self._offset = np.zeros(3)
-        self._blend_pending = False
-        self._M = np.zeros((3, 3))
-        self._cqd = np.zeros(3)
+        self._tau = np.zeros(3)  # the torque sent (after the safety limits)
+        self._tau_cmd = np.zeros(3)  # the law's output, before them
         self.plan: Plan | None = None
         # The record (the run log's memory map) as a plain ndarray, the type the row kernel
         # was compiled for (`hil.data.record.warmup`).
         self._plain = rows.view(np.ndarray)
         self._sums = np.zeros(3)  # tracking: sum |x_d - x|^2, sum |e1|^2, cycles
-        self._no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists
+        no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists
+        self._ref_q_d = self._ref_qd_d = self._ref_qdd_d = self._ref_x_d = no_ref
         record.warmup()
         self.stop_requested = False
         self.stop_detail = ""
         self.state = RUN_STATE_ENABLE
         self.k = 0
         self.max_cycles = len(rows)
+        self._period = options.period_s
+        self._enable_cycles = max(1, round(options.enable_timeout_s / options.period_s))
+        self._disable_cycles = max(1, round(options.disable_timeout_s / options.period_s))
+        # The cycle's state shared by the handlers (set by run() and the handlers).
+        self._all_enabled = (1 << io.n_drives) - 1
+        self._plan_i = 0  # row of the plan for the current cycle
+        self._plan_n = 0
+        self._plan_q_d = self._plan_qd_d = no_ref
+        self._plan_states = np.zeros(1, dtype=np.int8)
+        self._phase_k0 = 0  # first cycle of the disable phase
+        self._row_state = RUN_STATE_ENABLE
+        self._ref_row = -1  # the plan row recorded as this cycle's reference, -1: none
+        self._track = False  # this cycle counts in the tracking RMSE
+        self._step = controller.step
+        self._e1 = controller.diag.e1
+        handlers = {
+            RUN_STATE_ENABLE: self._enable,
+            RUN_STATE_APPROACH: self._control,
+            RUN_STATE_TRACK: self._control,
+            RUN_STATE_HOLD: self._control,
+            RUN_STATE_STOPPING: self._stop_law,
+            RUN_STATE_RAMP_DOWN: self._stop_law,
+            RUN_STATE_DISABLE: self._disable,
+        }
+        n_states = len(RUN_STATE_NAMES)
+        if sorted(handlers) != list(range(n_states)):
+            raise RuntimeError("run states must be 0..n-1 for the dispatch table")
+        self._phase = tuple(handlers[s] for s in range(n_states))
+        # The phases that apply torque: every drive must stay in Operation enabled.
+        self._torque_phase = tuple(s not in (RUN_STATE_ENABLE, RUN_STATE_DISABLE) for s in range(n_states))
 
     # ------------------------------------------------------------------ public
     def request_stop(self, detail: str = "operator stop") -> None:
@@ -196,186 +234,103 @@ class ControlLoop:
         sup = self.supervisor
         plain = self._plain
         sums = self._sums
-        diag_buf = self.controller.diag.buf
-        plan_q_d = plan_qd_d = plan_qdd_d = plan_x_d = self._no_ref
         p = self._p
         x = self._x
         tau = self._tau
+        tau_cmd = self._tau_cmd
+        phase = self._phase
+        torque_phase = self._torque_phase
+        # The controller as it is now (a test may swap it after construction).
+        diag_buf = self.controller.diag.buf
+        self._step = self.controller.step
+        self._e1 = self.controller.diag.e1
+        all_enabled = self._all_enabled = (1 << io.n_drives) - 1
         lockstep = opt.mode == "lockstep"
         budget_ns = int((opt.lockstep_timeout_s if lockstep else opt.read_budget_s) * 1e9)
-        enable_cycles = max(1, round(opt.enable_timeout_s / period))
-        disable_cycles = max(1, round(opt.disable_timeout_s / period))
-        ramp_cycles = max(1, round(self.limits.ramp_s / period))
-        hold_cycles = round(self.limits.hold_s / period)
-        blend_cycles = max(1, round(self.limits.blend_s / period))
+        disable_cycles = self._disable_cycles
+        loss_cycles = self.limits.feedback_loss_cycles
 
         io.request(hio.TARGET_ENABLED)
         self._emit("state", state="enable")
         clock.start()
         prev_wake_ns = None
-        plan_i = 0  # row of the plan for the current cycle
-        phase_k0 = 0  # first cycle of the current phase
-        category: int | None = None
         end_reason = "completed"
         k = 0
-        plan = None
-        controller = self.controller
         silent = 0  # consecutive cycles without a fresh sample from any drive, in disable
         while True:
             if k >= self.max_cycles:
                 end_reason = "record full"
                 sup.latch(k, Reason.OPERATOR_STOP, f"cycle {k}: run record full")
                 break
+            # ---------------- read
             now_ns, late_ns = clock.wait_next()
             io.begin_cycle()
             t0 = time.monotonic_ns()
             # Realtime: the budget counts from the cycle's deadline, not from the wake-up, so
             # that a cycle that starts late waits less and still ends in its period; waiting
-            # the whole budget after a late start is what made one overrun cascade into the
-            # next cycles. Lockstep has no deadline: wall time from the SYNC.
+            # the whole budget after a late start makes one overrun cascade into the next
+            # cycles. Lockstep has no deadline: wall time from the SYNC.
             deadline = t0 + budget_ns if lockstep else now_ns - late_ns + budget_ns
             io.read(deadline, fb)
             t_read = time.monotonic_ns()
             if model.fk_kernel(p, fb.q, x) != 0:
                 x[:] = math.nan
             dt_meas = (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period
+
+            # ---------------- update: the supervisor's checks and reaction, then the phase
+            state = self.state
             flags = sup.check_feedback(k, fb.q, fb.qd, x, fb.fresh_mask, dt_meas)
             for ev in io.poll_events():
                 flags |= ev.reason
                 sup.latch(k, ev.reason, f"cycle {k}: {ev.text}")
                 self._emit("io", reason=safety.describe(ev.reason), text=ev.text, node=ev.node)
-            flags |= sup.check_timing(k, bool(clock.missed))
+            flags |= sup.check_cycle(
+                k, clock.missed, fb.enabled_mask == all_enabled, fb.statusword, torque_phase[state]
+            )
             if self.stop_requested:
-                flags |= Reason.OPERATOR_STOP
-            state = self.state
-            enabled_all = fb.enabled_mask == (1 << io.n_drives) - 1
-            if state not in (RUN_STATE_ENABLE, RUN_STATE_DISABLE) and not enabled_all:
-                flags |= Reason.DRIVE_DISABLED
-                sup._note(k, f"a drive left Operation enabled (statusword {fb.statusword.tolist()})")
+                flags |= _OPERATOR_STOP
+            if flags & sup.stop_mask:
+                state = self._stop(k, flags, state)
+            self._ref_row = -1
+            self._track = False
+            flags = phase[state](k, flags)
 
-            # ---------------- update
-            if state == RUN_STATE_DISABLE and category is None:
-                pass  # the end of a completed run: torque is already zero, nothing to stop
-            elif category is None and flags & _STOP:
-                category, state = self._start_stop(k, flags, state, fb.q)
-                phase_k0 = k
-            elif category == 1 and flags & _IMMEDIATE:
-                # A controlled stop that loses its feedback or a drive: escalate to torque off.
-                category, state = self._start_stop(k, flags, RUN_STATE_ENABLE, fb.q)
-                phase_k0 = k
-                sup.escalation = sup.last_note or f"cycle {k}: {safety.describe(flags & _IMMEDIATE)}"
-            ref_row = -1
-            track = False
-            if state == RUN_STATE_ENABLE:
-                tau[:] = 0.0
-                if enabled_all:
-                    plan = self.plan = self.plan_builder(fb.q.copy())
-                    plan_q_d, plan_qd_d, plan_qdd_d, plan_x_d = (
-                        _kernel_array(a) for a in (plan.q_d, plan.qd_d, plan.qdd_d, plan.x_d)
-                    )
-                    if plan.n + k + ramp_cycles + disable_cycles + 8 > self.max_cycles:
-                        raise RuntimeError("run record too small for the plan")
-                    state = int(plan.run_state[0])
-                    plan_i = 0
-                    controller.reset(plan.q_d[0], plan.qd_d[0], fb.q, fb.qd)
-                    self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
-                elif k >= enable_cycles:
-                    flags |= Reason.DRIVE_DISABLED
-                    sup._note(k, f"drives not in Operation enabled after {k} cycles")
-                    category, state = self._start_stop(k, flags, state, fb.q)
-                    phase_k0 = k
-            row_state = state
-            if state in _CONTROLLER_STATES:
-                ref_row = plan_i
-                tau_c = controller.step(plan.q_d[plan_i], plan.qd_d[plan_i], fb.q, fb.qd, period)
-                tau[:] = tau_c
-                self._tau_cmd[:] = tau_c
-                flags |= sup.check_command(k, controller.diag.e1, tau, state == RUN_STATE_TRACK)
-                if flags & _STOP and category is None:
-                    category, state = self._start_stop(k, flags, state, fb.q)
-                    phase_k0 = k
-                    if category == 0:
-                        tau[:] = 0.0
-                else:
-                    track = state == RUN_STATE_TRACK  # this cycle counts in the RMSE (the record adds it)
-                    plan_i += 1
-                    if plan_i >= plan.n:
-                        state = RUN_STATE_RAMP_DOWN
-                        self._q_hold[:] = plan.q_d[-1]
-                        self._blend_pending = True
-                        self._emit("state", state="ramp_down", cycle=k)
-                    elif plan.run_state[plan_i] != state:
-                        state = int(plan.run_state[plan_i])
-                        self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
-            elif state in (RUN_STATE_STOPPING, RUN_STATE_RAMP_DOWN):
-                row_state = state
-                model.dynamics_terms_kernel(p, fb.q, self._zero3, self._M, self._cqd, self._grav)
-                if self._blend_pending:
-                    # First cycle of the hold law: blend into it from the last torque sent,
-                    # so that the switch is no torque step.
-                    self._blend_pending = False
-                    phase_k0 = k
-                    safety.hold_torque(self.limits, self._q_hold, fb.q, fb.qd, self._grav, 1.0, tau)
-                    np.subtract(self._tau_prev, tau, out=self._offset)
-                j = k - phase_k0
-                rest = max(hold_cycles, blend_cycles) if state == RUN_STATE_STOPPING else blend_cycles
-                scale = 1.0 if j < rest else max(0.0, 1.0 - (j - rest) / ramp_cycles)
-                w = max(0.0, 1.0 - j / blend_cycles)
-                safety.hold_torque(self.limits, self._q_hold, fb.q, fb.qd, self._grav, scale, tau)
-                tau += w * self._offset
-                np.clip(tau, -self.limits.torque_limit_nm, self.limits.torque_limit_nm, out=tau)
-                self._tau_cmd[:] = tau
-                if not np.all(np.isfinite(tau)):
-                    tau[:] = 0.0
-                if scale <= 0.0:
-                    state = RUN_STATE_DISABLE
-                    phase_k0 = k
-                    io.request(hio.TARGET_DISABLED)
-                    self._emit("state", state="disable", cycle=k)
-            elif state == RUN_STATE_DISABLE:
-                tau[:] = 0.0
-                self._tau_cmd[:] = 0.0
             # ---------------- write
             io.write(tau)
-            self._tau_prev[:] = tau
             t1 = time.monotonic_ns()
 
             # ---------------- record (row k), off the critical path: one kernel call
             record.store_row_kernel(
-                plain, k, k * period, row_state, ref_row,
-                plan_q_d, plan_qd_d, plan_qdd_d, plan_x_d, diag_buf,
-                fb.q, fb.qd, x, self._tau_cmd, tau, fb.statusword,
-                (now_ns - prev_wake_ns) * 1e-9 if prev_wake_ns is not None else period,
-                late_ns * 1e-9, (t1 - t_read) * 1e-9, (t_read - t0) * 1e-9,
-                1 if clock.missed else 0, int(fb.fresh_mask), int(flags) | int(sup.latched), track, sums,
+                plain, k, k * period, self._row_state, self._ref_row,
+                self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d, diag_buf,
+                fb.q, fb.qd, x, tau_cmd, tau, fb.statusword,
+                dt_meas, late_ns * 1e-9, (t1 - t_read) * 1e-9, (t_read - t0) * 1e-9,
+                1 if clock.missed else 0, int(fb.fresh_mask), int(flags) | int(sup.latched),
+                self._track, sums,
             )  # fmt: skip
             self.commit(k)
             prev_wake_ns = now_ns
-            self.state = state
+            state = self.state
             self.k = k
             tel = self.telemetry
             if tel is not None:
                 tel.publish_cycle(self.rows, k)
                 tel.poll(self.status)
             k += 1
-            if state == RUN_STATE_DISABLE and k - phase_k0 >= disable_cycles and fb.enabled_mask == 0:
-                break
-            if state == RUN_STATE_DISABLE and fb.fresh_mask == 0:
-                silent += 1
-                if silent >= self.limits.feedback_loss_cycles:
-                    break  # no drive answers any more: nobody can confirm the disable
-            else:
-                silent = 0
-            if state == RUN_STATE_DISABLE and k - phase_k0 >= 10 * disable_cycles:
-                break  # drives did not confirm: leave anyway, the record says so
+            if state == RUN_STATE_DISABLE:
+                # Leave once the drives confirm the disable; or when no drive answers any
+                # more, as nobody can confirm it; or after ten times the time allowed (the
+                # record then says that they did not confirm).
+                n = k - self._phase_k0
+                silent = silent + 1 if fb.fresh_mask == 0 else 0
+                if n >= disable_cycles and fb.enabled_mask == 0:
+                    break
+                if silent >= loss_cycles or n >= 10 * disable_cycles:
+                    break
         self.k = k
         flags = int(sup.latched)
         if flags:
-            end_reason = f"safety stop (category {category}): {safety.describe(flags)}"
-            if sup.detail:
-                end_reason += f" [{sup.detail}]"
-            if sup.escalation:
-                end_reason += f", then torque off: [{sup.escalation}]"
+            end_reason = sup.describe_stop()
         if fb.enabled_mask:
             end_reason += "; drives did not confirm disable"
         counters = dict(io.counters())
@@ -388,26 +343,31 @@ class ControlLoop:
         return RunResult(
             end_reason=end_reason,
             stop_flags=flags,
-            stop_category=category,
+            stop_category=sup.category,
             exit_code=safety.exit_code(flags),
             cycles=k,
             counters=counters,
         )
 
-    def _start_stop(self, k: int, flags: int, state: int, q: np.ndarray) -> tuple[int, int]:
-        """Latch the reasons and pick the reaction: (category, next state)."""
+    # ------------------------------------------------------------------ reactions
+    def _stop(self, k: int, flags: int, state: int) -> int:
+        """Carry out the supervisor's reaction to this cycle's stop reasons (a new stop, or a
+        controlled stop escalated to torque off); returns the phase to run now."""
         sup = self.supervisor
-        category = safety.stop_category(flags)
-        sup.latch(k, flags, self.stop_detail if flags & Reason.OPERATOR_STOP else "")
-        if state == RUN_STATE_ENABLE or category == 0:
-            # Nothing to hold with: torque off now (quick stop, then disable voltage).
-            category = 0
-            next_state = RUN_STATE_DISABLE
+        detail = self.stop_detail if flags & _OPERATOR_STOP else ""
+        if sup.category is None:
+            category = sup.start_stop(k, flags, detail, can_hold=state != RUN_STATE_ENABLE)
+        else:
+            category = sup.escalate(k, flags, detail)
+        if category == 0:
+            # Torque off now: quick stop, then disable voltage.
+            state = RUN_STATE_DISABLE
+            self._phase_k0 = k
             self.io.request(hio.TARGET_QUICK_STOP)
         else:
-            next_state = RUN_STATE_STOPPING
-            self._q_hold[:] = q
-            self._blend_pending = True
+            state = RUN_STATE_STOPPING
+            sup.stop_law.start(self.fb.q, stop=True)
+        self.state = state
         self._emit(
             "safety_stop",
             category=category,
@@ -415,7 +375,90 @@ class ControlLoop:
             detail=sup.detail,
             cycle=k,
         )
-        return category, next_state
+        return state
+
+    # ------------------------------------------------------------------ phases
+    def _enable(self, k: int, flags: int) -> int:
+        """Zero torque while the IO walks the drives to Operation enabled. Once they are,
+        build the plan from where the robot is and run its first row in this same cycle
+        (the controller's u(0) = 0); if they are not in time, stop with torque off."""
+        self._tau[:] = 0.0
+        fb = self.fb
+        if fb.enabled_mask == self._all_enabled:
+            plan = self.plan = self.plan_builder(fb.q.copy())
+            self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d = (
+                _kernel_array(a) for a in (plan.q_d, plan.qd_d, plan.qdd_d, plan.x_d)
+            )
+            if plan.n + k + self.supervisor.stop_law.ramp_cycles + self._disable_cycles + 8 > self.max_cycles:
+                raise RuntimeError("run record too small for the plan")
+            self._plan_n = plan.n
+            self._plan_q_d = plan.q_d
+            self._plan_qd_d = plan.qd_d
+            self._plan_states = plan.run_state
+            self._plan_i = 0
+            state = self.state = int(plan.run_state[0])
+            self.controller.reset(plan.q_d[0], plan.qd_d[0], fb.q, fb.qd)
+            self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
+            return self._control(k, flags)
+        if k >= self._enable_cycles:
+            flags |= self.supervisor.drives_not_enabled(k)
+            self._stop(k, flags, RUN_STATE_ENABLE)
+            return self._disable(k, flags)
+        self._row_state = RUN_STATE_ENABLE
+        return flags
+
+    def _control(self, k: int, flags: int) -> int:
+        """approach, track, hold: the controller on the plan's row, then the command checks
+        (saturation, tracking error, finiteness); the plan's run states give the next phase,
+        its end the ramp down."""
+        state = self.state
+        i = self._plan_i
+        fb = self.fb
+        tau = self._tau
+        tau_c = self._step(self._plan_q_d[i], self._plan_qd_d[i], fb.q, fb.qd, self._period)
+        tau[:] = tau_c
+        self._tau_cmd[:] = tau_c
+        flags |= self.supervisor.check_command(k, self._e1, tau, state == RUN_STATE_TRACK)
+        self._row_state = state
+        self._ref_row = i
+        if flags & _STOP:
+            if self._stop(k, flags, state) == RUN_STATE_DISABLE:
+                tau[:] = 0.0
+            return flags
+        self._track = state == RUN_STATE_TRACK  # this cycle counts in the RMSE (the record adds it)
+        i += 1
+        self._plan_i = i
+        if i >= self._plan_n:
+            self.state = RUN_STATE_RAMP_DOWN
+            self.supervisor.stop_law.start(self._plan_q_d[-1], stop=False)
+            self._emit("state", state="ramp_down", cycle=k)
+        elif self._plan_states[i] != state:
+            state = self.state = int(self._plan_states[i])
+            self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
+        return flags
+
+    def _stop_law(self, k: int, flags: int) -> int:
+        """stopping, ramp down: the supervisor's stop law (hold, then ramp); disable the drives
+        once the torque is zero."""
+        state = self.state
+        self._row_state = state
+        fb = self.fb
+        sup = self.supervisor
+        if sup.stop_law.step(k, fb.q, fb.qd, self._tau_cmd, self._tau) <= 0.0:
+            self.state = RUN_STATE_DISABLE
+            self._phase_k0 = k
+            self.io.request(hio.TARGET_DISABLED)
+            if sup.category is None:
+                sup.run_completed()
+            self._emit("state", state="disable", cycle=k)
+        return flags
+
+    def _disable(self, k: int, flags: int) -> int:
+        """Torque off while the drives are disabled (run() ends the run when they confirm)."""
+        self._tau[:] = 0.0
+        self._tau_cmd[:] = 0.0
+        self._row_state = RUN_STATE_DISABLE
+        return flags
 
     def _emit(self, kind: str, **fields: Any) -> None:
         if self.telemetry is not None:

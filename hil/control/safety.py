@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from hil.robot import model
+
 
 class Reason(enum.IntFlag):
     """Bits of `safety_flags` in the run record."""
@@ -81,6 +83,9 @@ _WORKSPACE = int(Reason.WORKSPACE)
 _TRACKING = int(Reason.TRACKING_ERROR)
 _SATURATED = int(Reason.TORQUE_SATURATED)
 _OVERRUNS = int(Reason.OVERRUNS)
+_DRIVE_DISABLED = int(Reason.DRIVE_DISABLED)
+_STOP = int(STOP_REASONS)
+_IMMEDIATE = int(IMMEDIATE_STOP_REASONS)
 
 
 def describe(flags: int) -> str:
@@ -162,9 +167,23 @@ class SafetyLimits:
 
 
 class SafetySupervisor:
-    """Checks one cycle; saturates the torque in place; keeps counters. No allocation per cycle."""
+    """Checks one cycle and chooses the reaction; saturates the torque in place; keeps counters.
+    No allocation per cycle.
 
-    def __init__(self, limits: SafetyLimits, n: int = 3) -> None:
+    The loop asks it every cycle (`check_feedback`, `check_cycle`, `check_command`) and, when
+    a check returns a stop reason in `stop_mask`, lets it choose the reaction: `start_stop`
+    (category 1 or 0) or, during a controlled stop, `escalate` (to torque off). The torque of
+    a controlled stop and of the end of a run is its own law, `stop_law`, which needs the
+    robot's parameters (`params`, `DeltaParams.as_array()`); without them there is none."""
+
+    def __init__(
+        self,
+        limits: SafetyLimits,
+        n: int = 3,
+        *,
+        period_s: float = 1e-3,
+        params: np.ndarray | None = None,
+    ) -> None:
         self.limits = limits
         self._n = n
         # The feedback kernel's state, limits and outputs, allocated once. Loss detection of a
@@ -191,7 +210,8 @@ class SafetySupervisor:
             ]
         )
         warmup()  # the first cycle must not compile it
-        self.period_s = 1e-3
+        self.period_s = period_s
+        self.stop_law = StopLaw(limits, params, period_s) if params is not None else None
         self.saturated_cycles = 0
         self.stale_samples = 0
         self.consecutive_overruns = 0
@@ -200,6 +220,11 @@ class SafetySupervisor:
         self.detail = ""
         self.last_note = ""
         self.escalation = ""  # why a controlled stop became a torque-off stop
+        self.category: int | None = None  # the stop in progress: None, 1 or 0
+        # The reasons that change the reaction now: any stop reason before a stop, an
+        # immediate one during a controlled stop, none once the torque is off (or the run
+        # has completed: nothing is left to stop). A plain int, tested every cycle.
+        self.stop_mask = _STOP
 
     def check_feedback(
         self, k: int, q: np.ndarray, qd: np.ndarray, x: np.ndarray, fresh_mask: int, dt_s: float | None = None
@@ -263,15 +288,32 @@ class SafetySupervisor:
             flags |= _SATURATED
         return flags
 
-    def check_timing(self, k: int, missed: bool) -> int:
-        if not missed:
+    def check_cycle(
+        self, k: int, missed: bool, drives_enabled: bool, statusword: np.ndarray, torque_phase: bool
+    ) -> int:
+        """The cycle's timing and drive states, after the feedback checks: too many
+        consecutive missed deadlines (OVERRUNS), and, in a phase that applies torque
+        (`torque_phase`), a drive out of Operation enabled without an EMCY (DRIVE_DISABLED:
+        its torque is gone, the others would fight gravity alone). One call for both: it is
+        on every cycle's path."""
+        flags = 0
+        if missed:
+            self.consecutive_overruns += 1
+            if self.consecutive_overruns >= self.limits.overrun_limit_cycles:
+                self._note(k, f"{self.consecutive_overruns} consecutive missed deadlines")
+                flags = _OVERRUNS
+        else:
             self.consecutive_overruns = 0
-            return 0
-        self.consecutive_overruns += 1
-        if self.consecutive_overruns >= self.limits.overrun_limit_cycles:
-            self._note(k, f"{self.consecutive_overruns} consecutive missed deadlines")
-            return _OVERRUNS
-        return 0
+        if torque_phase and not drives_enabled:
+            self._note(k, f"a drive left Operation enabled (statusword {statusword.tolist()})")
+            flags |= _DRIVE_DISABLED
+        return flags
+
+    def drives_not_enabled(self, k: int) -> int:
+        """The drives did not reach Operation enabled in the time allowed: the reason (for
+        `start_stop`, which makes it a torque-off stop) and its note."""
+        self._note(k, f"drives not in Operation enabled after {k} cycles")
+        return _DRIVE_DISABLED
 
     def latch(self, k: int, flags: int, detail: str = "") -> None:
         """Remember the first stop reasons (later ones are added, the first cycle kept)."""
@@ -284,10 +326,117 @@ class SafetySupervisor:
                 self.detail = detail
         self.latched |= Reason(stop)
 
+    def start_stop(self, k: int, flags: int, detail: str = "", can_hold: bool = True) -> int:
+        """A stop begins in cycle k: latch its reasons and choose its category. 1 (hold the
+        pose, then ramp the torque down: `stop_law`) when every reason allows it and there is
+        a pose to hold (`can_hold`: not before the drives are enabled); 0 (torque off now)
+        otherwise. `detail`: the operator's words, if an operator stop is among the reasons."""
+        category = stop_category(flags)
+        if category is None:
+            raise ValueError(f"start_stop without a stop reason (flags {describe(flags)})")
+        if not can_hold:
+            category = 0
+        self.latch(k, flags, detail)
+        self.category = category
+        self.stop_mask = _IMMEDIATE if category == 1 else 0
+        return category
+
+    def escalate(self, k: int, flags: int, detail: str = "") -> int:
+        """A controlled stop meets an immediate reason (it loses its feedback or a drive):
+        torque off (category 0, returned). Latch the reasons and keep why, for the end reason."""
+        self.latch(k, flags, detail)
+        self.category = 0
+        self.stop_mask = 0
+        self.escalation = self.last_note or f"cycle {k}: {describe(flags & _IMMEDIATE)}"
+        return 0
+
+    def run_completed(self) -> None:
+        """The run has ended without a stop and its torque is zero: no reason stops it any
+        more (a drive that goes quiet while being disabled harms nothing)."""
+        self.stop_mask = 0
+
+    def describe_stop(self) -> str:
+        """What stopped the run, for its end reason; "" if no stop reason was latched."""
+        flags = int(self.latched)
+        if not flags:
+            return ""
+        text = f"safety stop (category {self.category}): {describe(flags)}"
+        if self.detail:
+            text += f" [{self.detail}]"
+        if self.escalation:
+            text += f", then torque off: [{self.escalation}]"
+        return text
+
     def _note(self, k: int, text: str) -> None:
         self.last_note = f"cycle {k}: {text}"
         if self.latched_cycle < 0 and not self.detail:
             self.detail = self.last_note
+
+
+class StopLaw:
+    """The supervisor's torque law for a controlled stop and for the end of a run.
+
+    Hold a pose (`hold_torque`: PD on `q_hold` plus the model's gravity, independent of the
+    controller under test, which may be the cause of the stop), entered by a blend from the
+    torque last sent over `blend_s` so that the switch is no torque step, rest there, then ramp
+    the torque to zero over `ramp_s` so that the plate sinks slowly instead of falling.
+    Buffers are allocated here; `step` allocates nothing."""
+
+    def __init__(self, limits: SafetyLimits, params: np.ndarray, period_s: float) -> None:
+        self.limits = limits
+        self._p = params
+        self.hold_cycles = round(limits.hold_s / period_s)
+        self.blend_cycles = max(1, round(limits.blend_s / period_s))
+        self.ramp_cycles = max(1, round(limits.ramp_s / period_s))
+        self.q_hold = np.zeros(3)
+        self._offset = np.zeros(3)  # torque last sent - the hold law, at the blend's start
+        self._scratch = np.zeros(3)
+        self._zero = np.zeros(3)
+        self._M = np.zeros((3, 3))
+        self._cqd = np.zeros(3)
+        self._gravity = np.zeros(3)
+        self._tl = limits.torque_limit_nm
+        self._pending = False
+        self._k0 = 0
+        self._rest = self.blend_cycles
+
+    def start(self, q_hold: np.ndarray, stop: bool) -> None:
+        """Hold `q_hold` from the next `step` on. `stop`: a controlled stop, which rests for
+        `hold_s` (at least the blend) before the ramp; else the end of a run (`q_hold` its last
+        reference, where the robot already is), which ramps as soon as the blend is done."""
+        self.q_hold[:] = q_hold
+        self._pending = True
+        self._rest = max(self.hold_cycles, self.blend_cycles) if stop else self.blend_cycles
+
+    def step(self, k: int, q: np.ndarray, qd: np.ndarray, tau_cmd: np.ndarray, tau: np.ndarray) -> float:
+        """The torque of cycle k. On entry `tau` holds the torque last sent (the blend starts
+        from it in the first cycle); on return the law's torque is in `tau_cmd`, and in `tau`
+        too, or zero if it is not finite. Returns the ramp's scale: 0 when the torque is zero."""
+        lim = self.limits
+        g = self._gravity
+        model.dynamics_terms_kernel(self._p, q, self._zero, self._M, self._cqd, g)
+        if self._pending:
+            self._pending = False
+            self._k0 = k
+            hold_torque(lim, self.q_hold, q, qd, g, 1.0, self._scratch)
+            np.subtract(tau, self._scratch, out=self._offset)
+        j = k - self._k0
+        rest = self._rest
+        if j < rest:
+            scale = 1.0
+        else:
+            scale = 1.0 - (j - rest) / self.ramp_cycles
+            scale = scale if scale > 0.0 else 0.0
+        w = 1.0 - j / self.blend_cycles
+        w = w if w > 0.0 else 0.0
+        hold_torque(lim, self.q_hold, q, qd, g, scale, tau)
+        np.multiply(self._offset, w, out=self._scratch)
+        tau += self._scratch
+        np.clip(tau, -self._tl, self._tl, out=tau)
+        tau_cmd[:] = tau
+        if not np.all(np.isfinite(tau)):
+            tau[:] = 0.0
+        return scale
 
 
 def hold_torque(
