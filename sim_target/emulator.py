@@ -15,9 +15,10 @@ changes between SYNCs (fault, quick stop, state change by SDO or event RPDO) fir
 plant integrated up to that moment. Before the first SYNC and in gaps longer than
 `plant.max_dt_s` the plant does not move (as if held by a brake; the excess is counted).
 
-Frames: one loop thread receives from the python-can bus the caller opened (any interface)
-and dispatches by COB-ID to the drives' handlers; SDO and NMT go through the drives' canopen
-`LocalNode`; the SYNC/RPDO/TPDO path is hand-packed structs. Every frame to a drive passes
+Frames: one loop (the emulator's thread, or the caller's after `hand_over()`) receives from
+the python-can bus the caller opened (any interface) and dispatches by COB-ID to the drives'
+handlers; SDO and NMT go through the drives' canopen `LocalNode`; the SYNC/RPDO/TPDO path is
+hand-packed structs. Every frame to a drive passes
 `_deliver(node_id, ...)` and every frame from one passes `_transmit(node_id, ...)`: the one
 place where a `FrameTap` (fault injection: loss, delay, corruption per direction and node)
 sits. Malformed frames, unknown ids and our own frames echoed by the transport are counted and
@@ -107,7 +108,13 @@ class EmulatorStats:
 class DeltaEmulator:
     """Three emulated drives (joint i = `options.node_ids[i]`) and the plant on `bus`.
 
-    `start()` / `stop()` run the loop in a thread (or `run_once()` from your own loop).
+    How it runs, one public way for each owner of the loop:
+    - `start()` / `stop()`: the emulator runs on its own (a thread of this process), which is
+      what a master's bring-up needs: its SDO exchanges wait for the drives' answers;
+    - `hand_over()` after `start()`: the caller runs it from then on, calling the returned
+      pump once per cycle right after its SYNC (a lockstep master in the same process);
+    - `serve(stop)`: it runs in the calling thread (the `sim-target` process);
+    - `run_once()` / `pump()`: the caller runs it from the start (tests, a raw master).
     `plant` may be given (tests); by default a `DeltaPlant` built from the options.
     `can_log` is a python-can `Listener` (e.g. `can.Logger("x.blf")`) that gets every frame
     received and sent. `clock` is the monotonic clock of the timers and of realtime periods.
@@ -237,10 +244,21 @@ class DeltaEmulator:
                 log.warning("closing the CAN log failed", exc_info=True)
             self._log = None
 
+    def hand_over(self, timeout: float = 5.0) -> Callable[[], int]:
+        """The caller runs the emulator from now on: returns the pump to call once per cycle,
+        right after the SYNC is sent (it handles the RPDOs of the last cycle, then the SYNC,
+        and its TPDOs are queued when it returns). For a lockstep master in the same process:
+        one thread, no hand-over between threads each cycle, a run deterministic to the bit.
+
+        The emulator's own loop (`start()`) ends first; the drives stay powered and keep their
+        state. `stop()` ends the emulator as before. Without a loop running (never started,
+        or driven by `run_once()`), it only returns the pump."""
+        self.detach(timeout)
+        return self.pump
+
     def detach(self, timeout: float = 5.0) -> None:
-        """Stop the loop thread but keep the drives powered: the caller then drives the loop
-        itself with `pump()` (a lockstep master in the same process: one thread, no hand-over
-        between threads each cycle, and a run that is deterministic to the bit)."""
+        """Stop the loop thread but keep the drives powered (the first half of `hand_over`):
+        until someone calls `pump()` or `run_once()`, nothing is received or sent."""
         thread = self._thread
         if thread is None:
             return
@@ -280,7 +298,8 @@ class DeltaEmulator:
         return self._thread is not None and self._thread.is_alive()
 
     def call_soon(self, fn: Callable[[float], None]) -> None:
-        """Run `fn(now)` in the loop thread (thread-safe; within MAX_WAIT_S)."""
+        """Run `fn(now)` in the emulator's loop (thread-safe; within MAX_WAIT_S, or at the next
+        `pump()` once handed over)."""
         self._calls.append(fn)
 
     def inject_fault(self, node_id: int, error_code: int) -> None:
