@@ -27,6 +27,7 @@ import ipaddress
 import os
 import secrets
 import socket
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -181,6 +182,26 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
     return bus
 
 
+def interface_name(bus: object) -> str | None:
+    """The python-can interface `bus` belongs to (a key of `can.interfaces.BACKENDS`:
+    "socketcan", "virtual", "udp_multicast", ...), looking through this package's wrappers
+    (`OwnFrameFilterBus`, `drivers.canlog.LoggedBus`: their `inner` bus). None for an object
+    of no registered interface (a test double, a bus class python-can does not list).
+
+    Matched by class: the bus is an instance of the class python-can registers for the
+    interface (only modules already imported are looked at: a bus's module is)."""
+    for _ in range(8):  # wrappers of wrappers, bounded
+        inner = getattr(bus, "inner", None)
+        if not isinstance(inner, can.BusABC):
+            break
+        bus = inner
+    for name, (module, class_name) in can.interfaces.BACKENDS.items():
+        cls = getattr(sys.modules.get(module), class_name, None)
+        if isinstance(cls, type) and isinstance(bus, cls):
+            return name
+    return None
+
+
 class TxMessage(can.Message):
     """A frame this stack sends (the cyclic SYNC/RPDO frames, the emulator's TPDOs).
 
@@ -219,12 +240,26 @@ _new_message = can.Message.__new__
 UDP_RECEIVE_BUFFER_BYTES = 1 << 20
 
 
+def _udp_socket(bus: can.BusABC) -> socket.socket | None:
+    # python-can has no option for the receive buffer, so this reaches its socket; if that
+    # attribute moves, the default buffer stays (and test_bus fails, naming it).
+    bus = getattr(bus, "inner", bus)
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    return sock if isinstance(sock, socket.socket) else None
+
+
+def udp_receive_buffer_bytes(bus: can.BusABC) -> int | None:
+    """SO_RCVBUF of a udp_multicast bus's socket (Linux reports twice the size set), None
+    when the bus has no such socket."""
+    sock = _udp_socket(bus)
+    return None if sock is None else sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
 def _enlarge_receive_buffer(bus: can.BusABC, size: int = UDP_RECEIVE_BUFFER_BYTES) -> None:
     """Give a udp_multicast socket room for bursts: it also queues its own looped-back
     datagrams, and the default (~200 kB, a loopback datagram takes ~1-2 kB of it) overflows
-    after ~100 unread frames, e.g. while the process is preempted. python-can has no option
-    for it, so this reaches its socket; if that attribute moves, the default stays."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    after ~100 unread frames, e.g. while the process is preempted."""
+    sock = _udp_socket(bus)
     if sock is None:
         return
     with contextlib.suppress(OSError):  # capped at net.core.rmem_max without privileges

@@ -41,6 +41,11 @@ class LoggedBus(can.BusABC):
         self.channel_info = f"logged {getattr(bus, 'channel_info', '')}"
         self._is_shutdown = False
 
+    @property
+    def inner(self) -> can.BusABC:
+        """The wrapped bus."""
+        return self._bus
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout)
         import time

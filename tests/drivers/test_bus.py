@@ -2,7 +2,6 @@ from __future__ import annotations
 
 import copy
 import random
-import socket
 import time
 import uuid
 from pathlib import Path
@@ -18,7 +17,9 @@ from drivers.bus import (
     TxMessage,
     bus_kwargs,
     check_multicast_group,
+    interface_name,
     open_bus,
+    udp_receive_buffer_bytes,
 )
 from drivers.errors import BusConfigError, BusOpenError
 
@@ -29,6 +30,24 @@ def udp(**kw) -> BusConfig:
 
 def msg(can_id=0x181, data=b"\x01\x02"):
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def test_interface_name_of_a_bus_and_through_wrappers(tmp_path):
+    from drivers.canlog import LoggedBus, open_logger
+
+    bus = can.Bus(interface="virtual", channel=f"name-{uuid.uuid4().hex}")
+    logged = LoggedBus(bus, open_logger(tmp_path / "x.log"))
+    try:
+        assert interface_name(bus) == "virtual" and interface_name(logged) == "virtual"
+        assert logged.inner is bus
+        assert interface_name(object()) is None  # not a python-can bus at all
+    finally:
+        logged.shutdown()
+    udp_bus = open_bus(udp())
+    try:
+        assert isinstance(udp_bus, OwnFrameFilterBus) and interface_name(udp_bus) == "udp_multicast"
+    finally:
+        udp_bus.shutdown()
 
 
 def test_config_validation_names_the_problem():
@@ -165,10 +184,11 @@ def test_udp_timeout_holds_while_own_frames_are_dropped():
 def test_udp_socket_has_room_for_bursts():
     a = open_bus(udp())
     try:
-        sock = a.inner._multicast._socket
         # Linux reports twice the requested size (bookkeeping overhead), capped at rmem_max.
         rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
-        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= min(UDP_RECEIVE_BUFFER_BYTES, rmem_max)
+        assert udp_receive_buffer_bytes(a) >= min(UDP_RECEIVE_BUFFER_BYTES, rmem_max)
+        with can.Bus(interface="virtual", channel=f"no-socket-{uuid.uuid4().hex}") as virtual:
+            assert udp_receive_buffer_bytes(virtual) is None
     finally:
         a.shutdown()
 
