@@ -5,7 +5,8 @@
   frame (state 0) raises BOOTUP: the drive has reset and lost its PDO configuration.
 - EMCY: error code and error register decoded to a readable message
   (`drivers.pdo.describe_emcy`) with the node id; code 0x0000 is "error reset".
-- Bus: error frames (decoded with SocketCAN's error classes where the bus is socketcan),
+- Bus: error frames (decoded with SocketCAN's error classes where the interface codes them so,
+  `socketcan_coded`),
   error-active / error-passive / bus-off state changes, send and receive failures.
 - Fault reset requests: recorded here, taken by the cyclic master at its next cycle.
 
@@ -123,6 +124,17 @@ _SOCKETCAN_CTRL = {
     0x20: "TX error passive",
     0x40: "back to error active",
 }
+# python-can interfaces whose error frames carry linux/can/error.h's coding: the error class
+# bits in the CAN id, the details in the data bytes. Others pass their controller's own codes.
+SOCKETCAN_CODED_INTERFACES = frozenset({"socketcan"})
+
+
+def socketcan_coded(interface: str | None) -> bool:
+    """Whether error frames of the python-can `interface` (see `drivers.bus.interface_name`)
+    are coded as SocketCAN's, so that `describe_error_frame` and the bus state decode them."""
+    return interface in SOCKETCAN_CODED_INTERFACES
+
+
 CAN_ERR_CRTL = 0x004
 CAN_ERR_BUSOFF = 0x040
 CAN_ERR_RESTARTED = 0x100
@@ -176,6 +188,9 @@ class Supervisor:
         self.error_frames = 0
         self.cycle = 0  # set by the cyclic master each cycle
         self._armed = False
+        # True while a fault reset request waits: the cyclic master tests it every cycle, an
+        # attribute read instead of a call in the common case of no request.
+        self.fault_reset_pending = False
         self._fault_reset_requests: set[int] = set()
         self._foreign_ids: set[int] = set()
 
@@ -314,9 +329,12 @@ class Supervisor:
             self._fault_reset_requests.add(node_id)
         else:
             raise ValueError(f"node {node_id} is not supervised (nodes {self.node_ids})")
+        self.fault_reset_pending = True
 
     def take_fault_reset_requests(self) -> frozenset[int] | set[int]:
+        """The nodes whose fault reset was requested since the last call (and forget them)."""
         if not self._fault_reset_requests:
             return _NO_REQUESTS  # no allocation in the common case
         out, self._fault_reset_requests = self._fault_reset_requests, set()
+        self.fault_reset_pending = False
         return out

@@ -2,7 +2,14 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.supervision import Event, EventKind, EventQueue, Supervisor, describe_error_frame
+from drivers.supervision import (
+    Event,
+    EventKind,
+    EventQueue,
+    Supervisor,
+    describe_error_frame,
+    socketcan_coded,
+)
 
 MS = 1_000_000
 
@@ -91,16 +98,26 @@ def test_bus_errors_and_bus_off_from_socketcan_error_frames():
     assert describe_error_frame(0x40, b"", socketcan=False) == "error frame id 0x40 data -"
 
 
+def test_which_interfaces_code_error_frames_as_socketcan():
+    assert socketcan_coded("socketcan")
+    assert not any(socketcan_coded(i) for i in ("virtual", "udp_multicast", "pcan", "kvaser", None))
+    s = Supervisor((1,))
+    s.on_error_frame(0x040, bytes(8), 1, socketcan=False)  # a pcan code 0x40 is no bus-off
+    assert s.bus_state == "active" and [e.kind for e in s.drain()] == [EventKind.BUS_ERROR]
+
+
 def test_fault_reset_requests_and_foreign_frames():
     s = Supervisor((1, 2, 3))
-    assert s.take_fault_reset_requests() == frozenset()
+    assert s.take_fault_reset_requests() == frozenset() and not s.fault_reset_pending
     s.request_fault_reset(2)
-    assert s.take_fault_reset_requests() == {2}
+    assert s.fault_reset_pending
+    assert s.take_fault_reset_requests() == {2} and not s.fault_reset_pending
     assert s.take_fault_reset_requests() == frozenset()
     s.request_fault_reset()
     assert s.take_fault_reset_requests() == {1, 2, 3}
     with pytest.raises(ValueError, match="node 7 is not supervised"):
         s.request_fault_reset(7)
+    assert not s.fault_reset_pending
     s.on_foreign_frame(0x080, "SYNC from another producer", 0)
     s.on_foreign_frame(0x080, "SYNC from another producer", 1)
     assert len(s.drain()) == 1  # once per id
