@@ -236,8 +236,10 @@ def test_rpdo_timeout_on_one_drive_through_a_frame_tap(master: RawMaster) -> Non
     assert states == ["OPERATION_ENABLED", "FAULT", "OPERATION_ENABLED"]
 
 
-def test_tap_can_delay_frames_through_the_scheduler(master: RawMaster) -> None:
-    m = master
+def test_tap_can_delay_frames_through_the_scheduler() -> None:
+    # The emulator's clock is the test's: the delay is exact whatever the machine's load.
+    t = [100.0]
+    m = RawMaster(tag="tap-delay", clock=lambda: t[0])
 
     class DelayTpdoOf3:
         def attach(self, emulator):
@@ -252,14 +254,18 @@ def test_tap_can_delay_frames_through_the_scheduler(master: RawMaster) -> None:
             else:
                 send(can_id, data)
 
-    m.nmt(obj.NMT_START)
-    m.emu.set_tap(DelayTpdoOf3())
-    replies = m.cycle(cw=0)
-    assert m.frames(obj.TPDO1_BASE + 3, replies) == []
-    assert len(m.frames(obj.TPDO1_BASE + 1, replies)) == 1
-    time.sleep(0.006)
-    m.emu.run_once(0.0)
-    assert len(m.frames(obj.TPDO1_BASE + 3, m.pump())) == 1
+    try:
+        m.nmt(obj.NMT_START)
+        m.emu.set_tap(DelayTpdoOf3())
+        replies = m.cycle(cw=0)
+        assert m.frames(obj.TPDO1_BASE + 3, replies) == []
+        assert len(m.frames(obj.TPDO1_BASE + 1, replies)) == 1
+        t[0] += 0.004
+        assert m.frames(obj.TPDO1_BASE + 3, m.pump()) == []
+        t[0] += 0.001
+        assert len(m.frames(obj.TPDO1_BASE + 3, m.pump())) == 1
+    finally:
+        m.close()
 
 
 def test_encoder_glitch_hook_and_position_limit_fault(master: RawMaster) -> None:
