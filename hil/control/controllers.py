@@ -41,6 +41,8 @@ from typing import Any, ClassVar
 import numpy as np
 from numba import njit
 
+from hil.data.record import DIAG_E1, DIAG_E2, DIAG_GAIN_ALPHA, DIAG_GAIN_KS, DIAG_INT_E2, N_DIAG
+
 __all__ = [
     "PAPER_PD",
     "PAPER_RISE",
@@ -54,8 +56,10 @@ __all__ = [
     "GainWarning",
     "PDGains",
     "RISEGains",
+    "StaleKernelError",
     "TVFRISEGains",
     "alpha2_gain",
+    "check_compiled_layout",
     "controller_step",
     "ks_gain",
     "make_controller",
@@ -88,8 +92,10 @@ _S_INT_SGN = 7  # B = ∫beta sgn(e2)
 _S_FIRST = 8  # [0] = 1.0 until the first step after reset has run
 N_STATE = 9
 
-# Rows of the diagnostics block (float64, shape (5, 3)).
-_D_E1, _D_E2, _D_INT_E2, _D_GAIN_KS, _D_GAIN_ALPHA = range(5)
+# The rows of the diagnostics block (float64, shape (N_DIAG, 3)) are the record's layout,
+# `hil.data.record.DIAG_*`, which stores them. numba freezes these indices into the cached
+# kernels, and its cache tracks only this file: `check_compiled_layout` (in `warmup`) catches a
+# kernel compiled for another layout.
 
 
 def _gain_field(default: float, lo: float, hi: float, help_: str) -> Any:
@@ -285,7 +291,7 @@ def controller_step(
     tau: np.ndarray,
     diag: np.ndarray,
 ) -> None:
-    """One control step: writes tau (3,) and diag (5, 3) = e1, e2, ∫e2, gain_ks, gain_alpha."""
+    """One control step: writes tau (3,) and diag (N_DIAG, 3) = e1, e2, ∫e2, gain_ks, gain_alpha."""
     first = state[_S_FIRST, 0] != 0.0
     state[_S_FIRST, 0] = 0.0
     h = 0.5 * dt
@@ -294,11 +300,11 @@ def controller_step(
         e1dot = qd_d[i] - qd[i]  # measured velocity, no differentiation
         if kind == KIND_PD:
             tau[i] = p[0] * e1 + p[1] * e1dot
-            diag[_D_E1, i] = e1
-            diag[_D_E2, i] = e1dot + (p[0] / p[1] if p[1] > 0.0 else 0.0) * e1
-            diag[_D_INT_E2, i] = 0.0
-            diag[_D_GAIN_KS, i] = p[1]
-            diag[_D_GAIN_ALPHA, i] = 0.0
+            diag[DIAG_E1, i] = e1
+            diag[DIAG_E2, i] = e1dot + (p[0] / p[1] if p[1] > 0.0 else 0.0) * e1
+            diag[DIAG_INT_E2, i] = 0.0
+            diag[DIAG_GAIN_KS, i] = p[1]
+            diag[DIAG_GAIN_ALPHA, i] = 0.0
             continue
         alpha1 = p[0]
         beta = p[3]
@@ -328,28 +334,28 @@ def controller_step(
             tau[i] = ks1 * e2 - state[_S_P0, i] + state[_S_INT_G, i] + state[_S_INT_SGN, i]
         state[_S_E2_PREV, i] = e2
         state[_S_SGN_PREV, i] = sg
-        diag[_D_E1, i] = e1
-        diag[_D_E2, i] = e2
-        diag[_D_INT_E2, i] = s
-        diag[_D_GAIN_KS, i] = ks1
-        diag[_D_GAIN_ALPHA, i] = g
+        diag[DIAG_E1, i] = e1
+        diag[DIAG_E2, i] = e2
+        diag[DIAG_INT_E2, i] = s
+        diag[DIAG_GAIN_KS, i] = ks1
+        diag[DIAG_GAIN_ALPHA, i] = g
 
 
 # --------------------------------------------------------------------------- classes
 
 
 class Diagnostics:
-    """Per-step diagnostics, views into one (5, 3) buffer that every step overwrites."""
+    """Per-step diagnostics, views into one (N_DIAG, 3) buffer that every step overwrites."""
 
     __slots__ = ("buf", "e1", "e2", "gain_alpha", "gain_ks", "int_e2")
 
     def __init__(self) -> None:
-        self.buf = np.zeros((5, 3))
-        self.e1 = self.buf[_D_E1]  # q_d - q [rad], eq. 42
-        self.e2 = self.buf[_D_E2]  # eq. 5a [rad/s]
-        self.int_e2 = self.buf[_D_INT_E2]  # ∫e2 [rad]
-        self.gain_ks = self.buf[_D_GAIN_KS]  # K_s(.) + 1 (eq. 19a); k_s + 1 for RISE
-        self.gain_alpha = self.buf[_D_GAIN_ALPHA]  # (k_s0+1) alpha_2(.) (eq. 19b)
+        self.buf = np.zeros((N_DIAG, 3))
+        self.e1 = self.buf[DIAG_E1]  # q_d - q [rad], eq. 42
+        self.e2 = self.buf[DIAG_E2]  # eq. 5a [rad/s]
+        self.int_e2 = self.buf[DIAG_INT_E2]  # ∫e2 [rad]
+        self.gain_ks = self.buf[DIAG_GAIN_KS]  # K_s(.) + 1 (eq. 19a); k_s + 1 for RISE
+        self.gain_alpha = self.buf[DIAG_GAIN_ALPHA]  # (k_s0+1) alpha_2(.) (eq. 19b)
 
 
 class Controller:
@@ -471,8 +477,41 @@ def alpha2_gain(int_e2: np.ndarray, gains: TVFRISEGains = PAPER_TVF_RISE) -> np.
     return gains.alpha20 * np.maximum(a, gains.delta2) ** (gains.eps2 - 1.0)
 
 
+class StaleKernelError(RuntimeError):
+    """A cached kernel does not do what its source says (compiled for another layout)."""
+
+
+def check_compiled_layout() -> None:
+    """Run each kind's kernels compiled and as Python source on the same samples and refuse
+    a difference: numba's cache would keep a kernel compiled with other diagnostics rows after
+    a change of `hil.data.record.DIAG_FIELDS` (it checks this file's date only)."""
+    q_d = np.array([0.1, -0.2, 0.3])
+    qd_d = np.array([0.5, 0.0, -0.5])
+    q = np.array([0.02, 0.01, -0.03])
+    qd = np.array([0.1, 0.2, 0.3])
+    for ctl in (RISE(), TVFRISE(), PD()):
+        out = []
+        for reset, step in (
+            (controller_reset, controller_step),
+            (controller_reset.py_func, controller_step.py_func),
+        ):
+            state = np.zeros((N_STATE, 3))
+            tau = np.zeros(3)
+            diag = np.zeros((N_DIAG, 3))
+            reset(ctl.kind, ctl._p, q_d, qd_d, q, qd, state)
+            step(ctl.kind, ctl._p, q_d, qd_d, q, qd, 1e-3, state, tau, diag)
+            step(ctl.kind, ctl._p, q_d, qd_d, 0.5 * q, qd, 1e-3, state, tau, diag)
+            out.append(np.concatenate([tau[None], diag, state]))
+        if not np.allclose(out[0], out[1], rtol=1e-9, atol=1e-12):
+            raise StaleKernelError(
+                f"the compiled {ctl.name} kernel differs from its source (numba cache of "
+                f"{__file__} made for another diagnostics layout): delete its __pycache__"
+            )
+
+
 def warmup() -> None:
-    """Compile (or load from cache) the kernels for every kind, off the control path."""
+    """Compile (or load from cache) the kernels for every kind, off the control path, and
+    check that the cached ones match the source (`check_compiled_layout`)."""
     z = np.zeros(3)
     ro = np.zeros(3)
     ro.flags.writeable = False  # rows of a tabulated Reference are read-only
@@ -480,3 +519,4 @@ def warmup() -> None:
         ctl.reset(z, z, z, z)
         ctl.step(z, z, z, z, 1e-3)
         ctl.step(ro, ro, z, z, 1e-3)
+    check_compiled_layout()

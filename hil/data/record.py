@@ -94,8 +94,13 @@ def allocate(n_cycles: int) -> np.ndarray:
     return np.zeros(n_cycles, dtype=CYCLE_DTYPE)
 
 
-# Rows of the controller diagnostics buffer (hil.control.controllers.Diagnostics.buf).
-_DIAG_E1, _DIAG_E2, _DIAG_INT_E2, _DIAG_GAIN_KS, _DIAG_GAIN_ALPHA = range(5)
+# The controller diagnostics buffer (N_DIAG, 3), one row per record field of DIAG_FIELDS in
+# this order: `hil.control.controllers` writes it (`Diagnostics.buf`), the row kernel below and
+# the direct loop (`hil.science.sim`) read it. Defined here because the record is what the rows
+# are for, and this package imports nothing of ours.
+DIAG_FIELDS = ("e1", "e2", "int_e2", "gain_ks", "gain_alpha")
+DIAG_E1, DIAG_E2, DIAG_INT_E2, DIAG_GAIN_KS, DIAG_GAIN_ALPHA = range(len(DIAG_FIELDS))
+N_DIAG = len(DIAG_FIELDS)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -119,12 +124,12 @@ def store_row_kernel(
             r.qd_d[j] = qd_d[ref_row, j]
             r.qdd_d[j] = qdd_d[ref_row, j]
             r.x_d[j] = x_d[ref_row, j]
-            e1 = diag[_DIAG_E1, j]
+            e1 = diag[DIAG_E1, j]
             r.e1[j] = e1
-            r.e2[j] = diag[_DIAG_E2, j]
-            r.int_e2[j] = diag[_DIAG_INT_E2, j]
-            r.gain_ks[j] = diag[_DIAG_GAIN_KS, j]
-            r.gain_alpha[j] = diag[_DIAG_GAIN_ALPHA, j]
+            r.e2[j] = diag[DIAG_E2, j]
+            r.int_e2[j] = diag[DIAG_INT_E2, j]
+            r.gain_ks[j] = diag[DIAG_GAIN_KS, j]
+            r.gain_alpha[j] = diag[DIAG_GAIN_ALPHA, j]
             ex = x_d[ref_row, j] - x[j]
             r.e_x[j] = ex
             ssx += ex * ex
@@ -164,6 +169,6 @@ def warmup() -> None:
     sw = np.zeros(3, dtype=np.uint16)
     for ref_row, track in ((0, True), (-1, False)):
         store_row_kernel(
-            rows, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((5, 3)), v, v, v, v, v, sw,
+            rows, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((N_DIAG, 3)), v, v, v, v, v, sw,
             0.0, 0.0, 0.0, 0.0, 0, 0, 0, track, np.zeros(3),
         )  # fmt: skip

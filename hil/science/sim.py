@@ -33,7 +33,8 @@ import numpy as np
 from numba import njit
 
 from hil.control.controllers import Controller
-from hil.data.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.control.io import SW_OPERATION_ENABLED
+from hil.data.record import CYCLE_DTYPE, DIAG_FIELDS, N_DIAG, RUN_STATE_HOLD, RUN_STATE_TRACK
 from hil.robot import model
 from hil.robot.model import DeltaParams
 from hil.robot.plant import DeltaPlant, PlantError, PlantOptions
@@ -41,10 +42,7 @@ from hil.robot.trajectory import Reference
 
 __all__ = ["SimError", "SimInputError", "SimOptions", "hold_then", "simulate", "warmup"]
 
-# What an enabled CiA 402 drive reports: state "Operation enabled" (0x0027 under the mask
-# 0x006F), voltage enabled (bit 4) and remote (bit 9).
-STATUSWORD_OPERATION_ENABLED = 0x0237
-ALL_DRIVES_FRESH = 0b111
+ALL_DRIVES_FRESH = 0b111  # the drives of the direct loop: every sample fresh, Operation enabled
 
 
 class SimError(RuntimeError):
@@ -191,7 +189,7 @@ def simulate(
     qd_m = np.zeros((n, 3))
     tau_cmd = np.zeros((n, 3))
     tau_sent = np.zeros((n, 3))
-    diag = np.zeros((n, 5, 3))
+    diag = np.zeros((n, N_DIAG, 3))
     zero = np.zeros(3)
 
     plant.reset(q_d[0] if q0 is None else q0, zero if qd0 is None else qd0)
@@ -233,11 +231,8 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
     rec["qdd_d"] = reference.qdd_d[:n]
     rec["q"] = q_m[:n]
     rec["qd"] = qd_m[:n]
-    rec["e1"] = diag[:n, 0]
-    rec["e2"] = diag[:n, 1]
-    rec["int_e2"] = diag[:n, 2]
-    rec["gain_ks"] = diag[:n, 3]
-    rec["gain_alpha"] = diag[:n, 4]
+    for row, name in enumerate(DIAG_FIELDS):
+        rec[name] = diag[:n, row]
     rec["x_d"] = reference.x_d[:n]
     x = np.zeros((n, 3))
     bad = _fk_rows(params.as_array(), np.ascontiguousarray(q_m[:n]), x)
@@ -249,7 +244,7 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
     rec["tau_applied_nm"] = tau_sent[:n]
     rec["period_s"] = dt
     rec["fresh_mask"] = ALL_DRIVES_FRESH
-    rec["statusword"] = STATUSWORD_OPERATION_ENABLED
+    rec["statusword"] = SW_OPERATION_ENABLED
     return rec
 
 
