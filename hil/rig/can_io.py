@@ -1,7 +1,7 @@
 """`RobotIO` over CANopen CiA 402 drives: the adapter between the loop and drivers.cyclic.
 
-This is part of the composition root (it imports the CAN driver layer); the loop itself
-only knows the `hil.control.io.RobotIO` protocol.
+It belongs to the rig wiring (it imports the CAN driver layer); the loop itself only knows
+the `hil.control.io.RobotIO` protocol.
 """
 
 from __future__ import annotations
@@ -32,16 +32,23 @@ HB_OPERATIONAL = 0x05
 _NODE_EVENTS = frozenset((EventKind.EMCY, EventKind.BOOTUP, EventKind.NMT_STATE))
 
 
+# Called with the loop's cycle index k (0 first) at the start of cycle k, before its SYNC.
+CycleHook = Callable[[int], None]
+
+
 class CanRobotIO:
-    """Three CiA 402 drives in cyclic synchronous torque, as the loop's RobotIO."""
+    """Three CiA 402 drives in cyclic synchronous torque, as the loop's RobotIO.
+
+    `pump`: lockstep with the emulator in this process, called right after each SYNC (it
+    handles the RPDOs of the last cycle, then the SYNC) instead of handing over to a thread;
+    its TPDOs are then waiting when `read` collects. `set_pump` sets it later (after bring-up,
+    which needs the emulator running on its own).
+    """
 
     def __init__(self, master: CyclicMaster, pump: Callable[[], object] | None = None) -> None:
         self.master = master
         self.n_drives = master.n
         self._drive_ids = frozenset(master.node_ids)
-        # Lockstep with the emulator in this process: run its loop right after SYNC (it
-        # handles the RPDOs of the last cycle, then the SYNC) instead of handing over to a
-        # thread; its TPDOs are then waiting when `read` collects.
         self._pump = pump
 
     def set_pump(self, pump: Callable[[], object] | None) -> None:
@@ -104,6 +111,26 @@ class CanRobotIO:
 
     def close(self) -> None:
         pass
+
+
+class CycleHookedIO(CanRobotIO):
+    """CanRobotIO that calls `cycle_hook(k)` at the start of each loop cycle k, before its
+    SYNC goes out: where a harness acts at a given cycle (a fault applied to the bus, a process
+    killed, a time stamp taken). An exception from the hook leaves the loop as one of its own
+    would. A separate class, so that a run without a hook has no test for one in its cycle."""
+
+    def __init__(
+        self, master: CyclicMaster, cycle_hook: CycleHook, pump: Callable[[], object] | None = None
+    ) -> None:
+        super().__init__(master, pump)
+        self._cycle_hook = cycle_hook
+        self._k = 0
+
+    def begin_cycle(self) -> None:
+        k = self._k
+        self._k = k + 1
+        self._cycle_hook(k)
+        super().begin_cycle()
 
 
 _NONE: list = []
