@@ -1,5 +1,5 @@
-"""Composition root of a run: config -> bus -> target (emulator or drives) -> bring-up ->
-loop -> record. `hil run` and `hil demo` are thin shells over `run_rig`.
+"""A whole run, wired: config -> bus -> target (emulator or drives) -> bring-up -> loop ->
+record. `hil run` and `hil demo` are thin shells over `run_rig`.
 
 Everything that can be checked before anything moves is checked first: the config, the
 trajectory against the workspace and the torque limits, the bus load of the layout.
@@ -23,10 +23,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
+from drivers.bringup import bring_up_from_config
+from drivers.bus import open_bus
+from drivers.cyclic import CyclicMaster
+from drivers.errors import CyclicConfigError, DriverError
 from hil.control import controllers, plan
+from hil.control.clock import LockstepClock, RealtimeClock
 from hil.control.loop import ControlLoop, RunResult
+from hil.control.rt import configure_realtime, gc_paused
+from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
 from hil.robot import model, trajectory
 
@@ -108,7 +116,6 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
         yield None
         return
     if target == "embedded":
-        from drivers.bus import open_bus
         from sim_target.emulator import DeltaEmulator
 
         bus = open_bus(cfg.can)
@@ -245,21 +252,23 @@ def run_rig(
     controller: controllers.Controller | None = None,
     wait_for_subscriber_s: float = 0.0,
     can_log: str | Path | None = None,
+    cycle_hook: CycleHook | None = None,
+    wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None,
 ) -> RunOutcome:
     """One complete run. Raises RigError (nothing moved) or returns the outcome; the run
-    record is finalized whatever happens once the loop has started. `on_target` gets the
-    emulator (embedded) or the sim-target process; `on_loop` the loop before it runs;
-    `controller` replaces the one of the config (tests, custom control laws)."""
-    from drivers.bringup import bring_up_from_config
-    from drivers.bus import open_bus
-    from drivers.cyclic import CyclicMaster
-    from drivers.errors import CyclicConfigError, DriverError
-    from hil.control.clock import LockstepClock, RealtimeClock
-    from hil.control.rt import configure_realtime, gc_paused
-    from hil.data import runlog
-    from hil.rig.can_io import CanRobotIO
-    from hil.telemetry.publisher import TelemetryPublisher
+    record is finalized whatever happens once the loop has started.
 
+    The seams for harnesses (tests, the fault matrix, benchmarks), each optional:
+    - `controller` replaces the one of the config (custom control laws);
+    - `wrap_bus(bus) -> bus` wraps the bus the run opened (after `can_log`'s logger): the
+      wrapped bus is the one bring-up and the cyclic master are built with, and the one shut
+      down at the end (hil.rig.bus_faults.FaultableBus: bus-off, the interface going away);
+    - `on_target(target)` gets what stands in for the robot once it runs, before bring-up:
+      the emulator (embedded), the sim-target process (a Popen) or None (drives);
+    - `on_loop(loop)` gets the loop before it runs;
+    - `cycle_hook(k)` is called at the start of each loop cycle k (0 first), before its SYNC
+      (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
+    """
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
     controller = controller or make_controller(cfg)
@@ -267,162 +276,253 @@ def run_rig(
     controllers.warmup()  # numba kernels compiled (or loaded) now, not in the first cycle
     out = Path(out_dir or cfg.record.out_dir)
     rid = run_id or cfg.record.run_id or default_run_id(cfg)
-    period = cfg.loop.period_s
 
-    try:
-        bus = open_bus(cfg.can)
-    except DriverError as exc:
-        raise RigError(f"cannot open the CAN bus: {exc}") from exc
-    if can_log is not None:
-        from drivers.canlog import LoggedBus, open_logger
-
-        try:
-            bus = LoggedBus(bus, open_logger(can_log))
-        except DriverError as exc:
-            bus.shutdown()
-            raise RigError(str(exc), 2) from exc
+    bus = _open_bus(cfg, can_log, wrap_bus)
     try:
         with target_running(cfg, log) as target:
             if on_target is not None:
                 on_target(target)
-            try:
-                infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
-            except (DriverError, CyclicConfigError) as exc:
-                raise RigError(f"drive bring-up failed: {exc}") from exc
-            log("drives: " + "; ".join(str(i.identity) if hasattr(i, "identity") else str(i) for i in infos))
-            clock = LockstepClock(period) if cfg.loop.mode == "lockstep" else RealtimeClock(period)
-            telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name)
-            if telemetry.enabled:
-                log(f"telemetry: on, keys hil/{cfg.rig.name}/ ({cfg.telemetry.mode})")
-                deadline = time.monotonic() + wait_for_subscriber_s
-                while wait_for_subscriber_s > 0 and not telemetry.has_subscribers():
-                    if time.monotonic() > deadline:
-                        log(f"telemetry: no subscriber after {wait_for_subscriber_s} s, running anyway")
-                        break
-                    time.sleep(0.05)
-            else:
-                log(f"telemetry off: {telemetry.off_reason}")
-            log_rl = runlog.RunLog.create(
-                out,
-                rid,
-                _n_max(cfg, ref),
-                metadata={
-                    "config_toml": cfg.text or None,
-                    "config": _jsonable_config(cfg),
-                    "rig": cfg.rig.name,
-                    "controller": cfg.controller.kind,
-                    "busload": load_text,
-                },
-            )
-
+            infos = _bring_up(bus, cfg, log)
+            telemetry = _open_telemetry(cfg, log, wait_for_subscriber_s)
+            record = _create_record(cfg, out, rid, ref, load_text)
             # The cyclic master arms the heartbeat consumer: built after the slow set-up above
             # (telemetry, record file), so that no heartbeat goes unread for its timeout.
-            d = cfg.drives
-            try:
-                master = CyclicMaster.from_bring_up(
-                    bus,
-                    d.to_layout(),
-                    infos,
-                    heartbeat_timeout_ms=d.heartbeat_timeout_ms,
-                    state_timeout_cycles=d.state_timeout_cycles,
-                    controlword_refresh_cycles=d.controlword_refresh_cycles,
-                    master_heartbeat=d.master_heartbeat(),
-                    spin_ns=round(cfg.loop.read_spin_s * 1e9),
-                )
-            except (DriverError, CyclicConfigError) as exc:
-                log_rl.finalize(f"not started: {exc}")
-                telemetry.close()
-                raise RigError(f"drive set-up failed: {exc}") from exc
-            io = CanRobotIO(master)
-
-            def build(q_start: np.ndarray) -> plan.Plan:
-                return plan.build_plan(
-                    cfg.robot,
-                    ref,
-                    q_start,
-                    period,
-                    settle_s=cfg.loop.settle_s,
-                    hold_s=cfg.loop.hold_s,
-                    approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
-                )
-
-            # Build the plan from the pose before the loop (a 1 kHz cycle has no time for it);
-            # the loop rebuilds it only if the robot moved in between.
-            q_pre = io.read_pose()
-            prebuilt = build(q_pre) if q_pre is not None else None
-
-            def plan_builder(q_start: np.ndarray) -> plan.Plan:
-                if prebuilt is not None and np.abs(q_start - q_pre).max() <= 1e-3:
-                    return prebuilt
-                return build(q_start)
-
+            master = _build_master(bus, cfg, infos, record, telemetry)
+            io = CanRobotIO(master) if cycle_hook is None else CycleHookedIO(master, cycle_hook)
             loop = ControlLoop(
                 io=io,
-                clock=clock,
+                clock=_clock(cfg),
                 controller=controller,
                 params=cfg.robot,
                 limits=cfg.safety,
                 options=cfg.loop,
-                rows=log_rl.rows,
-                commit=log_rl.commit,
-                plan_builder=plan_builder,
+                rows=record.rows,
+                commit=record.commit,
+                plan_builder=_plan_builder(cfg, ref, io),
                 telemetry=telemetry,
             )
             if on_loop is not None:
                 on_loop(loop)
+            # Lockstep with the emulator in this process: from here on the loop runs it right
+            # after each SYNC, in one thread (deterministic and fast). Until now it ran on its
+            # own: bring-up's SDO exchanges wait for its answers.
+            take_pump = target.hand_over if _pumped(cfg) else None
+            result: RunResult | None = None
             rt_warnings: list[str] = []
-            old_handlers = {}
-            if install_signals:
-                for sig in (signal.SIGINT, signal.SIGTERM):
-                    old_handlers[sig] = signal.signal(
-                        sig, lambda s, _f: loop.request_stop(f"{signal.Signals(s).name} received")
-                    )
-            result = None
+            aborted: str | None = None
             try:
-                rt_report = None
-                if cfg.loop.mode == "realtime":
-                    r = cfg.realtime
-                    rt_report = configure_realtime(
-                        r.priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s
-                    )
-                    rt_warnings = list(rt_report.warnings)
-                    for w in rt_warnings:
-                        log(f"realtime: {w}")
-                if cfg.rig.target == "embedded" and cfg.loop.mode == "lockstep":
-                    # Single-threaded lockstep from here on: deterministic and fast.
-                    target.detach()
-                    io.set_pump(target.pump)
-                try:
+                with _signals_stop(loop, install_signals), _realtime(cfg, log, rt_warnings):
+                    if take_pump is not None:
+                        io.set_pump(take_pump())
                     with gc_paused():
                         master.supervisor.arm(time.monotonic_ns())  # heartbeat clocks start now
                         result = loop.run()
-                finally:
-                    if rt_report is not None:
-                        rt_report.restore()
+            except BaseException as exc:
+                aborted = f"aborted by an error: {type(exc).__name__}: {exc}"
+                raise
             finally:
-                for sig, h in old_handlers.items():
-                    signal.signal(sig, h)
-                telemetry.flush()
-                records = log_rl.rows[: log_rl.count]
-                summary = runlog.summarize(np.asarray(records))
-                if result is not None:
-                    summary["counters"] = result.counters
-                    summary["exit_code"] = result.exit_code
-                    end_reason = result.end_reason
-                else:
-                    exc = sys.exc_info()[1]
-                    end_reason = f"aborted by an error: {type(exc).__name__}: {exc}"
-                summary["telemetry"] = telemetry.stats()
-                summary["rt_warnings"] = rt_warnings
-                path = log_rl.finalize(end_reason, summary)
-                tel_stats = telemetry.stats()
-                telemetry.close()
-                # Leave the drives without torque whatever happened (idempotent on a clean end).
-                with contextlib.suppress(Exception):
-                    master.send_torques(np.zeros(master.n))
+                path, summary, tel_stats = _finalize(record, telemetry, master, result, rt_warnings, aborted)
             return RunOutcome(result, path, summary, tel_stats, rt_warnings, load_text)
     finally:
         bus.shutdown()
+
+
+# ----------------------------------------------------------------------------- run steps
+def _open_bus(
+    cfg: RigConfig, can_log: str | Path | None, wrap_bus: Callable[[can.BusABC], can.BusABC] | None
+) -> can.BusABC:
+    """The master's bus: opened from [can], logged to `can_log` if given, then wrapped."""
+    try:
+        bus = open_bus(cfg.can)
+    except DriverError as exc:
+        raise RigError(f"cannot open the CAN bus: {exc}") from exc
+    try:
+        if can_log is not None:
+            from drivers.canlog import LoggedBus, open_logger
+
+            try:
+                bus = LoggedBus(bus, open_logger(can_log))
+            except DriverError as exc:
+                raise RigError(str(exc), 2) from exc
+        if wrap_bus is not None:
+            bus = wrap_bus(bus)
+    except BaseException:
+        bus.shutdown()
+        raise
+    return bus
+
+
+def _bring_up(bus: can.BusABC, cfg: RigConfig, log: Callable[[str], None]) -> list:
+    """SDO configuration of every drive (identity, PDO mapping, timing): their DriveInfos."""
+    try:
+        infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
+    except (DriverError, CyclicConfigError) as exc:
+        raise RigError(f"drive bring-up failed: {exc}") from exc
+    log("drives: " + "; ".join(str(i.identity) if hasattr(i, "identity") else str(i) for i in infos))
+    return infos
+
+
+def _open_telemetry(cfg: RigConfig, log: Callable[[str], None], wait_for_subscriber_s: float) -> Any:
+    """The run's telemetry publisher (off, with the reason logged, when it cannot be); waits up
+    to `wait_for_subscriber_s` for a subscriber (a dashboard started with the run)."""
+    from hil.telemetry.publisher import TelemetryPublisher
+
+    telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name)
+    if not telemetry.enabled:
+        log(f"telemetry off: {telemetry.off_reason}")
+        return telemetry
+    log(f"telemetry: on, keys hil/{cfg.rig.name}/ ({cfg.telemetry.mode})")
+    deadline = time.monotonic() + wait_for_subscriber_s
+    while wait_for_subscriber_s > 0 and not telemetry.has_subscribers():
+        if time.monotonic() > deadline:
+            log(f"telemetry: no subscriber after {wait_for_subscriber_s} s, running anyway")
+            break
+        time.sleep(0.05)
+    return telemetry
+
+
+def _create_record(cfg: RigConfig, out: Path, rid: str, ref: trajectory.Reference, load_text: str) -> Any:
+    """The run record, sized for the longest run the plan allows, with the config in it."""
+    from hil.data import runlog
+
+    return runlog.RunLog.create(
+        out,
+        rid,
+        _n_max(cfg, ref),
+        metadata={
+            "config_toml": cfg.text or None,
+            "config": _jsonable_config(cfg),
+            "rig": cfg.rig.name,
+            "controller": cfg.controller.kind,
+            "busload": load_text,
+        },
+    )
+
+
+def _build_master(bus: can.BusABC, cfg: RigConfig, infos: list, record: Any, telemetry: Any) -> Any:
+    """The cyclic master over the brought-up drives. If it cannot be built, the record is
+    finalized as not started and telemetry closed before the RigError."""
+    d = cfg.drives
+    try:
+        return CyclicMaster.from_bring_up(
+            bus,
+            d.to_layout(),
+            infos,
+            heartbeat_timeout_ms=d.heartbeat_timeout_ms,
+            state_timeout_cycles=d.state_timeout_cycles,
+            controlword_refresh_cycles=d.controlword_refresh_cycles,
+            master_heartbeat=d.master_heartbeat(),
+            spin_ns=round(cfg.loop.read_spin_s * 1e9),
+        )
+    except (DriverError, CyclicConfigError) as exc:
+        record.finalize(f"not started: {exc}")
+        telemetry.close()
+        raise RigError(f"drive set-up failed: {exc}") from exc
+
+
+def _clock(cfg: RigConfig) -> LockstepClock | RealtimeClock:
+    period = cfg.loop.period_s
+    return LockstepClock(period) if cfg.loop.mode == "lockstep" else RealtimeClock(period)
+
+
+def _plan_builder(
+    cfg: RigConfig, ref: trajectory.Reference, io: CanRobotIO
+) -> Callable[[np.ndarray], plan.Plan]:
+    """The loop's plan builder. The plan is built now, from the pose the drives report before
+    the loop (a 1 kHz cycle has no time for it); the loop rebuilds it only if the robot moved
+    in between."""
+
+    def build(q_start: np.ndarray) -> plan.Plan:
+        return plan.build_plan(
+            cfg.robot,
+            ref,
+            q_start,
+            cfg.loop.period_s,
+            settle_s=cfg.loop.settle_s,
+            hold_s=cfg.loop.hold_s,
+            approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
+        )
+
+    q_pre = io.read_pose()
+    prebuilt = build(q_pre) if q_pre is not None else None
+
+    def plan_builder(q_start: np.ndarray) -> plan.Plan:
+        if prebuilt is not None and np.abs(q_start - q_pre).max() <= 1e-3:
+            return prebuilt
+        return build(q_start)
+
+    return plan_builder
+
+
+def _pumped(cfg: RigConfig) -> bool:
+    """Whether the loop runs the emulator itself (see run_rig)."""
+    return cfg.rig.target == "embedded" and cfg.loop.mode == "lockstep"
+
+
+@contextlib.contextmanager
+def _signals_stop(loop: ControlLoop, install: bool) -> Iterator[None]:
+    """SIGINT and SIGTERM request a controlled stop of the loop while the block runs."""
+    old_handlers = {}
+    if install:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(
+                sig, lambda s, _f: loop.request_stop(f"{signal.Signals(s).name} received")
+            )
+    try:
+        yield
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+
+
+@contextlib.contextmanager
+def _realtime(cfg: RigConfig, log: Callable[[str], None], warnings: list[str]) -> Iterator[None]:
+    """Realtime mode: the process's scheduling, memory locking and timer slack of [realtime]
+    for the block, undone after; what was refused is logged and appended to `warnings`."""
+    if cfg.loop.mode != "realtime":
+        yield
+        return
+    r = cfg.realtime
+    report = configure_realtime(r.priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s)
+    warnings.extend(report.warnings)
+    for w in report.warnings:
+        log(f"realtime: {w}")
+    try:
+        yield
+    finally:
+        report.restore()
+
+
+def _finalize(
+    record: Any,
+    telemetry: Any,
+    master: Any,
+    result: RunResult | None,
+    rt_warnings: list[str],
+    aborted: str | None,
+) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    """Whatever ended the run: the record finalized with its summary and end reason,
+    telemetry closed, the drives left without torque. Returns (record path, summary,
+    telemetry stats)."""
+    from hil.data import runlog
+
+    telemetry.flush()
+    summary = runlog.summarize(np.asarray(record.rows[: record.count]))
+    if result is not None:
+        summary["counters"] = result.counters
+        summary["exit_code"] = result.exit_code
+        end_reason = result.end_reason
+    else:
+        end_reason = aborted or "aborted by an error"
+    summary["telemetry"] = telemetry.stats()
+    summary["rt_warnings"] = rt_warnings
+    path = record.finalize(end_reason, summary)
+    tel_stats = telemetry.stats()
+    telemetry.close()
+    # Leave the drives without torque whatever happened (idempotent on a clean end).
+    with contextlib.suppress(Exception):
+        master.send_torques(np.zeros(master.n))
+    return path, summary, tel_stats
 
 
 def _jsonable_config(cfg: RigConfig) -> dict:
