@@ -2,8 +2,12 @@
 
 Each section is the option dataclass of the module that uses it; `hil.config` validates
 them generically (types, ranges, choices, unknown keys with suggestions, key paths). This
-module only composes them and checks what spans sections. It imports no CAN or Zenoh
-library: the dataclasses of drivers/ and sim_target/ are plain data.
+module only composes them and checks what spans sections.
+
+The [can] and [drives] sections are defined next to the code that uses them, in drivers.bus
+and drivers.bringup, so loading a config imports those modules and with them python-can
+(which is why the schema lives in hil.rig, the folder that may import drivers). Reading a
+config opens no bus and no Zenoh session; `ZenohOptions` is plain data that imports no Zenoh.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from drivers.bringup import DrivesConfig
-from drivers.bus import BusConfig
+from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig
 from hil import config as cfgmod
 from hil.control.controllers import PDGains, RISEGains, TVFRISEGains
 from hil.control.loop import LoopOptions
@@ -24,6 +28,22 @@ from hil.control.safety import SafetyLimits
 from hil.robot.model import DeltaParams
 from hil.telemetry.zenoh_config import ZenohOptions
 from sim_target.options import EmulatorOptions
+
+__all__ = [
+    "LOCAL_MULTICAST_GROUP",
+    "SCHEMA",
+    "ControllerOptions",
+    "RecordOptions",
+    "RigConfig",
+    "RigOptions",
+    "TrajectoryOptions",
+    "build",
+    "default",
+    "load",
+]
+# LOCAL_MULTICAST_GROUP (drivers.bus): can.channel of a udp_multicast bus that never leaves this
+# host, for rigs run across processes on one machine; here for hil.science, which imports no
+# driver.
 
 Target = Literal["embedded", "sim-target", "drives"]
 
