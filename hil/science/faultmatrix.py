@@ -3,10 +3,12 @@ measured from the run record and checked against what is expected.
 
 Each case is one `hil.rig.runner.run_rig` in lockstep over a python-can `virtual` bus with the
 emulator in this process (pumped by the loop, so a case is deterministic); the faults are
-`sim_target.faults` specs installed as the emulator's frame tap, or master-side faults
-applied to the master's bus at a cycle (bus-off, the interface going away). One more case,
-`sim-target killed`, runs realtime across processes on udp_multicast (interface-local group)
-and SIGKILLs the emulator process at cycle 800.
+`sim_target.faults` specs, which the emulator installs as its frame tap from the case's
+[emulator.faults], or master-side faults (bus-off, the interface going away): the master's bus
+is a `hil.rig.bus_faults.FaultableBus` (run_rig's `wrap_bus`) and the fault is applied to it
+from run_rig's `cycle_hook` at the start of its cycle. One more case, `sim-target killed`,
+runs realtime across processes on udp_multicast (interface-local group) and SIGKILLs the
+emulator process at cycle 800.
 
 For each case: the reaction (stop category and reasons, end reason, exit code), the cycles
 and the wall time from the fault to the safe stop (the first cycle whose record carries a
@@ -26,7 +28,6 @@ import contextlib
 import dataclasses
 import json
 import os
-import random
 import signal
 import time
 import traceback
@@ -39,7 +40,9 @@ import numpy as np
 
 from hil.control import safety
 from hil.control.safety import Reason
+from hil.ports import free_udp_port
 from hil.rig import rigconfig
+from hil.rig.bus_faults import FaultableBus
 
 PROCESS_LOSS_CYCLES = 10  # the realtime cross-process case: see run_case
 FAULT_CYCLE = 900  # mid-track: the approach and settle of the default plan end near 700
@@ -50,8 +53,10 @@ MATRIX_CONFIG: dict[str, dict[str, Any]] = {
         "hold_s": 0.1,
         # The emulator is pumped right after SYNC in this thread: everything it sends is
         # queued before the master collects and nothing can come later, so the wait only
-        # matters for a missing frame; 50 ms (not 2 ms) because a thread preempted past the
-        # deadline does not read what is already queued (see test_fault_matrix.py).
+        # matters for a missing frame. 50 ms, not 2 ms: past its deadline the master takes
+        # only a few of the frames already queued (CyclicMaster.collect), and the cases with
+        # extra traffic queue more than that ahead of the TPDOs; a thread pre-empted for a
+        # few milliseconds must not turn that into a missing sample.
         "lockstep_timeout_s": 0.05,
         "disable_timeout_s": 0.05,
     },
@@ -373,113 +378,67 @@ def _expected_text(e: Expect) -> str:
     return "-"
 
 
-class _BusOff:
-    """The master's bus as a controller in bus-off shows it: every send fails (ENOBUFS, as
-    SocketCAN reports a full queue that never drains), nothing is received, the state is
-    ERROR. A stand-in for what a virtual bus cannot do."""
-
-    def __init__(self, inner: Any) -> None:
-        import can
-
-        self._inner = inner
-        self._state = can.BusState.ERROR
-        self.channel_info = getattr(inner, "channel_info", "bus-off")
-
-    def send(self, msg: Any, timeout: float | None = None) -> None:
-        import errno
-
-        raise OSError(errno.ENOBUFS, "No buffer space available (controller is bus-off)")
-
-    def recv(self, timeout: float | None = None) -> None:
-        if timeout:
-            time.sleep(min(timeout, 0.001))
-        return None
-
-    @property
-    def state(self) -> Any:
-        return self._state
-
-
 class HangError(RuntimeError):
     """Raised inside the loop of a case that is still running `hang_s` after its fault."""
 
 
 class _Hooks:
-    """on_target / on_loop of one case: installs the faults, times each cycle, applies the
-    master-side fault at its cycle."""
+    """The seams of one case's `run_rig`: `wrap_bus` (the master's bus, for the master-side
+    faults), `on_target` (the emulator and its fault injector, or the sim-target process) and
+    `cycle_hook` (times each cycle, applies the case's own fault at its cycle, aborts a run
+    still going `hang_s` after it)."""
 
-    def __init__(self, case: Case, n_max: int, seed: int) -> None:
+    def __init__(self, case: Case, n_max: int) -> None:
         self.case = case
-        self.seed = seed
         self.emu: Any = None
         self.proc: Any = None
         self.injector: Any = None
+        self.bus: FaultableBus | None = None
         self.t_ns = np.zeros(n_max, dtype=np.int64)
-        self.k = 0
         self.fault_cycle: int | None = None
-        self.error: BaseException | None = None
+
+    def wrap_bus(self, bus: Any) -> FaultableBus:
+        self.bus = FaultableBus(bus)
+        return self.bus
 
     def on_target(self, target: Any) -> None:
         if self.case.process:
             self.proc = target
             return
         self.emu = target
-        if not self.case.inject:
-            return
-        from sim_target import faults
-
-        if getattr(target, "tap", None) is not None:  # the emulator installed its own already
+        if self.case.inject:
+            # The emulator installs the faults of its [emulator.faults] (the case's specs) as its
+            # frame tap when it is built: the injector to read the faults' report from.
+            if target.tap is None:
+                raise RuntimeError("the emulator did not install the case's faults as its frame tap")
             self.injector = target.tap
-            return
-        inj = faults.FaultInjector(self.case.inject, self.seed)
-        done: list[bool] = []
 
-        def install(_now: float) -> None:
-            target.set_tap(inj)
-            done.append(True)
-
-        target.call_soon(install)
-        deadline = time.monotonic() + 2.0
-        while not done and time.monotonic() < deadline:
-            time.sleep(0.001)
-        if not done:
-            raise RuntimeError("the emulator did not take the fault injector within 2 s")
-        self.injector = inj
-
-    def on_loop(self, loop: Any) -> None:
-        io = loop.io
-        orig = io.begin_cycle
-        case = self.case
+    def cycle_hook(self, k: int) -> None:
+        if k == 0 and self.injector is not None:
+            self.injector.origin = self.emu.stats.syncs  # loop cycle 0 = the next SYNC
+        now = time.monotonic_ns()
         t_ns = self.t_ns
+        if k < t_ns.shape[0]:
+            t_ns[k] = now
+        case = self.case
+        fc = case.at_cycle
+        if k > fc and 0 <= fc < t_ns.shape[0] and now - t_ns[fc] > case.hang_s * 1e9:
+            raise HangError(f"still running {case.hang_s:g} s after the fault (cycle {k})")
+        if k == fc:
+            self._apply_fault(k)
 
-        def begin() -> None:
-            k = self.k
-            if k == 0 and self.injector is not None:
-                self.injector.origin = self.emu.stats.syncs  # loop cycle 0 = the next SYNC
-            now = time.monotonic_ns()
-            if k < t_ns.shape[0]:
-                t_ns[k] = now
-            fc = case.at_cycle
-            if k > fc and 0 <= fc < t_ns.shape[0] and now - t_ns[fc] > case.hang_s * 1e9:
-                raise HangError(f"still running {case.hang_s:g} s after the fault (cycle {k})")
-            if k == case.at_cycle:
-                if case.master == "bus_off":
-                    io.master.bus = _BusOff(io.master.bus)
-                    self.fault_cycle = k
-                elif case.master == "interface_gone":
-                    io.master.bus.shutdown()
-                    self.fault_cycle = k
-                elif case.process and self.proc is not None and self.proc.poll() is None:
-                    self.proc.send_signal(signal.SIGKILL)
-                    self.fault_cycle = k
-            self.k = k + 1
-            orig()
-
-        io.begin_cycle = begin
-
-
-def _udp_port() -> int:
-    return random.Random(os.getpid() ^ time.monotonic_ns()).randrange(42000, 60000)
+    def _apply_fault(self, k: int) -> None:
+        """The case's own fault, at the start of cycle k (before its SYNC)."""
+        case, bus = self.case, self.bus
+        if bus is not None and case.master == "bus_off":
+            bus.go_bus_off()
+            self.fault_cycle = k
+        elif bus is not None and case.master == "interface_gone":
+            bus.go_away()
+            self.fault_cycle = k
+        elif case.process and self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.fault_cycle = k
 
 
 def run_case(case: Case, out_dir: Path, *, seed: int = 1, channel: str | None = None) -> CaseResult:
@@ -504,22 +463,34 @@ def run_case(case: Case, out_dir: Path, *, seed: int = 1, channel: str | None = 
 
 
 def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None, attempt: int) -> CaseResult:
-    """One attempt of a case (see run_case)."""
-    from hil.data import runlog
-    from hil.rig import runner as rig
-
+    """One attempt of a case (see run_case): run it, read its record back, judge it."""
     res = CaseResult(case.name, case.fault, note=case.note, expected=_expected_text(case.expect))
-    base = MATRIX_CONFIG
+    cfg = _case_config(case, seed, channel)
+    run_id = "".join(ch if ch.isalnum() else "-" for ch in case.name).strip("-") or "case"
+    if attempt:
+        run_id += f"-attempt{attempt + 1}"
+    hooks = _Hooks(case, 200_000)
+    outcome = _run(case, cfg, Path(out_dir), run_id, hooks, res)
+    if outcome is not None:
+        _measure(outcome, hooks, res)
+    if hooks.proc is not None:
+        res.counters["sim_target_returncode"] = hooks.proc.poll()
+    _judge(case.expect, res)
+    return res
+
+
+def _case_config(case: Case, seed: int, channel: str | None) -> rigconfig.RigConfig:
+    """MATRIX_CONFIG on the case's bus, with the case's overrides and faults."""
     if case.process:
         base = _table(
-            base,
+            MATRIX_CONFIG,
             {
                 "rig": {"target": "sim-target"},
                 "loop": {"mode": "realtime", "lockstep_timeout_s": 0.2},
                 "can": {
                     "interface": "udp_multicast",
-                    "channel": "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173",
-                    "extra": {"port": _udp_port()},
+                    "channel": rigconfig.LOCAL_MULTICAST_GROUP,
+                    "extra": {"port": free_udp_port()},
                 },
                 # A shared 2-core VM stalls a process for milliseconds now and then: no false
                 # SYNC loss in the emulator, and a few late samples in a row are not a loss.
@@ -530,14 +501,18 @@ def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None,
         )
     else:
         name = channel or f"hil-faults-{os.getpid()}-{time.monotonic_ns()}"
-        base = _table(base, {"can": {"interface": "virtual", "channel": name}})
+        base = _table(MATRIX_CONFIG, {"can": {"interface": "virtual", "channel": name}})
     table = _table(base, case.overrides)
     table.setdefault("emulator", {})["faults"] = {"inject": list(case.inject), "seed": seed}
-    cfg = rigconfig.build(table, source=f"fault case {case.name!r}")
-    run_id = "".join(ch if ch.isalnum() else "-" for ch in case.name).strip("-") or "case"
-    if attempt:
-        run_id += f"-attempt{attempt + 1}"
-    hooks = _Hooks(case, 200_000, seed)
+    return rigconfig.build(table, source=f"fault case {case.name!r}")
+
+
+def _run(
+    case: Case, cfg: rigconfig.RigConfig, out_dir: Path, run_id: str, hooks: _Hooks, res: CaseResult
+) -> Any:
+    """The case's run_rig: its outcome, or None with what went wrong said in `res`."""
+    from hil.rig import runner as rig
+
     logs: list[str] = []
     t0 = time.monotonic()
     outcome = None
@@ -549,13 +524,14 @@ def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None,
             log=logs.append,
             install_signals=False,
             on_target=hooks.on_target,
-            on_loop=hooks.on_loop,
+            cycle_hook=hooks.cycle_hook,
+            wrap_bus=hooks.wrap_bus if case.master is not None else None,
         )
     except rig.RigError as exc:
         res.refused = True
         res.end_reason = f"refused: {exc}"
         res.exit_code = exc.exit_code
-        res.clean_exit = not list(Path(out_dir).glob(f"{run_id}*"))  # nothing was recorded
+        res.clean_exit = not list(out_dir.glob(f"{run_id}*"))  # nothing was recorded
     except HangError as exc:
         res.end_reason = f"hung: {exc}"
         res.problems.append(f"hung: {exc}")
@@ -565,59 +541,47 @@ def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None,
     res.wall_s = round(time.monotonic() - t0, 3)
     if hooks.injector is not None:
         res.faults = hooks.injector.report()
-    if outcome is not None:
-        r = outcome.result
-        res.end_reason = r.end_reason
-        res.exit_code = r.exit_code
-        res.stop_category = r.stop_category
-        res.stop_flags = int(r.stop_flags)
-        res.reasons = safety.describe(r.stop_flags)
-        res.cycles = r.cycles
-        c = r.counters
-        res.counters = {
-            k: c.get(k)
-            for k in (
-                "missing",
-                "late",
-                "duplicate",
-                "malformed",
-                "unexpected",
-                "emcy",
-                "send_errors",
-                "recv_errors",
-            )
-            if k in c
-        }
-        res.record = str(outcome.record_path)
-        try:
-            records, meta = runlog.read_run(outcome.record_path)
-        except runlog.RunLogError as exc:
-            res.problems.append(f"the run record does not read back: {exc}")
-            records, meta = None, {}
-        if records is not None:
-            res.rows = len(records)
-            res.samples_lost = r.cycles - len(records)
-            stops = np.flatnonzero(records["safety_flags"].astype(np.int64) & int(safety.STOP_REASONS))
-            res.stop_cycle = int(stops[0]) if stops.size else None
-            emu_ok = hooks.emu is None or (
-                getattr(hooks.emu, "loop_error", None) is None and hooks.emu.stats.handler_errors == 0
-            )
-            res.clean_exit = meta.get("end_reason") == r.end_reason and emu_ok and res.samples_lost == 0
-        # the fault's cycle: the injector's (relative to the loop), else the hook's
-        fc = hooks.fault_cycle
-        for f in res.faults:
-            if f.get("started_cycle") is not None and f["started_cycle"] >= 0:
-                fc = f["started_cycle"] if fc is None else min(fc, f["started_cycle"])
-        res.fault_cycle = fc
-        if res.stop_cycle is not None and fc is not None:
-            res.cycles_to_stop = res.stop_cycle - fc
-            if 0 <= fc < hooks.t_ns.shape[0] and res.stop_cycle < hooks.t_ns.shape[0]:
-                res.ms_to_stop = round((hooks.t_ns[res.stop_cycle] - hooks.t_ns[fc]) / 1e6, 3)
-    if hooks.proc is not None:
-        rc = hooks.proc.poll()
-        res.counters["sim_target_returncode"] = rc
-    _judge(case.expect, res)
-    return res
+    return outcome
+
+
+_COUNTERS = ("missing", "late", "duplicate", "malformed", "unexpected", "emcy", "send_errors", "recv_errors")
+
+
+def _measure(outcome: Any, hooks: _Hooks, res: CaseResult) -> None:
+    """The reaction of a run that ended, from its result and its record read back."""
+    from hil.data import runlog
+
+    r = outcome.result
+    res.end_reason = r.end_reason
+    res.exit_code = r.exit_code
+    res.stop_category = r.stop_category
+    res.stop_flags = int(r.stop_flags)
+    res.reasons = safety.describe(r.stop_flags)
+    res.cycles = r.cycles
+    res.counters = {k: r.counters.get(k) for k in _COUNTERS if k in r.counters}
+    res.record = str(outcome.record_path)
+    try:
+        records, meta = runlog.read_run(outcome.record_path)
+    except runlog.RunLogError as exc:
+        res.problems.append(f"the run record does not read back: {exc}")
+        records, meta = None, {}
+    if records is not None:
+        res.rows = len(records)
+        res.samples_lost = r.cycles - len(records)
+        stops = np.flatnonzero(records["safety_flags"].astype(np.int64) & int(safety.STOP_REASONS))
+        res.stop_cycle = int(stops[0]) if stops.size else None
+        emu_ok = hooks.emu is None or (hooks.emu.loop_error is None and hooks.emu.stats.handler_errors == 0)
+        res.clean_exit = meta.get("end_reason") == r.end_reason and emu_ok and res.samples_lost == 0
+    # the fault's cycle: the injector's (relative to the loop), else the hook's
+    fc = hooks.fault_cycle
+    for f in res.faults:
+        if f.get("started_cycle") is not None and f["started_cycle"] >= 0:
+            fc = f["started_cycle"] if fc is None else min(fc, f["started_cycle"])
+    res.fault_cycle = fc
+    if res.stop_cycle is not None and fc is not None:
+        res.cycles_to_stop = res.stop_cycle - fc
+        if 0 <= fc < hooks.t_ns.shape[0] and res.stop_cycle < hooks.t_ns.shape[0]:
+            res.ms_to_stop = round((hooks.t_ns[res.stop_cycle] - hooks.t_ns[fc]) / 1e6, 3)
 
 
 def _judge(e: Expect, res: CaseResult) -> None:
