@@ -1,7 +1,8 @@
 """CPU cost of the master's cyclic exchange (SYNC, 3 TPDO1 collected and decoded, 3 torque
 RPDOs), against two baselines measured in the same run.
 
-- ours: drivers.cyclic.CyclicMaster (hand-packed, preallocated Messages, bus.recv polling).
+- ours: drivers.cyclic.CyclicMaster (the layout's precompiled structs, preallocated Messages,
+  bus.recv polling).
 - canopen: the same exchange through the canopen library's own PDO path (SyncProducer,
   Network.notify -> PdoMap, PdoVariable.raw, RPDO .raw= + transmit()), fed from the same
   bus.recv (no Notifier thread, so only decoding/encoding differs).
@@ -46,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus  # noqa: E402
 from drivers.cyclic import CyclicMaster  # noqa: E402
 from drivers.eds import load_od  # noqa: E402
-from drivers.pdo import Layout  # noqa: E402
+from drivers.layouts import PerDriveLayout, make_layout  # noqa: E402
 from drivers.units import Scaling  # noqa: E402
 
 NODES = (1, 2, 3)
@@ -91,7 +92,7 @@ def bench_ours_virtual(cycles: int, kind: str = "per_drive") -> dict:
     mbus = can.Bus(interface="virtual", channel=ch)
     pbus = can.Bus(interface="virtual", channel=ch)
     peer = MiniPeer(pbus)
-    layout = Layout(node_ids=NODES, kind=kind)
+    layout = make_layout(kind, node_ids=NODES)
     master = CyclicMaster(mbus, layout, [Scaling()] * 3, max_torque_nm=23.0, initial_statuswords=[SW_OE] * 3)
     master.enable()
     tau = np.array([1.0, -2.0, 3.0])
@@ -132,7 +133,7 @@ def bench_deadline_virtual(cycles: int, spin_ns: int) -> dict:
     pbus = can.Bus(interface="virtual", channel=ch)
     peer = MiniPeer(pbus)
     peer.msgs = [peer.msgs[0], peer.msgs[2]]  # node 2 is missing
-    master = CyclicMaster(mbus, Layout(node_ids=NODES), [Scaling()] * 3, spin_ns=spin_ns)
+    master = CyclicMaster(mbus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, spin_ns=spin_ns)
     over = []
     for k in range(cycles + 20):
         master.send_sync()
@@ -270,7 +271,7 @@ def bench_udp(cycles: int, raw: bool = False) -> dict:
         master = None
         if not raw:
             master = CyclicMaster(
-                bus, Layout(node_ids=NODES), [Scaling()] * 3, initial_statuswords=[SW_OE] * 3
+                bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, initial_statuswords=[SW_OE] * 3
             )
             master.enable()
         cpu, wall = [], []

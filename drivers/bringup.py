@@ -2,20 +2,17 @@
 
 `bring_up(bus, layout, scaling_expected, period_s, heartbeat_ms, ...)` attaches a
 `canopen.Network` to the bus (its Notifier thread runs only during bring-up and is stopped at
-the end, so that the cyclic path polls `bus.recv` alone), then for every drive of the layout:
+the end, so that the cyclic path polls `bus.recv` alone), then runs `DRIVE_STEPS` for every
+drive of the layout, in the order CiA 301 and CiA 402 want them:
 
-1. NMT enter pre-operational;
+1. NMT enter pre-operational (PDOs and communication objects may only change there);
 2. device type 0x1000 (refused unless profile 402) and identity 0x1018 (compared with the
    expected identity, if given); supported drive modes 0x6502 (must include mode 10);
 3. scaling: 0x608F encoder increments / motor revolutions and 0x6076 rated torque, compared
    with the expected `Scaling`;
-4. PDOs (CiA 301 order: invalidate the COB-ID, transmission type, mapping count 0, entries,
-   count, valid COB-ID; all read back):
-   TPDO1 pos+vel synchronous (type 1), TPDO2 statusword event-driven (255) + event timer;
-   per_drive: RPDO1 torque+controlword synchronous, RPDO2 disabled;
-   shared_torque: RPDO1 on the shared COB-ID mapping the drive's own INTEGER16 slot and the
-   dummy object 0x0003 for the others, RPDO2 controlword event-driven (255);
-   PDOs 3 and 4 disabled where the drive has them;
+4. PDO mapping: the layout's PDOs (`Layout.pdos`), each in the CiA 301 order (invalidate the
+   COB-ID, transmission type, mapping count 0, entries, count, valid COB-ID; all read back),
+   then the drive's other default PDOs disabled (`Layout.unused_pdos`);
 5. SYNC consumer 0x1005, communication cycle period 0x1006, counter overflow 0x1019 (written
    while 0x1006 is 0, as CiA 301 requires);
 6. heartbeat producer 0x1017, consumer 0x1016 of the master's heartbeat (if produced);
@@ -24,8 +21,9 @@ the end, so that the cyclic path polls `bus.recv` alone), then for every drive o
 then NMT start for all, confirmed by an OPERATIONAL heartbeat when heartbeats are on.
 
 Each failing step raises `BringUpError` naming the node, the step, the object and the SDO
-abort text. The layout's bus load is checked first (`drivers.busload.check_fits`): a layout
-that cannot fit is refused, above 80 % a `BusLoadWarning` is issued.
+abort text. The layout's COB-IDs and bus load are checked first (`Layout.check_ids`,
+`drivers.busload.check_fits`): a layout that cannot fit is refused, above 80 % a
+`BusLoadWarning` is issued.
 """
 
 from __future__ import annotations
@@ -34,19 +32,31 @@ import logging
 import math
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import can
 
 from drivers import busload
 from drivers import objects as obj
-from drivers.cyclic import check_layout_ids
+from drivers.driveinfo import DriveInfo, Identity
 from drivers.errors import BringUpError, CyclicConfigError, sdo_abort_text
-from drivers.pdo import SYNC_COUNTER_MAX, SYNC_COUNTER_MIN, Layout, describe_emcy
+from drivers.layouts import EVENT_TIMER, LAYOUT_NAMES, LAYOUTS, Layout, Pdo, make_layout
+from drivers.pdo import SYNC_COUNTER_MAX, SYNC_COUNTER_MIN, describe_emcy
 from drivers.units import Scaling
+
+__all__ = [
+    "DRIVE_STEPS",
+    "BusLoadWarning",
+    "DriveInfo",
+    "DrivesConfig",
+    "ExpectedIdentity",
+    "Identity",
+    "bring_up",
+    "bring_up_from_config",
+    "check_bus_load",
+]
 
 log = logging.getLogger(__name__)
 
@@ -58,20 +68,6 @@ MAX_HEARTBEAT_MS = 0xFFFF  # 0x1017 and the 0x1016 time field are UNSIGNED16 ms
 
 class BusLoadWarning(UserWarning):
     """The layout fits the cycle but with little margin (above drivers.busload.WARN_LOAD)."""
-
-
-@dataclass(frozen=True)
-class Identity:
-    vendor_id: int
-    product_code: int
-    revision: int
-    serial: int
-
-    def __str__(self) -> str:
-        return (
-            f"vendor 0x{self.vendor_id:08X}, product 0x{self.product_code:08X}, "
-            f"revision 0x{self.revision:08X}, serial {self.serial}"
-        )
 
 
 @dataclass(frozen=True)
@@ -93,32 +89,17 @@ class ExpectedIdentity:
         return out
 
 
-@dataclass(frozen=True)
-class DriveInfo:
-    node_id: int
-    device_type: int
-    identity: Identity
-    scaling: Scaling
-    rated_torque_mnm: int
-    max_torque_permille: int
-    supported_modes: int | None  # 0x6502, None when the drive lacks it
-    mode_display: int
-    statusword: int
-    nmt_state: str  # as last reported by a heartbeat ("unconfirmed" without heartbeats)
-    emcy: tuple[str, ...] = ()  # EMCY seen during bring-up, decoded
-
-    @property
-    def max_torque_nm(self) -> float:
-        return self.max_torque_permille * self.scaling.nm_per_permille
-
-
 @dataclass
 class DrivesConfig:
     """The `[drives]` table: the drives, the PDO layout and the communication parameters."""
 
     node_ids: tuple[int, ...] = field(default=(1, 2, 3), metadata={"range": (1, 127), "help": "node ids"})
-    layout: Literal["per_drive", "shared_torque"] = field(
-        default="per_drive", metadata={"help": "per_drive RPDO1s, or one shared torque RPDO"}
+    layout: str = field(
+        default="per_drive",
+        metadata={
+            "choices": LAYOUT_NAMES,
+            "help": "PDO layout: " + ", or ".join(f"{n} ({c.title})" for n, c in LAYOUTS.items()),
+        },
     )
     period_s: float = field(
         default=0.001, metadata={"range": (1e-4, 1.0), "help": "communication cycle period (SYNC) [s]"}
@@ -174,10 +155,12 @@ class DrivesConfig:
             if v and len(v) != len(self.node_ids):
                 raise CyclicConfigError(f"drives.{name}: {len(v)} values for {len(self.node_ids)} drives")
 
-    def to_layout(self) -> Layout:
-        return Layout(
+    def to_layout(self, name: str | None = None) -> Layout:
+        """The configured layout, or the layout `name` with the same options (`LayoutError`,
+        a ValueError, if it is refused)."""
+        return make_layout(
+            self.layout if name is None else name,
             node_ids=self.node_ids,
-            kind=self.layout,
             sync_counter=self.sync_counter,
             sync_overflow=self.sync_overflow,
             shared_cob_id=self.shared_cob_id,
@@ -204,29 +187,6 @@ class DrivesConfig:
 
     def master_heartbeat(self) -> tuple[int, float] | None:
         return None if self.master_node_id is None else (self.master_node_id, float(self.master_heartbeat_ms))
-
-
-def pdo_map_entry(index: int, subindex: int, bits: int) -> int:
-    """A PDO mapping entry (CiA 301 7.5.2.36): index << 16 | subindex << 8 | length in bits."""
-    return (index << 16) | (subindex << 8) | bits
-
-
-def rpdo1_entries(layout: Layout, node: int) -> list[int]:
-    if layout.kind == "per_drive":
-        return [pdo_map_entry(obj.TARGET_TORQUE, 0, 16), pdo_map_entry(obj.CONTROLWORD, 0, 16)]
-    own = layout.slot(node)
-    return [
-        pdo_map_entry(obj.TARGET_TORQUE if s == own else obj.DUMMY_INTEGER16, 0, 16)
-        for s in range(len(layout.node_ids))
-    ]
-
-
-TPDO1_ENTRIES = (
-    pdo_map_entry(obj.POSITION_ACTUAL_VALUE, 0, 32),
-    pdo_map_entry(obj.VELOCITY_ACTUAL_VALUE, 0, 32),
-)
-TPDO2_ENTRIES = (pdo_map_entry(obj.STATUSWORD, 0, 16),)
-RPDO2_ENTRIES = (pdo_map_entry(obj.CONTROLWORD, 0, 16),)
 
 
 class _Node:
@@ -322,25 +282,16 @@ class _Node:
             )
 
 
-def _configure_pdo(
-    n: _Node,
-    step: str,
-    comm: int,
-    mapping: int,
-    cob_id: int,
-    trans_type: int,
-    entries: Sequence[int],
-    *,
-    event_timer_ms: int | None = None,
-    is_tpdo: bool,
-) -> None:
+def _configure_pdo(n: _Node, pdo: Pdo, event_timer_ms: int) -> None:
+    step = f"{pdo.name} mapping"
+    comm, mapping, entries = pdo.comm_index, pdo.map_index, list(pdo.entries)
     # CiA 301: bits 0-29 of a valid PDO's COB-ID must not change; mapping only while invalid.
     current = n.read(step, comm, obj.PDO_COMM_COB_ID)
     if not current & obj.PDO_COB_ID_INVALID:
         n.write(step, comm, obj.PDO_COMM_COB_ID, current | obj.PDO_COB_ID_INVALID)
-    n.write(step, comm, obj.PDO_COMM_COB_ID, cob_id | obj.PDO_COB_ID_INVALID)
-    n.write_checked(step, comm, obj.PDO_COMM_TRANSMISSION_TYPE, trans_type)
-    if is_tpdo and event_timer_ms is not None:
+    n.write(step, comm, obj.PDO_COMM_COB_ID, pdo.cob_id | obj.PDO_COB_ID_INVALID)
+    n.write_checked(step, comm, obj.PDO_COMM_TRANSMISSION_TYPE, pdo.trans_type)
+    if pdo.tx and pdo.repeat == EVENT_TIMER:
         # Event-driven TPDO: no inhibit time (a statusword change must not be held back), and
         # the event timer so that a lost frame is repaired within event_timer_ms.
         n.write_checked(step, comm, obj.PDO_COMM_INHIBIT_TIME, 0)
@@ -350,14 +301,14 @@ def _configure_pdo(
         n.write(step, mapping, k, entry)
     n.write(step, mapping, 0, len(entries))
     got = [n.read(step, mapping, k) for k in range(1, len(entries) + 1)]
-    if n.read(step, mapping, 0) != len(entries) or got != list(entries):
+    if n.read(step, mapping, 0) != len(entries) or got != entries:
         raise BringUpError(
             step,
             f"mapping reads back {[hex(g) for g in got]}, expected {[hex(e) for e in entries]}",
             node_id=n.id,
             index=mapping,
         )
-    n.write_checked(step, comm, obj.PDO_COMM_COB_ID, cob_id)
+    n.write_checked(step, comm, obj.PDO_COMM_COB_ID, pdo.cob_id)
 
 
 def _disable_pdo(n: _Node, step: str, comm: int) -> None:
@@ -365,24 +316,6 @@ def _disable_pdo(n: _Node, step: str, comm: int) -> None:
     if current is None or current & obj.PDO_COB_ID_INVALID:
         return
     n.write(step, comm, obj.PDO_COMM_COB_ID, current | obj.PDO_COB_ID_INVALID, nbytes=4)
-
-
-def _scalings_per_drive(scaling_expected: Scaling | Sequence[Scaling], count: int) -> list[Scaling]:
-    if isinstance(scaling_expected, Scaling):
-        return [scaling_expected] * count
-    out = list(scaling_expected)
-    if len(out) != count:
-        raise BringUpError("configuration", f"{len(out)} expected scalings for {count} drives")
-    return out
-
-
-def _per_drive_float(value: float | Sequence[float] | None, count: int) -> list[float | None]:
-    if value is None or isinstance(value, int | float):
-        return [value] * count
-    out = list(value)
-    if len(out) != count:
-        raise BringUpError("configuration", f"{len(out)} max torques for {count} drives")
-    return out
 
 
 def check_bus_load(layout: Layout, bitrate: int, period_s: float) -> busload.BusLoad:
@@ -432,17 +365,27 @@ def bring_up(
     if not period_s > 0:
         raise BringUpError("configuration", f"period_s must be > 0, got {period_s}")
     try:
-        check_layout_ids(layout, master_heartbeat[0] if master_heartbeat else None)
+        layout.check_ids(master_heartbeat[0] if master_heartbeat else None)
     except CyclicConfigError as exc:
         raise BringUpError("layout", str(exc)) from exc
     try:
         check_bus_load(layout, bitrate, period_s)
     except busload.BusLoadError as exc:
         raise BringUpError("bus load", str(exc)) from exc
-    nodes = layout.node_ids
-    scalings = _scalings_per_drive(scaling_expected, len(nodes))
-    max_torques = _per_drive_float(max_torque_nm, len(nodes))
-    period_us = round(period_s * 1e6)
+    try:
+        scalings = layout.per_drive(scaling_expected, "expected scalings")
+        max_torques = layout.per_drive(max_torque_nm, "max torques")
+    except CyclicConfigError as exc:
+        raise BringUpError("configuration", str(exc)) from exc
+    plan = _Plan(
+        layout,
+        period_us=round(period_s * 1e6),
+        heartbeat_ms=heartbeat_ms,
+        tpdo2_event_timer_ms=tpdo2_event_timer_ms,
+        master_heartbeat=master_heartbeat,
+        expected_identity=expected_identity,
+        mode_timeout_s=mode_timeout_s,
+    )
 
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.05  # the Notifier's recv timeout: how long stopping it takes
@@ -453,46 +396,25 @@ def bring_up(
             "attach", f"cannot attach canopen to the bus: {type(exc).__name__}: {exc}"
         ) from exc
     try:
-        handles = []
-        for node_id in nodes:
+        drives = []
+        for node_id, scaling, max_nm in zip(layout.node_ids, scalings, max_torques, strict=True):
             od = load_od(node_id, eds_path)
             remote = canopen.RemoteNode(node_id, od)
             remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
             remote.sdo.MAX_RETRIES = max(1, sdo_attempts)
             network.add_node(remote)
-            handles.append(_Node(remote, od, sdo_timeout_s))
+            drives.append(_Drive(_Node(remote, od, sdo_timeout_s), scaling, max_nm))
 
-        infos_pre = []
-        for n, scaling, max_nm in zip(handles, scalings, max_torques, strict=True):
-            infos_pre.append(
-                _configure_drive(
-                    n,
-                    layout,
-                    scaling,
-                    max_nm,
-                    period_us=period_us,
-                    heartbeat_ms=heartbeat_ms,
-                    tpdo2_event_timer_ms=tpdo2_event_timer_ms,
-                    master_heartbeat=master_heartbeat,
-                    expected_identity=expected_identity,
-                    mode_timeout_s=mode_timeout_s,
-                )
-            )
+        for d in drives:
+            _configure_drive(d, plan)
 
         # NMT start, confirmed by the heartbeat when the drives produce one.
-        for n in handles:
-            _nmt(n, obj.NMT_START, "NMT start", network)
+        for d in drives:
+            _nmt(d.n, obj.NMT_START, "NMT start", network)
         if confirm_timeout_s is None:
             confirm_timeout_s = max(0.2, 3.0 * heartbeat_ms / 1000.0)
-        states = {}
-        for n in handles:
-            states[n.id] = _confirm_operational(n, heartbeat_ms, confirm_timeout_s)
-
-        infos = []
-        for n, pre in zip(handles, infos_pre, strict=True):
-            emcys = tuple(describe_emcy(e.code, e.register) for e in list(n.node.emcy.log))
-            infos.append(DriveInfo(**pre, nmt_state=states[n.id], emcy=emcys))
-        return infos
+        states = [_confirm_operational(d.n, heartbeat_ms, confirm_timeout_s) for d in drives]
+        return [d.info(state) for d, state in zip(drives, states, strict=True)]
     finally:
         _detach(network)
 
@@ -540,65 +462,104 @@ def _confirm_operational(n: _Node, heartbeat_ms: int, timeout_s: float) -> str:
             return last
 
 
-def _configure_drive(
-    n: _Node,
-    layout: Layout,
-    scaling_exp: Scaling,
-    max_torque_nm: float | None,
-    *,
-    period_us: int,
-    heartbeat_ms: int,
-    tpdo2_event_timer_ms: int,
-    master_heartbeat: tuple[int, float] | None,
-    expected_identity: ExpectedIdentity | None,
-    mode_timeout_s: float,
-) -> dict:
-    node = n.id
-    network = n.node.network
-    log.info("node %d: NMT pre-operational", node)
-    _nmt(n, obj.NMT_ENTER_PRE_OPERATIONAL, "NMT pre-operational", network)
+# ---------------------------------------------------------------------- one drive, step by step
+@dataclass(frozen=True)
+class _Plan:
+    """What bring-up asks of every drive."""
 
-    step = "device type"
-    device_type = n.read(step, obj.DEVICE_TYPE)
+    layout: Layout
+    period_us: int
+    heartbeat_ms: int
+    tpdo2_event_timer_ms: int
+    master_heartbeat: tuple[int, float] | None
+    expected_identity: ExpectedIdentity | None
+    mode_timeout_s: float
+
+
+@dataclass
+class _Drive:
+    """One drive during bring-up: its SDO access, what it must be, and what the steps found."""
+
+    n: _Node
+    scaling_expected: Scaling
+    max_torque_nm: float | None
+    device_type: int = 0
+    identity: Identity | None = None
+    supported_modes: int | None = None
+    scaling: Scaling | None = None
+    rated_torque_mnm: int = 0
+    mode_display: int = 0
+    max_torque_permille: int = 0
+    statusword: int = 0
+
+    def info(self, nmt_state: str) -> DriveInfo:
+        return DriveInfo(
+            node_id=self.n.id,
+            device_type=self.device_type,
+            identity=self.identity,
+            scaling=self.scaling,
+            rated_torque_mnm=self.rated_torque_mnm,
+            max_torque_permille=self.max_torque_permille,
+            supported_modes=self.supported_modes,
+            mode_display=self.mode_display,
+            statusword=self.statusword,
+            nmt_state=nmt_state,
+            emcy=tuple(describe_emcy(e.code, e.register) for e in list(self.n.node.emcy.log)),
+        )
+
+
+def _enter_pre_operational(d: _Drive, plan: _Plan, step: str) -> None:
+    _nmt(d.n, obj.NMT_ENTER_PRE_OPERATIONAL, step, d.n.node.network)
+
+
+def _check_device_type(d: _Drive, plan: _Plan, step: str) -> None:
+    device_type = d.n.read(step, obj.DEVICE_TYPE)
     if device_type & 0xFFFF != obj.DEVICE_PROFILE_402:
         raise BringUpError(
             step,
             f"device type 0x{device_type:08X} is device profile {device_type & 0xFFFF} "
             f"(0x{device_type & 0xFFFF:04X}), not a CiA 402 drive (profile 402 = 0x0192)",
-            node_id=node,
+            node_id=d.n.id,
             index=obj.DEVICE_TYPE,
             subindex=0,
         )
+    d.device_type = device_type
 
-    step = "identity"
+
+def _check_identity(d: _Drive, plan: _Plan, step: str) -> None:
+    n = d.n
     vendor = n.read(step, obj.IDENTITY, obj.IDENTITY_VENDOR_ID)
     rest = [
         n.read_optional(step, obj.IDENTITY, sub) or 0
         for sub in (obj.IDENTITY_PRODUCT_CODE, obj.IDENTITY_REVISION, obj.IDENTITY_SERIAL)
     ]
     ident = Identity(vendor, *rest)
-    if expected_identity is not None:
-        bad = expected_identity.mismatches(ident)
-        if bad:
-            raise BringUpError(
-                step,
-                "identity does not match the configuration: " + "; ".join(bad) + f" (drive: {ident})",
-                node_id=node,
-                index=obj.IDENTITY,
-            )
+    bad = plan.expected_identity.mismatches(ident) if plan.expected_identity is not None else []
+    if bad:
+        raise BringUpError(
+            step,
+            "identity does not match the configuration: " + "; ".join(bad) + f" (drive: {ident})",
+            node_id=n.id,
+            index=obj.IDENTITY,
+        )
+    d.identity = ident
 
-    step = "supported modes"
-    modes = n.read_optional(step, obj.SUPPORTED_DRIVE_MODES)
+
+def _check_supported_modes(d: _Drive, plan: _Plan, step: str) -> None:
+    modes = d.n.read_optional(step, obj.SUPPORTED_DRIVE_MODES)
     if modes is not None and not modes & obj.SUPPORTED_MODE_CST_BIT:
         raise BringUpError(
             step,
             f"0x6502 = 0x{modes:08X}: the drive does not support cyclic synchronous torque (bit 9)",
-            node_id=node,
+            node_id=d.n.id,
             index=obj.SUPPORTED_DRIVE_MODES,
             subindex=0,
         )
+    d.supported_modes = modes
 
-    step = "scaling"
+
+def _check_scaling(d: _Drive, plan: _Plan, step: str) -> None:
+    n, want = d.n, d.scaling_expected
     increments = n.read(step, obj.POSITION_ENCODER_RESOLUTION, 1)
     revolutions = n.read(step, obj.POSITION_ENCODER_RESOLUTION, 2)
     rated = n.read(step, obj.RATED_TORQUE)
@@ -607,102 +568,66 @@ def _configure_drive(
             step,
             f"encoder resolution {increments} increments per {revolutions} revolutions is not a whole "
             "number of increments per revolution",
-            node_id=node,
+            node_id=n.id,
             index=obj.POSITION_ENCODER_RESOLUTION,
         )
     counts_per_rev = increments // revolutions
     if rated <= 0:
-        raise BringUpError(step, "rated torque 0x6076 is 0", node_id=node, index=obj.RATED_TORQUE)
-    if counts_per_rev != scaling_exp.counts_per_rev or rated != scaling_exp.rated_torque_mnm:
+        raise BringUpError(step, "rated torque 0x6076 is 0", node_id=n.id, index=obj.RATED_TORQUE)
+    if counts_per_rev != want.counts_per_rev or rated != want.rated_torque_mnm:
         raise BringUpError(
             step,
             f"the drive reports {counts_per_rev} increments/rev (0x608F) and {rated} mN m rated "
-            f"torque (0x6076); the configuration expects {scaling_exp.counts_per_rev} and "
-            f"{scaling_exp.rated_torque_mnm}: fix the configuration or the drive",
-            node_id=node,
+            f"torque (0x6076); the configuration expects {want.counts_per_rev} and "
+            f"{want.rated_torque_mnm}: fix the configuration or the drive",
+            node_id=n.id,
             index=obj.POSITION_ENCODER_RESOLUTION
-            if counts_per_rev != scaling_exp.counts_per_rev
+            if counts_per_rev != want.counts_per_rev
             else obj.RATED_TORQUE,
         )
-    scaling = Scaling(
+    d.rated_torque_mnm = rated
+    d.scaling = Scaling(
         counts_per_rev=counts_per_rev,
         rated_torque_mnm=rated,
-        position_offset_counts=scaling_exp.position_offset_counts,
-        direction=scaling_exp.direction,
+        position_offset_counts=want.position_offset_counts,
+        direction=want.direction,
     )
 
-    log.info("node %d: PDO mapping (%s)", node, layout.kind)
-    step = "TPDO1 mapping"
-    _configure_pdo(
-        n,
-        step,
-        obj.TPDO_COMM_BASE,
-        obj.TPDO_MAP_BASE,
-        layout.tpdo1_cob_id(node),
-        obj.TRANS_SYNC_EVERY,
-        TPDO1_ENTRIES,
-        is_tpdo=True,
-    )
-    step = "TPDO2 mapping"
-    _configure_pdo(
-        n,
-        step,
-        obj.TPDO_COMM_BASE + 1,
-        obj.TPDO_MAP_BASE + 1,
-        layout.tpdo2_cob_id(node),
-        obj.TRANS_EVENT_PROFILE,
-        TPDO2_ENTRIES,
-        is_tpdo=True,
-        event_timer_ms=tpdo2_event_timer_ms,
-    )
-    step = "RPDO1 mapping"
-    _configure_pdo(
-        n,
-        step,
-        obj.RPDO_COMM_BASE,
-        obj.RPDO_MAP_BASE,
-        layout.torque_cob_id(node),
-        obj.TRANS_SYNC_EVERY,
-        rpdo1_entries(layout, node),
-        is_tpdo=False,
-    )
-    step = "RPDO2 mapping"
-    if layout.kind == "shared_torque":
-        _configure_pdo(
-            n,
-            step,
-            obj.RPDO_COMM_BASE + 1,
-            obj.RPDO_MAP_BASE + 1,
-            layout.rpdo2_cob_id(node),
-            obj.TRANS_EVENT_PROFILE,
-            RPDO2_ENTRIES,
-            is_tpdo=False,
-        )
-    else:
-        _disable_pdo(n, step, obj.RPDO_COMM_BASE + 1)
-    step = "unused PDOs"
-    for k in (2, 3):
-        _disable_pdo(n, step, obj.RPDO_COMM_BASE + k)
-        _disable_pdo(n, step, obj.TPDO_COMM_BASE + k)
 
-    step = "communication cycle"
+def _map_pdos(d: _Drive, plan: _Plan, step: str) -> None:
+    # Each PDO is its own step ("TPDO1 mapping", ...) in the errors: the object names which.
+    layout, node = plan.layout, d.n.id
+    log.info("node %d: PDO mapping (%s)", node, layout.name)
+    for pdo in layout.pdos(node):
+        _configure_pdo(d.n, pdo, plan.tpdo2_event_timer_ms)
+    for tx, number in layout.unused_pdos(node):
+        base = obj.TPDO_COMM_BASE if tx else obj.RPDO_COMM_BASE
+        _disable_pdo(d.n, "unused PDOs", base + number - 1)
+
+
+def _set_communication_cycle(d: _Drive, plan: _Plan, step: str) -> None:
+    n, layout = d.n, plan.layout
     n.write_checked(step, obj.COB_ID_SYNC, 0, obj.SYNC_COB_ID)  # consumer of 0x080, not producer
     n.write(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, 0)  # 0x1019 may only change while 0x1006 = 0
     n.write_checked(step, obj.SYNC_COUNTER_OVERFLOW, 0, layout.sync_overflow if layout.sync_counter else 0)
-    n.write_checked(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, period_us)
+    n.write_checked(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, plan.period_us)
 
-    step = "heartbeat"
-    n.write_checked(step, obj.PRODUCER_HEARTBEAT_TIME, 0, heartbeat_ms)
-    if master_heartbeat is not None:
-        master_id, master_ms = master_heartbeat
+
+def _set_heartbeat(d: _Drive, plan: _Plan, step: str) -> None:
+    n = d.n
+    n.write_checked(step, obj.PRODUCER_HEARTBEAT_TIME, 0, plan.heartbeat_ms)
+    if plan.master_heartbeat is not None:
+        master_id, master_ms = plan.master_heartbeat
         consumer_ms = min(MAX_HEARTBEAT_MS, math.ceil(3 * master_ms))
         n.write_checked(step, obj.CONSUMER_HEARTBEAT_TIME, 1, (master_id << 16) | consumer_ms)
     elif n.read_optional(step, obj.CONSUMER_HEARTBEAT_TIME, 1):
         n.write(step, obj.CONSUMER_HEARTBEAT_TIME, 1, 0)  # stale consumer of a master not there
 
-    step = "mode of operation"
+
+def _set_cyclic_synchronous_torque(d: _Drive, plan: _Plan, step: str) -> None:
+    n = d.n
     n.write(step, obj.MODES_OF_OPERATION, 0, obj.MODE_CYCLIC_SYNC_TORQUE)
-    end = time.monotonic() + mode_timeout_s
+    end = time.monotonic() + plan.mode_timeout_s
     while True:
         display = n.read(step, obj.MODES_OF_OPERATION_DISPLAY)
         if display == obj.MODE_CYCLIC_SYNC_TORQUE:
@@ -711,40 +636,59 @@ def _configure_drive(
             raise BringUpError(
                 step,
                 f"wrote {obj.MODE_CYCLIC_SYNC_TORQUE} (cyclic synchronous torque) to 0x6060 but 0x6061 "
-                f"still reports {display} after {mode_timeout_s:g} s",
-                node_id=node,
+                f"still reports {display} after {plan.mode_timeout_s:g} s",
+                node_id=n.id,
                 index=obj.MODES_OF_OPERATION_DISPLAY,
                 subindex=0,
             )
         time.sleep(0.005)
+    d.mode_display = display
 
-    step = "max torque"
-    if max_torque_nm is not None:
-        permille = round(max_torque_nm / scaling.nm_per_permille)
+
+def _set_max_torque(d: _Drive, plan: _Plan, step: str) -> None:
+    n = d.n
+    if d.max_torque_nm is not None:
+        permille = round(d.max_torque_nm / d.scaling.nm_per_permille)
         if not 1 <= permille <= 0xFFFF:
             raise BringUpError(
                 step,
-                f"max torque {max_torque_nm:g} N m is {permille} per mille of {rated} mN m: "
-                "outside 0x6072's 1..65535",
-                node_id=node,
+                f"max torque {d.max_torque_nm:g} N m is {permille} per mille of {d.rated_torque_mnm} "
+                "mN m: outside 0x6072's 1..65535",
+                node_id=n.id,
                 index=obj.MAX_TORQUE,
             )
         n.write_checked(step, obj.MAX_TORQUE, 0, permille)
-    max_permille = n.read(step, obj.MAX_TORQUE)
+    d.max_torque_permille = n.read(step, obj.MAX_TORQUE)
 
-    statusword = n.read("statusword", obj.STATUSWORD)
-    log.info("node %d: configured (%s)", node, ident)
-    return {
-        "node_id": node,
-        "device_type": device_type,
-        "identity": ident,
-        "scaling": scaling,
-        "rated_torque_mnm": rated,
-        "max_torque_permille": max_permille,
-        "supported_modes": modes,
-        "mode_display": display,
-        "statusword": statusword,
-    }
+
+def _read_statusword(d: _Drive, plan: _Plan, step: str) -> None:
+    d.statusword = d.n.read(step, obj.STATUSWORD)
+
+
+# One drive's bring-up as CiA 301 / CiA 402 order it: configure only in pre-operational;
+# identify the device before writing to it; check its units before mapping PDOs in them; the
+# SYNC counter overflow before the cycle period; the mode last, before the cyclic master
+# enables the drive (`CyclicMaster.enable`). Each step's name is the `BringUpError.step`.
+DRIVE_STEPS: tuple[tuple[str, Callable[[_Drive, _Plan, str], None]], ...] = (
+    ("NMT pre-operational", _enter_pre_operational),
+    ("device type", _check_device_type),
+    ("identity", _check_identity),
+    ("supported modes", _check_supported_modes),
+    ("scaling", _check_scaling),
+    ("PDO mapping", _map_pdos),
+    ("communication cycle", _set_communication_cycle),
+    ("heartbeat", _set_heartbeat),
+    ("mode of operation", _set_cyclic_synchronous_torque),
+    ("max torque", _set_max_torque),
+    ("statusword", _read_statusword),
+)
+
+
+def _configure_drive(d: _Drive, plan: _Plan) -> None:
+    for step, run in DRIVE_STEPS:
+        log.debug("node %d: %s", d.n.id, step)
+        run(d, plan, step)
+    log.info("node %d: configured (%s)", d.n.id, d.identity)
 
 
 def bring_up_from_config(bus: can.BusABC, cfg: DrivesConfig, bitrate: int) -> list[DriveInfo]:

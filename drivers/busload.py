@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers.pdo import Frame, Layout
+from drivers.layouts.base import Frame, Layout
 
 WARN_LOAD = 0.80
 

@@ -7,20 +7,23 @@ One cycle, driven by the caller (the control loop owns time and deadlines):
     tau = controller(fb.q_rad, fb.qd_rad_s, ...)
     master.send_torques(tau)            # RPDO(s), applied by the drives at SYNC k+1
 
-Hand-packed with precompiled structs into preallocated python-can Messages (python-can's send
-copies or serialises the frame before returning, on every interface, so reusing them is safe);
-no python-can Notifier and no callbacks: `collect` polls `bus.recv(timeout)` and never blocks
-past its deadline. Everything that is not a TPDO1 of this cycle (statusword TPDO2, EMCY,
-heartbeats, error frames, stray SDO, unknown ids) is dispatched to the `Supervisor`
-(drivers.supervision) and counted; bad frames are counted and dropped, never raised.
+What the PDOs carry is the layout's (`drivers.layouts`): its command writer packs the RPDOs,
+its `feedback_struct` / `status_struct` decode the TPDOs, with precompiled structs and
+preallocated python-can Messages (python-can's send copies or serialises the frame before
+returning, on every interface, so reusing them is safe); the master never asks which layout
+it runs. No python-can Notifier and no callbacks: `collect` polls `bus.recv(timeout)` and
+never blocks past its deadline. Everything that is not a TPDO1 of this cycle (statusword
+TPDO2, EMCY, heartbeats, error frames, stray SDO, unknown ids) is dispatched to the
+`Supervisor` (drivers.supervision) and counted; bad frames are counted and dropped, never
+raised.
 
 Counting rules (per drive):
 - missing: no TPDO1 of the cycle before the deadline;
 - late: a TPDO1 found in the queue at the start of the next cycle, for a drive that was
   missing (it arrived after the deadline). Its values update the held sample (not fresh);
 - duplicate: a second TPDO1 of one drive in one cycle (the newest values are kept);
-- malformed: a frame of a known id with the wrong length (TPDO1 8, TPDO2 2, EMCY 8,
-  heartbeat 1 byte), or a remote frame on a TPDO id;
+- malformed: a frame of a known id with the wrong length (the layout's TPDO1 and TPDO2 sizes,
+  EMCY 8, heartbeat 1 byte), or a remote frame on a TPDO id;
 - unexpected: any other id, extended ids, a SYNC or NMT from another producer.
 
 The CiA 402 state machine is walked by one `DriveStateWalker` per drive: one transition per
@@ -30,24 +33,21 @@ cycle at most, from the tables of drivers.cia402, with a timeout in cycles and f
 from __future__ import annotations
 
 import enum
-import struct
 import time
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import can
 import numpy as np
 
-from drivers import cia402, pdo
+from drivers import cia402
 from drivers import objects as obj
-from drivers.bus import TxMessage
+from drivers.bus import TxMessage, interface_name
 from drivers.cia402 import State
+from drivers.driveinfo import DriveInfo
 from drivers.errors import CyclicConfigError
-from drivers.supervision import EventKind, Supervisor
+from drivers.layouts import Layout
+from drivers.supervision import EventKind, Supervisor, socketcan_coded
 from drivers.units import INT16_MAX, Scaling
-
-if TYPE_CHECKING:
-    from drivers.bringup import DriveInfo
 
 # Kinds of frame by 11-bit identifier (a table lookup per received frame).
 _K_UNKNOWN, _K_TPDO1, _K_TPDO2, _K_EMCY, _K_HEARTBEAT, _K_SDO, _K_SYNC, _K_NMT, _K_OWN_RPDO = range(9)
@@ -284,43 +284,63 @@ class Counters:
         return {k: (list(v) if isinstance(v, list) else v) for k, v in vars(self).items()}
 
 
-def check_layout_ids(layout: pdo.Layout, master_node_id: int | None = None) -> None:
-    """Refuse a layout whose COB-IDs collide (e.g. a shared torque COB-ID equal to a TPDO of
-    one of the drives): CyclicConfigError naming both uses."""
-    uses: dict[int, list[str]] = {}
+def _identifier_tables(layout: Layout) -> tuple[list[int], list[int]]:
+    """Kind and slot of every 11-bit identifier: the slot is the drive's index for its TPDOs,
+    the node id for EMCY, heartbeat and SDO (of any node: a stranger's frames are counted)."""
+    kind = [_K_UNKNOWN] * 0x800
+    slot = [_FOREIGN] * 0x800
+    for node in range(obj.NODE_ID_MIN, obj.NODE_ID_MAX + 1):
+        for base, k in (
+            (obj.EMCY_BASE, _K_EMCY),
+            (obj.HEARTBEAT_BASE, _K_HEARTBEAT),
+            (obj.SDO_TX_BASE, _K_SDO),
+        ):
+            kind[base + node] = k
+            slot[base + node] = node
+    kind[obj.SYNC_COB_ID] = _K_SYNC
+    kind[obj.NMT_COB_ID] = _K_NMT
+    for i, node in enumerate(layout.node_ids):
+        for cob, k in (
+            (layout.feedback_pdo(node).cob_id, _K_TPDO1),
+            (layout.status_pdo(node).cob_id, _K_TPDO2),
+        ):
+            kind[cob] = k
+            slot[cob] = i
+    for cob in layout.command_cob_ids():
+        kind[cob] = _K_OWN_RPDO
+    return kind, slot
 
-    def add(cob: int, what: str) -> None:
-        uses.setdefault(cob, []).append(what)
 
-    add(obj.NMT_COB_ID, "NMT")
-    add(obj.SYNC_COB_ID, "SYNC")
-    nodes = list(layout.node_ids) + ([master_node_id] if master_node_id is not None else [])
-    for node in nodes:
-        add(obj.EMCY_BASE + node, f"EMCY node {node}")
-        add(obj.SDO_TX_BASE + node, f"SDO tx node {node}")
-        add(obj.SDO_RX_BASE + node, f"SDO rx node {node}")
-        add(obj.HEARTBEAT_BASE + node, f"heartbeat node {node}")
-    for node in layout.node_ids:
-        add(layout.tpdo1_cob_id(node), f"TPDO1 node {node}")
-        add(layout.tpdo2_cob_id(node), f"TPDO2 node {node}")
-        if layout.kind == "shared_torque":
-            add(layout.rpdo2_cob_id(node), f"RPDO2 node {node}")
+def _torque_limits(
+    layout: Layout, scalings: Sequence[Scaling], max_torque_nm: float | Sequence[float] | None
+) -> list[int]:
+    """Per drive: the largest |torque| put on the wire, per mille (INTEGER16 at most)."""
+    limits = []
+    for s, m in zip(scalings, layout.per_drive(max_torque_nm, "max_torque_nm"), strict=True):
+        if m is None:
+            limits.append(INT16_MAX)
         else:
-            add(layout.rpdo1_cob_id(node), f"RPDO1 node {node}")
-    if layout.kind == "shared_torque":
-        add(layout.shared_cob_id, "shared torque RPDO")
-    clashes = [f"0x{cob:03X}: {' and '.join(w)}" for cob, w in sorted(uses.items()) if len(w) > 1]
-    if clashes:
-        raise CyclicConfigError("COB-IDs used twice: " + "; ".join(clashes))
+            if not m > 0:
+                raise CyclicConfigError(f"max_torque_nm must be > 0, got {m}")
+            limits.append(min(INT16_MAX, int(m / s.nm_per_permille)))
+    return limits
 
 
-def _per_drive(value: float | Sequence[float] | None, n: int, name: str) -> list[float | None]:
-    if value is None or isinstance(value, int | float):
-        return [value] * n
-    vals = list(value)
-    if len(vals) != n:
-        raise CyclicConfigError(f"{name}: {len(vals)} values for {n} drives")
-    return vals
+def _heartbeat_frame(
+    layout: Layout, master_heartbeat: tuple[int, float] | None
+) -> tuple[TxMessage | None, int]:
+    """The master's own heartbeat frame (NMT operational) and its period in ns, or (None, 0)."""
+    if master_heartbeat is None:
+        return None, 0
+    node, period_ms = master_heartbeat
+    if not obj.NODE_ID_MIN <= node <= obj.NODE_ID_MAX or node in layout.node_ids:
+        raise CyclicConfigError(f"master heartbeat node id {node} is invalid or used by a drive")
+    if not period_ms > 0:
+        raise CyclicConfigError(f"master heartbeat period must be > 0 ms, got {period_ms}")
+    msg = TxMessage(
+        arbitration_id=obj.HEARTBEAT_BASE + node, is_extended_id=False, data=bytearray([obj.HB_OPERATIONAL])
+    )
+    return msg, int(period_ms * 1e6)
 
 
 class CyclicMaster:
@@ -334,7 +354,9 @@ class CyclicMaster:
     consume it via 0x1016 if bring-up configured them to). `spin_ns`: how long before the
     deadline `collect` stops blocking and polls (see `collect`). `send_timeout_s` is passed
     to every `bus.send` (0: never wait for room in the transmit queue; a full queue is a
-    counted send error and an event, not a stall of the loop).
+    counted send error and an event, not a stall of the loop). `interface`: the python-can
+    interface the bus was opened with (`BusConfig.interface`), which decides how error frames
+    are decoded; None: found from the bus (`drivers.bus.interface_name`).
 
     The bus must have no other reader (no python-can Notifier) while the master runs.
     """
@@ -342,7 +364,7 @@ class CyclicMaster:
     def __init__(
         self,
         bus: can.BusABC,
-        layout: pdo.Layout,
+        layout: Layout,
         scalings: Sequence[Scaling],
         *,
         max_torque_nm: float | Sequence[float] | None = None,
@@ -358,9 +380,10 @@ class CyclicMaster:
         event_capacity: int = 256,
         spin_ns: int = 200_000,
         send_timeout_s: float = 0.0,
+        interface: str | None = None,
     ) -> None:
         n = len(layout.node_ids)
-        check_layout_ids(layout, master_heartbeat[0] if master_heartbeat else None)
+        layout.check_ids(master_heartbeat[0] if master_heartbeat else None)
         if len(scalings) != n:
             raise CyclicConfigError(f"{len(scalings)} scalings for {n} drives {layout.node_ids}")
         if controlword_refresh_cycles < 0:
@@ -370,6 +393,8 @@ class CyclicMaster:
         self.node_ids = layout.node_ids
         self.n = n
         self.scalings = tuple(scalings)
+        self.interface = interface if interface is not None else interface_name(bus)
+        self._socketcan = socketcan_coded(self.interface)
         self.supervisor = supervisor or Supervisor(layout.node_ids, heartbeat_timeout_ms, event_capacity)
         self.fb = Feedback(n)
         self.counters = Counters(n)
@@ -378,114 +403,69 @@ class CyclicMaster:
             for node in layout.node_ids
         ]
         self.controlwords = [w.controlword for w in self.walkers]
-        self._socketcan = "socketcan" in type(bus).__name__.lower()
         self._max_drain = max_drain
         self._spin_ns = max(0, int(spin_ns))
         # 0: never wait for room in the transmit queue; a full queue is a counted send error.
         self._send_timeout = send_timeout_s
         self._bus_state_poll = max(1, bus_state_poll_cycles)
         self._last_bus_state = None
-        self._refresh = controlword_refresh_cycles
 
         # Per drive factors: a multiply each, no call (see drivers.units).
         self._q_k = [s.direction * s.rad_per_count for s in scalings]
         self._q_off = [s.position_offset_counts for s in scalings]
         self._tau_k = [s.direction / s.nm_per_permille for s in scalings]
-        limits = []
-        for s, m in zip(scalings, _per_drive(max_torque_nm, n, "max_torque_nm"), strict=True):
-            if m is None:
-                limits.append(INT16_MAX)
-            else:
-                if not m > 0:
-                    raise CyclicConfigError(f"max_torque_nm must be > 0, got {m}")
-                limits.append(min(INT16_MAX, int(m / s.nm_per_permille)))
-        self.limit_permille = limits
+        self.limit_permille = _torque_limits(layout, scalings, max_torque_nm)
 
-        # Receive state of the current cycle.
+        self._init_receive(layout.per_drive(initial_statuswords, "initial_statuswords"))
+        self._init_transmit(controlword_refresh_cycles, master_heartbeat)
+        self.supervisor.arm(time.monotonic_ns())
+
+    def _init_receive(self, initial_statuswords: list[int | None]) -> None:
+        """The receive state of a cycle, the identifier table and the layout's decoders."""
+        n = self.n
         self._pos = [0] * n
         self._vel = [0] * n
         self._got = [False] * n
         self._pending = 0
         self._in_cycle = False
+        self._kind, self._slot = _identifier_tables(self.layout)
+        self._unpack_feedback = self.layout.feedback_struct.unpack_from
+        self._feedback_size = self.layout.feedback_struct.size
+        self._unpack_status = self.layout.status_struct.unpack_from
+        self._status_size = self.layout.status_struct.size
         self._sw: list[int | None] = [None] * n
-        if initial_statuswords is not None:
-            if len(initial_statuswords) != n:
-                raise CyclicConfigError(f"{len(initial_statuswords)} initial statuswords for {n} drives")
-            for i, sw in enumerate(initial_statuswords):
-                if sw is not None:
-                    self._set_statusword(i, int(sw), 0)
+        for i, sw in enumerate(initial_statuswords):
+            if sw is not None:
+                self._set_statusword(i, int(sw), 0)
 
-        # Identifier table.
-        self._kind = [_K_UNKNOWN] * 0x800
-        self._slot = [_FOREIGN] * 0x800
-        for node in range(obj.NODE_ID_MIN, obj.NODE_ID_MAX + 1):
-            self._kind[obj.EMCY_BASE + node] = _K_EMCY
-            self._kind[obj.HEARTBEAT_BASE + node] = _K_HEARTBEAT
-            self._kind[obj.SDO_TX_BASE + node] = _K_SDO
-            self._slot[obj.EMCY_BASE + node] = node  # node id for those kinds
-            self._slot[obj.HEARTBEAT_BASE + node] = node
-            self._slot[obj.SDO_TX_BASE + node] = node
-        self._kind[obj.SYNC_COB_ID] = _K_SYNC
-        self._kind[obj.NMT_COB_ID] = _K_NMT
-        for i, node in enumerate(layout.node_ids):
-            self._kind[layout.tpdo1_cob_id(node)] = _K_TPDO1
-            self._slot[layout.tpdo1_cob_id(node)] = i
-            self._kind[layout.tpdo2_cob_id(node)] = _K_TPDO2
-            self._slot[layout.tpdo2_cob_id(node)] = i
-            self._kind[layout.torque_cob_id(node)] = _K_OWN_RPDO
-            if layout.kind == "shared_torque":
-                self._kind[layout.rpdo2_cob_id(node)] = _K_OWN_RPDO
-
-        # Preallocated frames.
+    def _init_transmit(
+        self, controlword_refresh_cycles: int, master_heartbeat: tuple[int, float] | None
+    ) -> None:
+        """The preallocated frames: SYNC, the layout's command writer, the master heartbeat."""
         self._sync_counter = 0
         self._sync_msg = TxMessage(
             arbitration_id=obj.SYNC_COB_ID,
             is_extended_id=False,
-            data=bytearray(1 if layout.sync_counter else 0),
+            data=bytearray(1 if self.layout.sync_counter else 0),
         )
-        self._shared = layout.kind == "shared_torque"
-        if self._shared:
-            self._torques_struct = struct.Struct("<" + "h" * n)
-            self._torque_msgs = [
-                TxMessage(arbitration_id=layout.shared_cob_id, is_extended_id=False, data=bytearray(2 * n))
-            ]
-            self._cw_msgs = [
-                TxMessage(arbitration_id=layout.rpdo2_cob_id(node), is_extended_id=False, data=bytearray(2))
-                for node in layout.node_ids
-            ]
-        else:
-            self._torque_msgs = [
-                TxMessage(arbitration_id=layout.rpdo1_cob_id(node), is_extended_id=False, data=bytearray(4))
-                for node in layout.node_ids
-            ]
-            self._cw_msgs = []
-        self._tvals = [0] * n
-        self._sent_cw: list[int | None] = [None] * n
-        self._cw_age = [0] * n
+        writer = self.layout.command_writer(self._send, controlword_refresh_cycles=controlword_refresh_cycles)
+        self._write_commands = writer.write
+        self._tvals = [0] * self.n
         self._send_failures = 0
         self._nan_cycle = -2
         self._recv_error_cycle = -1
-
-        self._hb_msg = None
-        self._hb_period_ns = 0
+        self._hb_msg, self._hb_period_ns = _heartbeat_frame(self.layout, master_heartbeat)
         self._hb_last_ns = 0
-        if master_heartbeat is not None:
-            node, period_ms = master_heartbeat
-            if not obj.NODE_ID_MIN <= node <= obj.NODE_ID_MAX or node in layout.node_ids:
-                raise CyclicConfigError(f"master heartbeat node id {node} is invalid or used by a drive")
-            if not period_ms > 0:
-                raise CyclicConfigError(f"master heartbeat period must be > 0 ms, got {period_ms}")
-            self._hb_msg = TxMessage(
-                arbitration_id=obj.HEARTBEAT_BASE + node,
-                is_extended_id=False,
-                data=bytearray([obj.HB_OPERATIONAL]),
-            )
-            self._hb_period_ns = int(period_ms * 1e6)
-        self.supervisor.arm(time.monotonic_ns())
+
+    @property
+    def socketcan_error_frames(self) -> bool:
+        """Whether error frames are decoded with SocketCAN's coding (linux/can/error.h): from
+        the bus's python-can interface (`interface`, see `drivers.supervision.socketcan_coded`)."""
+        return self._socketcan
 
     @classmethod
     def from_bring_up(
-        cls, bus: can.BusABC, layout: pdo.Layout, infos: Sequence[DriveInfo], **kwargs
+        cls, bus: can.BusABC, layout: Layout, infos: Sequence[DriveInfo], **kwargs
     ) -> CyclicMaster:
         """A master for the drives `bring_up` returned: their scalings, 0x6072 limits and the
         statusword read at start-up."""
@@ -611,9 +591,10 @@ class CyclicMaster:
         Each is rounded to per mille of the rated torque, clipped to the drive's limit and to
         INTEGER16; a drive that does not report Operation enabled gets 0; NaN becomes 0 (with
         an event). `controlwords` None: the walkers step and give them (`self.controlwords`).
-        per_drive: one RPDO1 (torque + controlword) per drive. shared_torque: one frame with
-        all torques, and each controlword on RPDO2 only when it changes (and every
-        `controlword_refresh_cycles`, so a lost or reset receiver gets it again; 0 = never)."""
+        The layout's command writer (`Layout.command_writer`) packs and sends them: per_drive one
+        RPDO1 (torque + controlword) per drive; shared_torque one frame with all torques, and
+        each controlword on RPDO2 only when it changes (and every `controlword_refresh_cycles`,
+        so a lost or reset receiver gets it again; 0 = never)."""
         n = self.n
         if controlwords is None:
             self._step_walkers()
@@ -649,26 +630,7 @@ class CyclicMaster:
                 tvals[i] = -lim
             else:
                 tvals[i] = round(x)
-        if self._shared:
-            msg = self._torque_msgs[0]
-            self._torques_struct.pack_into(msg.data, 0, *tvals)
-            self._send(msg)
-            sent, age, refresh = self._sent_cw, self._cw_age, self._refresh
-            for i in range(n):
-                cw = cws[i] & 0xFFFF
-                age[i] += 1
-                if cw != sent[i] or (refresh and age[i] >= refresh):
-                    m = self._cw_msgs[i]
-                    pdo.UINT16.pack_into(m.data, 0, cw)
-                    if self._send(m):
-                        sent[i] = cw
-                        age[i] = 0
-        else:
-            pack = pdo.TORQUE_CONTROLWORD.pack_into
-            for i in range(n):
-                m = self._torque_msgs[i]
-                pack(m.data, 0, tvals[i], cws[i] & 0xFFFF)
-                self._send(m)
+        self._write_commands(tvals, cws)
         if self._hb_msg is not None:
             now = time.monotonic_ns()
             if now - self._hb_last_ns >= self._hb_period_ns:
@@ -708,9 +670,9 @@ class CyclicMaster:
         return self.fb.enabled_mask == (1 << self.n) - 1
 
     def _step_walkers(self) -> None:
-        requests = self.supervisor.take_fault_reset_requests()
-        if requests:
-            for node in requests:
+        sup = self.supervisor
+        if sup.fault_reset_pending:
+            for node in sup.take_fault_reset_requests():
                 self.walkers[self.node_ids.index(node)].request(State.OPERATION_ENABLED)
         sws = self._sw
         cws = self.controlwords
@@ -719,7 +681,7 @@ class CyclicMaster:
             if w.event is not None:
                 kind, text = w.event
                 w.event = None
-                self.supervisor.emit(kind, text, w.node_id, self.fb.t_sync_ns)
+                sup.emit(kind, text, w.node_id, self.fb.t_sync_ns)
 
     # ------------------------------------------------------------------ receive
     def _drain(self, now: int) -> None:
@@ -749,10 +711,10 @@ class CyclicMaster:
         if kind == _K_TPDO1:
             i = self._slot[aid]
             data = msg.data
-            if msg.is_remote_frame or len(data) != 8:
+            if msg.is_remote_frame or len(data) != self._feedback_size:
                 c.malformed[i] += 1
                 return
-            p, v = pdo.POS_VEL.unpack_from(data)
+            p, v = self._unpack_feedback(data)
             if not self._in_cycle:
                 # Queued since the last collect: a drive missing then is late, one already in
                 # has sent twice in that cycle.
@@ -774,11 +736,11 @@ class CyclicMaster:
         if kind == _K_TPDO2:
             i = self._slot[aid]
             data = msg.data
-            if msg.is_remote_frame or len(data) != 2:
+            if msg.is_remote_frame or len(data) != self._status_size:
                 c.malformed[i] += 1
                 return
             c.statuswords[i] += 1
-            self._set_statusword(i, data[0] | data[1] << 8, now)
+            self._set_statusword(i, self._unpack_status(data)[0], now)
             return
         self._dispatch_other(msg, kind, aid, now)
 

@@ -67,3 +67,9 @@ class BringUpError(DriverError):
 
 class CyclicConfigError(DriverError, ValueError):
     """Arguments of the cyclic master that do not agree (scalings vs layout, limits...)."""
+
+
+class LayoutError(CyclicConfigError):
+    """A PDO layout that is refused: node ids, COB-IDs used twice, an unknown layout name.
+
+    A CyclicConfigError, because the cyclic master and bring-up refuse the same layouts."""

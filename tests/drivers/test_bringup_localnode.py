@@ -28,7 +28,7 @@ from drivers.cia402 import State
 from drivers.cyclic import CyclicMaster, WalkMode
 from drivers.eds import load_od
 from drivers.errors import BringUpError
-from drivers.pdo import Layout
+from drivers.layouts import PerDriveLayout, SharedTorqueLayout, make_layout
 from drivers.supervision import EventKind
 from drivers.units import Scaling
 
@@ -255,7 +255,7 @@ def _walk(master, max_cycles=100):
 
 
 def test_bring_up_reads_identity_writes_the_mapping_and_starts(rig):
-    infos = _bring_up(rig, Layout(node_ids=NODES))
+    infos = _bring_up(rig, PerDriveLayout(node_ids=NODES))
     assert [i.node_id for i in infos] == list(NODES)
     for info in infos:
         assert info.device_type == 0x0002_0192
@@ -289,7 +289,7 @@ def test_bring_up_reads_identity_writes_the_mapping_and_starts(rig):
 
 
 def test_shared_layout_maps_own_slot_and_dummies(rig):
-    layout = Layout(node_ids=NODES, kind="shared_torque")
+    layout = SharedTorqueLayout(node_ids=NODES)
     _bring_up(rig, layout)
     for n, s in rig.slaves.items():
         assert s.u32(0x1400, 1) == 0x200 and s.raw(0x1400, 2) == b"\x01"
@@ -303,7 +303,7 @@ def test_shared_layout_maps_own_slot_and_dummies(rig):
 
 @pytest.mark.parametrize("kind", ["per_drive", "shared_torque"])
 def test_walk_to_operation_enabled_and_exchange_pdos(rig, kind):
-    layout = Layout(node_ids=NODES, kind=kind)
+    layout = make_layout(kind, node_ids=NODES)
     infos = _bring_up(rig, layout)
     master = CyclicMaster.from_bring_up(rig.master_bus, layout, infos)
     cycles = _walk(master)
@@ -341,7 +341,7 @@ def test_walk_to_operation_enabled_and_exchange_pdos(rig, kind):
 
 
 def test_fault_is_reported_and_reset_on_request(rig):
-    layout = Layout(node_ids=NODES)
+    layout = PerDriveLayout(node_ids=NODES)
     infos = _bring_up(rig, layout)
     master = CyclicMaster.from_bring_up(rig.master_bus, layout, infos)
     _walk(master)
@@ -364,7 +364,7 @@ def test_fault_is_reported_and_reset_on_request(rig):
 
 
 def test_walk_times_out_naming_the_state(rig):
-    layout = Layout(node_ids=NODES)
+    layout = PerDriveLayout(node_ids=NODES)
     infos = _bring_up(rig, layout)
     rig.slaves[3].ignore_switch_on = True
     master = CyclicMaster.from_bring_up(rig.master_bus, layout, infos, state_timeout_cycles=20)
@@ -380,7 +380,7 @@ def test_walk_times_out_naming_the_state(rig):
 
 
 def test_quick_stop_and_disable(rig):
-    layout = Layout(node_ids=NODES)
+    layout = PerDriveLayout(node_ids=NODES)
     infos = _bring_up(rig, layout)
     master = CyclicMaster.from_bring_up(rig.master_bus, layout, infos)
     _walk(master)
@@ -397,7 +397,7 @@ def test_quick_stop_and_disable(rig):
 
 
 def test_heartbeat_loss_and_master_heartbeat(rig):
-    layout = Layout(node_ids=NODES)
+    layout = PerDriveLayout(node_ids=NODES)
     infos = _bring_up(rig, layout, heartbeat_ms=20, master_heartbeat=(100, 10.0))
     for s in rig.slaves.values():  # consumer: node 100, 3 x 10 ms
         assert s.u32(0x1016, 1) == (100 << 16) | 30
@@ -427,7 +427,7 @@ def test_heartbeat_loss_and_master_heartbeat(rig):
 def test_wrong_device_type_is_refused(rig):
     rig.slaves[2]._store(o.DEVICE_TYPE, 0, (0x0000_0191).to_bytes(4, "little"))  # CiA 401 I/O
     with pytest.raises(BringUpError) as ei:
-        _bring_up(rig, Layout(node_ids=NODES))
+        _bring_up(rig, PerDriveLayout(node_ids=NODES))
     e = ei.value
     assert (e.node_id, e.step, e.index) == (2, "device type", 0x1000)
     assert "not a CiA 402 drive" in str(e) and "0x00000191" in str(e) and "node 2" in str(e)
@@ -435,18 +435,20 @@ def test_wrong_device_type_is_refused(rig):
 
 def test_identity_mismatch_is_refused(rig):
     with pytest.raises(BringUpError) as ei:
-        _bring_up(rig, Layout(node_ids=NODES), expected_identity=ExpectedIdentity(vendor_id=0x12345678))
+        _bring_up(
+            rig, PerDriveLayout(node_ids=NODES), expected_identity=ExpectedIdentity(vendor_id=0x12345678)
+        )
     e = ei.value
     assert (e.node_id, e.step, e.index) == (1, "identity", 0x1018)
     assert "vendor_id (0x1018:01) is 0x00D17A00, expected 0x12345678" in str(e)
     # a matching identity passes
-    _bring_up(rig, Layout(node_ids=NODES), expected_identity=ExpectedIdentity(0x00D17A00, 0x402))
+    _bring_up(rig, PerDriveLayout(node_ids=NODES), expected_identity=ExpectedIdentity(0x00D17A00, 0x402))
 
 
 def test_absent_node_is_an_sdo_timeout_naming_it(rig):
     t0 = time.monotonic()
     with pytest.raises(BringUpError) as ei:
-        _bring_up(rig, Layout(node_ids=(1, 2, 4)), sdo_timeout_s=0.1)
+        _bring_up(rig, PerDriveLayout(node_ids=(1, 2, 4)), sdo_timeout_s=0.1)
     e = ei.value
     assert (e.node_id, e.step, e.index, e.subindex) == (4, "device type", 0x1000, 0)
     assert "no SDO answer" in str(e) and "node 4" in str(e) and e.abort_code is None
@@ -460,7 +462,7 @@ def test_sdo_abort_text_is_in_the_error(rig):
 
     rig.slaves[3].node.add_write_callback(refuse)
     with pytest.raises(BringUpError) as ei:
-        _bring_up(rig, Layout(node_ids=NODES))
+        _bring_up(rig, PerDriveLayout(node_ids=NODES))
     e = ei.value
     assert (e.node_id, e.step, e.index, e.subindex) == (3, "TPDO1 mapping", 0x1A00, 1)
     assert e.abort_code == 0x06040041 and "Object cannot be mapped to the PDO" in str(e)
@@ -470,7 +472,7 @@ def test_mode_not_confirmed_and_scaling_mismatch():
     r = Rig(mirror_mode=False)
     try:
         with pytest.raises(BringUpError) as ei:
-            _bring_up(r, Layout(node_ids=NODES), mode_timeout_s=0.05)
+            _bring_up(r, PerDriveLayout(node_ids=NODES), mode_timeout_s=0.05)
         assert (ei.value.step, ei.value.index) == ("mode of operation", 0x6061)
         assert "0x6061 still reports 0" in str(ei.value)
     finally:
@@ -478,7 +480,7 @@ def test_mode_not_confirmed_and_scaling_mismatch():
     r = Rig()
     try:
         with pytest.raises(BringUpError) as ei:
-            bring_up(r.master_bus, Layout(node_ids=NODES), Scaling(counts_per_rev=2**17), 0.001, 20)
+            bring_up(r.master_bus, PerDriveLayout(node_ids=NODES), Scaling(counts_per_rev=2**17), 0.001, 20)
         assert (ei.value.node_id, ei.value.step, ei.value.index) == (1, "scaling", 0x608F)
         assert "1048576 increments/rev" in str(ei.value) and "expects 131072" in str(ei.value)
     finally:
@@ -489,11 +491,11 @@ def test_bus_load_is_checked_before_anything_is_sent(rig):
     seen = []
     rig.net.subscribe(0x601, lambda *a: seen.append(a))
     with pytest.raises(BringUpError) as ei:
-        bring_up(rig.master_bus, Layout(node_ids=NODES), SCALING, 0.001, 20, bitrate=500_000)
+        bring_up(rig.master_bus, PerDriveLayout(node_ids=NODES), SCALING, 0.001, 20, bitrate=500_000)
     assert ei.value.step == "bus load" and "shared torque" in str(ei.value)
     time.sleep(0.05)
     assert seen == []
     with pytest.warns(BusLoadWarning, match="above 80%"):
-        check_bus_load(Layout(node_ids=NODES), 1_000_000, 0.0009)
+        check_bus_load(PerDriveLayout(node_ids=NODES), 1_000_000, 0.0009)
     with pytest.raises(BusLoadError, match="raise the bitrate"):
-        check_bus_load(Layout(node_ids=NODES), 500_000, 0.001)
+        check_bus_load(PerDriveLayout(node_ids=NODES), 500_000, 0.001)

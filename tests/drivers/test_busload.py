@@ -1,7 +1,7 @@
 import pytest
 
 from drivers.busload import BusLoadError, check_fits, cycle_load, frame_bits
-from drivers.pdo import Layout
+from drivers.layouts import PerDriveLayout, SharedTorqueLayout
 
 
 def test_frame_bits_of_field_notes():
@@ -18,18 +18,18 @@ def test_frame_bits_of_a_29_bit_id_frame():
 
 def test_design_figures_per_drive_and_shared():
     # DESIGN.md: SYNC + 3 x 8-byte TPDO + 3 x 4-byte RPDO ~ 75 %, shared torque RPDO ~ 58 %
-    assert cycle_load(Layout(sync_counter=False), 1_000_000, 1e-3).bits_worst == 55 + 3 * 135 + 3 * 95
-    assert cycle_load(Layout(sync_counter=False), 1_000_000, 1e-3).load_worst == pytest.approx(0.745)
-    shared = cycle_load(Layout(kind="shared_torque", sync_counter=False), 1_000_000, 1e-3)
+    assert cycle_load(PerDriveLayout(sync_counter=False), 1_000_000, 1e-3).bits_worst == 55 + 3 * 135 + 3 * 95
+    assert cycle_load(PerDriveLayout(sync_counter=False), 1_000_000, 1e-3).load_worst == pytest.approx(0.745)
+    shared = cycle_load(SharedTorqueLayout(sync_counter=False), 1_000_000, 1e-3)
     assert shared.bits_worst == 55 + 3 * 135 + 115 and shared.load_worst == pytest.approx(0.575)
 
 
 def test_layout_that_cannot_fit_is_refused_with_a_clear_message():
-    load = cycle_load(Layout(), 500_000, 1e-3)
+    load = cycle_load(PerDriveLayout(), 500_000, 1e-3)
     with pytest.raises(BusLoadError, match="shared torque"):
         check_fits(load)
 
 
 def test_warning_above_80_percent():
-    assert check_fits(cycle_load(Layout(), 1_000_000, 1e-3)) is None
-    assert "above 80%" in check_fits(cycle_load(Layout(), 1_000_000, 0.9e-3))
+    assert check_fits(cycle_load(PerDriveLayout(), 1_000_000, 1e-3)) is None
+    assert "above 80%" in check_fits(cycle_load(PerDriveLayout(), 1_000_000, 0.9e-3))

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from drivers.cia402 import State
-from drivers.cyclic import CyclicMaster, DriveStateWalker, WalkMode, check_layout_ids
+from drivers.cyclic import CyclicMaster, DriveStateWalker, WalkMode
 from drivers.errors import CyclicConfigError
-from drivers.pdo import Layout
+from drivers.layouts import PerDriveLayout, SharedTorqueLayout
 from drivers.supervision import EventKind
 from drivers.units import Scaling
 
@@ -151,14 +151,14 @@ def test_walker_quick_stop_and_disable():
 # --- frames on the wire
 def test_sync_bytes_and_counter_overflow(buses):
     master_bus, drive_bus = buses
-    m = CyclicMaster(master_bus, Layout(node_ids=NODES, sync_overflow=3), [Scaling()] * 3)
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES, sync_overflow=3), [Scaling()] * 3)
     got = []
     for _ in range(5):
         m.send_sync()
         got += frames(drive_bus)
         m.collect(time.monotonic_ns())  # deadline now: returns at once
     assert got == [(0x080, b"\x01"), (0x080, b"\x02"), (0x080, b"\x03"), (0x080, b"\x01"), (0x080, b"\x02")]
-    m = CyclicMaster(master_bus, Layout(node_ids=NODES, sync_counter=False), [Scaling()] * 3)
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES, sync_counter=False), [Scaling()] * 3)
     m.send_sync()
     assert frames(drive_bus) == [(0x080, b"")]
 
@@ -166,7 +166,7 @@ def test_sync_bytes_and_counter_overflow(buses):
 def test_torque_rpdo_bytes_saturation_and_masking(buses):
     master_bus, drive_bus = buses
     scalings = [Scaling(), Scaling(), Scaling(direction=-1)]
-    m = CyclicMaster(master_bus, Layout(node_ids=NODES), scalings, max_torque_nm=[23.0, None, 23.0])
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), scalings, max_torque_nm=[23.0, None, 23.0])
     m.send_torques([1.0, -2.5, 1.0], controlwords=[0x000F, 0x0006, 0x0007])
     # not enabled yet: zero torque whatever was asked
     assert frames(drive_bus) == [
@@ -199,7 +199,7 @@ def test_torque_rpdo_bytes_saturation_and_masking(buses):
 
 def test_shared_torque_frame_and_controlword_on_change(buses):
     master_bus, drive_bus = buses
-    layout = Layout(node_ids=NODES, kind="shared_torque")
+    layout = SharedTorqueLayout(node_ids=NODES)
     m = CyclicMaster(master_bus, layout, [Scaling()] * 3, controlword_refresh_cycles=3)
     enable_all(m, drive_bus)
     m.send_torques([0.01, -0.02, 3.0], controlwords=[0x000F, 0x000F, 0x0007])
@@ -221,7 +221,7 @@ def test_shared_torque_frame_and_controlword_on_change(buses):
 def test_collect_decodes_with_the_scaling_and_holds_missing_values(buses):
     master_bus, drive_bus = buses
     scalings = [Scaling(), Scaling(position_offset_counts=1000), Scaling(direction=-1)]
-    m = CyclicMaster(master_bus, Layout(node_ids=NODES), scalings)
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), scalings)
     m.send_sync()
     frames(drive_bus)
     tpdo1(drive_bus, 1, 2**18, -(2**20))
@@ -243,7 +243,7 @@ def test_collect_decodes_with_the_scaling_and_holds_missing_values(buses):
 
 def test_late_duplicate_malformed_unexpected_are_counted_never_raised(buses):
     master_bus, drive_bus = buses
-    m = CyclicMaster(master_bus, Layout(node_ids=NODES), [Scaling()] * 3)
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3)
     m.send_sync()
     tpdo1(drive_bus, 1, 1, 1)
     tpdo1(drive_bus, 2, 2, 2)
@@ -260,13 +260,15 @@ def test_late_duplicate_malformed_unexpected_are_counted_never_raised(buses):
     send(drive_bus, 0x203, bytes(4))  # another master on our RPDO
     send(drive_bus, 0x583, bytes(8))  # a stray SDO answer
     error = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
-    drive_bus.send(error)  # bus off (SocketCAN coding; this bus is not socketcan)
+    drive_bus.send(error)  # bus off in SocketCAN's coding; a virtual bus's error frames are not
     m.send_sync()
     c = m.counters
     assert c.late == [0, 0, 1] and c.duplicate == [1, 0, 0]
     assert c.malformed == [1, 2, 1]
     assert c.unexpected == 4 and c.sdo == 1 and c.error_frames == 1
-    assert m.fb.pos_counts[2] == 0 and m._pos[2] == 33  # late value held for the next cycle
+    assert m.fb.pos_counts[2] == 0  # the late value is not in the cycle it missed
+    fb = m.collect(time.monotonic_ns())  # nothing arrives in this cycle: values are held
+    assert not fb.fresh.any() and fb.pos_counts[2] == 33  # the late value, held, not fresh
     events = m.supervisor.drain()
     foreign = sorted(e.code for e in events if e.kind is EventKind.FOREIGN_FRAME)
     assert foreign == [0x080, 0x203]
@@ -275,7 +277,7 @@ def test_late_duplicate_malformed_unexpected_are_counted_never_raised(buses):
 
 def test_statusword_state_events_and_walk_through_the_master(buses):
     master_bus, drive_bus = buses
-    m = CyclicMaster(master_bus, Layout(node_ids=(5,)), [Scaling()], initial_statuswords=[SW_SOD])
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=(5,)), [Scaling()], initial_statuswords=[SW_SOD])
     assert m.fb.state == [State.SWITCH_ON_DISABLED]
     m.enable()
     drive = {0x0006: SW_RTSO, 0x0007: SW_SO, 0x000F: SW_OE}  # the drive side, by hand
@@ -306,7 +308,7 @@ def test_send_errors_are_events_not_exceptions(buses):
     # refuses the send (CanOperationError), as a full transmit queue would.
     full = can.Bus(interface="virtual", channel=master_bus.channel_id, rx_queue_size=1)
     try:
-        m = CyclicMaster(master_bus, Layout(node_ids=NODES), [Scaling()] * 3)
+        m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3)
         for _ in range(3):
             m.send_sync()  # never blocks, never raises
         assert m.counters.send_errors == 2
@@ -332,7 +334,7 @@ def test_receive_errors_are_counted_once_an_event_per_cycle(buses):
         def send(self, msg, timeout=None):
             master_bus.send(msg, timeout)
 
-    m = CyclicMaster(Broken(), Layout(node_ids=NODES), [Scaling()] * 3)
+    m = CyclicMaster(Broken(), PerDriveLayout(node_ids=NODES), [Scaling()] * 3)
     m.send_sync()
     deadline = time.monotonic_ns() + 2_000_000
     fb = m.collect(deadline)  # keeps trying until the deadline, raises nothing
@@ -342,17 +344,38 @@ def test_receive_errors_are_counted_once_an_event_per_cycle(buses):
     assert len(errors) == 1 and "could not unpack" in errors[0].text
 
 
-def test_layout_id_collisions_are_refused():
-    with pytest.raises(CyclicConfigError, match=r"0x181: TPDO1 node 1 and shared torque RPDO"):
-        check_layout_ids(Layout(node_ids=NODES, kind="shared_torque", shared_cob_id=0x181))
-    with pytest.raises(CyclicConfigError, match="heartbeat node 2"):
-        check_layout_ids(Layout(node_ids=NODES), master_node_id=2)
-    check_layout_ids(Layout(node_ids=NODES, kind="shared_torque"))
+def test_the_master_refuses_a_layout_with_ids_used_twice(buses):
+    master_bus, _ = buses
+    with pytest.raises(CyclicConfigError, match=r"0x181: TPDO1 pos\+vel node 1 and RPDO1 shared torques"):
+        CyclicMaster(master_bus, SharedTorqueLayout(node_ids=NODES, shared_cob_id=0x181), [Scaling()] * 3)
+    with pytest.raises(CyclicConfigError, match=r"0x702: heartbeat node 2 and heartbeat node 2 \(master\)"):
+        CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, master_heartbeat=(2, 10.0))
 
 
-def test_the_cycle_retains_no_memory(buses):
+def test_error_frames_are_decoded_by_the_interface_of_the_bus(buses):
     master_bus, drive_bus = buses
-    m = CyclicMaster(master_bus, Layout(node_ids=NODES), [Scaling()] * 3)
+    bus_off = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3)
+    assert m.interface == "virtual" and not m.socketcan_error_frames
+    drive_bus.send(bus_off)
+    m.poll()
+    events = m.supervisor.drain()
+    assert [e.kind for e in events] == [EventKind.BUS_ERROR] and "error frame id 0x40" in events[0].text
+    assert m.supervisor.bus_state == "active"
+    # Told that the bus is socketcan (as whoever opened it knows), the same frame is bus-off.
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, interface="socketcan")
+    assert m.socketcan_error_frames
+    drive_bus.send(bus_off)
+    m.poll()
+    events = m.supervisor.drain()
+    assert [e.kind for e in events] == [EventKind.BUS_OFF] and "bus off" in events[0].text
+    assert m.supervisor.bus_state == "bus-off"
+
+
+@pytest.mark.parametrize("layout_class", [PerDriveLayout, SharedTorqueLayout])
+def test_the_cycle_retains_no_memory(buses, layout_class):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(master_bus, layout_class(node_ids=NODES), [Scaling()] * 3)
     enable_all(m, drive_bus)
     tau = np.array([1.0, 2.0, 3.0])
     payloads = [struct.pack("<ii", k, -k) for k in range(3)]
@@ -378,6 +401,7 @@ def test_the_cycle_retains_no_memory(buses):
         tracemalloc.stop()
     flt = [
         tracemalloc.Filter(True, "*drivers/cyclic.py"),
+        tracemalloc.Filter(True, "*drivers/layouts/*"),
         tracemalloc.Filter(True, "*drivers/supervision.py"),
     ]
     growth = sum(

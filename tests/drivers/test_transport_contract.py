@@ -25,7 +25,7 @@ from drivers.bringup import ExpectedIdentity, bring_up
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
 from drivers.cyclic import CyclicMaster
 from drivers.errors import BringUpError
-from drivers.pdo import Layout
+from drivers.layouts import PerDriveLayout
 from drivers.supervision import EventKind
 from drivers.units import Scaling
 from tests.drivers import can_peer as cp
@@ -132,7 +132,7 @@ def peer(request):
 
 
 def _master(bus, **kw):
-    return CyclicMaster(bus, Layout(node_ids=(1, 2, 3)), [Scaling()] * 3, **kw)
+    return CyclicMaster(bus, PerDriveLayout(node_ids=(1, 2, 3)), [Scaling()] * 3, **kw)
 
 
 def test_frames_arrive_in_order_both_ways(peer):
@@ -314,7 +314,9 @@ def test_supervision_frames_and_unknown_ids(peer):
 
 def test_bring_up_over_the_transport_and_its_named_errors(peer):
     def up(node, **kw):
-        return bring_up(peer.bus, Layout(node_ids=(node,)), Scaling(), 0.001, 20, sdo_timeout_s=0.15, **kw)
+        return bring_up(
+            peer.bus, PerDriveLayout(node_ids=(node,)), Scaling(), 0.001, 20, sdo_timeout_s=0.15, **kw
+        )
 
     with pytest.raises(BringUpError) as ei:
         up(9)  # nobody there

@@ -1,4 +1,6 @@
-"""Golden bytes: each frame written out by hand from CiA 301 / CiA 402, not from our codec.
+"""Golden bytes: each frame written out by hand from CiA 301 / CiA 402, not from our codec,
+against the codec the cycle runs (drivers.pdo for SYNC/EMCY/NMT/heartbeat, the layouts'
+command writers and decoders for the PDOs).
 
 CANopen data is little-endian (CiA 301 7.1.2): INTEGER32 -2 is FE FF FF FF.
 """
@@ -7,6 +9,7 @@ import pytest
 
 from drivers import objects as o
 from drivers import pdo
+from drivers.layouts import PerDriveLayout, SharedTorqueLayout
 from drivers.units import Scaling
 
 
@@ -28,27 +31,50 @@ def test_sync_counter_wraps_at_overflow():
     assert pdo.next_sync_counter(5, 5) == 1
 
 
-def test_tpdo1_position_velocity_bytes():
-    # 0x6064 = 0x00012345 (74565), 0x606C = -2
-    assert pdo.build_pos_vel(0x00012345, -2) == bytes.fromhex("45 23 01 00 FE FF FF FF")
-    assert pdo.parse_pos_vel(bytes.fromhex("00 00 10 00 00 00 F0 FF")) == (0x00100000, -0x100000)
+# --- PDOs: the layouts' own codecs, the ones the cyclic master runs (drivers.layouts)
+def _written(layout, torques, controlwords, cycles=1):
+    """The frames a layout's command writer sends for these inputs, cycle by cycle."""
+    sent = []
+    writer = layout.command_writer(lambda m: sent.append((m.arbitration_id, bytes(m.data))) or True)
+    out = []
+    for _ in range(cycles):
+        writer.write(torques, controlwords)
+        out.append(sent[:])
+        sent.clear()
+    return out
 
 
-def test_rpdo1_torque_and_controlword_bytes():
-    # 0x6071 = -1000 per mille (0xFC18), 0x6040 = 0x000F enable operation
-    assert pdo.build_torque_controlword(-1000, 0x000F) == bytes.fromhex("18 FC 0F 00")
-    assert pdo.parse_torque_controlword(bytes.fromhex("E8 03 06 00")) == (1000, 0x0006)
+@pytest.mark.parametrize("layout", [PerDriveLayout(), SharedTorqueLayout()], ids=lambda lay: lay.name)
+def test_tpdo1_position_velocity_and_tpdo2_statusword_bytes(layout):
+    # 0x6064 = 0x00012345 (74565), 0x606C = -2; 0x6041 = 0x0227
+    unpack = layout.feedback_struct.unpack_from
+    assert unpack(bytes.fromhex("45 23 01 00 FE FF FF FF")) == (0x00012345, -2)
+    assert unpack(bytes.fromhex("00 00 10 00 00 00 F0 FF")) == (0x00100000, -0x100000)
+    assert layout.status_struct.unpack_from(bytes.fromhex("27 02")) == (0x0227,)
+    assert layout.feedback_struct.size == 8 and layout.status_struct.size == 2
 
 
-def test_shared_torque_rpdo_slots():
-    frame = pdo.build_torques3(1, -1, 0x1234)
-    assert frame == bytes.fromhex("01 00 FF FF 34 12")
-    assert [pdo.parse_torque_slot(frame, s) for s in range(3)] == [1, -1, 0x1234]
+def test_per_drive_rpdo1_torque_and_controlword_bytes():
+    # 0x6071 = -1000 per mille (0xFC18), 0x6040 = 0x000F enable operation; 32767 / -32768 limits
+    [frames] = _written(PerDriveLayout(node_ids=(1, 2, 7)), [-1000, 32767, -32768], [0x000F, 0x0006, 0x0080])
+    assert frames == [
+        (0x201, bytes.fromhex("18 FC 0F 00")),
+        (0x202, bytes.fromhex("FF 7F 06 00")),
+        (0x207, bytes.fromhex("00 80 80 00")),
+    ]
 
 
-def test_statusword_pdo_bytes():
-    assert pdo.build_uint16(0x0637) == bytes.fromhex("37 06")
-    assert pdo.parse_uint16(bytes.fromhex("27 02")) == 0x0227
+def test_shared_torque_rpdo_slots_and_controlword_rpdo2_bytes():
+    # INTEGER16 torques in node_ids order on 0x200; each controlword on 0x300 + node.
+    [frames] = _written(SharedTorqueLayout(node_ids=(1, 2, 3)), [1, -1, 0x1234], [0x000F, 0x0006, 0x0007])
+    assert frames == [
+        (0x200, bytes.fromhex("01 00 FF FF 34 12")),
+        (0x301, bytes.fromhex("0F 00")),
+        (0x302, bytes.fromhex("06 00")),
+        (0x303, bytes.fromhex("07 00")),
+    ]
+    [frames] = _written(SharedTorqueLayout(node_ids=(4, 9), shared_cob_id=0x210), [-2, 300], [0, 0x8F])
+    assert frames == [(0x210, bytes.fromhex("FE FF 2C 01")), (0x304, b"\x00\x00"), (0x309, b"\x8f\x00")]
 
 
 def test_emcy_bytes_and_description():
@@ -74,9 +100,6 @@ def test_nmt_and_heartbeat_bytes():
 @pytest.mark.parametrize(
     ("data", "parser"),
     [
-        (b"\x00" * 7, pdo.parse_pos_vel),
-        (b"\x00" * 3, pdo.parse_torque_controlword),
-        (b"\x00", pdo.parse_uint16),
         (b"\x00" * 4, pdo.parse_emcy),
         (b"", pdo.parse_heartbeat),
     ],
@@ -84,13 +107,6 @@ def test_nmt_and_heartbeat_bytes():
 def test_wrong_length_is_a_frame_error(data, parser):
     with pytest.raises(pdo.FrameError):
         parser(data)
-
-
-def test_cob_ids_of_the_predefined_connection_set():
-    lay = pdo.Layout(node_ids=(1, 2, 3))
-    assert [lay.tpdo1_cob_id(n) for n in (1, 2, 3)] == [0x181, 0x182, 0x183]
-    assert lay.rpdo1_cob_id(3) == 0x203 and lay.tpdo2_cob_id(2) == 0x282 and lay.rpdo2_cob_id(1) == 0x301
-    assert pdo.Layout(kind="shared_torque").torque_cob_id(2) == 0x200
 
 
 def test_scaling_to_wire_units():
