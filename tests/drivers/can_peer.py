@@ -51,7 +51,7 @@ def _msg(can_id: int, data: bytes, extended: bool | None = None) -> can.Message:
 
 
 def tpdo1_bytes(counter: int, node: int) -> bytes:
-    # Written out by hand, not with drivers.pdo: position 1000*counter + node, velocity -node*counter.
+    # Written out by hand, not with drivers.layouts: position 1000*counter + node, velocity -node*counter.
     return struct.pack("<ii", 1000 * counter + node, -node * counter)
 
 

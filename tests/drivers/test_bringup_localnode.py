@@ -1,7 +1,7 @@
 """Our master against an independent slave: canopen `LocalNode`s with our EDS, plus minimal glue.
 
 The glue (class `Slave402`) is written here from CiA 301 / CiA 402 directly, with the hex
-values spelled out, and uses neither drivers.pdo nor drivers.cia402: it reads the PDO mapping
+values spelled out, and uses neither drivers.layouts nor drivers.cia402: it reads the PDO mapping
 and communication parameters the master wrote over SDO from the LocalNode's own object
 dictionary, sends TPDOs on SYNC, decodes RPDOs by that mapping into the dictionary (so that
 controlwords arrive through the OD write callback), and runs a tiny CiA 402 state machine.

@@ -116,12 +116,15 @@ def test_ids_used_twice_are_refused_naming_both_uses():
     PerDriveLayout(node_ids=tuple(range(1, 128))).check_ids()
 
 
-def test_bring_up_refuses_a_clash_before_touching_the_bus():
+def test_bring_up_refuses_a_clash_or_a_wrong_count_before_touching_the_bus():
     bus = can.Bus(interface="virtual", channel=f"layouts-{uuid.uuid4().hex}")
     try:
         with pytest.raises(BringUpError, match="0x181: TPDO1 pos") as ei:
             bring_up(bus, SharedTorqueLayout(shared_cob_id=0x181), Scaling(), 0.001, 20)
         assert ei.value.step == "layout" and isinstance(ei.value.__cause__, CyclicConfigError)
+        with pytest.raises(BringUpError, match=r"max torques: 2 values for 3 drives") as ei:
+            bring_up(bus, PerDriveLayout(), Scaling(), 0.001, 20, max_torque_nm=[1.0, 2.0])
+        assert ei.value.step == "configuration"
     finally:
         bus.shutdown()
 
