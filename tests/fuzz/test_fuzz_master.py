@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from drivers import cia402, pdo
 from drivers import objects as obj
 from drivers.cyclic import CyclicMaster, DriveStateWalker
+from drivers.layouts import PerDriveLayout
 from drivers.supervision import Supervisor, describe_error_frame
 from drivers.units import Scaling
 
@@ -25,16 +26,8 @@ from ._profile import fuzz
 
 payload = st.binary(min_size=0, max_size=64)
 u16 = st.integers(0, 0xFFFF)
-PARSERS = [
-    pdo.parse_sync,
-    pdo.parse_pos_vel,
-    pdo.parse_torque_controlword,
-    pdo.parse_uint16,
-    pdo.parse_emcy,
-    pdo.parse_heartbeat,
-    lambda d: pdo.parse_torque_slot(d, 0),
-    lambda d: pdo.parse_torque_slot(d, 2),
-]
+# The PDOs' decoders are the layouts' and run inside the master: fuzzed through `Pair` below.
+PARSERS = [pdo.parse_sync, pdo.parse_emcy, pdo.parse_heartbeat]
 
 
 @fuzz(400)
@@ -119,7 +112,7 @@ class Pair:
         self.peer = can.Bus(interface="virtual", channel=name)
         self.master = CyclicMaster(
             self.bus,
-            pdo.Layout(),
+            PerDriveLayout(),
             [Scaling()] * 3,
             max_torque_nm=20.0,
             heartbeat_timeout_ms=1000.0,
