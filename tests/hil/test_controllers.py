@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import cumulative_trapezoid
 
+from hil.control import controllers
 from hil.control.controllers import (
     PAPER_RISE,
     PAPER_TVF_RISE,
@@ -24,6 +25,7 @@ from hil.control.controllers import (
     ks_gain,
     make_controller,
 )
+from hil.data import record
 
 DT = 1e-3
 
@@ -302,3 +304,42 @@ def test_gain_helpers_match_eq19():
         alpha2_gain([0.0, -0.12, 1.0, -4.0]),
         [g.bound_alpha2_min(), g.bound_alpha2_min(), 0.66, 0.66 * 4**0.45],
     )
+
+
+def test_the_diagnostics_rows_are_the_record_fields_of_the_same_names():
+    ctl = TVFRISE()
+    q_d, qd_d = np.array([[0.1, -0.2, 0.3]]), np.array([[0.5, 0.0, -0.5]])
+    q, qd = np.array([0.02, 0.01, -0.03]), np.array([0.1, 0.2, 0.3])
+    ctl.reset(q_d[0], qd_d[0], q, qd)
+    ctl.step(q_d[0], qd_d[0], q, qd, DT)
+    tau = ctl.step(q_d[0], qd_d[0], 0.5 * q, qd, DT)
+    rows = record.allocate(1)
+    z = np.zeros((1, 3))
+    sw = np.zeros(3, dtype=np.uint16)
+    record.store_row_kernel(
+        rows, 0, 0.0, 1, 0, q_d, qd_d, z, z, ctl.diag.buf, q, qd, z[0], tau, tau, sw,
+        DT, 0.0, 0.0, 0.0, 0, 7, 0, True, np.zeros(3),
+    )  # fmt: skip
+    assert len(record.DIAG_FIELDS) == record.N_DIAG == ctl.diag.buf.shape[0]
+    for name in record.DIAG_FIELDS:
+        np.testing.assert_array_equal(rows[name][0], getattr(ctl.diag, name), err_msg=name)
+    np.testing.assert_allclose(ctl.diag.e1, q_d[0] - 0.5 * q)  # eq. 42, the row the kernel wrote
+
+
+def test_a_compiled_kernel_that_differs_from_its_source_is_refused(monkeypatch):
+    controllers.check_compiled_layout()  # the kernels as compiled now match their source
+    real = controllers.controller_step
+
+    class Stale:
+        """A kernel compiled for another layout: e1 and e2 rows swapped."""
+
+        py_func = staticmethod(real.py_func)
+
+        def __call__(self, *args):
+            real(*args)
+            diag = args[-1]
+            diag[[record.DIAG_E1, record.DIAG_E2]] = diag[[record.DIAG_E2, record.DIAG_E1]]
+
+    monkeypatch.setattr(controllers, "controller_step", Stale())
+    with pytest.raises(controllers.StaleKernelError, match="delete its __pycache__"):
+        controllers.check_compiled_layout()

@@ -7,7 +7,9 @@ in a fraction of a second so every branch of the loop is covered.
 import numpy as np
 import pytest
 
+from drivers import cia402
 from hil.control import controllers, plan, safety
+from hil.control import io as hio
 from hil.control.clock import LockstepClock
 from hil.control.loop import ControlLoop, LoopOptions
 from hil.control.safety import Reason
@@ -27,7 +29,7 @@ PERIOD = 1e-3
 PARAMS = model.DeltaParams()
 
 
-def make_loop(q0_offset=0.0, limits=None, kind="tvf_rise", accel_g=2.5, cycles=1, opts=None):
+def make_loop(q0_offset=0.0, limits=None, kind="tvf_rise", accel_g=2.5, cycles=1, opts=None, clock=None):
     traj = trajectory.PickAndPlace(PARAMS, accel_g, cycles=cycles, dwell_s=0.05)
     ref = traj.tabulate(PERIOD)
     plant = DeltaPlant(PARAMS, PlantOptions())
@@ -38,7 +40,7 @@ def make_loop(q0_offset=0.0, limits=None, kind="tvf_rise", accel_g=2.5, cycles=1
     committed = []
     loop = ControlLoop(
         io=io,
-        clock=LockstepClock(PERIOD),
+        clock=clock or LockstepClock(PERIOD),
         controller=controllers.make_controller(kind),
         params=PARAMS,
         limits=limits or safety.SafetyLimits(),
@@ -80,14 +82,12 @@ def test_first_torque_is_zero_u0():
 def test_feedback_loss_leads_to_immediate_stop_within_the_threshold(drive):
     limits = safety.SafetyLimits(feedback_loss_cycles=3)
     loop, io, rows, _ = make_loop(limits=limits)
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 800:
+    def begin(k):
+        if k == 800:
             io.drop(drive, 50)
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert res.stop_flags & Reason.FEEDBACK_LOSS and res.stop_category == 0
     assert res.exit_code == safety.EXIT_IMMEDIATE_STOP
@@ -98,14 +98,12 @@ def test_feedback_loss_leads_to_immediate_stop_within_the_threshold(drive):
 
 def test_isolated_losses_below_threshold_do_not_stop():
     loop, io, _rows, _ = make_loop(limits=safety.SafetyLimits(feedback_loss_cycles=3))
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle in (700, 900, 1100):
+    def begin(k):
+        if k in (700, 900, 1100):
             io.drop(1, 2)
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert res.exit_code == 0, res.end_reason
     assert res.counters["stale_samples"] == 6
@@ -127,14 +125,12 @@ def test_tracking_error_limit_leads_to_controlled_stop_then_disable():
 
 def test_drive_fault_event_stops_at_once():
     loop, io, rows, _ = make_loop()
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 600:
+    def begin(k):
+        if k == 600:
             io.inject(Reason.DRIVE_FAULT, "EMCY 0x2310 overcurrent", node=2, fault_drive=1)
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert res.stop_flags & Reason.DRIVE_FAULT and res.stop_category == 0
     assert np.flatnonzero(rows["run_state"][: res.cycles] == RUN_STATE_DISABLE)[0] == 600
@@ -143,28 +139,24 @@ def test_drive_fault_event_stops_at_once():
 
 def test_non_finite_feedback_stops_at_once():
     loop, io, _rows, _ = make_loop()
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 650:
+    def begin(k):
+        if k == 650:
             io.nan_feedback(1)
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert res.stop_flags & Reason.NON_FINITE_FEEDBACK and res.stop_category == 0
 
 
 def test_operator_stop_is_controlled_and_exit_130():
     loop, io, rows, _ = make_loop()
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 900:
+    def begin(k):
+        if k == 900:
             loop.request_stop("SIGTERM")
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert res.stop_flags == Reason.OPERATOR_STOP and res.stop_category == 1
     assert res.exit_code == safety.EXIT_OPERATOR_STOP
@@ -182,14 +174,7 @@ def test_a_drive_that_never_answers_ends_at_the_enable_timeout():
     opts = LoopOptions(mode="lockstep", settle_s=0.3, hold_s=0.1, enable_timeout_s=0.05)
     loop, io, rows, _ = make_loop(opts=opts)
     io.drop(2, 10**6)
-    io._sw[2] = 0x0000  # stays "not ready to switch on"
-    orig = io.read
-
-    def read(deadline, fb):
-        orig(deadline, fb)
-        io._sw[2] = 0x0000
-
-    io.read = read
+    io.force_statusword(2, hio.SW_NOT_READY_TO_SWITCH_ON)
     res = loop.run()
     assert res.stop_flags & Reason.DRIVE_DISABLED and not res.stop_flags & Reason.FEEDBACK_LOSS
     assert res.stop_category == 0 and res.exit_code == safety.EXIT_IMMEDIATE_STOP
@@ -199,14 +184,12 @@ def test_a_drive_that_never_answers_ends_at_the_enable_timeout():
 
 def test_encoder_glitch_beyond_plausibility_stops_at_once():
     loop, io, rows, _ = make_loop()
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 750:
+    def begin(k):
+        if k == 750:
             io.glitch(1, 0.05)  # a 2.9 deg spike in one sample
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert res.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK and res.stop_category == 0
     assert np.flatnonzero(rows["run_state"][: res.cycles] == RUN_STATE_DISABLE)[0] == 750
@@ -214,45 +197,39 @@ def test_encoder_glitch_beyond_plausibility_stops_at_once():
 
 def test_small_glitch_within_plausibility_is_tolerated():
     loop, io, _rows, _ = make_loop()
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 750:
+    def begin(k):
+        if k == 750:
             io.glitch(1, 0.002)
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     assert loop.run().exit_code == 0
 
 
 def test_feedback_loss_while_disabling_at_the_end_of_a_completed_run_is_not_a_stop():
     loop, io, _rows, _ = make_loop()
-    orig = io.begin_cycle
     lost = []
 
-    def begin():
-        orig()
+    def begin(k):
         if loop.state == RUN_STATE_DISABLE and not lost:
-            lost.append(io.cycle)
+            lost.append(k)
             io.drop(0, 50)  # torque is already zero: the run has completed
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert lost and res.exit_code == 0 and res.end_reason.startswith("completed"), res.end_reason
 
 
 def test_feedback_loss_during_a_controlled_stop_escalates_and_says_why():
     loop, io, _rows, _ = make_loop()
-    orig = io.begin_cycle
 
-    def begin():
-        orig()
-        if io.cycle == 900:
+    def begin(k):
+        if k == 900:
             loop.request_stop("SIGTERM received")
-        if io.cycle == 950:
+        if k == 950:
             io.drop(0, 50)
 
-    io.begin_cycle = begin
+    io.set_cycle_hook(begin)
     res = loop.run()
     assert (
         res.stop_category == 0
@@ -274,10 +251,10 @@ class _LateClock(LockstepClock):
 
 def test_realtime_read_budget_counts_from_the_deadline_not_the_wake_up():
     budget_s = 0.6e-3
+    clock = _LateClock(PERIOD)
     loop, io, rows, _ = make_loop(
-        opts=LoopOptions(mode="realtime", read_budget_s=budget_s, settle_s=0.3, hold_s=0.1)
+        opts=LoopOptions(mode="realtime", read_budget_s=budget_s, settle_s=0.3, hold_s=0.1), clock=clock
     )
-    clock = loop.clock = _LateClock(PERIOD)
     seen = []
     read = io.read
 
@@ -291,3 +268,96 @@ def test_realtime_read_budget_counts_from_the_deadline_not_the_wake_up():
     assert np.count_nonzero(rows["lateness_s"][: result.cycles] > 0) >= result.cycles // 3
     # A late wake-up shortens the wait: the read ends at deadline + budget all the same.
     assert [r for _, r in seen] == [d + round(budget_s * 1e9) for d, _ in seen]
+
+
+@pytest.mark.parametrize(
+    ("word", "state"),
+    [
+        (hio.SW_NOT_READY_TO_SWITCH_ON, cia402.State.NOT_READY_TO_SWITCH_ON),
+        (hio.SW_SWITCH_ON_DISABLED, cia402.State.SWITCH_ON_DISABLED),
+        (hio.SW_READY_TO_SWITCH_ON, cia402.State.READY_TO_SWITCH_ON),
+        (hio.SW_SWITCHED_ON, cia402.State.SWITCHED_ON),
+        (hio.SW_OPERATION_ENABLED, cia402.State.OPERATION_ENABLED),
+        (hio.SW_QUICK_STOP_ACTIVE, cia402.State.QUICK_STOP_ACTIVE),
+        (hio.SW_FAULT, cia402.State.FAULT),
+    ],
+)
+def test_statuswords_of_the_simulations_are_the_cia402_table_s(word, state):
+    assert cia402.decode_state(word) is state
+    powered = (
+        0 if state is cia402.State.NOT_READY_TO_SWITCH_ON else cia402.SW_VOLTAGE_ENABLED | cia402.SW_REMOTE
+    )
+    assert word == cia402.STATUSWORD_OF_STATE[state] | powered
+
+
+def test_a_drive_that_leaves_operation_enabled_without_emcy_is_an_immediate_stop():
+    loop, io, rows, _ = make_loop()
+
+    def begin(k):
+        if k == 700:
+            io.force_statusword(1, hio.SW_SWITCHED_ON)  # disable operation, no EMCY
+
+    io.set_cycle_hook(begin)
+    res = loop.run()
+    assert res.stop_flags == Reason.DRIVE_DISABLED and res.stop_category == 0, res.end_reason
+    states = rows["run_state"][: res.cycles]
+    assert np.flatnonzero(states == RUN_STATE_DISABLE)[0] == 700
+    assert np.all(rows["tau_applied_nm"][700 : res.cycles] == 0.0)
+    sw = [hio.SW_OPERATION_ENABLED, hio.SW_SWITCHED_ON, hio.SW_OPERATION_ENABLED]
+    assert f"[cycle 700: a drive left Operation enabled (statusword {sw})]" in res.end_reason
+
+
+def test_a_drive_lost_during_a_controlled_stop_escalates_to_torque_off_in_that_cycle():
+    loop, io, rows, _ = make_loop()
+
+    def begin(k):
+        if k == 900:
+            loop.request_stop("operator")
+        if k == 1000:
+            io.force_statusword(0, hio.SW_SWITCH_ON_DISABLED)
+
+    io.set_cycle_hook(begin)
+    res = loop.run()
+    assert res.stop_category == 0 and res.stop_flags == Reason.OPERATOR_STOP | Reason.DRIVE_DISABLED
+    states = rows["run_state"][: res.cycles]
+    assert np.all(states[900:1000] == RUN_STATE_STOPPING) and np.all(states[1000:] == RUN_STATE_DISABLE)
+    assert np.abs(rows["tau_applied_nm"][900:1000]).max() > 0.1  # holding, until the drive is gone
+    assert np.all(rows["tau_applied_nm"][1000 : res.cycles] == 0.0)
+    assert "[operator], then torque off: [cycle 1000: a drive left Operation enabled" in res.end_reason
+
+
+def test_a_released_drive_walks_to_operation_enabled_and_the_run_completes():
+    loop, io, rows, _ = make_loop()
+    io.force_statusword(0, hio.SW_SWITCH_ON_DISABLED)
+
+    def begin(k):
+        if k == 10:
+            io.release(0)
+
+    io.set_cycle_hook(begin)
+    res = loop.run()
+    assert res.exit_code == 0, res.end_reason
+    # Released in cycle 10, the drive takes one transition per cycle (ready, switched on,
+    # enabled) and reports Operation enabled in cycle 13, where the plan starts.
+    assert np.flatnonzero(rows["run_state"][: res.cycles] != RUN_STATE_ENABLE)[0] == 13
+    assert rows["statusword"][12].tolist() == [hio.SW_SWITCHED_ON] + 2 * [hio.SW_OPERATION_ENABLED]
+
+
+def test_a_late_sample_is_the_plant_moved_on_by_the_extra_time():
+    q0 = trajectory.PickAndPlace(PARAMS, 2.5, cycles=1).tabulate(PERIOD).q_d[0]
+    qd0 = np.array([0.5, -0.3, 0.2])
+    plant, twin = DeltaPlant(PARAMS, PlantOptions()), DeltaPlant(PARAMS, PlantOptions())
+    plant.reset(q0, qd0)
+    twin.reset(q0, qd0)
+    io = SimIO(plant, PERIOD)
+    fb = hio.Feedback()
+    io.begin_cycle()  # cycle 0: no torque yet
+    io.sample_late(4e-3)  # as from the cycle hook: the robot moved on before the sample
+    io.read(0, fb)
+    q, qd = np.zeros(3), np.zeros(3)
+    twin.measure(q, qd)  # the same draws of the sampling as the SimIO's plant
+    twin.advance(np.zeros(3), 4e-3)
+    twin.measure(q, qd)
+    np.testing.assert_array_equal(fb.q, q)
+    np.testing.assert_array_equal(fb.qd, qd)
+    assert np.abs(fb.q - q0).max() > 1e-3  # it did move

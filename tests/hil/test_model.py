@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hil.robot import model as m
+from hil.robot.plant import DeltaPlant, PlantOptions
 
 P = m.DeltaParams()
 
@@ -316,5 +317,54 @@ def test_joint_references_match_single_point_functions():
         m.joint_references(P, np.array([[0, 0, -0.4], [0, 0, -1.0]]), np.zeros((2, 3)), np.zeros((2, 3)))
 
 
-def test_warmup_runs():
+KERNELS = sorted(name for name in dir(m) if name.endswith("_kernel"))
+
+
+def test_warmup_compiles_every_kernel_for_the_types_the_callers_pass():
     m.warmup()
+    compiled = {name: len(getattr(m, name).signatures) for name in KERNELS}
+    assert len(compiled) >= 11 and min(compiled.values()) >= 1, compiled
+    # What the control loop and its stop law pass (params.as_array(), float64 buffers), the
+    # plant's integration and the public functions: none of them compiles anything more.
+    p = P.as_array()
+    q = m.ik(P, [0.05, -0.03, -0.45])
+    qd = np.array([0.3, -0.2, 0.1])
+    m.fk_kernel(p, q, np.zeros(3))
+    m.dynamics_terms_kernel(p, q, np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros(3))
+    plant = DeltaPlant(P, PlantOptions())
+    plant.reset(q, qd)
+    plant.advance(np.array([1.0, -1.0, 0.5]), 1e-3)
+    plant.measure(np.zeros(3), np.zeros(3))
+    m.fk(P, q), m.jacobian(P, q), m.jdot_qd(P, q, qd), m.dynamics_terms(P, q, qd)
+    m.forward_dynamics(P, q, qd, np.ones(3)), m.inverse_dynamics(P, q, qd, np.ones(3))
+    m.singularity_margins(P, q), m.energy(P, q, qd)
+    m.joint_references(P, GRID[:3], np.zeros((3, 3)), np.zeros((3, 3)))
+    assert {name: len(getattr(m, name).signatures) for name in KERNELS} == compiled
+
+
+def test_compiled_kernels_compute_what_their_python_source_does():
+    """The cached machine code against the same functions run by the interpreter (a stale
+    numba cache or a miscompilation would show here)."""
+    m.warmup()
+    p = P.as_array()
+    x = np.array([0.05, -0.03, -0.45])
+    q = m.ik(P, x)
+    qd = np.array([0.3, -0.2, 0.1])
+    tau = np.array([1.0, -2.0, 0.5])
+    calls = {
+        "ik_kernel": (p, x, np.zeros(3)),
+        "fk_kernel": (p, q, np.zeros(3)),
+        "jacobian_kernel": (p, q, np.zeros((3, 3))),
+        "jdot_qd_kernel": (p, q, qd, np.zeros(3)),
+        "dynamics_terms_kernel": (p, q, qd, np.zeros((3, 3)), np.zeros(3), np.zeros(3)),
+        "forward_dynamics_kernel": (p, q, qd, tau, np.zeros(3)),
+        "inverse_dynamics_kernel": (p, q, qd, tau, np.zeros(3)),
+        "margins_kernel": (p, q, np.zeros(4)),
+    }
+    for name, args in calls.items():
+        kernel = getattr(m, name)
+        jit_args = [a.copy() if isinstance(a, np.ndarray) else a for a in args]
+        py_args = [a.copy() if isinstance(a, np.ndarray) else a for a in args]
+        assert kernel(*jit_args) == kernel.py_func(*py_args), name
+        for got, want in zip(jit_args, py_args, strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14, err_msg=name)

@@ -1,7 +1,10 @@
-"""SafetySupervisor.check_feedback (a numba kernel) against the plain-Python checks it
-replaced, kept here as the reference: random sample streams with lost samples, glitches,
+"""The safety supervisor: its checks and its reactions, through its public methods.
+
+SafetySupervisor.check_feedback (a numba kernel) is held against the same checks written in
+plain Python, an independent reference: random sample streams with lost samples, glitches,
 speed spikes, NaN, out-of-range joints and poses give the same flags, the same notes in the
-same order and the same counters, cycle by cycle."""
+same order and the same counters, cycle by cycle. Then the per-cycle checks of timing and
+drive states, the choice of the stop category and its escalation, and the stop law."""
 
 import math
 
@@ -10,6 +13,7 @@ import pytest
 
 from hil.control import safety
 from hil.control.safety import SafetyLimits, SafetySupervisor
+from hil.robot import model
 
 _STALE = int(safety.Reason.FEEDBACK_STALE)
 _LOSS = int(safety.Reason.FEEDBACK_LOSS)
@@ -20,7 +24,7 @@ _WORKSPACE = int(safety.Reason.WORKSPACE)
 
 
 class Reference:
-    """The checks as they were written in Python (before the kernel)."""
+    """The feedback checks in plain Python."""
 
     def __init__(self, lim: SafetyLimits, n: int = 3) -> None:
         self.lim, self.n = lim, n
@@ -109,7 +113,7 @@ def test_kernel_matches_the_python_reference_cycle_by_cycle(seed):
     notes = []
     seen = 0
     for k, q, qd, x, fresh, dt in _stream(np.random.default_rng(seed), 3000):
-        sup.last_note = ""
+        note_before = sup.last_note
         got = sup.check_feedback(k, q, qd, x, fresh, dt)
         n_before = len(ref.notes)
         want = ref.check(k, q, qd, x, fresh, dt)
@@ -119,9 +123,134 @@ def test_kernel_matches_the_python_reference_cycle_by_cycle(seed):
             assert sup.last_note == ref.notes[-1], f"cycle {k}"
             notes.append(sup.last_note)
         else:
-            assert sup.last_note == ""
+            assert sup.last_note == note_before, f"cycle {k}"  # no new note
         seen |= got
     assert sup.stale_samples == ref.stale_samples > 0
     assert sup.detail == ref.notes[0]
     for flag in (_STALE, _LOSS, _IMPLAUSIBLE, _NON_FINITE, _JOINT_RANGE, _WORKSPACE):
         assert seen & flag, f"the stream never exercised flag {flag:#x}"
+
+
+# --------------------------------------------------------------------------- the other checks
+
+R = safety.Reason
+SW = np.array([0x0237, 0x0233, 0x0237], dtype=np.uint16)
+
+
+def test_overruns_stop_only_after_the_limit_of_consecutive_misses():
+    sup = SafetySupervisor(SafetyLimits(overrun_limit_cycles=3))
+    got = [sup.check_cycle(k, missed, True, SW, True) for k, missed in enumerate([1, 1, 0, 1, 1, 1, 1])]
+    assert got == [0, 0, 0, 0, 0, int(R.OVERRUNS), int(R.OVERRUNS)]
+    assert sup.last_note == "cycle 6: 4 consecutive missed deadlines"
+    assert sup.detail == "cycle 5: 3 consecutive missed deadlines"  # the first note, nothing latched
+
+
+def test_a_drive_out_of_operation_enabled_stops_only_in_a_torque_phase():
+    sup = SafetySupervisor(SafetyLimits())
+    assert sup.check_cycle(1, False, False, SW, False) == 0  # enable or disable: expected
+    assert sup.last_note == ""
+    assert sup.check_cycle(2, False, True, SW, True) == 0
+    assert sup.check_cycle(3, False, False, SW, True) == int(R.DRIVE_DISABLED)
+    assert sup.last_note == "cycle 3: a drive left Operation enabled (statusword [567, 563, 567])"
+    assert sup.drives_not_enabled(40) == int(R.DRIVE_DISABLED)
+    assert sup.last_note == "cycle 40: drives not in Operation enabled after 40 cycles"
+
+
+def test_the_stop_category_follows_the_reasons_and_whether_there_is_a_pose_to_hold():
+    assert SafetySupervisor(SafetyLimits()).stop_mask == int(safety.STOP_REASONS)
+    for flags, can_hold, category in [
+        (R.TRACKING_ERROR, True, 1),
+        (R.OPERATOR_STOP | R.TORQUE_SATURATED, True, 1),
+        (R.TRACKING_ERROR | R.FEEDBACK_LOSS, True, 0),  # category 0 wins
+        (R.BUS_ERROR, True, 0),
+        (R.OPERATOR_STOP, False, 0),  # drives not enabled yet: nothing to hold with
+    ]:
+        sup = SafetySupervisor(SafetyLimits())
+        assert sup.start_stop(12, int(flags), "why", can_hold=can_hold) == category
+        assert sup.category == category and sup.latched_cycle == 12 and sup.detail == "why"
+        assert sup.latched == flags & safety.STOP_REASONS  # saturation is no stop reason
+        # During a controlled stop only an immediate reason changes the reaction; none after
+        # torque off.
+        assert sup.stop_mask == (int(safety.IMMEDIATE_STOP_REASONS) if category == 1 else 0)
+    with pytest.raises(ValueError, match="without a stop reason"):
+        SafetySupervisor(SafetyLimits()).start_stop(3, int(R.TORQUE_SATURATED))
+
+
+def test_escalation_to_torque_off_keeps_both_reasons_and_says_why():
+    sup = SafetySupervisor(SafetyLimits())
+    tau = np.zeros(3)
+    flags = sup.check_command(100, np.array([0.2, 0.0, 0.0]), tau, tracking=True)
+    assert flags == int(R.TRACKING_ERROR)
+    assert sup.start_stop(100, flags) == 1
+    assert (
+        sup.describe_stop()
+        == "safety stop (category 1): tracking_error [cycle 100: tracking error 0.2000 rad > 0.15]"
+    )
+    flags = sup.check_cycle(150, False, False, SW, True)
+    assert flags & sup.stop_mask
+    assert sup.escalate(150, flags) == 0
+    assert sup.category == 0 and sup.stop_mask == 0 and sup.latched_cycle == 100
+    assert sup.latched == R.TRACKING_ERROR | R.DRIVE_DISABLED
+    assert sup.describe_stop() == (
+        "safety stop (category 0): tracking_error, drive_disabled [cycle 100: tracking error 0.2000 rad "
+        "> 0.15], then torque off: [cycle 150: a drive left Operation enabled (statusword [567, 563, 567])]"
+    )
+
+
+def test_a_completed_run_has_nothing_left_to_stop():
+    sup = SafetySupervisor(SafetyLimits())
+    sup.run_completed()
+    assert sup.stop_mask == 0 and sup.category is None and sup.describe_stop() == ""
+
+
+# --------------------------------------------------------------------------- the stop law
+
+P = model.DeltaParams()
+Q_HOLD = np.array([0.3, 0.35, 0.4])
+
+
+def _law(**limits) -> safety.StopLaw:
+    lim = SafetyLimits(**limits)
+    return SafetySupervisor(lim, period_s=1e-3, params=P.as_array()).stop_law
+
+
+def test_the_stop_law_blends_from_the_last_torque_holds_then_ramps_to_zero():
+    law = _law(hold_s=0.3, blend_s=0.1, ramp_s=0.5)
+    assert (law.hold_cycles, law.blend_cycles, law.ramp_cycles) == (300, 100, 500)
+    law.start(Q_HOLD, stop=True)
+    q, qd = Q_HOLD.copy(), np.zeros(3)  # at rest on the pose held
+    tau_last = np.array([5.0, -4.0, 2.0])
+    tau, tau_cmd = tau_last.copy(), np.zeros(3)
+    taus, scales = [], []
+    for k in range(1000, 1000 + 300 + 500 + 2):
+        scales.append(law.step(k, q, qd, tau_cmd, tau))
+        assert np.array_equal(tau, tau_cmd)
+        taus.append(tau.copy())
+    taus = np.array(taus)
+    np.testing.assert_allclose(taus[0], tau_last, atol=1e-12)  # no torque step at the switch
+    g = model.gravity(P, Q_HOLD)
+    np.testing.assert_allclose(taus[100:300], np.broadcast_to(g, (200, 3)), atol=1e-12)  # holds
+    assert scales[:300] == [1.0] * 300
+    np.testing.assert_allclose(scales[300:801], 1.0 - np.arange(501) / 500, atol=1e-15)
+    assert scales[800] == 0.0 and np.all(taus[800:] == 0.0)
+    assert np.abs(np.diff(taus, axis=0)).max() < 0.1  # smooth all the way down
+
+
+def test_at_the_end_of_a_run_the_ramp_follows_the_blend_at_once():
+    law = _law(hold_s=0.3, blend_s=0.02, ramp_s=0.05)
+    law.start(Q_HOLD, stop=False)
+    tau, tau_cmd = np.zeros(3), np.zeros(3)
+    scales = [law.step(k, Q_HOLD, np.zeros(3), tau_cmd, tau) for k in range(80)]
+    assert scales[:21] == [1.0] * 21 and scales[21] == 1.0 - 1 / 50 and scales[70] == 0.0
+
+
+def test_the_stop_law_sends_no_non_finite_torque_and_saturates():
+    law = _law(torque_limit_nm=1.0, blend_s=0.001)
+    law.start(Q_HOLD, stop=True)
+    tau, tau_cmd = np.array([np.nan, 0.0, 0.0]), np.zeros(3)  # a blend from garbage
+    law.step(0, Q_HOLD, np.zeros(3), tau_cmd, tau)
+    assert np.isnan(tau_cmd[0]) and np.all(tau == 0.0)
+    law.start(Q_HOLD, stop=True)
+    for k in (1, 2):  # the blend's one cycle, then the hold law alone
+        law.step(k, Q_HOLD - 0.5, np.zeros(3), tau_cmd, tau)  # far from the pose: a large torque
+    assert np.all(np.abs(tau) == 1.0)
