@@ -172,10 +172,9 @@ class ControlLoop:
         self.state = RUN_STATE_ENABLE
         self.k = 0
         self.max_cycles = len(rows)
-        self._period = options.period_s
-        self._enable_cycles = max(1, round(options.enable_timeout_s / options.period_s))
-        self._disable_cycles = max(1, round(options.disable_timeout_s / options.period_s))
         # The cycle's state shared by the handlers (set by run() and the handlers).
+        self._period = options.period_s
+        self._enable_cycles = self._disable_cycles = 1
         self._all_enabled = (1 << io.n_drives) - 1
         self._plan_i = 0  # row of the plan for the current cycle
         self._plan_n = 0
@@ -240,14 +239,17 @@ class ControlLoop:
         tau_cmd = self._tau_cmd
         phase = self._phase
         torque_phase = self._torque_phase
-        # The controller as it is now (a test may swap it after construction).
+        # The controller, IO and options as they are now (a hook of the caller may have
+        # replaced them since the construction).
         diag_buf = self.controller.diag.buf
         self._step = self.controller.step
         self._e1 = self.controller.diag.e1
         all_enabled = self._all_enabled = (1 << io.n_drives) - 1
+        self._period = period
+        self._enable_cycles = max(1, round(opt.enable_timeout_s / period))
+        disable_cycles = self._disable_cycles = max(1, round(opt.disable_timeout_s / period))
         lockstep = opt.mode == "lockstep"
         budget_ns = int((opt.lockstep_timeout_s if lockstep else opt.read_budget_s) * 1e9)
-        disable_cycles = self._disable_cycles
         loss_cycles = self.limits.feedback_loss_cycles
 
         io.request(hio.TARGET_ENABLED)
