@@ -432,9 +432,12 @@ class StopLaw:
         hold_torque(lim, self.q_hold, q, qd, g, scale, tau)
         np.multiply(self._offset, w, out=self._scratch)
         tau += self._scratch
-        np.clip(tau, -self._tl, self._tl, out=tau)
+        # Saturate (the ufuncs themselves: np.clip's Python wrappers cost more than the work).
+        np.maximum(tau, -self._tl, out=tau)
+        np.minimum(tau, self._tl, out=tau)
         tau_cmd[:] = tau
-        if not np.all(np.isfinite(tau)):
+        t0, t1, t2 = tau
+        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
             tau[:] = 0.0
         return scale
 
