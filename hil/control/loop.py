@@ -330,24 +330,29 @@ class ControlLoop:
                 if silent >= loss_cycles or n >= 10 * disable_cycles:
                     break
         self.k = k
+        return self._result(k, end_reason)
+
+    def _result(self, cycles: int, end_reason: str) -> RunResult:
+        """The run's outcome: the supervisor's account of a stop, else `end_reason`."""
+        sup = self.supervisor
         flags = int(sup.latched)
         if flags:
             end_reason = sup.describe_stop()
-        if fb.enabled_mask:
+        if self.fb.enabled_mask:
             end_reason += "; drives did not confirm disable"
-        counters = dict(io.counters())
+        counters = dict(self.io.counters())
         counters.update(
-            overruns=int(getattr(clock, "overruns", 0)),
+            overruns=int(getattr(self.clock, "overruns", 0)),
             saturated_cycles=sup.saturated_cycles,
             stale_samples=sup.stale_samples,
         )
-        self._emit("end", reason=end_reason, cycles=k)
+        self._emit("end", reason=end_reason, cycles=cycles)
         return RunResult(
             end_reason=end_reason,
             stop_flags=flags,
             stop_category=sup.category,
             exit_code=safety.exit_code(flags),
-            cycles=k,
+            cycles=cycles,
             counters=counters,
         )
 
