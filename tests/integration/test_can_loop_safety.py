@@ -28,7 +28,7 @@ def config(vchannel, **sections):
 
 
 class AtCycle:
-    """Calls fn(emulator) when the loop starts cycle k (hooked into the loop's IO)."""
+    """Calls fn(emulator) when the loop starts cycle k (run_rig's cycle_hook)."""
 
     def __init__(self, k, fn):
         self.k, self.fn, self.emu = k, fn, None
@@ -36,18 +36,9 @@ class AtCycle:
     def target(self, emu):
         self.emu = emu
 
-    def loop(self, loop):
-        io = loop.io
-        orig = io.begin_cycle
-        count = [0]
-
-        def begin():
-            if count[0] == self.k:
-                self.fn(self.emu)
-            count[0] += 1
-            orig()
-
-        io.begin_cycle = begin
+    def cycle(self, k):
+        if k == self.k:
+            self.fn(self.emu)
 
 
 def run(cfg, tmp_path, hook=None, controller=None):
@@ -57,8 +48,8 @@ def run(cfg, tmp_path, hook=None, controller=None):
         run_id="t",
         log=lambda s: None,
         install_signals=False,
-        on_loop=hook.loop if hook else None,
         on_target=hook.target if hook else None,
+        cycle_hook=hook.cycle if hook else None,
         controller=controller,
     )
     records, meta = runlog.read_run(out.record_path)
@@ -181,22 +172,17 @@ def test_non_finite_command_is_a_controlled_stop(vchannel, tmp_path):
 
 
 def test_operator_stop_mid_run(vchannel, tmp_path):
-    hook = AtCycle(900, lambda emu: None)
     loop_holder = {}
-
-    def on_loop(loop):
-        loop_holder["loop"] = loop
-        hook.loop(loop)
-
-    hook.fn = lambda emu: loop_holder["loop"].request_stop("SIGTERM received")
+    hook = AtCycle(900, lambda emu: loop_holder["loop"].request_stop("SIGTERM received"))
     out = rig.run_rig(
         config(vchannel),
         out_dir=tmp_path,
         run_id="t",
         log=lambda s: None,
         install_signals=False,
-        on_loop=on_loop,
+        on_loop=lambda loop: loop_holder.setdefault("loop", loop),
         on_target=hook.target,
+        cycle_hook=hook.cycle,
     )
     assert out.result.exit_code == EXIT_OPERATOR_STOP
     rec, meta = runlog.read_run(out.record_path)

@@ -1,7 +1,7 @@
 """The fault matrix (hil.science.faultmatrix), reduced: each case is a complete lockstep run with a
 fault injected, its reaction read back from the run record and checked against the bound of
-docs/faults.md; the emulator process SIGKILLed mid-run; `hil faults` itself; and the
-reactions this suite first found missing (each test's docstring says what is expected)."""
+docs/faults.md; the emulator process SIGKILLed mid-run; `hil faults` itself; and reactions at
+the edges of the matrix (each test's docstring says what is expected and why)."""
 
 from __future__ import annotations
 
@@ -14,10 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers import objects as obj
 from hil.control.safety import EXIT_IMMEDIATE_STOP, EXIT_OK, Reason
 from hil.data import runlog
+from hil.ports import free_tcp_port
 from hil.rig import rigconfig
 from hil.rig import runner as rig
+from hil.rig.bus_faults import FaultableBus
 from hil.science import faultmatrix as fm
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -90,7 +93,7 @@ def test_hil_faults_command_writes_the_table(tmp_path: Path) -> None:
     assert runlog.read_run(off["record"])[0].shape[0] == off["cycles"]
 
 
-# ------------------------------------------ reactions this suite found missing (fixed in d325af6)
+# ------------------------------------------------------------------ reactions at the edges
 def _cfg(channel: str, **sections):
     base = {
         "loop": {"mode": "lockstep", "settle_s": 0.3, "hold_s": 0.1},
@@ -105,8 +108,9 @@ def _cfg(channel: str, **sections):
 
 def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
     """In DISABLE, once no drive has sent a fresh sample for feedback_loss_cycles cycles, the
-    run ends (no one can confirm), with '; drives did not confirm disable' in the end reason
-    (hil/control/loop.py since d325af6; before, 2000 x 0.2 s = 400 s with the defaults). Here
+    run ends (no one can confirm), with '; drives did not confirm disable' in the end reason.
+    Waiting out the disable limit instead (10 x disable_timeout_s = 2000 cycles, each waiting
+    lockstep_timeout_s = 0.2 s for samples) would take 400 s with the defaults. Here
     lockstep_timeout_s is 0.05 s (a quarter of the default), disable_timeout_s the default
     0.2 s; the case is aborted as hung 1 s after the kill."""
     case = fm.Case(
@@ -123,9 +127,9 @@ def test_lockstep_run_whose_target_died_ends_promptly(tmp_path: Path) -> None:
 
 
 class _SlowGC:
-    """hil.control.rt's view of the gc module with a start-up collection of 150 ms (this VM measured
-    ~60 ms in the small `hil faults` process; a long-lived process with a larger heap takes
-    longer)."""
+    """hil.control.rt's view of the gc module with a start-up collection of 150 ms (this VM
+    measured ~60 ms in the small `hil faults` process; a long-lived process with a larger heap
+    takes longer)."""
 
     def __init__(self):
         import gc
@@ -141,9 +145,9 @@ class _SlowGC:
 
 
 def test_startup_collection_is_not_a_heartbeat_loss(vchannel: str, tmp_path: Path, monkeypatch) -> None:
-    """The heartbeat consumer is armed after the start-up collection (rig.py since eea4cb6;
-    before, a collection longer than the consumer time was a false HEARTBEAT_LOSS at cycle 0
-    with the emulator in the same process, which cannot send heartbeats meanwhile)."""
+    """The heartbeat consumer is armed after the start-up collection (hil.rig.runner): a
+    collection longer than the consumer time must not be a HEARTBEAT_LOSS at cycle 0, with the
+    emulator in the same process, which cannot send heartbeats meanwhile."""
     import hil.control.rt
 
     monkeypatch.setattr(hil.control.rt, "gc", _SlowGC())
@@ -153,8 +157,8 @@ def test_startup_collection_is_not_a_heartbeat_loss(vchannel: str, tmp_path: Pat
 
 
 def test_embedded_emulator_applies_the_faults_of_its_config(vchannel: str, tmp_path: Path) -> None:
-    """DeltaEmulator installs its options' faults (sim_target/emulator.py since d325af6; before,
-    [emulator.faults] of an embedded run were silently ignored)."""
+    """DeltaEmulator installs the faults of its options: the [emulator.faults] of an embedded
+    run apply as they do in the sim-target process."""
     cfg = _cfg(vchannel, emulator={"faults": {"inject": ["glitch:node=1,rad=0.05,at_cycle=901"]}})
     out = rig.run_rig(cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False)
     assert out.result.stop_flags & Reason.IMPLAUSIBLE_FEEDBACK, out.result.end_reason
@@ -162,8 +166,8 @@ def test_embedded_emulator_applies_the_faults_of_its_config(vchannel: str, tmp_p
 
 def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: Path) -> None:
     """After a gap the sample is checked against the last fresh one over the time between them
-    (hil/control/safety.py since d325af6; before, it was not checked and the stop came a cycle late,
-    blaming the good sample that followed)."""
+    (hil/control/safety.py): the glitch stops the run in its own cycle, not a cycle later on
+    the good sample that follows."""
     case = fm.Case(
         "glitch after a loss",
         "TPDO1 of node 1 lost at 900, its sample of 901 off by 0.05 rad",
@@ -176,8 +180,8 @@ def test_glitch_right_after_a_lost_sample_is_refused_in_its_own_cycle(tmp_path: 
 
 
 def test_emcy_of_a_node_that_is_not_a_drive_is_reported_not_a_drive_fault(tmp_path: Path) -> None:
-    """EMCY / boot-up / NMT state events of nodes that are not drives are reported and counted,
-    no stop (hil/rig/can_io.py since d325af6; found by the live-bus fuzz)."""
+    """EMCY / boot-up / NMT state events of nodes that are not drives (an I/O module on the same
+    bus) are reported and counted, no stop (hil/rig/can_io.py)."""
     case = fm.Case(
         "foreign emcy",
         "one EMCY of node 59 (not a drive) at cycle 900",
@@ -190,12 +194,8 @@ def test_emcy_of_a_node_that_is_not_a_drive_is_reported_not_a_drive_fault(tmp_pa
 
 def test_dashboard_started_before_any_rig_waits_for_one(tmp_path: Path) -> None:
     """The dashboard waits for a rig instead of dying on its schema query's closed channel
-    (dashboards/rerun_dashboard.py since d325af6; found by benchmarks/soak.py)."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    (dashboards/rerun_dashboard.py): a dashboard may well be started before the rig."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = subprocess.Popen(
         [sys.executable, "-m", "hil", "router", "--listen", ep, "--duration", "30"],
         cwd=ROOT,
@@ -257,14 +257,40 @@ def _sim_loop(clock_for, late_at: int | None, extra: int):
     plant = DeltaPlant(params, PlantOptions())
     plant.reset(ref.q_d[0], np.zeros(3))
 
-    class LateIO(SimIO):
-        def begin_cycle(self) -> None:
-            super().begin_cycle()
-            if self.cycle == late_at:  # the extra time the robot moved, then its sample
-                self.plant.advance(self._tau_now, extra * period)
-                self.plant.measure(self._q, self._qd)
+    class LatePlant:
+        """The plant; once armed, it moves on for `late_dt` with `late_tau` before its next
+        sample (the extra time a robot moves while the loop is late)."""
 
-    io = LateIO(plant, period)
+        def __init__(self, plant) -> None:
+            self.plant = plant
+            self.late_tau: np.ndarray | None = None
+            self.late_dt = extra * period
+
+        def advance(self, tau, dt) -> None:
+            self.plant.advance(tau, dt)
+
+        def measure(self, q, qd) -> None:
+            if self.late_tau is not None:
+                self.plant.advance(self.late_tau, self.late_dt)
+                self.late_tau = None
+            self.plant.measure(q, qd)
+
+    class LateIO(SimIO):
+        """SimIO whose plant moves on `extra` periods longer before the sample of cycle
+        `late_at`, with the torque latched at that SYNC (the last one written)."""
+
+        last_tau = np.zeros(3)
+
+        def write(self, tau_nm: np.ndarray) -> None:
+            super().write(tau_nm)
+            self.last_tau = np.array(tau_nm)
+
+        def begin_cycle(self) -> None:
+            if self.cycle + 1 == late_at:  # SimIO counts the cycle in begin_cycle
+                self.plant.late_tau = self.last_tau
+            super().begin_cycle()
+
+    io = LateIO(LatePlant(plant), period)
     rows = allocate(6000)
     loop = ControlLoop(
         io=io,
@@ -281,9 +307,9 @@ def _sim_loop(clock_for, late_at: int | None, extra: int):
 
 
 def test_a_late_cycle_is_not_an_implausible_sample() -> None:
-    """The plausibility check predicts over the measured time between the two samples (hil/control/loop.py
-    and hil/control/safety.py since d325af6; before, the nominal period: realtime soak runs stopped on
-    'q 0.16269 rad where 0.14258 was expected, qd 7.137 rad/s', 2.8 ms of motion)."""
+    """The plausibility check predicts over the measured time between the two samples
+    (hil/control/loop.py and hil/control/safety.py), not over the nominal period: a sample taken
+    after 5 ms of motion at 7 rad/s is not implausible because the cycle before it was late."""
     from hil.control.clock import LockstepClock
 
     res, rows = _sim_loop(LockstepClock, None, 0)
@@ -296,26 +322,51 @@ def test_a_late_cycle_is_not_an_implausible_sample() -> None:
     assert res.exit_code == EXIT_OK, res.end_reason
 
 
+class _PreemptedRead(FaultableBus):
+    """The master's bus, whose first read after the SYNC of loop cycle `at` returns 5 ms late:
+    the loop's thread pre-empted inside it, past the cycle's deadline, while the emulator's
+    TPDOs are already queued."""
+
+    def __init__(self, bus, at: int) -> None:
+        super().__init__(bus)
+        self.at = at
+        self.armed = self.late = False
+
+    def cycle_hook(self, k: int) -> None:
+        self.armed = k == self.at
+
+    def send(self, msg, timeout=None) -> None:
+        super().send(msg, timeout)
+        if self.armed and msg.arbitration_id == obj.SYNC_COB_ID:
+            self.armed, self.late = False, True
+
+    def recv(self, timeout=None):
+        if self.late:
+            self.late = False
+            time.sleep(0.005)
+        return super().recv(timeout)
+
+
 def test_frames_queued_before_the_deadline_are_not_missing(vchannel: str, tmp_path: Path) -> None:
-    """Fix expected: when the deadline has passed, still take what is already queued with
-    non-blocking reads (recv(0)) until the queue is empty or every TPDO1 is in, then finish
+    """When the deadline has passed, the master still takes what is already queued with
+    non-blocking reads (recv(0)) until the queue is empty or every TPDO1 is in, then finishes
     the cycle: it never blocks past the deadline and no frame that arrived in time is lost."""
     cfg = _cfg(vchannel, loop={"lockstep_timeout_s": 0.002})
-    state = {"k": 0}
+    buses: list[_PreemptedRead] = []
 
-    def on_loop(loop):
-        orig = loop.io.read
-
-        def read(deadline_ns, fb):
-            if state["k"] == 900:
-                time.sleep(0.005)  # preempted between the emulator's run and the collect
-            state["k"] += 1
-            orig(deadline_ns, fb)
-
-        loop.io.read = read
+    def wrap(bus):
+        buses.append(_PreemptedRead(bus, at=900))
+        return buses[-1]
 
     out = rig.run_rig(
-        cfg, out_dir=tmp_path, run_id="t", log=lambda s: None, install_signals=False, on_loop=on_loop
+        cfg,
+        out_dir=tmp_path,
+        run_id="t",
+        log=lambda s: None,
+        install_signals=False,
+        wrap_bus=wrap,
+        cycle_hook=lambda k: buses[0].cycle_hook(k),
     )
     records, _ = runlog.read_run(out.record_path)
+    assert not buses[0].armed and not buses[0].late  # the late read happened
     assert records["fresh_mask"][900] == 0b111, out.result.counters

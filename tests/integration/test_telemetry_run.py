@@ -16,9 +16,10 @@ import time
 import numpy as np
 
 from hil.data import runlog
+from hil.ports import free_tcp_port
 from hil.rig import rigconfig
 from hil.rig import runner as rig
-from tests.dashboards.helpers import free_port, read_rrd
+from tests.dashboards.helpers import read_rrd
 from tests.dashboards.test_logger_and_replay import check_recording
 
 CLI = "import sys; from hil.cli import main; sys.exit(main())"
@@ -62,7 +63,7 @@ def stop(proc):
 
 
 def test_recording_of_a_run_equals_its_record(vchannel, tmp_path):
-    port = free_port()
+    port = free_tcp_port()
     rrd = tmp_path / "run.rrd"
     dash = start_dashboard(port, rrd)
     try:
@@ -88,23 +89,14 @@ def test_recording_of_a_run_equals_its_record(vchannel, tmp_path):
 
 
 def test_killing_the_dashboard_mid_run_leaves_the_loop_unaffected(vchannel, tmp_path):
-    port = free_port()
+    port = free_tcp_port()
     dash = start_dashboard(port, tmp_path / "killed.rrd")
     killed = {}
 
-    def on_loop(loop):
-        io = loop.io
-        orig = io.begin_cycle
-        n = [0]
-
-        def begin():
-            n[0] += 1
-            if n[0] == 800:
-                dash.kill()
-                killed["at"] = n[0]
-            orig()
-
-        io.begin_cycle = begin
+    def cycle_hook(k):
+        if k == 800:
+            dash.kill()
+            killed["at"] = k
 
     try:
         cfg = cfg_for(vchannel, {"listen": [f"tcp/127.0.0.1:{port}"]}, cycles=2)
@@ -114,7 +106,7 @@ def test_killing_the_dashboard_mid_run_leaves_the_loop_unaffected(vchannel, tmp_
             run_id="killed",
             log=lambda s: None,
             install_signals=False,
-            on_loop=on_loop,
+            cycle_hook=cycle_hook,
             wait_for_subscriber_s=30,
         )
     finally:
@@ -126,7 +118,7 @@ def test_killing_the_dashboard_mid_run_leaves_the_loop_unaffected(vchannel, tmp_
 
 
 def test_no_router_reachable_the_loop_runs_and_says_telemetry_is_off(vchannel, tmp_path):
-    port = free_port()  # nothing listens there
+    port = free_tcp_port()  # nothing listens there
     lines = []
     cfg = cfg_for(vchannel, {"mode": "client", "listen": [], "connect": [f"tcp/127.0.0.1:{port}"]})
     out = rig.run_rig(cfg, out_dir=tmp_path, run_id="norouter", log=lines.append, install_signals=False)
@@ -140,7 +132,7 @@ def test_status_answers_during_a_run(vchannel, tmp_path):
 
     from hil.telemetry.zenoh_config import ZenohOptions, build_config_json5
 
-    port = free_port()
+    port = free_tcp_port()
     answers = []
     started = threading.Event()
 
