@@ -14,18 +14,24 @@ docs/performance.md): now and then a process is not run for 3-30 ms (the vCPU is
 running it: no involuntary context switch is counted, our loop and cyclictest see the same
 tails, more of them when other users load the machine). When that hits the emulator for 3
 cycles the loop stops on feedback loss, when it hits the loop itself the next sample looks
-implausible; both stops are right. So a realtime run that ends in such a stop, with a
-complete record that shows the cause, is repeated once; if the second one stops the same
-way the test is skipped with the evidence. Any other failure fails the test.
+implausible; both stops are right. So each run has a stall probe beside it: one process per
+CPU, pinned there just below the emulator's SCHED_FIFO priority, that wakes every millisecond
+and measures how late it woke, as cyclictest does. It can run whenever the emulator could, so
+a stall it measures is one the emulator would have had on that CPU: the vCPU not running, or
+tasks at the emulator's priority or above holding it (ours hold it for a fraction of a
+millisecond per cycle). A run that stops on such a stall is repeated once, and the test is skipped only when
+both runs' records show a stall as the cause *and* the probe measured a stall of the machine
+at least that long during the same run, named in the skip message. A stall in the record that
+the probe did not see is a failure of ours, and fails the test, as does any other failure.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -41,6 +47,7 @@ from hil.control.loop import LoopOptions
 from hil.control.safety import EXIT_OK, EXIT_OPERATOR_STOP
 from hil.data import runlog
 from hil.data.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
+from hil.ports import free_udp_port
 
 REPO = Path(__file__).resolve().parents[2]
 EMULATOR_PRIORITY = 70  # realtime.priority 80 - 10 (hil.rig.runner)
@@ -52,12 +59,6 @@ EMULATOR_PRIORITY = 70  # realtime.priority 80 - 10 (hil.rig.runner)
 # lockstep figure, worst +45 % (runs in which the emulator was starved for tens of ms).
 # Noise cannot make tracking materially better than the deterministic run: lower bound -5 %.
 RMSE_RATIO_RANGE = (0.95, 1.5)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::1", 0))
-        return s.getsockname()[1]
 
 
 def write_config(tmp_path: Path, cycles: int) -> Path:
@@ -163,39 +164,128 @@ class ForeignRtWatch:
         self._thread.join(5)
 
 
+# ----------------------------------------------------------------------------- the machine's stalls
+# One probe process, pinned to CPU argv[1] at SCHED_FIFO priority argv[4]: wakes every `period`
+# ns (argv[2]) and reports every wake-up at least `least` ns late (argv[3]) as (CLOCK_MONOTONIC
+# ns it was due, lateness ns), in one JSON line when SIGTERM ends it.
+PROBE_SCRIPT = r"""
+import json, os, signal, sys, time
+cpu, period, least, prio = (int(a) for a in sys.argv[1:5])
+os.sched_setaffinity(0, {cpu})
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    policy = f"SCHED_FIFO {prio}"
+except OSError as exc:
+    policy = f"SCHED_OTHER (SCHED_FIFO refused: {exc.strerror})"
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+stalls = []
+due = time.monotonic_ns()
+print("ready", flush=True)
+while not stop:
+    due += period
+    wait = due - time.monotonic_ns()
+    if wait > 0:
+        time.sleep(wait * 1e-9)
+    now = time.monotonic_ns()
+    if now - due >= least:
+        stalls.append((due, now - due))
+        due = now  # no burst of catch-up wake-ups
+print(json.dumps({"cpu": cpu, "policy": policy, "stalls": stalls}), flush=True)
+"""
+PROBE_PERIOD_NS = 1_000_000
+PROBE_REPORT_NS = 500_000  # normal wake-ups are well below (tens of microseconds)
+PROBE_PRIORITY = EMULATOR_PRIORITY - 1
+
+
+class StallProbe:
+    """The machine's own stalls while a run goes on: one probe process per CPU of ours (see
+    PROBE_SCRIPT), started before the run and read after it. `stalls` holds (cpu, CLOCK_MONOTONIC
+    ns of the wake-up that was due, lateness ns) of every wake-up at least 0.5 ms late."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+        self.stalls: list[tuple[int, int, int]] = []
+        self.policies: dict[int, str] = {}
+        self.t_start_ns = self.t_end_ns = 0
+
+    def __enter__(self) -> StallProbe:
+        for cpu in sorted(os.sched_getaffinity(0)):
+            args = (cpu, PROBE_PERIOD_NS, PROBE_REPORT_NS, PROBE_PRIORITY)
+            argv = [sys.executable, "-c", PROBE_SCRIPT, *map(str, args)]
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+            self.procs.append(proc)
+        for proc in self.procs:
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "ready", "stall probe"
+        self.t_start_ns = time.monotonic_ns()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.t_end_ns = time.monotonic_ns()
+        for proc in self.procs:
+            proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            out, _ = proc.communicate(timeout=10)
+            lines = out.strip().splitlines()
+            assert proc.returncode == 0 and lines, f"stall probe failed ({proc.returncode}): {out[-500:]}"
+            doc = json.loads(lines[-1])
+            self.policies[doc["cpu"]] = doc["policy"]
+            self.stalls += [(doc["cpu"], due, late) for due, late in doc["stalls"]]
+
+    def at_least(self, ms: float) -> list[tuple[int, int, int]]:
+        """The stalls of at least `ms` milliseconds measured during the run."""
+        return [s for s in self.stalls if s[2] >= ms * 1e6 and self.t_start_ns <= s[1] <= self.t_end_ns]
+
+    def describe(self, stalls: list[tuple[int, int, int]]) -> str:
+        worst = sorted(stalls, key=lambda s: -s[2])[:3]
+        cells = [
+            f"cpu {c} ({self.policies.get(c)}) woke {late / 1e6:.1f} ms late "
+            f"{(due - self.t_start_ns) / 1e9:.2f} s into the run"
+            for c, due, late in worst
+        ]
+        return f"{len(stalls)} stall(s), worst: " + "; ".join(cells)
+
+
 # ----------------------------------------------------------------------------- running hil
-def stall_evidence(rec: np.ndarray, meta: dict) -> str | None:
-    """Why a realtime run stopped, if its record shows a stall of the machine behind it: a
-    drive's samples missing for >= feedback_loss_cycles cycles in a row before a feedback
-    loss stop, or a cycle that woke a period late or waited > 2 ms for its samples just
-    before an implausible-sample stop. None if the stop is anything else."""
+def stall_evidence(rec: np.ndarray, meta: dict) -> tuple[str, float] | None:
+    """Why a realtime run stopped, if its record shows a stall behind it: a drive's samples
+    missing for >= feedback_loss_cycles cycles in a row before a feedback loss stop, or a cycle
+    that woke a period late or waited > 2 ms for its samples just before an implausible-sample
+    stop. Returns (what the record shows, the shortest stall in ms that explains it), None if
+    the stop is anything else."""
     end = meta["end_reason"]
     m = re.search(r"\[cycle (\d+):", end)  # the supervisor names the cycle of the stop
     if m is None or not int(m.group(1)) < len(rec):
         return None
     k = int(m.group(1))
+    period_ms = meta["config"]["loop"]["period_s"] * 1e3
     if "feedback_loss" in end:
         n = meta["config"]["safety"]["feedback_loss_cycles"]
         fm = rec["fresh_mask"][: k + 1]
         for d in range(3):
             stale = (fm >> d) & 1 == 0
             if stale[-n:].all():
-                return f"drive {d} sent no sample in time for {n} cycles before cycle {k}: {end}"
+                # n samples in a row missed their read budget: the emulator was not run for
+                # at least the n - 1 periods between the first and the last of them
+                text = f"drive {d} sent no sample in time for {n} cycles before cycle {k}: {end}"
+                return text, (n - 1) * period_ms
         return None
     if "implausible_feedback" in end:
         w = rec[max(0, k - 3) : k + 1]
         worst = max(float(w["lateness_s"].max()), float(w["read_s"].max()))
         if (w["lateness_s"] >= 1e-3).any() or (w["read_s"] > 2e-3).any():
-            return f"the loop itself was stalled {worst * 1e3:.1f} ms just before cycle {k}: {end}"
+            return f"the loop itself was stalled {worst * 1e3:.1f} ms just before cycle {k}: {end}", period_ms
     return None
 
 
 def realtime_attempts(make_run, attempts: int = 2):
     """Run `make_run()` -> (returncode, record path or None, output) up to `attempts` times
-    while it stops on a stall of the machine (see the module docstring)."""
+    while it stops on a stall of the machine that the stall probe measured (see the module
+    docstring); skips when every attempt did. What the probe found is appended to the output
+    the caller's assertions print."""
     why = []
     for _ in range(attempts):
-        with ForeignRtWatch() as watch:
+        with ForeignRtWatch() as watch, StallProbe() as probe:
             rc, path, out = make_run()
         if rc in (EXIT_OK, EXIT_OPERATOR_STOP) or path is None or not path.exists():
             return rc, path, out
@@ -203,8 +293,17 @@ def realtime_attempts(make_run, attempts: int = 2):
         evidence = stall_evidence(rec, meta)
         if evidence is None:
             return rc, path, out  # not a stall: the caller's assertions fail on it
+        shown, least_ms = evidence
+        measured = probe.at_least(least_ms)
+        if not measured:  # the record shows a stall the machine did not have: ours
+            seen = probe.describe(probe.at_least(0.5)) if probe.at_least(0.5) else "none >= 0.5 ms"
+            note = f"\n[record: {shown}; stall probe, no stall >= {least_ms:g} ms in the run: {seen}]"
+            return rc, path, out + note
         foreign = "; ".join(f"pid {p} {c}" for p, c in watch.seen.items())
-        why.append(evidence + (f" (other users' realtime processes meanwhile: {foreign})" if foreign else ""))
+        why.append(
+            f"{shown}; stall probe: {probe.describe(measured)}"
+            + (f" (other users' realtime processes meanwhile: {foreign})" if foreign else "")
+        )
         warnings.warn(f"realtime run repeated after a stall of the machine: {why[-1]}", stacklevel=2)
         path.rename(path.with_name(f"{path.stem}-stalled-{len(why)}.parquet"))
     pytest.skip(f"{attempts} realtime runs stopped by stalls of this machine: " + " | ".join(why))
