@@ -485,6 +485,15 @@ def fk_kernel(p, q, out_x):
 
 
 @njit(cache=True)
+def fk_rows_kernel(p, q, out_x):
+    """FK of every row of q (N, 3) into out_x; returns the first failing row or -1."""
+    for k in range(q.shape[0]):
+        if fk_kernel(p, q[k], out_x[k]) != 0:
+            return k
+    return -1
+
+
+@njit(cache=True)
 def kinematics_kernel(p, q, qd, out_x, out_xd, out_J, out_jdqd):
     """FK, velocity, Jacobian (xd = J qd, out_J is 3x3) and Jdot qd in one pass."""
     st, x, J0, J1, J2, xd, jd = _kin_core(p, q[0], q[1], q[2], qd[0], qd[1], qd[2])
@@ -1000,6 +1009,7 @@ def warmup() -> None:
     J = np.empty((3, 3))
     ik_kernel(p, x, q)
     fk_kernel(p, q, v)
+    fk_rows_kernel(p, q.reshape(1, 3).copy(), np.empty((1, 3)))
     kinematics_kernel(p, q, qd, v, w, J, np.empty(3))
     jacobian_kernel(p, q, J)
     jdot_qd_kernel(p, q, qd, v)

@@ -104,15 +104,6 @@ def _wire_torque(tau_cmd, limit, quantum, out):
         out[i] = t
 
 
-@njit(cache=True)
-def _fk_rows(p, q, out_x):
-    """FK of every row; returns the first failing row or -1."""
-    for k in range(q.shape[0]):
-        if model.fk_kernel(p, q[k], out_x[k]) != 0:
-            return k
-    return -1
-
-
 def hold_then(reference: Reference, hold_s: float) -> tuple[Reference, np.ndarray]:
     """`reference` preceded by `hold_s` of standing still at its first sample, and the
     matching run_state per cycle (HOLD, then TRACK). The hold lets the integral terms take
@@ -235,7 +226,7 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
         rec[name] = diag[:n, row]
     rec["x_d"] = reference.x_d[:n]
     x = np.zeros((n, 3))
-    bad = _fk_rows(params.as_array(), np.ascontiguousarray(q_m[:n]), x)
+    bad = model.fk_rows_kernel(params.as_array(), np.ascontiguousarray(q_m[:n]), x)
     if bad >= 0:
         x[bad:] = np.nan
     rec["x"] = x
@@ -257,4 +248,3 @@ def warmup() -> None:
     controllers.warmup()
     out = np.zeros(3)
     _wire_torque(np.ones(3), 23.0, 0.01, out)
-    _fk_rows(DeltaParams().as_array(), np.zeros((1, 3)), np.zeros((1, 3)))
