@@ -25,7 +25,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -563,23 +563,10 @@ def run_paper(
     command: str | None = None,
 ) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
     """Run everything; returns (the results document, {scenario: {controller: record}})."""
-    from hil import __version__
-    from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE
-
     opts = ExperimentOptions() if opts is None else opts
     runs = plan_runs(opts)
     t0 = time.perf_counter()
-    bar = None
-    if progress:
-        import tqdm
-
-        tqdm.tqdm.monitor_interval = 0  # no monitor thread: we fork workers
-        bar = tqdm.tqdm(total=len(runs), desc="hil experiment paper", unit="run")
-    try:
-        results = _execute(runs, opts, bar.update if bar else None)
-    finally:
-        if bar:
-            bar.close()
+    results = _execute_with_progress(runs, opts, progress)
     wall = time.perf_counter() - t0
 
     main = {
@@ -590,6 +577,40 @@ def run_paper(
     sweep_pts = {(a, p) for a in opts.accels_g for p in (0.0, opts.payload_kg)}
     for r in results:
         r["in_sweep"] = (r["spec"].accel_g, r["spec"].payload_kg) in sweep_pts
+    scenarios, records, extra, tvf_diag = _scenario_entries(main, opts)
+    ablation = _ablation_rows(main, results, opts) if opts.ablation else {}
+    sensitivity = _sensitivity_entries(results)
+    meta = _meta(opts, results, command, len(runs), wall, extra, tvf_diag)
+    doc: dict[str, Any] = {"scenarios": scenarios, "sweep": _sweep_rows(results), "meta": meta}
+    if ablation:
+        doc["ablation"] = ablation
+    if sensitivity:
+        doc["sensitivity"] = sensitivity
+    meta["findings"] = _findings(doc)
+    return doc, records
+
+
+def _execute_with_progress(
+    runs: Sequence[RunSpec], opts: ExperimentOptions, progress: bool
+) -> list[dict[str, Any]]:
+    """_execute, with a progress bar of the runs if `progress`."""
+    if not progress:
+        return _execute(runs, opts, None)
+    import tqdm
+
+    tqdm.tqdm.monitor_interval = 0  # no monitor thread: we fork workers
+    bar = tqdm.tqdm(total=len(runs), desc="hil experiment paper", unit="run")
+    try:
+        return _execute(runs, opts, bar.update)
+    finally:
+        bar.close()
+
+
+def _scenario_entries(
+    main: dict[tuple[float, float, str], dict[str, Any]], opts: ExperimentOptions
+) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]], dict[str, Any], dict[str, Any]]:
+    """Per scenario: the indices of both controllers and the improvement (the document's
+    "scenarios"), their records, the runs' extra figures and the TVF-RISE's gain diagnostics."""
     scenarios: dict[str, Any] = {}
     records: dict[str, dict[str, np.ndarray]] = {}
     extra: dict[str, Any] = {}
@@ -624,25 +645,37 @@ def run_paper(
                 "median_abs_e2": rt["median_abs_e2"],
                 "int_e2_range": rt["int_e2_range"],
             }
+    return scenarios, records, extra, tvf_diag
 
+
+def _ablation_rows(
+    main: dict[tuple[float, float, str], dict[str, Any]],
+    results: list[dict[str, Any]],
+    opts: ExperimentOptions,
+) -> dict[str, list[dict[str, Any]]]:
+    """Per scenario, one row per ABLATION variant (its two ends are the main runs)."""
     ablation: dict[str, list[dict[str, Any]]] = {}
-    if opts.ablation:
-        for name, (a, p) in SCENARIOS.items():
-            p = opts.payload_kg if p is None else p
-            rows = []
-            for label, kind, gains in ABLATION:
-                if not gains:
-                    r = main[(a, p, kind)]
-                else:
-                    r = next(
-                        x
-                        for x in results
-                        if x["spec"].group == "ablation" and x["spec"].label == f"{name}|{label}"
-                    )
-                rows.append(
-                    {"label": label, "controller": kind, "gains": dict(gains), **{k: r[k] for k in _INDICES}}
+    for name, (a, p) in SCENARIOS.items():
+        p = opts.payload_kg if p is None else p
+        rows = []
+        for label, kind, gains in ABLATION:
+            if not gains:
+                r = main[(a, p, kind)]
+            else:
+                r = next(
+                    x
+                    for x in results
+                    if x["spec"].group == "ablation" and x["spec"].label == f"{name}|{label}"
                 )
-            ablation[name] = rows
+            rows.append(
+                {"label": label, "controller": kind, "gains": dict(gains), **{k: r[k] for k in _INDICES}}
+            )
+        ablation[name] = rows
+    return ablation
+
+
+def _sensitivity_entries(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """{check: {scenario: {controller: indices, improvement_pct}}} of the sensitivity runs."""
     sensitivity: dict[str, Any] = {}
     for r in results:
         g = r["spec"].group
@@ -654,6 +687,21 @@ def run_paper(
         for entry in d.values():
             if "rise" in entry and "tvf_rise" in entry:
                 entry["improvement_pct"] = _improvement(entry["rise"], entry["tvf_rise"])
+    return sensitivity
+
+
+def _meta(
+    opts: ExperimentOptions,
+    results: list[dict[str, Any]],
+    command: str | None,
+    n_runs: int,
+    wall_s: float,
+    extra: dict[str, Any],
+    tvf_diag: dict[str, Any],
+) -> dict[str, Any]:
+    """The document's "meta": how it was made, what it assumes, the per-run extras."""
+    from hil import __version__
+    from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE
 
     peak_speeds = {r["spec"].accel_g: r["peak_speed_mps"] for r in results if r["spec"].group == "main"}
     errors = [
@@ -661,13 +709,14 @@ def run_paper(
         for r in results
         if r["error"]
     ]
-    n_s2 = extra["payload_high_speed"]["tvf_rise"]["n_samples"]
+    n_s1 = extra["nominal"]["tvf_rise"]
+    n_s2 = extra["payload_high_speed"]["tvf_rise"]
     meta = {
         "command": command or "hil experiment paper",
         "version": __version__,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
-        "runs": len(runs),
-        "wall_time_s": wall,
+        "runs": n_runs,
+        "wall_time_s": wall_s,
         "dt_s": opts.dt_s,
         "torque_limit_nm": results[0]["torque_limit_nm"],
         "peak_speed_mps": {f"{a:g}": v for a, v in sorted(peak_speeds.items())},
@@ -678,9 +727,8 @@ def run_paper(
         "run": {
             "n_samples_note": (
                 f"{opts.cycles} pick-and-place cycle(s) per run, sampled at {1 / opts.dt_s:g} Hz: "
-                f"N = {extra['nominal']['tvf_rise']['n_samples']} samples "
-                f"({extra['nominal']['tvf_rise']['track_duration_s']:.3f} s) in scenario 1 and N = {n_s2} "
-                f"({extra['payload_high_speed']['tvf_rise']['track_duration_s']:.3f} s) in scenario 2, "
+                f"N = {n_s1['n_samples']} samples ({n_s1['track_duration_s']:.3f} s) in scenario 1 "
+                f"and N = {n_s2['n_samples']} ({n_s2['track_duration_s']:.3f} s) in scenario 2, "
                 f"after a {opts.hold_s} s hold that the indices leave out."
             )
         },
@@ -699,13 +747,7 @@ def run_paper(
         for r in results
         if r["spec"].group == "main" and r["in_sweep"]
     ]
-    doc: dict[str, Any] = {"scenarios": scenarios, "sweep": _sweep_rows(results), "meta": meta}
-    if ablation:
-        doc["ablation"] = ablation
-    if sensitivity:
-        doc["sensitivity"] = sensitivity
-    meta["findings"] = _findings(doc)
-    return doc, records
+    return meta
 
 
 def _jsonable(o: Any) -> Any:
@@ -777,8 +819,3 @@ def _save_runs(run_dir, doc: dict[str, Any], records: dict[str, dict[str, np.nda
                     log.append(rec[k])
                 saved.append(log.finalize("completed", runlog.summarize(rec)))
     return saved
-
-
-def with_overrides(opts: ExperimentOptions, **kw: Any) -> ExperimentOptions:
-    """`opts` with some fields replaced (validated)."""
-    return replace(opts, **kw)
