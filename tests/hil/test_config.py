@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Literal
 
@@ -216,7 +216,7 @@ _values = st.recursive(
     max_leaves=12,
 )
 _keys = st.one_of(
-    st.sampled_from([f for f in Ctrl.__dataclass_fields__] + ["tau_max_nm", "q_range_rad"]),
+    st.sampled_from([f.name for f in fields(Ctrl)] + ["tau_max_nm", "q_range_rad"]),
     st.text(max_size=10),
 )
 _tables = st.dictionaries(_keys, _values, max_size=8)
