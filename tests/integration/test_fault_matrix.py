@@ -257,40 +257,13 @@ def _sim_loop(clock_for, late_at: int | None, extra: int):
     plant = DeltaPlant(params, PlantOptions())
     plant.reset(ref.q_d[0], np.zeros(3))
 
-    class LatePlant:
-        """The plant; once armed, it moves on for `late_dt` with `late_tau` before its next
-        sample (the extra time a robot moves while the loop is late)."""
+    io = SimIO(plant, period)
 
-        def __init__(self, plant) -> None:
-            self.plant = plant
-            self.late_tau: np.ndarray | None = None
-            self.late_dt = extra * period
+    def late(k: int) -> None:
+        if k == late_at:  # the extra time the robot moved, then its sample
+            io.sample_late(extra * period)
 
-        def advance(self, tau, dt) -> None:
-            self.plant.advance(tau, dt)
-
-        def measure(self, q, qd) -> None:
-            if self.late_tau is not None:
-                self.plant.advance(self.late_tau, self.late_dt)
-                self.late_tau = None
-            self.plant.measure(q, qd)
-
-    class LateIO(SimIO):
-        """SimIO whose plant moves on `extra` periods longer before the sample of cycle
-        `late_at`, with the torque latched at that SYNC (the last one written)."""
-
-        last_tau = np.zeros(3)
-
-        def write(self, tau_nm: np.ndarray) -> None:
-            super().write(tau_nm)
-            self.last_tau = np.array(tau_nm)
-
-        def begin_cycle(self) -> None:
-            if self.cycle + 1 == late_at:  # SimIO counts the cycle in begin_cycle
-                self.plant.late_tau = self.last_tau
-            super().begin_cycle()
-
-    io = LateIO(LatePlant(plant), period)
+    io.set_cycle_hook(late)
     rows = allocate(6000)
     loop = ControlLoop(
         io=io,
