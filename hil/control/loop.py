@@ -284,7 +284,7 @@ class ControlLoop:
             flags = sup.check_feedback(k, fb.q, fb.qd, x, fb.fresh_mask, dt_meas)
             for ev in io.poll_events():
                 flags |= ev.reason
-                sup.latch(k, ev.reason, f"cycle {k}: {ev.text}")
+                sup.on_io_event(k, ev.reason, ev.text)
                 self._emit("io", reason=safety.describe(ev.reason), text=ev.text, node=ev.node)
             flags |= sup.check_cycle(
                 k, clock.missed, fb.enabled_mask == all_enabled, fb.statusword, torque_phase[state]

@@ -219,6 +219,7 @@ class SafetySupervisor:
         self.latched_cycle = -1
         self.detail = ""
         self.last_note = ""
+        self.last_note_cycle = -1
         self.escalation = ""  # why a controlled stop became a torque-off stop
         self.category: int | None = None  # the stop in progress: None, 1 or 0
         # The reasons that change the reaction now: any stop reason before a stop, an
@@ -347,7 +348,9 @@ class SafetySupervisor:
         self.latch(k, flags, detail)
         self.category = 0
         self.stop_mask = 0
-        self.escalation = self.last_note or f"cycle {k}: {describe(flags & _IMMEDIATE)}"
+        # Only a note of this cycle says why: an older one belongs to an earlier check.
+        note = self.last_note if self.last_note_cycle == k else ""
+        self.escalation = note or f"cycle {k}: {describe(flags & _IMMEDIATE)}"
         return 0
 
     def run_completed(self) -> None:
@@ -367,8 +370,15 @@ class SafetySupervisor:
             text += f", then torque off: [{self.escalation}]"
         return text
 
+    def on_io_event(self, k: int, reason: int, text: str) -> None:
+        """An event of the drives' side (EMCY, heartbeat loss, bus error...) in cycle k: noted
+        (so that an escalation it causes names it) and its reasons latched."""
+        self._note(k, text)
+        self.latch(k, reason, self.last_note)
+
     def _note(self, k: int, text: str) -> None:
         self.last_note = f"cycle {k}: {text}"
+        self.last_note_cycle = k
         if self.latched_cycle < 0 and not self.detail:
             self.detail = self.last_note
 

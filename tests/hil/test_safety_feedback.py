@@ -197,6 +197,23 @@ def test_escalation_to_torque_off_keeps_both_reasons_and_says_why():
     )
 
 
+def test_an_escalation_names_the_event_of_its_own_cycle_not_an_older_note():
+    sup = SafetySupervisor(SafetyLimits())
+    flags = sup.check_command(652, np.array([0.2, 0.0, 0.0]), np.zeros(3), tracking=True)
+    assert sup.start_stop(652, flags) == 1
+    # A bus error three cycles later, during the controlled stop: it is why the torque goes off.
+    sup.on_io_event(655, int(R.BUS_ERROR), "bus error: the controller went bus-off")
+    assert sup.escalate(655, int(R.BUS_ERROR)) == 0
+    assert sup.escalation == "cycle 655: bus error: the controller went bus-off"
+    assert sup.latched == R.TRACKING_ERROR | R.BUS_ERROR and sup.latched_cycle == 652
+    # No note of the escalating cycle: the reasons themselves, never the older note.
+    sup = SafetySupervisor(SafetyLimits())
+    flags = sup.check_command(100, np.array([0.2, 0.0, 0.0]), np.zeros(3), tracking=True)
+    sup.start_stop(100, flags)
+    sup.escalate(120, int(R.HEARTBEAT_LOSS))
+    assert sup.escalation == "cycle 120: heartbeat_loss"
+
+
 def test_a_completed_run_has_nothing_left_to_stop():
     sup = SafetySupervisor(SafetyLimits())
     sup.run_completed()
