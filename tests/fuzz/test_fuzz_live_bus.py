@@ -43,7 +43,6 @@ class Garbage:
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.rng = random.Random(seed)
         self.per_cycle, self.start, self.space = per_cycle, start, space
-        self.k = 0
         self.sent = 0
         self.t0 = time.monotonic()
 
@@ -65,20 +64,14 @@ class Garbage:
             )
         return can.Message(arbitration_id=cid, data=data, is_extended_id=ext, check=False)
 
-    def hook(self, loop) -> None:
-        orig = loop.io.begin_cycle
-
-        def begin() -> None:
-            if time.monotonic() - self.t0 > MAX_WALL_S:
-                raise AssertionError(f"the run is still going after {MAX_WALL_S} s (cycle {self.k}): a hang")
-            if self.k >= self.start:
-                for _ in range(self.per_cycle):
-                    self.bus.send(self.frame())
-                    self.sent += 1
-            self.k += 1
-            orig()
-
-        loop.io.begin_cycle = begin
+    def on_cycle(self, k: int) -> None:
+        """run_rig's cycle hook: before SYNC k, the garbage of this cycle goes on the bus."""
+        if time.monotonic() - self.t0 > MAX_WALL_S:
+            raise AssertionError(f"the run is still going after {MAX_WALL_S} s (cycle {k}): a hang")
+        if k >= self.start:
+            for _ in range(self.per_cycle):
+                self.bus.send(self.frame())
+                self.sent += 1
 
 
 @fuzz(8)
@@ -121,7 +114,7 @@ def test_random_frames_on_the_live_bus_end_in_a_completed_run_or_a_safe_stop(
             run_id="fuzz",
             log=lambda s: None,
             install_signals=False,
-            on_loop=g.hook,
+            cycle_hook=g.on_cycle,
             on_target=emus.append,
         )
     finally:
