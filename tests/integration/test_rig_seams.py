@@ -11,6 +11,7 @@ import can
 import pytest
 
 from drivers import objects as obj
+from drivers.bus import interface_name
 from hil.rig.bus_faults import FaultableBus
 from sim_target.emulator import DeltaEmulator
 
@@ -33,6 +34,8 @@ def test_faultable_bus_is_the_bus_until_a_fault(vchannel: str) -> None:
         got = bus.recv(1.0)
         assert got is not None and bytes(got.data) == b"\x02\x03"
         assert bus.state == inner.state and not bus.bus_off
+        # The master sees the real interface through the wrapper (its error-frame decoding).
+        assert interface_name(bus) == interface_name(inner) == "virtual"
     finally:
         bus.shutdown()
         peer.shutdown()
