@@ -33,12 +33,13 @@ class FaultableBus(can.BusABC):
         self._off = False
         self._is_shutdown = False
 
+        self.channel_info = getattr(bus, "channel_info", "")
+
     @property
     def inner(self) -> can.BusABC:
         """The wrapped bus: `drivers.bus.interface_name` looks through it, so the master
         decodes error frames as the real interface's (SocketCAN's, on can0/vcan0)."""
         return self._bus
-        self.channel_info = getattr(bus, "channel_info", "")
 
     @property
     def bus_off(self) -> bool:
