@@ -32,7 +32,6 @@ class FaultableBus(can.BusABC):
         self._bus = bus
         self._off = False
         self._is_shutdown = False
-
         self.channel_info = getattr(bus, "channel_info", "")
 
     @property
