@@ -20,6 +20,19 @@ Dynamics (virtual work, as in Codourey's simplified model used by the paper):
   M(q) = I_b 1 + m_n J^T J, C(q, qd) qd = m_n J^T Jdot qd, G(q) = G_arm(q) + m_n J^T (0, 0, g)
   and tau = M qdd + C qd + G (eq. 41). For point masses this is exact (d'Alembert), so
   the total energy is conserved with zero torque: the tests check that.
+- Two point masses m_f/2 at the ends give a forearm m_f l^2/4 of rotational inertia about its
+  centre; a uniform rod has m_f l^2/12. `forearm="rod"` (`DeltaParams.as_array("rod")`, the
+  plant option `PlantOptions.forearm`) models the rod exactly: a thin rod has the same kinetic
+  energy, for every motion, as m_f/6 at each end plus 2 m_f/3 at its centre (same mass, centre
+  and inertia tensor about perpendicular axes; a thin rod has none about its own axis). The
+  pair of bars of a forearm is a parallelogram: both bars have the end velocities E_i', xd of
+  the centre line, so the pair behaves as one rod of mass m_f. With the centre point
+  (E_i + P_i) / 2, d'Alembert gives
+    I_b = I_m + m_b L^2/3 + m_f L^2/3,  m_n = m_plate + m_payload + m_f  (inertia),
+    M_ij += m_x (E_i' . J_j + E_j' . J_i),
+    (C qd)_i += m_x (E_i' . Jdot qd + J_i . sum_k E_k'' qd_k^2),  m_x = m_f / 6,
+  and gravity sees the rod at its centre: m_f/2 at the elbow, 3 m_f/2 on the plate side
+  (the lumped share 1/2 gives the same G). `forearm_elbow_share` applies to "lumped" only.
 
 Hot-path code calls the numba kernels (`*_kernel`) with `params.as_array()` and
 preallocated outputs; the Python wrappers (`ik`, `fk`, ...) validate and raise.
@@ -35,6 +48,8 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "FOREARM_MODELS",
+    "N_FRICTION",
     "N_PACKED",
     "AssemblyError",
     "DeltaParams",
@@ -109,7 +124,11 @@ P_MPLATE = 12
 P_PAYLOAD = 13
 P_SHARE = 14
 P_ME = 15  # forearm mass lumped at each elbow [kg]
-N_PACKED = 16
+P_MNG = 16  # plate-side mass that gravity acts on [kg] (= P_MN for lumped forearms)
+P_MX = 17  # rod forearms: elbow-plate coupling mass m_f / 6 per chain [kg] (0: lumped)
+N_PACKED = 18
+
+FOREARM_MODELS = ("lumped", "rod")
 
 # Arm azimuths 0, 120, 240 deg as constants (numba freezes global tuples).
 _COS = (1.0, -0.5, -0.5)
@@ -177,44 +196,62 @@ class DeltaParams:
                 raise ModelError(f"DeltaParams.{f.name} = {value!r} is outside [{lo}, {hi}]")
         if self.torque_limit_nm <= 0.0:
             raise ModelError("DeltaParams.torque_limit_nm must be > 0")
-        L = float(self.rear_arm_length_m)
-        m_e = self.forearm_elbow_share * self.forearm_mass_kg
-        i_b = self.actuator_inertia_kgm2 + self.rear_arm_mass_kg * L * L / 3.0 + m_e * L * L
-        m_n = (
-            self.plate_mass_kg
-            + self.payload_kg
-            + 3.0 * (1.0 - self.forearm_elbow_share) * self.forearm_mass_kg
-        )
-        if i_b <= 0.0:
+        p = self._pack("lumped")
+        if p[P_IB] <= 0.0:
             raise ModelError(
                 "DeltaParams: the rear-arm side inertia is zero (actuator inertia, rear-arm "
                 "mass and elbow mass all 0); the mass matrix would be singular"
             )
+        # Not dataclass fields (so `fields()` lists only the parameters): cached, private
+        # packed copies that the Python wrappers hand to the kernels.
+        object.__setattr__(self, "_packed", p)
+        object.__setattr__(self, "_packed_rod", self._pack("rod"))
+
+    def _pack(self, forearm: str) -> np.ndarray:
+        L = float(self.rear_arm_length_m)
+        m_f = self.forearm_mass_kg
+        m_load = self.plate_mass_kg + self.payload_kg
+        if forearm == "rod":
+            # See the module docstring: m_f/6 at each end plus 2 m_f/3 at the centre.
+            m_e = m_f / 3.0  # inertial mass at the elbow
+            m_n = m_load + m_f
+            m_eg = 0.5 * m_f  # gravitational mass at the elbow (the rod's centre)
+            m_ng = m_load + 1.5 * m_f
+            m_x = m_f / 6.0
+        else:
+            m_e = self.forearm_elbow_share * m_f
+            m_n = m_load + 3.0 * (1.0 - self.forearm_elbow_share) * m_f
+            m_eg = m_e
+            m_ng = m_n
+            m_x = 0.0
         p = np.empty(N_PACKED, dtype=np.float64)
         p[P_L] = L
         p[P_LF] = self.forearm_length_m
         p[P_R] = self.base_radius_m
         p[P_RP] = self.plate_radius_m
-        p[P_IB] = i_b
+        p[P_IB] = self.actuator_inertia_kgm2 + self.rear_arm_mass_kg * L * L / 3.0 + m_e * L * L
         p[P_MN] = m_n
         # U_arm = -(m_b L/2 + m_e L) g sin q, so dU/dq = -GARM cos q.
-        p[P_GARM] = (self.rear_arm_mass_kg * L / 2.0 + m_e * L) * self.gravity_mps2
+        p[P_GARM] = (self.rear_arm_mass_kg * L / 2.0 + m_eg * L) * self.gravity_mps2
         p[P_G] = self.gravity_mps2
         p[P_TAU_MAX] = self.torque_limit_nm
         p[P_MB] = self.rear_arm_mass_kg
-        p[P_MF] = self.forearm_mass_kg
+        p[P_MF] = m_f
         p[P_IM] = self.actuator_inertia_kgm2
         p[P_MPLATE] = self.plate_mass_kg
         p[P_PAYLOAD] = self.payload_kg
         p[P_SHARE] = self.forearm_elbow_share
         p[P_ME] = m_e
-        # Not a dataclass field (so `fields()` lists only the parameters): a cached, private
-        # packed copy that the Python wrappers hand to the kernels.
-        object.__setattr__(self, "_packed", p)
+        p[P_MNG] = m_ng
+        p[P_MX] = m_x
+        return p
 
-    def as_array(self) -> np.ndarray:
-        """Packed float64 vector for the numba kernels (a fresh copy; make it once, up front)."""
-        return self._packed.copy()
+    def as_array(self, forearm: str = "lumped") -> np.ndarray:
+        """Packed float64 vector for the numba kernels (a fresh copy; make it once, up front).
+
+        `forearm`: "lumped" (two point masses, `forearm_elbow_share`; the paper's model) or
+        "rod" (uniform rods, see the module docstring)."""
+        return _packed(self, forearm).copy()
 
     def with_payload(self, kg: float) -> DeltaParams:
         """The same robot carrying `kg` on the plate."""
@@ -411,19 +448,50 @@ def _dyn_core(p, q0, q1, q2, qd0, qd1, qd2):
     m11 = ib + mn * _dot(J1[0], J1[1], J1[2], J1[0], J1[1], J1[2])
     m12 = mn * _dot(J1[0], J1[1], J1[2], J2[0], J2[1], J2[2])
     m22 = ib + mn * _dot(J2[0], J2[1], J2[2], J2[0], J2[1], J2[2])
-    cqd = (
-        mn * _dot(J0[0], J0[1], J0[2], jd[0], jd[1], jd[2]),
-        mn * _dot(J1[0], J1[1], J1[2], jd[0], jd[1], jd[2]),
-        mn * _dot(J2[0], J2[1], J2[2], jd[0], jd[1], jd[2]),
-    )
+    cqd0 = mn * _dot(J0[0], J0[1], J0[2], jd[0], jd[1], jd[2])
+    cqd1 = mn * _dot(J1[0], J1[1], J1[2], jd[0], jd[1], jd[2])
+    cqd2 = mn * _dot(J2[0], J2[1], J2[2], jd[0], jd[1], jd[2])
+    mx = p[P_MX]
+    if mx != 0.0:
+        # Rod forearms: the elbow-plate coupling of the centre masses (module docstring).
+        L = p[P_L]
+        s0, c0 = math.sin(q0), math.cos(q0)
+        s1, c1 = math.sin(q1), math.cos(q1)
+        s2, c2 = math.sin(q2), math.cos(q2)
+        # E_i' = L (-sin q u_i - cos q e_z), E_i'' = L (-cos q u_i + sin q e_z)
+        E0 = (-L * s0 * _COS[0], -L * s0 * _SIN[0], -L * c0)
+        E1 = (-L * s1 * _COS[1], -L * s1 * _SIN[1], -L * c1)
+        E2 = (-L * s2 * _COS[2], -L * s2 * _SIN[2], -L * c2)
+        w0, w1, w2 = qd0 * qd0, qd1 * qd1, qd2 * qd2
+        a0 = -L * (c0 * _COS[0] * w0 + c1 * _COS[1] * w1 + c2 * _COS[2] * w2)
+        a1 = -L * (c0 * _SIN[0] * w0 + c1 * _SIN[1] * w1 + c2 * _SIN[2] * w2)
+        a2 = L * (s0 * w0 + s1 * w1 + s2 * w2)
+        d00 = _dot(E0[0], E0[1], E0[2], J0[0], J0[1], J0[2])
+        d01 = _dot(E0[0], E0[1], E0[2], J1[0], J1[1], J1[2])
+        d02 = _dot(E0[0], E0[1], E0[2], J2[0], J2[1], J2[2])
+        d10 = _dot(E1[0], E1[1], E1[2], J0[0], J0[1], J0[2])
+        d11 = _dot(E1[0], E1[1], E1[2], J1[0], J1[1], J1[2])
+        d12 = _dot(E1[0], E1[1], E1[2], J2[0], J2[1], J2[2])
+        d20 = _dot(E2[0], E2[1], E2[2], J0[0], J0[1], J0[2])
+        d21 = _dot(E2[0], E2[1], E2[2], J1[0], J1[1], J1[2])
+        d22 = _dot(E2[0], E2[1], E2[2], J2[0], J2[1], J2[2])
+        m00 += 2.0 * mx * d00
+        m01 += mx * (d01 + d10)
+        m02 += mx * (d02 + d20)
+        m11 += 2.0 * mx * d11
+        m12 += mx * (d12 + d21)
+        m22 += 2.0 * mx * d22
+        cqd0 += mx * (_dot(E0[0], E0[1], E0[2], jd[0], jd[1], jd[2]) + _dot(J0[0], J0[1], J0[2], a0, a1, a2))
+        cqd1 += mx * (_dot(E1[0], E1[1], E1[2], jd[0], jd[1], jd[2]) + _dot(J1[0], J1[1], J1[2], a0, a1, a2))
+        cqd2 += mx * (_dot(E2[0], E2[1], E2[2], jd[0], jd[1], jd[2]) + _dot(J2[0], J2[1], J2[2], a0, a1, a2))
     garm = p[P_GARM]
-    wn = mn * p[P_G]
+    wn = p[P_MNG] * p[P_G]
     grav = (
         -garm * math.cos(q0) + wn * J0[2],
         -garm * math.cos(q1) + wn * J1[2],
         -garm * math.cos(q2) + wn * J2[2],
     )
-    return st, m00, m01, m02, m11, m12, m22, cqd, grav
+    return st, m00, m01, m02, m11, m12, m22, (cqd0, cqd1, cqd2), grav
 
 
 @njit(cache=True)
@@ -611,30 +679,63 @@ def margins_kernel(p, q, out):
     return ST_OK
 
 
+# Columns of the per-joint friction table given to integrate_kernel (shape (3, N_FRICTION)).
+F_VISCOUS = 0  # b [N m s/rad]
+F_COULOMB = 1  # c [N m]
+F_SMOOTH = 2  # v_c of tanh(qd / v_c) [rad/s], > 0
+F_STRIBECK = 3  # extra breakaway torque s at rest [N m] (0: no Stribeck effect)
+F_STRIBECK_V = 4  # Stribeck velocity v_s [rad/s], > 0
+N_FRICTION = 5
+
+
 @njit(cache=True)
-def _fd_friction(p, q0, q1, q2, v0, v1, v2, t0, t1, t2, viscous, coulomb, coulomb_vel):
-    """Forward dynamics with joint friction tau_f = b qd + c tanh(qd / v_c) opposing motion
-    (the tanh keeps the right-hand side smooth, which RK4 needs)."""
-    if coulomb > 0.0:
-        t0 -= viscous * v0 + coulomb * math.tanh(v0 / coulomb_vel)
-        t1 -= viscous * v1 + coulomb * math.tanh(v1 / coulomb_vel)
-        t2 -= viscous * v2 + coulomb * math.tanh(v2 / coulomb_vel)
-    else:
-        t0 -= viscous * v0
-        t1 -= viscous * v1
-        t2 -= viscous * v2
-    return _fd_core(p, q0, q1, q2, v0, v1, v2, t0, t1, t2)
+def _friction(fr, i, v):
+    """Joint friction torque of joint i at speed v (it opposes the motion):
+
+        tau_f = b v + (c + s exp(-(v / v_s)^2)) tanh(v / v_c)
+
+    Coulomb plus viscous, with the Stribeck bump s over the Coulomb level at low speed. The
+    tanh is a regularised sign: the right-hand side stays smooth, which RK4 needs."""
+    tf = fr[i, F_VISCOUS] * v
+    c = fr[i, F_COULOMB]
+    s = fr[i, F_STRIBECK]
+    if s > 0.0:
+        r = v / fr[i, F_STRIBECK_V]
+        c = c + s * math.exp(-r * r)
+    if c > 0.0:
+        tf = tf + c * math.tanh(v / fr[i, F_SMOOTH])
+    return tf
+
+
+@njit(cache=True)
+def _stage(p, fr, q0, q1, q2, v0, v1, v2, t0, t1, t2):
+    """qdd at one RK4 stage with friction, and the input and friction powers there."""
+    f0 = _friction(fr, 0, v0)
+    f1 = _friction(fr, 1, v1)
+    f2 = _friction(fr, 2, v2)
+    st, a0, a1, a2 = _fd_core(p, q0, q1, q2, v0, v1, v2, t0 - f0, t1 - f1, t2 - f2)
+    p_in = t0 * v0 + t1 * v1 + t2 * v2
+    p_fr = -(f0 * v0 + f1 * v1 + f2 * v2)
+    return st, a0, a1, a2, p_in, p_fr
 
 
 # The integrator lives here, not in hil.robot.plant, on purpose: numba's on-disk cache is keyed on
 # the defining file only, so a kernel in another module that inlines these helpers would
 # keep running stale model code after an edit of this file.
 @njit(cache=True)
-def integrate_kernel(
-    p, q, qd, tau, viscous, coulomb, coulomb_vel, h, n, q_min, q_max, min_parallel, max_speed
-):
-    """n classical RK4 steps of size h with tau held constant (zero-order hold, as a drive
-    applies it over a period) and joint friction. Updates q, qd in place.
+def integrate_kernel(p, q, qd, tau, fr, lag_s, tau_act, h, n, q_min, q_max, min_parallel, max_speed, work):
+    """n classical RK4 steps of size h with the command tau held constant (zero-order hold,
+    as a drive latches it over a period), joint friction (`fr`, (3, N_FRICTION): see
+    `_friction`) and an optional current loop. Updates q, qd, tau_act in place.
+
+    Current loop: lag_s = 0 applies tau at once (tau_act := tau). lag_s = T > 0 is a
+    first-order torque lag, tau_act' = (tau - tau_act) / T; under the hold it has the exact
+    solution tau_act(t) = tau + (tau_act(0) - tau) exp(-t / T), which the stages sample, so
+    the lag adds no stiffness to the integration.
+
+    work[0] += the input work int tau_act . qd dt, work[1] += the friction work
+    int -tau_f . qd dt (<= 0), both by the RK4 weights (with tau held and no lag the input work
+    is tau . (q_end - q_start) exactly).
 
     After every step the state is checked, so that a robot driven out of its range fails
     cleanly instead of integrating through a singularity into garbage: every q_i within
@@ -647,6 +748,15 @@ def integrate_kernel(
     t0 = tau[0]
     t1 = tau[1]
     t2 = tau[2]
+    lag = lag_s > 0.0
+    if lag:
+        d0 = tau_act[0] - t0
+        d1 = tau_act[1] - t1
+        d2 = tau_act[2] - t2
+        eh = math.exp(-0.5 * h / lag_s)
+    else:
+        d0 = d1 = d2 = 0.0
+        eh = 0.0
     q0 = q[0]
     q1 = q[1]
     q2 = q[2]
@@ -654,61 +764,42 @@ def integrate_kernel(
     v1 = qd[1]
     v2 = qd[2]
     hh = 0.5 * h
+    w_in = 0.0
+    w_fr = 0.0
     for _ in range(n):
-        st, a10, a11, a12 = _fd_friction(p, q0, q1, q2, v0, v1, v2, t0, t1, t2, viscous, coulomb, coulomb_vel)
+        # stage torques: start, middle (twice), end of the step
+        if lag:
+            ta0, ta1, ta2 = t0 + d0, t1 + d1, t2 + d2
+            d0 *= eh
+            d1 *= eh
+            d2 *= eh
+            tm0, tm1, tm2 = t0 + d0, t1 + d1, t2 + d2
+            d0 *= eh
+            d1 *= eh
+            d2 *= eh
+            te0, te1, te2 = t0 + d0, t1 + d1, t2 + d2
+        else:
+            ta0, ta1, ta2 = t0, t1, t2
+            tm0, tm1, tm2 = t0, t1, t2
+            te0, te1, te2 = t0, t1, t2
+        st, a10, a11, a12, pi1, pf1 = _stage(p, fr, q0, q1, q2, v0, v1, v2, ta0, ta1, ta2)
         if st != ST_OK:
             return st
         w10, w11, w12 = v0 + hh * a10, v1 + hh * a11, v2 + hh * a12
-        st, a20, a21, a22 = _fd_friction(
-            p,
-            q0 + hh * v0,
-            q1 + hh * v1,
-            q2 + hh * v2,
-            w10,
-            w11,
-            w12,
-            t0,
-            t1,
-            t2,
-            viscous,
-            coulomb,
-            coulomb_vel,
+        st, a20, a21, a22, pi2, pf2 = _stage(
+            p, fr, q0 + hh * v0, q1 + hh * v1, q2 + hh * v2, w10, w11, w12, tm0, tm1, tm2
         )
         if st != ST_OK:
             return st
         w20, w21, w22 = v0 + hh * a20, v1 + hh * a21, v2 + hh * a22
-        st, a30, a31, a32 = _fd_friction(
-            p,
-            q0 + hh * w10,
-            q1 + hh * w11,
-            q2 + hh * w12,
-            w20,
-            w21,
-            w22,
-            t0,
-            t1,
-            t2,
-            viscous,
-            coulomb,
-            coulomb_vel,
+        st, a30, a31, a32, pi3, pf3 = _stage(
+            p, fr, q0 + hh * w10, q1 + hh * w11, q2 + hh * w12, w20, w21, w22, tm0, tm1, tm2
         )
         if st != ST_OK:
             return st
         w30, w31, w32 = v0 + h * a30, v1 + h * a31, v2 + h * a32
-        st, a40, a41, a42 = _fd_friction(
-            p,
-            q0 + h * w20,
-            q1 + h * w21,
-            q2 + h * w22,
-            w30,
-            w31,
-            w32,
-            t0,
-            t1,
-            t2,
-            viscous,
-            coulomb,
-            coulomb_vel,
+        st, a40, a41, a42, pi4, pf4 = _stage(
+            p, fr, q0 + h * w20, q1 + h * w21, q2 + h * w22, w30, w31, w32, te0, te1, te2
         )
         if st != ST_OK:
             return st
@@ -719,12 +810,27 @@ def integrate_kernel(
         v0 += s6 * (a10 + 2.0 * a20 + 2.0 * a30 + a40)
         v1 += s6 * (a11 + 2.0 * a21 + 2.0 * a31 + a41)
         v2 += s6 * (a12 + 2.0 * a22 + 2.0 * a32 + a42)
+        w_in += s6 * (pi1 + 2.0 * pi2 + 2.0 * pi3 + pi4)
+        w_fr += s6 * (pf1 + 2.0 * pf2 + 2.0 * pf3 + pf4)
         st = _check_state(p, q0, q1, q2, v0, v1, v2, q_min, q_max, min_parallel, max_speed)
         if st != ST_OK:
             _store(q, qd, q0, q1, q2, v0, v1, v2)
+            _store_torque(tau_act, t0 + d0, t1 + d1, t2 + d2)
+            work[0] += w_in
+            work[1] += w_fr
             return st
     _store(q, qd, q0, q1, q2, v0, v1, v2)
+    _store_torque(tau_act, t0 + d0, t1 + d1, t2 + d2)
+    work[0] += w_in
+    work[1] += w_fr
     return ST_OK
+
+
+@njit(cache=True)
+def _store_torque(tau_act, a0, a1, a2):
+    tau_act[0] = a0
+    tau_act[1] = a1
+    tau_act[2] = a2
 
 
 @njit(cache=True)
@@ -847,65 +953,89 @@ def jdot_qd(params: DeltaParams, q: object, qd: object, out: np.ndarray | None =
     return o
 
 
-def dynamics_terms(params: DeltaParams, q: object, qd: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(M(q), C(q, qd) qd, G(q)) of eq. 41."""
+def _packed(params: DeltaParams, forearm: str) -> np.ndarray:
+    """The cached packed vector of `params` for a forearm model (not a copy: read only)."""
+    if forearm == "lumped":
+        return params._packed
+    if forearm == "rod":
+        return params._packed_rod
+    raise ModelError(f"forearm = {forearm!r}; choose one of {FOREARM_MODELS}")
+
+
+def dynamics_terms(
+    params: DeltaParams, q: object, qd: object, forearm: str = "lumped"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M(q), C(q, qd) qd, G(q)) of eq. 41 (`forearm`: "lumped" or "rod")."""
+    p = _packed(params, forearm)
     qv = _vec3("q", q)
     qdv = _vec3("qd", qd)
     M = np.empty((3, 3))
     cqd = np.empty(3)
     G = np.empty(3)
-    _raise_for(dynamics_terms_kernel(params._packed, qv, qdv, M, cqd, G), qv)
+    _raise_for(dynamics_terms_kernel(p, qv, qdv, M, cqd, G), qv)
     return M, cqd, G
 
 
-def mass_matrix(params: DeltaParams, q: object) -> np.ndarray:
-    """M(q) = I_b 1 + m_n J^T J (kg m2)."""
-    return dynamics_terms(params, q, np.zeros(3))[0]
+def mass_matrix(params: DeltaParams, q: object, forearm: str = "lumped") -> np.ndarray:
+    """M(q) = I_b 1 + m_n J^T J (+ the rod coupling) (kg m2)."""
+    return dynamics_terms(params, q, np.zeros(3), forearm)[0]
 
 
-def coriolis_qd(params: DeltaParams, q: object, qd: object) -> np.ndarray:
-    """The vector C(q, qd) qd = m_n J^T Jdot qd (N m)."""
-    return dynamics_terms(params, q, qd)[1]
+def coriolis_qd(params: DeltaParams, q: object, qd: object, forearm: str = "lumped") -> np.ndarray:
+    """The vector C(q, qd) qd = m_n J^T Jdot qd (+ the rod coupling) (N m)."""
+    return dynamics_terms(params, q, qd, forearm)[1]
 
 
-def gravity(params: DeltaParams, q: object) -> np.ndarray:
+def gravity(params: DeltaParams, q: object, forearm: str = "lumped") -> np.ndarray:
     """G(q) (N m): the torque that holds the robot still against gravity."""
-    return dynamics_terms(params, q, np.zeros(3))[2]
+    return dynamics_terms(params, q, np.zeros(3), forearm)[2]
 
 
 def forward_dynamics(
-    params: DeltaParams, q: object, qd: object, tau: object, out: np.ndarray | None = None
+    params: DeltaParams,
+    q: object,
+    qd: object,
+    tau: object,
+    out: np.ndarray | None = None,
+    forearm: str = "lumped",
 ) -> np.ndarray:
     """qdd = M^-1 (tau - C qd - G) (eq. 41)."""
+    p = _packed(params, forearm)
     qv = _vec3("q", q)
     qdv = _vec3("qd", qd)
     tv = _vec3("tau", tau)
     o = _out(out, (3,))
-    _raise_for(forward_dynamics_kernel(params._packed, qv, qdv, tv, o), qv)
+    _raise_for(forward_dynamics_kernel(p, qv, qdv, tv, o), qv)
     return o
 
 
 def inverse_dynamics(
-    params: DeltaParams, q: object, qd: object, qdd: object, out: np.ndarray | None = None
+    params: DeltaParams,
+    q: object,
+    qd: object,
+    qdd: object,
+    out: np.ndarray | None = None,
+    forearm: str = "lumped",
 ) -> np.ndarray:
     """tau = M qdd + C qd + G (eq. 41)."""
+    p = _packed(params, forearm)
     qv = _vec3("q", q)
     qdv = _vec3("qd", qd)
     qddv = _vec3("qdd", qdd)
     o = _out(out, (3,))
-    _raise_for(inverse_dynamics_kernel(params._packed, qv, qdv, qddv, o), qv)
+    _raise_for(inverse_dynamics_kernel(p, qv, qdv, qddv, o), qv)
     return o
 
 
-def energy(params: DeltaParams, q: object, qd: object) -> tuple[float, float]:
+def energy(params: DeltaParams, q: object, qd: object, forearm: str = "lumped") -> tuple[float, float]:
     """(kinetic, potential) energy in J; potential is zero at q = 0 and z = 0."""
+    p = _packed(params, forearm)
     qv = _vec3("q", q)
     qdv = _vec3("qd", qd)
-    M, _, _ = dynamics_terms(params, qv, qdv)
+    M, _, _ = dynamics_terms(params, qv, qdv, forearm)
     x = fk(params, qv)
-    p = params._packed
     kinetic = 0.5 * float(qdv @ M @ qdv)
-    potential = float(-p[P_GARM] * np.sin(qv).sum() + p[P_MN] * p[P_G] * x[2])
+    potential = float(-p[P_GARM] * np.sin(qv).sum() + p[P_MNG] * p[P_G] * x[2])
     return kinetic, potential
 
 
@@ -1017,7 +1147,16 @@ def warmup() -> None:
     forward_dynamics_kernel(p, q, qd, qd, v)
     inverse_dynamics_kernel(p, q, qd, qd, v)
     margins_kernel(p, q, np.empty(4))
-    integrate_kernel(p, q.copy(), qd.copy(), np.zeros(3), 0.0, 0.0, 0.01, 1e-4, 1, -9.0, 9.0, 0.0, 1e3)
-    integrate_kernel(p, q.copy(), qd.copy(), np.zeros(3), 0.1, 0.1, 0.01, 1e-4, 1, -9.0, 9.0, 1e-3, 1e3)
+    fr = np.zeros((3, N_FRICTION))
+    fr[:, F_SMOOTH] = 0.01
+    fr[:, F_STRIBECK_V] = 0.1
+    work = np.zeros(2)
+    integrate_kernel(
+        p, q.copy(), qd.copy(), np.zeros(3), fr, 0.0, np.zeros(3), 1e-4, 1, -9.0, 9.0, 0.0, 1e3, work
+    )
+    fr[:, :2] = 0.1
+    integrate_kernel(
+        p, q.copy(), qd.copy(), np.zeros(3), fr, 1e-3, np.zeros(3), 1e-4, 1, -9.0, 9.0, 1e-3, 1e3, work
+    )
     X = x.reshape(1, 3).copy()
     ik_derivatives_kernel(p, X, X * 0.0, X * 0.0, X.copy(), X.copy(), X.copy())

@@ -2,11 +2,17 @@
 
 What a real drive and robot do over one period [t_k, t_k+1), and what this models:
 - the commanded torque is saturated at the motor limit and held constant (zero-order hold);
-- the robot moves by the lumped-mass dynamics of `hil.robot.model` (eq. 41) with optional joint
-  friction tau_f = b qd + c tanh(qd / v_c), integrated by classical RK4 at a fine step;
+  optionally the drive's current loop has a finite bandwidth: a first-order torque lag
+  tau_act' = (tau_cmd - tau_act) / T (`current_loop_lag_s` = T, 0: off);
+- the robot moves by the dynamics of `hil.robot.model` (eq. 41) -- forearms as two lumped
+  halves (the paper's model) or as uniform rods (`forearm = "rod"`) -- with optional joint
+  friction tau_f = b qd + (c + s exp(-(qd / v_s)^2)) tanh(qd / v_c) (Coulomb, viscous,
+  Stribeck), integrated by classical RK4 at a fine step;
 - the encoder reports position in whole counts and velocity in whole multiples of a
   resolution (counts/s, as on the wire), with optional seeded Gaussian noise before the
   rounding.
+
+Every fidelity option is off by default: the default plant is the paper's model, bit for bit.
 
 The CAN emulator (`sim_target`) wraps this object: it calls `advance(tau, dt)` with the
 period it measured (dt may vary in realtime mode) and `measure_counts(...)` for its TPDO.
@@ -19,6 +25,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field, fields
+from typing import Literal
 
 import numpy as np
 from numba import njit
@@ -51,6 +58,14 @@ class PlantOptions:
     integrator: str = field(
         default="rk4", metadata={"choices": ("rk4",), "help": "integration rule (classical RK4)"}
     )
+    forearm: Literal["lumped", "rod"] = field(
+        default="lumped",
+        metadata={
+            "choices": model.FOREARM_MODELS,
+            "help": "forearm model: 'lumped' (two point halves, m_f l^2/4 about the centre; the "
+            "paper's) or 'rod' (uniform rods, m_f l^2/12)",
+        },
+    )
     viscous_nms: float = field(
         default=0.0, metadata=_meta(0.0, 100.0, "viscous joint friction b [N m s/rad]")
     )
@@ -58,6 +73,19 @@ class PlantOptions:
     coulomb_smoothing_radps: float = field(
         default=0.01,
         metadata=_meta(1e-5, 10.0, "velocity scale v_c of the tanh Coulomb model [rad/s]"),
+    )
+    stribeck_nm: float = field(
+        default=0.0,
+        metadata=_meta(0.0, 100.0, "Stribeck: breakaway torque above Coulomb at rest s [N m]; 0: off"),
+    )
+    stribeck_velocity_radps: float = field(
+        default=0.1, metadata=_meta(1e-4, 100.0, "Stribeck velocity v_s of exp(-(qd/v_s)^2) [rad/s]")
+    )
+    current_loop_lag_s: float = field(
+        default=0.0,
+        metadata=_meta(
+            0.0, 0.1, "drive current loop: time constant T of the first-order torque lag [s]; 0: off"
+        ),
     )
     encoder_counts_per_rev: int = field(
         default=2**20, metadata=_meta(4, 2**31, "encoder increments per motor revolution")
@@ -96,11 +124,9 @@ class PlantOptions:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "integrator":
+            if "choices" in f.metadata:
                 if v not in f.metadata["choices"]:
-                    raise PlantError(
-                        f"PlantOptions.integrator = {v!r}; choose one of {f.metadata['choices']}"
-                    )
+                    raise PlantError(f"PlantOptions.{f.name} = {v!r}; choose one of {f.metadata['choices']}")
                 continue
             if f.name == "torque_limit_nm" and v is None:
                 continue
@@ -163,19 +189,23 @@ class DeltaPlant:
             raise PlantError(f"options must be a PlantOptions, got {type(options).__name__}")
         self.params = params
         self.options = options
-        self._p = params.as_array()
+        self._p = params.as_array(options.forearm)
         self._tau_limit = float(
             params.torque_limit_nm if options.torque_limit_nm is None else options.torque_limit_nm
         )
         self._h_nominal = options.period_s / options.substeps
         # RK4 is stable for real eigenvalues down to -2.78/h. The stiffest friction mode has
-        # rate (b + c / v_c) / I_b (M >= I_b). Refuse options that would blow up.
-        rate = (options.viscous_nms + options.coulomb_nm / options.coulomb_smoothing_radps) / (
-            params.arm_inertia_kgm2
-        )
+        # rate (b + (c + s) / v_c) / I_min, with M >= I_min 1: I_b for lumped forearms; for rods
+        # the coupling term is indefinite, but T_rod >= m_f/12 (|v_E|^2 + |v_P|^2) per forearm,
+        # so M >= (I_m + m_b L^2/3 + m_f L^2/12) 1. Refuse options that would blow up.
+        i_min = float(self._p[model.P_IB])
+        if options.forearm == "rod":
+            i_min -= 0.25 * params.forearm_mass_kg * params.rear_arm_length_m**2
+        slope = options.coulomb_nm + options.stribeck_nm
+        rate = (options.viscous_nms + slope / options.coulomb_smoothing_radps) / i_min
         if rate * self._h_nominal > 2.0:
             raise PlantError(
-                f"friction too stiff for the step: (b + c/v_c)/I_b = {rate:.4g} 1/s times "
+                f"friction too stiff for the step: (b + (c+s)/v_c)/I_b = {rate:.4g} 1/s times "
                 f"h = {self._h_nominal:.3g} s is {rate * self._h_nominal:.3g} > 2 (RK4 "
                 "stability); raise substeps or coulomb_smoothing_radps"
             )
@@ -183,7 +213,16 @@ class DeltaPlant:
         self._vres = int(options.velocity_resolution_counts_s)
         self._q = np.zeros(3)
         self._qd = np.zeros(3)
-        self._tau_applied = np.zeros(3)
+        self._tau_applied = np.zeros(3)  # the saturated command, held over the period
+        self._tau_actual = np.zeros(3)  # the motor's torque (the current loop's state)
+        self._lag_s = float(options.current_loop_lag_s)
+        self._work = np.zeros(2)  # [input work, friction work] since reset [J]
+        self._friction = np.zeros((3, model.N_FRICTION))
+        self._friction[:, model.F_VISCOUS] = options.viscous_nms
+        self._friction[:, model.F_COULOMB] = options.coulomb_nm
+        self._friction[:, model.F_SMOOTH] = options.coulomb_smoothing_radps
+        self._friction[:, model.F_STRIBECK] = options.stribeck_nm
+        self._friction[:, model.F_STRIBECK_V] = options.stribeck_velocity_radps
         self._pos_counts = np.zeros(3, dtype=np.int64)
         self._vel_counts = np.zeros(3, dtype=np.int64)
         self._meas_q = np.zeros(3)
@@ -213,6 +252,8 @@ class DeltaPlant:
         self._q[:] = q
         self._qd[:] = qd
         self._tau_applied[:] = 0.0
+        self._tau_actual[:] = 0.0
+        self._work[:] = 0.0
         self.saturated = False
         self.time_s = 0.0
         self._rng = np.random.default_rng(self.options.seed)
@@ -226,6 +267,7 @@ class DeltaPlant:
             raise PlantError(f"hold: dt must be a finite number >= 0, got {dt!r}")
         self._qd[:] = 0.0
         self._tau_applied[:] = 0.0
+        self._tau_actual[:] = 0.0  # the drive is disabled: no current
         self.time_s += float(dt)
 
     @property
@@ -235,8 +277,21 @@ class DeltaPlant:
 
     @property
     def tau_applied_nm(self) -> np.ndarray:
-        """Torque applied over the last advance (after saturation), a copy."""
+        """Torque command latched over the last advance (after saturation), a copy. Without a
+        current-loop lag this is the torque that acted."""
         return self._tau_applied.copy()
+
+    @property
+    def tau_actual_nm(self) -> np.ndarray:
+        """The motor's torque at the end of the last advance (the current loop's state), a
+        copy; equal to `tau_applied_nm` when `current_loop_lag_s` is 0."""
+        return self._tau_actual.copy()
+
+    @property
+    def work_j(self) -> tuple[float, float]:
+        """(input work int tau_act . qd dt, friction work int -tau_f . qd dt <= 0) since the
+        last reset [J]; with `energy_j` this closes the energy balance."""
+        return float(self._work[0]), float(self._work[1])
 
     @property
     def torque_limit_nm(self) -> float:
@@ -271,15 +326,16 @@ class DeltaPlant:
             self._q,
             self._qd,
             self._tau_applied,
-            o.viscous_nms,
-            o.coulomb_nm,
-            o.coulomb_smoothing_radps,
+            self._friction,
+            self._lag_s,
+            self._tau_actual,
             dt / n,
             n,
             o.q_min_rad,
             o.q_max_rad,
             o.min_parallel_margin,
             o.max_speed_radps,
+            self._work,
         )
         if st != model.ST_OK:
             self._ready = False
@@ -333,7 +389,7 @@ class DeltaPlant:
 
     def energy_j(self) -> float:
         """Total mechanical energy (kinetic + potential) of the true state [J]."""
-        kin, pot = model.energy(self.params, self._q, self._qd)
+        kin, pot = model.energy(self.params, self._q, self._qd, self.options.forearm)
         return kin + pot
 
 
@@ -362,6 +418,9 @@ def warmup() -> None:
     plant = DeltaPlant(DeltaParams(), PlantOptions(position_noise_counts=1.0))
     plant.reset(model.ik(DeltaParams(), [0.0, 0.0, -0.4]))
     plant.advance(np.zeros(3), 1e-3)
+    rod = DeltaPlant(DeltaParams(), PlantOptions(forearm="rod", current_loop_lag_s=1e-3, coulomb_nm=0.01))
+    rod.reset(model.ik(DeltaParams(), [0.0, 0.0, -0.4]))
+    rod.advance(np.zeros(3), 1e-3)
     q = np.empty(3)
     qd = np.empty(3)
     plant.measure(q, qd)
