@@ -152,6 +152,11 @@ ABORT_CANNOT_MAP: Final = 0x0604_0041
 ABORT_MAP_TOO_LONG: Final = 0x0604_0042
 ABORT_PARAM_INCOMPATIBLE: Final = 0x0604_0043
 ABORT_STATE: Final = 0x0800_0022  # data cannot be transferred in the present device state
+ABORT_COMMAND_SPECIFIER: Final = 0x0504_0001  # client/server command specifier not valid or unknown
+# SDO client command specifiers (CiA 301 7.2.4.3, bits 5-7 of byte 0) of block transfers.
+SDO_CCS_BLOCK_UPLOAD: Final = 5
+SDO_CCS_BLOCK_DOWNLOAD: Final = 6
+SDO_ABORT_COMMAND: Final = 0x80
 
 # Live process values that PDOs map and SDO reads answer: slot numbers into `_live`.
 L_STATUSWORD, L_POSITION, L_VELOCITY, L_TORQUE_ACTUAL, L_MODE_DISPLAY = 0, 1, 2, 3, 4
@@ -210,6 +215,11 @@ def error_register_bits(error_code: int) -> int:
     return bits
 
 
+def sdo_abort_frame(index: int, subindex: int, code: int) -> bytes:
+    """An SDO abort transfer frame (CiA 301 7.2.4.3.17): cs 0x80, multiplexer, abort code."""
+    return struct.pack("<BHBI", SDO_ABORT_COMMAND, index, subindex, code)
+
+
 def _clamp(v: int, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else v
 
@@ -237,6 +247,7 @@ class DriveStats:
     sdo_requests: int = 0
     sdo_malformed: int = 0
     sdo_errors: int = 0  # exceptions inside the SDO server (answered with an abort)
+    sdo_block_refused: int = 0  # block upload/download requests (answered with an abort)
     nmt_commands: int = 0
     nmt_malformed: int = 0
     nmt_unknown: int = 0
@@ -591,6 +602,23 @@ class EmulatedDrive:
             return
         self._now = now
         self.stats.sdo_requests += 1
+        if data[0] >> 5 in (SDO_CCS_BLOCK_UPLOAD, SDO_CCS_BLOCK_DOWNLOAD):
+            # Block transfer is not supported (the EDS says so): abort as CiA 301 7.2.4.3.17
+            # wants for an unknown command specifier. canopen's LocalNode would answer a block
+            # upload with a normal segmented upload, which no block client expects. Only the
+            # initiate request carries the multiplexer (its cs: bits 0-1 = 0 in an upload,
+            # bit 0 = 0 in a download, where bit 1 is the size flag).
+            ccs = data[0] >> 5
+            initiate = data[0] & (0x03 if ccs == SDO_CCS_BLOCK_UPLOAD else 0x01) == 0
+            index, sub = struct.unpack_from("<HB", data, 1) if initiate else (0, 0)
+            self.stats.sdo_block_refused += 1
+            self._transmit(
+                self.node_id,
+                obj.SDO_TX_BASE + self.node_id,
+                sdo_abort_frame(index, sub, ABORT_COMMAND_SPECIFIER),
+                now,
+            )
+            return
         try:
             self._node.sdo.on_request(self._sdo_rx, bytearray(data), now)
         except Exception:  # the library's own error path can fail on odd requests
@@ -1242,6 +1270,12 @@ class EmulatedDrive:
         if subindex == obj.PDO_COMM_COB_ID:
             if value & COB_ID_FRAME_29BIT or (not value & obj.PDO_COB_ID_INVALID and value & 0x7FF == 0):
                 raise _sdo_abort(ABORT_VALUE_RANGE)
+            current = self._value(index, subindex)
+            valid = not value & obj.PDO_COB_ID_INVALID
+            if valid and not current & obj.PDO_COB_ID_INVALID and value & 0x7FF != current & 0x7FF:
+                # CiA 301 7.5.2.35: the CAN-ID of an existing (valid) PDO must not change;
+                # make it invalid first (same code as the mapping rules below).
+                raise _sdo_abort(ABORT_VALUE_RANGE)
         elif subindex == obj.PDO_COMM_TRANSMISSION_TYPE and value not in (
             RPDO_TRANS_OK if rx else TPDO_TRANS_OK
         ):
@@ -1249,6 +1283,16 @@ class EmulatedDrive:
         self._pdo_dirty = True
 
     def _check_map_write(self, index: int, subindex: int, value: int, *, rx: bool) -> None:
+        # CiA 301 7.5.2.36 / 7.5.2.38 (PDO mapping parameter), the re-mapping procedure:
+        # 1. make the PDO invalid (COB-ID bit 31 = 1), 2. sub 0 = 0, 3. write the entries,
+        # 4. sub 0 = n, 5. make the PDO valid. A write out of that order is a value the
+        # object does not accept now: 0x0609_0030 (CiA 301 table 22, "invalid value for
+        # parameter (download only)"), the code CANopenNode, a CiA-tested stack, answers
+        # too. Not 0x0800_0022: that is about the device state (NMT / application), and the
+        # rule is about this PDO's own parameters, which a master can put right by SDO.
+        comm = (obj.RPDO_COMM_BASE if rx else obj.TPDO_COMM_BASE) + (index & 0x1FF)
+        if not self._value(comm, obj.PDO_COMM_COB_ID) & obj.PDO_COB_ID_INVALID:
+            raise _sdo_abort(ABORT_VALUE_RANGE)  # step 1 not done: the PDO is valid
         if subindex == 0:
             if value > MAX_MAP_ENTRIES:
                 raise _sdo_abort(ABORT_VALUE_RANGE)
@@ -1261,7 +1305,7 @@ class EmulatedDrive:
                 raise _sdo_abort(ABORT_MAP_TOO_LONG)
         else:
             if self._value(index, 0) != 0:
-                raise _sdo_abort(ABORT_PARAM_INCOMPATIBLE)  # CiA 301: empty the map (sub 0 = 0) first
+                raise _sdo_abort(ABORT_VALUE_RANGE)  # step 2 not done: sub 0 is not 0
             self._check_map_entry(value, rx=rx, allow_empty=True)
         self._pdo_dirty = True
 

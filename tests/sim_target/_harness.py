@@ -129,6 +129,13 @@ class Harness:
         size = 4 - ((reply[0] >> 2) & 3)
         return int.from_bytes(reply[4 : 4 + size], "little", signed=signed)
 
+    def open_map(self, map_index: int) -> None:
+        """CiA 301 re-mapping steps 1-2: the PDO made invalid (COB-ID bit 31), then sub 0 = 0."""
+        comm = map_index - 0x200  # 0x16xx -> 0x14xx, 0x1Axx -> 0x18xx
+        cob = self.read(comm, obj.PDO_COMM_COB_ID)
+        self.write(comm, obj.PDO_COMM_COB_ID, cob | obj.PDO_COB_ID_INVALID, 4)
+        self.write(map_index, 0, 0, 1)
+
     def cw(self, controlword: int) -> None:
         self.write(obj.CONTROLWORD, 0, controlword, 2)
 

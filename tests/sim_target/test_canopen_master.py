@@ -279,3 +279,39 @@ def test_realtime_sync_loss_faults_and_the_library_gets_the_emcy() -> None:
         assert all(d.tau_applied_nm == 0.0 for d in rig.emu.drives)
     finally:
         rig.close()
+
+
+def test_the_library_cannot_remap_a_valid_pdo_but_its_save_order_works(rig: Rig) -> None:
+    """CiA 301 re-mapping through canopen's SDO client: mapping writes to a valid PDO are
+    aborted with 0x06090030 (`SdoAbortedError`), and the library's own `PdoMap.save()`
+    (invalid first, sub 0 = 0, entries, count, valid) goes through."""
+    n1 = rig.nodes[0]
+    n1.nmt.state = "PRE-OPERATIONAL"
+    tpdo_map = n1.sdo[obj.TPDO_MAP_BASE]
+    assert not n1.sdo[obj.TPDO_COMM_BASE][obj.PDO_COMM_COB_ID].raw & obj.PDO_COB_ID_INVALID
+    for sub, value in [(0, 0), (0, 1), (1, 0x6041_0010)]:
+        with pytest.raises(canopen.SdoAbortedError) as exc:
+            tpdo_map[sub].raw = value
+        assert exc.value.code == 0x0609_0030, (sub, value)
+    assert tpdo_map[0].raw == 2
+    n1.pdo.read()
+    n1.tpdo[1].clear()
+    n1.tpdo[1].add_variable(obj.STATUSWORD)
+    n1.tpdo[1].enabled = True
+    n1.pdo.save()
+    assert tpdo_map[0].raw == 1 and tpdo_map[1].raw == 0x6041_0010
+    assert not n1.sdo[obj.TPDO_COMM_BASE][obj.PDO_COMM_COB_ID].raw & obj.PDO_COB_ID_INVALID
+
+
+def test_a_block_upload_is_aborted_not_answered_segmented(rig: Rig) -> None:
+    """canopen's block upload client (`sdo.open(..., block_transfer=True)`, pst 0) gets the
+    abort 0x05040001; the same object still uploads segmented."""
+    n1 = rig.nodes[0]
+    with (
+        pytest.raises(canopen.SdoAbortedError) as exc,
+        n1.sdo[obj.MANUFACTURER_DEVICE_NAME].open("rb", block_transfer=True) as f,
+    ):
+        f.read()
+    assert exc.value.code == 0x0504_0001
+    assert n1.sdo[obj.MANUFACTURER_DEVICE_NAME].raw == "Delta HIL direct drive"
+    assert rig.emu.drives[0].stats.sdo_block_refused == 1

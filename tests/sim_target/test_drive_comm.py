@@ -236,7 +236,7 @@ def test_statusword_tpdo_event_timer_and_inhibit_time() -> None:
 )
 def test_bad_mapping_writes_are_aborted(mapping: int, sub: int, value: int, abort: int) -> None:
     h = Harness()
-    h.write(mapping, 0, 0, 1)
+    h.open_map(mapping)
     with pytest.raises(SdoAbortError) as exc:
         h.write(mapping, sub, value, 4 if sub else 1)
     assert exc.value.code == abort
@@ -244,15 +244,60 @@ def test_bad_mapping_writes_are_aborted(mapping: int, sub: int, value: int, abor
 
 def test_mapping_entries_only_while_the_map_is_empty_and_at_most_64_bits() -> None:
     h = Harness()
+    h.write(obj.TPDO_COMM_BASE, 1, TPDO1 | obj.PDO_COB_ID_INVALID, 4)
     with pytest.raises(SdoAbortError) as exc:
         h.write(obj.TPDO_MAP_BASE, 1, 0x6041_0010, 4)  # sub 0 is still 2
-    assert exc.value.code == 0x0604_0043
+    assert exc.value.code == 0x0609_0030
     h.write(obj.TPDO_MAP_BASE, 0, 0, 1)
     for k, e in enumerate([0x6064_0020, 0x606C_0020, 0x6041_0010], 1):
         h.write(obj.TPDO_MAP_BASE, k, e, 4)
     with pytest.raises(SdoAbortError) as exc:
         h.write(obj.TPDO_MAP_BASE, 0, 3, 1)  # 80 bits
     assert exc.value.code == 0x0604_0042
+
+
+@pytest.mark.parametrize(
+    "mapping", [obj.RPDO_MAP_BASE, obj.RPDO_MAP_BASE + 1, obj.TPDO_MAP_BASE, obj.TPDO_MAP_BASE + 1]
+)
+def test_a_valid_pdo_keeps_its_mapping(mapping: int) -> None:
+    """CiA 301 re-mapping: count and entries only while the PDO is invalid (COB-ID bit 31);
+    each step out of order is aborted with 0x06090030 and changes nothing."""
+    h = Harness()
+    comm = mapping - 0x200
+    cob = h.read(comm, obj.PDO_COMM_COB_ID)
+    before = [h.read(mapping, k) for k in range(h.read(mapping, 0) + 1)]
+    # Make it valid whatever the EDS says (RPDO2/TPDO2 may ship invalid).
+    h.write(comm, obj.PDO_COMM_COB_ID, cob & ~obj.PDO_COB_ID_INVALID & 0xFFFF_FFFF, 4)
+    for sub, value, size in [(0, 0, 1), (0, 1, 1), (1, 0x6041_0010, 4), (1, 0, 4)]:
+        with pytest.raises(SdoAbortError) as exc:
+            h.write(mapping, sub, value, size)
+        assert exc.value.code == 0x0609_0030, (sub, value)
+    assert [h.read(mapping, k) for k in range(len(before))] == before
+    # The same writes in the standard's order are taken.
+    h.write(comm, obj.PDO_COMM_COB_ID, cob | obj.PDO_COB_ID_INVALID, 4)
+    h.write(mapping, 0, 0, 1)
+    h.write(mapping, 1, 0x6040_0010 if mapping < obj.TPDO_MAP_BASE else 0x6041_0010, 4)
+    h.write(mapping, 0, 1, 1)
+    assert h.read(mapping, 0) == 1
+
+
+@pytest.mark.parametrize(
+    ("request_hex", "multiplexer"),
+    [
+        ("a44160007f000000", (0x6041, 0)),  # block upload initiate, CRC, blksize 127, pst 0
+        ("a00010007f080000", (0x1000, 0)),  # block upload initiate, pst 8
+        ("c617100004000000", (0x1017, 0)),  # block download initiate, size indicated
+        ("a300000000000000", (0, 0)),  # block upload start: no multiplexer in the frame
+    ],
+)
+def test_block_transfers_are_aborted_with_unknown_command_specifier(
+    request_hex: str, multiplexer: tuple[int, int]
+) -> None:
+    h = Harness()
+    req = bytes.fromhex(request_hex)
+    reply = h._sdo(req)
+    assert reply == bytes((0x80,)) + struct.pack("<HBI", *multiplexer, 0x0504_0001)
+    assert h.drive.stats.sdo_block_refused == 1
 
 
 @pytest.mark.parametrize(
@@ -269,7 +314,9 @@ def test_mapping_entries_only_while_the_map_is_empty_and_at_most_64_bits() -> No
         (obj.PREDEFINED_ERROR_FIELD, 0, 1, 1, 0x0609_0030),  # only 0 clears it
         (obj.RPDO_COMM_BASE + 1, obj.PDO_COMM_TRANSMISSION_TYPE, 252, 1, 0x0609_0030),  # RPDO2
         (obj.TPDO_COMM_BASE + 1, obj.PDO_COMM_COB_ID, 0x0000_0000, 4, 0x0609_0030),  # TPDO2, id 0
-        (obj.TPDO_MAP_BASE + 1, 1, 0x6041_0010, 4, 0x0604_0043),  # TPDO2 map not emptied first
+        (obj.TPDO_MAP_BASE + 1, 1, 0x6041_0010, 4, 0x0609_0030),  # TPDO2 valid, map not emptied
+        (obj.TPDO_MAP_BASE + 1, 0, 0, 1, 0x0609_0030),  # TPDO2 valid: its map cannot be emptied
+        (obj.TPDO_COMM_BASE, obj.PDO_COMM_COB_ID, TPDO1 + 0x10, 4, 0x0609_0030),  # new id, still valid
     ],
 )
 def test_bad_parameter_writes_are_refused_and_leave_the_value(
