@@ -12,9 +12,12 @@ udp_multicast, two rules of this project:
   `allow_non_local_multicast` to use them deliberately.
 - A udp_multicast socket receives its own datagrams (multicast loopback), and python-can
   refuses `receive_own_messages`. The bus returned here is wrapped in `OwnFrameFilterBus`,
-  which tags each sent frame with a per-bus sender tag (carried in the message's `channel`
-  field, which python-can's udp_multicast packs) and drops frames that come back with that
-  tag; `receive_own_messages=True` delivers them instead, with `is_rx=False`, as socketcan
+  which sends from a UDP socket of its own (an ephemeral source port, not python-can's
+  receiving socket, which every bus on the group shares with the group's port) and drops
+  received datagrams whose source port is that socket's. No python-can message field is
+  touched: the datagram is python-can's own `pack_message(msg)`, so every other python-can
+  receiver and every log writer sees the frame as python-can wrote it.
+  `receive_own_messages=True` delivers own frames instead, with `is_rx=False`, as socketcan
   and virtual do.
 """
 
@@ -24,15 +27,15 @@ import contextlib
 import copy
 import errno
 import ipaddress
-import os
-import secrets
 import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from drivers.errors import BusConfigError, BusOpenError
 
@@ -267,22 +270,42 @@ def _enlarge_receive_buffer(bus: can.BusABC, size: int = UDP_RECEIVE_BUFFER_BYTE
 
 
 class OwnFrameFilterBus(can.BusABC):
-    """Wraps a bus whose socket hears its own frames (udp_multicast) and filters them out.
+    """Wraps a python-can udp_multicast bus, whose socket hears its own frames, and filters
+    them out by their UDP source address.
 
-    Each sent message carries `channel = <sender tag>` on the wire (the message object is
-    restored after sending); a received message with our tag is ours. Counting is exact, and
-    identical frames from another sender are not mistaken for ours (unlike content matching).
-    Received messages get `channel` set to the inner bus's channel info.
+    python-can binds its socket to the group's port, so every bus on the group would send
+    from the same port; this bus sends from a socket of its own instead (unbound to the
+    group, so it never receives), and a received datagram whose source port is that
+    socket's port is ours. Exact (no content matching: an identical frame from another
+    sender is kept), and nothing rides in a message field: the datagram is python-can's
+    `pack_message(msg)` unchanged. Received messages get `channel` = this bus's channel.
+
+    The receive path is python-can's own (`GeneralPurposeUdpMulticastBus.recv`, which also
+    returns the sender's address, then `unpack_message` with the kernel's timestamp), so a
+    frame costs what it costs through `UdpMulticastBus.recv` plus one comparison.
     """
 
     def __init__(
         self, inner: can.BusABC, *, receive_own_messages: bool = False, channel: object = None
     ) -> None:
+        multicast = getattr(inner, "_multicast", None)
+        if multicast is None or not isinstance(getattr(multicast, "_socket", None), socket.socket):
+            raise BusOpenError(
+                "udp_multicast",
+                channel,
+                f"{type(inner).__name__} has no python-can multicast socket (_multicast._socket): "
+                "this python-can version is not supported by OwnFrameFilterBus",
+            )
         self._inner = inner
+        self._multicast = multicast
         self._receive_own = receive_own_messages
-        self._tag = f"hil:{os.getpid()}:{secrets.token_hex(6)}"
         self.own_frames_dropped = 0
         self._inner_channel = channel if channel is not None else inner.channel_info
+        self._fd = getattr(inner, "_can_protocol", can.CanProtocol.CAN_20) is can.CanProtocol.CAN_FD
+        self._tx = _send_socket(multicast)
+        self._tx_port = self._tx.getsockname()[1]
+        self._destination = (multicast.group, multicast.port)
+        self._last_send_timeout: float | None = None
         self.channel_info = f"{type(inner).__name__} {self._inner_channel} (own frames filtered)"
         self._can_protocol = getattr(inner, "_can_protocol", can.CanProtocol.CAN_20)
         super().__init__(channel=self._inner_channel)
@@ -292,37 +315,51 @@ class OwnFrameFilterBus(can.BusABC):
         return self._inner
 
     @property
-    def sender_tag(self) -> str:
-        return self._tag
+    def source_port(self) -> int:
+        """The UDP port this bus sends from (its frames' source port on the wire)."""
+        return self._tx_port
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         end = None if timeout is None else time.monotonic() + timeout
         remaining = timeout
         while True:
-            msg = self._inner.recv(remaining)
-            if msg is None:
+            got = self._multicast.recv(remaining)
+            if got is None:
                 return None, False
-            if msg.channel == self._tag:
-                if self._receive_own:
-                    msg.is_rx = False
-                    msg.channel = self._inner_channel
-                    return msg, False
+            data, sender, timestamp = got
+            own = sender[1] == self._tx_port
+            if own and not self._receive_own:
                 self.own_frames_dropped += 1
                 if end is not None:
                     # Past the end, one more non-blocking read: frames queued behind ours
                     # are still returned by a recv(0) (it returns None only when empty).
                     remaining = max(0.0, end - time.monotonic())
                 continue
+            try:
+                msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
+            except Exception as exc:
+                raise can.CanOperationError("could not unpack received message") from exc
+            if msg.is_fd and not self._fd:
+                continue  # what python-can's UdpMulticastBus does with FD frames on a CAN bus
             msg.channel = self._inner_channel
+            if own:
+                msg.is_rx = False
             return msg, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        saved = msg.channel
-        msg.channel = self._tag
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        data = pack_message(msg)
+        if timeout != self._last_send_timeout:
+            self._last_send_timeout = timeout
+            self._tx.settimeout(timeout)
         try:
-            self._inner.send(msg, timeout)
-        finally:
-            msg.channel = saved
+            if self._tx.sendto(data, self._destination) < len(data):
+                raise TimeoutError
+        except TimeoutError:
+            raise can.CanTimeoutError() from None
+        except OSError as exc:
+            raise can.CanOperationError("failed to send via socket") from exc
 
     def fileno(self) -> int:
         return self._inner.fileno()
@@ -333,4 +370,27 @@ class OwnFrameFilterBus(can.BusABC):
 
     def shutdown(self) -> None:
         super().shutdown()
+        self._tx.close()
         self._inner.shutdown()
+
+
+def _send_socket(multicast: Any) -> socket.socket:
+    """A UDP socket for sending to python-can's group: the same family and hop limit as
+    python-can's own socket, on an ephemeral port (its frames' source port)."""
+    family = multicast._socket.family
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        hops = struct.pack("@I", multicast.hop_limit)
+        if family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
+        else:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hops)
+        # The wildcard address, as python-can's own socket: a send to an interface-local
+        # group from ::1 is not delivered, and connect() to it needs a scope id. Nothing
+        # ever reads this socket, so its receive buffer is made as small as the kernel allows.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)
+        sock.bind(("::" if family == socket.AF_INET6 else "", 0))
+    except OSError:
+        sock.close()
+        raise
+    return sock

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
-LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".txt")
+LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".mf4", ".txt")
 
 
 class CliError(Exception):
@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--can-log",
         type=Path,
         default=None,
-        help="log every frame with python-can's logger for the suffix: .log (candump), .asc, .blf",
+        help="log every frame with python-can's writer for the suffix: .log (candump), .asc, .blf, "
+        ".trc, .csv, .mf4 (needs asammdf); .gz compresses",
     )
     p.add_argument(
         "--fault",
@@ -117,7 +118,7 @@ def _open_log(path: Path):
         raise CliError(f"--can-log {path}: directory {path.parent} does not exist")
     try:
         return can.Logger(path)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, ImportError, NotImplementedError) as exc:  # .mf4 needs asammdf
         raise CliError(f"--can-log {path}: cannot write the log: {exc}") from None
 
 
@@ -136,6 +137,13 @@ def run(args: argparse.Namespace) -> int:
         if can_log is not None:
             can_log.stop()
         raise CliError(str(exc)) from None
+    if can_log is not None:
+        # Logged where the frames pass (stamped before send, one writer thread in stamp
+        # order, one channel for the bus), not by the emulator: bus.shutdown() closes it.
+        from drivers.canlog import LoggedBus
+
+        bus = LoggedBus(bus, can_log)
+        can_log = None
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -145,8 +153,7 @@ def run(args: argparse.Namespace) -> int:
     emulator = None
     injector = None
     try:
-        emulator = DeltaEmulator(bus, options, can_log=can_log)
-        can_log = None  # the emulator closes it
+        emulator = DeltaEmulator(bus, options)
         injector = faults.install(emulator, on_kill=_kill_self)
 
         def ready() -> None:
