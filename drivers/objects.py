@@ -79,9 +79,27 @@ TRANS_EVENT_PROFILE: Final = 255  # event driven (on change) + event timer
 # Dummy mapping objects (CiA 301 7.4.7.1): map to skip bytes of a shared PDO.
 DUMMY_INTEGER16: Final = 0x0003
 
+# --- Manufacturer-specific area (0x2000-0x5FFF) ---
+# The revision of the EDS the drive's object dictionary was built from ([FileInfo]
+# FileVersion << 8 | FileRevision): a master reads it by SDO to check it holds the same EDS.
+EDS_FILE_REVISION: Final = 0x2000
+
 # --- CiA 402 device profile ---
 DEVICE_TYPE_SERVO_402: Final = 0x0002_0192  # profile 402, additional info 0x0002 servo drive
 DEVICE_PROFILE_402: Final = 0x0192
+# 0x6007: the drive's reaction when it loses its master (heartbeat consumer 0x1016 timeout,
+# CiA 402 6.2.1 / 8.4.1). INTEGER16; values below, -32768..-1 are manufacturer specific.
+ABORT_CONNECTION_OPTION_CODE: Final = 0x6007
+ABORT_CONNECTION_NO_ACTION: Final = 0
+ABORT_CONNECTION_FAULT: Final = 1  # fault signal: Fault reaction active, then Fault
+ABORT_CONNECTION_DISABLE_VOLTAGE: Final = 2  # disable voltage command
+ABORT_CONNECTION_QUICK_STOP: Final = 3  # quick stop command (follows 0x605A)
+ABORT_CONNECTION_OPTION_NAMES: Final = {
+    ABORT_CONNECTION_NO_ACTION: "no action",
+    ABORT_CONNECTION_FAULT: "fault signal",
+    ABORT_CONNECTION_DISABLE_VOLTAGE: "disable voltage",
+    ABORT_CONNECTION_QUICK_STOP: "quick stop",
+}
 ERROR_CODE: Final = 0x603F
 CONTROLWORD: Final = 0x6040
 STATUSWORD: Final = 0x6041

@@ -9,11 +9,15 @@ Run: python scripts/gen_eds.py
 from __future__ import annotations
 
 import sys
+from datetime import datetime
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers import objects as o
+
+MANDATORY = (o.DEVICE_TYPE, o.ERROR_REGISTER, o.IDENTITY)  # CiA 306 [MandatoryObjects]
+MANUFACTURER_FIRST, MANUFACTURER_LAST = 0x2000, 0x5FFF  # CiA 301 manufacturer-specific area
 
 # CiA 301 data types
 U8, U16, U32, I8, I16, I32, VSTR = 0x0005, 0x0006, 0x0007, 0x0002, 0x0003, 0x0004, 0x0009
@@ -22,6 +26,15 @@ VAR, ARR, REC = 0x7, 0x8, 0x9
 RATED_TORQUE_MNM = 10_000  # 10 N m continuous
 MAX_TORQUE_PERMILLE = 2_300  # 23 N m peak, Table 1 of the paper
 COUNTS_PER_REV = 2**20
+# 0x1016 sub-entries: one for the master's heartbeat, spares for a second master or a
+# supervisor (CiA 301 allows 1..127; 4 is what most drives ship).
+CONSUMER_HEARTBEAT_ENTRIES = 4
+# [FileInfo] dates are constants, not the wall clock, so regenerating gives the same file.
+# Bump MODIFIED (and FILE_REVISION) when the object table changes.
+CREATED = datetime(2026, 11, 2, 9, 0)
+MODIFIED = datetime(2026, 12, 17, 23, 0)
+FILE_VERSION = 1
+FILE_REVISION = 1
 
 
 def var(name, dtype, access, default, pdo=0, low=None, high=None):
@@ -56,7 +69,10 @@ def pdo_comm(kind: str, n: int):
 def pdo_map(entries):
     subs = {0: var("Number of mapped objects", U8, "rw", len(entries))}
     for i in range(1, 5):
-        subs[i] = var(f"Mapped object {i}", U32, "rw", entries[i - 1] if i <= len(entries) else 0)
+        # CiA 306: a mapping entry is written as 8 hex digits (index, sub, bit length),
+        # the unused ones as 0x00000000; checkers parse them with that pattern.
+        value = entries[i - 1] if i <= len(entries) else 0
+        subs[i] = var(f"Mapped object {i}", U32, "rw", f"0x{value:08X}")
     return subs
 
 
@@ -91,8 +107,11 @@ OBJECTS = {
         "Consumer heartbeat time",
         ARR,
         {
-            0: var("Highest sub-index supported", U8, "const", 1),
-            1: var("Consumer heartbeat time 1", U32, "rw", 0),
+            0: var("Highest sub-index supported", U8, "const", CONSUMER_HEARTBEAT_ENTRIES),
+            **{
+                i: var(f"Consumer heartbeat time {i}", U32, "rw", 0)
+                for i in range(1, CONSUMER_HEARTBEAT_ENTRIES + 1)
+            },
         },
     ),
     o.PRODUCER_HEARTBEAT_TIME: ("Producer heartbeat time", VAR, var("Producer heartbeat time", U16, "rw", 0)),
@@ -112,6 +131,11 @@ OBJECTS = {
         VAR,
         var("Synchronous counter overflow value", U8, "rw", 0),
     ),
+    o.EDS_FILE_REVISION: (
+        "EDS file revision",
+        VAR,
+        var("EDS file revision", U16, "const", f"0x{(FILE_VERSION << 8) | FILE_REVISION:04X}"),
+    ),
     o.RPDO_COMM_BASE: ("RPDO1 communication parameter", REC, pdo_comm("R", 0)),
     o.RPDO_COMM_BASE + 1: ("RPDO2 communication parameter", REC, pdo_comm("R", 1)),
     o.RPDO_MAP_BASE: (
@@ -128,6 +152,11 @@ OBJECTS = {
         pdo_map([m(o.POSITION_ACTUAL_VALUE, 0, 32), m(o.VELOCITY_ACTUAL_VALUE, 0, 32)]),
     ),
     o.TPDO_MAP_BASE + 1: ("TPDO2 mapping parameter", REC, pdo_map([m(o.STATUSWORD, 0, 16)])),
+    o.ABORT_CONNECTION_OPTION_CODE: (
+        "Abort connection option code",
+        VAR,
+        var("Abort connection option code", I16, "rw", o.ABORT_CONNECTION_FAULT),
+    ),
     o.ERROR_CODE: ("Error code", VAR, var("Error code", U16, "ro", 0, pdo=1)),
     o.CONTROLWORD: ("Controlword", VAR, var("Controlword", U16, "rww", 0, pdo=1)),
     o.STATUSWORD: ("Statusword", VAR, var("Statusword", U16, "ro", 0, pdo=1)),
@@ -178,6 +207,26 @@ OBJECTS = {
 }
 
 
+def object_lists() -> tuple[list[int], list[int], list[int]]:
+    """CiA 306 object lists: (mandatory, optional, manufacturer); each defined index in one.
+
+    Mandatory: 0x1000, 0x1001, 0x1018. Manufacturer: 0x2000-0x5FFF. Optional: every other
+    index, the CiA 301 communication objects and the CiA 402 profile objects (0x6000-0x9FFF).
+    """
+    mandatory = [i for i in sorted(OBJECTS) if i in MANDATORY]
+    manufacturer = [i for i in sorted(OBJECTS) if MANUFACTURER_FIRST <= i <= MANUFACTURER_LAST]
+    optional = [i for i in sorted(OBJECTS) if i not in mandatory and i not in manufacturer]
+    return mandatory, optional, manufacturer
+
+
+def _eds_time(t: datetime) -> str:
+    return t.strftime("%I:%M%p")  # CiA 306: hh:mm(AM|PM)
+
+
+def _eds_date(t: datetime) -> str:
+    return t.strftime("%m-%d-%Y")  # CiA 306: mm-dd-yyyy
+
+
 def _value(v):
     if isinstance(v, str) and not v.startswith("$NODEID"):
         return v
@@ -199,20 +248,22 @@ def _var_lines(v):
 
 
 def render() -> str:
-    mandatory = [o.DEVICE_TYPE, o.ERROR_REGISTER, o.IDENTITY]
-    optional = [i for i in sorted(OBJECTS) if i not in mandatory and i < 0x6000]
-    manufacturer: list[int] = []
-    profile = [i for i in sorted(OBJECTS) if i >= 0x6000]
+    mandatory, optional, manufacturer = object_lists()
     out = [
         "; Delta HIL direct-drive servo drive, CiA 402 cyclic synchronous torque (mode 10).",
         "; Generated by scripts/gen_eds.py; do not edit by hand.",
         "[FileInfo]",
         "FileName=delta_drive.eds",
-        "FileVersion=1",
-        "FileRevision=0",
+        f"FileVersion={FILE_VERSION}",
+        f"FileRevision={FILE_REVISION}",
         "EDSVersion=4.0",
         "Description=Delta HIL direct drive (CiA 402, CST)",
+        f"CreationTime={_eds_time(CREATED)}",
+        f"CreationDate={_eds_date(CREATED)}",
         "CreatedBy=Delta HIL developers",
+        f"ModificationTime={_eds_time(MODIFIED)}",
+        f"ModificationDate={_eds_date(MODIFIED)}",
+        "ModifiedBy=Delta HIL developers (scripts/gen_eds.py)",
         "",
         "[DeviceInfo]",
         "VendorName=Delta HIL",
@@ -249,10 +300,11 @@ def render() -> str:
         "",
         "[Comments]",
         "Lines=3",
-        f"Line1=Rated torque 0x6076 = {RATED_TORQUE_MNM} mN m; max torque 0x6072 = "
+        # No '=' inside a line: parsers split the entry at every '=' (eds-utils crashed).
+        f"Line1=Rated torque 0x6076 is {RATED_TORQUE_MNM} mN m; max torque 0x6072 is "
         f"{MAX_TORQUE_PERMILLE} per mille (23 N m).",
         f"Line2=Encoder: {COUNTS_PER_REV} increments per revolution (0x608F); velocity in increments/s.",
-        "Line3=Torque quantum on the wire: 1 per mille of rated torque = 0.01 N m.",
+        "Line3=Torque quantum on the wire: 1 per mille of rated torque, that is 0.01 N m.",
         "",
     ]
     for title, ids in (
@@ -264,7 +316,7 @@ def render() -> str:
         out.append(f"SupportedObjects={len(ids)}")
         out.extend(f"{i + 1}=0x{idx:04X}" for i, idx in enumerate(ids))
         out.append("")
-    for idx in mandatory + optional + profile:
+    for idx in sorted(OBJECTS):
         name, otype, body = OBJECTS[idx]
         out.append(f"[{idx:04X}]")
         if otype == VAR:
