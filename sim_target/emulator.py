@@ -43,6 +43,7 @@ import numpy as np
 
 from drivers import objects as obj
 from drivers.bus import TxMessage
+from drivers.cia402 import State
 from hil.robot import model
 from hil.robot.model import DeltaParams
 from hil.robot.plant import DeltaPlant, PlantError, warmup
@@ -55,6 +56,7 @@ log = logging.getLogger(__name__)
 
 MAX_WAIT_S = 0.01  # longest blocking recv: bounds the reaction to stop() and call_soon()
 PLANT_NODE = 0  # node id under which the plant's SYNC clock would appear (never tapped)
+FAULT_STATES = frozenset((State.FAULT, State.FAULT_REACTION_ACTIVE))
 
 
 class EmulatorError(RuntimeError):
@@ -177,6 +179,7 @@ class DeltaEmulator:
         self._t_plant: float | None = None  # realtime: when the plant was last integrated to
         self._last_counter: int | None = None
         self.plant_failure: str | None = None
+        self._plant_frozen = False  # `freeze_plant`: the model is gone (a killed emulator)
         self._dispatch: dict[int, list[tuple[int, Handler]]] = {}
         self._own_tx: set[int] = set()
         self._tx_msgs: dict[int, can.Message] = {}
@@ -336,8 +339,15 @@ class DeltaEmulator:
         self.q0 = self._initial_q() if q0 is None else np.array(q0, dtype=np.float64)
         self.plant.reset(self.q0, np.zeros(3))
         self.plant_failure = None
+        self._plant_frozen = False
         self._t_plant = None
         self._sample_to_drives()
+
+    def freeze_plant(self, why: str) -> None:
+        """The robot's model stops for good where it is, its last sample kept (a killed
+        emulator: the model goes with the process); only `reset_plant()` undoes it."""
+        self.plant_failure = why
+        self._plant_frozen = True
 
     def _sample_to_drives(self) -> None:
         self._sample()
@@ -584,7 +594,18 @@ class DeltaEmulator:
     def _advance(self, dt: float) -> None:
         """Integrate dt with the torques the drives apply now (zero-order hold)."""
         if self.plant_failure is not None:
-            return
+            if self._plant_frozen:
+                return
+            drives = self.drives
+            if any(d.state in FAULT_STATES for d in drives) or not any(
+                d.state in TORQUE_STATES for d in drives
+            ):
+                if hasattr(self.plant, "hold"):
+                    self.plant.hold(dt)  # at rest against its stop (see `_plant_failed`)
+                self.stats.plant_time_s += dt
+                return
+            log.info("plant failure cleared (drives reset and enabled): the plant is live again")
+            self.plant_failure = None
         tau = self._tau
         braked = False
         for i, d in enumerate(self.drives):
@@ -610,11 +631,26 @@ class DeltaEmulator:
         self.stats.plant_time_s += dt
 
     def _plant_failed(self, why: str) -> None:
-        """The robot left what the model can represent (joint stop, singularity, runaway):
-        the plant freezes where it was last sampled and every powered drive faults."""
+        """The robot left what the model can represent (a rear arm past its stop, a pose
+        near a singularity, a runaway). What happens then, by this emulator's definition:
+        - every drive holding torque faults (EMCY 0x5000, info "PLANT");
+        - the robot comes to rest at once at the pose of its last sample (t_k of the last
+          SYNC: the last state the model accepted, within one period of where it failed, as
+          an arm stopped by its end stop), velocity zero; the initial pose if that pose
+          cannot be assembled. The drives report that pose and zero speed from then on;
+        - it stays at rest there (against its stop) while any drive is in Fault or none
+          applies torque; once every faulted drive has been reset and one is enabled again,
+          `plant_failure` is cleared and the plant is live from that pose: the drives
+          report the real state and their torques move the robot (no sim-target restart).
+        The plant's own clock and noise stream restart (`DeltaPlant.reset`)."""
         self.stats.plant_errors += 1
         self.plant_failure = why
         log.error("plant failure: %s", why)
+        try:
+            self.plant.reset(self._q_meas, np.zeros(3))
+        except PlantError:
+            log.warning("plant failure: the last sampled pose cannot be assembled; at rest at q0")
+            self.plant.reset(self.q0, np.zeros(3))
         now = self._clock()
         for d in self.drives:
             if d.state in TORQUE_STATES:
@@ -628,7 +664,7 @@ class DeltaEmulator:
 
     def _sample(self) -> None:
         """Measure the plant (t_k) into each drive's units (its 0x608F)."""
-        if self.plant_failure is None:
+        if not self._plant_frozen:
             self.plant.measure(self._q_meas, self._qd_meas)
         q = self._q_meas
         qd = self._qd_meas

@@ -812,7 +812,7 @@ class FaultInjector:
             self.dead = True
             # The robot's model goes with the process: frozen where it is (without this it
             # would integrate the last torques on to a joint stop, a plant failure of its own).
-            self.emu.plant_failure = "the emulator was killed (fault injection)"
+            self.emu.freeze_plant("the emulator was killed (fault injection)")
 
     def _flood(self, f: _Fault, dt: float) -> None:
         s = f.spec

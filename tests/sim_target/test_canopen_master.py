@@ -315,3 +315,49 @@ def test_a_block_upload_is_aborted_not_answered_segmented(rig: Rig) -> None:
     assert exc.value.code == 0x0504_0001
     assert n1.sdo[obj.MANUFACTURER_DEVICE_NAME].raw == "Delta HIL direct drive"
     assert rig.emu.drives[0].stats.sdo_block_refused == 1
+
+
+def test_after_a_plant_failure_fault_reset_gives_the_live_plant_back(rig: Rig) -> None:
+    """An arm driven out of its range through the library's RPDO: every drive faults (EMCY
+    0x5000) and the robot rests at its last sampled pose; after `reset_from_fault()` and
+    re-enabling, TPDO1 reports the plant as it moves again (it used to stay frozen with the
+    speed of the failure until sim-target was restarted)."""
+    for n in rig.nodes:  # software limits off: the plant's own range is what is hit
+        n.sdo[obj.SOFTWARE_POSITION_LIMIT][1].raw = 0
+        n.sdo[obj.SOFTWARE_POSITION_LIMIT][2].raw = 0
+    rig.bring_up()
+    for n in rig.nodes:
+        n.rpdo[1]["Target torque"].raw = 1000  # full torque: the arms leave their range
+    for n in rig.nodes:
+        assert _wait_emcy(n, obj.EMCY_DEVICE_HARDWARE, timeout=10.0) is not None, n.id
+    assert rig.emu.plant_failure and "range" in rig.emu.plant_failure
+    for n in rig.nodes:
+        n.rpdo[1]["Target torque"].raw = 0
+    time.sleep(0.05)
+    assert all(n.tpdo[1]["Velocity actual value"].raw == 0 for n in rig.nodes)  # at rest
+    rest = [n.tpdo[1]["Position actual value"].raw for n in rig.nodes]
+    for n in rig.nodes:
+        assert n.state == "FAULT"
+        n.reset_from_fault()
+        assert n.sdo[obj.ERROR_CODE].raw == 0  # the library does not check the reset itself
+        assert n.state == "OPERATION ENABLED"
+    time.sleep(0.1)  # zero torque, brakes released: gravity moves the arms
+    rig.stop_cycling()
+    time.sleep(0.02)
+    assert rig.emu.plant_failure is None and rig.emu.stats.plant_errors == 1
+    before = [n.tpdo[1].timestamp for n in rig.nodes]
+    rig.net.sync.transmit()
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline and any(
+        n.tpdo[1].timestamp == t for n, t in zip(rig.nodes, before, strict=True)
+    ):
+        time.sleep(0.002)
+    q, qd = rig.emu.plant.state
+    moved = False
+    for i, n in enumerate(rig.nodes):
+        pos = n.tpdo[1]["Position actual value"].raw
+        vel = n.tpdo[1]["Velocity actual value"].raw
+        assert pos == math.floor(q[i] * COUNTS_PER_RAD + 0.5)  # the live plant, sampled at this SYNC
+        assert vel == math.floor(qd[i] * COUNTS_PER_RAD + 0.5)
+        moved |= pos != rest[i] and vel != 0
+    assert moved

@@ -291,11 +291,30 @@ def test_plant_failure_faults_every_enabled_drive(master: RawMaster) -> None:
     replies += m.pump()
     assert _emcys(m, replies) == dict.fromkeys(m.nodes, obj.EMCY_DEVICE_HARDWARE)
     assert m.emu.stats.plant_errors == 1
-    frozen = m.pos_vel(m.cycle(cw=0x80))
-    assert m.pos_vel(m.cycle(cw=0)) == frozen  # the plant stays where it was
+    # At rest at once at the last sampled pose, inside the range: zero speed reported.
+    q_rest, qd_rest = m.emu.plant.state
+    assert qd_rest.tolist() == [0.0, 0.0, 0.0]
+    opts = m.emu.plant.options
+    assert all(opts.q_min_rad < q < opts.q_max_rad for q in q_rest)
+    rest = m.pos_vel(m.cycle(cw=0))
+    assert all(vel == 0 for _, vel in rest.values())
+    assert m.pos_vel(m.cycle(cw=0x80)) == rest  # held while the drives are in Fault
+    assert m.emu.plant_failure is not None
+    # Fault reset (the edge above) and re-enabled: the failure clears, the plant is live.
+    for cw in (0x06, 0x07, 0x0F):
+        m.cycle(cw=cw)
+    assert all(d.state.name == "OPERATION_ENABLED" for d in m.emu.drives)
+    seen = [m.pos_vel(m.cycle((0, 0, 0))) for _ in range(20)]  # torque off: gravity moves it
+    assert m.emu.plant_failure is None and m.emu.stats.plant_errors == 1
+    assert seen[-1] != rest
+    q_true, _ = m.emu.plant.state
+    cpr = m.emu.drives[0].counts_per_rad
+    for i, node in enumerate(m.nodes):
+        pos, vel = seen[-1][node]
+        assert abs(pos - q_true[i] * cpr) <= 1 + abs(vel) * 1e-3  # the sample of the last SYNC
+    assert len({vel for s in seen for _, vel in s.values()}) > 3  # velocity not frozen
     m.emu.reset_plant()
     assert m.emu.plant_failure is None
-    assert m.pos_vel(m.cycle(cw=0)) != frozen
 
 
 def test_malformed_and_foreign_frames_are_counted_and_dropped(master: RawMaster) -> None:
