@@ -1,0 +1,78 @@
+"""Tune RISE or TVF-RISE the paper's way (section 5.3, step by step) with Optuna.
+
+`hil tune --controller rise --trials 200 --out DIR` runs the staged procedure on the direct
+loop (scenario 2 by default) and writes DIR/tune.json, DIR/gains.toml and the plots. The
+study lives in DIR/study.db (SQLite): running the same command again continues it.
+--workers K shares the study between K processes; --storage takes any Optuna storage URL
+(postgresql://..., sqlite:///..., or journal:///path/file.log for a journal file).
+--config RIG runs every trial as one run of that rig (lockstep CAN or real drives).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+NAME = "tune"
+HELP = "tune a controller's gains the paper's way (section 5.3) with Optuna"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--controller", required=True, choices=["rise", "tvf_rise"], help="control law")
+    parser.add_argument(
+        "--scenario",
+        default="payload_high_speed",
+        help="nominal (2.5 G, no payload) or payload_high_speed (7.5 G, 225 g; default)",
+    )
+    parser.add_argument("--config", metavar="RIG", help="run the trials on this rig config instead")
+    parser.add_argument("--trials", type=int, required=True, help="trial budget over all stages")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (holds the study)")
+    parser.add_argument("--workers", type=int, default=1, help="local processes sharing the study")
+    parser.add_argument("--storage", metavar="URL", help="Optuna storage (default sqlite:///DIR/study.db)")
+    parser.add_argument(
+        "--patience", type=int, help="stop a stage after this many trials without improvement"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="sampler seed")
+    parser.add_argument("--time-guard-s", type=float, default=60.0, help="per-trial wall time guard on a rig")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.cli import CliError
+    from hil.science.tune import TuneError, TuneOptions, tune
+
+    try:
+        opts = TuneOptions(
+            controller=args.controller,
+            scenario=args.scenario,
+            trials=args.trials,
+            storage=args.storage,
+            sampler_seed=args.seed,
+            patience=args.patience,
+            config=args.config,
+            time_guard_s=args.time_guard_s,
+        )
+        doc = tune(opts, args.out, workers=args.workers, progress=not args.no_progress)
+    except TuneError as exc:
+        raise CliError(str(exc)) from exc
+    except Exception as exc:  # a config or storage problem named, no traceback
+        from hil.config import ConfigError
+
+        if isinstance(exc, (ConfigError, OSError)):
+            raise CliError(str(exc)) from exc
+        raise
+    b0, b = doc["baseline"], doc["best"]
+    print(
+        f"wrote {args.out}/tune.json ({doc['trials']} trials, {doc['wall_time_s']:.1f} s, "
+        f"storage {doc['storage']})"
+    )
+    print(f"  Table 2: RMSE_x {b0['rmse_x_mm']:.4f} mm, E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}")
+    if b is None:
+        print("  no successful trial")
+        return 1
+    print(
+        f"  tuned:   RMSE_x {b['rmse_x_mm']:.4f} mm, E {b['energy_nm']:.4g} N m, J {b['objective']:.4f}, "
+        f"saturated {100 * b['saturated_fraction']:.2f} %"
+    )
+    print("  gains: " + ", ".join(f"{k} = {v:.4g}" for k, v in b["gains"].items()))
+    return 0
