@@ -15,9 +15,12 @@ drive of the layout, in the order CiA 301 and CiA 402 want them:
    then the drive's other default PDOs disabled (`Layout.unused_pdos`);
 5. SYNC consumer 0x1005, communication cycle period 0x1006, counter overflow 0x1019 (written
    while 0x1006 is 0, as CiA 301 requires);
-6. heartbeat producer 0x1017, consumer 0x1016 of the master's heartbeat (if produced);
-7. mode 10 (cyclic synchronous torque) to 0x6060, confirmed on 0x6061;
-8. max torque 0x6072 written (if given) and read back; statusword 0x6041 read;
+6. heartbeat producer 0x1017, consumer 0x1016:01 of the master's heartbeat (if produced:
+   node id in bits 16-23, consumer time in ms in bits 0-15, CiA 301 7.5.2.31);
+7. abort connection option code 0x6007 (CiA 402 6.2.1): what the drive does when it loses
+   the master (its 0x1016 consumer times out): fault, disable voltage, quick stop or nothing;
+8. mode 10 (cyclic synchronous torque) to 0x6060, confirmed on 0x6061;
+9. max torque 0x6072 written (if given) and read back; statusword 0x6041 read;
 then NMT start for all, confirmed by an OPERATIONAL heartbeat when heartbeats are on.
 
 Each failing step raises `BringUpError` naming the node, the step, the object and the SDO
@@ -28,6 +31,7 @@ abort text. The layout's COB-IDs and bus load are checked first (`Layout.check_i
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -42,11 +46,14 @@ from drivers import busload
 from drivers import objects as obj
 from drivers.driveinfo import DriveInfo, Identity
 from drivers.errors import BringUpError, CyclicConfigError, sdo_abort_text
-from drivers.layouts import EVENT_TIMER, LAYOUT_NAMES, LAYOUTS, Layout, Pdo, make_layout
+from drivers.layouts import EVENT_TIMER, LAYOUT_NAMES, LAYOUTS, Frame, Layout, Pdo, make_layout
 from drivers.pdo import SYNC_COUNTER_MAX, SYNC_COUNTER_MIN, describe_emcy
 from drivers.units import Scaling
 
 __all__ = [
+    "ABORT_CONNECTION_OPTIONS",
+    "CONSUMER_PERIODS",
+    "DEFAULT_MASTER_NODE_ID",
     "DRIVE_STEPS",
     "BusLoadWarning",
     "DriveInfo",
@@ -64,6 +71,19 @@ ABORT_OBJECT_DOES_NOT_EXIST = 0x06020000
 ABORT_SUBINDEX_DOES_NOT_EXIST = 0x06090011
 _ABSENT = (ABORT_OBJECT_DOES_NOT_EXIST, ABORT_SUBINDEX_DOES_NOT_EXIST)
 MAX_HEARTBEAT_MS = 0xFFFF  # 0x1017 and the 0x1016 time field are UNSIGNED16 ms
+# Not 127 (0x7F): configuration tools and canopen's own examples like to take the highest
+# id; drives are numbered from 1 up. 0x70 leaves 0x71..0x7E to tools and 1..0x6F to devices.
+DEFAULT_MASTER_NODE_ID = 0x70
+# The drives' consumer time for the master's heartbeat, in master heartbeat periods: one
+# lost frame (or a late one) is tolerated, two in a row are not.
+CONSUMER_PERIODS = 3
+# `abort_connection` in the config -> 0x6007 value (CiA 402 6.2.1).
+ABORT_CONNECTION_OPTIONS = {
+    "none": obj.ABORT_CONNECTION_NO_ACTION,
+    "fault": obj.ABORT_CONNECTION_FAULT,
+    "disable_voltage": obj.ABORT_CONNECTION_DISABLE_VOLTAGE,
+    "quick_stop": obj.ABORT_CONNECTION_QUICK_STOP,
+}
 
 
 class BusLoadWarning(UserWarning):
@@ -134,10 +154,28 @@ class DrivesConfig:
     product_code: int | None = field(default=None, metadata={"help": "expected 0x1018:02; unset: any"})
     revision: int | None = field(default=None, metadata={"help": "expected 0x1018:03; unset: any"})
     master_node_id: int | None = field(
-        default=None,
-        metadata={"range": (1, 127), "help": "the master produces a heartbeat as this node; unset: none"},
+        default=DEFAULT_MASTER_NODE_ID,
+        metadata={"range": (1, 127), "help": "the master's own node id, heartbeat on 0x700 + id"},
     )
-    master_heartbeat_ms: int = field(default=100, metadata={"range": (1, MAX_HEARTBEAT_MS)})
+    master_heartbeat_ms: int = field(
+        default=100,
+        metadata={"range": (0, MAX_HEARTBEAT_MS), "help": "master heartbeat period [ms]; 0: none"},
+    )
+    master_consumer_ms: int | None = field(
+        default=None,
+        metadata={
+            "range": (1, MAX_HEARTBEAT_MS),
+            "help": f"drives' 0x1016 consumer time for the master [ms]; unset: {CONSUMER_PERIODS} x "
+            "master_heartbeat_ms",
+        },
+    )
+    abort_connection: str = field(
+        default="fault",
+        metadata={
+            "choices": tuple(ABORT_CONNECTION_OPTIONS),
+            "help": "0x6007: the drives' reaction when the master's heartbeat stops",
+        },
+    )
     sdo_timeout_s: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
     state_timeout_cycles: int = field(
         default=500, metadata={"range": (2, 1_000_000), "help": "CiA 402 walk: cycles per state"}
@@ -154,6 +192,22 @@ class DrivesConfig:
             v = getattr(self, name)
             if v and len(v) != len(self.node_ids):
                 raise CyclicConfigError(f"drives.{name}: {len(v)} values for {len(self.node_ids)} drives")
+        if self.master_node_id is not None and self.master_node_id in self.node_ids:
+            raise CyclicConfigError(
+                f"drives.master_node_id {self.master_node_id} (0x{self.master_node_id:02X}) is also a "
+                f"drive's node id {list(self.node_ids)}: the master's heartbeat would clash with the "
+                "drive's; pick a free id"
+            )
+        if self.abort_connection not in ABORT_CONNECTION_OPTIONS:
+            raise CyclicConfigError(
+                f"drives.abort_connection {self.abort_connection!r}: one of {list(ABORT_CONNECTION_OPTIONS)}"
+            )
+        hb = self.master_heartbeat()
+        if hb is not None and self.master_consumer_ms is not None and self.master_consumer_ms <= hb[1]:
+            raise CyclicConfigError(
+                f"drives.master_consumer_ms {self.master_consumer_ms} must be longer than the master "
+                f"heartbeat period {self.master_heartbeat_ms} ms, or every heartbeat would time out"
+            )
 
     def to_layout(self, name: str | None = None) -> Layout:
         """The configured layout, or the layout `name` with the same options (`LayoutError`,
@@ -186,7 +240,14 @@ class DrivesConfig:
         return ExpectedIdentity(self.vendor_id, self.product_code, self.revision)
 
     def master_heartbeat(self) -> tuple[int, float] | None:
-        return None if self.master_node_id is None else (self.master_node_id, float(self.master_heartbeat_ms))
+        """(master node id, heartbeat period ms), or None when the master produces none."""
+        if self.master_node_id is None or self.master_heartbeat_ms <= 0:
+            return None
+        return self.master_node_id, float(self.master_heartbeat_ms)
+
+    def abort_connection_code(self) -> int:
+        """The 0x6007 value of `abort_connection`."""
+        return ABORT_CONNECTION_OPTIONS[self.abort_connection]
 
 
 class _Node:
@@ -318,11 +379,25 @@ def _disable_pdo(n: _Node, step: str, comm: int) -> None:
     n.write(step, comm, obj.PDO_COMM_COB_ID, current | obj.PDO_COB_ID_INVALID, nbytes=4)
 
 
-def check_bus_load(layout: Layout, bitrate: int, period_s: float) -> busload.BusLoad:
+def check_bus_load(
+    layout: Layout, bitrate: int, period_s: float, master_heartbeat: tuple[int, float] | None = None
+) -> busload.BusLoad:
     """The layout's cycle load; `drivers.busload.BusLoadError` (a ValueError) if it cannot
     fit the cycle, a `BusLoadWarning` above 80 % (`bring_up` turns the error into a
-    BringUpError at its step "bus load")."""
+    BringUpError at its step "bus load"). `master_heartbeat` = (node id, period ms): the
+    master's heartbeat (1 byte every period) is added as its average bits per cycle, rounded
+    up (at 1 ms and 100 ms: 1 bit of 1000)."""
     load = busload.cycle_load(layout, bitrate, period_s)
+    if master_heartbeat is not None:
+        node, period_ms = master_heartbeat
+        share = period_s * 1000.0 / period_ms  # heartbeats per cycle
+        hb = Frame(f"master heartbeat every {period_ms:g} ms", obj.HEARTBEAT_BASE + node, 1, "master->drives")
+        load = dataclasses.replace(
+            load,
+            frames=(*load.frames, hb),
+            bits_worst=load.bits_worst + math.ceil(busload.frame_bits(1) * share),
+            bits_nostuff=load.bits_nostuff + math.ceil(busload.frame_bits(1, worst_case=False) * share),
+        )
     warning = busload.check_fits(load)
     if warning:
         warnings.warn(warning, BusLoadWarning, stacklevel=3)
@@ -342,6 +417,8 @@ def bring_up(
     expected_identity: ExpectedIdentity | None = None,
     tpdo2_event_timer_ms: int = 50,
     master_heartbeat: tuple[int, float] | None = None,
+    master_consumer_ms: int | None = None,
+    abort_connection: int | None = obj.ABORT_CONNECTION_FAULT,
     sdo_timeout_s: float = 0.3,
     sdo_attempts: int = 2,
     mode_timeout_s: float = 0.5,
@@ -353,8 +430,10 @@ def bring_up(
     `scaling_expected`: one Scaling for all drives or one per drive (its counts per revolution
     and rated torque must match the drive; offset and direction are the configuration's and
     go into the returned `DriveInfo.scaling`). `master_heartbeat` = (master node id, period
-    ms): the drives consume it with 3x the period as consumer time. The CiA 402 state machine
-    is not walked here: the cyclic master does that without blocking.
+    ms): the drives consume it (0x1016:01) with `master_consumer_ms` as consumer time (None:
+    `CONSUMER_PERIODS` x the period). `abort_connection`: the 0x6007 value written to every
+    drive and read back (`ABORT_CONNECTION_OPTIONS`); None: 0x6007 left as the drive has it.
+    The CiA 402 state machine is not walked here: the cyclic master does that without blocking.
     """
     import canopen
 
@@ -364,12 +443,15 @@ def bring_up(
         raise BringUpError("configuration", f"heartbeat_ms must be 0..{MAX_HEARTBEAT_MS}, got {heartbeat_ms}")
     if not period_s > 0:
         raise BringUpError("configuration", f"period_s must be > 0, got {period_s}")
+    consumer = _consumer_entry(master_heartbeat, master_consumer_ms, layout)
+    if abort_connection is not None and not -0x8000 <= abort_connection <= 0x7FFF:
+        raise BringUpError("configuration", f"abort connection option {abort_connection} is not an INTEGER16")
     try:
         layout.check_ids(master_heartbeat[0] if master_heartbeat else None)
     except CyclicConfigError as exc:
         raise BringUpError("layout", str(exc)) from exc
     try:
-        check_bus_load(layout, bitrate, period_s)
+        check_bus_load(layout, bitrate, period_s, master_heartbeat)
     except busload.BusLoadError as exc:
         raise BringUpError("bus load", str(exc)) from exc
     try:
@@ -382,7 +464,8 @@ def bring_up(
         period_us=round(period_s * 1e6),
         heartbeat_ms=heartbeat_ms,
         tpdo2_event_timer_ms=tpdo2_event_timer_ms,
-        master_heartbeat=master_heartbeat,
+        master_consumer=consumer,
+        abort_connection=abort_connection,
         expected_identity=expected_identity,
         mode_timeout_s=mode_timeout_s,
     )
@@ -417,6 +500,33 @@ def bring_up(
         return [d.info(state) for d, state in zip(drives, states, strict=True)]
     finally:
         _detach(network)
+
+
+def _consumer_entry(
+    master_heartbeat: tuple[int, float] | None, consumer_ms: int | None, layout: Layout
+) -> int:
+    """The drives' 0x1016:01 value: the master's node id in bits 16-23 and the consumer time
+    in ms in bits 0-15 (CiA 301 7.5.2.31); 0 (not used) when the master sends no heartbeat."""
+    if master_heartbeat is None:
+        return 0
+    node, period_ms = master_heartbeat
+    if not obj.NODE_ID_MIN <= node <= obj.NODE_ID_MAX:
+        raise BringUpError("configuration", f"master node id {node} is not 1..127")
+    if node in layout.node_ids:
+        raise BringUpError("configuration", f"master node id {node} is also a drive's: {layout.node_ids}")
+    if not 0 < period_ms <= MAX_HEARTBEAT_MS:
+        raise BringUpError(
+            "configuration", f"master heartbeat period {period_ms} ms is not 1..{MAX_HEARTBEAT_MS}"
+        )
+    if consumer_ms is None:
+        consumer_ms = min(MAX_HEARTBEAT_MS, math.ceil(CONSUMER_PERIODS * period_ms))
+    if not period_ms < consumer_ms <= MAX_HEARTBEAT_MS:
+        raise BringUpError(
+            "configuration",
+            f"master consumer time {consumer_ms} ms must be above the heartbeat period {period_ms:g} ms "
+            f"and at most {MAX_HEARTBEAT_MS}",
+        )
+    return (node << 16) | int(consumer_ms)
 
 
 def _detach(network) -> None:
@@ -471,7 +581,8 @@ class _Plan:
     period_us: int
     heartbeat_ms: int
     tpdo2_event_timer_ms: int
-    master_heartbeat: tuple[int, float] | None
+    master_consumer: int  # 0x1016:01 value; 0: not used
+    abort_connection: int | None  # 0x6007 value; None: not written
     expected_identity: ExpectedIdentity | None
     mode_timeout_s: float
 
@@ -616,12 +727,23 @@ def _set_communication_cycle(d: _Drive, plan: _Plan, step: str) -> None:
 def _set_heartbeat(d: _Drive, plan: _Plan, step: str) -> None:
     n = d.n
     n.write_checked(step, obj.PRODUCER_HEARTBEAT_TIME, 0, plan.heartbeat_ms)
-    if plan.master_heartbeat is not None:
-        master_id, master_ms = plan.master_heartbeat
-        consumer_ms = min(MAX_HEARTBEAT_MS, math.ceil(3 * master_ms))
-        n.write_checked(step, obj.CONSUMER_HEARTBEAT_TIME, 1, (master_id << 16) | consumer_ms)
+
+
+def _set_master_consumer(d: _Drive, plan: _Plan, step: str) -> None:
+    n = d.n
+    if plan.master_consumer:
+        # CiA 301: an entry may only change to another node id while it is 0 (else abort
+        # 0x06040043); the drive starts monitoring at the first heartbeat after the write.
+        if n.read(step, obj.CONSUMER_HEARTBEAT_TIME, 1) not in (0, plan.master_consumer):
+            n.write(step, obj.CONSUMER_HEARTBEAT_TIME, 1, 0)
+        n.write_checked(step, obj.CONSUMER_HEARTBEAT_TIME, 1, plan.master_consumer)
     elif n.read_optional(step, obj.CONSUMER_HEARTBEAT_TIME, 1):
         n.write(step, obj.CONSUMER_HEARTBEAT_TIME, 1, 0)  # stale consumer of a master not there
+
+
+def _set_abort_connection(d: _Drive, plan: _Plan, step: str) -> None:
+    if plan.abort_connection is not None:
+        d.n.write_checked(step, obj.ABORT_CONNECTION_OPTION_CODE, 0, plan.abort_connection)
 
 
 def _set_cyclic_synchronous_torque(d: _Drive, plan: _Plan, step: str) -> None:
@@ -667,8 +789,10 @@ def _read_statusword(d: _Drive, plan: _Plan, step: str) -> None:
 
 # One drive's bring-up as CiA 301 / CiA 402 order it: configure only in pre-operational;
 # identify the device before writing to it; check its units before mapping PDOs in them; the
-# SYNC counter overflow before the cycle period; the mode last, before the cyclic master
-# enables the drive (`CyclicMaster.enable`). Each step's name is the `BringUpError.step`.
+# SYNC counter overflow before the cycle period; the master's supervision (0x1016, then the
+# reaction 0x6007) before the mode, so that a drive never runs in mode 10 unsupervised; the
+# mode last, before the cyclic master enables the drive (`CyclicMaster.enable`). Each step's
+# name is the `BringUpError.step`.
 DRIVE_STEPS: tuple[tuple[str, Callable[[_Drive, _Plan, str], None]], ...] = (
     ("NMT pre-operational", _enter_pre_operational),
     ("device type", _check_device_type),
@@ -678,6 +802,8 @@ DRIVE_STEPS: tuple[tuple[str, Callable[[_Drive, _Plan, str], None]], ...] = (
     ("PDO mapping", _map_pdos),
     ("communication cycle", _set_communication_cycle),
     ("heartbeat", _set_heartbeat),
+    ("master heartbeat consumer", _set_master_consumer),
+    ("abort connection option", _set_abort_connection),
     ("mode of operation", _set_cyclic_synchronous_torque),
     ("max torque", _set_max_torque),
     ("statusword", _read_statusword),
@@ -704,5 +830,7 @@ def bring_up_from_config(bus: can.BusABC, cfg: DrivesConfig, bitrate: int) -> li
         expected_identity=cfg.expected_identity(),
         tpdo2_event_timer_ms=cfg.tpdo2_event_timer_ms,
         master_heartbeat=cfg.master_heartbeat(),
+        master_consumer_ms=cfg.master_consumer_ms,
+        abort_connection=cfg.abort_connection_code(),
         sdo_timeout_s=cfg.sdo_timeout_s,
     )

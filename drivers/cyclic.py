@@ -272,6 +272,7 @@ class Counters:
         self.statuswords = [0] * n  # TPDO2 received
         self.emcy = 0
         self.heartbeats = 0
+        self.heartbeats_sent = 0  # the master's own heartbeat frames
         self.sdo = 0  # SDO frames seen in the cyclic phase (late answers of bring-up)
         self.error_frames = 0
         self.send_errors = 0
@@ -350,8 +351,10 @@ class CyclicMaster:
     clips the commanded torque before it is put on the wire (the drives also clip at 0x6072);
     None: INTEGER16 only. `initial_statuswords` come from bring-up (the TPDO2 sent when the
     drive started was read by canopen's Notifier, not by us). `master_heartbeat` =
-    (node id, period ms): the master produces its own heartbeat from the cycle (the drives
-    consume it via 0x1016 if bring-up configured them to). `spin_ns`: how long before the
+    (node id, period ms): the master produces its own heartbeat (COB-ID 0x700 + id, NMT
+    state 0x05 operational) from `send_torques` and `poll`, at most once per period, so that
+    it stops when the loop stops or the process dies (see `_produce_heartbeat`; `close` stops
+    it); the drives consume it via 0x1016 as bring-up configured them to. `spin_ns`: how long before the
     deadline `collect` stops blocking and polls (see `collect`). `send_timeout_s` is passed
     to every `bus.send` (0: never wait for room in the transmit queue; a full queue is a
     counted send error and an event, not a stall of the loop). `interface`: the python-can
@@ -513,6 +516,8 @@ class CyclicMaster:
         now = time.monotonic_ns()
         self._drain(now)
         self.supervisor.check(now)
+        if self._hb_msg is not None:
+            self._produce_heartbeat(now)  # between runs the drives still see a live master
 
     def collect(self, deadline_ns: int) -> Feedback:
         """Poll the bus until every drive's TPDO1 of this cycle is in or `deadline_ns`
@@ -632,10 +637,28 @@ class CyclicMaster:
                 tvals[i] = round(x)
         self._write_commands(tvals, cws)
         if self._hb_msg is not None:
-            now = time.monotonic_ns()
-            if now - self._hb_last_ns >= self._hb_period_ns:
-                self._hb_last_ns = now
-                self._send(self._hb_msg)
+            self._produce_heartbeat(time.monotonic_ns())
+
+    def _produce_heartbeat(self, now: int) -> None:
+        # Sent from the cycle (after the commands, off the SYNC -> TPDO path), not from a
+        # timer thread or the kernel's BCM: the heartbeat then says "the control loop runs",
+        # so a loop that stalls or a process that dies both stop it, and the drives' 0x1016
+        # consumers take them out of Operation enabled. A BCM task would keep beating for a
+        # hung loop (it lives with the socket); a thread would for a loop stuck outside the GIL.
+        if now - self._hb_last_ns >= self._hb_period_ns:
+            self._hb_last_ns = now
+            if self._send(self._hb_msg):
+                self.counters.heartbeats_sent += 1
+
+    def close(self) -> None:
+        """Stop producing the master heartbeat (the drives' consumers then time out and react
+        per 0x6007 if they are still operational). The bus stays open; idempotent."""
+        self._hb_msg = None
+
+    @property
+    def heartbeat_period_s(self) -> float:
+        """The master heartbeat period; 0 when it produces none (or was closed)."""
+        return self._hb_period_ns * 1e-9 if self._hb_msg is not None else 0.0
 
     # ------------------------------------------------------------------ state machine
     def enable(self, node_id: int | None = None) -> None:

@@ -22,12 +22,19 @@ import pytest
 from canopen.sdo import SdoAbortedError
 
 from drivers import objects as o
-from drivers.bringup import BusLoadWarning, ExpectedIdentity, bring_up, check_bus_load
-from drivers.busload import BusLoadError
+from drivers.bringup import (
+    BusLoadWarning,
+    DrivesConfig,
+    ExpectedIdentity,
+    bring_up,
+    bring_up_from_config,
+    check_bus_load,
+)
+from drivers.busload import BusLoadError, frame_bits
 from drivers.cia402 import State
 from drivers.cyclic import CyclicMaster, WalkMode
 from drivers.eds import load_od
-from drivers.errors import BringUpError
+from drivers.errors import BringUpError, CyclicConfigError
 from drivers.layouts import PerDriveLayout, SharedTorqueLayout, make_layout
 from drivers.supervision import EventKind
 from drivers.units import Scaling
@@ -499,3 +506,99 @@ def test_bus_load_is_checked_before_anything_is_sent(rig):
         check_bus_load(PerDriveLayout(node_ids=NODES), 1_000_000, 0.0009)
     with pytest.raises(BusLoadError, match="raise the bitrate"):
         check_bus_load(PerDriveLayout(node_ids=NODES), 500_000, 0.001)
+
+
+# --- supervision of the master: 0x1016 consumer entry and 0x6007 reaction (CiA 301 / 402)
+@pytest.mark.parametrize(
+    ("abort_connection", "code"), [("fault", 1), ("disable_voltage", 2), ("quick_stop", 3), ("none", 0)]
+)
+def test_bring_up_configures_the_master_consumer_and_abort_connection(rig, abort_connection, code):
+    writes = []
+    for s in rig.slaves.values():
+        s.node.add_write_callback(
+            lambda index, subindex, od, data, s=s: writes.append((s.id, index, subindex))
+        )
+    cfg = DrivesConfig(master_node_id=0x70, master_heartbeat_ms=50, abort_connection=abort_connection)
+    bring_up_from_config(rig.master_bus, cfg, 1_000_000)
+    for s in rig.slaves.values():
+        # CiA 301 7.5.2.31: node id in bits 16-23, consumer time [ms] in bits 0-15 = 3 x 50 ms
+        assert s.raw(0x1016, 1) == bytes([150, 0, 0x70, 0x00])
+        assert s.raw(0x6007) == struct.pack("<h", code)  # CiA 402 6.2.1, INTEGER16
+        order = [(i, sub) for n, i, sub in writes if n == s.id]
+        # CiA order: the heartbeats, then the reaction to losing the master, then the mode
+        assert order.index((0x1017, 0)) < order.index((0x1016, 1)) < order.index((0x6007, 0))
+        assert order.index((0x6007, 0)) < order.index((0x6060, 0))
+
+
+def test_consumer_time_from_the_config_and_the_defaults(rig):
+    d = DrivesConfig()
+    assert (d.master_node_id, d.master_heartbeat_ms, d.abort_connection) == (0x70, 100, "fault")
+    assert d.master_heartbeat() == (0x70, 100.0) and d.abort_connection_code() == 1
+    _bring_up(rig, PerDriveLayout(node_ids=NODES), master_heartbeat=(0x65, 10.0), master_consumer_ms=45)
+    assert {s.u32(0x1016, 1) for s in rig.slaves.values()} == {(0x65 << 16) | 45}
+    # a new master id: the entry goes through 0 (CiA 301 forbids changing a used entry's id)
+    _bring_up(rig, PerDriveLayout(node_ids=NODES), master_heartbeat=(0x70, 10.0), abort_connection=3)
+    assert {s.u32(0x1016, 1) for s in rig.slaves.values()} == {(0x70 << 16) | 30}
+    # no master heartbeat: the drives must not wait for one
+    _bring_up(rig, PerDriveLayout(node_ids=NODES), master_heartbeat=None)
+    assert {s.u32(0x1016, 1) for s in rig.slaves.values()} == {0}
+    assert DrivesConfig(master_heartbeat_ms=0).master_heartbeat() is None
+
+
+def test_a_drive_refusing_the_abort_connection_option_is_named(rig):
+    def refuse(index, subindex, od, data):
+        if index == 0x6007:
+            raise SdoAbortedError(0x06090030)  # value range of parameter exceeded
+
+    rig.slaves[2].node.add_write_callback(refuse)
+    with pytest.raises(BringUpError) as ei:
+        _bring_up(rig, PerDriveLayout(node_ids=NODES), master_heartbeat=(0x70, 10.0), abort_connection=2)
+    e = ei.value
+    assert (e.node_id, e.step, e.index, e.subindex, e.abort_code) == (
+        2,
+        "abort connection option",
+        0x6007,
+        0,
+        0x06090030,
+    )
+    assert "write 0x2 to 0x6007:00" in str(e)
+
+
+def test_a_drive_refusing_the_consumer_entry_is_named(rig):
+    def refuse(index, subindex, od, data):
+        if index == 0x1016:
+            raise SdoAbortedError(0x06040043)  # general parameter incompatibility
+
+    rig.slaves[1].node.add_write_callback(refuse)
+    with pytest.raises(BringUpError) as ei:
+        _bring_up(rig, PerDriveLayout(node_ids=NODES), master_heartbeat=(0x70, 10.0))
+    e = ei.value
+    assert (e.node_id, e.step, e.index, e.subindex) == (1, "master heartbeat consumer", 0x1016, 1)
+
+
+def test_master_node_id_clashes_and_bad_consumer_times_are_refused(rig):
+    with pytest.raises(CyclicConfigError, match=r"master_node_id 2 \(0x02\) is also a drive's node id"):
+        DrivesConfig(master_node_id=2)
+    with pytest.raises(CyclicConfigError, match="abort_connection 'explode'"):
+        DrivesConfig(abort_connection="explode")
+    with pytest.raises(CyclicConfigError, match="master_consumer_ms 100 must be longer"):
+        DrivesConfig(master_consumer_ms=100)
+    for kw, text in (
+        ({"master_heartbeat": (3, 10.0)}, "master node id 3 is also a drive's"),
+        ({"master_heartbeat": (0x70, 10.0), "master_consumer_ms": 10}, "above the heartbeat period"),
+        ({"abort_connection": 0x8000}, "not an INTEGER16"),
+    ):
+        with pytest.raises(BringUpError, match=text) as ei:
+            _bring_up(rig, PerDriveLayout(node_ids=NODES), **kw)
+        assert ei.value.step == "configuration"
+
+
+def test_the_master_heartbeat_is_counted_in_the_bus_load():
+    layout = PerDriveLayout(node_ids=NODES)
+    base = check_bus_load(layout, 1_000_000, 0.001)
+    with pytest.warns(BusLoadWarning, match="82%"):  # 745 + 65 of 1000 bits: above 80 %
+        every_cycle = check_bus_load(layout, 1_000_000, 0.001, (0x70, 1.0))
+    assert every_cycle.bits_worst - base.bits_worst == frame_bits(1) == 65  # 47 + 8 + 10 stuff bits
+    assert every_cycle.frames[-1].cob_id == 0x770
+    slow = check_bus_load(layout, 1_000_000, 0.001, (0x70, 100.0))
+    assert slow.bits_worst - base.bits_worst == 1  # 0.65 bits a cycle, rounded up

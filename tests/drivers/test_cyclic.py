@@ -409,3 +409,61 @@ def test_the_cycle_retains_no_memory(buses, layout_class):
     )
     assert growth < 1024, growth
     assert m.counters.missing == [0, 0, 0] and m.counters.cycles == 2200
+
+
+def test_master_heartbeat_runs_at_its_period_from_the_cycle_and_stops_on_close(buses):
+    """CiA 301 heartbeat of the master: COB-ID 0x700 + its node id, one byte 0x05
+    (operational), once per period while the cycle runs (send_torques) or the master idles
+    (poll), never again after close."""
+    master_bus, drive_bus = buses
+    period_ms = 20.0
+    m = CyclicMaster(
+        master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, master_heartbeat=(0x70, period_ms)
+    )
+    assert m.heartbeat_period_s == pytest.approx(0.020)
+    seen: list[tuple[float, bytes]] = []
+
+    def run_for(seconds, step):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            step()
+            time.sleep(0.001)
+            for msg in iter(lambda: drive_bus.recv(0.0), None):
+                if msg.arbitration_id == 0x770:
+                    seen.append((msg.timestamp, bytes(msg.data)))  # the virtual bus stamps at send
+
+    def cycle():
+        m.send_sync()
+        m.collect(time.monotonic_ns() + 200_000)
+        m.send_torques(np.zeros(3))
+
+    run_for(0.40, cycle)
+    assert {d for _, d in seen} == {b"\x05"}
+    gaps = np.diff([t for t, _ in seen])
+    # One per period: never two within a period (0.2 ms for time.time against the monotonic
+    # clock); a cycle (~1 ms plus the scheduler) late at most in the median.
+    # 0.40 s / 20 ms = 20 frames, the first at t = 0.
+    assert len(seen) in (19, 20, 21), len(seen)
+    assert gaps.min() >= period_ms * 1e-3 - 0.0002, gaps
+    assert np.median(gaps) == pytest.approx(0.020, abs=0.002), gaps
+    assert m.counters.heartbeats_sent == len(seen)
+    n_cycle = len(seen)
+    run_for(0.10, m.poll)  # idle between runs: the drives still see a live master
+    assert 4 <= len(seen) - n_cycle <= 6
+    m.close()
+    assert m.heartbeat_period_s == 0.0
+    n_closed = len(seen)
+    run_for(0.10, cycle)
+    run_for(0.05, m.poll)
+    assert len(seen) == n_closed  # closed: no heartbeat from the cycle nor from poll
+
+
+def test_no_master_heartbeat_unless_configured(buses):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3)
+    for _ in range(30):
+        m.send_sync()
+        m.collect(time.monotonic_ns() + 100_000)
+        m.send_torques(np.zeros(3))
+    ids = {cid for cid, _ in frames(drive_bus)}
+    assert ids and not any(0x701 <= cid <= 0x77F for cid in ids) and m.heartbeat_period_s == 0.0
