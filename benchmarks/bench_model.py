@@ -10,7 +10,8 @@ empty numba cache, and the start-up time with the cache filled (both in fresh pr
     python benchmarks/bench_model.py [--quick]
 
 Last line: one JSON object with all figures (microseconds unless named otherwise).
-Target: a plant step <= 50 us per 1 ms period (the emulator's budget).
+Target: a plant step <= 50 us per 1 ms period (the emulator's budget), also with the plant's
+fidelity options (rod forearms, friction with Stribeck, current-loop lag, all together).
 """
 
 from __future__ import annotations
@@ -284,6 +285,37 @@ def main() -> int:
         f"plant advance 1 ms ({opts.substeps} RK4 substeps): numba {nb:.3f} us   "
         f"numpy {npy:.1f} us   ratio {npy / nb:.1f}x   (target <= 50 us)   measure {meas:.3f} us"
     )
+
+    # The fidelity options (issue 13 point 4), each against the default plant of this run.
+    p_rod = params.as_array("rod")
+    fd_rod = per_call_us(lambda: model.forward_dynamics_kernel(p_rod, q, qd, tau, out3), batch, repeats)
+    res["forward_dynamics_rod_numba_us"] = round(fd_rod, 3)
+    print(f"forward_dynamics (rod forearms) numba {fd_rod:.3f} us")
+    fidelity = {
+        "rod": plant.PlantOptions(forearm="rod"),
+        "friction": plant.PlantOptions(
+            viscous_nms=0.02, coulomb_nm=0.1, coulomb_smoothing_radps=0.05, stribeck_nm=0.05
+        ),
+        "lag": plant.PlantOptions(current_loop_lag_s=1e-3),
+        "all": plant.PlantOptions(
+            forearm="rod",
+            viscous_nms=0.02,
+            coulomb_nm=0.1,
+            coulomb_smoothing_radps=0.05,
+            stribeck_nm=0.05,
+            current_loop_lag_s=1e-3,
+        ),
+    }
+    for name, o in fidelity.items():
+        fp = plant.DeltaPlant(params, o)
+        fp.reset(q_hold, np.zeros(3))
+        # hold still: gravity of the plant's own model (plus friction at rest: none)
+        t_hold = model.gravity(params, q_hold, forearm=o.forearm)
+        us = per_call_us(lambda fp=fp, t_hold=t_hold: fp.advance(t_hold, 1e-3), batch, repeats)
+        res[f"plant_advance_1ms_{name}_us"] = round(us, 3)
+        res[f"plant_advance_1ms_{name}_vs_default"] = round(us / nb, 2)
+        res[f"plant_{name}_meets_target"] = bool(us <= 50.0)
+        print(f"plant advance 1 ms, {name:8s}: {us:.3f} us   ({us / nb:.2f}x the default)")
 
     if not args.quick:
         with tempfile.TemporaryDirectory() as tmp:
