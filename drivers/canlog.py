@@ -62,6 +62,44 @@ def open_logger(path: str | Path) -> can.Listener:
         raise CanLogError(f"CAN log {p}: cannot write it ({exc})") from exc
 
 
+class MultiLogger(can.Listener):
+    """Several log writers fed the same frames (one run logged in several formats). Every
+    writer gets every frame; the first writer error is raised after all have been fed."""
+
+    def __init__(self, listeners: list[can.Listener]) -> None:
+        self.listeners = list(listeners)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        error: Exception | None = None
+        for listener in self.listeners:
+            try:
+                listener.on_message_received(msg)
+            except Exception as exc:
+                error = error or exc
+        if error is not None:
+            raise error
+
+    def stop(self) -> None:
+        for listener in self.listeners:
+            listener.stop()
+
+
+def open_loggers(paths: list[str | Path]) -> can.Listener:
+    """One writer per path (`open_logger`), a `MultiLogger` for more than one; the ones
+    already opened are closed again when a later path cannot be written."""
+    if not paths:
+        raise CanLogError("no CAN log path given")
+    opened: list[can.Listener] = []
+    try:
+        for path in paths:
+            opened.append(open_logger(path))
+    except BaseException:
+        for listener in opened:
+            listener.stop()
+        raise
+    return opened[0] if len(opened) == 1 else MultiLogger(opened)
+
+
 def log_channel_of(bus: object) -> str | int | None:
     """The `channel` every frame of `bus` is logged with: its socketcan name or adapter
     number, else None (the writer's default channel), looking through wrappers."""

@@ -46,9 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--can-log",
         type=Path,
-        default=None,
+        action="append",
+        default=[],
         help="log every frame with python-can's writer for the suffix: .log (candump), .asc, .blf, "
-        ".trc, .csv, .mf4 (needs asammdf); .gz compresses",
+        ".trc, .csv, .mf4 (needs asammdf); .gz compresses; repeat it for several formats",
     )
     p.add_argument(
         "--fault",
@@ -122,6 +123,20 @@ def _open_log(path: Path):
         raise CliError(f"--can-log {path}: cannot write the log: {exc}") from None
 
 
+def _open_logs(paths: list[Path]):
+    from drivers.canlog import MultiLogger
+
+    opened = []
+    try:
+        for path in paths:
+            opened.append(_open_log(path))
+    except BaseException:
+        for listener in opened:
+            listener.stop()
+        raise
+    return opened[0] if len(opened) == 1 else MultiLogger(opened)
+
+
 def run(args: argparse.Namespace) -> int:
     from drivers.bus import open_bus
     from drivers.errors import DriverError
@@ -130,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
 
     bus_cfg, options = _load(args.config)
     options = _with_faults(options, args.fault, args.fault_seed)
-    can_log = _open_log(args.can_log) if args.can_log else None
+    can_log = _open_logs(args.can_log) if args.can_log else None
     try:
         bus = open_bus(bus_cfg)
     except DriverError as exc:
