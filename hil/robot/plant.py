@@ -7,7 +7,7 @@ What a real drive and robot do over one period [t_k, t_k+1), and what this model
 - the robot moves by the dynamics of `hil.robot.model` (eq. 41) -- forearms as two lumped
   halves (the paper's model) or as uniform rods (`forearm = "rod"`) -- with optional joint
   friction tau_f = b qd + (c + s exp(-(qd / v_s)^2)) tanh(qd / v_c) (Coulomb, viscous,
-  Stribeck), integrated by classical RK4 at a fine step;
+  Stribeck; each parameter shared or per joint), integrated by classical RK4 at a fine step;
 - the encoder reports position in whole counts and velocity in whole multiples of a
   resolution (counts/s, as on the wire), with optional seeded Gaussian noise before the
   rounding.
@@ -46,6 +46,16 @@ def _meta(lo: float, hi: float, help_: str) -> dict:
     return {"range": (lo, hi), "help": help_}
 
 
+# Friction fields: one number shared by the three joints, or three numbers, one per joint.
+PER_JOINT_FIELDS = (
+    "viscous_nms",
+    "coulomb_nm",
+    "coulomb_smoothing_radps",
+    "stribeck_nm",
+    "stribeck_velocity_radps",
+)
+
+
 @dataclass(frozen=True)
 class PlantOptions:
     substeps: int = field(
@@ -66,19 +76,21 @@ class PlantOptions:
             "paper's) or 'rod' (uniform rods, m_f l^2/12)",
         },
     )
-    viscous_nms: float = field(
+    viscous_nms: float | tuple[float, float, float] = field(
         default=0.0, metadata=_meta(0.0, 100.0, "viscous joint friction b [N m s/rad]")
     )
-    coulomb_nm: float = field(default=0.0, metadata=_meta(0.0, 100.0, "Coulomb joint friction c [N m]"))
-    coulomb_smoothing_radps: float = field(
+    coulomb_nm: float | tuple[float, float, float] = field(
+        default=0.0, metadata=_meta(0.0, 100.0, "Coulomb joint friction c [N m]")
+    )
+    coulomb_smoothing_radps: float | tuple[float, float, float] = field(
         default=0.01,
         metadata=_meta(1e-5, 10.0, "velocity scale v_c of the tanh Coulomb model [rad/s]"),
     )
-    stribeck_nm: float = field(
+    stribeck_nm: float | tuple[float, float, float] = field(
         default=0.0,
         metadata=_meta(0.0, 100.0, "Stribeck: breakaway torque above Coulomb at rest s [N m]; 0: off"),
     )
-    stribeck_velocity_radps: float = field(
+    stribeck_velocity_radps: float | tuple[float, float, float] = field(
         default=0.1, metadata=_meta(1e-4, 100.0, "Stribeck velocity v_s of exp(-(qd/v_s)^2) [rad/s]")
     )
     current_loop_lag_s: float = field(
@@ -129,6 +141,19 @@ class PlantOptions:
                     raise PlantError(f"PlantOptions.{f.name} = {v!r}; choose one of {f.metadata['choices']}")
                 continue
             if f.name == "torque_limit_nm" and v is None:
+                continue
+            if f.name in PER_JOINT_FIELDS and isinstance(v, tuple | list):
+                if len(v) != 3:
+                    raise PlantError(
+                        f"PlantOptions.{f.name} must be one number or three (one per joint), got {v!r}"
+                    )
+                lo, hi = f.metadata["range"]
+                for x in v:
+                    if isinstance(x, bool) or not isinstance(x, numbers.Real) or not math.isfinite(x):
+                        raise PlantError(f"PlantOptions.{f.name} must hold finite numbers, got {v!r}")
+                    if not lo <= x <= hi:
+                        raise PlantError(f"PlantOptions.{f.name} = {v!r}: {x!r} is outside [{lo}, {hi}]")
+                object.__setattr__(self, f.name, tuple(float(x) for x in v))
                 continue
             is_int_field = f.type in ("int", int)
             if isinstance(v, bool) or not isinstance(v, numbers.Real):
@@ -201,8 +226,15 @@ class DeltaPlant:
         i_min = float(self._p[model.P_IB])
         if options.forearm == "rod":
             i_min -= 0.25 * params.forearm_mass_kg * params.rear_arm_length_m**2
-        slope = options.coulomb_nm + options.stribeck_nm
-        rate = (options.viscous_nms + slope / options.coulomb_smoothing_radps) / i_min
+        self._friction = np.zeros((3, model.N_FRICTION))
+        self._friction[:, model.F_VISCOUS] = options.viscous_nms
+        self._friction[:, model.F_COULOMB] = options.coulomb_nm
+        self._friction[:, model.F_SMOOTH] = options.coulomb_smoothing_radps
+        self._friction[:, model.F_STRIBECK] = options.stribeck_nm
+        self._friction[:, model.F_STRIBECK_V] = options.stribeck_velocity_radps
+        fr = self._friction
+        slope = fr[:, model.F_COULOMB] + fr[:, model.F_STRIBECK]
+        rate = float(np.max(fr[:, model.F_VISCOUS] + slope / fr[:, model.F_SMOOTH])) / i_min
         if rate * self._h_nominal > 2.0:
             raise PlantError(
                 f"friction too stiff for the step: (b + (c+s)/v_c)/I_b = {rate:.4g} 1/s times "
@@ -217,12 +249,6 @@ class DeltaPlant:
         self._tau_actual = np.zeros(3)  # the motor's torque (the current loop's state)
         self._lag_s = float(options.current_loop_lag_s)
         self._work = np.zeros(2)  # [input work, friction work] since reset [J]
-        self._friction = np.zeros((3, model.N_FRICTION))
-        self._friction[:, model.F_VISCOUS] = options.viscous_nms
-        self._friction[:, model.F_COULOMB] = options.coulomb_nm
-        self._friction[:, model.F_SMOOTH] = options.coulomb_smoothing_radps
-        self._friction[:, model.F_STRIBECK] = options.stribeck_nm
-        self._friction[:, model.F_STRIBECK_V] = options.stribeck_velocity_radps
         self._pos_counts = np.zeros(3, dtype=np.int64)
         self._vel_counts = np.zeros(3, dtype=np.int64)
         self._meas_q = np.zeros(3)

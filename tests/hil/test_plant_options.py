@@ -410,3 +410,29 @@ def test_sensitivity_parameters_are_plain_ranged_fields():
     assert not np.array_equal(a.as_array(), b.as_array())
     keep = np.arange(model.N_PACKED) != model.P_SHARE  # the share itself is only recorded
     assert np.array_equal(a.as_array("rod")[keep], b.as_array("rod")[keep])
+
+
+def test_friction_per_joint():
+    o = PlantOptions(coulomb_nm=(0.1, 0.0, 0.05), viscous_nms=[0.01, 0.02, 0.0], stribeck_nm=0.02)
+    assert o.viscous_nms == (0.01, 0.02, 0.0)  # a list is kept as a tuple (frozen, hashable)
+    plant = DeltaPlant(P, o)
+    v = 0.3
+    for i in range(3):
+        expected = o.viscous_nms[i] * v + (o.coulomb_nm[i] + 0.02 * math.exp(-((v / 0.1) ** 2))) * math.tanh(
+            v / o.coulomb_smoothing_radps
+        )
+        assert model._friction(plant._friction, i, v) == pytest.approx(expected, rel=1e-14)
+    plant.reset(Q0, [1.0, -1.0, 0.5])
+    e0 = plant.energy_j()
+    for _ in range(100):
+        plant.advance(model.gravity(P, plant.state[0]), DT)
+    w_in, w_fr = plant.work_j
+    assert w_fr < 0.0 and plant.energy_j() - e0 == pytest.approx(w_in + w_fr, abs=1e-9)
+    loaded = load_section(PlantOptions, {"coulomb_nm": [0.1, 0.0, 0.05]}, "plant")
+    assert loaded.coulomb_nm == (0.1, 0.0, 0.05)
+    with pytest.raises(PlantError, match="coulomb_nm"):
+        PlantOptions(coulomb_nm=(0.1, 0.2))
+    with pytest.raises(PlantError, match="viscous_nms"):
+        PlantOptions(viscous_nms=(0.1, -0.2, 0.0))
+    with pytest.raises(ConfigError, match="coulomb_nm"):
+        load_section(PlantOptions, {"coulomb_nm": [0.1, 0.2]}, "plant")
