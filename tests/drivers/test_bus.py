@@ -141,6 +141,55 @@ def test_udp_own_frames_are_filtered_and_identical_foreign_frames_kept():
         b.shutdown()
 
 
+def test_udp_frames_on_the_wire_are_python_cans_own():
+    # The datagram is python-can's pack_message of the frame as sent (channel None: no tag
+    # in it); its source port is the bus's own sending socket, which is how it is filtered.
+    from can.interfaces.udp_multicast.utils import unpack_message
+
+    cfg = udp()
+    ours = open_bus(cfg)
+    plain = can.Bus(interface="udp_multicast", channel=LOCAL_MULTICAST_GROUP, port=cfg.extra["port"])
+    try:
+        ours.send(msg(0x701, b"\x05"))
+        got = plain._multicast.recv(1.0)
+        assert got is not None
+        data, sender, _ = got
+        m = unpack_message(data)
+        assert (m.arbitration_id, bytes(m.data), m.channel) == (0x701, b"\x05", None)
+        assert sender[1] == ours.source_port != cfg.extra["port"]
+    finally:
+        plain.shutdown()
+        ours.shutdown()
+
+
+def test_a_python_can_notifier_writing_blf_takes_every_frame(tmp_path):
+    # The issue: a sender tag in `channel` made BLFWriter raise struct.error (ushort) for
+    # ~7 % of tags, which killed the Notifier's thread. Now 300 frames all reach the file.
+    cfg = udp()
+    ours = open_bus(cfg)
+    plain = can.Bus(interface="udp_multicast", channel=LOCAL_MULTICAST_GROUP, port=cfg.extra["port"])
+    path = tmp_path / "plain.blf"
+    writer = can.BLFWriter(path)
+    count = can.BufferedReader()
+    notifier = can.Notifier(plain, [writer, count])
+    try:
+        for k in range(300):
+            ours.send(msg(0x181 + k % 3, bytes([k % 256] * 8)))
+            if k % 50 == 49:
+                time.sleep(0.01)  # no burst beyond the plain receiver's default buffer
+        deadline = time.monotonic() + 5
+        n = 0
+        while n < 300 and time.monotonic() < deadline:
+            n += count.get_message(0.1) is not None
+    finally:
+        notifier.stop()  # stops its listeners: the BLF file is closed
+        plain.shutdown()
+        ours.shutdown()
+    msgs = list(can.LogReader(path))
+    assert len(msgs) == 300 and {m.channel for m in msgs} == {0}  # BLF channel 1, read back 0-based
+    assert [bytes(m.data) for m in msgs] == [bytes([k % 256] * 8) for k in range(300)]
+
+
 def test_udp_nonblocking_recv_reads_past_own_frames():
     cfg = udp()
     a, b = open_bus(cfg), open_bus(cfg)
