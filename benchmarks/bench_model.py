@@ -11,7 +11,8 @@ empty numba cache, and the start-up time with the cache filled (both in fresh pr
 
 Last line: one JSON object with all figures (microseconds unless named otherwise).
 Target: a plant step <= 50 us per 1 ms period (the emulator's budget), also with the plant's
-fidelity options (rod forearms, friction with Stribeck, current-loop lag, all together).
+fidelity options (rod forearms, friction with Stribeck, current-loop lag, all together);
+and, not a timing, the rod forearms' change of the forward dynamics (`rod_vs_lumped`).
 """
 
 from __future__ import annotations
@@ -201,6 +202,38 @@ def startup_seconds(cache_dir: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def rod_vs_lumped() -> dict[str, dict[str, float | int]]:
+    """Not a timing: how much the rod forearms change the forward dynamics along the paper's
+    paths (scenario 1: 2.5 G, no payload; scenario 2: 7.5 G, 225 g). At each sample with
+    |qdd| >= 20 % of its peak, the torque the lumped model needs (inverse dynamics) drives the
+    rod model: |qdd_rod - qdd| / |qdd|. Gravity is the same in both, so this is the inertial
+    difference. Also |tau_rod - tau| / |tau - G| and |M_rod - M|_F / |M|_F."""
+    from hil.robot.trajectory import PickAndPlace
+
+    out = {}
+    for name, accel, payload in (("scenario1", 2.5, 0.0), ("scenario2", 7.5, 0.225)):
+        P = DeltaParams(payload_kg=payload)
+        ref = PickAndPlace(P, accel, cycles=1, dwell_s=0.0).tabulate(1e-3)
+        peak = np.abs(ref.qdd_d).max()
+        d_qdd, d_tau, d_m = [], [], []
+        for q, qd, qdd in zip(ref.q_d, ref.qd_d, ref.qdd_d, strict=True):
+            if np.linalg.norm(qdd) < 0.2 * peak:
+                continue
+            tau = model.inverse_dynamics(P, q, qd, qdd)
+            a_rod = model.forward_dynamics(P, q, qd, tau, forearm="rod")
+            d_qdd.append(np.linalg.norm(a_rod - qdd) / np.linalg.norm(qdd))
+            tau_rod = model.inverse_dynamics(P, q, qd, qdd, forearm="rod")
+            d_tau.append(np.linalg.norm(tau_rod - tau) / np.linalg.norm(tau - model.gravity(P, q)))
+            m_l = model.mass_matrix(P, q)
+            d_m.append(np.linalg.norm(model.mass_matrix(P, q, forearm="rod") - m_l) / np.linalg.norm(m_l))
+        row: dict[str, float | int] = {"samples": len(d_qdd)}
+        for key, v in (("qdd", d_qdd), ("inertial_tau", d_tau), ("M", d_m)):
+            row[f"{key}_median_pct"] = round(100 * float(np.median(v)), 2)
+            row[f"{key}_p95_pct"] = round(100 * float(np.percentile(v, 95)), 2)
+        out[name] = row
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats, no compile-time runs")
@@ -324,6 +357,15 @@ def main() -> int:
         res["startup_cold_cache_s"] = round(cold, 2)
         res["startup_warm_cache_s"] = round(warm, 2)
         print(f"import + warmup of model/plant kernels: empty cache {cold:.2f} s, cached {warm:.2f} s")
+
+    fid = rod_vs_lumped()
+    for name, row in fid.items():
+        print(
+            f"rod vs lumped forearms, {name}: qdd differs by {row['qdd_median_pct']} % (median; p95 "
+            f"{row['qdd_p95_pct']} %), inertial torque {row['inertial_tau_median_pct']} %, "
+            f"M {row['M_median_pct']} %"
+        )
+        res.update({f"rod_vs_lumped_{name}_{k}": v for k, v in row.items()})
 
     res["medians_over"] = f"{repeats} repeats of batches of {batch} calls (numpy: fewer calls)"
     print(json.dumps(res))
