@@ -60,6 +60,16 @@ class RigOptions:
         },
     )
 
+    timing_scale: float = field(
+        default=1.0,
+        metadata={
+            "range": (1.0, 100.0),
+            "help": "how many times slower than a normal host this machine is (e.g. a software "
+            "emulated VM): multiplies the rig's wall-clock waits (sim-target start-up, SDO "
+            "timeout, lockstep waits); never the control period or its deadlines",
+        },
+    )
+
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", self.name):
             raise ValueError(f"rig.name {self.name!r}: letters, digits, '_', '.', '-' (at most 64)")

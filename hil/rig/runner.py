@@ -107,6 +107,41 @@ def make_controller(cfg: RigConfig) -> controllers.Controller:
     return controllers.make_controller(cfg.controller.kind, **dataclasses.asdict(cfg.controller.gains()))
 
 
+# ----------------------------------------------------------------------------- timing scale
+SIM_TARGET_READY_S = 30.0  # sim-target's start-up (imports, numba cache) on a normal host, with margin
+
+
+def scaled_waits(cfg: RigConfig) -> RigConfig:
+    """cfg with its wall-clock waits multiplied by `rig.timing_scale` (1: cfg itself).
+
+    On a machine that runs everything N times slower (a software-emulated VM), what a wait
+    guards (an SDO answer, a lockstep cycle's samples, a SYNC of a lockstep master) takes N
+    times longer, and a wait tuned for a normal host expires while nothing is wrong. The
+    control period, its deadlines and the drives' heartbeat supervision are not waits but the
+    realtime contract under test: they are never scaled (a slow machine holds a longer period
+    instead, set in the config)."""
+    k = cfg.rig.timing_scale
+    if k == 1.0:
+        return cfg
+
+    def up(value: float, owner: Any, name: str) -> float:
+        hi = next(f for f in dataclasses.fields(owner) if f.name == name).metadata["range"][1]
+        return min(value * k, hi)
+
+    drives = dataclasses.replace(
+        cfg.drives, sdo_timeout_s=up(cfg.drives.sdo_timeout_s, cfg.drives, "sdo_timeout_s")
+    )
+    loop = dataclasses.replace(
+        cfg.loop, lockstep_timeout_s=up(cfg.loop.lockstep_timeout_s, cfg.loop, "lockstep_timeout_s")
+    )
+    d = cfg.emulator.drive
+    drive = dataclasses.replace(
+        d, lockstep_sync_timeout_s=up(d.lockstep_sync_timeout_s, d, "lockstep_sync_timeout_s")
+    )
+    emulator = dataclasses.replace(cfg.emulator, drive=drive)
+    return cfg.replace(drives=drives, loop=loop, emulator=emulator)
+
+
 # ----------------------------------------------------------------------------- target
 @contextlib.contextmanager
 def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
@@ -139,7 +174,7 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
         try:
             if cfg.loop.mode == "realtime":
                 _realtime_child(proc.pid, max(1, cfg.realtime.priority - 10), log)
-            _wait_ready(proc, timeout_s=30.0)
+            _wait_ready(proc, timeout_s=SIM_TARGET_READY_S * cfg.rig.timing_scale)
             log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.interface}")
             yield proc
         finally:
@@ -269,6 +304,7 @@ def run_rig(
     - `cycle_hook(k)` is called at the start of each loop cycle k (0 first), before its SYNC
       (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
     """
+    cfg = scaled_waits(cfg)
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
     controller = controller or make_controller(cfg)

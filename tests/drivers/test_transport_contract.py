@@ -40,11 +40,22 @@ class PeerHandle:
         self.bus = bus
         self._stop, self._proc, self._thread = stop, proc, thread
 
+    # A slow machine (a software-emulated VM) is slow everywhere: the waits below that only
+    # detect a peer that never answers scale with the peer's measured round trip (`rtt_s`,
+    # measured once it is up), and a timing assert that concerns the machine rather than our
+    # code is derived from a measurement on the same bus. Asserts on our code stay exact.
+    rtt_s = 0.0
+
+    def patience_s(self, floor_s: float = 2.0) -> float:
+        """How long to wait for an answer that normally comes at once (a reply, a start-up
+        step): at least floor_s, and 2000 round trips on a slow machine."""
+        return max(floor_s, 2000 * self.rtt_s)
+
     def ctrl(self, *data: int) -> None:
         self.bus.send(can.Message(arbitration_id=cp.CTRL_ID, is_extended_id=True, data=bytes(data)))
 
-    def reply(self, op: int, timeout: float = 2.0) -> bytes:
-        end = time.monotonic() + timeout
+    def reply(self, op: int, timeout: float | None = None) -> bytes:
+        end = time.monotonic() + (self.patience_s() if timeout is None else timeout)
         while (left := end - time.monotonic()) > 0:
             msg = self.bus.recv(left)
             if msg is not None and msg.arbitration_id == cp.REPLY_ID and msg.data[0] == op:
@@ -62,8 +73,13 @@ class PeerHandle:
         return own, syncs
 
     def wait_ready(self, timeout: float = 15.0) -> None:
+        """Ping until the peer answers, then measure its round trip (`rtt_s`). A peer process
+        is waited for as long as it lives (its start-up is imports: 15 s on a normal host
+        is plenty, a software-emulated VM takes minutes), up to the pytest timeout."""
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        while self._proc is not None or time.monotonic() < end:
+            if self._proc is not None and self._proc.poll() is not None:
+                raise AssertionError(f"peer process exited with {self._proc.returncode} before answering")
             self.ctrl(0x04)
             msg = self.bus.recv(0.1)
             while msg is not None:
@@ -71,9 +87,20 @@ class PeerHandle:
                     # flush duplicate pongs of earlier pings
                     while self.bus.recv(0.05) is not None:
                         pass
+                    self.rtt_s = self._measure_rtt()
                     return
                 msg = self.bus.recv(0.0)
         raise AssertionError("peer did not answer")
+
+    def _measure_rtt(self, n: int = 7) -> float:
+        """Median round trip of n pings (command frame -> the peer's loop -> reply frame)."""
+        samples = []
+        for _ in range(n):
+            t0 = time.monotonic()
+            self.ctrl(0x04)
+            self.reply(0x04, timeout=max(2.0, 50 * self.rtt_s))
+            samples.append(time.monotonic() - t0)
+        return statistics.median(samples)
 
     def close(self) -> None:
         with contextlib.suppress(can.CanError):
@@ -93,7 +120,10 @@ class PeerHandle:
 def _spawn(args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen(
-        [sys.executable, "-m", "tests.drivers.can_peer", *args, "--max-seconds", "60"], cwd=ROOT, env=env
+        # Its own limit, should a test leave it behind: the pytest timeout of a whole test.
+        [sys.executable, "-m", "tests.drivers.can_peer", *args, "--max-seconds", "300"],
+        cwd=ROOT,
+        env=env,
     )
 
 
@@ -213,36 +243,81 @@ def short_switch_interval():
     sys.setswitchinterval(old)
 
 
-def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval):
+def _post_deadline_cost_us(peer, cycles: int = 9) -> float:
+    """Median overshoot of a collect called when its deadline has already passed, on this
+    bus and machine: what a collect costs after its deadline when nothing blocks (the
+    bounded drain of what is queued, the end of the cycle). ~20-50 us on a normal host;
+    tens of times that on a software-emulated VM."""
+    cal = _master(peer.bus)
+    over_us = []
+    for _ in range(cycles):
+        cal.send_sync()
+        deadline = time.monotonic_ns()
+        cal.collect(deadline)
+        over_us.append((time.monotonic_ns() - deadline) / 1e3)
+        cal.collect(time.monotonic_ns() + round(max(0.040, 40 * peer.rtt_s) * 1e9))  # the rest
+    while peer.bus.recv(0.05) is not None:
+        pass
+    return statistics.median(over_us)
+
+
+def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval, monkeypatch):
     peer.configure(cp.MODE_SKIP, node=2)
+    post_deadline_us = _post_deadline_cost_us(peer)
     master = _master(peer.bus)
-    calls = []  # (time of the call, timeout asked) of every recv the master makes
+    calls = []  # (the master's clock reading before the recv, timeout asked) of every recv
     recv = peer.bus.recv
+    # The master's own clock readings, recorded: the timeout it asks is computed from its
+    # last reading, so the property below is exact arithmetic of our code, whatever the
+    # scheduler does between that reading and the call (a software-emulated VM can be
+    # pre-empted there for longer than the 200 us margin itself).
+    real_mono = time.monotonic_ns
+    main = threading.get_ident()
+    last_read = [0]
+
+    def recording_mono() -> int:
+        now = real_mono()
+        if threading.get_ident() == main:
+            last_read[0] = now
+        return now
 
     def recording_recv(timeout=None):
-        calls.append((time.monotonic_ns(), timeout))
+        calls.append((last_read[0], timeout))
         return recv(timeout)
 
     master.bus = _Proxy(peer.bus, recv=recording_recv)
+    # Deadlines 40 ms ahead on a normal host; on a slow machine 40 peer round trips, so that
+    # the peer's two frames of each cycle are always in before it.
+    ahead_ns = round(max(0.040, 40 * peer.rtt_s) * 1e9)
     over_us = []
     for _ in range(15):
         master.send_sync()
-        deadline = time.monotonic_ns() + 40_000_000
+        deadline = real_mono() + ahead_ns
         calls.clear()
-        fb = master.collect(deadline)
-        over_us.append((time.monotonic_ns() - deadline) / 1e3)
+        monkeypatch.setattr(time, "monotonic_ns", recording_mono)
+        try:
+            fb = master.collect(deadline)
+        finally:
+            monkeypatch.setattr(time, "monotonic_ns", real_mono)
+        over_us.append((real_mono() - deadline) / 1e3)
         assert list(fb.fresh) == [True, False, True]
         # The property of our code, independent of the scheduler: every recv has a timeout
-        # (never None), and a blocking one ends by its timeout ~200 us before the deadline
-        # (50 us allowed for the call itself); the rest are non-blocking polls.
+        # (never None), and a blocking one ends by its timeout at least 150 us (the master's
+        # spin margin is 200 us) before the deadline, counted from the master's own clock
+        # reading it was computed from; the rest are non-blocking polls.
         assert calls and all(timeout is not None and timeout >= 0 for _, timeout in calls)
+        assert all(t > 0 for t, _ in calls)
         assert all(t + timeout * 1e9 <= deadline - 150_000 for t, timeout in calls if timeout > 0)
     assert master.counters.missing == [0, 15, 0] and master.counters.incomplete_cycles == 15
     # The wall clock only as a sanity bound: a recv that outlived the deadline would overshoot
-    # by up to its whole 40 ms; what remains here is one poll and the scheduler (this VM,
-    # idle: median ~5-25 us; under the load of other test runs: a few hundred us). The figure
-    # itself is measured and reported by benchmarks/bench_cyclic.py.
-    assert statistics.median(over_us) < 1000, over_us
+    # by up to its whole 40 ms (or more); what remains here is one poll, the end of the cycle
+    # and the scheduler (this VM, idle: median ~5-25 us; under the load of other test runs: a
+    # few hundred us). On a slower machine the bound is three times what a collect measurably
+    # costs there after its deadline (calibrated above), still far below a blocked recv. The
+    # figure itself is measured and reported by benchmarks/bench_cyclic.py.
+    bound_us = max(1000.0, 3 * post_deadline_us)
+    assert bound_us < ahead_ns / 1e3 / 4, (bound_us, ahead_ns)
+    assert statistics.median(over_us) < bound_us, (over_us, post_deadline_us)
 
 
 class _Proxy:
@@ -312,10 +387,43 @@ def test_supervision_frames_and_unknown_ids(peer):
     assert master.fb.enabled_mask == 0b001
 
 
+def _sdo_round_trip_s(peer, node: int, n: int = 5) -> float:
+    """The slowest of n SDO expedited uploads of 0x1000 (device type) from the peer's hosted
+    node, in frames written here (CiA 301: request 0x600 + node [0x40, index, sub], answer
+    0x580 + node [0x43, ...])."""
+    req = can.Message(arbitration_id=0x600 + node, is_extended_id=False, data=b"\x40\x00\x10\x00" + bytes(4))
+    worst = 0.0
+    for _ in range(n):
+        t0 = time.monotonic()
+        peer.bus.send(req)
+        end = t0 + peer.patience_s()
+        while (left := end - time.monotonic()) > 0:
+            msg = peer.bus.recv(left)
+            if msg is not None and msg.arbitration_id == 0x580 + node and msg.data[:4] == b"\x43\x00\x10\x00":
+                break
+        else:
+            raise AssertionError(f"node {node} gave no SDO answer")
+        worst = max(worst, time.monotonic() - t0)
+    return worst
+
+
 def test_bring_up_over_the_transport_and_its_named_errors(peer):
+    peer.ctrl(0x07, 7, 0)  # as shipped: brought up across the transport at the end
+    peer.reply(0x07)
+    # The SDO timeout: 0.15 s on a normal host (an answer takes ~1 ms there), and 20 times the
+    # slowest measured SDO round trip on a slower machine (bring-up's own SDO client runs
+    # in canopen's Notifier thread: a few round trips' worth more than the raw exchange).
+    sdo_timeout_s = max(0.15, 20 * _sdo_round_trip_s(peer, 7))
+
     def up(node, **kw):
         return bring_up(
-            peer.bus, PerDriveLayout(node_ids=(node,)), Scaling(), 0.001, 20, sdo_timeout_s=0.15, **kw
+            peer.bus,
+            PerDriveLayout(node_ids=(node,)),
+            Scaling(),
+            0.001,
+            20,
+            sdo_timeout_s=sdo_timeout_s,
+            **kw,
         )
 
     with pytest.raises(BringUpError) as ei:
@@ -336,7 +444,5 @@ def test_bring_up_over_the_transport_and_its_named_errors(peer):
     assert (ei.value.node_id, ei.value.step) == (6, "identity")
     assert "0x0BADCAFE, expected 0x00D17A00" in str(ei.value)
 
-    peer.ctrl(0x07, 7, 0)  # as shipped: the whole bring-up across the transport
-    peer.reply(0x07)
     (info,) = up(7, max_torque_nm=10.0)
     assert info.node_id == 7 and info.nmt_state == "OPERATIONAL" and info.max_torque_permille == 1000
