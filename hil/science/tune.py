@@ -120,6 +120,10 @@ class Stage:
     start: dict[str, float] = field(default_factory=dict)  # start values (else previous best)
 
 
+# alpha2 (alpha20) searched above 1/2: the RISE analysis needs alpha2 > 1/2 (section 2, after
+# eq. 14); step 1 sets it to 0 for steps 1-2 only, as the paper does.
+
+
 def _around(lo: float, hi: float) -> tuple[float, float, bool]:
     return (lo, hi, True)
 
@@ -141,7 +145,7 @@ def stages_for(kind: str) -> list[Stage]:
                 "5.3.1 (3)",
                 "increase alpha2, modifying again alpha1 and k_s",
                 moves={
-                    "alpha2": (0.01, 30.0, True),
+                    "alpha2": (0.5, 30.0, True),
                     "alpha1": _around(20.0, 3000.0),
                     "ks": _around(0.01, 20.0),
                 },
@@ -177,7 +181,7 @@ def stages_for(kind: str) -> list[Stage]:
                 "5.3.2 (3)",
                 "increase alpha20, trade-off between alpha1, k_s0 and alpha20",
                 moves={
-                    "alpha20": (0.01, 30.0, True),
+                    "alpha20": (0.5, 30.0, True),
                     "alpha1": _around(20.0, 3000.0),
                     "ks0": _around(0.01, 20.0),
                 },
@@ -193,7 +197,7 @@ def stages_for(kind: str) -> list[Stage]:
                     "eps1": (0.5, 1.0, False),
                     "eps2": (1.0, 1.5, False),
                     "ks0": _around(0.01, 20.0),
-                    "alpha20": (0.01, 30.0, True),
+                    "alpha20": (0.5, 30.0, True),
                 },
                 share=0.2,
             ),
@@ -206,7 +210,7 @@ def stages_for(kind: str) -> list[Stage]:
                     "eps1": (0.5, 1.0, False),
                     "eps2": (1.0, 1.5, False),
                     "ks0": _around(0.01, 20.0),
-                    "alpha20": (0.01, 30.0, True),
+                    "alpha20": (0.5, 30.0, True),
                 },
                 share=0.2,
             ),
@@ -394,6 +398,12 @@ class TuneOptions:
             or not 1 <= self.trials <= 100000
         ):
             raise TuneError(f"trials = {self.trials!r}: an integer in [1, 100000]")
+        n_search = sum(1 for s in stages_for(self.controller) if s.moves)
+        if self.trials < n_search:
+            raise TuneError(
+                f"trials = {self.trials}: {self.controller} has {n_search} searching stages, "
+                "one trial each at least"
+            )
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise TuneError(f"patience = {self.patience!r}: an integer >= 1")
 
@@ -658,7 +668,7 @@ def _proc_evaluator(opts: TuneOptions, out_dir: str):
 
 
 def tune(
-    opts: TuneOptions, out_dir: str | Path, *, workers: int = 1, progress: bool = True
+    opts: TuneOptions, out_dir: str | Path, *, workers: int = 1, progress: bool = True, figures: bool = True
 ) -> dict[str, Any]:
     """Run (or continue) the staged study with `workers` processes, then write tune.json,
     gains.toml and the plots into `out_dir`. Returns the tune.json document."""
@@ -721,7 +731,7 @@ def tune(
     doc = summarize(opts, out)
     doc["wall_time_s"] = time.perf_counter() - t0
     doc["workers"] = workers
-    write_outputs(doc, out)
+    write_outputs(doc, out, figures=figures)
     return doc
 
 

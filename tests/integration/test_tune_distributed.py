@@ -1,0 +1,140 @@
+"""One tuning study shared by two worker processes, on a journal file and on a real
+PostgreSQL server started by the test: the trials are shared, none is duplicated (distinct
+trial numbers, no parameter set evaluated twice) and the counts add up."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+
+from hil.ports import free_tcp_port
+from hil.science.tune import TuneOptions, _study_name, open_storage, stages_for
+
+ROOT = Path(__file__).resolve().parents[2]
+TRIALS = 16
+
+WORKER = """
+import json, sys
+from hil.science.tune import TuneOptions, run_worker
+opts = TuneOptions(controller="rise", scenario="nominal", trials={trials}, storage={url!r}, patience=1000)
+mine = run_worker(opts, {out!r}, worker={w})
+print("MINE " + json.dumps(mine))
+"""
+
+
+def _run_two_workers(url: str, out: Path) -> list[list[str]]:
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WORKER.format(trials=TRIALS, url=url, out=str(out), w=w)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for w in (0, 1)
+    ]
+    mine = []
+    for p in procs:
+        so, se = p.communicate(timeout=120)
+        assert p.returncode == 0, se[-3000:]
+        line = [x for x in so.splitlines() if x.startswith("MINE ")][-1]
+        mine.append(json.loads(line[5:]))
+    return mine
+
+
+def _check_shared(url: str, mine: list[list[str]]) -> None:
+    storage = open_storage(url)
+    opts = TuneOptions(controller="rise", scenario="nominal", trials=TRIALS, storage=url)
+    stored: list[str] = []
+    for s in stages_for("rise"):
+        if not s.moves:
+            continue
+        st = optuna.load_study(study_name=_study_name(opts, s), storage=storage)
+        done = [t for t in st.get_trials() if t.state.is_finished()]
+        stored += [f"{s.name}#{t.number}" for t in done]
+        params = [tuple(sorted(t.params.items())) for t in done]
+        assert len(set(params)) == len(params), f"stage {s.name}: a parameter set evaluated twice"
+        workers = {t.user_attrs["r"]["worker"] for t in done}
+        assert all(t.user_attrs["r"]["pid"] > 0 for t in done)
+        if len(done) >= 4:
+            assert workers == {0, 1}, f"stage {s.name}: trials of workers {workers} only"
+    a, b = set(mine[0]), set(mine[1])
+    assert not a & b, f"trials evaluated by both workers: {sorted(a & b)}"
+    assert len(a) == len(mine[0]) and len(b) == len(mine[1])
+    assert sorted(a | b) == sorted(stored), "the workers' trials are not the stored ones"
+    # each stage stops at its budget; a worker may start one trial past it while the other
+    # checks the count (at most one per extra worker)
+    assert TRIALS <= len(stored) <= TRIALS + 3, len(stored)
+
+
+def test_two_workers_on_a_journal_file(tmp_path: Path) -> None:
+    url = f"journal://{tmp_path / 'study.log'}"
+    mine = _run_two_workers(url, tmp_path / "out")
+    assert all(mine), "a worker ran no trial"
+    _check_shared(url, mine)
+
+
+def _pg_bin() -> Path:
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    if not found:
+        pytest.fail(
+            "PostgreSQL binaries missing (no /usr/lib/postgresql/*/bin/initdb): install Debian's "
+            "postgresql package (.ci/run must apt-get install postgresql)"
+        )
+    return Path(found[-1]).parent
+
+
+def _as_postgres(cmd: str) -> subprocess.CompletedProcess:
+    if os.geteuid() == 0:
+        return subprocess.run(["su", "postgres", "-c", cmd], capture_output=True, text=True, timeout=60)
+    return subprocess.run(["sh", "-c", cmd], capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture
+def postgres_url():
+    bindir = _pg_bin()
+    base = Path(tempfile.mkdtemp(prefix="hil-pg-"))
+    data, sock = base / "data", base / "sock"
+    sock.mkdir()
+    os.chmod(base, 0o755)
+    if os.geteuid() == 0:
+        shutil.chown(base, "postgres")
+        shutil.chown(sock, "postgres")
+    port = free_tcp_port()
+    r = _as_postgres(f"{bindir}/initdb -D {data} -A trust -U postgres --no-sync")
+    assert r.returncode == 0, r.stderr + r.stdout
+    opts = f"-p {port} -k {sock} -c listen_addresses=127.0.0.1 -c fsync=off"
+    r = _as_postgres(f"{bindir}/pg_ctl -D {data} -l {base}/log -o '{opts}' -w -t 30 start")
+    assert r.returncode == 0, r.stderr + r.stdout + (base / "log").read_text()
+    try:
+        import psycopg
+
+        for _ in range(50):
+            try:
+                with psycopg.connect(
+                    f"host=127.0.0.1 port={port} user=postgres dbname=postgres", autocommit=True
+                ) as c:
+                    c.execute("CREATE DATABASE optuna")
+                break
+            except psycopg.OperationalError:
+                time.sleep(0.1)
+        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/optuna"
+    finally:
+        _as_postgres(f"{bindir}/pg_ctl -D {data} -m immediate -w stop")
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_two_workers_on_postgresql(tmp_path: Path, postgres_url: str) -> None:
+    mine = _run_two_workers(postgres_url, tmp_path / "out")
+    assert all(mine), "a worker ran no trial"
+    _check_shared(postgres_url, mine)
