@@ -39,7 +39,16 @@ What the standards say and how it is done here:
   many SYNCs in a row with no RPDO carrying 0x6071), software position limit 0x607D (outside
   and moving further out). Each is a fault with its EMCY code from `drivers.objects`.
 
-Not emulated: heartbeat consumer 0x1016 (stored, not monitored), RTR-triggered TPDOs
+- Heartbeat consumer 0x1016 (CiA 301 7.2.8.3.2.2, 7.5.2.33): each sub-entry is (node id
+  << 16) | time ms, 0 = off; monitoring of an entry starts at the first heartbeat received
+  from that node after the entry is written (or after a reset). When a monitored heartbeat
+  is missing for longer than its time, the drive sends EMCY 0x8130 (error register bit 4,
+  communication; the producer's node id in the first info byte) and reacts as 0x6007 (abort
+  connection option code, CiA 402) says, through the state machine tables: 1 fault (Fault,
+  torque off), 2 disable voltage, 3 quick stop (ending as 0x605A says), 0 nothing more.
+  Monitoring resumes at that node's next heartbeat.
+
+Not emulated: RTR-triggered TPDOs
 (types 252/253 are refused), the halt bit, SYNC producer, LSS, node guarding.
 """
 
@@ -191,6 +200,17 @@ TRANSITION_NUMBERS: Final = {pair: num for pair, (_, num) in cia402.TRANSITIONS.
     (state, nxt): num for state, (nxt, num) in cia402.AUTOMATIC_TRANSITIONS.items()
 }
 TRANSITION_FAULT_DETECTED: Final = 13
+# 0x6007 (CiA 402 abort connection option code) -> the command the drive gives itself when
+# it loses its master (None: the fault signal, i.e. Fault reaction active then Fault);
+# the transition it leads to is the state machine's (`cia402.DRIVE_REACTIONS`).
+ABORT_CONNECTION_REACTIONS: Final[dict[int, cia402.Command | None]] = {
+    obj.ABORT_CONNECTION_FAULT: None,
+    obj.ABORT_CONNECTION_DISABLE_VOLTAGE: cia402.Command.DISABLE_VOLTAGE,
+    obj.ABORT_CONNECTION_QUICK_STOP: cia402.Command.QUICK_STOP,
+}
+ABORT_CONNECTION_CODES: Final = frozenset((obj.ABORT_CONNECTION_NO_ACTION, *ABORT_CONNECTION_REACTIONS))
+# 0x6007 when the EDS given has no such object: the fault signal (what the shipped EDS says).
+ABORT_CONNECTION_DEFAULT: Final = obj.ABORT_CONNECTION_FAULT
 # The power states where the drive reports "voltage enabled" (statusword bit 4).
 VOLTAGE_STATES: Final = frozenset(
     (S.READY_TO_SWITCH_ON, S.SWITCHED_ON, S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE)
@@ -244,6 +264,8 @@ class DriveStats:
     tpdos: int = 0
     emcys: int = 0
     heartbeats: int = 0
+    heartbeats_consumed: int = 0  # heartbeats received from a monitored producer
+    heartbeat_losses: int = 0  # a monitored producer's heartbeat missing past its time
     sdo_requests: int = 0
     sdo_malformed: int = 0
     sdo_errors: int = 0  # exceptions inside the SDO server (answered with an abort)
@@ -332,6 +354,18 @@ class _Tpdo:
         self.sync_count = 0
         self.timer: list[Any] | None = None
         self.pending: list[Any] | None = None  # a send deferred by the inhibit time
+
+
+class _Consumer:
+    """One monitored producer of 0x1016: its time, its last heartbeat, the watchdog timer."""
+
+    __slots__ = ("last", "node", "timeout_s", "timer")
+
+    def __init__(self, node: int, timeout_s: float) -> None:
+        self.node = node
+        self.timeout_s = timeout_s
+        self.last: float | None = None  # None: no heartbeat since written, not monitored yet
+        self.timer: list[Any] | None = None
 
 
 class _IgnoredHeartbeatTask:
@@ -517,6 +551,9 @@ class EmulatedDrive:
         """COB-ID -> handler for the frames this drive consumes now (SYNC is the emulator's:
         it integrates the plant first, then calls `on_sync`)."""
         table: dict[int, Handler] = {obj.NMT_COB_ID: self.on_nmt, self._sdo_rx: self.on_sdo}
+        if self.nmt_state != NMT.INITIALISING:
+            for node in self._consumers:
+                table[obj.HEARTBEAT_BASE + node] = functools.partial(self.on_heartbeat, node)
         if self.nmt_state == NMT.OPERATIONAL:
             by_cob: dict[int, list[_Rpdo]] = {}
             for r in self._rpdos:
@@ -626,6 +663,50 @@ class EmulatedDrive:
             log.debug("node %d: SDO server error", self.node_id, exc_info=True)
         if self._pdo_dirty and self.nmt_state == NMT.OPERATIONAL:
             self._compile_pdos()
+
+    def on_heartbeat(self, producer: int, data: bytes, now: float) -> None:
+        """A heartbeat (or boot-up) frame of a producer that 0x1016 monitors."""
+        c = self._consumers.get(producer)
+        if c is None or len(data) != 1:
+            return
+        self.stats.heartbeats_consumed += 1
+        c.last = now
+        if c.timer is None:
+            c.timer = self._sched.call_at(now + c.timeout_s, self._consumer_watchdog, c)
+
+    def _consumer_watchdog(self, now: float, c: _Consumer) -> None:
+        c.timer = None
+        if self._consumers.get(c.node) is not c or c.last is None:
+            return  # the entry was rewritten, or not monitored any more
+        due = c.last + c.timeout_s
+        if now < due * (1.0 - 1e-12):
+            c.timer = self._sched.call_at(due, self._consumer_watchdog, c)
+            return
+        c.last = None  # lost: monitoring resumes at the producer's next heartbeat
+        self._now = now
+        self._heartbeat_lost(c.node, now)
+
+    def _heartbeat_lost(self, producer: int, now: float) -> None:
+        """EMCY 0x8130, then the 0x6007 reaction, taken through the state machine tables."""
+        self.stats.heartbeat_losses += 1
+        info = bytes((producer,))
+        code = self._abort_connection_code
+        if code in ABORT_CONNECTION_REACTIONS and ABORT_CONNECTION_REACTIONS[code] is None:
+            self._fault(obj.EMCY_HEARTBEAT_ERROR, now, info)  # sends the EMCY itself
+            return
+        self._record_error(obj.EMCY_HEARTBEAT_ERROR)
+        self._send_emcy(obj.EMCY_HEARTBEAT_ERROR, self._live[L_ERROR_REGISTER], info, now)
+        log.info("node %d: heartbeat of node %d lost (0x6007 = %d)", self.node_id, producer, code)
+        command = ABORT_CONNECTION_REACTIONS.get(code)
+        if command is None:
+            return
+        nxt = cia402.DRIVE_REACTIONS.get((self.state, command))
+        if nxt is not None:
+            self._transition(nxt, now)
+        # The drive commanded itself: the master's controlword, still the same level, is not
+        # taken again (it would re-enable from Quick stop active); a new one is.
+        self._cw_evaluated = self._live[L_CONTROLWORD]
+        self._state_evaluated = self.state
 
     def _rpdo_handler(self, rpdos: list[_Rpdo]) -> Handler:
         if len(rpdos) == 1:
@@ -876,10 +957,7 @@ class EmulatedDrive:
         """Transition 13 (fault reaction: torque off), EMCY, then 14 (Fault)."""
         self.stats.faults += 1
         live = self._live
-        live[L_ERROR_CODE] = error_code
-        live[L_ERROR_REGISTER] |= error_register_bits(error_code)
-        self._history.insert(0, error_code & 0xFFFF)
-        del self._history[8:]
+        self._record_error(error_code)
         self._send_emcy(error_code, live[L_ERROR_REGISTER], info, now)
         if self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
             self._transition(S.FAULT_REACTION_ACTIVE, now)
@@ -887,6 +965,14 @@ class EmulatedDrive:
             self._transition(nxt, now)
         self._state_evaluated = None  # a fault reset edge is looked for from now on
         log.info("node %d: fault %s", self.node_id, wire.describe_emcy(error_code, live[L_ERROR_REGISTER]))
+
+    def _record_error(self, error_code: int) -> None:
+        """0x603F, the 0x1001 bits and the 0x1003 history (newest first, 8 entries)."""
+        live = self._live
+        live[L_ERROR_CODE] = error_code
+        live[L_ERROR_REGISTER] |= error_register_bits(error_code)
+        self._history.insert(0, error_code & 0xFFFF)
+        del self._history[8:]
 
     def _fault_reset(self, now: float) -> None:
         live = self._live
@@ -1066,6 +1152,10 @@ class EmulatedDrive:
         for name in ("_hb_timer", "_sync_wd", "_qs_timer"):
             Scheduler.cancel(getattr(self, name, None))
             setattr(self, name, None)
+        for c in getattr(self, "_consumers", {}).values():
+            Scheduler.cancel(c.timer)
+            c.timer = None
+            c.last = None
         self._stop_tpdo_timers()
 
     def _stop_tpdo_timers(self) -> None:
@@ -1118,6 +1208,10 @@ class EmulatedDrive:
         self._last_counter: int | None = None
         self._last_sync_t = -math.inf
         self._read_comm_params()
+        for c in getattr(self, "_consumers", {}).values():
+            Scheduler.cancel(c.timer)
+        self._consumers: dict[int, _Consumer] = {}
+        self._rebuild_consumers()
 
     # ---------------------------------------------------------------- OD access
     def _value(self, index: int, sub: int = 0) -> int:
@@ -1144,6 +1238,10 @@ class EmulatedDrive:
         self._pos_max = self._value(obj.SOFTWARE_POSITION_LIMIT, 2)
         self._limits_active = self._pos_min < self._pos_max  # min >= max: limits off
         self._qs_code = self._value(obj.QUICK_STOP_OPTION_CODE)
+        try:
+            self._abort_connection_code = self._value(obj.ABORT_CONNECTION_OPTION_CODE)
+        except KeyError:  # an EDS without 0x6007
+            self._abort_connection_code = ABORT_CONNECTION_DEFAULT
 
     def _on_sdo_read(self, index: int, subindex: int, od: Any) -> int | None:
         slot = LIVE_SLOTS.get(index)
@@ -1174,6 +1272,8 @@ class EmulatedDrive:
             obj.POSITION_ENCODER_RESOLUTION: self._write_encoder_resolution,
             obj.SOFTWARE_POSITION_LIMIT: self._write_position_limit,
             obj.PRODUCER_HEARTBEAT_TIME: self._write_heartbeat_time,
+            obj.CONSUMER_HEARTBEAT_TIME: self._write_consumer_heartbeat,
+            obj.ABORT_CONNECTION_OPTION_CODE: self._write_abort_connection_code,
             obj.COMMUNICATION_CYCLE_PERIOD: self._write_cycle_period,
             obj.SYNC_COUNTER_OVERFLOW: self._write_sync_overflow,
             obj.COB_ID_SYNC: self._write_sync_cob_id,
@@ -1238,6 +1338,56 @@ class EmulatedDrive:
     def _write_heartbeat_time(self, index: int, subindex: int, value: int) -> None:
         self._hb_ms = value
         self._restart_heartbeat(self._now)
+
+    def _write_consumer_heartbeat(self, index: int, subindex: int, value: int) -> None:
+        node, ms = (value >> 16) & 0xFF, value & 0xFFFF
+        if value >> 24 or (ms and not obj.NODE_ID_MIN <= node <= obj.NODE_ID_MAX):
+            raise _sdo_abort(ABORT_VALUE_RANGE)  # bits 24-31 reserved; a real node id
+        if ms:
+            for k in range(1, self._value(index, 0) + 1):
+                other = self._value(index, k)
+                if k != subindex and other & 0xFFFF and (other >> 16) & 0xFF == node:
+                    # CiA 301 7.5.2.33: one time per producer node
+                    raise _sdo_abort(ABORT_PARAM_INCOMPATIBLE)
+        self._rebuild_consumers(replace={subindex: value})
+
+    def _write_abort_connection_code(self, index: int, subindex: int, value: int) -> None:
+        if value not in ABORT_CONNECTION_CODES:
+            raise _sdo_abort(ABORT_VALUE_RANGE)  # manufacturer-specific codes: none here
+        self._abort_connection_code = value
+
+    def _rebuild_consumers(self, replace: dict[int, int] | None = None) -> None:
+        """The monitored producers from 0x1016 (with `replace`: sub -> value being written,
+        not yet stored). A rewritten entry starts afresh: not monitored until a heartbeat."""
+        old = getattr(self, "_consumers", {})
+        consumers: dict[int, _Consumer] = {}
+        entries = {}
+        if obj.CONSUMER_HEARTBEAT_TIME not in self._od:  # an EDS without 0x1016
+            self._consumers = consumers
+            return
+        for k in range(1, self._value(obj.CONSUMER_HEARTBEAT_TIME, 0) + 1):
+            entries[k] = self._value(obj.CONSUMER_HEARTBEAT_TIME, k)
+        changed = set()
+        for k, v in (replace or {}).items():
+            if entries.get(k) != v:
+                changed.add((entries.get(k, 0) >> 16) & 0xFF)
+                changed.add((v >> 16) & 0xFF)
+            entries[k] = v
+        for v in entries.values():
+            node, ms = (v >> 16) & 0xFF, v & 0xFFFF
+            if not ms:
+                continue
+            c = old.get(node)
+            if c is None or node in changed or c.timeout_s != ms * 1e-3:
+                c = _Consumer(node, ms * 1e-3)
+            consumers[node] = c
+        for node, c in old.items():
+            if consumers.get(node) is not c:
+                Scheduler.cancel(c.timer)
+                c.timer = None
+        self._consumers = consumers
+        if replace is not None and set(old) != set(consumers):
+            self._notify_table()
 
     def _write_cycle_period(self, index: int, subindex: int, value: int) -> None:
         self._period_us = value

@@ -13,6 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 import statistics
+import struct
 import threading
 import time
 
@@ -33,6 +34,7 @@ COUNTS_PER_RAD = 2**20 / (2 * math.pi)
 class Rig:
     def __init__(self, options: EmulatorOptions | None = None) -> None:
         ch = channel_name("bn402")
+        self.channel = ch
         self.emu_bus = can.Bus(interface="virtual", channel=ch)
         self.emu = DeltaEmulator(self.emu_bus, options or EmulatorOptions())
         self.net = canopen.Network(can.Bus(interface="virtual", channel=ch))
@@ -361,3 +363,58 @@ def test_after_a_plant_failure_fault_reset_gives_the_live_plant_back(rig: Rig) -
         assert vel == math.floor(qd[i] * COUNTS_PER_RAD + 0.5)
         moved |= pos != rest[i] and vel != 0
     assert moved
+
+
+def test_the_drives_notice_a_master_whose_heartbeat_stops() -> None:
+    """canopen as the master: it writes 0x1016 (its node id, 50 ms) and 0x6007 (fault /
+    disable voltage / quick stop on nodes 1 / 2 / 3) over SDO, produces its heartbeat with
+    `Network.send_periodic` and stops it. Each drive sends EMCY 0x8130 50 ms after the last
+    heartbeat on the bus (a third bus records every frame) and reacts as its 0x6007 says."""
+    rig = Rig()
+    sniffer = can.Bus(interface="virtual", channel=rig.channel)
+    master_id, consumer_ms = 100, 50
+    hb_cob = obj.HEARTBEAT_BASE + master_id
+    reactions = {
+        1: (obj.ABORT_CONNECTION_FAULT, "FAULT"),
+        2: (obj.ABORT_CONNECTION_DISABLE_VOLTAGE, "SWITCH ON DISABLED"),
+        3: (obj.ABORT_CONNECTION_QUICK_STOP, "SWITCH ON DISABLED"),  # 0x605A = 2: then disabled
+    }
+    task = None
+    try:
+        for n in rig.nodes:
+            n.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw = (master_id << 16) | consumer_ms
+            n.sdo[obj.ABORT_CONNECTION_OPTION_CODE].raw = reactions[n.id][0]
+        task = rig.net.send_periodic(hb_cob, bytes((obj.HB_OPERATIONAL,)), 0.01)
+        rig.bring_up()
+        time.sleep(0.2)  # alive: no heartbeat EMCY
+        assert all(not [e for e in n.emcy.log if e.code == obj.EMCY_HEARTBEAT_ERROR] for n in rig.nodes)
+        task.stop()
+        for n in rig.nodes:
+            assert _wait_emcy(n, obj.EMCY_HEARTBEAT_ERROR) is not None, n.id
+        rig.stop_cycling()
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and any(n.state != reactions[n.id][1] for n in rig.nodes):
+            time.sleep(0.01)
+        assert {n.id: n.state for n in rig.nodes} == {i: r[1] for i, r in reactions.items()}
+        assert all(d.tau_applied_nm == 0.0 for d in rig.emu.drives)
+    finally:
+        if task is not None:
+            task.stop()
+        rig.close()
+        frames = []
+        while (msg := sniffer.recv(0.0)) is not None:
+            frames.append(msg)
+        sniffer.shutdown()
+    last_hb = max(m.timestamp for m in frames if m.arbitration_id == hb_cob)
+    for node in (1, 2, 3):
+        emcy = [
+            m.timestamp
+            for m in frames
+            if m.arbitration_id == obj.EMCY_BASE + node
+            and struct.unpack_from("<H", m.data)[0] == obj.EMCY_HEARTBEAT_ERROR
+        ]
+        assert len(emcy) == 1, node
+        late_s = emcy[0] - last_hb - consumer_ms * 1e-3
+        print(f"node {node}: EMCY 0x8130 {late_s * 1e3:+.2f} ms after last heartbeat + {consumer_ms} ms")
+        # Never early; late by the emulator loop's wake-up at most (MAX_WAIT_S, thread slack).
+        assert -1e-3 <= late_s < 0.03, (node, late_s)
