@@ -1,0 +1,334 @@
+#!/usr/bin/env python3
+"""Your own CANopen master against `sim-target`: python-can and canopen only, none of our code.
+
+Start the emulated Delta robot in one terminal (udp_multicast on the interface-local group;
+pick a port of your own and set it in the config's [can] extra = { port = ... }):
+
+    sim-target --config my-sim-target.toml
+
+and this script in another:
+
+    python examples/own_master.py --port 43113
+
+It does what any CiA 402 master does with these drives: NMT, identity by SDO, the PDO maps
+read and one remapped, the CiA 402 state machine walked with canopen's `BaseNode402`, a few
+hundred cycles of cyclic synchronous torque (mode 10) with SYNC from this script holding the
+arms where they are (a PD law on the TPDO feedback), then disable. It prints what it does and,
+last, one JSON line with the figures.
+
+What an integrator trips over, each handled below where it happens:
+1. A python-can udp_multicast socket has the kernel's default receive buffer (~208 KiB here),
+   about 166 frames: a master that does not read for a few ms (the GIL, a slow SDO callback)
+   silently loses TPDOs. Raise SO_RCVBUF (1 MiB gave no drops); python-can has no option
+   for it, so `raise_receive_buffer` reaches its socket.
+2. A udp_multicast bus hears its own frames (multicast loopback; python-can refuses
+   `receive_own_messages`). canopen then takes the echo of its own RPDO for a received one and
+   overwrites the values you have just set. Filter the bus to the COB-IDs the master consumes.
+3. canopen treats a synchronous RPDO (transmission type 0-240) as periodic: the
+   `BaseNode402.controlword` setter only updates the map and never sends it. Without
+   `rpdo.start(period)` (or `rpdo.transmit()` by hand each cycle) the controlword never
+   reaches the drive and the state walk times out.
+4. The drive applies a synchronous RPDO at the next SYNC and answers each SYNC with its
+   synchronous TPDO, so SYNC must run (`network.sync.start`) during the state walk as well.
+5. `BaseNode402.op_mode = ...` logs and swallows its errors: read 0x6061 back yourself.
+   Its confirmation needs 0x6061 in a TPDO (or SDO), which is why TPDO2 is remapped here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import canopen
+from canopen.sdo.exceptions import SdoError
+
+# The interface-local IPv6 group (scope ff11: never leaves this host) sim-target uses by
+# default; the same string as drivers.bus.LOCAL_MULTICAST_GROUP.
+LOCAL_MULTICAST_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"
+DEFAULT_EDS = Path(__file__).resolve().parents[1] / "drivers" / "data" / "delta_drive.eds"
+RECEIVE_BUFFER_BYTES = 1 << 20
+
+# Scaling of these drives (from the EDS: 0x608F encoder increments, 0x6076 rated torque).
+COUNTS_PER_RAD = 2**20 / (2 * math.pi)
+PERMILLE_PER_NM = 1000 / 10.0  # 0x6071 is in per mille of 0x6076 = 10 N m
+# PID hold of the start position. A joint is ~0.015 kg m2 and the feedback is 1-2 periods old
+# (TPDO1 of the last SYNC, torque applied at the next): stiffer gains go unstable at 10 ms.
+# The integral takes the gravity load (~0.9 N m) off the proportional term.
+KP_NM_PER_RAD = 12.0
+KD_NM_S_PER_RAD = 0.4
+KI_NM_PER_RAD_S = 40.0
+CIA402_PROFILE = 0x192  # device type low word: CiA 402 drive
+
+# COB-ID function codes a master consumes (CiA 301 pre-defined connection set).
+EMCY, TPDO1, TPDO2, SDO_TX, HEARTBEAT = 0x080, 0x180, 0x280, 0x580, 0x700
+
+
+class ExampleError(Exception):
+    """Something the drives did not do: printed as one line, exit code 1."""
+
+
+def raise_receive_buffer(bus: can.BusABC, size: int) -> tuple[int, int]:
+    """SO_RCVBUF of a python-can udp_multicast bus to `size`: (before, after) in bytes.
+
+    Linux reports twice the size set (its bookkeeping) and caps an unprivileged request at
+    net.core.rmem_max; as root SO_RCVBUFFORCE passes the cap.
+    """
+    sock: socket.socket = bus._multicast._socket  # python-can 4.x: no public option for it
+    before = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2 < size and hasattr(socket, "SO_RCVBUFFORCE"):
+        with contextlib.suppress(PermissionError):  # not root: stays capped
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, size)
+    after = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2
+    if after < size:
+        print(
+            f"warning: receive buffer {after} bytes, not {size}: raise net.core.rmem_max "
+            f"(sysctl -w net.core.rmem_max={size}) or TPDOs will be dropped in bursts",
+            file=sys.stderr,
+        )
+    return before, after
+
+
+def consumed_ids_filter(node_ids: list[int]) -> list[dict[str, int]]:
+    """python-can filters for what the master receives: EMCY, TPDO1/2, SDO replies, heartbeat
+    of each drive; not the SYNC, NMT, RPDOs and SDO requests it sends itself (trap 2)."""
+    return [
+        {"can_id": base + n, "can_mask": 0x7FF}
+        for n in node_ids
+        for base in (EMCY, TPDO1, TPDO2, SDO_TX, HEARTBEAT)
+    ]
+
+
+def identity(node: canopen.BaseNode402) -> dict[str, object]:
+    """Device type, name and identity read by SDO (expedited and segmented uploads)."""
+    ident = node.sdo["Identity object"]
+    info = {
+        "device_type": node.sdo["Device type"].raw,
+        "name": node.sdo["Manufacturer device name"].raw,
+        "vendor_id": ident["Vendor-ID"].raw,
+        "product_code": ident["Product code"].raw,
+        "revision": ident["Revision number"].raw,
+        "serial": ident["Serial number"].raw,
+        # Manufacturer object of these drives: the EDS revision their dictionary comes from.
+        "eds_revision": node.sdo["EDS file revision"].raw,
+    }
+    if info["device_type"] & 0xFFFF != CIA402_PROFILE:
+        raise ExampleError(f"node {node.id}: device type 0x{info['device_type']:08X} is not a CiA 402 drive")
+    expected = node.object_dictionary["EDS file revision"].default
+    if info["eds_revision"] != expected:
+        raise ExampleError(
+            f"node {node.id}: its dictionary is EDS revision 0x{info['eds_revision']:04X}, "
+            f"this EDS is 0x{expected:04X}: use the drive's EDS"
+        )
+    return info
+
+
+def map_pdos(node: canopen.BaseNode402) -> None:
+    """Read every PDO map over SDO, remap TPDO2 to statusword + mode display (event driven),
+    write it back (canopen invalidates the PDO, empties the map, writes, re-validates:
+    CiA 301's order), then let BaseNode402 find its objects in the maps read back."""
+    node.tpdo.read()
+    node.rpdo.read()
+    tpdo2 = node.tpdo[2]
+    tpdo2.clear()
+    tpdo2.add_variable("Statusword")
+    tpdo2.add_variable("Modes of operation display")
+    tpdo2.trans_type = 255  # on change, and on the event timer
+    tpdo2.event_timer = 50  # ms
+    tpdo2.enabled = True
+    tpdo2.save()
+    node.setup_402_state_machine(read_pdos=True)  # reads all maps back from the drive
+    for name, pdo in (("RPDO1", node.rpdo[1]), ("TPDO1", node.tpdo[1]), ("TPDO2", node.tpdo[2])):
+        objs = ", ".join(v.name for v in pdo)
+        print(f"node {node.id}: {name} 0x{pdo.cob_id:03X} type {pdo.trans_type}: {objs}")
+    if [v.name for v in node.rpdo[1]] != ["Target torque", "Controlword"]:
+        raise ExampleError(f"node {node.id}: RPDO1 is not target torque + controlword")
+
+
+def walk(nodes: list[canopen.BaseNode402], target: str) -> None:
+    for node in nodes:
+        node.state = target  # blocking poll (<= 0.8 s); RPDO1 and SYNC must be running
+        print(f"node {node.id}: {node.state}")
+
+
+def run(args: argparse.Namespace) -> dict[str, object]:
+    node_ids = [int(n) for n in args.nodes.split(",")]
+    period_s = args.period_ms / 1e3
+    bus = can.Bus(interface="udp_multicast", channel=args.channel, port=args.port)
+    before, after = raise_receive_buffer(bus, RECEIVE_BUFFER_BYTES)  # trap 1
+    print(f"receive buffer: {before} -> {after} bytes")
+    bus.set_filters(consumed_ids_filter(node_ids))  # trap 2
+    network = canopen.Network(bus)
+    network.connect()  # starts canopen's Notifier thread on our bus
+    nodes = [canopen.BaseNode402(n, str(args.eds)) for n in node_ids]
+    for node in nodes:
+        network.add_node(node)
+    try:
+        return _session(network, nodes, period_s, args.cycles, args.boot_timeout_s)
+    finally:
+        network.sync.stop()
+        for node in nodes:
+            node.rpdo.stop()
+        network.disconnect()  # stops the Notifier and shuts the bus down
+
+
+def _session(
+    network: canopen.Network,
+    nodes: list[canopen.BaseNode402],
+    period_s: float,
+    cycles: int,
+    boot_timeout_s: float,
+) -> dict[str, object]:
+    for node in nodes:
+        # A drive that is still booting drops what it is sent: wait for its heartbeat (or
+        # boot-up) first. sim-target's drives produce one from power-on (heartbeat_ms).
+        try:
+            node.nmt.wait_for_heartbeat(timeout=boot_timeout_s)
+        except canopen.nmt.NmtError:
+            raise ExampleError(
+                f"no heartbeat from node {node.id} within {boot_timeout_s:g} s: is sim-target "
+                "running on this group and port?"
+            ) from None
+        node.sdo.RESPONSE_TIMEOUT = 1.0  # canopen's 0.3 s is short on a loaded machine
+    network.nmt.state = "PRE-OPERATIONAL"  # broadcast (node id 0)
+    for node in nodes:
+        node.sdo["Producer heartbeat time"].raw = 100  # ms
+        state = node.nmt.wait_for_heartbeat(timeout=1.0)
+        info = identity(node)
+        print(
+            f"node {node.id}: {state}, {info['name']!r}, vendor 0x{info['vendor_id']:08X}, "
+            f"product 0x{info['product_code']:08X}, revision 0x{info['revision']:08X}, "
+            f"device type 0x{info['device_type']:08X}"
+        )
+        node.sdo["Communication cycle period"].raw = round(period_s * 1e6)  # us, the SYNC period
+        map_pdos(node)
+        node.rpdo[1]["Target torque"].raw = 0
+        node.rpdo[1]["Controlword"].raw = 0
+
+    network.nmt.state = "OPERATIONAL"  # PDOs flow from here on
+    for node in nodes:
+        node.rpdo[1].start(period_s)  # trap 3: a synchronous RPDO is never sent otherwise
+    network.sync.start(period_s)  # trap 4
+    for node in nodes:
+        node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+        mode = node.sdo["Modes of operation display"].raw  # trap 5: check it yourself
+        if mode != 10:
+            raise ExampleError(f"node {node.id}: mode of operation display is {mode}, not 10 (CST)")
+    walk(nodes, "OPERATION ENABLED")
+
+    # Cyclic synchronous torque, SYNC by hand: each cycle reads the TPDO1 of the last SYNC,
+    # computes the torque, sends RPDO1 then SYNC (the drive applies it at that SYNC).
+    network.sync.stop()
+    for node in nodes:
+        node.rpdo[1].stop()
+    time.sleep(2 * period_s)  # the TPDO1s of the periodic SYNCs arrive before we count ours
+    received = {node.id: 0 for node in nodes}
+    lock = threading.Lock()
+
+    def counter(node_id: int):
+        def count(pdo_map: canopen.pdo.PdoMap) -> None:  # canopen's Notifier thread
+            with lock:
+                received[node_id] += 1
+
+        return count
+
+    for node in nodes:
+        node.tpdo[1].add_callback(counter(node.id))
+    q0_rad = {n.id: n.tpdo[1]["Position actual value"].raw / COUNTS_PER_RAD for n in nodes}
+    max_dev_rad = dict.fromkeys(q0_rad, 0.0)
+    e_int = dict.fromkeys(q0_rad, 0.0)  # rad s
+    late = 0
+    t_next = time.monotonic()
+    for _ in range(cycles):
+        for node in nodes:
+            q_rad = node.tpdo[1]["Position actual value"].raw / COUNTS_PER_RAD
+            qd_rad_s = node.tpdo[1]["Velocity actual value"].raw / COUNTS_PER_RAD
+            max_dev_rad[node.id] = max(max_dev_rad[node.id], abs(q_rad - q0_rad[node.id]))
+            e_rad = q_rad - q0_rad[node.id]
+            e_int[node.id] += e_rad * period_s
+            tau_nm = -KP_NM_PER_RAD * e_rad - KD_NM_S_PER_RAD * qd_rad_s - KI_NM_PER_RAD_S * e_int[node.id]
+            node.rpdo[1]["Target torque"].raw = max(-2300, min(2300, round(tau_nm * PERMILLE_PER_NM)))
+            node.rpdo[1].transmit()
+        network.sync.transmit()
+        t_next += period_s
+        delay = t_next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            late += 1  # an overrun: the deadline moves on, no catch-up burst
+            t_next = time.monotonic()
+    time.sleep(period_s)  # the last SYNC's TPDO1s
+    with lock:
+        got = dict(received)
+    final = {
+        n.id: {
+            "pos_counts": n.tpdo[1]["Position actual value"].raw,
+            "vel_counts_s": n.tpdo[1]["Velocity actual value"].raw,
+            "torque_permille": n.sdo["Torque actual value"].raw,
+            "state": n.state,
+        }
+        for n in nodes
+    }
+    for n in nodes:
+        f = final[n.id]
+        print(
+            f"node {n.id}: q {f['pos_counts'] / COUNTS_PER_RAD:+.4f} rad, "
+            f"qd {f['vel_counts_s'] / COUNTS_PER_RAD:+.4f} rad/s, torque {f['torque_permille']} per mille, "
+            f"max deviation {max_dev_rad[n.id] * 1e3:.2f} mrad, TPDO1 {got[n.id]}/{cycles}"
+        )
+
+    for node in nodes:  # back to Switch on disabled, then pre-operational
+        node.rpdo[1]["Target torque"].raw = 0
+        node.rpdo[1].start(period_s)
+    network.sync.start(period_s)
+    walk(nodes, "SWITCH ON DISABLED")
+    network.sync.stop()
+    for node in nodes:
+        node.rpdo[1].stop()
+    network.nmt.state = "PRE-OPERATIONAL"
+    return {
+        "nodes": [n.id for n in nodes],
+        "cycles": cycles,
+        "period_ms": period_s * 1e3,
+        "late_cycles": late,
+        "tpdo1_received": got,
+        "max_deviation_mrad": {k: round(v * 1e3, 3) for k, v in max_dev_rad.items()},
+        "final_error_mrad": {
+            n.id: round((final[n.id]["pos_counts"] / COUNTS_PER_RAD - q0_rad[n.id]) * 1e3, 3) for n in nodes
+        },
+        "final": final,
+        "end_state": {n.id: n.state for n in nodes},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--port", type=int, required=True, help="UDP port of sim-target's [can] extra.port")
+    p.add_argument("--channel", default=LOCAL_MULTICAST_GROUP, help="multicast group (interface-local)")
+    p.add_argument("--nodes", default="1,2,3", help="node ids, comma separated")
+    p.add_argument("--cycles", type=int, default=300, help="cyclic synchronous torque cycles")
+    p.add_argument("--period-ms", type=float, default=10.0, help="SYNC period")
+    p.add_argument("--boot-timeout-s", type=float, default=10.0, help="wait this long for the drives")
+    p.add_argument("--eds", type=Path, default=DEFAULT_EDS, help="the drives' EDS")
+    args = p.parse_args(argv)
+    if not args.eds.is_file():
+        p.error(f"--eds {args.eds}: no such file")
+    try:
+        summary = run(args)
+    except (ExampleError, SdoError, RuntimeError, ValueError) as exc:
+        print(f"own_master: error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
