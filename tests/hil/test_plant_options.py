@@ -436,3 +436,19 @@ def test_friction_per_joint():
         PlantOptions(viscous_nms=(0.1, -0.2, 0.0))
     with pytest.raises(ConfigError, match="coulomb_nm"):
         load_section(PlantOptions, {"coulomb_nm": [0.1, 0.2]}, "plant")
+
+
+def test_options_round_trip_through_the_config_layer():
+    """What the rig writes for a sim-target child (as_jsonable of [emulator]) reads back equal."""
+    from hil.config import as_jsonable
+
+    plant = PlantOptions(
+        forearm="rod", coulomb_nm=(0.1, 0.0, 0.05), stribeck_nm=0.01, current_loop_lag_s=4e-4
+    )
+    emu = EmulatorOptions(plant=plant)
+
+    def drop_none(d: dict) -> dict:  # TOML has no null: the writer leaves unset keys out
+        return {k: drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
+
+    back = load_section(EmulatorOptions, drop_none(as_jsonable(emu)), "emulator")
+    assert back.plant == plant
