@@ -46,7 +46,8 @@ What the standards say and how it is done here:
   communication; the producer's node id in the first info byte) and reacts as 0x6007 (abort
   connection option code, CiA 402) says, through the state machine tables: 1 fault (Fault,
   torque off), 2 disable voltage, 3 quick stop (ending as 0x605A says), 0 nothing more.
-  Monitoring resumes at that node's next heartbeat.
+  Monitoring resumes at that node's next heartbeat. In lockstep the timeout is at least
+  `lockstep_heartbeat_timeout_s` of wall time (a lockstep master is not real time).
 
 Not emulated: RTR-triggered TPDOs
 (types 252/253 are refused), the halt bit, SYNC producer, LSS, node guarding.
@@ -1377,9 +1378,12 @@ class EmulatedDrive:
             node, ms = (v >> 16) & 0xFF, v & 0xFFFF
             if not ms:
                 continue
+            timeout_s = ms * 1e-3
+            if self.lockstep:  # wall time says nothing of a lockstep master (see DriveOptions)
+                timeout_s = max(timeout_s, self.options.lockstep_heartbeat_timeout_s)
             c = old.get(node)
-            if c is None or node in changed or c.timeout_s != ms * 1e-3:
-                c = _Consumer(node, ms * 1e-3)
+            if c is None or node in changed or c.timeout_s != timeout_s:
+                c = _Consumer(node, timeout_s)
             consumers[node] = c
         for node, c in old.items():
             if consumers.get(node) is not c:

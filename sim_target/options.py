@@ -76,6 +76,15 @@ class DriveOptions:
             "real time, so N periods of wall time would be a false alarm)",
         },
     )
+    lockstep_heartbeat_timeout_s: float = field(
+        default=1.0,
+        metadata={
+            "range": (0.01, 3600.0),
+            "help": "lockstep: shortest wall-clock heartbeat consumer timeout (0x1016 times "
+            "shorter than this are taken as this): a lockstep master is not real time, and a "
+            "drive that faults because the machine was busy would make runs depend on the load",
+        },
+    )
     quick_stop_damping_nm_s: float = field(
         default=2.0,
         metadata={"range": (0.0, 1000.0), "help": "quick stop: braking torque per rad/s [N m s]"},

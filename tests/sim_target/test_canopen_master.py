@@ -369,8 +369,9 @@ def test_the_drives_notice_a_master_whose_heartbeat_stops() -> None:
     """canopen as the master: it writes 0x1016 (its node id, 50 ms) and 0x6007 (fault /
     disable voltage / quick stop on nodes 1 / 2 / 3) over SDO, produces its heartbeat with
     `Network.send_periodic` and stops it. Each drive sends EMCY 0x8130 50 ms after the last
-    heartbeat on the bus (a third bus records every frame) and reacts as its 0x6007 says."""
-    rig = Rig()
+    heartbeat on the bus (a third bus records every frame) and reacts as its 0x6007 says.
+    Realtime, as on a real rig (in lockstep the consumer time has a wall-clock floor)."""
+    rig = Rig(EmulatorOptions(timing="realtime", period_s=0.005))
     sniffer = can.Bus(interface="virtual", channel=rig.channel)
     master_id, consumer_ms = 100, 50
     hb_cob = obj.HEARTBEAT_BASE + master_id

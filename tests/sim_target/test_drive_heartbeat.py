@@ -25,8 +25,9 @@ def _entry(node: int, ms: int) -> int:
 
 
 def _armed(code: int, ms: int = 50) -> Harness:
-    """A drive in Operation enabled (mode 10) that monitors node 0x7F every `ms`."""
-    h = Harness()
+    """A drive in Operation enabled (mode 10) that monitors node 0x7F every `ms` (lockstep,
+    whose floor on the consumer time is set below it)."""
+    h = Harness(lockstep_heartbeat_timeout_s=0.01)
     h.write(obj.CONSUMER_HEARTBEAT_TIME, 1, _entry(MASTER, ms), 4)
     h.write(obj.ABORT_CONNECTION_OPTION_CODE, 0, code, 2, signed=True)
     h.start()
@@ -155,3 +156,18 @@ def test_reset_communication_clears_the_consumer_and_reset_node_the_option_code(
     assert h.read(obj.ABORT_CONNECTION_OPTION_CODE, signed=True) == obj.ABORT_CONNECTION_NO_ACTION
     h.nmt(obj.NMT_RESET_NODE)
     assert h.read(obj.ABORT_CONNECTION_OPTION_CODE, signed=True) == obj.ABORT_CONNECTION_FAULT  # EDS
+
+
+def test_in_lockstep_the_consumer_time_is_at_least_the_lockstep_floor() -> None:
+    h = Harness(lockstep_heartbeat_timeout_s=0.4)
+    h.write(obj.CONSUMER_HEARTBEAT_TIME, 1, _entry(MASTER, 50), 4)
+    last = _heartbeats(h, 1)
+    h.advance(0.4 - (h.t - last) - 1e-3)
+    assert _emcys(h) == []
+    h.advance(2e-3)
+    assert [t for *_, t in _emcys(h)] == [pytest.approx(last + 0.4)]
+    rt = Harness(lockstep=False, lockstep_heartbeat_timeout_s=0.4)  # realtime: 0x1016 as written
+    rt.write(obj.CONSUMER_HEARTBEAT_TIME, 1, _entry(MASTER, 50), 4)
+    last = _heartbeats(rt, 1)
+    rt.advance(0.1)
+    assert [t for *_, t in _emcys(rt)] == [pytest.approx(last + 0.05)]
