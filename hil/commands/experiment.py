@@ -22,7 +22,14 @@ HELP = "run the paper's experiments (scenarios 1-2, the acceleration sweep) and 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("which", choices=["paper"], help="the experiment set (paper: section 5 of the paper)")
+    parser.add_argument(
+        "which",
+        choices=["paper", "fair", "sensitivity"],
+        help="the experiment set (paper: section 5 of the paper; fair: both controllers tuned alike, "
+        "then held-out scenarios; sensitivity: scenario 2 against the paper's unstated assumptions)",
+    )
+    parser.add_argument("--budget-trials", type=int, help="fair: tuning trials per controller (default 200)")
+    parser.add_argument("--seeds", type=int, help="fair: seeds per held-out case (default 3)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
         "--accels", type=float, nargs="+", metavar="G", help="sweep accelerations in G (default 2.5 5 7.5 10)"
@@ -57,8 +64,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _run_fair(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.cli import CliError
+    from hil.science import fair
+
+    kw: dict = {}
+    if args.quick:
+        kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,), seeds=2, cycles=1)
+    for arg in ("budget_trials", "seeds", "workers", "cycles"):
+        v = getattr(args, arg)
+        if v is not None:
+            kw[arg] = v
+    try:
+        if args.which == "sensitivity":
+            sens = fair.write_sensitivity(Path(args.out), kw.get("workers", 2))
+            print(f"wrote {args.out}/sensitivity.json and sensitivity.png")
+            for name, a in sens["axes"].items():
+                cells = ", ".join(
+                    f"{v}: {'failed' if i is None else f'{i:+.1f} %'}"
+                    for v, i in zip(a["values"], a["improvement_pct"], strict=True)
+                )
+                print(f"  {name}: {cells}")
+            return 0
+        opts = fair.FairOptions(**kw)
+        doc = fair.run_fair(
+            opts, args.out, progress=not args.no_progress, sensitivity=not args.no_sensitivity
+        )
+    except (fair.FairError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    imp = doc["improvement_pct"]
+    print(f"wrote {args.out}/results.json and report.md ({doc['wall_time_s']:.1f} s)")
+    print(
+        f"  tuned: TVF-RISE vs RISE {imp['mean']:+.1f} % "
+        f"(95 % CI [{imp['ci95'][0]:+.1f}, {imp['ci95'][1]:+.1f}]),"
+        f" better in {imp['tvf_rise_wins']} of {imp['cases']} held-out cases"
+    )
+    t2 = doc["table2"]["improvement_pct"]
+    print(f"  Table 2: {t2['mean']:+.1f} % (95 % CI [{t2['ci95'][0]:+.1f}, {t2['ci95'][1]:+.1f}])")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError
+
+    if args.which in ("fair", "sensitivity"):
+        return _run_fair(args)
     from hil.science.experiments import ExperimentError, ExperimentOptions, run_paper, write_outputs
 
     kw: dict = {}

@@ -82,6 +82,7 @@ class Scenario:
     dt_s: float = 1e-3
     seed: int = 0
     q0_offset_rad: float = 0.0  # initial pose offset from the path's first point (all joints)
+    extra_delay_cycles: int = 0  # transport delay beyond the loop's one period (DelayedController)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -95,6 +96,7 @@ class Scenario:
             "hold_s": self.hold_s,
             "seed": self.seed,
             "q0_offset_rad": self.q0_offset_rad,
+            "extra_delay_cycles": self.extra_delay_cycles,
         }
 
 
@@ -103,6 +105,21 @@ SCENARIOS: dict[str, Scenario] = {
     "nominal": Scenario(2.5, 0.0),
     "payload_high_speed": Scenario(7.5, 0.225),
 }
+
+
+# The training set of `hil experiment fair` (and `hil tune --scenario train`): a trial is one
+# run on each, its indices averaged (maxima for (e2)max and (int e2)max).
+SCENARIO_SETS: dict[str, tuple[Scenario, ...]] = {
+    "train": (Scenario(2.5, 0.0), Scenario(7.5, 0.225), Scenario(5.0, 0.1, z_m=-0.42)),
+}
+
+
+def scenarios_for(name: str) -> tuple[Scenario, ...]:
+    if name in SCENARIOS:
+        return (SCENARIOS[name],)
+    if name in SCENARIO_SETS:
+        return SCENARIO_SETS[name]
+    raise TuneError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS) + sorted(SCENARIO_SETS)}")
 
 
 @dataclass(frozen=True)
@@ -256,6 +273,40 @@ def _setup(sc: Scenario):
     return hit
 
 
+def _delayed_controller_class():
+    from hil.control.controllers import Controller
+
+    class _Delayed(Controller):
+        """`inner`'s torque handed out `cycles` control periods late: a transport delay on
+        top of the loop's own one period (the sensitivity map's delay axis)."""
+
+        def __init__(self, inner: Controller, cycles: int) -> None:
+            super().__init__(inner.gains)
+            self.kind, self.name, self.inner = inner.kind, inner.name, inner
+            self.diag = inner.diag
+            self._fifo = np.zeros((cycles + 1, 3))
+            self._i = 0
+
+        def reset(self, q_d0, qd_d0, q0, qd0) -> None:
+            self.inner.reset(q_d0, qd_d0, q0, qd0)
+            self._fifo[:] = 0.0
+            self._i = 0
+
+        def step(self, q_d, qd_d, q, qd, dt):
+            n = self._fifo.shape[0]
+            self._fifo[self._i % n] = self.inner.step(q_d, qd_d, q, qd, dt)
+            self._i += 1
+            return self._fifo[self._i % n]  # the torque of `cycles` steps ago (0 before)
+
+    return _Delayed
+
+
+def DelayedController(inner: Any, cycles: int) -> Any:  # noqa: N802 (a class factory)
+    if not isinstance(cycles, int) or not 0 <= cycles <= 100:
+        raise TuneError(f"extra_delay_cycles = {cycles!r}: an integer in [0, 100]")
+    return _delayed_controller_class()(inner, cycles)
+
+
 def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]:
     """One closed-loop run on the direct loop; its indices (over the tracking cycles)."""
     from hil.control.controllers import make_controller
@@ -268,6 +319,8 @@ def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the procedure passes through alpha2 = 0 on purpose
         ctl = make_controller(kind, **gains)
+    if sc.extra_delay_cycles:
+        ctl = DelayedController(ctl, sc.extra_delay_cycles)
     po = PlantOptions(period_s=sc.dt_s, seed=sc.seed, **sc.plant)
     q0 = None
     if sc.q0_offset_rad:
@@ -277,6 +330,25 @@ def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]
     except sim.SimError as exc:
         return {"failed": True, "reason": str(exc)}
     return indices(rec[rec["run_state"] == RUN_STATE_TRACK], params.torque_limit_nm, sc.dt_s, metrics)
+
+
+def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] | Scenario) -> dict[str, Any]:
+    """`evaluate` on each scenario: the means of the indices (the maxima of e2 and int e2);
+    failed if any run fails."""
+    if isinstance(scs, Scenario):
+        return evaluate(kind, gains, scs)
+    runs = [evaluate(kind, gains, sc) for sc in scs]
+    bad = [r for r in runs if r.get("failed")]
+    if bad:
+        return {"failed": True, "reason": bad[0].get("reason", "")}
+    out: dict[str, Any] = {"failed": False}
+    for k in ("rmse_x_mm", "energy_nm", "chatter_nm_s", "saturated_fraction"):
+        out[k] = float(np.mean([r[k] for r in runs]))
+    for k in ("e2_max", "int_e2_max"):
+        out[k] = float(max(r[k] for r in runs))
+    if len(runs) > 1:
+        out["per_scenario_rmse_x_mm"] = [r["rmse_x_mm"] for r in runs]
+    return out
 
 
 def indices(track: np.ndarray, limit_nm: float, dt_s: float, metrics: Any = None) -> dict[str, Any]:
@@ -387,11 +459,15 @@ class TuneOptions:
     patience: int | None = None  # None: max(8, a third of the stage's budget)
     config: str | None = None
     time_guard_s: float = 60.0
+    scenarios: tuple[Scenario, ...] | None = None  # explicit scenarios (then `scenario` names them)
 
     def __post_init__(self) -> None:
         stages_for(self.controller)
-        if self.config is None and self.scenario not in SCENARIOS:
-            raise TuneError(f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIOS)}")
+        if self.config is None and self.scenarios is None:
+            scenarios_for(self.scenario)
+
+    def scenario_list(self) -> tuple[Scenario, ...]:
+        return self.scenarios if self.scenarios is not None else scenarios_for(self.scenario)
         if (
             isinstance(self.trials, bool)
             or not isinstance(self.trials, int)
@@ -557,8 +633,8 @@ def run_worker(
     storage = open_storage(storage_url(opts, out))
     stages = stages_for(opts.controller)
     budget = _stage_budget(opts, stages)
-    ev = evaluator or evaluate
-    sc = SCENARIOS.get(opts.scenario, Scenario(2.5, 0.0))
+    ev = evaluator or evaluate_many
+    sc = opts.scenario_list() if opts.config is None else ()
     chatter0 = _baseline(opts, storage, ev, sc)["chatter_nm_s"]
     gains = table2_gains(opts.controller)
     mine: list[str] = []
@@ -835,11 +911,12 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
             "energy_nm": u["energy_nm"],
             "saturated_fraction": u["saturated_fraction"],
             "chatter_nm_s": u["chatter_nm_s"],
+            "per_scenario_rmse_x_mm": u.get("per_scenario_rmse_x_mm"),
         }
     return {
         "controller": opts.controller,
         "scenario": opts.scenario if opts.config is None else f"config:{opts.config}",
-        "scenario_def": SCENARIOS[opts.scenario].as_dict() if opts.scenario in SCENARIOS else None,
+        "scenario_def": None if opts.config else [x.as_dict() for x in opts.scenario_list()],
         "trials": len(history),
         "budget_trials": opts.trials,
         "storage": url,

@@ -1,0 +1,308 @@
+"""A fair comparison of RISE and TVF-RISE: both tuned by the same procedure (hil.science.tune,
+section 5.3) with the same trial budget on the same training scenarios, then evaluated on
+held-out scenarios they were not tuned on.
+
+Held-out axes: other accelerations, payloads from 0 to 300 g, other path heights, and the
+forearm model of the plant (the lumped two-halves model the paper's dynamics assume, and
+uniform rods: PlantOptions.forearm = "rod"). Each held-out case is run over several seeds;
+a seed sets the measurement noise (2 counts of position, 1000 counts/s of velocity, the
+"noise" preset of the experiments) and the initial pose (each joint offset by a uniform
+draw in +-OFFSET_RAD from the path's first point). Both controllers meet the same seeds
+(common random numbers).
+
+improvement_pct of a case = 100 (RMSE_x(RISE) - RMSE_x(TVF-RISE)) / RMSE_x(RISE), RMSE_x
+averaged over the case's seeds. The overall mean has a percentile bootstrap 95 % interval
+over the held-out cases (BOOTSTRAP resamples, fixed seed).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.science.tune import SCENARIO_SETS, Scenario, TuneOptions, evaluate, table2_gains, tune
+
+__all__ = ["FairError", "FairOptions", "held_out_cases", "run_fair", "write_report"]
+
+OFFSET_RAD = 0.01
+NOISE = {"position_noise_counts": 2.0, "velocity_noise_counts_s": 1000.0}
+BOOTSTRAP = 10000
+CONTROLLERS = ("rise", "tvf_rise")
+
+
+class FairError(ValueError):
+    """Bad options of the fair comparison."""
+
+
+@dataclass(frozen=True)
+class FairOptions:
+    budget_trials: int = 200
+    accels_g: tuple[float, ...] = (3.5, 6.0, 9.0)
+    payloads_kg: tuple[float, ...] = (0.0, 0.15, 0.30)
+    z_m: tuple[float, ...] = (-0.38, -0.44)
+    plants: tuple[str, ...] = ("lumped", "rod")
+    seeds: int = 3
+    cycles: int = 2
+    workers: int = 2
+    train: tuple[Scenario, ...] = field(default_factory=lambda: SCENARIO_SETS["train"])
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.budget_trials, int) or not 5 <= self.budget_trials <= 100000:
+            raise FairError(f"budget_trials = {self.budget_trials!r}: an integer in [5, 100000]")
+        if not isinstance(self.seeds, int) or not 1 <= self.seeds <= 100:
+            raise FairError(f"seeds = {self.seeds!r}: an integer in [1, 100]")
+        for p in self.plants:
+            if p not in ("lumped", "rod"):
+                raise FairError(f"plant {p!r}: lumped or rod")
+        for name in ("accels_g", "payloads_kg", "z_m"):
+            if not getattr(self, name):
+                raise FairError(f"{name} is empty")
+
+
+def held_out_cases(opts: FairOptions) -> list[dict[str, Any]]:
+    return [
+        {"accel_g": a, "payload_kg": p, "z_m": z, "plant": pl}
+        for a, p, z, pl in itertools.product(opts.accels_g, opts.payloads_kg, opts.z_m, opts.plants)
+    ]
+
+
+def _case_scenario(case: dict[str, Any], seed: int, cycles: int) -> Scenario:
+    rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(7,)))
+    off = float(rng.uniform(-OFFSET_RAD, OFFSET_RAD))
+    return Scenario(
+        case["accel_g"],
+        case["payload_kg"],
+        z_m=case["z_m"],
+        plant={**NOISE, "forearm": case["plant"]},
+        cycles=cycles,
+        seed=seed,
+        q0_offset_rad=off,
+    )
+
+
+def _eval_case(item: tuple[dict[str, Any], dict[str, dict[str, float]], int, int]) -> dict[str, Any]:
+    case, gains, seeds, cycles = item
+    out: dict[str, Any] = dict(case)
+    for c in CONTROLLERS:
+        runs = [evaluate(c, gains[c], _case_scenario(case, s, cycles)) for s in range(seeds)]
+        ok = [r for r in runs if not r.get("failed")]
+        rm = [r["rmse_x_mm"] for r in ok]
+        out[c] = {
+            "rmse_x_mm": float(np.mean(rm)) if rm else None,
+            "rmse_x_mm_std": float(np.std(rm, ddof=1)) if len(rm) > 1 else 0.0,
+            "energy_nm": float(np.mean([r["energy_nm"] for r in ok])) if ok else None,
+            "saturated_fraction": float(np.mean([r["saturated_fraction"] for r in ok])) if ok else None,
+            "failed_seeds": len(runs) - len(ok),
+        }
+    r, t = out["rise"]["rmse_x_mm"], out["tvf_rise"]["rmse_x_mm"]
+    out["improvement_pct"] = None if r is None or t is None else 100.0 * (r - t) / r
+    return out
+
+
+def _evaluate_all(opts: FairOptions, gains: dict[str, dict[str, float]]) -> list[dict[str, Any]]:
+    items = [(c, gains, opts.seeds, opts.cycles) for c in held_out_cases(opts)]
+    if opts.workers <= 1:
+        return [_eval_case(i) for i in items]
+    import multiprocessing as mp
+
+    ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+    with ctx.Pool(min(opts.workers, os.cpu_count() or 1)) as pool:
+        return pool.map(_eval_case, items, chunksize=1)
+
+
+def bootstrap_ci(x: np.ndarray, n: int = BOOTSTRAP, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap 95 % interval of the mean of x."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.size < 2:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(n, x.size))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    imp = np.array([r["improvement_pct"] for r in rows if r["improvement_pct"] is not None])
+    lo, hi = bootstrap_ci(imp)
+    return {
+        "mean": float(imp.mean()) if imp.size else None,
+        "std": float(imp.std(ddof=1)) if imp.size > 1 else None,
+        "ci95": [lo, hi],
+        "ci_method": f"percentile bootstrap over the held-out cases ({BOOTSTRAP} resamples)",
+        "cases": int(imp.size),
+        "tvf_rise_wins": int((imp > 0).sum()),
+    }
+
+
+def run_fair(
+    opts: FairOptions, out_dir: str | Path, *, progress: bool = True, sensitivity: bool = True
+) -> dict[str, Any]:
+    """Tune both controllers (same budget, procedure and training set), evaluate the tuned and
+    the Table 2 gains on the held-out cases, write results.json and report.md."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    tuned: dict[str, dict[str, Any]] = {}
+    for c in CONTROLLERS:
+        topts = TuneOptions(c, scenario="train", trials=opts.budget_trials, scenarios=opts.train)
+        tuned[c] = tune(topts, out / f"tune_{c}", workers=opts.workers, progress=progress)
+        if tuned[c]["best"] is None:
+            raise FairError(f"tuning {c} found no successful trial")
+    gains = {c: tuned[c]["best"]["gains"] for c in CONTROLLERS}
+    t2 = {c: table2_gains(c) for c in CONTROLLERS}
+    held = _evaluate_all(opts, gains)
+    held_t2 = _evaluate_all(opts, t2)
+    doc = {
+        "budget_trials": opts.budget_trials,
+        "train": [
+            {
+                **sc.as_dict(),
+                **{
+                    f"{c}_rmse_x_mm": _nth(tuned[c]["best"].get("per_scenario_rmse_x_mm"), i)
+                    for c in CONTROLLERS
+                },
+            }
+            for i, sc in enumerate(opts.train)
+        ],
+        "tuned": {
+            c: {k: tuned[c]["best"][k] for k in ("gains", "rmse_x_mm", "objective")} for c in CONTROLLERS
+        },
+        "held_out": held,
+        "improvement_pct": _summary(held),
+        "table2": {"gains": t2, "held_out": held_t2, "improvement_pct": _summary(held_t2)},
+        "seeds": opts.seeds,
+        "seed_meaning": f"measurement noise {NOISE} and initial joint offset uniform in +-{OFFSET_RAD} rad",
+        "plants": list(opts.plants),
+        "objective": tuned["rise"]["objective"],
+    }
+    sens = None
+    if sensitivity:
+        sens = write_sensitivity(out, opts.workers)
+        doc["sensitivity"] = sens
+    doc["wall_time_s"] = time.perf_counter() - t0
+    _atomic_json(out / "results.json", doc)
+    write_report(doc, out, sens)
+    return doc
+
+
+def write_sensitivity(out: Path, workers: int = 2) -> dict[str, Any]:
+    """The sensitivity map (hil.science.sensitivity): sensitivity.json and sensitivity.png."""
+    from hil.science.sensitivity import plot_sensitivity, run_sensitivity
+
+    out.mkdir(parents=True, exist_ok=True)
+    sens = run_sensitivity(workers)
+    _atomic_json(out / "sensitivity.json", sens)
+    plot_sensitivity(sens, out / "sensitivity.png")
+    return sens
+
+
+def _nth(xs: list[float] | None, i: int) -> float | None:
+    if xs is None:
+        return None
+    return xs[i] if i < len(xs) else None
+
+
+def _atomic_json(path: Path, doc: Any) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _by_axis(rows: list[dict[str, Any]], axis: str) -> list[tuple[Any, float, int]]:
+    vals = sorted({r[axis] for r in rows}, key=str)
+    out = []
+    for v in vals:
+        imp = [r["improvement_pct"] for r in rows if r[axis] == v and r["improvement_pct"] is not None]
+        out.append((v, float(np.mean(imp)) if imp else math.nan, sum(1 for i in imp if i > 0)))
+    return out
+
+
+def _fmt(x: Any, f: str = ".3f") -> str:
+    return "failed" if x is None else format(x, f)
+
+
+def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | None = None) -> Path:
+    imp, imp2 = doc["improvement_pct"], doc["table2"]["improvement_pct"]
+    lines = [
+        "# Fair comparison: RISE vs TVF-RISE, tuned alike",
+        "",
+        f"Both controllers tuned by `hil tune`'s staged procedure (section 5.3) with {doc['budget_trials']}"
+        " trials each on the same training scenarios, then run on held-out scenarios.",
+        "",
+        f"Objective: `{doc['objective']}`.",
+        "",
+        f"Seeds per held-out case: {doc['seeds']} ({doc['seed_meaning']}). "
+        f"Plants: {', '.join(doc['plants'])}.",
+        "",
+        "## Result",
+        "",
+        f"- tuned gains: mean improvement of TVF-RISE over RISE in RMSE_x {_fmt(imp['mean'], '+.1f')} %"
+        f" ± {_fmt(imp['std'], '.1f')} % (std over cases),"
+        f" 95 % CI [{imp['ci95'][0]:+.1f}, {imp['ci95'][1]:+.1f}] %"
+        f" ({imp['ci_method']}); TVF-RISE better in {imp['tvf_rise_wins']} of {imp['cases']} cases",
+        f"- Table 2 gains, same cases: {_fmt(imp2['mean'], '+.1f')} % ± {_fmt(imp2['std'], '.1f')} %,"
+        f" 95 % CI [{imp2['ci95'][0]:+.1f}, {imp2['ci95'][1]:+.1f}] %; TVF-RISE better in"
+        f" {imp2['tvf_rise_wins']} of {imp2['cases']} cases",
+        "",
+        "## Gains",
+        "",
+        "| gain | RISE Table 2 | RISE tuned | TVF-RISE Table 2 | TVF-RISE tuned |",
+        "|---|---|---|---|---|",
+    ]
+    keys = list(
+        dict.fromkeys(list(doc["table2"]["gains"]["rise"]) + list(doc["table2"]["gains"]["tvf_rise"]))
+    )
+    for k in keys:
+        cells = []
+        for c, src in (("rise", "t2"), ("rise", "tuned"), ("tvf_rise", "t2"), ("tvf_rise", "tuned")):
+            g = doc["table2"]["gains"][c] if src == "t2" else doc["tuned"][c]["gains"]
+            cells.append(f"{g[k]:.4g}" if k in g else "")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    lines += ["", "## Where TVF-RISE wins or loses (tuned gains, mean improvement per axis value)", ""]
+    for axis in ("accel_g", "payload_kg", "z_m", "plant"):
+        cells = [f"{v}: {m:+.1f} % ({w} wins)" for v, m, w in _by_axis(doc["held_out"], axis)]
+        lines.append(f"- {axis}: " + "; ".join(cells))
+    lines += [
+        "",
+        "## Held-out cases (tuned gains; RMSE_x mean ± std over seeds [mm])",
+        "",
+        "| G | payload kg | z m | plant | RISE | TVF-RISE | improvement % | Table 2 improvement % |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r, r2 in zip(doc["held_out"], doc["table2"]["held_out"], strict=True):
+        a, b = r["rise"], r["tvf_rise"]
+        lines.append(
+            f"| {r['accel_g']} | {r['payload_kg']} | {r['z_m']} | {r['plant']} | "
+            f"{_fmt(a['rmse_x_mm'], '.4f')} ± {a['rmse_x_mm_std']:.4f} | {_fmt(b['rmse_x_mm'], '.4f')} ± "
+            f"{b['rmse_x_mm_std']:.4f} | {_fmt(r['improvement_pct'], '+.1f')} | "
+            f"{_fmt(r2['improvement_pct'], '+.1f')} |"
+        )
+    if sensitivity is not None:
+        lines += [
+            "",
+            "## Sensitivity of scenario 2 to the paper's unstated assumptions (Table 2 gains)",
+            "",
+            "![sensitivity](sensitivity.png)",
+            "",
+        ]
+        for name, s in sensitivity["axes"].items():
+            pts = "; ".join(
+                f"{v}: {_fmt(i, '+.1f')} %" for v, i in zip(s["values"], s["improvement_pct"], strict=True)
+            )
+            lines.append(f"- {name} ({s['unit']}): {pts}")
+    p = out / "report.md"
+    _atomic_text(p, "\n".join(lines) + "\n")
+    return p
