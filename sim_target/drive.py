@@ -360,11 +360,12 @@ class _Tpdo:
 class _Consumer:
     """One monitored producer of 0x1016: its time, its last heartbeat, the watchdog timer."""
 
-    __slots__ = ("last", "node", "timeout_s", "timer")
+    __slots__ = ("last", "lost", "node", "timeout_s", "timer")
 
     def __init__(self, node: int, timeout_s: float) -> None:
         self.node = node
         self.timeout_s = timeout_s
+        self.lost = False  # timed out, no heartbeat since
         self.last: float | None = None  # None: no heartbeat since written, not monitored yet
         self.timer: list[Any] | None = None
 
@@ -672,6 +673,9 @@ class EmulatedDrive:
             return
         self.stats.heartbeats_consumed += 1
         c.last = now
+        if c.lost:
+            c.lost = False
+            self._heartbeat_back(now)
         if c.timer is None:
             c.timer = self._sched.call_at(now + c.timeout_s, self._consumer_watchdog, c)
 
@@ -684,6 +688,7 @@ class EmulatedDrive:
             c.timer = self._sched.call_at(due, self._consumer_watchdog, c)
             return
         c.last = None  # lost: monitoring resumes at the producer's next heartbeat
+        c.lost = True
         self._now = now
         self._heartbeat_lost(c.node, now)
 
@@ -708,6 +713,20 @@ class EmulatedDrive:
         # taken again (it would re-enable from Quick stop active); a new one is.
         self._cw_evaluated = self._live[L_CONTROLWORD]
         self._state_evaluated = self.state
+
+    def _heartbeat_back(self, now: float) -> None:
+        """The producer beats again: a heartbeat error that is not a fault (0x6007 = 0, 2, 3)
+        is over once no monitored producer is lost; 0x603F, 0x1001 cleared and the error
+        reset EMCY sent (CiA 301 7.2.7.1). A Fault stays until the master resets it."""
+        if self.state in (S.FAULT, S.FAULT_REACTION_ACTIVE) or any(c.lost for c in self._consumers.values()):
+            return
+        live = self._live
+        if live[L_ERROR_CODE] != obj.EMCY_HEARTBEAT_ERROR:
+            return
+        self._now = now
+        live[L_ERROR_CODE] = 0
+        live[L_ERROR_REGISTER] = 0
+        self._send_emcy(obj.EMCY_NO_ERROR, 0, b"", now)
 
     def _rpdo_handler(self, rpdos: list[_Rpdo]) -> Handler:
         if len(rpdos) == 1:

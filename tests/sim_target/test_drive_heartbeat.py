@@ -104,10 +104,23 @@ def test_monitoring_starts_at_the_first_heartbeat_and_resumes_after_a_loss() -> 
     assert len(_emcys(h)) == 1  # lost once, reported once
     h.advance(1.0)
     assert len(_emcys(h)) == 1
-    _heartbeats(h, 1)  # back: monitored again
+    assert h.read(obj.ERROR_CODE) == obj.EMCY_HEARTBEAT_ERROR and h.read(obj.ERROR_REGISTER) & 0x10
+    _heartbeats(h, 1)  # back: the error is over (error reset EMCY), monitored again
+    assert [c for c, *_ in _emcys(h)] == [obj.EMCY_HEARTBEAT_ERROR, obj.EMCY_NO_ERROR]
+    assert h.read(obj.ERROR_CODE) == 0 and h.read(obj.ERROR_REGISTER) == 0
     h.advance(0.1)
-    assert len(_emcys(h)) == 2
+    hb_error, reset = obj.EMCY_HEARTBEAT_ERROR, obj.EMCY_NO_ERROR
+    assert [c for c, *_ in _emcys(h)] == [hb_error, reset, hb_error]  # lost again
     assert h.drive.stats.heartbeats_consumed == 2
+
+
+def test_a_heartbeat_fault_stays_until_the_master_resets_it() -> None:
+    h = _armed(obj.ABORT_CONNECTION_FAULT)
+    _heartbeats(h, 1)
+    h.advance(0.1)
+    _heartbeats(h, 1)
+    assert [c for c, *_ in _emcys(h)] == [obj.EMCY_HEARTBEAT_ERROR]
+    assert h.drive.state is S.FAULT and h.read(obj.ERROR_CODE) == obj.EMCY_HEARTBEAT_ERROR
 
 
 def test_time_zero_or_another_node_is_not_monitored_and_rewriting_restarts() -> None:
