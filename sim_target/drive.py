@@ -18,8 +18,9 @@ What the standards say and how it is done here:
   pre-operational and operational; PDOs only in operational; nothing but NMT and heartbeat in
   stopped. Leaving operational while the drive holds torque is a communication fault.
 - PDOs: the communication and mapping parameters the master writes (0x1400/0x1600 RPDO,
-  0x1800/0x1A00 TPDO) are checked when written (mapping only while the PDO map is emptied,
-  objects mappable and of the right length, dummies 0x0002-0x0007 in RPDOs only) and compiled
+  0x1800/0x1A00 TPDO) are checked when written (CiA 301 re-mapping: mapping only while the
+  PDO is invalid, entries only while sub 0 = 0, a valid PDO's CAN-ID fixed, each refused with
+  0x06090030; objects mappable and of the right length, dummies 0x0002-0x0007 in RPDOs only) and compiled
   into a `struct.Struct` when the node goes operational. Synchronous RPDOs (types 0-240) are
   latched and actuated at the next SYNC; event RPDOs (254/255) at once. TPDO types 1-240 are
   sent every n-th SYNC, 0 at a SYNC when changed, 254/255 on change (inhibit time honoured)
@@ -38,7 +39,6 @@ What the standards say and how it is done here:
   lockstep, or that many consecutive SYNCs missing from the SYNC counter), RPDO timeout (that
   many SYNCs in a row with no RPDO carrying 0x6071), software position limit 0x607D (outside
   and moving further out). Each is a fault with its EMCY code from `drivers.objects`.
-
 - Heartbeat consumer 0x1016 (CiA 301 7.2.8.3.2.2, 7.5.2.33): each sub-entry is (node id
   << 16) | time ms, 0 = off; monitoring of an entry starts at the first heartbeat received
   from that node after the entry is written (or after a reset). When a monitored heartbeat
@@ -47,7 +47,11 @@ What the standards say and how it is done here:
   connection option code, CiA 402) says, through the state machine tables: 1 fault (Fault,
   torque off), 2 disable voltage, 3 quick stop (ending as 0x605A says), 0 nothing more.
   Monitoring resumes at that node's next heartbeat. In lockstep the timeout is at least
-  `lockstep_heartbeat_timeout_s` of wall time (a lockstep master is not real time).
+  `lockstep_heartbeat_timeout_s` of wall time (a lockstep master is not real time). A
+  heartbeat error that is not a fault ends (error reset EMCY) when the producer beats again.
+- SDO: expedited and segmented transfers (canopen's server); block upload and download are
+  not supported and are aborted with 0x05040001 (canopen's server would answer a block
+  upload with a segmented one).
 
 Not emulated: RTR-triggered TPDOs
 (types 252/253 are refused), the halt bit, SYNC producer, LSS, node guarding.
