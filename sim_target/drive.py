@@ -53,8 +53,8 @@ What the standards say and how it is done here:
   not supported and are aborted with 0x05040001 (canopen's server would answer a block
   upload with a segmented one).
 
-Not emulated: RTR-triggered TPDOs
-(types 252/253 are refused), the halt bit, SYNC producer, LSS, node guarding.
+Not emulated: RTR-triggered TPDOs (types 252/253 are refused), the halt bit, SYNC producer,
+LSS, node guarding.
 """
 
 from __future__ import annotations
