@@ -13,7 +13,8 @@ crash python-can's writer, and `run_rig` in this process for all formats at once
 `LoggedBus`, fed to every writer); the emulator is `sim-target --can-log ... --can-log ...`
 as its own process. Independent readers: cantools.logreader (candump .log, PCAN .trc),
 can-utils' asc2log then cantools (.asc), the csv module (.csv). .blf has no reader here that
-is not python-can (noted, not faked); .mf4 runs only where asammdf is installed.
+is not python-can (noted, not faked); .mf4 is read back by asammdf itself (where it is
+installed; skipped, named, where not).
 """
 
 from __future__ import annotations
@@ -42,9 +43,8 @@ from hil.rig.runner import run_rig
 
 REPO = Path(__file__).resolve().parents[2]
 NODES = (1, 2, 3)
-FORMATS = [".blf", ".asc", ".log", ".trc", ".csv"]
-if importlib.util.find_spec("asammdf") is not None:
-    FORMATS.append(".mf4")
+HAVE_ASAMMDF = importlib.util.find_spec("asammdf") is not None  # python-can's .mf4 writer needs it
+FORMATS = [".blf", ".asc", ".log", ".trc", ".csv"] + ([".mf4"] if HAVE_ASAMMDF else [])
 
 # Frame = (timestamp_s, arbitration_id, data, channel)
 Frame = tuple[float, int, bytes, object]
@@ -62,9 +62,12 @@ def _configs(tmp: Path, port: int) -> tuple[Path, Path]:
     )
     rig = tmp / "rig.toml"
     rig.write_text(
-        '[rig]\nname = "can-logs"\ntarget = "drives"\n[loop]\nmode = "lockstep"\n'
+        '[rig]\nname = "can-logs"\ntarget = "drives"\n'
+        # A short run (~1200 cycles): the logs' properties do not need a long one.
+        '[loop]\nmode = "lockstep"\nsettle_s = 0.05\nhold_s = 0.05\n'
         + can_section
-        + '[controller]\nkind = "pd"\n[trajectory]\naccel_g = 2.5\ncycles = 1\n'
+        + '[controller]\nkind = "pd"\n'
+        + "[trajectory]\naccel_g = 2.5\ncycles = 1\ndwell_s = 0.02\nlength_m = 0.1\n"
         + f'[telemetry]\nenabled = false\n[record]\nout_dir = "{tmp / "runs"}"\n'
     )
     return sim, rig
@@ -185,14 +188,14 @@ def read_other_tool(path: Path) -> list[Frame] | None:
         from asammdf import MDF
 
         mdf = MDF(path)
-        frames = []
-        for group in mdf.iter_groups():
-            if "CAN_DataFrame.ID" in group:
-                for ts, cid, data in zip(
-                    group.index, group["CAN_DataFrame.ID"], group["CAN_DataFrame.DataBytes"], strict=True
-                ):
-                    frames.append((float(ts), int(cid), bytes(data), None))
-        return sorted(frames, key=lambda f: f[0])
+        ids = mdf.get("CAN_DataFrame.ID")
+        data = mdf.get("CAN_DataFrame.DataBytes").samples
+        length = mdf.get("CAN_DataFrame.DataLength").samples
+        bus = mdf.get("CAN_DataFrame.BusChannel").samples
+        return [
+            (float(ts), int(cid), bytes(data[i][: int(length[i])]), int(bus[i]))
+            for i, (ts, cid) in enumerate(zip(ids.timestamps, ids.samples, strict=True))
+        ]
     return None  # .blf
 
 
@@ -234,13 +237,17 @@ def check(frames: list[Frame], what: str) -> dict[str, int]:
             assert ts >= request
             pending[n] = None
             replies += 1
-    assert syncs > 1000 and tpdos > 1000 and replies > 10, (what, syncs, tpdos, replies)
+    assert syncs > 500 and tpdos > 3 * 400 and replies > 10, (what, syncs, tpdos, replies)
     return {"frames": len(frames), "syncs": syncs, "tpdo1": tpdos, "sdo_replies": replies}
 
 
-@pytest.mark.parametrize("suffix", FORMATS)
+@pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".trc", ".csv", ".mf4"])
 @pytest.mark.parametrize("side", ["master", "sim"])
 def test_log_reads_back_in_two_tools_one_channel_monotone_causal(logs, side, suffix):
+    if suffix == ".mf4" and not HAVE_ASAMMDF:
+        pytest.skip(
+            "asammdf is not installed: python-can's .mf4 writer needs it (pip install python-can[mf4])"
+        )
     path = logs[f"{side}{suffix}"]
     ours = read_python_can(path)
     figures = check(ours, f"{path.name} (python-can)")
@@ -265,11 +272,11 @@ def test_cli_master_blf_is_complete_and_causal(logs):
 
 def test_the_checks_catch_what_the_issue_found():
     sync, tpdo, req, rep = obj.SYNC_COB_ID, obj.TPDO1_BASE + 1, 0x601, 0x581
-    good = [(k * 1e-3, sync, b"", 0) for k in range(1200)]
-    good = sorted(good + [(k * 1e-3 + 2e-4, tpdo, b"", 0) for k in range(1200)])
+    good = [(k * 1e-3, sync, b"", 0) for k in range(1500)]
+    good = sorted(good + [(k * 1e-3 + 2e-4, tpdo, b"", 0) for k in range(1500)])
     good += [(2.0 + k * 1e-3, cid, b"", 0) for k in range(0, 30, 2) for cid in (req,)]
     good = sorted(good + [(2.0 + k * 1e-3 + 5e-4, rep, b"", 0) for k in range(0, 30, 2)])
-    assert check(good, "good")["tpdo1"] == 1200
+    assert check(good, "good")["tpdo1"] == 1500
     early = [f if f[1] != tpdo or f[0] < 0.5 else (f[0] - 4e-4, *f[1:]) for f in good]
     with pytest.raises(AssertionError, match="stamped"):
         check(early, "TPDO before its SYNC, file order kept")  # file order != stamp order
