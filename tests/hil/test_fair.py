@@ -1,0 +1,113 @@
+"""hil experiment fair and the sensitivity map, at tiny sizes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.science import fair, sensitivity
+from hil.science.tune import SCENARIOS, Scenario, evaluate, table2_gains
+
+
+def test_bootstrap_ci_brackets_the_mean_and_shrinks_with_n() -> None:
+    rng = np.random.default_rng(1)
+    small = rng.normal(5.0, 2.0, 10)
+    big = rng.normal(5.0, 2.0, 400)
+    lo, hi = fair.bootstrap_ci(small)
+    assert lo < small.mean() < hi
+    lo2, hi2 = fair.bootstrap_ci(big)
+    assert hi2 - lo2 < hi - lo
+    assert lo2 < 5.0 < hi2
+
+
+def test_held_out_grid_and_bad_options() -> None:
+    opts = fair.FairOptions(
+        accels_g=(3.0, 6.0), payloads_kg=(0.0,), z_m=(-0.4, -0.42), plants=("lumped", "rod")
+    )
+    cases = fair.held_out_cases(opts)
+    assert len(cases) == 8 and {c["plant"] for c in cases} == {"lumped", "rod"}
+    with pytest.raises(fair.FairError, match="plant"):
+        fair.FairOptions(plants=("beam",))
+    with pytest.raises(fair.FairError, match="budget"):
+        fair.FairOptions(budget_trials=1)
+
+
+def test_seeds_change_noise_and_pose_the_same_for_both_controllers() -> None:
+    case = {"accel_g": 6.0, "payload_kg": 0.1, "z_m": -0.4, "plant": "lumped"}
+    a, b = fair._case_scenario(case, 0, 1), fair._case_scenario(case, 1, 1)
+    assert a.seed != b.seed and a.q0_offset_rad != b.q0_offset_rad
+    assert abs(a.q0_offset_rad) <= fair.OFFSET_RAD
+    ra = evaluate("rise", table2_gains("rise"), a)
+    rb = evaluate("rise", table2_gains("rise"), b)
+    assert ra["rmse_x_mm"] != rb["rmse_x_mm"]
+
+
+def test_rod_forearms_change_the_run() -> None:
+    sc = SCENARIOS["payload_high_speed"]
+    lumped = evaluate("rise", table2_gains("rise"), sc)
+    rod = evaluate("rise", table2_gains("rise"), dataclasses.replace(sc, plant={"forearm": "rod"}))
+    assert rod["rmse_x_mm"] != pytest.approx(lumped["rmse_x_mm"], rel=1e-6)
+
+
+def test_extra_transport_delay_makes_tracking_worse() -> None:
+    sc = Scenario(2.5, 0.0)
+    r0 = evaluate("rise", table2_gains("rise"), sc)
+    r1 = evaluate("rise", table2_gains("rise"), dataclasses.replace(sc, extra_delay_cycles=1))
+    assert r1["rmse_x_mm"] > r0["rmse_x_mm"]
+
+
+def test_sensitivity_point_matches_direct_runs() -> None:
+    p = sensitivity._point(("z_m", -0.42))
+    sc = dataclasses.replace(sensitivity.BASE, z_m=-0.42)
+    a = evaluate("rise", table2_gains("rise"), sc)["rmse_x_mm"]
+    b = evaluate("tvf_rise", table2_gains("tvf_rise"), sc)["rmse_x_mm"]
+    assert p["improvement_pct"] == pytest.approx(100 * (a - b) / a)
+    d = sensitivity._point(("transport_delay_ms", 1))  # 1 ms: the loop's own period only
+    base = sensitivity._point(("z_m", -0.40))
+    assert d["improvement_pct"] == pytest.approx(base["improvement_pct"])
+
+
+def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
+    opts = fair.FairOptions(
+        budget_trials=5,
+        accels_g=(6.0,),
+        payloads_kg=(0.0, 0.3),
+        z_m=(-0.42,),
+        plants=("lumped", "rod"),
+        seeds=2,
+        cycles=1,
+        workers=1,
+        train=(Scenario(2.5, 0.0), Scenario(7.5, 0.225)),
+    )
+    doc = fair.run_fair(opts, tmp_path, progress=False, sensitivity=False)
+    got = json.loads((tmp_path / "results.json").read_text())
+    assert got["budget_trials"] == 5 and len(got["train"]) == 2
+    for k in ("budget_trials", "train", "held_out", "improvement_pct", "table2"):
+        assert k in got
+    assert len(got["held_out"]) == 4
+    for r in got["held_out"]:
+        assert {"accel_g", "payload_kg", "z_m", "plant", "rise", "tvf_rise", "improvement_pct"} <= set(r)
+        x, y = r["rise"]["rmse_x_mm"], r["tvf_rise"]["rmse_x_mm"]
+        assert r["improvement_pct"] == pytest.approx(100 * (x - y) / x)
+    imp = [r["improvement_pct"] for r in got["held_out"]]
+    assert got["improvement_pct"]["mean"] == pytest.approx(np.mean(imp))
+    lo, hi = got["improvement_pct"]["ci95"]
+    assert lo <= np.mean(imp) <= hi
+    # both tuned with the same budget on the same training set
+    for c in ("rise", "tvf_rise"):
+        t = json.loads((tmp_path / f"tune_{c}" / "tune.json").read_text())
+        assert t["trials"] == 5 and t["scenario"] == "train" and len(t["scenario_def"]) == 2
+    # the tuned gains are the ones evaluated: re-run one held-out case
+    case = got["held_out"][0]
+    sc = fair._case_scenario(case, 0, 1)
+    r = evaluate("rise", doc["tuned"]["rise"]["gains"], sc)
+    sc1 = fair._case_scenario(case, 1, 1)
+    r1 = evaluate("rise", doc["tuned"]["rise"]["gains"], sc1)
+    assert case["rise"]["rmse_x_mm"] == pytest.approx((r["rmse_x_mm"] + r1["rmse_x_mm"]) / 2)
+    text = (tmp_path / "report.md").read_text()
+    assert "95 % CI" in text and "Table 2" in text and "| alpha1 |" in text
+    assert not list(tmp_path.glob("*.tmp*"))  # written atomically, no temp file left
