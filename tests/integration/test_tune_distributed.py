@@ -138,3 +138,74 @@ def test_two_workers_on_postgresql(tmp_path: Path, postgres_url: str) -> None:
     mine = _run_two_workers(postgres_url, tmp_path / "out")
     assert all(mine), "a worker ran no trial"
     _check_shared(postgres_url, mine)
+
+
+# ---- trials on a rig: lockstep over CAN (python-can virtual bus, embedded emulator)
+
+RIG_TOML = """
+[rig]
+name = "tune-test"
+target = "embedded"
+[loop]
+mode = "lockstep"
+[can]
+interface = "virtual"
+channel = "{channel}"
+[controller]
+kind = "rise"
+[trajectory]
+accel_g = 2.5
+cycles = 1
+[telemetry]
+enabled = false
+[record]
+out_dir = "{out}"
+"""
+
+
+def _rig_config(tmp_path: Path, channel: str) -> Path:
+    p = tmp_path / "rig.toml"
+    p.write_text(RIG_TOML.format(channel=channel, out=tmp_path / "runs"))
+    return p
+
+
+def test_a_supervisor_trip_is_a_failed_trial_and_the_next_runs_from_rest(
+    tmp_path: Path, vchannel: str
+) -> None:
+    from hil.science.tune import Scenario, rig_evaluator, table2_gains
+
+    ev, point = rig_evaluator(str(_rig_config(tmp_path, vchannel)), tmp_path, time_guard_s=120.0)
+    assert point["accel_g"] == 2.5
+    weak = {"alpha1": 20.0, "ks": 0.01, "alpha2": 0.0, "beta": 0.0}  # cannot hold the arms up
+    bad = ev("rise", weak, Scenario(2.5, 0.0))
+    assert bad["failed"] and bad["reason"].startswith("supervisor"), bad
+    good = ev("rise", table2_gains("rise"), Scenario(2.5, 0.0))  # a fresh run after the trip
+    assert not good["failed"], good
+    assert 0.0 < good["rmse_x_mm"] < 5.0
+    # each run ended at rest: the record's last cycles carry no torque
+    from hil.data import runlog
+
+    for rec_path in sorted((tmp_path / "runs").glob("*.parquet")):
+        rows, _meta = runlog.read_run(rec_path)
+        assert abs(rows["tau_applied_nm"][-1]).max() == 0.0, rec_path.name
+
+
+def test_time_guard_fails_a_trial(tmp_path: Path, vchannel: str) -> None:
+    from hil.science.tune import Scenario, rig_evaluator, table2_gains
+
+    ev, _ = rig_evaluator(str(_rig_config(tmp_path, vchannel)), tmp_path, time_guard_s=0.2)
+    r = ev("rise", table2_gains("rise"), Scenario(2.5, 0.0))
+    assert r["failed"] and "time guard" in r["reason"], r
+
+
+def test_tune_on_the_lockstep_rig(tmp_path: Path, vchannel: str) -> None:
+    from hil.science.tune import TuneOptions, tune
+
+    cfg = _rig_config(tmp_path, vchannel)
+    doc = tune(
+        TuneOptions("rise", trials=3, config=str(cfg)), tmp_path / "out", progress=False, figures=False
+    )
+    assert doc["trials"] == 3 and doc["scenario"] == f"config:{cfg}"
+    assert doc["baseline"]["rmse_x_mm"] > 0
+    runs = list((tmp_path / "out" / "runs").glob("*.parquet"))
+    assert len(runs) == 4  # the baseline and the three trials, one rig run each
