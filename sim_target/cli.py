@@ -159,6 +159,9 @@ def run(args: argparse.Namespace) -> int:
 
         bus = LoggedBus(bus, can_log)
         can_log = None
+        # The writer thread must hand the GIL back to the emulator's loop at once, not after
+        # the default 5 ms: as hil.control.rt does for the master's loop.
+        sys.setswitchinterval(min(sys.getswitchinterval(), 100e-6))
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
