@@ -645,8 +645,14 @@ class CyclicMaster:
         # so a loop that stalls or a process that dies both stop it, and the drives' 0x1016
         # consumers take them out of Operation enabled. A BCM task would keep beating for a
         # hung loop (it lives with the socket); a thread would for a loop stuck outside the GIL.
-        if now - self._hb_last_ns >= self._hb_period_ns:
-            self._hb_last_ns = now
+        # On a grid of periods, so that a cycle's lateness does not add up (the mean period
+        # stays the configured one); a beat more than half a period late restarts the grid
+        # from now, so that two beats are never less than half a period apart (no burst of
+        # missed beats after a stall).
+        period = self._hb_period_ns
+        since = now - self._hb_last_ns
+        if since >= period:
+            self._hb_last_ns = now if 2 * (since - period) > period else self._hb_last_ns + period
             if self._send(self._hb_msg):
                 self.counters.heartbeats_sent += 1
 

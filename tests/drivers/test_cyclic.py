@@ -3,6 +3,7 @@ test itself, writing and checking bytes spelled out from CiA 301 / CiA 402 by ha
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 import time
@@ -414,18 +415,26 @@ def test_the_cycle_retains_no_memory(buses, layout_class):
 def test_master_heartbeat_runs_at_its_period_from_the_cycle_and_stops_on_close(buses):
     """CiA 301 heartbeat of the master: COB-ID 0x700 + its node id, one byte 0x05
     (operational), once per period while the cycle runs (send_torques) or the master idles
-    (poll), never again after close."""
+    (poll), never again after close.
+
+    The beats lie on a grid of periods (a beat a cycle late does not delay the next); one more
+    than half a period late restarts the grid. So a gap longer than a period (plus 1 ms of
+    stamping) is explained by a stall of the cycle itself (no step ran while the beat was
+    due), which this shared machine has now and then: that is what is asserted, with the
+    step times the test measures, rather than a count that a stall would change."""
     master_bus, drive_bus = buses
-    period_ms = 20.0
+    period_s = 0.020
     m = CyclicMaster(
-        master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, master_heartbeat=(0x70, period_ms)
+        master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, master_heartbeat=(0x70, period_s * 1e3)
     )
-    assert m.heartbeat_period_s == pytest.approx(0.020)
+    assert m.heartbeat_period_s == pytest.approx(period_s)
     seen: list[tuple[float, bytes]] = []
+    steps: list[float] = []  # time.time() at the start of each step: the virtual bus's clock
 
     def run_for(seconds, step):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
+            steps.append(time.time())
             step()
             time.sleep(0.001)
             for msg in iter(lambda: drive_bus.recv(0.0), None):
@@ -437,19 +446,39 @@ def test_master_heartbeat_runs_at_its_period_from_the_cycle_and_stops_on_close(b
         m.collect(time.monotonic_ns() + 200_000)
         m.send_torques(np.zeros(3))
 
+    def check_beats():
+        t = np.array([t for t, _ in seen])
+        gaps = np.diff(t)
+        # never two within half a period (0.2 ms: time.time against the monotonic clock)
+        assert gaps.min() > period_s / 2 - 0.0002, gaps
+        st = np.array(steps)
+        for a, b in itertools.pairwise(t):
+            if b - a > period_s + 0.001:
+                # b was due at a + period at the latest (the grid), and the step before the one
+                # that sent it did not find it due: that step started at most b - (b - a -
+                # period) before. A later beat would be a beat not sent when due.
+                before = st[st <= b]
+                stall = b - before[-2]
+                assert stall >= (b - a) - period_s - 0.001, (a, b, stall)
+        return gaps
+
     run_for(0.40, cycle)
     assert {d for _, d in seen} == {b"\x05"}
-    gaps = np.diff([t for t, _ in seen])
-    # One per period: never two within a period (0.2 ms for time.time against the monotonic
-    # clock); a cycle (~1 ms plus the scheduler) late at most in the median.
-    # 0.40 s / 20 ms = 20 frames, the first at t = 0.
-    assert len(seen) in (19, 20, 21), len(seen)
-    assert gaps.min() >= period_ms * 1e-3 - 0.0002, gaps
-    assert np.median(gaps) == pytest.approx(0.020, abs=0.002), gaps
+    gaps = check_beats()
+    assert len(seen) >= 10 and np.median(gaps) == pytest.approx(period_s, abs=0.001), gaps
     assert m.counters.heartbeats_sent == len(seen)
     n_cycle = len(seen)
     run_for(0.10, m.poll)  # idle between runs: the drives still see a live master
-    assert 4 <= len(seen) - n_cycle <= 6
+    assert len(seen) - n_cycle >= 3
+    stalled = []
+
+    def stalled_cycle():  # one stall of 2.5 periods: then one beat, not the missed ones at once
+        if not stalled:
+            stalled.append(time.sleep(0.050))
+        cycle()
+
+    run_for(0.10, stalled_cycle)
+    check_beats()
     m.close()
     assert m.heartbeat_period_s == 0.0
     n_closed = len(seen)
