@@ -21,6 +21,11 @@ if ! modprobe vcan 2>/dev/null; then
     fi
 fi
 
+# The raw and broadcast-manager protocols python-can uses (a periodic send is a BCM task):
+# loaded now rather than on first use, when the kernel's module autoload would stall the
+# first periodic send (a heartbeat producer started in the middle of an SDO exchange).
+modprobe -a can-raw can-bcm 2>/dev/null || true
+
 if ! ip link show dev "$IFACE" >/dev/null 2>&1; then
     ip link add dev "$IFACE" type vcan
 fi

@@ -31,7 +31,11 @@ from drivers.units import Scaling
 from tests.drivers import can_peer as cp
 
 ROOT = Path(__file__).resolve().parents[2]
-NO_VCAN = "no vcan0: this kernel has no SocketCAN; run scripts/setup-vcan.sh on a Linux host"
+NO_VCAN = (
+    "no vcan0: scripts/setup-vcan.sh makes it on a Linux host with SocketCAN; "
+    "scripts/vcan-vm.sh runs these tests in a VM that has it"
+)
+SESSION_S = 1800.0  # a peer's own time limit: the whole module, on the slowest machine
 TRANSPORTS = ["virtual", "udp_multicast", pytest.param("socketcan", marks=pytest.mark.vcan)]
 
 
@@ -120,22 +124,24 @@ class PeerHandle:
 def _spawn(args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen(
-        # Its own limit, should a test leave it behind: the pytest timeout of a whole test.
-        [sys.executable, "-m", "tests.drivers.can_peer", *args, "--max-seconds", "300"],
+        # Its own limit, should the module leave it behind (it is told to quit at the end).
+        [sys.executable, "-m", "tests.drivers.can_peer", *args, "--max-seconds", str(SESSION_S)],
         cwd=ROOT,
         env=env,
     )
 
 
-@pytest.fixture(params=TRANSPORTS)
-def peer(request):
+@pytest.fixture(scope="module", params=TRANSPORTS)
+def peer_session(request):
+    """One peer per transport for the whole module: a peer process starts in ~1 s on a normal
+    host but in about a minute on a software-emulated VM. Each test gets it reset (`peer`)."""
     kind = request.param
     if kind == "virtual":
         channel = f"contract-{uuid.uuid4().hex}"
         bus = open_bus(BusConfig(interface="virtual", channel=channel))
         peer_bus = open_bus(BusConfig(interface="virtual", channel=channel))
         stop = threading.Event()
-        th = threading.Thread(target=cp.Peer(peer_bus).run, args=(stop,), daemon=True)
+        th = threading.Thread(target=cp.Peer(peer_bus).run, args=(stop, SESSION_S), daemon=True)
         th.start()
         handle = PeerHandle(bus, stop=stop, thread=th)
     elif kind == "udp_multicast":
@@ -159,6 +165,17 @@ def peer(request):
         handle.close()
         if kind == "virtual":
             peer_bus.shutdown()
+
+
+@pytest.fixture
+def peer(peer_session):
+    """The module's peer, as a fresh one: normal mode for nodes 1-3, nothing queued. Its
+    frame counters run on (tests compare them before and after). The bring-up test, last in
+    this file, leaves canopen LocalNodes hosted in it."""
+    peer_session.configure()
+    while peer_session.bus.recv(0.05) is not None:
+        pass
+    return peer_session
 
 
 def _master(bus, **kw):
@@ -202,13 +219,14 @@ def test_own_frames_are_never_received(peer):
     while (left := end - time.monotonic()) > 0:
         msg = peer.bus.recv(left)
         assert msg is None or msg.arbitration_id != 0x6E0, "the master received its own frame"
-    # The peer did not get its own TPDOs back either (own frames it received: 0).
+    # The peer did not get its own TPDOs back either (own frames it ever received: 0).
+    _, syncs_before = peer.stats()
     master = _master(peer.bus)
     for _ in range(10):
         master.send_sync()
         master.collect(time.monotonic_ns() + 100_000_000)
     own, syncs = peer.stats()
-    assert own == 0 and syncs == 10
+    assert own == 0 and syncs - syncs_before == 10
 
 
 def test_recv_timeout_is_honoured(peer):

@@ -1,0 +1,244 @@
+#!/usr/bin/env bash
+# SocketCAN for real: boot a virtme-ng guest (a Debian kernel with the vcan module, software
+# emulated: a nested KVM guest hangs at boot here, so always --disable-kvm) that sees this
+# checkout, and run in it, on vcan0:
+#   1. the whole vcan suite (`pytest -m vcan` on every test file that uses the marker): every
+#      test must run, none may be skipped (its skip condition is "no vcan0", and vcan0 exists);
+#   2. lockstep runs of `hil run --config configs/vcan.toml --lockstep`, the emulator as its own
+#      process (sim-target);
+#   3. realtime runs of one trajectory cycle at 5, 2 ms (10, 20 ms if 5 ms is not held):
+#      the shortest period the guest held (the run ended normally, exit 0: its missed deadlines
+#      never reached the loop's own limit, safety.overrun_limit_cycles consecutive).
+# Prints ONE summary line and exits 0 when all passed, 1 when something failed in the guest,
+# 77 when no guest can be booted (no qemu, no kernel, no vng, not root): the line says why.
+#
+#   scripts/vcan-vm.sh                 # from anywhere; logs in $VCAN_VM_LOGDIR (/tmp/vcan-vm)
+#   VCAN_VM_TIMEOUT_S=1100 scripts/vcan-vm.sh
+#
+# Needs: qemu-system-x86, linux-image-amd64 (a /boot/vmlinuz-*), busybox-static (virtme-ng's
+# initramfs) and virtme-ng in the repo's .venv (`.venv/bin/pip install virtme-ng`).
+set -uo pipefail
+
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+LOGDIR="${VCAN_VM_LOGDIR:-/tmp/vcan-vm}"
+DOWN_MS="${VCAN_VM_DOWN_MS:-5 2}"  # realtime periods tried, shortest held reported
+UP_MS="${VCAN_VM_UP_MS:-10 20}"  # tried if the first of DOWN_MS is not held
+SKIP_EXIT=77
+
+# ------------------------------------------------------------------------------ guest side
+guest() {
+    # Runs inside the guest, as root, with the host's files read-only except $REPO and /tmp.
+    local res="$LOGDIR/results"
+    : >"$res"
+    put() { echo "$1=$2" >>"$res"; }
+    put guest_start "$(date +%s.%N)"
+    export PATH="$REPO/.venv/bin:$PATH" PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
+    # numba's on-disk cache must be writable: the one the host filled for a generic x86-64
+    # CPU before the boot (compiling the kernels under emulation takes many minutes).
+    export NUMBA_CACHE_DIR="$LOGDIR/numba-cache" NUMBA_CPU_NAME=generic TMPDIR="$LOGDIR/tmp"
+    mkdir -p "$NUMBA_CACHE_DIR" "$TMPDIR"
+    cd "$REPO" || exit 1
+    if ! { modprobe vcan && scripts/setup-vcan.sh vcan0; } >"$LOGDIR/setup.log" 2>&1; then
+        put setup fail
+        return 1
+    fi
+    put setup ok
+    # How much slower this guest is than the host, measured the same way on both sides: the
+    # rig's timing scale for the runs below (tests measure their own round trips).
+    put guest_bench_s "$(bench)"
+    # The kernels come from the host's cache: loading them is seconds, compiling minutes.
+    put guest_warmup_s "$(python -c '
+import time
+t0 = time.perf_counter()
+from hil.control import controllers
+from hil.robot import model, plant
+model.warmup(); plant.warmup(); controllers.warmup()
+print(f"{time.perf_counter() - t0:.1f}")' 2>&1 | tail -n1)"
+
+    # 1. the vcan suite
+    local files t0 t1 rc
+    mapfile -t files < <(grep -rlE --include='test_*.py' 'mark\.vcan|"vcan"' tests | sort)
+    put vcan_files "${files[*]}"
+    t0=$(date +%s.%N)
+    python -m pytest -m vcan -p no:cacheprovider -q -rA --basetemp="$LOGDIR/pytest" \
+        --junitxml="$LOGDIR/vcan-junit.xml" "${files[@]}" >"$LOGDIR/vcan-suite.log" 2>&1
+    rc=$?
+    t1=$(date +%s.%N)
+    put vcan_rc "$rc"
+    put vcan_s "$(echo "$t1 - $t0" | bc)"
+    python - "$LOGDIR/vcan-junit.xml" >>"$res" <<'EOF'
+import sys, xml.etree.ElementTree as ET
+try:
+    root = ET.parse(sys.argv[1]).getroot()
+except (OSError, ET.ParseError):
+    print("vcan_counts=none"); raise SystemExit
+s = root if root.tag == "testsuite" else root.find("testsuite")
+n, f, e, sk = (int(s.get(k, 0)) for k in ("tests", "failures", "errors", "skipped"))
+print(f"vcan_counts={n - f - e - sk} {f} {e} {sk}")
+EOF
+
+    # 2. lockstep runs, sim-target as its own process
+    local cfg="$LOGDIR/vcan-guest.toml" ok=0 k
+    scaled_config "$cfg" ""
+    for k in 1 2; do
+        t0=$(date +%s.%N)
+        python -m hil.cli run --config "$cfg" --lockstep --cycles 1 --out "$LOGDIR/runs" --run-id "lockstep-$k" \
+            --json >"$LOGDIR/lockstep-$k.log" 2>&1
+        rc=$?
+        t1=$(date +%s.%N)
+        put "lockstep_${k}_rc" "$rc"
+        put "lockstep_${k}_s" "$(echo "$t1 - $t0" | bc)"
+        [ "$rc" -eq 0 ] && ok=$((ok + 1))
+    done
+    put lockstep_ok "$ok/2"
+    # Two lockstep runs of the same config are the same run: the same tracking figures.
+    put lockstep_same "$(tail -n1 "$LOGDIR/lockstep-1.log" | cut -d, -f2-) == $(tail -n1 "$LOGDIR/lockstep-2.log" | cut -d, -f2-)"
+
+    # 3. realtime: the shortest period held, searched from 5 ms down (2) or, if 5 ms is not
+    # held, up (10, 20): a few runs of one trajectory cycle each.
+    local p held=none
+    for p in $DOWN_MS; do
+        realtime_run "$cfg" "$p" || break
+        held="$p"
+    done
+    if [ "$held" = none ]; then
+        for p in $UP_MS; do
+            if realtime_run "$cfg" "$p"; then
+                held="$p"
+                break
+            fi
+        done
+    fi
+    put rt_held_ms "$held"
+    put guest_end "$(date +%s.%N)"
+}
+
+# One realtime run at $2 ms; true when held: the run ended normally (exit 0), so the loop's own
+# limit on consecutive missed deadlines (safety.overrun_limit_cycles) was never reached.
+realtime_run() {
+    local cfg="$1" p="$2" t0 t1 rc missed log="$LOGDIR/realtime-$2ms.log"
+    scaled_config "$cfg" "$p"
+    t0=$(date +%s.%N)
+    python -m hil.cli run --config "$cfg" --cycles 1 --out "$LOGDIR/runs" --run-id "rt-${p}ms" >"$log" 2>&1
+    rc=$?
+    t1=$(date +%s.%N)
+    missed=$(grep -oE 'missed deadlines [0-9]+' "$log" | grep -oE '[0-9]+$')
+    put "rt_${p}ms" "rc $rc, ${missed:-?} missed of $(grep -oE 'cycles [0-9]+' "$log" | head -n1 | grep -oE '[0-9]+') cycles, $(printf '%.0f' "$(echo "$t1 - $t0" | bc)") s"
+    [ "$rc" -eq 0 ]
+}
+
+# A pure-Python and an import workload, timed: the guest/host ratio is the timing scale.
+bench() {
+    python - <<'EOF'
+import time
+t0 = time.perf_counter()
+s = 0
+for i in range(300_000):
+    s += i * i % 7
+print(f"{time.perf_counter() - t0:.4f}")
+EOF
+}
+
+# configs/vcan.toml with the guest's timing scale in [rig], and for a realtime run ($2 ms)
+# its period in [loop] and [drives].
+scaled_config() {
+    local out="$1" period_ms="$2" scale
+    scale=$(python -c "print(max(1.0, round($(grep '^guest_bench_s=' "$LOGDIR/results" | cut -d= -f2) / $(cat "$LOGDIR/host_bench_s"), 1)))")
+    python - "$REPO/configs/vcan.toml" "$out" "$scale" "$period_ms" <<'EOF'
+import sys
+src, out, scale, period_ms = sys.argv[1:]
+add = {"rig": [f"timing_scale = {scale}"]}
+if period_ms:
+    p = float(period_ms) / 1000
+    add["loop"] = [f"period_s = {p}"]
+    add["drives"] = [f"period_s = {p}"]
+lines = []
+for line in open(src).read().splitlines():
+    lines.append(line)
+    name = line.strip()[1:-1] if line.strip().startswith("[") else None
+    if name in add:
+        lines += add.pop(name)
+for name, extra in add.items():
+    lines += ["", f"[{name}]", *extra]
+open(out, "w").write("\n".join(lines) + "\n")
+EOF
+}
+
+if [ "${1:-}" = "--guest" ]; then
+    guest
+    exit 0
+fi
+
+# ------------------------------------------------------------------------------ host side
+cannot() {
+    echo "vcan-vm: SKIPPED, no guest can be booted: $*"
+    exit "$SKIP_EXIT"
+}
+
+[ "$(id -u)" -eq 0 ] || cannot "not root (vng needs root here for the guest's vcan0)"
+command -v qemu-system-x86_64 >/dev/null || cannot "no qemu-system-x86_64 (apt-get install qemu-system-x86)"
+KERNEL="$(ls -1 /boot/vmlinuz-* 2>/dev/null | sort -V | tail -n1)"
+[ -n "$KERNEL" ] || cannot "no kernel under /boot (apt-get install linux-image-amd64)"
+VNG="$REPO/.venv/bin/vng"
+[ -x "$VNG" ] || cannot "no virtme-ng in $REPO/.venv (.venv/bin/pip install virtme-ng)"
+command -v busybox >/dev/null || cannot "no busybox for the initramfs (apt-get install busybox-static)"
+command -v bc >/dev/null || cannot "no bc"
+
+rm -rf "$LOGDIR/runs" "$LOGDIR/pytest" "$LOGDIR/tmp"
+mkdir -p "$LOGDIR"
+: >"$LOGDIR/results"
+PATH="$REPO/.venv/bin:$PATH" bench >"$LOGDIR/host_bench_s"
+# The guest's numba cache, compiled here for a generic x86-64 CPU (the emulated one is not
+# this host's): seconds here instead of many minutes under emulation.
+NUMBA_CACHE_DIR="$LOGDIR/numba-cache" NUMBA_CPU_NAME=generic "$REPO/.venv/bin/python" -c '
+from hil.control import controllers
+from hil.robot import model, plant
+model.warmup(); plant.warmup(); controllers.warmup()' >"$LOGDIR/numba-warmup.log" 2>&1 ||
+    cannot "the numba warm-up failed on the host: $(tail -n2 "$LOGDIR/numba-warmup.log")"
+
+T0=$(date +%s.%N)
+PATH="$REPO/.venv/bin:$PATH" timeout --kill-after=30 "${VCAN_VM_TIMEOUT_S:-1100}" \
+    "$VNG" --disable-kvm -r "$KERNEL" --memory 4G --cpus 2 --rwdir="$REPO" --rwdir=/tmp \
+    -- "VCAN_VM_LOGDIR=$LOGDIR $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
+VNG_RC=$?
+T1=$(date +%s.%N)
+
+get() { grep "^$1=" "$LOGDIR/results" | tail -n1 | cut -d= -f2-; }
+START="$(get guest_start)"
+if [ -z "$START" ]; then
+    if [ "$VNG_RC" -eq 124 ] || [ "$VNG_RC" -eq 137 ]; then
+        echo "vcan-vm: FAIL, the guest did not start within ${VCAN_VM_TIMEOUT_S:-1100} s (log: $LOGDIR/guest.log)"
+        exit 1
+    fi
+    cannot "vng exited with $VNG_RC before the guest ran anything: $(tail -n3 "$LOGDIR/guest.log" | tr '\n' ' ')"
+fi
+
+BOOT_S=$(printf '%.0f' "$(echo "$START - $T0" | bc)")
+TOTAL_S=$(printf '%.0f' "$(echo "$T1 - $T0" | bc)")
+read -r PASSED FAILED ERRORS SKIPPED <<<"$(get vcan_counts)"
+FAIL=()
+[ "$(get setup)" = ok ] || FAIL+=("vcan0 setup")
+[ "$(get vcan_rc)" = 0 ] || FAIL+=("vcan suite rc $(get vcan_rc)")
+[ "${PASSED:-0}" -gt 0 ] 2>/dev/null || FAIL+=("no vcan test ran")
+[ "${SKIPPED:-1}" = 0 ] || FAIL+=("${SKIPPED:-?} vcan tests skipped")
+[ "$(get lockstep_ok)" = 2/2 ] || FAIL+=("lockstep $(get lockstep_ok)")
+SAME="$(get lockstep_same)"
+[ -n "$SAME" ] && [ "${SAME% == *}" = "${SAME#* == }" ] || FAIL+=("lockstep runs differ")
+[ "$(get rt_held_ms)" != none ] && [ -n "$(get rt_held_ms)" ] || FAIL+=("no realtime period held")
+[ -n "$(get guest_end)" ] || FAIL+=("the guest did not finish (vng rc $VNG_RC)")
+
+SCALE=$(python3 -c "print(round($(get guest_bench_s)/$(cat "$LOGDIR/host_bench_s"), 1))" 2>/dev/null)
+VERDICT=PASS
+[ "${#FAIL[@]}" -eq 0 ] || VERDICT="FAIL ($(IFS=';'; echo "${FAIL[*]}"))"
+HELD="$(get rt_held_ms)"
+NEXT=""  # the period tried after the one held, not held (or the last one tried)
+for p in $DOWN_MS $UP_MS; do
+    if [ -n "$(get "rt_${p}ms")" ] && [ "$p" != "$HELD" ] && [ -z "$NEXT" ]; then
+        case "$(get "rt_${p}ms")" in "rc 0,"*) ;; *) NEXT="$p" ;; esac
+    fi
+done
+printf 'vcan-vm: %s | boot %ss (TCG, %sx slower than host) | vcan suite %s passed, %s failed, %s errors, %s skipped in %.0fs | lockstep %s (%.0fs, %.0fs) | realtime held %s ms [%s]%s | total %ss, logs %s\n' \
+    "$VERDICT" "$BOOT_S" "${SCALE:-?}" "${PASSED:-?}" "${FAILED:-?}" "${ERRORS:-?}" "${SKIPPED:-?}" \
+    "$(get vcan_s)" "$(get lockstep_ok)" "$(get lockstep_1_s)" "$(get lockstep_2_s)" "${HELD:-?}" \
+    "$(get "rt_${HELD}ms")" "${NEXT:+; ${NEXT} ms not held [$(get "rt_${NEXT}ms")]}" "$TOTAL_S" "$LOGDIR"
+[ "$VERDICT" = PASS ]
