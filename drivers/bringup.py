@@ -159,7 +159,7 @@ class DrivesConfig:
     )
     master_heartbeat_ms: int = field(
         default=100,
-        metadata={"range": (0, MAX_HEARTBEAT_MS), "help": "master heartbeat period [ms]; 0: none"},
+        metadata={"range": (1, MAX_HEARTBEAT_MS), "help": "master heartbeat period [ms]"},
     )
     master_consumer_ms: int | None = field(
         default=None,
@@ -240,8 +240,9 @@ class DrivesConfig:
         return ExpectedIdentity(self.vendor_id, self.product_code, self.revision)
 
     def master_heartbeat(self) -> tuple[int, float] | None:
-        """(master node id, heartbeat period ms), or None when the master produces none."""
-        if self.master_node_id is None or self.master_heartbeat_ms <= 0:
+        """(master node id, heartbeat period ms), or None when the master produces none
+        (master_node_id None: only from code, a TOML file cannot unset it)."""
+        if self.master_node_id is None:
             return None
         return self.master_node_id, float(self.master_heartbeat_ms)
 

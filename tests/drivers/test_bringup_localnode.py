@@ -542,7 +542,7 @@ def test_consumer_time_from_the_config_and_the_defaults(rig):
     # no master heartbeat: the drives must not wait for one
     _bring_up(rig, PerDriveLayout(node_ids=NODES), master_heartbeat=None)
     assert {s.u32(0x1016, 1) for s in rig.slaves.values()} == {0}
-    assert DrivesConfig(master_heartbeat_ms=0).master_heartbeat() is None
+    assert DrivesConfig(master_node_id=None).master_heartbeat() is None
 
 
 def test_a_drive_refusing_the_abort_connection_option_is_named(rig):
