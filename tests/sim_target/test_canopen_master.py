@@ -366,14 +366,16 @@ def test_after_a_plant_failure_fault_reset_gives_the_live_plant_back(rig: Rig) -
 
 
 def test_the_drives_notice_a_master_whose_heartbeat_stops() -> None:
-    """canopen as the master: it writes 0x1016 (its node id, 50 ms) and 0x6007 (fault /
+    """canopen as the master: it writes 0x1016 (its node id, 100 ms) and 0x6007 (fault /
     disable voltage / quick stop on nodes 1 / 2 / 3) over SDO, produces its heartbeat with
-    `Network.send_periodic` and stops it. Each drive sends EMCY 0x8130 50 ms after the last
+    `Network.send_periodic` and stops it. Each drive sends EMCY 0x8130 100 ms after the last
     heartbeat on the bus (a third bus records every frame) and reacts as its 0x6007 says.
-    Realtime, as on a real rig (in lockstep the consumer time has a wall-clock floor)."""
-    rig = Rig(EmulatorOptions(timing="realtime", period_s=0.005))
+    Realtime, as on a real rig (in lockstep the consumer time has a wall-clock floor); the
+    SYNC-loss timeout is long (0.5 s) so that a test thread starved by a loaded machine
+    cannot fault the drives before their heartbeat consumers do."""
+    rig = Rig(EmulatorOptions(timing="realtime", period_s=0.005, drive=DriveOptions(sync_timeout_cycles=100)))
     sniffer = can.Bus(interface="virtual", channel=rig.channel)
-    master_id, consumer_ms = 100, 50
+    master_id, consumer_ms = 100, 100
     hb_cob = obj.HEARTBEAT_BASE + master_id
     reactions = {
         1: (obj.ABORT_CONNECTION_FAULT, "FAULT"),
