@@ -26,10 +26,10 @@ What an integrator trips over, each handled below where it happens:
    overwrites the values you have just set. Filter the bus to the COB-IDs the master consumes.
 3. canopen treats a synchronous RPDO (transmission type 0-240) as periodic: the
    `BaseNode402.controlword` setter only updates the map and never sends it. Without
-   `rpdo.start(period)` (or `rpdo.transmit()` by hand each cycle) the controlword never
-   reaches the drive and the state walk times out.
+   `rpdo.start(period)` or `rpdo.transmit()` by hand each cycle (here: `Cycler`, one thread
+   for RPDOs and SYNC) the controlword never reaches the drive and the state walk times out.
 4. The drive applies a synchronous RPDO at the next SYNC and answers each SYNC with its
-   synchronous TPDO, so SYNC must run (`network.sync.start`) during the state walk as well.
+   synchronous TPDO, so SYNC must run during the state walk as well.
 5. `BaseNode402.op_mode = ...` logs and swallows its errors: read 0x6061 back yourself.
    Its confirmation needs 0x6061 in a TPDO (or SDO), which is why TPDO2 is remapped here.
 """
@@ -153,6 +153,44 @@ def map_pdos(node: canopen.BaseNode402) -> None:
         raise ExampleError(f"node {node.id}: RPDO1 is not target torque + controlword")
 
 
+class Cycler:
+    """RPDO1 of every node, then SYNC, every period, from one thread (trap 3 and 4).
+
+    canopen's own way is `node.rpdo[1].start(period)` and `network.sync.start(period)`, but
+    those are separate python-can threads: on a loaded machine they drift apart, ten SYNCs
+    pass without an RPDO and the drives fault (RPDO timeout, EMCY 0x8250). One thread sending
+    RPDOs then SYNC keeps the pair together.
+    """
+
+    def __init__(self, network: canopen.Network, nodes: list[canopen.BaseNode402], period_s: float) -> None:
+        self._network, self._nodes, self.period_s = network, nodes, period_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def cycle(self) -> None:
+        for node in self._nodes:
+            node.rpdo[1].transmit()  # a synchronous RPDO: canopen never sends it by itself
+        self._network.sync.transmit()
+
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="cycler", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self._thread = None
+
+    def _run(self) -> None:
+        t_next = time.monotonic()
+        while not self._stop.is_set():
+            self.cycle()
+            t_next = max(t_next + self.period_s, time.monotonic())  # no catch-up burst
+            self._stop.wait(t_next - time.monotonic())
+
+
 def walk(nodes: list[canopen.BaseNode402], target: str) -> None:
     for node in nodes:
         node.state = target  # blocking poll (<= 0.8 s); RPDO1 and SYNC must be running
@@ -160,7 +198,7 @@ def walk(nodes: list[canopen.BaseNode402], target: str) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, object]:
-    node_ids = [int(n) for n in args.nodes.split(",")]
+    node_ids = args.nodes
     period_s = args.period_ms / 1e3
     bus = can.Bus(interface="udp_multicast", channel=args.channel, port=args.port)
     before, after = raise_receive_buffer(bus, RECEIVE_BUFFER_BYTES)  # trap 1
@@ -171,22 +209,22 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     nodes = [canopen.BaseNode402(n, str(args.eds)) for n in node_ids]
     for node in nodes:
         network.add_node(node)
+    cycler = Cycler(network, nodes, period_s)
     try:
-        return _session(network, nodes, period_s, args.cycles, args.boot_timeout_s)
+        return _session(network, nodes, cycler, args.cycles, args.boot_timeout_s)
     finally:
-        network.sync.stop()
-        for node in nodes:
-            node.rpdo.stop()
+        cycler.stop()
         network.disconnect()  # stops the Notifier and shuts the bus down
 
 
 def _session(
     network: canopen.Network,
     nodes: list[canopen.BaseNode402],
-    period_s: float,
+    cycler: Cycler,
     cycles: int,
     boot_timeout_s: float,
 ) -> dict[str, object]:
+    period_s = cycler.period_s
     for node in nodes:
         # A drive that is still booting drops what it is sent: wait for its heartbeat (or
         # boot-up) first. sim-target's drives produce one from power-on (heartbeat_ms).
@@ -197,7 +235,13 @@ def _session(
                 f"no heartbeat from node {node.id} within {boot_timeout_s:g} s: is sim-target "
                 "running on this group and port?"
             ) from None
-        node.sdo.RESPONSE_TIMEOUT = 1.0  # canopen's 0.3 s is short on a loaded machine
+        # canopen's timeouts (SDO 0.3 s, state 0.4/0.8 s, TPDO 0.2 s) are short for a loaded
+        # machine; a TPDO2 seen twice counts as periodic, so its 50 ms event timer must beat them.
+        node.sdo.RESPONSE_TIMEOUT = 1.0
+        node.TIMEOUT_CHECK_TPDO = 1.0
+        node.TIMEOUT_SWITCH_OP_MODE = 2.0
+        node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
+        node.TIMEOUT_SWITCH_STATE_FINAL = 4.0
     network.nmt.state = "PRE-OPERATIONAL"  # broadcast (node id 0)
     for node in nodes:
         node.sdo["Producer heartbeat time"].raw = 100  # ms
@@ -214,9 +258,7 @@ def _session(
         node.rpdo[1]["Controlword"].raw = 0
 
     network.nmt.state = "OPERATIONAL"  # PDOs flow from here on
-    for node in nodes:
-        node.rpdo[1].start(period_s)  # trap 3: a synchronous RPDO is never sent otherwise
-    network.sync.start(period_s)  # trap 4
+    cycler.start()  # traps 3 and 4: RPDO1 and SYNC from here on, while the walk polls
     for node in nodes:
         node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
         mode = node.sdo["Modes of operation display"].raw  # trap 5: check it yourself
@@ -224,19 +266,21 @@ def _session(
             raise ExampleError(f"node {node.id}: mode of operation display is {mode}, not 10 (CST)")
     walk(nodes, "OPERATION ENABLED")
 
-    # Cyclic synchronous torque, SYNC by hand: each cycle reads the TPDO1 of the last SYNC,
-    # computes the torque, sends RPDO1 then SYNC (the drive applies it at that SYNC).
-    network.sync.stop()
-    for node in nodes:
-        node.rpdo[1].stop()
-    time.sleep(2 * period_s)  # the TPDO1s of the periodic SYNCs arrive before we count ours
+    # Cyclic synchronous torque, SYNC by hand: each cycle computes the torque from the TPDO1s
+    # of the last SYNC, sends RPDO1 then SYNC (the drive applies it at that SYNC and answers
+    # with TPDO1), and waits for those answers until its deadline.
+    cycler.stop()
+    time.sleep(2 * period_s)  # the TPDO1s of the cycler's SYNCs arrive before we count ours
     received = {node.id: 0 for node in nodes}
     lock = threading.Lock()
+    counting = threading.Event()
+    counting.set()
 
     def counter(node_id: int):
         def count(pdo_map: canopen.pdo.PdoMap) -> None:  # canopen's Notifier thread
             with lock:
-                received[node_id] += 1
+                if counting.is_set():
+                    received[node_id] += 1
 
         return count
 
@@ -246,6 +290,7 @@ def _session(
     max_dev_rad = dict.fromkeys(q0_rad, 0.0)
     e_int = dict.fromkeys(q0_rad, 0.0)  # rad s
     late = 0
+    stale = 0  # a drive's TPDO1 not there within 5 periods of its SYNC (late or lost)
     t_next = time.monotonic()
     for _ in range(cycles):
         for node in nodes:
@@ -256,18 +301,37 @@ def _session(
             e_int[node.id] += e_rad * period_s
             tau_nm = -KP_NM_PER_RAD * e_rad - KD_NM_S_PER_RAD * qd_rad_s - KI_NM_PER_RAD_S * e_int[node.id]
             node.rpdo[1]["Target torque"].raw = max(-2300, min(2300, round(tau_nm * PERMILLE_PER_NM)))
-            node.rpdo[1].transmit()
-        network.sync.transmit()
+        with lock:
+            expected = {k: v + 1 for k, v in received.items()}
+        cycler.cycle()  # RPDO1s, then SYNC
         t_next += period_s
+        # The answers to this SYNC: the next cycle computes from them. On a loaded machine
+        # they may take longer than a period; waiting (up to half the drives' 10-period SYNC
+        # loss time) slows the loop down rather than closing it on stale feedback.
+        answer_deadline = time.monotonic() + 5 * period_s
+        while time.monotonic() < answer_deadline:
+            with lock:
+                if all(received[k] >= v for k, v in expected.items()):
+                    break
+            time.sleep(0.0002)
+        with lock:
+            stale += sum(received[k] < v for k, v in expected.items())
         delay = t_next - time.monotonic()
         if delay > 0:
             time.sleep(delay)
         else:
             late += 1  # an overrun: the deadline moves on, no catch-up burst
             t_next = time.monotonic()
-    time.sleep(period_s)  # the last SYNC's TPDO1s
+    # Stragglers of the last SYNCs; well inside the drives' SYNC-loss time (10 periods).
+    deadline = time.monotonic() + 5 * period_s
+    while time.monotonic() < deadline and min(received.values()) < cycles:
+        time.sleep(0.001)
     with lock:
         got = dict(received)
+        counting.clear()  # count only the answers to the hand-sent SYNCs
+    # The drives are still in Operation enabled and watch for SYNC and RPDO1: back to the
+    # cycler at once (the last torque held), before anything slow such as SDO.
+    cycler.start()
     final = {
         n.id: {
             "pos_counts": n.tpdo[1]["Position actual value"].raw,
@@ -285,20 +349,28 @@ def _session(
             f"max deviation {max_dev_rad[n.id] * 1e3:.2f} mrad, TPDO1 {got[n.id]}/{cycles}"
         )
 
+    faulted = [n for n in nodes if final[n.id]["state"] != "OPERATION ENABLED"]
+    for n in nodes:
+        for e in n.emcy.log:  # canopen's EMCY consumer keeps every EMCY of the node
+            print(f"node {n.id}: EMCY 0x{e.code:04X} register 0x{e.register:02X} data {e.data.hex()}")
+    if faulted:
+        raise ExampleError(
+            "left Operation enabled during the cyclic phase: "
+            + ", ".join(f"node {n.id} ({final[n.id]['state']})" for n in faulted)
+            + f"; {late} of {cycles} cycles late"
+        )
+
     for node in nodes:  # back to Switch on disabled, then pre-operational
-        node.rpdo[1]["Target torque"].raw = 0
-        node.rpdo[1].start(period_s)
-    network.sync.start(period_s)
+        node.rpdo[1]["Target torque"].raw = 0  # the cycler sends it
     walk(nodes, "SWITCH ON DISABLED")
-    network.sync.stop()
-    for node in nodes:
-        node.rpdo[1].stop()
+    cycler.stop()
     network.nmt.state = "PRE-OPERATIONAL"
     return {
         "nodes": [n.id for n in nodes],
         "cycles": cycles,
         "period_ms": period_s * 1e3,
         "late_cycles": late,
+        "stale_tpdo1": stale,
         "tpdo1_received": got,
         "max_deviation_mrad": {k: round(v * 1e3, 3) for k, v in max_dev_rad.items()},
         "final_error_mrad": {
@@ -309,16 +381,30 @@ def _session(
     }
 
 
+def _node_ids(text: str) -> list[int]:
+    try:
+        ids = [int(n) for n in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of node ids") from None
+    if not ids or any(not 1 <= n <= 127 for n in ids) or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"{text!r}: node ids are distinct and 1-127")
+    return ids
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--port", type=int, required=True, help="UDP port of sim-target's [can] extra.port")
     p.add_argument("--channel", default=LOCAL_MULTICAST_GROUP, help="multicast group (interface-local)")
-    p.add_argument("--nodes", default="1,2,3", help="node ids, comma separated")
+    p.add_argument("--nodes", type=_node_ids, default=[1, 2, 3], help="node ids, comma separated")
     p.add_argument("--cycles", type=int, default=300, help="cyclic synchronous torque cycles")
-    p.add_argument("--period-ms", type=float, default=10.0, help="SYNC period")
+    p.add_argument("--period-ms", type=float, default=10.0, help="SYNC period (1-100 ms)")
     p.add_argument("--boot-timeout-s", type=float, default=10.0, help="wait this long for the drives")
     p.add_argument("--eds", type=Path, default=DEFAULT_EDS, help="the drives' EDS")
     args = p.parse_args(argv)
+    if args.cycles < 1:
+        p.error(f"--cycles {args.cycles}: at least 1")
+    if not 1.0 <= args.period_ms <= 100.0:
+        p.error(f"--period-ms {args.period_ms}: outside 1-100 ms")
     if not args.eds.is_file():
         p.error(f"--eds {args.eds}: no such file")
     try:

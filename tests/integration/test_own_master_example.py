@@ -5,6 +5,7 @@ bus and what sim-target counted, so the script cannot pass by printing."""
 from __future__ import annotations
 
 import ast
+import importlib.util
 import json
 import queue
 import signal
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 
 from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
@@ -43,13 +45,17 @@ extra = {{ port = {port} }}
 
 [emulator]
 node_ids = [{", ".join(map(str, NODES))}]
-timing = "realtime"
+# Lockstep: the plant advances one 0x1006 period per SYNC, so a stall of this process or
+# the script on a loaded machine (2 vCPUs shared by many tests) does not drop the arms under
+# gravity; SYNC loss is then a wall-clock timeout of lockstep_sync_timeout_s.
+timing = "lockstep"
 period_s = {PERIOD_MS / 1e3}
 
 [emulator.drive]
 heartbeat_ms = 100
 sync_timeout_cycles = 10
 rpdo_timeout_cycles = 10
+lockstep_sync_timeout_s = 1.0
 """
     )
     return path
@@ -189,3 +195,31 @@ def test_the_own_master_example_drives_sim_target(tmp_path: Path) -> None:
         assert emcy == []  # no fault: no SYNC loss, no RPDO timeout, no position limit
     assert counters.get("handler_errors", 0) == 0
     assert elapsed < 30.0
+
+
+def _example_module():
+    spec = importlib.util.spec_from_file_location("own_master", EXAMPLE)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_example_says_so_when_no_drive_answers(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    example = _example_module()  # in this process: no interpreter start per case
+    port = free_udp_port()  # nothing listens there
+    assert example.main(["--port", str(port), "--nodes", "1", "--boot-timeout-s", "0.3"]) == 1
+    err = capsys.readouterr().err
+    assert "no heartbeat from node 1 within 0.3 s" in err and "Traceback" not in err
+    for args, complaint in (
+        (["--eds", str(tmp_path / "none.eds")], "no such file"),
+        (["--nodes", "1,x"], "not a comma-separated list"),
+        (["--nodes", "0"], "1-127"),
+        (["--cycles", "0"], "at least 1"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            example.main(["--port", str(port), *args])
+        assert exc.value.code == 2
+        assert complaint in capsys.readouterr().err, args
