@@ -18,9 +18,10 @@ last, one JSON line with the figures.
 
 What an integrator trips over, each handled below where it happens:
 1. A python-can udp_multicast socket has the kernel's default receive buffer (~208 KiB here),
-   about 166 frames: a master that does not read for a few ms (the GIL, a slow SDO callback)
-   silently loses TPDOs. Raise SO_RCVBUF (1 MiB gave no drops); python-can has no option
-   for it, so `raise_receive_buffer` reaches its socket.
+   a couple of hundred frames (a receiver not reading kept 256 of 2000): a master that does
+   not read for a few ms (the GIL, a slow SDO callback) silently loses TPDOs. Raise SO_RCVBUF
+   (with 1 MiB all 2000 were kept); python-can has no option for it, so
+   `raise_receive_buffer` reaches its socket.
 2. A udp_multicast bus hears its own frames (multicast loopback; python-can refuses
    `receive_own_messages`). canopen then takes the echo of its own RPDO for a received one and
    overwrites the values you have just set. Filter the bus to the COB-IDs the master consumes.
