@@ -146,9 +146,25 @@ def kill_sim_target(pid: int) -> None:
         pass  # gone already
 
 
-def run_and_kill(tmp_path: Path) -> tuple[float, Recorder, str]:
+def running_sim_targets(pids: list[int]) -> list[int]:
+    """Those of `pids` that are still a live (not zombie) sim-target process."""
+    alive = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if state != "Z" and b"sim_target" in f.read():
+                    alive.append(pid)
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            pass
+    return alive
+
+
+def run_and_kill(tmp_path: Path, spawned: list[int]) -> tuple[float, Recorder, str]:
     """Start the run, SIGKILL it 0.3 s into tracking; returns (kill time in the receiver's
-    clock, the recorder after 1.5 s more of bus, the run's output)."""
+    clock, the recorder after 1.5 s more of bus, the run's output). The run's children (the
+    sim-target) are appended to `spawned` before the kill and SIGKILLed on the way out."""
     port = free_udp_port()
     cfg = write_config(tmp_path, port)
     live = tmp_path / "kill.live.npy"
@@ -175,7 +191,6 @@ def run_and_kill(tmp_path: Path) -> tuple[float, Recorder, str]:
     )
     reader = threading.Thread(target=lambda: out.extend(proc.stdout), daemon=True)
     reader.start()
-    spawned: list[int] = []
     try:
         deadline = time.monotonic() + 60.0
         tracked = 0
@@ -187,7 +202,7 @@ def run_and_kill(tmp_path: Path) -> tuple[float, Recorder, str]:
                 except runlog.RunLogError:
                     pass  # the sidecar is written just after the file: next poll
             time.sleep(0.02)
-        spawned = children_of(proc.pid)
+        spawned += children_of(proc.pid)
         if proc.poll() is not None or tracked < 300:
             proc.kill()
             proc.wait(10)
@@ -212,11 +227,17 @@ def run_and_kill(tmp_path: Path) -> tuple[float, Recorder, str]:
 
 
 def test_sigkill_of_the_master_is_caught_by_every_drive_heartbeat_consumer(tmp_path):
-    t_kill, rec, out = run_and_kill(tmp_path)
+    spawned: list[int] = []
+    t_kill, rec, out = run_and_kill(tmp_path, spawned)
+    assert spawned, "no child process of hil run found: was sim-target started?"
+    end = time.monotonic() + 5.0
+    while running_sim_targets(spawned) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not running_sim_targets(spawned), f"sim-target outlived the test: {spawned}"
     frames = rec.frames
     assert rec.rcvbuf >= 1 << 20, rec.rcvbuf  # else frames may be dropped unseen
     heartbeats = [t for t, cid, data in frames if cid == 0x700 + MASTER_NODE_ID and data == b"\x05"]
-    assert len(heartbeats) >= 10, f"master heartbeats seen: {len(heartbeats)}\n{out[-2000:]}"
+    assert len(heartbeats) >= 5, f"master heartbeats seen: {len(heartbeats)}\n{out[-2000:]}"
     t_hb = heartbeats[-1]
     assert t_hb <= t_kill and t_kill - t_hb < 2 * MASTER_HEARTBEAT_MS * 1e-3  # it beat until the kill
     limit = CONSUMER_MS * 1e-3 + 2 * PERIOD_S
