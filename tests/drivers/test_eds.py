@@ -163,3 +163,32 @@ def test_the_checker_does_catch_what_the_old_generator_wrote(tmp_path):
         path.write_text(body)
         out = subprocess.run([str(exe), str(path)], capture_output=True, text=True, timeout=20)
         assert out.returncode != 0 and complaint in out.stderr, (name, out.stderr[-300:])
+
+
+def test_the_emulated_drive_serves_the_new_entries_over_sdo():
+    # sim_target builds its dictionary from this EDS: a master reaches 0x1016:1-4, 0x6007 and
+    # 0x2000 by SDO (canopen's client, the emulator in its thread on a virtual bus).
+    import can
+
+    from sim_target.emulator import DeltaEmulator
+    from sim_target.options import EmulatorOptions
+
+    channel = f"test-eds-{id(object())}"
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    emu = DeltaEmulator(emu_bus, EmulatorOptions())
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    net.connect()
+    emu.start()
+    try:
+        node = net.add_node(1, str(EDS_PATH))
+        for sub in range(1, 5):
+            value = ((100 + sub) << 16) | 500  # producer 101..104, 500 ms
+            node.sdo[o.CONSUMER_HEARTBEAT_TIME][sub].raw = value
+            assert node.sdo[o.CONSUMER_HEARTBEAT_TIME][sub].raw == value
+        node.sdo[o.ABORT_CONNECTION_OPTION_CODE].raw = o.ABORT_CONNECTION_QUICK_STOP
+        assert node.sdo[o.ABORT_CONNECTION_OPTION_CODE].raw == o.ABORT_CONNECTION_QUICK_STOP
+        assert node.sdo[o.EDS_FILE_REVISION].raw == load_od(1)[o.EDS_FILE_REVISION].default
+    finally:
+        net.disconnect()
+        emu.stop()
+        emu_bus.shutdown()
