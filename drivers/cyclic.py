@@ -50,7 +50,9 @@ from drivers.supervision import EventKind, Supervisor, socketcan_coded
 from drivers.units import INT16_MAX, Scaling
 
 # Kinds of frame by 11-bit identifier (a table lookup per received frame).
-_K_UNKNOWN, _K_TPDO1, _K_TPDO2, _K_EMCY, _K_HEARTBEAT, _K_SDO, _K_SYNC, _K_NMT, _K_OWN_RPDO = range(9)
+_K_UNKNOWN, _K_TPDO1, _K_TPDO2, _K_EMCY, _K_HEARTBEAT, _K_SDO, _K_SYNC, _K_NMT, _K_OWN_RPDO, _K_OWN_HB = (
+    range(10)
+)
 _FOREIGN = 255  # slot of a node that is not one of our drives
 _SEND_ERRORS = (can.CanError, OSError, ValueError)  # python-can send failures across interfaces
 
@@ -459,6 +461,10 @@ class CyclicMaster:
         self._recv_error_cycle = -1
         self._hb_msg, self._hb_period_ns = _heartbeat_frame(self.layout, master_heartbeat)
         self._hb_last_ns = 0
+        if self._hb_msg is not None:
+            # Someone else beating as our node id would keep the drives' consumers content
+            # after this master died: reported (the bus never gives us our own frames back).
+            self._kind[self._hb_msg.arbitration_id] = _K_OWN_HB
 
     @property
     def socketcan_error_frames(self) -> bool:
@@ -804,6 +810,13 @@ class CyclicMaster:
                 sup.on_foreign_frame(aid, "NMT command from another master", now)
             elif kind == _K_OWN_RPDO:
                 sup.on_foreign_frame(aid, "another node sends on one of our RPDO COB-IDs", now)
+            elif kind == _K_OWN_HB:
+                sup.on_foreign_frame(
+                    aid,
+                    "another node sends heartbeats as the master's node id: the drives would "
+                    "take them for this master's, and miss its death",
+                    now,
+                )
 
     def _recv_failed(self, exc: BaseException, now: int) -> None:
         c = self.counters

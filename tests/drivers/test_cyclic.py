@@ -487,6 +487,19 @@ def test_master_heartbeat_runs_at_its_period_from_the_cycle_and_stops_on_close(b
     assert len(seen) == n_closed  # closed: no heartbeat from the cycle nor from poll
 
 
+def test_a_heartbeat_of_another_node_on_the_master_id_is_reported(buses):
+    master_bus, drive_bus = buses
+    m = CyclicMaster(
+        master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3, master_heartbeat=(0x70, 100.0)
+    )
+    send(drive_bus, 0x770, b"\x05")  # a tool or a second master as node 0x70
+    send(drive_bus, 0x771, b"\x05")  # node 0x71: just another node, not ours
+    m.send_sync()
+    events = [e for e in m.supervisor.drain() if e.kind is EventKind.FOREIGN_FRAME]
+    assert [e.code for e in events] == [0x770] and "miss its death" in events[0].text
+    assert m.counters.unexpected == 1 and m.counters.heartbeats == 1
+
+
 def test_no_master_heartbeat_unless_configured(buses):
     master_bus, drive_bus = buses
     m = CyclicMaster(master_bus, PerDriveLayout(node_ids=NODES), [Scaling()] * 3)
