@@ -2,10 +2,11 @@
 
 Each numbered step of 5.3.1 (RISE) and 5.3.2 (TVF-RISE) is a `Stage`: the gains it fixes,
 the gains it moves (with their search ranges), where it starts (the previous stage's best,
-enqueued as the first trial) and its stopping rule (a share of the trial budget, and no
+evaluated as the first trial) and its stopping rule (a share of the trial budget, and no
 improvement for `patience` trials). A stage's search is an Optuna study (TPE for one or two
-gains, CMA-ES started at the previous best for more), one study per stage in the same
-storage, so the whole procedure is resumable and can be shared by several processes.
+gains, CMA-ES for more; a gain that an earlier stage tuned is searched within a factor REFINE
+of its best, so CMA-ES's initial mean, the centre of the log range, is that best), one study
+per stage in the same storage, so the whole procedure is resumable and can be shared by several processes.
 
 Objective (the same in every stage, so stages compare; "weighed as steps 4 and 7 weigh them":
 tracking first, then a smoother input and no saturation):
@@ -466,8 +467,6 @@ class TuneOptions:
         if self.config is None and self.scenarios is None:
             scenarios_for(self.scenario)
 
-    def scenario_list(self) -> tuple[Scenario, ...]:
-        return self.scenarios if self.scenarios is not None else scenarios_for(self.scenario)
         if (
             isinstance(self.trials, bool)
             or not isinstance(self.trials, int)
@@ -483,6 +482,9 @@ class TuneOptions:
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise TuneError(f"patience = {self.patience!r}: an integer >= 1")
 
+    def scenario_list(self) -> tuple[Scenario, ...]:
+        return self.scenarios if self.scenarios is not None else scenarios_for(self.scenario)
+
 
 def storage_url(opts: TuneOptions, out_dir: Path) -> str:
     return opts.storage or f"sqlite:///{(out_dir / 'study.db').resolve()}"
@@ -491,7 +493,6 @@ def storage_url(opts: TuneOptions, out_dir: Path) -> str:
 def open_storage(url: str):
     """An Optuna storage from a URL: an RDB URL (sqlite, postgresql, ...), or a journal file
     as `journal:///path/file.log` (JournalStorage + JournalFileBackend)."""
-    import optuna
 
     if url.startswith("journal://"):
         from optuna.storages import JournalStorage
@@ -513,11 +514,26 @@ def open_storage(url: str):
             con.execute("PRAGMA synchronous=NORMAL")
             return con
 
-        return optuna.storages.RDBStorage(url, engine_kwargs={"creator": connect})
-    try:
-        return optuna.storages.RDBStorage(url)
-    except Exception as exc:
-        raise TuneError(f"cannot open the storage {url!r}: {exc}") from exc
+        return _rdb(url, {"creator": connect})
+    return _rdb(url, None)
+
+
+def _rdb(url: str, engine_kwargs: dict[str, Any] | None):
+    """RDBStorage, retried: processes opening a fresh database at once race to create its
+    tables (one gets 'already exists' / a unique violation); the next attempt finds them."""
+    import optuna
+    import sqlalchemy.exc
+
+    for attempt in range(6):
+        try:
+            return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as exc:
+            if attempt == 5 or not any(m in str(exc) for m in ("already exists", "duplicate key", "locked")):
+                raise TuneError(f"cannot open the storage {url!r}: {exc}") from exc
+            time.sleep(0.2 * (attempt + 1))
+        except Exception as exc:
+            raise TuneError(f"cannot open the storage {url!r}: {exc}") from exc
+    raise AssertionError("unreachable")
 
 
 def _study_name(opts: TuneOptions, stage: Stage) -> str:
@@ -593,20 +609,58 @@ def _ranges(stage: Stage, gains: dict[str, float], tuned: set[str]) -> dict[str,
     return out
 
 
-def _wait_attr(study, key: str, timeout_s: float = 30.0) -> None:
-    """Another worker creates a stage's ranges: wait until they are in the storage."""
+def _wait_attr(study, key: str, timeout_s: float = 30.0) -> bool:
+    """Another worker creates a stage's ranges: wait until they are in the storage (False
+    after `timeout_s`: its creator is gone)."""
     t_end = time.monotonic() + timeout_s
     while key not in study.user_attrs:
         if time.monotonic() > t_end:
-            raise TuneError(f"study {study.study_name}: no {key!r} after {timeout_s} s")
+            return False
         time.sleep(0.05)
+    return True
+
+
+def _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker) -> list[str]:
+    """Set a stage's ranges and fixed values, and evaluate its start point (the previous
+    stage's best, or the stage's own start values) as its first trial."""
+    import optuna
+
+    moves = _ranges(stage, gains, tuned)
+    x0 = {k: _clip(stage.start.get(k, gains[k]), lo, hi) for k, (lo, hi, _) in moves.items()}
+    fixed = {k: v for k, v in gains.items() if k not in stage.moves}
+    study.set_user_attr("moves", moves)
+    g = {**fixed, **x0}
+    t0 = time.perf_counter()
+    res = ev(opts.controller, g, sc)
+    r = {
+        **res,
+        "gains": g,
+        "worker": worker,
+        "pid": os.getpid(),
+        "wall_s": time.perf_counter() - t0,
+        "start": True,
+    }
+    dists = {k: optuna.distributions.FloatDistribution(lo, hi, log=log) for k, (lo, hi, log) in moves.items()}
+    failed = bool(res.get("failed"))
+    study.add_trial(
+        optuna.trial.create_trial(
+            params=x0,
+            distributions=dists,
+            value=None if failed else objective_value(res, chatter0),
+            state=optuna.trial.TrialState.FAIL if failed else optuna.trial.TrialState.COMPLETE,
+            user_attrs={"r": r},
+        )
+    )
+    study.set_user_attr("fixed", fixed)  # last: the others wait for it
+    mine = [t.number for t in study.get_trials(deepcopy=False) if t.user_attrs.get("r", {}).get("start")]
+    return [f"{stage.name}#{n}" for n in mine[-1:]]
 
 
 def _sampler(stage: Stage, seed: int):
     import optuna
 
     if len(stage.moves) >= 3:
-        # started from the enqueued previous best (CMA-ES's x0 is deprecated since Optuna 4.9)
+        # started from the previous best, evaluated first (CMA-ES's x0 is deprecated since Optuna 4.9)
         return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
     return optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(5, max(2, len(stage.moves) * 2)))
 
@@ -641,23 +695,28 @@ def run_worker(
     tuned: set[str] = set()  # gains moved by an earlier stage
     for stage in stages:
         gains.update(stage.sets)
-        study = optuna.create_study(
-            study_name=_study_name(opts, stage), storage=storage, direction="minimize", load_if_exists=True
-        )
+        name = _study_name(opts, stage)
+        if stage.derive or not stage.moves:
+            study = optuna.create_study(
+                study_name=name, storage=storage, direction="minimize", load_if_exists=True
+            )
+        else:
+            # The worker that creates a stage's study (creation is atomic in every storage: a
+            # unique name) sets its ranges and fixed values and evaluates its start point.
+            # No enqueued (WAITING) trial: two workers can pop the same one on SQLite.
+            try:
+                study = optuna.create_study(study_name=name, storage=storage, direction="minimize")
+                claimed = True
+            except optuna.exceptions.DuplicatedStudyError:
+                study = optuna.load_study(study_name=name, storage=storage)
+                claimed = not _wait_attr(study, "fixed")  # its creator died before: take over
         if stage.derive == "deltas":
             gains.update(_derive_deltas(study, gains, opts, stage, ev, sc, chatter0))
             continue
         if not stage.moves:
             continue
-        if not study.user_attrs.get("enqueued"):
-            moves = _ranges(stage, gains, tuned)
-            x0 = {k: _clip(stage.start.get(k, gains[k]), lo, hi) for k, (lo, hi, _) in moves.items()}
-            study.set_user_attr("moves", moves)
-            study.set_user_attr("fixed", {k: v for k, v in gains.items() if k not in stage.moves})
-            study.enqueue_trial(x0, skip_if_exists=True)
-            study.set_user_attr("enqueued", True)
-        else:
-            _wait_attr(study, "fixed")
+        if claimed:
+            mine += _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker)
         moves = {k: tuple(v) for k, v in study.user_attrs["moves"].items()}
         fixed = dict(study.user_attrs["fixed"])
         study.sampler = _sampler(stage, opts.sampler_seed + 1000 * worker + len(study.trials))

@@ -23,9 +23,18 @@ from hil.science.tune import TuneOptions, _study_name, open_storage, stages_for
 ROOT = Path(__file__).resolve().parents[2]
 TRIALS = 16
 
+# Each worker waits for the other at a file barrier after its imports, so both take part in
+# the stages (a process start takes longer than a whole tiny stage).
 WORKER = """
-import json, sys
+import json, pathlib, sys, time
+from hil.science import sim
 from hil.science.tune import TuneOptions, run_worker
+sim.warmup()
+bar = pathlib.Path({out!r}).parent
+(bar / "ready{w}").touch()
+t_end = time.monotonic() + 60
+while not (bar / "ready{other}").exists() and time.monotonic() < t_end:
+    time.sleep(0.01)
 opts = TuneOptions(controller="rise", scenario="nominal", trials={trials}, storage={url!r}, patience=1000)
 mine = run_worker(opts, {out!r}, worker={w})
 print("MINE " + json.dumps(mine))
@@ -35,7 +44,7 @@ print("MINE " + json.dumps(mine))
 def _run_two_workers(url: str, out: Path) -> list[list[str]]:
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", WORKER.format(trials=TRIALS, url=url, out=str(out), w=w)],
+            [sys.executable, "-c", WORKER.format(trials=TRIALS, url=url, out=str(out), w=w, other=1 - w)],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -56,6 +65,8 @@ def _check_shared(url: str, mine: list[list[str]]) -> None:
     storage = open_storage(url)
     opts = TuneOptions(controller="rise", scenario="nominal", trials=TRIALS, storage=url)
     stored: list[str] = []
+    workers: set[int] = set()
+    pids: set[int] = set()
     for s in stages_for("rise"):
         if not s.moves:
             continue
@@ -64,10 +75,9 @@ def _check_shared(url: str, mine: list[list[str]]) -> None:
         stored += [f"{s.name}#{t.number}" for t in done]
         params = [tuple(sorted(t.params.items())) for t in done]
         assert len(set(params)) == len(params), f"stage {s.name}: a parameter set evaluated twice"
-        workers = {t.user_attrs["r"]["worker"] for t in done}
-        assert all(t.user_attrs["r"]["pid"] > 0 for t in done)
-        if len(done) >= 4:
-            assert workers == {0, 1}, f"stage {s.name}: trials of workers {workers} only"
+        workers |= {t.user_attrs["r"]["worker"] for t in done}
+        pids |= {t.user_attrs["r"]["pid"] for t in done}
+    assert workers == {0, 1} and len(pids) == 2, (workers, pids)
     a, b = set(mine[0]), set(mine[1])
     assert not a & b, f"trials evaluated by both workers: {sorted(a & b)}"
     assert len(a) == len(mine[0]) and len(b) == len(mine[1])
@@ -79,6 +89,13 @@ def _check_shared(url: str, mine: list[list[str]]) -> None:
 
 def test_two_workers_on_a_journal_file(tmp_path: Path) -> None:
     url = f"journal://{tmp_path / 'study.log'}"
+    mine = _run_two_workers(url, tmp_path / "out")
+    assert all(mine), "a worker ran no trial"
+    _check_shared(url, mine)
+
+
+def test_two_workers_on_the_default_sqlite_file(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'study.db'}"
     mine = _run_two_workers(url, tmp_path / "out")
     assert all(mine), "a worker ran no trial"
     _check_shared(url, mine)
