@@ -55,6 +55,8 @@ __all__ = [
 
 W_CHATTER = 0.1
 W_SAT = 10.0
+REST_QD_RAD_S = 0.05  # a rig trial ends "at rest" below this joint speed
+SETTLE_S = 2.0  # else wait this long before the next trial
 REFINE = 3.0  # a gain tuned again moves within [best / REFINE, best * REFINE]
 OBJECTIVE_FORMULA = (
     f"J = RMSE_x_mm * (1 + {W_CHATTER} * C / C0 + {W_SAT} * s); C = sum_joints sum_k |tau_k - tau_k-1| / T "
@@ -437,8 +439,15 @@ def rig_evaluator(config_path: str, out_dir: Path, time_guard_s: float, margin_m
         if out.result.end_reason != "completed":
             return {"failed": True, "reason": f"supervisor: {out.result.end_reason}"}
         rows, _meta = runlog.read_run(out.record_path)
+        # at rest before the next trial: run_rig ends with the torque ramped to zero and the
+        # drives disabled; if the arms still move in the last cycle, let them settle
+        end_qd = float(np.abs(rows["qd"][-1]).max()) if rows.shape[0] else 0.0
+        if end_qd > REST_QD_RAD_S:
+            time.sleep(SETTLE_S)
         track = rows[rows["run_state"] == RUN_STATE_TRACK]
-        return indices(track, cfg.robot.torque_limit_nm, cfg.loop.period_s)
+        res = indices(track, cfg.robot.torque_limit_nm, cfg.loop.period_s)
+        res["end_qd_max_rad_s"] = end_qd
+        return res
 
     return ev, {
         "accel_g": cfg.trajectory.accel_g,
@@ -815,9 +824,12 @@ def tune(
     out.mkdir(parents=True, exist_ok=True)
     if not isinstance(workers, int) or not 1 <= workers <= 64:
         raise TuneError(f"workers = {workers!r}: an integer in [1, 64]")
+    if opts.config is not None and workers > 1:
+        raise TuneError("a rig is one robot: --config runs its trials one at a time (--workers 1)")
     sim.warmup()
     url = storage_url(opts, out)
     open_storage(url)  # fail early on a bad URL
+    ev = _proc_evaluator(opts, str(out))  # and on a bad rig config
     bar = None
     if progress:
         from tqdm import tqdm
@@ -834,7 +846,6 @@ def tune(
                 bar.set_postfix_str(f"best RMSE_x {best[0]:.4f} mm")
                 bar.update(1)
 
-        ev = _proc_evaluator(opts, str(out))
         run_worker(opts, out, worker=0, evaluator=ev, on_trial=tick)
     else:
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")

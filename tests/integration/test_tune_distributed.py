@@ -216,7 +216,7 @@ def test_time_guard_fails_a_trial(tmp_path: Path, vchannel: str) -> None:
 
 
 def test_tune_on_the_lockstep_rig(tmp_path: Path, vchannel: str) -> None:
-    from hil.science.tune import TuneOptions, tune
+    from hil.science.tune import TuneError, TuneOptions, tune
 
     cfg = _rig_config(tmp_path, vchannel)
     doc = tune(
@@ -226,3 +226,5 @@ def test_tune_on_the_lockstep_rig(tmp_path: Path, vchannel: str) -> None:
     assert doc["baseline"]["rmse_x_mm"] > 0
     runs = list((tmp_path / "out" / "runs").glob("*.parquet"))
     assert len(runs) == 4  # the baseline and the three trials, one rig run each
+    with pytest.raises(TuneError, match="one robot"):
+        tune(TuneOptions("rise", trials=3, config=str(cfg)), tmp_path / "o2", workers=2, progress=False)
