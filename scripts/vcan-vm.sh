@@ -46,15 +46,6 @@ guest() {
     # How much slower this guest is than the host, measured the same way on both sides: the
     # rig's timing scale for the runs below (tests measure their own round trips).
     put guest_bench_s "$(bench)"
-    # The kernels come from the host's cache: loading them is seconds, compiling minutes.
-    put guest_warmup_s "$(python -c '
-import time
-t0 = time.perf_counter()
-from hil.control import controllers
-from hil.robot import model, plant
-model.warmup(); plant.warmup(); controllers.warmup()
-print(f"{time.perf_counter() - t0:.1f}")' 2>&1 | tail -n1)"
-
     # 1. the vcan suite
     local files t0 t1 rc
     mapfile -t files < <(grep -rlE --include='test_*.py' 'mark\.vcan|"vcan"' tests | sort)

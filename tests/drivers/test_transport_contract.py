@@ -262,10 +262,16 @@ def short_switch_interval():
 
 
 def _post_deadline_cost_us(peer, cycles: int = 9) -> float:
-    """Median overshoot of a collect called when its deadline has already passed, on this
-    bus and machine: what a collect costs after its deadline when nothing blocks (the
-    bounded drain of what is queued, the end of the cycle). ~20-50 us on a normal host;
-    tens of times that on a software-emulated VM."""
+    """What this bus and machine make a collect overshoot its deadline by when nothing in our
+    code blocks past it, measured: the median lateness of a blocking recv's wake-up (the
+    scheduler; the master's blocking wait ends 200 us before the deadline) plus the median
+    cost of a collect called after its deadline (the bounded drain of what is queued, the
+    end of the cycle). ~100 us on a normal host; tens of times that on an emulated VM."""
+    wake_us = []
+    for _ in range(cycles):
+        t0 = time.monotonic_ns()
+        assert peer.bus.recv(0.005) is None  # the peer is quiet: nothing arrives
+        wake_us.append((time.monotonic_ns() - t0) / 1e3 - 5000)
     cal = _master(peer.bus)
     over_us = []
     for _ in range(cycles):
@@ -276,7 +282,7 @@ def _post_deadline_cost_us(peer, cycles: int = 9) -> float:
         cal.collect(time.monotonic_ns() + round(max(0.040, 40 * peer.rtt_s) * 1e9))  # the rest
     while peer.bus.recv(0.05) is not None:
         pass
-    return statistics.median(over_us)
+    return max(0.0, statistics.median(wake_us)) + statistics.median(over_us)
 
 
 def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval, monkeypatch):
@@ -330,8 +336,8 @@ def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval, mon
     # The wall clock only as a sanity bound: a recv that outlived the deadline would overshoot
     # by up to its whole 40 ms (or more); what remains here is one poll, the end of the cycle
     # and the scheduler (this VM, idle: median ~5-25 us; under the load of other test runs: a
-    # few hundred us). On a slower machine the bound is three times what a collect measurably
-    # costs there after its deadline (calibrated above), still far below a blocked recv. The
+    # few hundred us). On a slower machine the bound is three times the overshoot measured
+    # there without our code (calibrated above), still far below a blocked recv. The
     # figure itself is measured and reported by benchmarks/bench_cyclic.py.
     bound_us = max(1000.0, 3 * post_deadline_us)
     assert bound_us < ahead_ns / 1e3 / 4, (bound_us, ahead_ns)
