@@ -159,6 +159,11 @@ def run_fair(
     t2 = {c: table2_gains(c) for c in CONTROLLERS}
     held = _evaluate_all(opts, gains)
     held_t2 = _evaluate_all(opts, t2)
+    # The ablation of the tuned TVF-RISE: its gains with eps1 = eps2 = 1, which is the RISE law
+    # (eq. 18-19 with both exponents 1 is eq. 9 with k_s = k_s0, alpha2 = alpha20): what the
+    # nonlinear gains add beyond a better-tuned linear RISE.
+    lin = {**gains["tvf_rise"], "eps1": 1.0, "eps2": 1.0}
+    held_lin = _evaluate_all(opts, {"rise": gains["rise"], "tvf_rise": lin})
     doc = {
         "budget_trials": opts.budget_trials,
         "train": [
@@ -177,6 +182,13 @@ def run_fair(
         "held_out": held,
         "improvement_pct": _summary(held),
         "table2": {"gains": t2, "held_out": held_t2, "improvement_pct": _summary(held_t2)},
+        "tvf_linear": {
+            "gains": lin,
+            "tuned_eps_are_one": bool(gains["tvf_rise"]["eps1"] == 1.0 and gains["tvf_rise"]["eps2"] == 1.0),
+            "meaning": "tuned TVF-RISE with eps1 = eps2 = 1 (= RISE with k_s = k_s0, alpha2 = alpha20)"
+            " vs tuned RISE",
+            "improvement_pct": _summary(held_lin),
+        },
         "seeds": opts.seeds,
         "seed_meaning": f"measurement noise {NOISE} and initial joint offset uniform in +-{OFFSET_RAD} rad",
         "plants": list(opts.plants),
@@ -256,6 +268,23 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
         f"- Table 2 gains, same cases: {_fmt(imp2['mean'], '+.1f')} % ± {_fmt(imp2['std'], '.1f')} %,"
         f" 95 % CI [{imp2['ci95'][0]:+.1f}, {imp2['ci95'][1]:+.1f}] %; TVF-RISE better in"
         f" {imp2['tvf_rise_wins']} of {imp2['cases']} cases",
+    ]
+    lin = doc.get("tvf_linear")
+    if lin is not None:
+        il = lin["improvement_pct"]
+        lines.append(
+            f"- ablation: the tuned TVF-RISE with eps1 = eps2 = 1 (the RISE law with k_s = k_s0, alpha2 ="
+            f" alpha20) vs the tuned RISE: {_fmt(il['mean'], '+.1f')} %, 95 % CI"
+            f" [{il['ci95'][0]:+.1f}, {il['ci95'][1]:+.1f}] %: the part of the improvement that is a better"
+            " linear tuning, not the nonlinear gains"
+        )
+        if lin["tuned_eps_are_one"]:
+            lines.append(
+                "- the tuning left eps1 = eps2 = 1: the tuned TVF-RISE *is* a RISE controller; the difference"
+                " to the tuned RISE comes from the search (the TVF-RISE procedure has more stages that"
+                " re-tune k_s0 and alpha20), not from the time-varying gains"
+            )
+    lines += [
         "",
         "## Gains",
         "",

@@ -969,7 +969,7 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
                     "reason": t.user_attrs.get("r", {}).get("reason"),
                 }
             )
-        if b is not None and (overall is None or b.value < overall.value):
+        if b is not None and (overall is None or b.value <= overall.value):  # a tie: the later stage
             overall = b
     best = None
     if overall is not None:

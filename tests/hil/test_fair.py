@@ -108,6 +108,12 @@ def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
     sc1 = fair._case_scenario(case, 1, 1)
     r1 = evaluate("rise", doc["tuned"]["rise"]["gains"], sc1)
     assert case["rise"]["rmse_x_mm"] == pytest.approx((r["rmse_x_mm"] + r1["rmse_x_mm"]) / 2)
+    lin = got["tvf_linear"]
+    assert lin["gains"]["eps1"] == 1.0 and lin["gains"]["eps2"] == 1.0
+    g = doc["tuned"]["tvf_rise"]["gains"]
+    assert lin["tuned_eps_are_one"] == (g["eps1"] == 1.0 and g["eps2"] == 1.0)
+    if lin["tuned_eps_are_one"]:  # then the ablation is the tuned comparison itself
+        assert lin["improvement_pct"]["mean"] == pytest.approx(got["improvement_pct"]["mean"])
     text = (tmp_path / "report.md").read_text()
     assert "95 % CI" in text and "Table 2" in text and "| alpha1 |" in text
     assert not list(tmp_path.glob("*.tmp*"))  # written atomically, no temp file left
