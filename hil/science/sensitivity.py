@@ -106,9 +106,12 @@ def plot_sensitivity(doc: dict[str, Any], path: str | Path) -> Path:
             ax.bar(xs, ys)
         else:
             ax.plot(xs, ys, "o-")
-        for x, y in zip(xs, a["improvement_pct"], strict=True):
+            span = (max(xs) - min(xs)) or 1.0
+            ax.set_xlim(min(xs) - 0.08 * span, max(xs) + 0.08 * span)  # failed points stay in view
+        for x, y, p in zip(xs, a["improvement_pct"], a["points"], strict=True):
             if y is None:
-                ax.annotate("failed", (x, 0), ha="center", fontsize=7, color="r")
+                who = " and ".join(c.replace("_", "-").upper() for c in ("rise", "tvf_rise") if p[c] is None)
+                ax.annotate(f"{who}\nfailed", (x, 0), ha="center", fontsize=7, color="r")
         ax.axhline(0, color="k", lw=0.6)
         ax.set_title(f"{name} [{a['unit']}]", fontsize=9)
         ax.set_ylabel("improvement %", fontsize=8)
