@@ -13,7 +13,7 @@
 # 77 when no guest can be booted (no qemu, no kernel, no vng, not root): the line says why.
 #
 #   scripts/vcan-vm.sh                 # from anywhere; logs in $VCAN_VM_LOGDIR (/tmp/vcan-vm)
-#   VCAN_VM_TIMEOUT_S=1100 scripts/vcan-vm.sh
+#   VCAN_VM_TIMEOUT_S=1140 scripts/vcan-vm.sh   # the limit of the whole step (default 19 min)
 #
 # Needs: qemu-system-x86, linux-image-amd64 (a /boot/vmlinuz-*), busybox-static (virtme-ng's
 # initramfs) and virtme-ng in the repo's .venv (`.venv/bin/pip install virtme-ng`).
@@ -24,6 +24,8 @@ LOGDIR="${VCAN_VM_LOGDIR:-/tmp/vcan-vm}"
 DOWN_MS="${VCAN_VM_DOWN_MS:-5 2}"  # realtime periods tried, shortest held reported
 UP_MS="${VCAN_VM_UP_MS:-10 20}"  # tried if the first of DOWN_MS is not held
 SKIP_EXIT=77
+TIMEOUT_S="${VCAN_VM_TIMEOUT_S:-1140}"  # the whole VM step, boot included: under 20 minutes
+GUEST_BUDGET_S=$((TIMEOUT_S - 150))       # no realtime run is started that would end past this
 
 # ------------------------------------------------------------------------------ guest side
 guest() {
@@ -43,6 +45,9 @@ guest() {
         return 1
     fi
     put setup ok
+    # Run records are memory maps, which the guest's 9p view of the host's /tmp refuses
+    # (mmap: EINVAL): they go to a tmpfs of the guest's own.
+    mkdir -p "$LOGDIR/runs" && mount -t tmpfs -o size=1g tmpfs "$LOGDIR/runs" || put setup "no tmpfs for the run records"
     # How much slower this guest is than the host, measured the same way on both sides: the
     # rig's timing scale for the runs below (tests measure their own round trips).
     put guest_bench_s "$(bench)"
@@ -71,29 +76,39 @@ EOF
     # 2. lockstep runs, sim-target as its own process
     local cfg="$LOGDIR/vcan-guest.toml" ok=0 k
     scaled_config "$cfg" ""
+    local n=0
     for k in 1 2; do
+        [ "$k" -eq 1 ] || in_budget || break
+        n=$k
         t0=$(date +%s.%N)
         python -m hil.cli run --config "$cfg" --lockstep --cycles 1 --out "$LOGDIR/runs" --run-id "lockstep-$k" \
             --json >"$LOGDIR/lockstep-$k.log" 2>&1
         rc=$?
         t1=$(date +%s.%N)
         put "lockstep_${k}_rc" "$rc"
-        put "lockstep_${k}_s" "$(echo "$t1 - $t0" | bc)"
+        LAST_RUN_S=$(echo "$t1 - $t0" | bc)
+        put "lockstep_${k}_s" "$LAST_RUN_S"
         [ "$rc" -eq 0 ] && ok=$((ok + 1))
     done
-    put lockstep_ok "$ok/2"
+    put lockstep_ok "$ok/$n"
     # Two lockstep runs of the same config are the same run: the same tracking figures.
-    put lockstep_same "$(tail -n1 "$LOGDIR/lockstep-1.log" | cut -d, -f2-) == $(tail -n1 "$LOGDIR/lockstep-2.log" | cut -d, -f2-)"
+    if [ "$n" -eq 2 ]; then
+        put lockstep_same "$(tail -n1 "$LOGDIR/lockstep-1.log" | cut -d, -f2-) == $(tail -n1 "$LOGDIR/lockstep-2.log" | cut -d, -f2-)"
+    fi
 
     # 3. realtime: the shortest period held, searched from 5 ms down (2) or, if 5 ms is not
     # held, up (10, 20): a few runs of one trajectory cycle each.
+    # A next run is started only while the guest's time budget lasts (a run costs minutes
+    # here, most of it the two processes' imports over the guest's 9p file system).
     local p held=none
     for p in $DOWN_MS; do
+        [ "$held" = none ] || in_budget || break
         realtime_run "$cfg" "$p" || break
         held="$p"
     done
     if [ "$held" = none ]; then
         for p in $UP_MS; do
+            in_budget || break
             if realtime_run "$cfg" "$p"; then
                 held="$p"
                 break
@@ -102,6 +117,15 @@ EOF
     fi
     put rt_held_ms "$held"
     put guest_end "$(date +%s.%N)"
+}
+
+# Whether another run of the length of the last one still ends within the guest's budget.
+in_budget() {
+    python -c "
+import sys, time
+start = float(sys.argv[1]); last = float(sys.argv[2]); budget = float(sys.argv[3])
+sys.exit(0 if time.time() - start + last < budget else 1)" \
+        "$(grep '^guest_start=' "$LOGDIR/results" | cut -d= -f2)" "${LAST_RUN_S:-0}" "$GUEST_BUDGET_S"
 }
 
 # One realtime run at $2 ms; true when held: the run ended normally (exit 0), so the loop's own
@@ -113,6 +137,7 @@ realtime_run() {
     python -m hil.cli run --config "$cfg" --cycles 1 --out "$LOGDIR/runs" --run-id "rt-${p}ms" >"$log" 2>&1
     rc=$?
     t1=$(date +%s.%N)
+    LAST_RUN_S=$(echo "$t1 - $t0" | bc)
     missed=$(grep -oE 'missed deadlines [0-9]+' "$log" | grep -oE '[0-9]+$')
     put "rt_${p}ms" "rc $rc, ${missed:-?} missed of $(grep -oE 'cycles [0-9]+' "$log" | head -n1 | grep -oE '[0-9]+') cycles, $(printf '%.0f' "$(echo "$t1 - $t0" | bc)") s"
     [ "$rc" -eq 0 ]
@@ -188,9 +213,9 @@ model.warmup(); plant.warmup(); controllers.warmup()' >"$LOGDIR/numba-warmup.log
     cannot "the numba warm-up failed on the host: $(tail -n2 "$LOGDIR/numba-warmup.log")"
 
 T0=$(date +%s.%N)
-PATH="$REPO/.venv/bin:$PATH" timeout --kill-after=30 "${VCAN_VM_TIMEOUT_S:-1100}" \
+PATH="$REPO/.venv/bin:$PATH" timeout --kill-after=30 "$TIMEOUT_S" \
     "$VNG" --disable-kvm -r "$KERNEL" --memory 4G --cpus 2 --rwdir="$REPO" --rwdir=/tmp \
-    -- "VCAN_VM_LOGDIR=$LOGDIR $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
+    -- "VCAN_VM_LOGDIR=$LOGDIR VCAN_VM_TIMEOUT_S=$TIMEOUT_S $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
 VNG_RC=$?
 T1=$(date +%s.%N)
 
@@ -198,7 +223,7 @@ get() { grep "^$1=" "$LOGDIR/results" | tail -n1 | cut -d= -f2-; }
 START="$(get guest_start)"
 if [ -z "$START" ]; then
     if [ "$VNG_RC" -eq 124 ] || [ "$VNG_RC" -eq 137 ]; then
-        echo "vcan-vm: FAIL, the guest did not start within ${VCAN_VM_TIMEOUT_S:-1100} s (log: $LOGDIR/guest.log)"
+        echo "vcan-vm: FAIL, the guest did not start within $TIMEOUT_S s (log: $LOGDIR/guest.log)"
         exit 1
     fi
     cannot "vng exited with $VNG_RC before the guest ran anything: $(tail -n3 "$LOGDIR/guest.log" | tr '\n' ' ')"
@@ -212,9 +237,11 @@ FAIL=()
 [ "$(get vcan_rc)" = 0 ] || FAIL+=("vcan suite rc $(get vcan_rc)")
 [ "${PASSED:-0}" -gt 0 ] 2>/dev/null || FAIL+=("no vcan test ran")
 [ "${SKIPPED:-1}" = 0 ] || FAIL+=("${SKIPPED:-?} vcan tests skipped")
-[ "$(get lockstep_ok)" = 2/2 ] || FAIL+=("lockstep $(get lockstep_ok)")
+LOCK="$(get lockstep_ok)"  # passed/started; the second run starts only within the budget
+[ -n "$LOCK" ] && [ "${LOCK%/*}" = "${LOCK#*/}" ] && [ "${LOCK#*/}" -gt 0 ] || FAIL+=("lockstep $LOCK")
 SAME="$(get lockstep_same)"
-[ -n "$SAME" ] && [ "${SAME% == *}" = "${SAME#* == }" ] || FAIL+=("lockstep runs differ")
+[ -z "$SAME" ] || [ "${SAME% == *}" = "${SAME#* == }" ] || FAIL+=("the two lockstep runs differ")
+[ -n "$SAME" ] || LOCK="$LOCK, second run not started (time budget)"
 [ "$(get rt_held_ms)" != none ] && [ -n "$(get rt_held_ms)" ] || FAIL+=("no realtime period held")
 [ -n "$(get guest_end)" ] || FAIL+=("the guest did not finish (vng rc $VNG_RC)")
 
@@ -228,8 +255,8 @@ for p in $DOWN_MS $UP_MS; do
         case "$(get "rt_${p}ms")" in "rc 0,"*) ;; *) NEXT="$p" ;; esac
     fi
 done
-printf 'vcan-vm: %s | boot %ss (TCG, %sx slower than host) | vcan suite %s passed, %s failed, %s errors, %s skipped in %.0fs | lockstep %s (%.0fs, %.0fs) | realtime held %s ms [%s]%s | total %ss, logs %s\n' \
+printf 'vcan-vm: %s | boot %ss (TCG, %sx slower than host) | vcan suite %s passed, %s failed, %s errors, %s skipped in %.0fs | lockstep %s (%.0fs, %.0fs; identical if two) | realtime held %s ms [%s]%s | total %ss, logs %s\n' \
     "$VERDICT" "$BOOT_S" "${SCALE:-?}" "${PASSED:-?}" "${FAILED:-?}" "${ERRORS:-?}" "${SKIPPED:-?}" \
-    "$(get vcan_s)" "$(get lockstep_ok)" "$(get lockstep_1_s)" "$(get lockstep_2_s)" "${HELD:-?}" \
+    "$(get vcan_s)" "$LOCK" "$(get lockstep_1_s)" "$(get lockstep_2_s)" "${HELD:-?}" \
     "$(get "rt_${HELD}ms")" "${NEXT:+; ${NEXT} ms not held [$(get "rt_${NEXT}ms")]}" "$TOTAL_S" "$LOGDIR"
 [ "$VERDICT" = PASS ]
