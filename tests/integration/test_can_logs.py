@@ -12,16 +12,15 @@ The master is `hil run --lockstep --can-log` (its own process) for the .blf that
 crash python-can's writer, and `run_rig` in this process for all formats at once (the same
 `LoggedBus`, fed to every writer); the emulator is `sim-target --can-log ... --can-log ...`
 as its own process. Independent readers: cantools.logreader (candump .log, PCAN .trc),
-can-utils' asc2log then cantools (.asc), the csv module (.csv). .blf has no reader here that
-is not python-can (noted, not faked); .mf4 is read back by asammdf itself (where it is
-installed; skipped, named, where not).
+can-utils' asc2log then cantools (.asc), the csv module (.csv), asammdf (.mf4), and for .blf,
+which no installable tool here reads, `blf_reader`: a reader written from Vector's object
+layout that shares no code with python-can's.
 """
 
 from __future__ import annotations
 
 import base64
 import csv
-import importlib.util
 import io
 import shutil
 import signal
@@ -40,11 +39,11 @@ from drivers.canlog import LoggedBus, log_channel_of, open_loggers
 from hil.ports import free_udp_port
 from hil.rig import rigconfig
 from hil.rig.runner import run_rig
+from tests.integration.blf_reader import read_blf
 
 REPO = Path(__file__).resolve().parents[2]
 NODES = (1, 2, 3)
-HAVE_ASAMMDF = importlib.util.find_spec("asammdf") is not None  # python-can's .mf4 writer needs it
-FORMATS = [".blf", ".asc", ".log", ".trc", ".csv"] + ([".mf4"] if HAVE_ASAMMDF else [])
+FORMATS = [".blf", ".asc", ".log", ".trc", ".csv", ".mf4"]  # .mf4: asammdf, a declared dependency
 
 # Frame = (timestamp_s, arbitration_id, data, channel)
 Frame = tuple[float, int, bytes, object]
@@ -196,7 +195,9 @@ def read_other_tool(path: Path) -> list[Frame] | None:
             (float(ts), int(cid), bytes(data[i][: int(length[i])]), int(bus[i]))
             for i, (ts, cid) in enumerate(zip(ids.timestamps, ids.samples, strict=True))
         ]
-    return None  # .blf
+    if suffix == ".blf":
+        return read_blf(path)  # written from Vector's object layout, no code of python-can
+    return None
 
 
 # ----------------------------------------------------------------------------- checks
@@ -244,17 +245,11 @@ def check(frames: list[Frame], what: str) -> dict[str, int]:
 @pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".trc", ".csv", ".mf4"])
 @pytest.mark.parametrize("side", ["master", "sim"])
 def test_log_reads_back_in_two_tools_one_channel_monotone_causal(logs, side, suffix):
-    if suffix == ".mf4" and not HAVE_ASAMMDF:
-        pytest.skip(
-            "asammdf is not installed: python-can's .mf4 writer needs it (pip install python-can[mf4])"
-        )
     path = logs[f"{side}{suffix}"]
     ours = read_python_can(path)
     figures = check(ours, f"{path.name} (python-can)")
     other = read_other_tool(path)
-    if other is None:
-        assert suffix == ".blf"  # the one format without a second reader on this machine
-        return
+    assert other is not None, f"{path.name}: no second reader for {suffix}"
     check(other, f"{path.name} (other tool)")
     assert [(f[1], f[2]) for f in other] == [(f[1], f[2]) for f in ours], f"{path.name}: readers disagree"
     # The same instants, to the format's resolution (1 us for candump, asc and trc).
