@@ -629,7 +629,7 @@ def _wait_attr(study, key: str, timeout_s: float = 30.0) -> bool:
     return True
 
 
-def _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker) -> list[str]:
+def _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker) -> tuple[list[str], dict]:
     """Set a stage's ranges and fixed values, and evaluate its start point (the previous
     stage's best, or the stage's own start values) as its first trial."""
     import optuna
@@ -651,18 +651,23 @@ def _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker) -> 
     }
     dists = {k: optuna.distributions.FloatDistribution(lo, hi, log=log) for k, (lo, hi, log) in moves.items()}
     failed = bool(res.get("failed"))
+    value = None if failed else objective_value(res, chatter0)
     study.add_trial(
         optuna.trial.create_trial(
             params=x0,
             distributions=dists,
-            value=None if failed else objective_value(res, chatter0),
+            value=value,
             state=optuna.trial.TrialState.FAIL if failed else optuna.trial.TrialState.COMPLETE,
             user_attrs={"r": r},
         )
     )
     study.set_user_attr("fixed", fixed)  # last: the others wait for it
     mine = [t.number for t in study.get_trials(deepcopy=False) if t.user_attrs.get("r", {}).get("start")]
-    return [f"{stage.name}#{n}" for n in mine[-1:]]
+    return [f"{stage.name}#{n}" for n in mine[-1:]], {
+        "number": mine[-1] if mine else None,
+        "value": value,
+        **res,
+    }
 
 
 def _sampler(stage: Stage, seed: int):
@@ -725,7 +730,10 @@ def run_worker(
         if not stage.moves:
             continue
         if claimed:
-            mine += _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker)
+            started, info = _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker)
+            mine += started
+            if on_trial:
+                on_trial({"stage": stage.name, **info})
         moves = {k: tuple(v) for k, v in study.user_attrs["moves"].items()}
         fixed = dict(study.user_attrs["fixed"])
         study.sampler = _sampler(stage, opts.sampler_seed + 1000 * worker + len(study.trials))
