@@ -6,7 +6,7 @@
 #      test must run, none may be skipped (its skip condition is "no vcan0", and vcan0 exists);
 #   2. lockstep runs of `hil run --config configs/vcan.toml --lockstep`, the emulator as its own
 #      process (sim-target);
-#   3. realtime runs of one trajectory cycle at 5, 2 ms (10, 20 ms if 5 ms is not held):
+#   3. realtime runs of one trajectory cycle at 10, 5, 2 ms (20, 50 ms if 10 ms is not held):
 #      the shortest period the guest held (the run ended normally, exit 0: its missed deadlines
 #      never reached the loop's own limit, safety.overrun_limit_cycles consecutive).
 # Prints ONE summary line and exits 0 when all passed, 1 when something failed in the guest,
@@ -21,8 +21,8 @@ set -uo pipefail
 
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 LOGDIR="${VCAN_VM_LOGDIR:-/tmp/vcan-vm}"
-DOWN_MS="${VCAN_VM_DOWN_MS:-5 2}"  # realtime periods tried, shortest held reported
-UP_MS="${VCAN_VM_UP_MS:-10 20}"  # tried if the first of DOWN_MS is not held
+DOWN_MS="${VCAN_VM_DOWN_MS:-10 5 2}"  # realtime periods tried, shortest held reported
+UP_MS="${VCAN_VM_UP_MS:-20 50}"  # tried if the first of DOWN_MS is not held
 SKIP_EXIT=77
 TIMEOUT_S="${VCAN_VM_TIMEOUT_S:-1140}"  # the whole VM step, boot included: under 20 minutes
 GUEST_BUDGET_S=$((TIMEOUT_S - 150))       # no realtime run is started that would end past this
@@ -96,8 +96,8 @@ EOF
         put lockstep_same "$(tail -n1 "$LOGDIR/lockstep-1.log" | cut -d, -f2-) == $(tail -n1 "$LOGDIR/lockstep-2.log" | cut -d, -f2-)"
     fi
 
-    # 3. realtime: the shortest period held, searched from 5 ms down (2) or, if 5 ms is not
-    # held, up (10, 20): a few runs of one trajectory cycle each.
+    # 3. realtime: the shortest period held, searched from 10 ms down (5, 2) or, if 10 ms is not
+    # held, up (20, 50): a few runs of one trajectory cycle each.
     # A next run is started only while the guest's time budget lasts (a run costs minutes
     # here, most of it the two processes' imports over the guest's 9p file system).
     local p held=none
