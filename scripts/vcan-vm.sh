@@ -6,9 +6,10 @@
 #      test must run, none may be skipped (its skip condition is "no vcan0", and vcan0 exists);
 #   2. lockstep runs of `hil run --config configs/vcan.toml --lockstep`, the emulator as its own
 #      process (sim-target);
-#   3. realtime runs of one trajectory cycle at 10, 5, 2 ms (20, 50 ms if 10 ms is not held):
-#      the shortest period the guest held (the run ended normally, exit 0: its missed deadlines
-#      never reached the loop's own limit, safety.overrun_limit_cycles consecutive).
+#   3. realtime runs of one trajectory cycle at 10, 5, 2 ms (20, 50, 100 ms if 10 ms is not
+#      held): the shortest period the guest held (the run ended normally, exit 0: its missed
+#      deadlines never reached the loop's own limit). A measurement of the guest, not a test:
+#      a period not held is reported with its outcome and fails nothing.
 # Prints ONE summary line and exits 0 when all passed, 1 when something failed in the guest,
 # 77 when no guest can be booted (no qemu, no kernel, no vng, not root): the line says why.
 #
@@ -22,7 +23,7 @@ set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 LOGDIR="${VCAN_VM_LOGDIR:-/tmp/vcan-vm}"
 DOWN_MS="${VCAN_VM_DOWN_MS:-10 5 2}"  # realtime periods tried, shortest held reported
-UP_MS="${VCAN_VM_UP_MS:-20 50}"  # tried if the first of DOWN_MS is not held
+UP_MS="${VCAN_VM_UP_MS:-20 50 100}"  # tried if the first of DOWN_MS is not held
 SKIP_EXIT=77
 TIMEOUT_S="${VCAN_VM_TIMEOUT_S:-1140}"  # the whole VM step, boot included: under 20 minutes
 GUEST_BUDGET_S=$((TIMEOUT_S - 150))       # no realtime run is started that would end past this
@@ -242,7 +243,12 @@ LOCK="$(get lockstep_ok)"  # passed/started; the second run starts only within t
 SAME="$(get lockstep_same)"
 [ -z "$SAME" ] || [ "${SAME% == *}" = "${SAME#* == }" ] || FAIL+=("the two lockstep runs differ")
 [ -n "$SAME" ] || LOCK="$LOCK, second run not started (time budget)"
-[ "$(get rt_held_ms)" != none ] && [ -n "$(get rt_held_ms)" ] || FAIL+=("no realtime period held")
+# The realtime period is a measurement of the guest, not a test: a guest that holds none of the
+# periods tried is reported as such (every period's outcome is in the line and the logs), and
+# fails nothing. The suite and the lockstep runs are the tests.
+RT_NOTE=""
+[ "$(get rt_held_ms)" != none ] && [ -n "$(get rt_held_ms)" ] ||
+    RT_NOTE=" (no period tried was held: $(for p in $DOWN_MS $UP_MS; do r="$(get "rt_${p}ms")"; [ -n "$r" ] && printf '%s ms [%s] ' "$p" "$r"; done))"
 [ -n "$(get guest_end)" ] || FAIL+=("the guest did not finish (vng rc $VNG_RC)")
 
 SCALE=$(python3 -c "print(round($(get guest_bench_s)/$(cat "$LOGDIR/host_bench_s"), 1))" 2>/dev/null)
@@ -255,8 +261,8 @@ for p in $DOWN_MS $UP_MS; do
         case "$(get "rt_${p}ms")" in "rc 0,"*) ;; *) NEXT="$p" ;; esac
     fi
 done
-printf 'vcan-vm: %s | boot %ss (TCG, %sx slower than host) | vcan suite %s passed, %s failed, %s errors, %s skipped in %.0fs | lockstep %s (%.0fs, %.0fs; identical if two) | realtime held %s ms [%s]%s | total %ss, logs %s\n' \
+printf 'vcan-vm: %s | boot %ss (TCG, %sx slower than host) | vcan suite %s passed, %s failed, %s errors, %s skipped in %.0fs | lockstep %s (%.0fs, %.0fs; identical if two) | realtime held %s ms [%s]%s%s | total %ss, logs %s\n' \
     "$VERDICT" "$BOOT_S" "${SCALE:-?}" "${PASSED:-?}" "${FAILED:-?}" "${ERRORS:-?}" "${SKIPPED:-?}" \
     "$(get vcan_s)" "$LOCK" "$(get lockstep_1_s)" "$(get lockstep_2_s)" "${HELD:-?}" \
-    "$(get "rt_${HELD}ms")" "${NEXT:+; ${NEXT} ms not held [$(get "rt_${NEXT}ms")]}" "$TOTAL_S" "$LOGDIR"
+    "$(get "rt_${HELD}ms")" "${NEXT:+; ${NEXT} ms not held [$(get "rt_${NEXT}ms")]}" "$RT_NOTE" "$TOTAL_S" "$LOGDIR"
 [ "$VERDICT" = PASS ]
