@@ -150,6 +150,14 @@ def _around(lo: float, hi: float) -> tuple[float, float, bool]:
 
 def stages_for(kind: str) -> list[Stage]:
     """The stages of section 5.3.1 (rise) or 5.3.2 (tvf_rise)."""
+    # 5.3.2 step 5, run again as step 6: the exponents within the paper's intervals, and the
+    # compromise with k_s0 and alpha20.
+    step5 = {
+        "eps1": (0.5, 1.0, False),
+        "eps2": (1.0, 1.5, False),
+        "ks0": _around(0.01, 20.0),
+        "alpha20": (0.5, 30.0, True),
+    }
     if kind == "rise":
         return [
             Stage("s1", "5.3.1 (1)", "set alpha2 = 0 and beta = 0", sets={"alpha2": 0.0, "beta": 0.0}),
@@ -213,12 +221,7 @@ def stages_for(kind: str) -> list[Stage]:
                 "s5",
                 "5.3.2 (5)",
                 "eps1 down in [0.5, 1], eps2 up in [1, 1.5], compromise with k_s0 and alpha20",
-                moves={
-                    "eps1": (0.5, 1.0, False),
-                    "eps2": (1.0, 1.5, False),
-                    "ks0": _around(0.01, 20.0),
-                    "alpha20": (0.5, 30.0, True),
-                },
+                moves=dict(step5),
                 share=0.2,
             ),
             Stage("s6a", "5.3.2 (6)->(4)", "repeat step 4 on the new best", derive="deltas"),
@@ -226,12 +229,7 @@ def stages_for(kind: str) -> list[Stage]:
                 "s6b",
                 "5.3.2 (6)->(5)",
                 "repeat step 5",
-                moves={
-                    "eps1": (0.5, 1.0, False),
-                    "eps2": (1.0, 1.5, False),
-                    "ks0": _around(0.01, 20.0),
-                    "alpha20": (0.5, 30.0, True),
-                },
+                moves=dict(step5),
                 share=0.2,
             ),
             Stage(
