@@ -39,6 +39,7 @@ from drivers.cia402 import State, decode_state
 from hil.data import runlog
 from hil.data.record import RUN_STATE_TRACK
 from hil.ports import free_udp_port
+from tests.integration.bus_recorder import BusRecorder
 
 REPO = Path(__file__).resolve().parents[2]
 NODES = (1, 2, 3)
@@ -104,21 +105,14 @@ class Recorder:
         sock = self.bus._multicast._socket  # python-can has no option for the buffer size
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         self.rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # Linux: 2 x the size set
-        self.frames: list[tuple[float, int, bytes]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._recorder = BusRecorder(self.bus)
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is not None:
-                self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+    @property
+    def frames(self) -> list[tuple[float, int, bytes]]:
+        return [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in self._recorder.messages]
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-        self.bus.shutdown()
+        self._recorder.close()
 
 
 def children_of(pid: int) -> list[int]:

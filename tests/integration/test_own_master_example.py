@@ -16,12 +16,12 @@ import threading
 import time
 from pathlib import Path
 
-import can
 import pytest
 
 from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
 from hil.ports import free_udp_port
+from tests.integration.bus_recorder import BusRecorder
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "own_master.py"
@@ -61,26 +61,9 @@ lockstep_sync_timeout_s = 1.0
     return path
 
 
-class Listener:
-    """Every frame on the group, in a thread, through a bus of ours (1 MiB receive buffer)."""
-
-    def __init__(self, port: int) -> None:
-        self.bus = open_bus(BusConfig(interface="udp_multicast", extra={"port": port}))
-        self.frames: list[can.Message] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is not None:
-                self.frames.append(msg)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.bus.shutdown()
+def bus_listener(port: int) -> BusRecorder:
+    """Every frame on the group, through a bus of ours (1 MiB receive buffer)."""
+    return BusRecorder(open_bus(BusConfig(interface="udp_multicast", extra={"port": port})))
 
 
 def _start_sim_target(config: Path) -> tuple[subprocess.Popen[str], queue.Queue[str]]:
@@ -130,7 +113,7 @@ def _stop_sim_target(proc: subprocess.Popen[str], lines: queue.Queue[str]) -> di
 def test_the_own_master_example_drives_sim_target(tmp_path: Path) -> None:
     port = free_udp_port()
     proc, lines = _start_sim_target(_config(tmp_path, port))
-    listener = Listener(port)
+    listener = bus_listener(port)
     try:
         t0 = time.monotonic()
         run = subprocess.run(
@@ -172,7 +155,7 @@ def test_the_own_master_example_drives_sim_target(tmp_path: Path) -> None:
     assert "receive buffer:" in run.stdout and "-> 1048576 bytes" in run.stdout
 
     # What the bus saw (our listener, not the script).
-    frames = listener.frames
+    frames = listener.messages
     syncs = [m for m in frames if m.arbitration_id == obj.SYNC_COB_ID]
     assert len(syncs) >= CYCLES  # the hand-sent cycles plus the periodic SYNC of the walks
     assert len(syncs) == counters["syncs"]  # sim-target counted the same SYNCs
