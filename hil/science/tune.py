@@ -521,7 +521,17 @@ def open_storage(url: str):
             con.execute("PRAGMA synchronous=NORMAL")
             return con
 
-        return _rdb(url, {"creator": connect})
+        # Creating the schema is several statements, not one transaction: two processes on a
+        # fresh file both insert alembic's version row and one fails. A lock file beside the
+        # database serialises the opening (any process on this host, not only our workers).
+        import fcntl
+
+        with open(f"{path}.open-lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                return _rdb(url, {"creator": connect})
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
     return _rdb(url, None)
 
 
@@ -535,7 +545,8 @@ def _rdb(url: str, engine_kwargs: dict[str, Any] | None):
         try:
             return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
         except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as exc:
-            if attempt == 5 or not any(m in str(exc) for m in ("already exists", "duplicate key", "locked")):
+            racing = ("already exists", "duplicate key", "UNIQUE constraint", "locked")
+            if attempt == 5 or not any(m in str(exc) for m in racing):
                 raise TuneError(f"cannot open the storage {url!r}: {exc}") from exc
             time.sleep(0.2 * (attempt + 1))
         except Exception as exc:

@@ -228,3 +228,37 @@ def test_tune_on_the_lockstep_rig(tmp_path: Path, vchannel: str) -> None:
     assert len(runs) == 4  # the baseline and the three trials, one rig run each
     with pytest.raises(TuneError, match="one robot"):
         tune(TuneOptions("rise", trials=3, config=str(cfg)), tmp_path / "o2", workers=2, progress=False)
+
+
+OPENER = """
+import pathlib, sys, time
+from hil.science.tune import open_storage
+bar = pathlib.Path({bar!r})
+t_go = float(sys.argv[1])
+late = time.time() > t_go
+while time.time() < t_go:
+    pass
+open_storage({url!r})
+print("LATE" if late else "OPENED")
+"""
+
+
+@pytest.mark.parametrize("round_", range(3))
+def test_processes_opening_a_fresh_sqlite_file_at_once_all_succeed(tmp_path: Path, round_: int) -> None:
+    # CI once failed here: two workers on a new study.db both inserted alembic's version row
+    # ('UNIQUE constraint failed: alembic_version.version_num'). Four openers released at the
+    # same instant (after their imports) on one fresh file.
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    code = OPENER.format(bar=str(tmp_path), url=url)
+    t_go = time.time() + 8.0  # after the imports of all four (about 2 s each on this machine)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, repr(t_go)], cwd=ROOT, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True,
+        )
+        for _ in range(4)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+        assert "OPENED" in out, "an opener was late at the start line: the test proves nothing"
