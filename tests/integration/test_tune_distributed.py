@@ -253,12 +253,15 @@ def test_processes_opening_a_fresh_sqlite_file_at_once_all_succeed(tmp_path: Pat
     t_go = time.time() + 8.0  # after the imports of all four (about 2 s each on this machine)
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", code, repr(t_go)], cwd=ROOT, stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE, text=True,
+            [sys.executable, "-c", code, repr(t_go)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         for _ in range(4)
     ]
     outs = [p.communicate(timeout=120) for p in procs]
-    for p, (out, err) in zip(procs, outs):
+    for p, (out, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err[-3000:]
         assert "OPENED" in out, "an opener was late at the start line: the test proves nothing"
