@@ -38,7 +38,12 @@ class RtOptions:
     """The `[realtime]` section of a run config."""
 
     priority: int = field(
-        default=80, metadata={"range": (1, 99), "help": "SCHED_FIFO priority of the loop thread"}
+        default=80,
+        metadata={
+            "range": (0, 99),
+            "help": "SCHED_FIFO priority of the loop thread (0: leave the scheduling alone, "
+            "e.g. on a shared machine or to compare with and without)",
+        },
     )
     cpu: int | None = field(
         default=None,

@@ -172,7 +172,7 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
             cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
         )
         try:
-            if cfg.loop.mode == "realtime":
+            if cfg.loop.mode == "realtime" and cfg.realtime.priority:
                 _realtime_child(proc.pid, max(1, cfg.realtime.priority - 10), log)
             _wait_ready(proc, timeout_s=SIM_TARGET_READY_S * cfg.rig.timing_scale)
             log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.interface}")
@@ -519,7 +519,8 @@ def _realtime(cfg: RigConfig, log: Callable[[str], None], warnings: list[str]) -
         yield
         return
     r = cfg.realtime
-    report = configure_realtime(r.priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s)
+    priority = r.priority or None  # 0: leave the scheduling alone
+    report = configure_realtime(priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s)
     warnings.extend(report.warnings)
     for w in report.warnings:
         log(f"realtime: {w}")

@@ -198,5 +198,27 @@ def test_rt_options_from_config_name_the_key_and_range():
     with pytest.raises(ConfigError) as ei:
         load_section(RtOptions, {"priority": 120, "lock_memroy": False}, "realtime")
     msg = str(ei.value)
-    assert "realtime.priority: 120 is out of range" in msg and "[1, 99]" in msg
+    assert "realtime.priority: 120 is out of range" in msg and "[0, 99]" in msg
     assert "realtime.lock_memroy: unknown key; did you mean 'lock_memory'?" in msg
+
+
+def test_priority_zero_leaves_the_scheduling_alone():
+    # [realtime] priority = 0: a realtime run on a shared machine (or a with/without
+    # comparison) keeps the policy it was started with, and says nothing was refused.
+    from hil.rig import rigconfig, runner
+
+    cfg = rigconfig.default(loop={"mode": "realtime"}, realtime={"priority": 0, "lock_memory": False})
+    before = os.sched_getscheduler(0)
+    warnings: list[str] = []
+    with runner._realtime(cfg, lambda _m: None, warnings):
+        inside = os.sched_getscheduler(0)
+    assert inside == before == os.SCHED_OTHER
+    assert not any("SCHED_FIFO" in w for w in warnings)
+
+
+def test_priority_out_of_range_is_a_config_error():
+    from hil.config import ConfigError
+    from hil.rig import rigconfig
+
+    with pytest.raises(ConfigError, match="priority"):
+        rigconfig.default(realtime={"priority": -1})
