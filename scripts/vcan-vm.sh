@@ -15,6 +15,8 @@
 #
 #   scripts/vcan-vm.sh                 # from anywhere; logs in $VCAN_VM_LOGDIR (/tmp/vcan-vm)
 #   VCAN_VM_TIMEOUT_S=1140 scripts/vcan-vm.sh   # the limit of the whole step (default 19 min)
+#   VCAN_VM_ONLY_RT="10 50" VCAN_VM_RT_PRIORITY=0 scripts/vcan-vm.sh   # investigation: only
+#       realtime runs at these periods (ms), here without SCHED_FIFO; prints their outcomes
 #
 # Needs: qemu-system-x86, linux-image-amd64 (a /boot/vmlinuz-*), busybox-static (virtme-ng's
 # initramfs) and virtme-ng in the repo's .venv (`.venv/bin/pip install virtme-ng`).
@@ -52,6 +54,13 @@ guest() {
     # How much slower this guest is than the host, measured the same way on both sides: the
     # rig's timing scale for the runs below (tests measure their own round trips).
     put guest_bench_s "$(bench)"
+    if [ -n "${VCAN_VM_ONLY_RT:-}" ]; then
+        # Investigation: only realtime runs, at the periods listed (no suite, no lockstep).
+        local cfg="$LOGDIR/vcan-guest.toml" p
+        for p in $VCAN_VM_ONLY_RT; do realtime_run "$cfg" "$p"; done
+        put guest_end "$(date +%s.%N)"
+        return 0
+    fi
     # 1. the vcan suite
     local files t0 t1 rc
     mapfile -t files < <(grep -rlE --include='test_*.py' 'mark\.vcan|"vcan"' tests | sort)
@@ -163,8 +172,11 @@ scaled_config() {
     scale=$(python -c "print(max(1.0, round($(grep '^guest_bench_s=' "$LOGDIR/results" | cut -d= -f2) / $(cat "$LOGDIR/host_bench_s"), 1)))")
     python - "$REPO/configs/vcan.toml" "$out" "$scale" "$period_ms" <<'EOF'
 import sys
+import os
 src, out, scale, period_ms = sys.argv[1:]
 add = {"rig": [f"timing_scale = {scale}"]}
+if os.environ.get("VCAN_VM_RT_PRIORITY"):  # e.g. 0: the realtime runs without SCHED_FIFO
+    add["realtime"] = [f"priority = {int(os.environ['VCAN_VM_RT_PRIORITY'])}"]
 if period_ms:
     p = float(period_ms) / 1000
     add["loop"] = [f"period_s = {p}"]
@@ -216,11 +228,15 @@ model.warmup(); plant.warmup(); controllers.warmup()' >"$LOGDIR/numba-warmup.log
 T0=$(date +%s.%N)
 PATH="$REPO/.venv/bin:$PATH" timeout --kill-after=30 "$TIMEOUT_S" \
     "$VNG" --disable-kvm -r "$KERNEL" --memory 4G --cpus 2 --rwdir="$REPO" --rwdir=/tmp \
-    -- "VCAN_VM_LOGDIR=$LOGDIR VCAN_VM_TIMEOUT_S=$TIMEOUT_S $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
+    -- "VCAN_VM_LOGDIR=$LOGDIR VCAN_VM_TIMEOUT_S=$TIMEOUT_S VCAN_VM_ONLY_RT='${VCAN_VM_ONLY_RT:-}' VCAN_VM_RT_PRIORITY='${VCAN_VM_RT_PRIORITY:-}' $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
 VNG_RC=$?
 T1=$(date +%s.%N)
 
 get() { grep "^$1=" "$LOGDIR/results" | tail -n1 | cut -d= -f2-; }
+if [ -n "${VCAN_VM_ONLY_RT:-}" ]; then
+    echo "vcan-vm: realtime only ($VCAN_VM_ONLY_RT ms, priority ${VCAN_VM_RT_PRIORITY:-as configured}): $(grep '^rt_' "$LOGDIR/results" | tr '\n' ' ')"
+    exit 0
+fi
 START="$(get guest_start)"
 if [ -z "$START" ]; then
     if [ "$VNG_RC" -eq 124 ] || [ "$VNG_RC" -eq 137 ]; then
