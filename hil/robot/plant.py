@@ -411,6 +411,54 @@ class DeltaPlant:
         if self._noisy:
             self._noise_k = k + 6
 
+    # -- for a compiled loop (hil.science.sim) -------------------------------------------
+
+    def kernel_args(self, dt: float) -> tuple:
+        """The buffers and constants `advance(tau, dt)` and `measure` pass to their kernels,
+        in `sim._loop_kernel`'s order, for a loop that calls them from compiled code; the
+        buffers are this plant's own, so `state` stays current."""
+        if not self._ready:
+            raise PlantError("kernel_args() before reset(): set the initial state first")
+        if not 0.0 < dt <= self.options.max_dt_s:
+            raise PlantError(f"dt = {dt!r} s is outside (0, {self.options.max_dt_s}] s")
+        n = max(1, math.ceil(dt / self._h_nominal - 1e-9))
+        o = self.options
+        return (
+            self._p, self._q, self._qd, self._tau_applied, self._friction, self._lag_s,
+            self._tau_actual, dt / n, n, o.q_min_rad, o.q_max_rad, o.min_parallel_margin,
+            o.max_speed_radps, self._work, self._tau_limit,
+            self._counts_per_rad, self._vres, o.position_noise_counts, o.velocity_noise_counts_s,
+        )  # fmt: skip
+
+    def noise_for(self, n: int) -> tuple[np.ndarray, int]:
+        """The noise of the next n measurements, drawn as `measure` draws it (the same blocks
+        from the same generator: identical values), and the stride per measurement (0 when
+        the plant has no noise: one zero block serves every measurement)."""
+        if not self._noisy:
+            return np.zeros(6), 0
+        k = self._noise_k
+        left = len(self._noise) - k  # unused values of the current block
+        need = 6 * n - left
+        blocks = max(0, -(-need // len(self._noise)))
+        out = np.empty(left + blocks * len(self._noise))
+        out[:left] = self._noise[k:]
+        for b in range(blocks):
+            self._rng.standard_normal(out=self._noise)
+            out[left + b * len(self._noise) : left + (b + 1) * len(self._noise)] = self._noise
+        self._noise_k = len(self._noise) - (len(out) - 6 * n) if blocks else k + 6 * n
+        return out, 6
+
+    def failure(self, status: int, tau_nm: np.ndarray) -> PlantError:
+        """The PlantError `advance` raises for a kernel status (-1: a non-finite torque)."""
+        self._ready = False
+        if status < 0:
+            return PlantError(f"torque command is not finite: {np.asarray(tau_nm).tolist()}")
+        return PlantError(
+            f"plant stopped in the period from t = {self.time_s:.6f} s: "
+            f"{_STATUS.get(status, f'status {status}')}; q = {np.round(self._q, 6).tolist()} rad, "
+            f"qd = {np.round(self._qd, 4).tolist()} rad/s; reset() to continue"
+        )
+
     # -- diagnostics ----------------------------------------------------------------------
 
     def energy_j(self) -> float:
@@ -426,6 +474,10 @@ _STATUS = {
     model.ST_JOINT_RANGE: "a rear arm left its range [q_min_rad, q_max_rad]",
     model.ST_RUNAWAY: "a joint speed exceeded max_speed_radps",
 }
+
+
+measure_kernel = _measure_kernel  # for compiled loops (hil.science.sim)
+saturate_kernel = _saturate_kernel
 
 
 def _vec3(name: str, v: object) -> np.ndarray:

@@ -32,12 +32,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from hil.control.controllers import Controller
+from hil.control.controllers import Controller, controller_reset, controller_step
 from hil.control.io import SW_OPERATION_ENABLED
 from hil.data.record import CYCLE_DTYPE, DIAG_FIELDS, N_DIAG, RUN_STATE_HOLD, RUN_STATE_TRACK
 from hil.robot import model
-from hil.robot.model import DeltaParams
-from hil.robot.plant import DeltaPlant, PlantError, PlantOptions
+from hil.robot.model import DeltaParams, integrate_kernel
+from hil.robot.plant import DeltaPlant, PlantError, PlantOptions, measure_kernel, saturate_kernel
 from hil.robot.trajectory import Reference
 
 __all__ = ["SimError", "SimInputError", "SimOptions", "hold_then", "simulate", "warmup"]
@@ -77,7 +77,19 @@ class SimOptions:
         },
     )
 
+    extra_delay_cycles: int = field(
+        default=0,
+        metadata={
+            "range": (0, 100),
+            "help": "transport delay beyond the loop's one period [cycles]: the torque sent "
+            "in cycle k acts from SYNC k+1+extra_delay_cycles (0 before the first arrives)",
+        },
+    )
+
     def __post_init__(self) -> None:
+        d = self.extra_delay_cycles
+        if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= 100:
+            raise SimInputError(f"SimOptions.extra_delay_cycles = {d!r}: an integer in [0, 100]")
         q = self.torque_quantum_nm
         if (
             isinstance(q, bool)
@@ -102,6 +114,47 @@ def _wire_torque(tau_cmd, limit, quantum, out):
         if quantum > 0.0:
             t = np.rint(t / quantum) * quantum
         out[i] = t
+
+
+@njit(cache=True)
+def _loop_kernel(
+    kind, p_ctrl, state, tau, dbuf,  # the controller (`Controller.kernel_args`)
+    q_d, qd_d, dt,
+    p_plant, q, qd, tau_applied, friction, lag_s, tau_actual, h, n_sub,  # the plant's own buffers
+    q_min, q_max, min_parallel, max_speed, work, plant_limit,
+    counts_per_rad, vres, pos_std, vel_std, noise, noise_stride, pos_counts, vel_counts,
+    limit, quantum, delay,
+    q_m, qd_m, tau_cmd, tau_sent, diag,
+):  # fmt: skip
+    """The whole closed loop of `simulate` in one compiled call, the same steps in the same
+    order as its Python loop (so bit-identical records): measure, control, wire, integrate.
+    Returns (cycles completed, status): status model.ST_OK, or -1 for a non-finite torque, or
+    the integrator's status of the failing cycle."""
+    n = q_d.shape[0]
+    zero = np.zeros(3)
+    for k in range(n):
+        measure_kernel(
+            q, qd, counts_per_rad, vres, pos_std, vel_std, noise, noise_stride * k,
+            pos_counts, vel_counts, q_m[k], qd_m[k],
+        )  # fmt: skip
+        if k == 0:
+            controller_reset(kind, p_ctrl, q_d[0], qd_d[0], q_m[0], qd_m[0], state)
+        controller_step(kind, p_ctrl, q_d[k], qd_d[k], q_m[k], qd_m[k], dt, state, tau, dbuf)
+        tau_cmd[k] = tau
+        diag[k] = dbuf
+        _wire_torque(tau, limit, quantum, tau_sent[k])
+        # [t_k, t_k+1) under the torque latched at SYNC k: the one sent in cycle k-1-delay
+        j = k - 1 - delay
+        hold = tau_sent[j] if j >= 0 else zero
+        if saturate_kernel(hold, plant_limit, tau_applied) < 0:
+            return k, -1
+        st = integrate_kernel(
+            p_plant, q, qd, tau_applied, friction, lag_s, tau_actual, h, n_sub,
+            q_min, q_max, min_parallel, max_speed, work,
+        )  # fmt: skip
+        if st != model.ST_OK:
+            return k, st
+    return n, model.ST_OK
 
 
 def hold_then(reference: Reference, hold_s: float) -> tuple[Reference, np.ndarray]:
@@ -184,6 +237,16 @@ def simulate(
     zero = np.zeros(3)
 
     plant.reset(q_d[0] if q0 is None else q0, zero if qd0 is None else qd0)
+    if type(controller).step is Controller.step:  # a law of its own kernel: the fused loop
+        return _simulate_fused(
+            params, reference, run_state, controller, plant, so, limit, quantum, dt,
+            q_d, qd_d, q_m, qd_m, tau_cmd, tau_sent, diag,
+        )  # fmt: skip
+    if so.extra_delay_cycles:
+        raise SimInputError(
+            f"extra_delay_cycles needs a controller of the kernel's laws (RISE, TVF-RISE, PD), "
+            f"not {type(controller).__name__}"
+        )
     dbuf = controller.diag.buf
     step = controller.step
     measure = plant.measure
@@ -207,6 +270,39 @@ def simulate(
         rec = _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, k)
         raise SimError(f"closed loop stopped at cycle {k} (t = {k * dt:.3f} s): {exc}", rec, k) from exc
     return _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, n)
+
+
+def _simulate_fused(
+    params, reference, run_state, controller, plant, so, limit, quantum, dt,
+    q_d, qd_d, q_m, qd_m, tau_cmd, tau_sent, diag,
+) -> np.ndarray:  # fmt: skip
+    """`simulate`'s loop as one `_loop_kernel` call (the per-cycle Python calls cost about
+    12 us a cycle, several times the compiled work); the plant and the controller objects end
+    in the state the Python loop leaves them in."""
+    n = len(reference)
+    kind, p_ctrl, state, tau, dbuf = controller.kernel_args()
+    try:
+        pk = plant.kernel_args(dt)
+    except PlantError as exc:  # where the Python loop fails: the first advance
+        rec = _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 0)
+        raise SimError(f"closed loop stopped at cycle 0 (t = 0.000 s): {exc}", rec, 0) from exc
+    noise, stride = plant.noise_for(n)
+    controller._tau[:] = 0.0  # what Controller.reset does before its kernel
+    done, st = _loop_kernel(
+        kind, p_ctrl, state, tau, dbuf, q_d, qd_d, dt, *pk, noise, stride,
+        np.zeros(3, dtype=np.int64), np.zeros(3, dtype=np.int64), limit, quantum,
+        so.extra_delay_cycles, q_m, qd_m, tau_cmd, tau_sent, diag,
+    )  # fmt: skip
+    controller._ready = True
+    if st == model.ST_OK:
+        plant.time_s = n * dt
+        return _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, n)
+    k = int(done)
+    plant.time_s = k * dt
+    j = k - 1 - so.extra_delay_cycles  # the torque the failing period held
+    exc = plant.failure(int(st), tau_sent[j] if j >= 0 else np.zeros(3))
+    rec = _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, k)
+    raise SimError(f"closed loop stopped at cycle {k} (t = {k * dt:.3f} s): {exc}", rec, k) from exc
 
 
 def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, n) -> np.ndarray:

@@ -85,7 +85,7 @@ class Scenario:
     dt_s: float = 1e-3
     seed: int = 0
     q0_offset_rad: float = 0.0  # initial pose offset from the path's first point (all joints)
-    extra_delay_cycles: int = 0  # transport delay beyond the loop's one period (DelayedController)
+    extra_delay_cycles: int = 0  # transport delay beyond the loop's one period (sim.SimOptions)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -274,40 +274,6 @@ def _setup(sc: Scenario):
     return hit
 
 
-def _delayed_controller_class():
-    from hil.control.controllers import Controller
-
-    class _Delayed(Controller):
-        """`inner`'s torque handed out `cycles` control periods late: a transport delay on
-        top of the loop's own one period (the sensitivity map's delay axis)."""
-
-        def __init__(self, inner: Controller, cycles: int) -> None:
-            super().__init__(inner.gains)
-            self.kind, self.name, self.inner = inner.kind, inner.name, inner
-            self.diag = inner.diag
-            self._fifo = np.zeros((cycles + 1, 3))
-            self._i = 0
-
-        def reset(self, q_d0, qd_d0, q0, qd0) -> None:
-            self.inner.reset(q_d0, qd_d0, q0, qd0)
-            self._fifo[:] = 0.0
-            self._i = 0
-
-        def step(self, q_d, qd_d, q, qd, dt):
-            n = self._fifo.shape[0]
-            self._fifo[self._i % n] = self.inner.step(q_d, qd_d, q, qd, dt)
-            self._i += 1
-            return self._fifo[self._i % n]  # the torque of `cycles` steps ago (0 before)
-
-    return _Delayed
-
-
-def DelayedController(inner: Any, cycles: int) -> Any:  # noqa: N802 (a class factory)
-    if not isinstance(cycles, int) or not 0 <= cycles <= 100:
-        raise TuneError(f"extra_delay_cycles = {cycles!r}: an integer in [0, 100]")
-    return _delayed_controller_class()(inner, cycles)
-
-
 def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]:
     """One closed-loop run on the direct loop; its indices (over the tracking cycles)."""
     from hil.control.controllers import make_controller
@@ -320,14 +286,16 @@ def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the procedure passes through alpha2 = 0 on purpose
         ctl = make_controller(kind, **gains)
-    if sc.extra_delay_cycles:
-        ctl = DelayedController(ctl, sc.extra_delay_cycles)
     po = PlantOptions(period_s=sc.dt_s, seed=sc.seed, **sc.plant)
+    try:
+        so = sim.SimOptions(extra_delay_cycles=sc.extra_delay_cycles)
+    except sim.SimInputError as exc:
+        raise TuneError(str(exc)) from exc
     q0 = None
     if sc.q0_offset_rad:
         q0 = np.asarray(ref.q_d[0]) + sc.q0_offset_rad
     try:
-        rec = sim.simulate(params, ref, ctl, po, run_state=states, q0=q0)
+        rec = sim.simulate(params, ref, ctl, po, sim_options=so, run_state=states, q0=q0)
     except sim.SimError as exc:
         return {"failed": True, "reason": str(exc)}
     return indices(rec[rec["run_state"] == RUN_STATE_TRACK], params.torque_limit_nm, sc.dt_s, metrics)

@@ -130,3 +130,61 @@ def test_bad_inputs(ref):
         SimOptions(torque_quantum_nm=-1.0)
     with pytest.raises(SimInputError, match="hold_s"):
         hold_then(ref, -0.1)
+
+
+def _python_loop(ctl):
+    """The same law through a subclass that overrides `step`: `simulate` then runs its
+    per-cycle Python loop, the reference the fused kernel is checked against."""
+
+    class Stepped(type(ctl)):
+        def step(self, q_d, qd_d, q, qd, dt):
+            return super().step(q_d, qd_d, q, qd, dt)
+
+    return Stepped(ctl.gains)
+
+
+@pytest.mark.parametrize("kind", ["rise", "tvf_rise", "pd"])
+def test_fused_loop_equals_the_python_loop_bit_for_bit(ref, kind):
+    # A 4.5 s hold first: more than 4096 measurements, so the noise crosses a refill block.
+    long_ref, states = hold_then(ref, 4.5)
+    assert len(long_ref) > 4096
+    so = SimOptions(torque_quantum_nm=0.023)
+    fused_ctl, py_ctl = make_controller(kind), _python_loop(make_controller(kind))
+    a = simulate(PARAMS, long_ref, fused_ctl, NOISY, sim_options=so, run_state=states)
+    b = simulate(PARAMS, long_ref, py_ctl, NOISY, sim_options=so, run_state=states)
+    assert a.tobytes() == b.tobytes()
+    assert fused_ctl._state.tobytes() == py_ctl._state.tobytes()  # the objects end alike too
+    np.testing.assert_array_equal(fused_ctl.diag.buf, py_ctl.diag.buf)
+
+
+def test_fused_loop_fails_where_the_python_loop_fails(ref):
+    errs = []
+    for ctl in (make_controller("pd", kp=2e5, kd=5.0), _python_loop(make_controller("pd", kp=2e5, kd=5.0))):
+        with pytest.raises(SimError) as info:
+            simulate(PARAMS, ref, ctl, NOISY)
+        errs.append(info.value)
+    assert errs[0].cycle == errs[1].cycle and str(errs[0]) == str(errs[1])
+    assert errs[0].record.tobytes() == errs[1].record.tobytes()
+
+
+@pytest.mark.parametrize("extra", [1, 2])
+def test_extra_transport_delay_holds_each_torque_later(ref, extra):
+    rec = simulate(
+        PARAMS, ref, make_controller("rise"), NOISY, sim_options=SimOptions(extra_delay_cycles=extra)
+    )
+    sent = rec["tau_applied_nm"]
+    delayed = np.vstack([np.zeros((1 + extra, 3)), sent[: -1 - extra]])
+    np.testing.assert_array_equal(_replay(ref, delayed, NOISY), rec["q"])
+    one = np.vstack([np.zeros((1, 3)), sent[:-1]])  # the loop's own delay only: not this run
+    assert not np.array_equal(_replay(ref, one, NOISY), rec["q"])
+
+
+def test_extra_delay_needs_a_kernel_law_and_a_valid_count(ref):
+    with pytest.raises(SimInputError, match="extra_delay_cycles"):
+        SimOptions(extra_delay_cycles=-1)
+    with pytest.raises(SimInputError, match="extra_delay_cycles"):
+        SimOptions(extra_delay_cycles=1.5)
+    with pytest.raises(SimInputError, match="extra_delay_cycles needs"):
+        simulate(
+            PARAMS, ref, _python_loop(make_controller("rise")), sim_options=SimOptions(extra_delay_cycles=1)
+        )
