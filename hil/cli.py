@@ -5,15 +5,41 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import pkgutil
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
 
 from hil import __version__, commands
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
 class CliError(Exception):
     """A user-facing error: printed without a traceback, exit code 2."""
+
+
+def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Create the output folder `path` (and its parents) and prove that a file can be written
+    in it, before anything moves: CliError naming `flag` if not. Returns the folder."""
+    import tempfile
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{flag} {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        # Root ignores the mode bits, a read-only mount or a full disk does not: try for real.
+        fd, probe = tempfile.mkstemp(prefix=".hil-write-check-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise CliError(f"{flag} {out}: cannot write there: {exc.strerror or exc}") from None
+    return out
 
 
 def _command_modules() -> list:
@@ -30,6 +56,13 @@ def _command_modules() -> list:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description=__doc__)
     parser.add_argument("--version", action="version", version=f"delta-hil {__version__}")
+    parser.add_argument(
+        "--log-level",
+        default="WARNING",
+        type=str.upper,
+        choices=LOG_LEVELS,
+        help="level of the library log on stderr (default WARNING; DEBUG shows the CANopen exchanges)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in _command_modules():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=getattr(mod, "__doc__", None))
@@ -38,17 +71,70 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _ReportedByTheRun(logging.Filter):
+    """Drops the publisher's "telemetry off: ..." record: every command that runs a rig prints
+    the same line on stdout itself (hil.rig.runner's log), so below DEBUG it was said twice."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (isinstance(record.msg, str) and record.msg.startswith("telemetry off"))
+
+
+def _configure_logging(level: str, command: str) -> None:
+    logging.basicConfig(level=level, format=f"hil {command} %(levelname)s %(name)s: %(message)s")
+    if level != "DEBUG":
+        logging.getLogger("hil.telemetry").addFilter(_ReportedByTheRun())
+
+
+@contextmanager
+def _our_warnings_one_line(command: str) -> Iterator[None]:
+    """Warnings of our own classes (hil.control.controllers.GainWarning, ...) as one clean line
+    naming what and why, instead of Python's `file:line: GainWarning: ...` plus a source line
+    (of dataclasses.py, for a gain set built by dataclasses.replace)."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if getattr(category, "__module__", "").split(".")[0] in ("hil", "drivers", "sim_target"):
+            print(f"hil {command}: warning: {message}", file=file or sys.stderr)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
+def _quiet_broken_pipe() -> int:
+    """stdout's reader went away (`hil report ... | head`): stop quietly, as Unix tools do.
+    stdout now points at /dev/null so that the interpreter's last flush cannot fail again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    finally:
+        os.close(devnull)
+    return 141  # 128 + SIGPIPE: what a shell reports for a tool ended by a broken pipe
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    _configure_logging(args.log_level, args.command)
     try:
-        return int(args._run(args) or 0)
+        with _our_warnings_one_line(args.command):
+            code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a broken pipe shows here, inside the handler, not at exit
+        return code
     except CliError as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
     except KeyboardInterrupt:
         print(f"hil {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -107,8 +107,10 @@ def _run_fair(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.cli import CliError
+    from hil.cli import CliError, check_out_dir
 
+    # Before the first run, not after an hour of them: the folder must take a file (exit 2).
+    check_out_dir(args.out)
     if args.which in ("fair", "sensitivity"):
         return _run_fair(args)
     from hil.science.experiments import ExperimentError, ExperimentOptions, run_paper, write_outputs

@@ -14,7 +14,9 @@ HELP = "run the fault matrix (lockstep) and write DIR/faults.md + faults.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, metavar="DIR", help="folder of faults.md, faults.json, runs/")
+    parser.add_argument(
+        "--out", metavar="DIR", help="folder of faults.md, faults.json, runs/ (required unless --list)"
+    )
     parser.add_argument(
         "--only", action="append", metavar="CASE", help="run only this case (repeatable); see --list"
     )
@@ -27,27 +29,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from hil.cli import CliError
+    from hil.cli import CliError, check_out_dir
     from hil.science import faultmatrix as fm
 
     if args.list:
         for c in fm.CASES:
             print(f"{c.name:34s} {c.fault}")
         return 0
+    if args.out is None:
+        raise CliError("--out DIR is required (the folder of faults.md, faults.json, runs/)")
     if not 0 <= args.seed < 2**63:
         raise CliError(f"--seed {args.seed}: outside 0..2**63-1")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out}: exists and is not a folder")
     try:
         cases = fm.select(args.only, process=not args.no_process)
-        out.mkdir(parents=True, exist_ok=True)
     except fm.MatrixError as exc:
         raise CliError(str(exc)) from None
-    except OSError as exc:
-        raise CliError(f"--out {out}: cannot create it: {exc.strerror}") from None
+    out = check_out_dir(args.out)
 
     # Each case's "telemetry off" warning and the SDO client's errors of the refused bring-up
     # are expected here: the table says what happened.

@@ -81,7 +81,9 @@ def print_summary(outcome, stream=sys.stdout) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.cli import CliError
+    from pathlib import Path
+
+    from hil.cli import CliError, check_out_dir
     from hil.config import ConfigError
     from hil.rig import rigconfig
     from hil.rig import runner as rig
@@ -90,8 +92,13 @@ def run(args: argparse.Namespace) -> int:
         cfg = apply_overrides(rigconfig.load(args.config), args)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
+    # Before anything moves: the record's folder must take a file (exit 2 otherwise), and a
+    # --can-log inside it (the usual place) needs that folder to exist already.
+    out = check_out_dir(args.out or cfg.record.out_dir, "--out" if args.out else "record.out_dir")
+    if args.can_log:
+        check_out_dir(Path(args.can_log).parent, "--can-log")
     try:
-        outcome = rig.run_rig(cfg, out_dir=args.out, run_id=args.run_id, can_log=args.can_log)
+        outcome = rig.run_rig(cfg, out_dir=out, run_id=args.run_id, can_log=args.can_log)
     except rig.RigError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -38,9 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.cli import CliError
+    from hil.cli import CliError, check_out_dir
     from hil.science.tune import TuneError, TuneOptions, tune
 
+    check_out_dir(args.out)  # before the first trial, not at the end of a long study
     try:
         opts = TuneOptions(
             controller=args.controller,

@@ -113,8 +113,18 @@ def _check_finite_nonneg(obj: Any) -> None:
             raise GainError(f"{type(obj).__name__}.{f.name} = {v!r} is negative; gains are >= 0")
 
 
+# One registry for every gain warning, at one fixed location: Python's "default" filter then
+# shows a message once, however many copies of the gain set are built (the config loader
+# builds it, then each dataclasses.replace of the config rebuilds it: the same warning used to
+# be printed twice, once pointing into dataclasses.py). A changed filter (pytest.warns,
+# catch_warnings) resets the registry, so each test still sees its warning.
+_WARNING_REGISTRY: dict = {}
+
+
 def _warn(msg: str) -> None:
-    warnings.warn(msg, GainWarning, stacklevel=4)
+    warnings.warn_explicit(
+        msg, GainWarning, filename=__file__, lineno=0, module=__name__, registry=_WARNING_REGISTRY
+    )
 
 
 @dataclass(frozen=True)
