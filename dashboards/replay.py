@@ -121,11 +121,18 @@ def derived_events(rec: np.ndarray) -> list[dict]:
     return out
 
 
-def replay(path: str | Path, logger: Any, chunk_rows: int = CHUNK_ROWS) -> dict:
-    """Log the run at `path` through `logger` (a RerunLogger); returns a summary."""
+def replay(
+    path: str | Path,
+    logger: Any,
+    chunk_rows: int = CHUNK_ROWS,
+    loaded: tuple[np.ndarray, dict, str] | None = None,
+) -> dict:
+    """Log the run at `path` through `logger` (a RerunLogger); returns a summary. `loaded` is
+    what `load_run(path)` returned, when the caller read the file first (to refuse a bad file
+    before it opens a recording)."""
     import rerun as rr
 
-    rec, meta, reader = load_run(path)
+    rec, meta, reader = loaded if loaded is not None else load_run(path)
     logger.log_static()
     logger.log_pose_styles()
     if meta:

@@ -119,16 +119,26 @@ def run(args: argparse.Namespace) -> int:
 
     sinks = SinkOptions(save=args.save, serve=args.serve, port=args.port, connect_url=args.connect)
     if args.replay:
-        from dashboards.replay import ReplayError, replay
+        from pathlib import Path
 
+        from dashboards.replay import ReplayError, load_run, replay
+
+        # The run is read before the recording opens: a file that is not a run leaves no
+        # --save file behind (it used to leave a 105 kB one with only the static entities).
+        try:
+            loaded = load_run(args.replay)
+        except ReplayError as exc:
+            raise CliError(str(exc)) from exc
         try:
             rec = open_recording(sinks, f"replay of {args.replay}")
         except DashboardError as exc:
             raise CliError(str(exc)) from exc
         try:
-            summary = replay(args.replay, RerunLogger(rec, pose_every=args.pose_every))
+            summary = replay(args.replay, RerunLogger(rec, pose_every=args.pose_every), loaded=loaded)
         except ReplayError as exc:
             close_recording(rec)
+            if args.save:
+                Path(args.save).unlink(missing_ok=True)  # a half-written recording misleads
             raise CliError(str(exc)) from exc
         if not args.quiet:
             print(f"hil dashboard: replayed {args.replay} to {', '.join(sinks.described)}", file=sys.stderr)
@@ -140,6 +150,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
 
+    from hil.commands.router import check_endpoint_flags
+
+    check_endpoint_flags("--connect-zenoh", [args.connect_zenoh], args.allow_non_loopback)
     try:
         if args.zenoh_mode == "client":
             zopts = ZenohOptions.client_of(

@@ -41,11 +41,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", metavar="S", type=float, help="stop after S seconds")
 
 
+def check_endpoint_flags(flag: str, endpoints: tuple[str, ...] | list[str], allow_non_loopback: bool) -> None:
+    """CliError for an endpoint given on the command line that is not loopback, naming the
+    command's --allow-non-loopback flag (the config layer's own message names the config key
+    allow_non_loopback=true, which a command-line user has no way to set)."""
+    from hil.cli import CliError
+    from hil.telemetry.zenoh_config import ZenohConfigError, parse_endpoint
+
+    for text in endpoints:
+        try:
+            ep = parse_endpoint(text, flag)
+        except ZenohConfigError as exc:
+            raise CliError(str(exc)) from None
+        if ep.is_unspecified:
+            raise CliError(
+                f"{flag} {text}: {ep.host} means every interface, reachable from the whole network; "
+                "give an explicit address (tcp/127.0.0.1:PORT on one host, or this host's LAN "
+                "address with --allow-non-loopback)"
+            )
+        if not ep.is_loopback and not allow_non_loopback:
+            raise CliError(
+                f"{flag} {text}: {ep.host} is not a loopback address: the telemetry would go on the "
+                "network. Add --allow-non-loopback to do that on purpose (several hosts)"
+            )
+
+
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError
     from hil.telemetry.zenoh_config import DEFAULT_ROUTER_PORT, ZenohConfigError, router_config_json5
 
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}",))
+    check_endpoint_flags("--listen", listen, args.allow_non_loopback)
+    check_endpoint_flags("--connect", args.connect, args.allow_non_loopback)
     try:
         text = router_config_json5(listen, tuple(args.connect), args.allow_non_loopback)
     except ZenohConfigError as exc:
