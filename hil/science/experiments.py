@@ -420,18 +420,23 @@ def _ablation_finding(name: str, rows: list[dict[str, Any]]) -> str | None:
     if not (base and eq1 and full) or None in (base["rmse_x_mm"], eq1["rmse_x_mm"], full["rmse_x_mm"]):
         return None
     b, m, f = base["rmse_x_mm"], eq1["rmse_x_mm"], full["rmse_x_mm"]
-    d_lin = 100 * (m - b) / b  # change from RISE to RISE with alpha1 = 450, beta = 2
-    d_nl = 100 * (f - m) / m  # change from there to the Table 2 TVF-RISE
+    # Improvements as in the report's tables: positive = a lower RMSE_x (the sign the ablation
+    # table's "vs RISE" column uses; the finding once gave the raw change, -20.9 % where the
+    # table said +20.9 %).
+    imp_lin = 100 * (b - m) / b  # RISE -> RISE with alpha1 = 450, beta = 2
+    imp_nl = 100 * (m - f) / m  # from there -> the Table 2 TVF-RISE
+    imp_full = 100 * (b - f) / b  # RISE -> TVF-RISE: the table's last row
     verdict = (
         "Here the nonlinear gains of eq. 19 carry most of the advantage."
-        if d_nl < 0 and abs(d_nl) > abs(d_lin)
+        if imp_nl > 0 and abs(imp_nl) > abs(imp_lin)
         else "In this simulation the TVF-RISE advantage comes from its larger alpha1 (and beta), "
         "not from the nonlinear gains of eq. 19."
     )
     return (
-        f"Ablation, {name}: RISE with alpha1 = 450 and beta = 2 changes RMSE_x by {d_lin:+.1f} % "
-        f"({b:.4g} -> {m:.4g} mm); making the gains nonlinear on top (eps1 = 0.65, eps2 = 1.45) "
-        f"changes it by {d_nl:+.1f} % (-> {f:.4g} mm). {verdict}"
+        f"Ablation, {name} (improvement in RMSE_x, positive = lower error, as in the table): RISE "
+        f"with alpha1 = 450 and beta = 2 improves on RISE by {imp_lin:+.1f} % ({b:.4g} -> {m:.4g} mm); "
+        f"making the gains nonlinear on top (eps1 = 0.65, eps2 = 1.45) improves on that by "
+        f"{imp_nl:+.1f} % (-> {f:.4g} mm; {imp_full:+.1f} % vs RISE). {verdict}"
     )
 
 
@@ -782,10 +787,9 @@ def write_outputs(
     except OSError as exc:
         raise ExperimentError(f"cannot create the output folder {out}: {exc.strerror}") from exc
     paths: dict[str, Any] = {}
-    (out / "results.json").write_text(
-        json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n", encoding="utf-8"
-    )
-    paths["results"] = out / "results.json"
+    text = json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n"
+    # Atomic: an interrupted experiment leaves the previous results.json or none, never a part.
+    paths["results"] = report.write_text_atomic(out / "results.json", text)
     figs = report.write_figures(doc, records, out) if figures else {}
     paths["figures"] = [out / f for f in figs.values()]
     paths["report"] = report.write_markdown(doc, figs, out, findings=doc["meta"].get("findings"))

@@ -8,6 +8,7 @@ Figures use matplotlib's Agg backend (no display).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -53,13 +54,49 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def write_text_atomic(path: os.PathLike | str, text: str) -> Path:
+    """Write `text` to `path` so that a reader (or an interrupted writer: Ctrl-C, a kill)
+    finds either the old file or the whole new one, never a part: a temp file beside it,
+    fsync'ed, then os.replace. The temp file is removed if anything fails. Returns the path."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+HOLD_LABEL = "hold at the start (before tracking)"
+
+# One style per joint, told apart where the lines coincide (joints 2 and 3 of a symmetric
+# path carry the same gains: joint 3's line used to hide joint 2's): joint 2 wide and pale
+# underneath, joint 3 dashed on top of it.
+JOINT_LINE = (
+    {"color": "tab:blue", "ls": "-", "lw": 0.8, "zorder": 3},
+    {"color": "tab:orange", "ls": "-", "lw": 2.6, "alpha": 0.55, "zorder": 2},
+    {"color": "tab:green", "ls": (0, (4, 2)), "lw": 1.0, "zorder": 4},
+)
+JOINT_MARKER = (
+    {"color": "tab:blue", "marker": ".", "ms": 1.2, "ls": "none", "zorder": 3},
+    {"color": "tab:orange", "marker": "o", "ms": 3.0, "alpha": 0.35, "ls": "none", "zorder": 2},
+    {"color": "tab:green", "marker": "x", "ms": 1.6, "ls": "none", "zorder": 4},
+)
+
+
 def _shade_hold(ax, rec: np.ndarray) -> None:
-    """Grey band over the cycles before tracking (the hold at the start point)."""
+    """Grey band over the cycles before tracking (the hold at the start point), labelled for
+    the legend."""
     from hil.data.record import RUN_STATE_TRACK
 
     track = np.flatnonzero(rec["run_state"] == RUN_STATE_TRACK)
     if track.size and track[0] > 0:
-        ax.axvspan(rec["t_s"][0], rec["t_s"][track[0]], color="0.85", alpha=0.5, lw=0)
+        ax.axvspan(rec["t_s"][0], rec["t_s"][track[0]], color="0.85", alpha=0.5, lw=0, label=HOLD_LABEL)
 
 
 def _min_span(ax, span: float) -> None:
@@ -162,12 +199,27 @@ def _fig_gain(
     path: Path,
 ) -> Path:
     """Paper Figs 9/10/13/14: (a) the gain against time, (b) against its argument."""
+    fig = gain_figure(rec, field, arg_field, ylabel, xlabel, curve, title)
+    return _save(fig, path)
+
+
+def gain_figure(
+    rec: np.ndarray,
+    field: str,
+    arg_field: str,
+    ylabel: str,
+    xlabel: str,
+    curve: tuple[np.ndarray, np.ndarray] | None,
+    title: str,
+):
+    """The matplotlib figure of `_fig_gain` (not saved): one distinct style per joint, the
+    hold band labelled."""
     plt = _plt()
     fig, (ax_t, ax_a) = plt.subplots(1, 2, figsize=(12, 4.2))
     t = rec["t_s"]
     for j in range(3):
-        ax_t.plot(t, rec[field][:, j], lw=0.7, label=f"joint {j + 1}")
-        ax_a.plot(rec[arg_field][:, j], rec[field][:, j], ".", ms=1.2, label=f"joint {j + 1}")
+        ax_t.plot(t, rec[field][:, j], label=f"joint {j + 1}", **JOINT_LINE[j])
+        ax_a.plot(rec[arg_field][:, j], rec[field][:, j], label=f"joint {j + 1}", **JOINT_MARKER[j])
     if curve is not None:
         ax_a.plot(curve[0], curve[1], "k-", lw=0.8, label="eq. 19")
     _shade_hold(ax_t, rec)
@@ -179,9 +231,9 @@ def _fig_gain(
     ax_a.set_title("(b) versus its argument")
     for ax in (ax_t, ax_a):
         ax.grid(alpha=0.3)
-        ax.legend(loc="best", markerscale=6)
+        ax.legend(loc="best", markerscale=3)
     fig.suptitle(title)
-    return _save(fig, path)
+    return fig
 
 
 def _fig_sweep(sweep: list[dict[str, Any]], payload_kg: float, title: str, path: Path) -> Path:
@@ -510,6 +562,5 @@ def write_markdown(
         for key, caption in order:
             if key in figures:
                 L += [f"### {caption}", "", f"![{caption}]({figures[key]})", ""]
-    path = out_dir / "report.md"
-    path.write_text("\n".join(L) + "\n", encoding="utf-8")
+    path = write_text_atomic(out_dir / "report.md", "\n".join(L) + "\n")
     return path
