@@ -10,9 +10,16 @@ a seed sets the measurement noise (2 counts of position, 1000 counts/s of veloci
 draw in +-OFFSET_RAD from the path's first point). Both controllers meet the same seeds
 (common random numbers).
 
+A tune is itself a random search: two tunes of one controller with other sampler seeds end
+at other gains, and one tune per controller once gave +68.5 % where another gave +0.5 %. So
+each controller is tuned `tunes` times, independently (Optuna sampler seeds 0, 1, ...), and
+every tune's gains are run on every held-out case.
+
 improvement_pct of a case = 100 (RMSE_x(RISE) - RMSE_x(TVF-RISE)) / RMSE_x(RISE), RMSE_x
-averaged over the case's seeds. The overall mean has a percentile bootstrap 95 % interval
-over the held-out cases (BOOTSTRAP resamples, fixed seed).
+averaged over the case's seeds and over the tunes. The overall mean has a percentile bootstrap
+95 % interval (BOOTSTRAP resamples, fixed seed) that resamples both the tunes of each
+controller and the held-out cases, so it holds the spread of the tuning as well as that of
+the cases; each tune pair's own mean improvement is reported beside it.
 """
 
 from __future__ import annotations
@@ -50,6 +57,7 @@ class FairOptions:
     z_m: tuple[float, ...] = (-0.38, -0.44)
     plants: tuple[str, ...] = ("lumped", "rod")
     seeds: int = 3
+    tunes: int = 3  # independent tunes per controller (sampler seeds 0 .. tunes-1)
     cycles: int = 2
     workers: int = 2
     train: tuple[Scenario, ...] = field(default_factory=lambda: SCENARIO_SETS["train"])
@@ -59,6 +67,8 @@ class FairOptions:
             raise FairError(f"budget_trials = {self.budget_trials!r}: an integer in [5, 100000]")
         if not isinstance(self.seeds, int) or not 1 <= self.seeds <= 100:
             raise FairError(f"seeds = {self.seeds!r}: an integer in [1, 100]")
+        if isinstance(self.tunes, bool) or not isinstance(self.tunes, int) or not 1 <= self.tunes <= 20:
+            raise FairError(f"tunes = {self.tunes!r}: an integer in [1, 20]")
         for p in self.plants:
             if p not in ("lumped", "rod"):
                 raise FairError(f"plant {p!r}: lumped or rod")
@@ -141,58 +151,135 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def pooled_rows(per_tune: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """One row per held-out case from the rows of every tune: RMSE_x and the other indices
+    averaged over the tunes (None where any tune failed the case), each tune's RMSE_x kept."""
+    rows = []
+    for i, case_rows in enumerate(zip(*per_tune, strict=True)):
+        first = case_rows[0]
+        row: dict[str, Any] = {k: first[k] for k in ("accel_g", "payload_kg", "z_m", "plant")}
+        for c in CONTROLLERS:
+            vals = [r[c] for r in case_rows]
+            rm = [v["rmse_x_mm"] for v in vals]
+            ok = None not in rm
+
+            def mean(key: str, vals=vals, ok=ok) -> float | None:
+                return float(np.mean([v[key] for v in vals])) if ok else None
+
+            row[c] = {
+                "rmse_x_mm": mean("rmse_x_mm"),
+                "rmse_x_mm_by_tune": rm,
+                "rmse_x_mm_std": float(np.mean([v["rmse_x_mm_std"] for v in vals])),  # over seeds
+                "rmse_x_mm_std_tunes": float(np.std(rm, ddof=1)) if ok and len(rm) > 1 else 0.0,
+                "energy_nm": mean("energy_nm"),
+                "saturated_fraction": mean("saturated_fraction"),
+                "failed_seeds": int(sum(v["failed_seeds"] for v in vals)),
+            }
+        r, t = row["rise"]["rmse_x_mm"], row["tvf_rise"]["rmse_x_mm"]
+        row["improvement_pct"] = None if r is None or t is None else 100.0 * (r - t) / r
+        row["case"] = i
+        rows.append(row)
+    return rows
+
+
+def pooled_summary(per_tune: list[list[dict[str, Any]]], n: int = BOOTSTRAP, seed: int = 0) -> dict[str, Any]:
+    """The mean improvement over the held-out cases (RMSE_x averaged over the tunes), its 95 %
+    interval from a bootstrap over both the tunes of each controller and the cases, and each
+    tune pair's own mean."""
+    rows = pooled_rows(per_tune)
+    keep = [i for i, r in enumerate(rows) if r["improvement_pct"] is not None]
+    out = _summary(rows)
+    by_tune = [_summary(rs)["mean"] for rs in per_tune]
+    out["by_tune"] = by_tune
+    finite = [m for m in by_tune if m is not None]
+    out["spread_between_tunes_pct"] = float(max(finite) - min(finite)) if len(finite) > 1 else 0.0
+    out["tunes"] = len(per_tune)
+    if len(keep) < 2:
+        return out
+    a = np.array([[rs[i]["rise"]["rmse_x_mm"] for i in keep] for rs in per_tune])  # (tunes, cases)
+    b = np.array([[rs[i]["tvf_rise"]["rmse_x_mm"] for i in keep] for rs in per_tune])
+    t, m = a.shape
+    rng = np.random.default_rng(seed)
+    ra = a[rng.integers(0, t, size=(n, t))].mean(axis=1)  # (n, cases): resampled RISE tunes
+    rb = b[rng.integers(0, t, size=(n, t))].mean(axis=1)  # and TVF-RISE tunes, independently
+    cases = rng.integers(0, m, size=(n, m))
+    ra, rb = np.take_along_axis(ra, cases, 1), np.take_along_axis(rb, cases, 1)
+    means = (100.0 * (ra - rb) / ra).mean(axis=1)
+    out["ci95"] = [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+    out["ci_method"] = (
+        f"percentile bootstrap over the {t} tune(s) of each controller and the {m} held-out cases"
+        f" ({n} resamples)"
+    )
+    return out
+
+
 def run_fair(
     opts: FairOptions, out_dir: str | Path, *, progress: bool = True, sensitivity: bool = True
 ) -> dict[str, Any]:
-    """Tune both controllers (same budget, procedure and training set), evaluate the tuned and
-    the Table 2 gains on the held-out cases, write results.json and report.md."""
+    """Tune both controllers `opts.tunes` times each (same budget, procedure and training set,
+    sampler seeds 0 ..), evaluate every tune's and the Table 2 gains on the held-out cases,
+    write results.json and report.md."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    tuned: dict[str, dict[str, Any]] = {}
-    for c in CONTROLLERS:
-        topts = TuneOptions(c, scenario="train", trials=opts.budget_trials, scenarios=opts.train)
-        tuned[c] = tune(topts, out / f"tune_{c}", workers=opts.workers, progress=progress)
-        if tuned[c]["best"] is None:
-            raise FairError(f"tuning {c} found no successful trial")
-    gains = {c: tuned[c]["best"]["gains"] for c in CONTROLLERS}
+    tunes: list[dict[str, dict[str, Any]]] = []
+    for r in range(opts.tunes):
+        tuned: dict[str, dict[str, Any]] = {}
+        for c in CONTROLLERS:
+            topts = TuneOptions(
+                c, scenario="train", trials=opts.budget_trials, scenarios=opts.train, sampler_seed=r
+            )
+            tuned[c] = tune(topts, out / f"tune_{c}_seed{r}", workers=opts.workers, progress=progress)
+            if tuned[c]["best"] is None:
+                raise FairError(f"tune {r} of {c} found no successful trial")
+        tunes.append(tuned)
+    gains = [{c: t[c]["best"]["gains"] for c in CONTROLLERS} for t in tunes]
     t2 = {c: table2_gains(c) for c in CONTROLLERS}
-    held = _evaluate_all(opts, gains)
+    held_by_tune = [_evaluate_all(opts, g) for g in gains]
     held_t2 = _evaluate_all(opts, t2)
-    # The ablation of the tuned TVF-RISE: its gains with eps1 = eps2 = 1, which is the RISE law
+    # The ablation of each tuned TVF-RISE: its gains with eps1 = eps2 = 1, which is the RISE law
     # (eq. 18-19 with both exponents 1 is eq. 9 with k_s = k_s0, alpha2 = alpha20): what the
     # nonlinear gains add beyond a better-tuned linear RISE.
-    lin = {**gains["tvf_rise"], "eps1": 1.0, "eps2": 1.0}
-    held_lin = _evaluate_all(opts, {"rise": gains["rise"], "tvf_rise": lin})
+    lin = [{**g["tvf_rise"], "eps1": 1.0, "eps2": 1.0} for g in gains]
+    held_lin = [
+        _evaluate_all(opts, {"rise": g["rise"], "tvf_rise": li}) for g, li in zip(gains, lin, strict=True)
+    ]
+    eps_one = [bool(g["tvf_rise"]["eps1"] == 1.0 and g["tvf_rise"]["eps2"] == 1.0) for g in gains]
     doc = {
         "budget_trials": opts.budget_trials,
+        "tunes": opts.tunes,
         "train": [
             {
                 **sc.as_dict(),
                 **{
-                    f"{c}_rmse_x_mm": _nth(tuned[c]["best"].get("per_scenario_rmse_x_mm"), i)
+                    f"{c}_rmse_x_mm": [_nth(t[c]["best"].get("per_scenario_rmse_x_mm"), i) for t in tunes]
                     for c in CONTROLLERS
                 },
             }
             for i, sc in enumerate(opts.train)
         ],
         "tuned": {
-            c: {k: tuned[c]["best"][k] for k in ("gains", "rmse_x_mm", "objective")} for c in CONTROLLERS
+            c: [
+                {"sampler_seed": r, **{k: t[c]["best"][k] for k in ("gains", "rmse_x_mm", "objective")}}
+                for r, t in enumerate(tunes)
+            ]
+            for c in CONTROLLERS
         },
-        "held_out": held,
-        "improvement_pct": _summary(held),
+        "held_out": pooled_rows(held_by_tune),
+        "held_out_by_tune": held_by_tune,
+        "improvement_pct": pooled_summary(held_by_tune),
         "table2": {"gains": t2, "held_out": held_t2, "improvement_pct": _summary(held_t2)},
         "tvf_linear": {
             "gains": lin,
-            "tuned_eps_are_one": bool(gains["tvf_rise"]["eps1"] == 1.0 and gains["tvf_rise"]["eps2"] == 1.0),
-            "meaning": "tuned TVF-RISE with eps1 = eps2 = 1 (= RISE with k_s = k_s0, alpha2 = alpha20)"
-            " vs tuned RISE",
-            "improvement_pct": _summary(held_lin),
+            "tuned_eps_are_one": eps_one,
+            "meaning": "each tuned TVF-RISE with eps1 = eps2 = 1 (= RISE with k_s = k_s0, alpha2 = alpha20)"
+            " vs the tuned RISE of the same tune",
+            "improvement_pct": pooled_summary(held_lin),
         },
         "seeds": opts.seeds,
         "seed_meaning": f"measurement noise {NOISE} and initial joint offset uniform in +-{OFFSET_RAD} rad",
         "plants": list(opts.plants),
-        "objective": tuned["rise"]["objective"],
+        "objective": tunes[0]["rise"]["objective"],
     }
     sens = None
     if sensitivity:
@@ -252,7 +339,8 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
         "# Fair comparison: RISE vs TVF-RISE, tuned alike",
         "",
         f"Both controllers tuned by `hil tune`'s staged procedure (section 5.3) with {doc['budget_trials']}"
-        " trials each on the same training scenarios, then run on held-out scenarios.",
+        f" trials each on the same training scenarios, {doc['tunes']} independent tune(s) per controller"
+        " (Optuna sampler seeds 0, 1, ...), then every tune's gains run on held-out scenarios.",
         "",
         f"Objective: `{doc['objective']}`.",
         "",
@@ -265,6 +353,9 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
         f" ± {_fmt(imp['std'], '.1f')} % (std over cases),"
         f" 95 % CI [{imp['ci95'][0]:+.1f}, {imp['ci95'][1]:+.1f}] %"
         f" ({imp['ci_method']}); TVF-RISE better in {imp['tvf_rise_wins']} of {imp['cases']} cases",
+        "- each tune pair on its own (tune k of RISE vs tune k of TVF-RISE): "
+        + ", ".join(f"{_fmt(m, '+.1f')} %" for m in imp["by_tune"])
+        + f"; spread between tunes {imp['spread_between_tunes_pct']:.1f} points",
         f"- Table 2 gains, same cases: {_fmt(imp2['mean'], '+.1f')} % ± {_fmt(imp2['std'], '.1f')} %,"
         f" 95 % CI [{imp2['ci95'][0]:+.1f}, {imp2['ci95'][1]:+.1f}] %; TVF-RISE better in"
         f" {imp2['tvf_rise_wins']} of {imp2['cases']} cases",
@@ -278,26 +369,31 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
             f" [{il['ci95'][0]:+.1f}, {il['ci95'][1]:+.1f}] %: the part of the improvement that is a better"
             " linear tuning, not the nonlinear gains"
         )
-        if lin["tuned_eps_are_one"]:
+        ones = [k for k, one in enumerate(lin["tuned_eps_are_one"]) if one]
+        if ones:
             lines.append(
-                "- the tuning left eps1 = eps2 = 1: the tuned TVF-RISE *is* a RISE controller; the difference"
-                " to the tuned RISE comes from the search (the TVF-RISE procedure has more stages that"
-                " re-tune k_s0 and alpha20), not from the time-varying gains"
+                f"- tune(s) {', '.join(map(str, ones))} left eps1 = eps2 = 1: that tuned TVF-RISE *is* a RISE"
+                " controller; its difference to the tuned RISE comes from the search (the TVF-RISE"
+                " procedure has more stages that re-tune k_s0 and alpha20), not from the time-varying gains"
             )
     lines += [
         "",
         "## Gains",
         "",
-        "| gain | RISE Table 2 | RISE tuned | TVF-RISE Table 2 | TVF-RISE tuned |",
-        "|---|---|---|---|---|",
     ]
+    n_t = doc["tunes"]
+    cols = [("rise", None)] + [("rise", r) for r in range(n_t)]
+    cols += [("tvf_rise", None)] + [("tvf_rise", r) for r in range(n_t)]
+    names = {"rise": "RISE", "tvf_rise": "TVF-RISE"}
+    head = [f"{names[c]} Table 2" if r is None else f"{names[c]} tune {r}" for c, r in cols]
+    lines += ["| gain | " + " | ".join(head) + " |", "|---|" + "---|" * len(cols)]
     keys = list(
         dict.fromkeys(list(doc["table2"]["gains"]["rise"]) + list(doc["table2"]["gains"]["tvf_rise"]))
     )
     for k in keys:
         cells = []
-        for c, src in (("rise", "t2"), ("rise", "tuned"), ("tvf_rise", "t2"), ("tvf_rise", "tuned")):
-            g = doc["table2"]["gains"][c] if src == "t2" else doc["tuned"][c]["gains"]
+        for c, r in cols:
+            g = doc["table2"]["gains"][c] if r is None else doc["tuned"][c][r]["gains"]
             cells.append(f"{g[k]:.4g}" if k in g else "")
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     lines += ["", "## Where TVF-RISE wins or loses (tuned gains, mean improvement per axis value)", ""]
@@ -306,7 +402,7 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
         lines.append(f"- {axis}: " + "; ".join(cells))
     lines += [
         "",
-        "## Held-out cases (tuned gains; RMSE_x mean ± std over seeds [mm])",
+        "## Held-out cases (tuned gains; RMSE_x mean over tunes and seeds ± std over seeds [mm])",
         "",
         "| G | payload kg | z m | plant | RISE | TVF-RISE | improvement % | Table 2 improvement % |",
         "|---|---|---|---|---|---|---|---|",

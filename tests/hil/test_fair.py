@@ -71,6 +71,44 @@ def test_sensitivity_point_matches_direct_runs() -> None:
     assert d["improvement_pct"] == pytest.approx(base["improvement_pct"])
 
 
+def _rows(rise: list[float], tvf: list[float]) -> list[dict]:
+    def ctl(rmse: float) -> dict:
+        return {
+            "rmse_x_mm": rmse,
+            "rmse_x_mm_std": 0.0,
+            "energy_nm": 1.0,
+            "saturated_fraction": 0.0,
+            "failed_seeds": 0,
+        }
+
+    case = {"accel_g": 3.0, "payload_kg": 0.0, "z_m": -0.4, "plant": "lumped"}
+    return [
+        {**case, "case": i, "rise": ctl(a), "tvf_rise": ctl(b), "improvement_pct": 100 * (a - b) / a}
+        for i, (a, b) in enumerate(zip(rise, tvf, strict=True))
+    ]
+
+
+def test_pooled_interval_holds_the_spread_between_tunes() -> None:
+    rng = np.random.default_rng(3)
+    rise = list(1.0 + 0.1 * rng.random(12))
+    same = [_rows(rise, [0.7 * x for x in rise])] * 3  # three tunes that agree: +30 %
+    s = fair.pooled_summary(same)
+    assert s["by_tune"] == pytest.approx([30.0] * 3) and s["spread_between_tunes_pct"] == pytest.approx(0.0)
+    assert s["mean"] == pytest.approx(30.0)
+    # tunes that disagree (+50 %, +30 %, +0 %): the same mean, a wider interval, the spread told
+    split = [_rows(rise, [f * x for x in rise]) for f in (0.5, 0.7, 1.0)]
+    d = fair.pooled_summary(split)
+    assert d["by_tune"] == pytest.approx([50.0, 30.0, 0.0]) and d[
+        "spread_between_tunes_pct"
+    ] == pytest.approx(50.0)
+    assert d["mean"] == pytest.approx(100 * (1 - (0.5 + 0.7 + 1.0) / 3))
+    assert d["ci95"][1] - d["ci95"][0] > 5 * (s["ci95"][1] - s["ci95"][0])
+    assert d["ci95"][0] < d["mean"] < d["ci95"][1]
+    rows = fair.pooled_rows(split)
+    assert rows[0]["rise"]["rmse_x_mm_by_tune"] == [rise[0]] * 3
+    assert rows[0]["tvf_rise"]["rmse_x_mm"] == pytest.approx(rise[0] * (0.5 + 0.7 + 1.0) / 3)
+
+
 def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
     opts = fair.FairOptions(
         budget_trials=5,
@@ -79,41 +117,46 @@ def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
         z_m=(-0.42,),
         plants=("lumped", "rod"),
         seeds=2,
+        tunes=2,
         cycles=1,
         workers=1,
         train=(Scenario(2.5, 0.0), Scenario(7.5, 0.225)),
     )
     doc = fair.run_fair(opts, tmp_path, progress=False, sensitivity=False)
     got = json.loads((tmp_path / "results.json").read_text())
-    assert got["budget_trials"] == 5 and len(got["train"]) == 2
+    assert got["budget_trials"] == 5 and len(got["train"]) == 2 and got["tunes"] == 2
     for k in ("budget_trials", "train", "held_out", "improvement_pct", "table2"):
         assert k in got
-    assert len(got["held_out"]) == 4
-    for r in got["held_out"]:
+    assert len(got["held_out"]) == 4 and len(got["held_out_by_tune"]) == 2
+    for i, r in enumerate(got["held_out"]):
         assert {"accel_g", "payload_kg", "z_m", "plant", "rise", "tvf_rise", "improvement_pct"} <= set(r)
         x, y = r["rise"]["rmse_x_mm"], r["tvf_rise"]["rmse_x_mm"]
         assert r["improvement_pct"] == pytest.approx(100 * (x - y) / x)
+        by = [t[i]["rise"]["rmse_x_mm"] for t in got["held_out_by_tune"]]
+        assert x == pytest.approx(np.mean(by)) and r["rise"]["rmse_x_mm_by_tune"] == by
     imp = [r["improvement_pct"] for r in got["held_out"]]
     assert got["improvement_pct"]["mean"] == pytest.approx(np.mean(imp))
     lo, hi = got["improvement_pct"]["ci95"]
     assert lo <= np.mean(imp) <= hi
-    # both tuned with the same budget on the same training set
+    assert len(got["improvement_pct"]["by_tune"]) == 2
+    # each tune with the same budget on the same training set, its own sampler seed
     for c in ("rise", "tvf_rise"):
-        t = json.loads((tmp_path / f"tune_{c}" / "tune.json").read_text())
-        assert t["trials"] == 5 and t["scenario"] == "train" and len(t["scenario_def"]) == 2
-    # the tuned gains are the ones evaluated: re-run one held-out case
-    case = got["held_out"][0]
-    sc = fair._case_scenario(case, 0, 1)
-    r = evaluate("rise", doc["tuned"]["rise"]["gains"], sc)
-    sc1 = fair._case_scenario(case, 1, 1)
-    r1 = evaluate("rise", doc["tuned"]["rise"]["gains"], sc1)
-    assert case["rise"]["rmse_x_mm"] == pytest.approx((r["rmse_x_mm"] + r1["rmse_x_mm"]) / 2)
+        for r in range(2):
+            t = json.loads((tmp_path / f"tune_{c}_seed{r}" / "tune.json").read_text())
+            assert t["trials"] == 5 and t["scenario"] == "train" and len(t["scenario_def"]) == 2
+        assert [x["sampler_seed"] for x in got["tuned"][c]] == [0, 1]
+    assert any(got["tuned"][c][0]["gains"] != got["tuned"][c][1]["gains"] for c in ("rise", "tvf_rise"))
+    # the tuned gains are the ones evaluated: re-run one held-out case with tune 1's gains
+    case = got["held_out_by_tune"][1][0]
+    g1 = doc["tuned"]["rise"][1]["gains"]
+    r0 = evaluate("rise", g1, fair._case_scenario(case, 0, 1))
+    r1 = evaluate("rise", g1, fair._case_scenario(case, 1, 1))
+    assert case["rise"]["rmse_x_mm"] == pytest.approx((r0["rmse_x_mm"] + r1["rmse_x_mm"]) / 2)
     lin = got["tvf_linear"]
-    assert lin["gains"]["eps1"] == 1.0 and lin["gains"]["eps2"] == 1.0
-    g = doc["tuned"]["tvf_rise"]["gains"]
-    assert lin["tuned_eps_are_one"] == (g["eps1"] == 1.0 and g["eps2"] == 1.0)
-    if lin["tuned_eps_are_one"]:  # then the ablation is the tuned comparison itself
-        assert lin["improvement_pct"]["mean"] == pytest.approx(got["improvement_pct"]["mean"])
+    assert all(g["eps1"] == 1.0 and g["eps2"] == 1.0 for g in lin["gains"])
+    for k, g in enumerate(doc["tuned"]["tvf_rise"]):
+        assert lin["tuned_eps_are_one"][k] == (g["gains"]["eps1"] == 1.0 and g["gains"]["eps2"] == 1.0)
     text = (tmp_path / "report.md").read_text()
     assert "95 % CI" in text and "Table 2" in text and "| alpha1 |" in text
+    assert "RISE tune 1" in text and "spread between tunes" in text
     assert not list(tmp_path.glob("*.tmp*"))  # written atomically, no temp file left
