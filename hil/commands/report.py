@@ -67,6 +67,57 @@ def _envelope(x, y, max_points: int = 20_000):
     return xs, ys
 
 
+# Phases as bands, colour per run state (hil.data.record.RUN_STATE_*); the controller's
+# phases are left white.
+PHASE_COLOR = {
+    "enable": "0.80",
+    "stopping": "tab:red",
+    "ramp_down": "0.90",
+    "disable": "0.65",
+}
+
+
+def controller_ran(run_state):
+    """Bool mask: the cycles where the controller computed the torque (approach, track, hold)."""
+    import numpy as np
+
+    from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
+
+    return np.isin(run_state, (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD))
+
+
+def phase_segments(t, run_state) -> list[tuple[str, float, float]]:
+    """(phase name, t start, t end) for each run of equal run_state, in order."""
+    import numpy as np
+
+    from hil.data.record import RUN_STATE_NAMES
+
+    n = len(run_state)
+    if n == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, np.diff(run_state.astype(np.int64)) != 0])
+    ends = np.r_[starts[1:], n]
+    out = []
+    for a, b in zip(starts, ends, strict=True):
+        name = RUN_STATE_NAMES.get(int(run_state[a]), str(int(run_state[a])))
+        out.append((name, float(t[a]), float(t[b - 1])))
+    return out
+
+
+def shade_phases(ax, t, run_state) -> None:
+    """Bands over the phases where the controller did not run, labelled once each (legend);
+    the controller's own phases are marked by a thin line at their start, with their name."""
+    seen = set()
+    for name, a, b in phase_segments(t, run_state):
+        if name in PHASE_COLOR:
+            label = None if name in seen else f"{name} (no controller)"
+            seen.add(name)
+            ax.axvspan(a, b, color=PHASE_COLOR[name], alpha=0.35, lw=0, label=label)
+        else:
+            ax.axvline(a, color="0.4", lw=0.6, ls=":")
+            ax.text(a, 1.0, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7, va="top", color="0.3")
+
+
 def write_plots(records, meta: dict, out_dir, stem: str) -> list:
     """Write STEM_errors/torques/gains/timing.png into out_dir; return the paths."""
     import matplotlib
@@ -96,7 +147,8 @@ def write_plots(records, meta: dict, out_dir, stem: str) -> list:
     axes[1].set_ylabel("joint error [deg]")
     axes[1].set_xlabel("t [s]")
     for ax in axes:
-        ax.legend(loc="upper right", fontsize=8)
+        shade_phases(ax, t, records["run_state"])
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
         ax.grid(alpha=0.3)
     save(fig, "errors")
 
@@ -110,16 +162,24 @@ def write_plots(records, meta: dict, out_dir, stem: str) -> list:
     axes[-1].set_xlabel("t [s]")
     save(fig, "torques")
 
+    from hil.science.report import JOINT_LINE
+
+    # The gains exist only where the controller ran (approach, track, hold): elsewhere the
+    # record holds 0, which plotted as a line read as K_s+1 = 0. NaN there leaves a gap.
+    ran = controller_ran(records["run_state"])
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     for i in range(3):
-        axes[0].plot(*_envelope(t, records["gain_ks"][:, i]), lw=0.8, label=f"joint {i + 1}")
-        axes[1].plot(*_envelope(t, records["gain_alpha"][:, i]), lw=0.8, label=f"joint {i + 1}")
+        for ax, name in ((axes[0], "gain_ks"), (axes[1], "gain_alpha")):
+            g = np.where(ran, records[name][:, i], np.nan)
+            ax.plot(*_envelope(t, g), label=f"joint {i + 1}", **JOINT_LINE[i])
     axes[0].set_ylabel("K_s + 1 (eq. 19a)")
     axes[1].set_ylabel("(k_s0+1) alpha_2 (eq. 19b)")
     axes[1].set_xlabel("t [s]")
     for ax in axes:
-        ax.legend(loc="upper right", fontsize=8)
+        shade_phases(ax, t, records["run_state"])
         ax.grid(alpha=0.3)
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
     save(fig, "gains")
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
@@ -152,8 +212,19 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from hil.cli import CliError
-    from hil.data.runlog import RunLogError, read_run, summarize
+    from hil.data.runlog import LIVE_SUFFIX, RunLogError, live_writer_pid, read_run, summarize
 
+    if str(args.run).endswith(LIVE_SUFFIX) and Path(args.run).is_file():
+        pid = live_writer_pid(args.run)
+        if pid is not None:
+            raise CliError(
+                f"{args.run}: the live record of a run still being written (process {pid}); "
+                "report its RUN.parquet once the run has ended"
+            )
+        raise CliError(
+            f"{args.run}: this is the live record of a killed run, not a run file: "
+            f"`hil recover {args.run}` turns its complete rows into a RUN.parquet to report"
+        )
     try:
         records, meta = read_run(args.run)
     except RunLogError as exc:

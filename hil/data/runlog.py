@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from hil import __version__
-from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, RUN_STATE_TRACK, schema_json
+from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, RUN_STATE_NAMES, RUN_STATE_TRACK, schema_json
 
 RUN_FORMAT = "delta-hil.run"
 RUN_FORMAT_VERSION = 1
@@ -517,6 +517,19 @@ def recover(live_path: str | os.PathLike, *, force: bool = False) -> Path:
     return final
 
 
+def live_writer_pid(live_path: str | os.PathLike) -> int | None:
+    """The pid of the process still writing this live run file, or None (it is gone: the file
+    is an orphan for `recover`, or its sidecar names no process)."""
+    live = Path(live_path)
+    try:
+        name = live.name[: -len(LIVE_SUFFIX)] if live.name.endswith(LIVE_SUFFIX) else live.name
+        doc = json.loads(live.with_name(name + SIDECAR_SUFFIX).read_text())
+        pid = doc.get("pid")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return pid if isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid) else None
+
+
 def find_orphans(directory: str | os.PathLike) -> list[Path]:
     """Live run files in a directory whose writer process is gone (candidates for recover)."""
     out = []
@@ -553,19 +566,33 @@ def _pct(x: np.ndarray, q: float) -> float | None:
     return float(np.percentile(x, q)) if x.size else None
 
 
+def _states_in_order(states: np.ndarray) -> list[int]:
+    """The run states of a record in the order they were entered, each once."""
+    seen: list[int] = []
+    for v in states[np.r_[True, np.diff(states.astype(np.int64)) != 0]] if states.size else []:
+        if int(v) not in seen:
+            seen.append(int(v))
+    return seen
+
+
 def summarize(records: np.ndarray) -> dict:
     """The run summary: RMSE_x [mm], RMSE_J [deg], E_Gamma [N m] over the tracking cycles
-    (run_state TRACK; all cycles if there are none), and timing statistics over all cycles."""
+    (run_state TRACK), and timing statistics over all cycles. A run that stopped before
+    tracking began has no tracking figures: they are None, and `metrics_errors` says so (the
+    enable and disable cycles hold no error, NaN, which once read as a diverged run)."""
     from hil.data import metrics
 
     n = int(records.shape[0])
     out: dict[str, Any] = {"cycles": n}
     track = records[records["run_state"] == RUN_STATE_TRACK]
-    scope = "track"
-    if track.shape[0] == 0:
-        track, scope = records, "all"
-    out["metrics_scope"] = scope
+    out["metrics_scope"] = "track"
     out["metrics_cycles"] = int(track.shape[0])
+    if n and track.shape[0] == 0:
+        reached = [RUN_STATE_NAMES.get(int(s), str(int(s))) for s in _states_in_order(records["run_state"])]
+        out["metrics_errors"] = [
+            "the run stopped before tracking began: no tracking figures (RMSE_x, RMSE_J, E_Gamma); "
+            f"its phases: {', '.join(reached)}"
+        ]
     for key, fn, field_name in (
         ("rmse_x_mm", metrics.rmse_x_mm, "e_x"),
         ("rmse_j_deg", metrics.rmse_j_deg, "e1"),

@@ -1,0 +1,100 @@
+"""Validate a rig config without moving anything (no bus opened, no process started) and print
+the resolved config: every section with every key, the defaults filled in and the values
+derived at load time (e.g. the udp_multicast port of the rig), as TOML that `hil run --config`
+reads back to the same config. Keys that are not set (no value, the option's "none") are
+printed as comments. Exit code 0 for a valid config, 2 with the config error otherwise."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from typing import Any
+
+NAME = "check"
+HELP = "validate a rig config and print the resolved one (TOML), moving nothing"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="rig config (TOML), e.g. configs/demo.toml")
+    parser.add_argument("--json", action="store_true", help="print the resolved config as JSON instead")
+
+
+def _key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() and k.isascii() else json.dumps(k)
+
+
+def _value(v: Any) -> str:
+    """One TOML value (inline): strings, numbers, booleans, arrays, inline tables."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v if x is not None) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items() if x is not None) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def to_toml(doc: dict[str, dict[str, Any]]) -> str:
+    """TOML text of {section: {key: value}}; a dict value that is itself a table of options
+    (e.g. controller.rise) becomes the sub-table [section.key]. None is written as a comment."""
+    out: list[str] = []
+
+    def table(path: str, tab: dict[str, Any]) -> None:
+        out.append(f"[{path}]")
+        subs = []
+        for k, v in tab.items():
+            if v is None:
+                out.append(f"# {_key(k)}: not set")
+            elif isinstance(v, dict) and v:
+                subs.append((k, v))
+            else:
+                out.append(f"{_key(k)} = {_value(v)}")
+        out.append("")
+        for k, v in subs:
+            table(f"{path}.{_key(k)}", v)
+
+    for name, tab in doc.items():
+        table(_key(name), tab)
+    return "\n".join(out)
+
+
+def resolved(cfg: Any) -> dict[str, dict[str, Any]]:
+    """The RigConfig as {section: {key: value}} of plain JSON types."""
+    import dataclasses
+
+    from hil.config import as_jsonable
+
+    return {
+        f.name: as_jsonable(getattr(cfg, f.name))
+        for f in dataclasses.fields(cfg)
+        if f.name not in ("source", "text")
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.cli import CliError
+    from hil.config import ConfigError
+    from hil.rig import rigconfig
+
+    try:
+        cfg = rigconfig.load(args.config)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    doc = resolved(cfg)
+    if args.json:
+        print(json.dumps(doc, indent=2, allow_nan=True))
+    else:
+        print(f"# {args.config}: valid. The resolved config (defaults filled in), as `hil run` uses it:")
+        print(to_toml(doc))
+    return 0
