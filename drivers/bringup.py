@@ -177,6 +177,22 @@ class DrivesConfig:
         },
     )
     sdo_timeout_s: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
+    census_s: float = field(
+        default=0.35,
+        metadata={
+            "range": (0.0, 10.0),
+            "help": "listen this long before bring-up (and before the rig starts its emulator) "
+            "and refuse to start on another master's or device's traffic (drivers.census) [s]; 0: off",
+        },
+    )
+    other_node_ids: tuple[int, ...] = field(
+        default=(),
+        metadata={
+            "range": (1, 127),
+            "help": "node ids of other devices of this rig on the bus: their heartbeats are not "
+            "taken for another master's",
+        },
+    )
     state_timeout_cycles: int = field(
         default=500, metadata={"range": (2, 1_000_000), "help": "CiA 402 walk: cycles per state"}
     )
@@ -188,6 +204,7 @@ class DrivesConfig:
         self.node_ids = tuple(self.node_ids)
         self.position_offset_counts = tuple(self.position_offset_counts)
         self.direction = tuple(self.direction)
+        self.other_node_ids = tuple(self.other_node_ids)
         for name in ("position_offset_counts", "direction"):
             v = getattr(self, name)
             if v and len(v) != len(self.node_ids):

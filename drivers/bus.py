@@ -26,7 +26,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import errno
+import hashlib
 import ipaddress
+import os
 import socket
 import struct
 import sys
@@ -40,6 +42,26 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from drivers.errors import BusConfigError, BusOpenError
 
 LOCAL_MULTICAST_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"  # interface-local scope
+PYTHON_CAN_UDP_PORT = 43113  # python-can's udp_multicast default: every bus of every user meets there
+# The range of the derived udp_multicast ports (`udp_port_for`): below Linux's ephemeral range
+# (32768-60999, where any socket bound to port 0 may sit, python-can's 43113 included) and
+# above the ports of common services; a port in use elsewhere makes the bus fail to open
+# with the port in the message, and [can] port pins another.
+DERIVED_PORT_MIN, DERIVED_PORT_MAX = 20000, 32767
+
+
+def udp_port_for(name: str, uid: int | None = None) -> int:
+    """A udp_multicast port for `name` (a rig's name) and a user id (default: this process's
+    real uid): a stable hash into DERIVED_PORT_MIN..DERIVED_PORT_MAX, the same in every
+    process, so a master and the sim-target of one rig meet on one port without configuring
+    it, and other rigs and other users land elsewhere (two keys share a port with probability
+    1/12768: the master's bus census reports it then)."""
+    if uid is None:
+        uid = os.getuid()
+    digest = hashlib.sha256(f"delta-hil:{uid}:{name}".encode()).digest()
+    span = DERIVED_PORT_MAX - DERIVED_PORT_MIN + 1
+    return DERIVED_PORT_MIN + int.from_bytes(digest[:8], "little") % span
+
 
 # Keys that BusConfig sets itself; `extra` must not override them silently.
 _OWN_KEYS = frozenset({"interface", "channel", "bitrate", "fd", "data_bitrate", "receive_own_messages"})
@@ -70,6 +92,16 @@ class BusConfig:
     receive_own_messages: bool = field(
         default=False, metadata={"help": "deliver frames this bus sent back to it (is_rx=False)"}
     )
+    port: int | None = field(
+        default=None,
+        metadata={
+            "range": (0, 65535),
+            "help": "udp_multicast UDP port (other interfaces ignore it). Unset: in a rig config, "
+            f"derived from the user id and rig.name ({DERIVED_PORT_MIN}-{DERIVED_PORT_MAX}, "
+            "the same for the master and its sim-target), elsewhere python-can's "
+            f"{PYTHON_CAN_UDP_PORT}; 0: a free port picked when the rig starts its own emulator",
+        },
+    )
     allow_non_local_multicast: bool = field(
         default=False,
         metadata={"help": "udp_multicast: allow groups that leave the host (ff15::, IPv4 239.x ...)"},
@@ -90,6 +122,27 @@ class BusConfig:
             raise BusConfigError(
                 f"extra sets {sorted(clash)}, which are BusConfig fields: set them there instead"
             )
+        if self.port is not None and "port" in self.extra:
+            raise BusConfigError(
+                f"port is set twice (port = {self.port}, extra.port = {self.extra['port']}): set port only"
+            )
+        if self.port is not None and not 0 <= self.port <= 65535:
+            raise BusConfigError(f"port must be 0..65535, got {self.port}")
+
+    @property
+    def udp_port(self) -> int | None:
+        """The udp_multicast port this config names (port, else extra.port), None if neither."""
+        if self.port is not None:
+            return self.port
+        p = self.extra.get("port")
+        return int(p) if isinstance(p, int) and not isinstance(p, bool) else None
+
+    def describe(self) -> str:
+        """The bus in a few words, for messages: "udp_multicast port 43113", "virtual delta-hil"."""
+        if self.interface == "udp_multicast":
+            port = self.udp_port
+            return f"udp_multicast port {PYTHON_CAN_UDP_PORT if port is None else port}"
+        return f"{self.interface} {_channel_of(self) or ''}".rstrip()
 
 
 def _channel_of(cfg: BusConfig) -> str | int | None:
@@ -138,6 +191,8 @@ def bus_kwargs(cfg: BusConfig) -> dict[str, Any]:
     if cfg.fd and cfg.data_bitrate:
         kwargs["data_bitrate"] = cfg.data_bitrate
     kwargs.update(cfg.extra)
+    if cfg.interface == "udp_multicast" and cfg.port is not None:
+        kwargs["port"] = cfg.port
     return kwargs
 
 
@@ -174,6 +229,11 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
     channel = _channel_of(cfg)
     if cfg.interface == "udp_multicast":
         check_multicast_group(str(channel), cfg.allow_non_local_multicast)
+        if cfg.port == 0:
+            raise BusConfigError(
+                "udp_multicast port 0 (a free port) must be chosen before the bus opens: the rig "
+                "picks one when it starts its own emulator; give a port to connect to an external one"
+            )
     kwargs = bus_kwargs(cfg)
     try:
         bus = can.Bus(**kwargs)

@@ -1,16 +1,28 @@
 """`sim-target --config FILE [--can-log FILE] [--fault SPEC ...]`: the virtual Delta robot as
 its own process.
 
-The config file has two sections, both optional: `[can]` (`drivers.bus.BusConfig`: any
-python-can interface; udp_multicast only on interface-local groups unless allowed) and
-`[emulator]` (`sim_target.options.EmulatorOptions`, with `[emulator.drive]`,
-`[emulator.plant]` and `[emulator.faults]`). `--fault KIND:key=value,...` (repeatable) adds
-faults to those of the config (`sim_target.faults`; `--fault-seed` seeds them); a `kill`
-fault SIGKILLs this process. The process prints one line with "ready" once its drives have
-booted, runs until SIGINT or SIGTERM, then stops, closes the bus and the CAN log, prints its
-counters (and what each fault did) and exits with 0. Bad configuration or fault spec, an
-unopenable bus or log: a message naming the problem and exit code 2; the bus failing while
-running: exit code 1.
+The config file (`-`: read from stdin) uses three sections, all optional: `[can]`
+(`drivers.bus.BusConfig`: any python-can interface; udp_multicast only on interface-local
+groups unless allowed), `[emulator]` (`sim_target.options.EmulatorOptions`, with
+`[emulator.drive]`, `[emulator.plant]` and `[emulator.faults]`) and `[realtime]`
+(`hil.control.rt.RtOptions`). A whole rig config (`hil run --config`) serves as well: of its
+other sections sim-target reads `rig.name` (the udp_multicast port derived from it and the user
+id when `can.port` is unset, as `hil run` derives it) and `loop.mode` (the emulator's timing
+follows the master's, as in a run), and ignores the rest ([controller], [drives], ...); unknown
+keys in the sections it uses, and unknown sections, are still errors.
+
+In realtime timing the process asks for SCHED_FIFO itself, at `realtime.priority` - 10 (70 by
+default: below the master's loop, above everything else), memory locked, the timer slack and
+GIL switch interval of [realtime]; what the system refuses is printed as a warning and the
+emulator runs anyway. `realtime.priority = 0` leaves the scheduling alone.
+
+`--fault KIND:key=value,...` (repeatable) adds faults to those of the config
+(`sim_target.faults`; `--fault-seed` seeds them); a `kill` fault SIGKILLs this process. The
+process prints one line with "ready" once its drives have booted, runs until SIGINT or
+SIGTERM (or its parent's death, when a rig started it: hil.procs), then stops, closes the bus
+and the CAN log, prints its counters (and what each fault did) and exits with 0. Bad
+configuration or fault spec, an unopenable bus or log: a message naming the problem and exit
+code 2; the bus failing while running: exit code 1.
 """
 
 from __future__ import annotations
@@ -26,6 +38,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
+# Sections of a rig config (hil.rig.rigconfig.SCHEMA) that sim-target does not use; rig and
+# loop it reads one key of each (see the module docstring).
+RIG_SECTIONS_IGNORED = frozenset(
+    {"robot", "trajectory", "controller", "drives", "safety", "telemetry", "record"}
+)
+RT_PRIORITY_BELOW_LOOP = 10
 LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".mf4", ".txt")
 
 
@@ -42,7 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=catalogue(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--config", required=True, type=Path, help="TOML file with [can] and [emulator]")
+    p.add_argument(
+        "--config",
+        required=True,
+        type=Path,
+        help="TOML file with [can], [emulator], [realtime] (a whole rig config is accepted); - reads stdin",
+    )
+    p.add_argument("--version", action="version", version=f"sim-target {_version()}")
     p.add_argument(
         "--can-log",
         type=Path,
@@ -68,16 +92,75 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: Path):
-    from drivers.bus import BusConfig
-    from hil.config import ConfigError, load_config
-    from sim_target.options import EmulatorOptions
+def _version() -> str:
+    from hil import __version__
+
+    return __version__
+
+
+def _read_table(path: Path) -> tuple[dict, str]:
+    from hil.config import ConfigError, load_toml, loads_toml
 
     try:
-        cfg = load_config(path, {"can": BusConfig, "emulator": EmulatorOptions})
+        if str(path) == "-":
+            return loads_toml(sys.stdin.read(), "<stdin>"), "<stdin>"
+        return load_toml(path), str(path)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
-    return cfg["can"], cfg["emulator"]
+
+
+def _load(path: Path):
+    """(bus config, emulator options, realtime options) from a sim-target or a rig config."""
+    import dataclasses as dc
+
+    from drivers.bus import BusConfig, udp_port_for
+    from hil.config import ConfigError, load_config
+    from hil.control.rt import RtOptions
+    from sim_target.options import TIMING_CHOICES, EmulatorOptions
+
+    table, source = _read_table(path)
+    problems = []
+    rig = table.get("rig", {})
+    loop = table.get("loop", {})
+    for name, sec in (("rig", rig), ("loop", loop)):
+        if not isinstance(sec, dict):
+            problems.append(f"{name}: expected a table [{name}]")
+    name = rig.get("name", "delta") if isinstance(rig, dict) else "delta"
+    mode = loop.get("mode") if isinstance(loop, dict) else None
+    if not isinstance(name, str) or not name:
+        problems.append(f"rig.name: expected a non-empty string, got {name!r}")
+    if mode is not None and mode not in TIMING_CHOICES:
+        problems.append(f"loop.mode: {mode!r} is not one of {', '.join(TIMING_CHOICES)}")
+    used = {k: v for k, v in table.items() if k not in RIG_SECTIONS_IGNORED | {"rig", "loop"}}
+    try:
+        cfg = load_config(used, {"can": BusConfig, "emulator": EmulatorOptions, "realtime": RtOptions})
+    except ConfigError as exc:
+        problems += exc.problems
+    if problems:
+        raise CliError(str(ConfigError(problems, source)))
+    bus, emu, rt = cfg["can"], cfg["emulator"], cfg["realtime"]
+    if mode is not None and emu.timing != mode:  # as hil.rig.rigconfig.build does
+        emu = dc.replace(emu, timing=mode)
+    if bus.interface == "udp_multicast" and bus.udp_port is None:
+        bus = dc.replace(bus, port=udp_port_for(name))
+    return bus, emu, rt
+
+
+def _realtime(rt, log=print) -> None:
+    """SCHED_FIFO (below the loop), locked memory, timer slack, switch interval, as hil run
+    asks for them; refusals are printed, never fatal."""
+    from hil.control.rt import configure_realtime
+
+    priority = max(1, rt.priority - RT_PRIORITY_BELOW_LOOP) if rt.priority else None
+    rt_log = logging.getLogger("hil.control.rt")
+    level = rt_log.level
+    rt_log.setLevel(logging.ERROR)  # its warnings are printed below, once
+    try:
+        report = configure_realtime(priority, None, rt.lock_memory, rt.timer_slack_ns, rt.switch_interval_s)
+    finally:
+        rt_log.setLevel(level)
+    for w in report.warnings:
+        log(f"sim-target: realtime: {w}")
 
 
 def _with_faults(options, specs: Sequence[str], seed: int | None):
@@ -143,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     from sim_target import faults
     from sim_target.emulator import DeltaEmulator
 
-    bus_cfg, options = _load(args.config)
+    bus_cfg, options, rt = _load(args.config)
     options = _with_faults(options, args.fault, args.fault_seed)
     can_log = _open_logs(args.can_log) if args.can_log else None
     try:
@@ -176,12 +259,15 @@ def run(args: argparse.Namespace) -> int:
 
         def ready() -> None:
             ids = ", ".join(str(n) for n in options.node_ids)
+            where = f"port {bus_cfg.udp_port}, " if bus_cfg.interface == "udp_multicast" else ""
             print(
-                f"sim-target: ready: nodes {ids} on {bus_cfg.interface} {bus.channel_info}, "
+                f"sim-target: ready: nodes {ids} on {bus_cfg.interface} {bus.channel_info}, {where}"
                 f"{options.timing}, period {options.period_s * 1e3:g} ms",
                 flush=True,
             )
 
+        if not options.lockstep:
+            _realtime(rt, lambda text: print(text, flush=True))
         if injector is not None:
             print(f"sim-target: faults: {'; '.join(str(f) for f in injector.specs)}", flush=True)
         try:
@@ -205,6 +291,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from hil.procs import watch_parent
+
+    watch_parent()  # started by a rig: end with it (SIGTERM: the normal stop below)
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="sim-target %(levelname)s %(name)s: %(message)s")
     if args.log_level != "DEBUG":

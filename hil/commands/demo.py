@@ -4,6 +4,11 @@ scenario of the paper, Zenoh telemetry, the Rerun dashboard recorded next to the
 
 Where udp_multicast cannot work (no IPv6 multicast on loopback), the emulator runs in this
 process on a python-can virtual bus instead, and the demo says so.
+
+Each demo has a bus and a telemetry port of its own (a free udp_multicast port handed to its
+sim-target, a free loopback TCP port for Zenoh unless --zenoh-port is given), so demos of
+several users, or two of one user, run side by side on one host. Its children (sim-target,
+the telemetry relay, the dashboard) die with it, even after a kill -9 (hil.procs).
 """
 
 from __future__ import annotations
@@ -35,14 +40,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--embedded", action="store_true", help="emulator in this process (virtual bus)")
     p.add_argument("--lockstep", action="store_true", help="lockstep instead of realtime")
     p.add_argument("--no-dashboard", action="store_true", help="no telemetry, no recording")
-    p.add_argument("--zenoh-port", type=int, default=7448, help="loopback port of the telemetry peer")
+    p.add_argument(
+        "--zenoh-port",
+        type=int,
+        default=0,
+        help="loopback port of the telemetry peer (default 0: a free one, printed at start)",
+    )
 
 
 def demo_table(args: argparse.Namespace, transport: str) -> dict:
     accel_g, payload = SCENARIOS[args.scenario]
     mode = "lockstep" if args.lockstep else "realtime"
     if transport == "udp_multicast":
-        can = {"interface": "udp_multicast", "channel": ""}  # the interface-local ff11 group
+        # The interface-local ff11 group, on a free port picked at start and handed to the
+        # sim-target this demo starts: a bus of its own (issue 12: one bus per rig).
+        can = {"interface": "udp_multicast", "channel": "", "port": 0}
         target = "sim-target"
     else:
         can = {"interface": "virtual", "channel": f"delta-hil-demo-{os.getpid()}"}
@@ -79,9 +91,11 @@ def udp_multicast_works() -> str | None:
         import can
 
         from drivers.bus import BusConfig, open_bus
+        from hil.ports import free_udp_port
 
-        a = open_bus(BusConfig(interface="udp_multicast"))
-        b = open_bus(BusConfig(interface="udp_multicast"))
+        port = free_udp_port()  # not python-can's shared 43113: nobody else's bus hears the probe
+        a = open_bus(BusConfig(interface="udp_multicast", port=port))
+        b = open_bus(BusConfig(interface="udp_multicast", port=port))
         try:
             a.send(can.Message(arbitration_id=0x7E5, data=b"demo", is_extended_id=False))
             deadline = time.monotonic() + 1.0
@@ -97,19 +111,85 @@ def udp_multicast_works() -> str | None:
         return f"{type(exc).__name__}: {exc}"
 
 
+def _f(v: float | None, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def print_demo_summary(outcome, stream=None) -> None:
+    """The run's outcome for someone who has just met the project: each count says what it
+    counts and out of how many."""
+    stream = stream or sys.stdout
+    s, r, c = outcome.summary, outcome.result, outcome.result.counters
+    t = s.get("timing", {})
+    n = r.cycles
+    drives = len(c.get("missing", [])) or 3
+
+    def pct(x: int, of: int) -> str:
+        return f"{100.0 * x / of:.2f} %" if of else "n/a"
+
+    print(f"end: {r.end_reason} (exit code {r.exit_code})", file=stream)
+    print(
+        f"tracking ({s.get('metrics_cycles')} cycles): RMSE_x {_f(s.get('rmse_x_mm'), '.4f')} mm, "
+        f"RMSE_J {_f(s.get('rmse_j_deg'), '.4f')} deg, E_Gamma {_f(s.get('e_gamma_nm'), '.5g')} N m",
+        file=stream,
+    )
+    for name, what in (
+        ("period_s", "time between cycle starts"),
+        ("lateness_s", "wake-up after the cycle's deadline"),
+        ("compute_s", "control law + safety"),
+    ):
+        d = t.get(name) or {}
+        print(
+            f"  {name[:-2]:9s} median {_f(d.get('median_us'), '.1f')} us, "
+            f"p99 {_f(d.get('p99_us'), '.1f')} us, max {_f(d.get('max_us'), '.1f')} us ({what})",
+            file=stream,
+        )
+    missed = int(t.get("missed", c.get("overruns", 0)) or 0)
+    print(
+        f"  missed deadlines: {missed} of {n} cycles ({pct(missed, n)}): cycles that began after "
+        "their 1 ms slot had already passed (the loop then moves on to the next slot; it never "
+        "bursts to catch up)",
+        file=stream,
+    )
+    missing = int(sum(c.get("missing", [0])))
+    late = int(sum(c.get("late", [0])))
+    print(
+        f"  missing TPDOs: {missing} of {drives * n} expected samples ({drives} drives x {n} cycles, "
+        f"{pct(missing, drives * n)}): a drive's position/velocity frame had not arrived when the "
+        f"cycle's read window closed, so the loop used that drive's previous sample ({late} arrived "
+        "in the next cycle)",
+        file=stream,
+    )
+    print(f"  saturated cycles: {c.get('saturated_cycles')} (torque clipped to the limit)", file=stream)
+    tel = outcome.telemetry
+    if tel:
+        print(
+            f"  telemetry: {'on' if tel.get('enabled') else 'off'}, batches {tel.get('batches_sent')}, "
+            f"failed puts {tel.get('failed_puts')}",
+            file=stream,
+        )
+    print(f"run record: {outcome.record_path}", file=stream)
+
+
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError
-    from hil.commands.run import print_summary
     from hil.config import ConfigError
+    from hil.procs import child_popen_kwargs
     from hil.rig import rigconfig
     from hil.rig import runner as rig
 
     if not 1 <= args.cycles <= 1000:
         raise CliError(f"--cycles {args.cycles}: give 1..1000")
+    if not 0 <= args.zenoh_port <= 65535:
+        raise CliError(f"--zenoh-port {args.zenoh_port}: give 0 (a free port) or 1..65535")
+    if args.zenoh_port == 0:
+        from hil.ports import free_tcp_port
+
+        args.zenoh_port = free_tcp_port()
     transport = "virtual"
     if not args.embedded:
         why = udp_multicast_works()
@@ -131,11 +211,15 @@ def run(args: argparse.Namespace) -> int:
             sys.executable, "-m", "hil", "dashboard", "--rig", cfg.rig.name,
             "--connect-zenoh", f"tcp/127.0.0.1:{args.zenoh_port}", "--save", str(rrd), "--quiet",
         ]  # fmt: skip
-        dash = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        # It dies with this process (hil.procs), closing its recording on the way.
+        dash = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, **child_popen_kwargs()
+        )
         print(f"dashboard: recording to {rrd} (pid {dash.pid})")
     print(
         f"demo: {args.controller} on the {args.scenario} scenario, {cfg.loop.mode} 1 kHz, "
         f"emulator {'as its own process on udp_multicast' if transport == 'udp_multicast' else 'in-process'}"
+        + (f", telemetry on tcp/127.0.0.1:{args.zenoh_port}" if not args.no_dashboard else "")
     )
     try:
         outcome = rig.run_rig(cfg, run_id=run_id, wait_for_subscriber_s=0.0 if dash is None else 15.0)
@@ -151,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
             except subprocess.TimeoutExpired:
                 dash.kill()
                 dash.wait()
-    print_summary(outcome)
+    print_demo_summary(outcome)
     if dash is not None:
         if rrd.exists():
             print(f"dashboard recording: {rrd}  (view: rerun {rrd})")

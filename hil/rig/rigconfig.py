@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from drivers.bringup import DrivesConfig
-from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig
+from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, udp_port_for
 from hil import config as cfgmod
 from hil.control.controllers import PDGains, RISEGains, TVFRISEGains
 from hil.control.loop import LoopOptions
@@ -159,6 +159,14 @@ def _cross_checks(c: dict[str, Any]) -> list[str]:
         problems.append(
             f"emulator.node_ids {tuple(emu.node_ids)} must equal drives.node_ids {tuple(drives.node_ids)}"
         )
+    can = c["can"]
+    if can.interface == "udp_multicast" and can.port == 0 and rig.target == "drives":
+        problems.append(
+            "can.port = 0 (a free port picked at start) needs a rig that starts its own emulator "
+            "(rig.target = sim-target or embedded): an external sim-target or drives cannot know "
+            "the port; give the port they use, or leave can.port unset for the one derived from "
+            "rig.name"
+        )
     if tel.rig not in ("delta", rig.name):
         problems.append(
             f"telemetry.rig ({tel.rig!r}) differs from rig.name ({rig.name!r}): set rig.name only"
@@ -177,6 +185,11 @@ def build(table: dict[str, Any], source: str = "<dict>", text: str = "") -> RigC
     emu = sections["emulator"]
     if emu.timing != sections["loop"].mode:
         sections["emulator"] = dataclasses.replace(emu, timing=sections["loop"].mode)
+    # One bus per rig and user: udp_multicast with no port of its own gets the port derived
+    # from the user id and rig.name, the one a sim-target reading the same file derives too.
+    can = sections["can"]
+    if can.interface == "udp_multicast" and can.udp_port is None:
+        sections["can"] = dataclasses.replace(can, port=udp_port_for(sections["rig"].name))
     tel = sections["telemetry"]
     if tel.rig != sections["rig"].name:
         sections["telemetry"] = dataclasses.replace(tel, rig=sections["rig"].name)

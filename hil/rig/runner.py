@@ -16,7 +16,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers import census
 from drivers.bringup import bring_up_from_config
 from drivers.bus import open_bus
 from drivers.cyclic import CyclicMaster
@@ -34,6 +34,8 @@ from hil.control import controllers, plan
 from hil.control.clock import LockstepClock, RealtimeClock
 from hil.control.loop import ControlLoop, RunResult
 from hil.control.rt import configure_realtime, gc_paused
+from hil.ports import free_udp_port
+from hil.procs import child_popen_kwargs
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
 from hil.robot import model, trajectory
@@ -163,41 +165,43 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
             emu.stop()
             bus.shutdown()
         return
-    # sim-target: a child process with the same bus and emulator sections.
-    with tempfile.TemporaryDirectory(prefix="hil-sim-target-") as tmp:
-        path = Path(tmp) / "sim-target.toml"
-        path.write_text(sim_target_toml(cfg))
-        cmd = [sys.executable, "-m", "sim_target", "--config", str(path)]
-        proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
-        )
-        try:
-            if cfg.loop.mode == "realtime" and cfg.realtime.priority:
-                _realtime_child(proc.pid, max(1, cfg.realtime.priority - 10), log)
-            _wait_ready(proc, timeout_s=SIM_TARGET_READY_S * cfg.rig.timing_scale)
-            log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.interface}")
-            yield proc
-        finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
-
-
-def _realtime_child(pid: int, priority: int, log: Callable[[str], None]) -> None:
-    """SCHED_FIFO for the emulator process too: its wake-up latency is half the round trip
-    of a cycle. Threads it creates later inherit the policy."""
+    # sim-target: a child process with the same bus, emulator and realtime sections. The
+    # config goes in on its stdin (no temporary file to leave behind if this process is
+    # killed); the child dies with this process (hil.procs: parent-death signal + watchdog).
+    cmd = [sys.executable, "-m", "sim_target", "--config", "-"]
+    proc = subprocess.Popen(
+        cmd,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        **child_popen_kwargs(),
+    )
     try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as exc:
-        log(f"realtime: SCHED_FIFO for sim-target (pid {pid}) refused ({exc}); it runs at normal priority")
+        assert proc.stdin is not None
+        try:
+            proc.stdin.write(sim_target_toml(cfg).encode())
+            proc.stdin.close()
+        except BrokenPipeError:
+            pass  # it exited at once: _wait_ready reports its output
+        before = _wait_ready(proc, timeout_s=SIM_TARGET_READY_S * cfg.rig.timing_scale)
+        for line in before.splitlines():
+            if "realtime" in line or "warning" in line.lower():
+                log(line.strip())
+        log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.describe()}")
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
-def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> None:
-    """Wait for sim-target's 'ready' line (it prints one when its drives have booted)."""
+def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> str:
+    """Wait for sim-target's 'ready' line (it prints one when its drives have booted);
+    returns what it printed before that line."""
     deadline = time.monotonic() + timeout_s
     assert proc.stdout is not None
     os.set_blocking(proc.stdout.fileno(), False)
@@ -208,14 +212,16 @@ def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> None:
             raise RigError(f"sim-target exited with code {proc.returncode}: {(buf + rest).decode()[-2000:]}")
         chunk = proc.stdout.read() or b""
         buf += chunk
-        if b"ready" in buf:
-            return
+        at = buf.find(b"ready")
+        if at >= 0:
+            return buf[: buf.rfind(b"\n", 0, at) + 1].decode(errors="replace")
         time.sleep(0.02)
     raise RigError(f"sim-target did not report ready within {timeout_s} s: {buf.decode()[-2000:]}")
 
 
 def sim_target_toml(cfg: RigConfig) -> str:
-    """The [can] and [emulator] sections of cfg as a sim-target config file."""
+    """The [can], [emulator] and [realtime] sections of cfg as a sim-target config file
+    (sim-target sets its own scheduling from [realtime], one priority below the loop's)."""
     from hil.config import as_jsonable
 
     def toml_value(v: Any) -> str:
@@ -243,7 +249,13 @@ def sim_target_toml(cfg: RigConfig) -> str:
             lines += ["", *table(n, sub)]
         return lines
 
-    out = [*table("can", as_jsonable(cfg.can)), "", *table("emulator", as_jsonable(cfg.emulator))]
+    out = [
+        *table("can", as_jsonable(cfg.can)),
+        "",
+        *table("emulator", as_jsonable(cfg.emulator)),
+        "",
+        *table("realtime", as_jsonable(cfg.realtime)),
+    ]
     return "\n".join(out) + "\n"
 
 
@@ -304,7 +316,7 @@ def run_rig(
     - `cycle_hook(k)` is called at the start of each loop cycle k (0 first), before its SYNC
       (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
     """
-    cfg = scaled_waits(cfg)
+    cfg = with_bus_port(scaled_waits(cfg))
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
     controller = controller or make_controller(cfg)
@@ -315,6 +327,7 @@ def run_rig(
 
     bus = _open_bus(cfg, can_log, wrap_bus)
     try:
+        check_bus_quiet(bus, cfg)  # before anything of this rig is on the bus
         with target_running(cfg, log) as target:
             if on_target is not None:
                 on_target(target)
@@ -364,6 +377,45 @@ def run_rig(
 
 
 # ----------------------------------------------------------------------------- run steps
+def with_bus_port(cfg: RigConfig) -> RigConfig:
+    """cfg with `can.port = 0` (udp_multicast, a free port) replaced by a port free now; the
+    rig's own emulator (sim-target or embedded) gets the same one."""
+    if cfg.can.interface != "udp_multicast" or cfg.can.port != 0:
+        return cfg
+    return cfg.replace(can=dataclasses.replace(cfg.can, port=free_udp_port()))
+
+
+def check_bus_quiet(bus: can.BusABC, cfg: RigConfig) -> None:
+    """Listen for `drives.census_s` before this master sends anything (and before the rig
+    starts its own emulator); RigError naming what was heard if another master, emulator or
+    device talks there (drivers.census)."""
+    d = cfg.drives
+    if d.census_s <= 0:
+        return
+    own_target = cfg.rig.target != "drives"
+    try:
+        heard = census.listen(bus, d.census_s)
+    except (can.CanError, OSError) as exc:
+        raise RigError(f"cannot listen on the CAN bus ({cfg.can.describe()}): {exc}") from exc
+    problems = census.foreign_traffic(
+        heard,
+        node_ids=d.node_ids,
+        master_node_id=d.master_node_id,
+        drives_present=not own_target,
+        rpdo_cob_ids=d.to_layout().command_cob_ids(),
+        heartbeat_ms=d.heartbeat_ms,
+        other_node_ids=d.other_node_ids,
+    )
+    if not problems:
+        return
+    when = "before this rig started its emulator" if own_target else "before this master sent anything"
+    who = "another sim-target or master" if own_target else "another master or a second device"
+    raise RigError(
+        f"{'; '.join(problems)} {when}: {who} shares this bus ({cfg.can.describe()}). Stop it, or give "
+        "this rig a bus of its own ([can] port, or another channel); drives.census_s = 0 skips this check"
+    )
+
+
 def _open_bus(
     cfg: RigConfig, can_log: str | Path | None, wrap_bus: Callable[[can.BusABC], can.BusABC] | None
 ) -> can.BusABC:
@@ -394,8 +446,17 @@ def _bring_up(bus: can.BusABC, cfg: RigConfig, log: Callable[[str], None]) -> li
         infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
     except (DriverError, CyclicConfigError) as exc:
         raise RigError(f"drive bring-up failed: {exc}") from exc
-    log("drives: " + "; ".join(str(i.identity) if hasattr(i, "identity") else str(i) for i in infos))
+    log(drives_text(infos, cfg.drives.node_ids))
     return infos
+
+
+def drives_text(infos: list, node_ids: tuple[int, ...]) -> str:
+    """One line for the drives brought up: an identity shared by all of them is named once."""
+    texts = [str(i.identity) if hasattr(i, "identity") else str(i) for i in infos]
+    ids = ", ".join(str(n) for n in node_ids)
+    if texts and len(set(texts)) == 1:
+        return f"drives: nodes {ids}, {len(texts)} x {texts[0]}"
+    return "drives: " + "; ".join(f"node {n}: {t}" for n, t in zip(node_ids, texts, strict=False))
 
 
 def _open_telemetry(cfg: RigConfig, log: Callable[[str], None], wait_for_subscriber_s: float) -> Any:

@@ -61,6 +61,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
+from hil.procs import child_popen_kwargs
 from hil.telemetry.shm import (
     C_BATCH_W,
     C_CLOSING,
@@ -215,7 +216,11 @@ class TelemetryPublisher:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
-            self._proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
+            # The relay dies with this process (hil.procs): its SIGTERM handler drains, closes
+            # the session and removes the ring of an orphan.
+            self._proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, **child_popen_kwargs(env)
+            )
         except OSError as exc:
             self._close_relay()
             return f"cannot start the relay process: {exc}"

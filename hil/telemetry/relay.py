@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from hil.data.record import RECORD_SCHEMA_VERSION, schema_json
+from hil.procs import watch_parent
 from hil.telemetry.link import ZenohLink, open_failure_reason
 from hil.telemetry.shm import (
     C_BATCH_R,
@@ -232,11 +233,16 @@ def main(argv: list[str]) -> int:
         return 2
     path, options_json, descr_json = argv
     stop = _install_signals()
-    parent = os.getppid()
+    # Started by TelemetryPublisher (hil.procs): SIGTERM, and so the stop below, when the
+    # control process dies, even if it died before this line (then getppid is already init's).
+    parent = watch_parent() or os.getppid()
     options = ZenohOptions(**json.loads(options_json))
     ring = attach(path, options, _dtype_from_descr(descr_json))
     link = open_link(ring, options)
     if link is None:
+        if os.getppid() != parent:  # orphaned meanwhile: nobody else will remove the file
+            with contextlib.suppress(OSError):
+                os.unlink(path)
         return 0
     relay = Relay(ring, link, ring.itemsize)
     try:
