@@ -475,6 +475,8 @@ class EmulatedDrive:
         self.nmt_state = NMT.INITIALISING
         self._in_sync = False
         self._event_tpdos: list[_Tpdo] = []
+        # Set by an emulator that models a current loop: it then reports 0x6077 itself.
+        self.motor_torque_lagged = False
         self._reset_communication_values()
         self._reset_application()
 
@@ -512,6 +514,13 @@ class EmulatedDrive:
     def torque_actual_permille(self) -> int:
         return self._live[L_TORQUE_ACTUAL]
 
+    def report_torque_actual(self, tau_nm: float) -> None:
+        """0x6077 from the motor's torque [N m] (the plant's current-loop state), for an
+        emulator that models a current loop of finite bandwidth: real drives report what
+        the motor produces, which lags the command."""
+        pm = round(tau_nm / self._nm_per_pm)
+        self._live[L_TORQUE_ACTUAL] = max(-INT16_MAX - 1, min(INT16_MAX, pm))
+
     @property
     def position_counts(self) -> int:
         return self._live[L_POSITION]
@@ -533,7 +542,7 @@ class EmulatedDrive:
         self._rad_per_count = sc.rad_per_count
         self.counts_per_rad = 1.0 / sc.rad_per_count
         self._nm_per_pm = sc.nm_per_permille
-        self.tau_applied_nm = self._live[L_TORQUE_ACTUAL] * self._nm_per_pm
+        self.tau_applied_nm = self._applied_pm * self._nm_per_pm
 
     @property
     def period_us(self) -> int:
@@ -1039,10 +1048,15 @@ class EmulatedDrive:
             t = self._brake_pm
         else:
             t = 0
-        if t != self._live[L_TORQUE_ACTUAL]:
+        if t != self._applied_pm:
             if not self._in_sync and self.on_torque_change is not None:
                 self.on_torque_change(now)
-            self._live[L_TORQUE_ACTUAL] = t
+            self._applied_pm = t
+            # 0x6077 is the motor's torque: the command at once, unless the emulator models a
+            # current loop of finite bandwidth and reports its lagged torque after each
+            # integration (report_torque_actual); a disabled power stage has none at once.
+            if not self.motor_torque_lagged or state not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+                self._live[L_TORQUE_ACTUAL] = t
             self.tau_applied_nm = t * self._nm_per_pm
         if limited != self._limited:
             self._limited = limited
@@ -1204,6 +1218,7 @@ class EmulatedDrive:
         self._pending_mode: int | None = None
         self._limited = False
         self._brake_pm = 0
+        self._applied_pm = 0  # the torque command applied now [per mille], 0x6071 limited
         self.tau_applied_nm = 0.0
         self._monitoring = False
         self._oe_since = -math.inf
@@ -1337,7 +1352,7 @@ class EmulatedDrive:
     def _write_rated_torque(self, index: int, subindex: int, value: int) -> None:
         if value == 0:
             raise _sdo_abort(ABORT_VALUE_TOO_LOW)
-        if self.on_torque_change is not None and self._live[L_TORQUE_ACTUAL]:
+        if self.on_torque_change is not None and self._applied_pm:
             self.on_torque_change(self._now)  # the torque in N m changes: the plant catches up first
         self._rated_mnm = value
         self._rescale()

@@ -149,6 +149,8 @@ class DeltaEmulator:
         self.plant = plant
         self._max_dt = plant.options.max_dt_s if hasattr(plant, "options") else 0.1
         self._brakes = options.holding_brakes and hasattr(plant, "hold")
+        # A current loop of finite bandwidth: the drives report the motor's lagged torque.
+        self._lagged = getattr(getattr(plant, "options", None), "current_loop_lag_s", 0.0) > 0.0
         self.q0 = self._initial_q()
         self.scheduler = Scheduler()
         self.lockstep = options.lockstep
@@ -169,6 +171,7 @@ class DeltaEmulator:
         self.by_node = {d.node_id: d for d in self.drives}
         for d in self.drives:
             d.on_table_change = self._table_changed
+            d.motor_torque_lagged = self._lagged
         self.tap: FrameTap | None = None
         self.sample_hook: SampleHook | None = None
         self._tau = np.zeros(3)
@@ -629,6 +632,10 @@ class DeltaEmulator:
             self._plant_failed(str(exc))
             return
         self.stats.plant_time_s += dt
+        if self._lagged:
+            actual = self.plant.tau_actual_nm
+            for i, d in enumerate(self.drives):
+                d.report_torque_actual(actual[i])
 
     def _plant_failed(self, why: str) -> None:
         """The robot left what the model can represent (a rear arm past its stop, a pose

@@ -4,6 +4,7 @@ traffic."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 import time
@@ -470,5 +471,28 @@ def test_holding_brakes_hold_the_robot_while_a_drive_is_not_enabled() -> None:
         for _ in range(50):
             m.cycle(cw=0)
         assert np.abs(m.emu.q_true - q0).max() > 1e-4  # the arms fall under gravity
+    finally:
+        m.close()
+
+
+def test_torque_actual_lags_the_command_with_a_current_loop() -> None:
+    # A current loop of 5 ms: 0x6077 reports the motor's torque, which lags the command
+    # (real drives do); the plant integrates that same lagged torque.
+    m = RawMaster(EmulatorOptions(plant=PlantOptions(current_loop_lag_s=5e-3)))
+    try:
+        m.bring_up()
+        for node in m.nodes:
+            m.sdo_write(node, obj.MAX_TORQUE, 0, 1500, 2)
+        reported = []
+        for _ in range(30):
+            m.cycle((1000, -1000, 500))
+            reported.append([m.sdo_read(n, obj.TORQUE_ACTUAL_VALUE, signed=True) for n in m.nodes])
+            actual = m.emu.plant.tau_actual_nm  # [N m]; 1 per mille = 0.01 N m here
+            assert reported[-1] == [round(a / 0.01) for a in actual]
+        first = next(r for r in reported if r[0] != 0)
+        assert 0 < first[0] < 1000 and -1000 < first[1] < 0 and 0 < first[2] < 500  # not a step
+        j1 = [r[0] for r in reported]
+        assert all(b >= a for a, b in itertools.pairwise(j1))  # rises monotonically
+        assert 950 < j1[-1] <= 1000  # ~6 time constants later: nearly there
     finally:
         m.close()
