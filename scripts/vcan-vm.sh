@@ -179,7 +179,9 @@ if os.environ.get("VCAN_VM_RT_PRIORITY"):  # e.g. 0: the realtime runs without S
     add["realtime"] = [f"priority = {int(os.environ['VCAN_VM_RT_PRIORITY'])}"]
 if period_ms:
     p = float(period_ms) / 1000
-    add["loop"] = [f"period_s = {p}"]
+    # The 1 kHz loop's proportions: its samples are read until 0.65 of a period after the
+    # deadline (0.65 ms at 1 ms); the emulator's answer takes milliseconds under emulation.
+    add["loop"] = [f"period_s = {p}", f"read_budget_s = {0.65 * p}"]
     add["drives"] = [f"period_s = {p}"]
 lines = []
 for line in open(src).read().splitlines():
