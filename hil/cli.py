@@ -81,6 +81,7 @@ class _ReportedByTheRun(logging.Filter):
 
 def _configure_logging(level: str, command: str) -> None:
     logging.basicConfig(level=level, format=f"hil {command} %(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)  # also when a handler was there already (embedded use)
     if level != "DEBUG":
         logging.getLogger("hil.telemetry").addFilter(_ReportedByTheRun())
 
