@@ -120,3 +120,103 @@ def test_cli_reports_bad_options(tmp_path, capsys):
     rc = cli.main(["experiment", "paper", "--out", str(tmp_path), "--accels", "99", "--no-progress"])
     assert rc == 2
     assert "accels_g" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- issue 12, item 7
+@pytest.fixture(scope="module")
+def ablation_doc():
+    return run_paper(_quick(ablation=True), progress=False)
+
+
+def _pct_cells(line: str) -> list[float]:
+    import re
+
+    return [float(x) for x in re.findall(r"([+-]?\d+\.\d) %", line)]
+
+
+def test_ablation_finding_has_the_tables_sign(ablation_doc):
+    from hil.science import report
+
+    doc, _ = ablation_doc
+    table = report._ablation_table(doc["ablation"])
+    for scen in ("nominal", "payload_high_speed"):
+        rows = [ln for ln in table if ln.startswith(f"| {scen} |")]
+        vs_rise = [float(r.rsplit("|", 2)[1].strip().rstrip(" %")) for r in rows]
+        finding = next(f for f in doc["meta"]["findings"] if f.startswith(f"Ablation, {scen} "))
+        first, _second, overall = _pct_cells(finding)
+        # "RISE with alpha1 = 450, beta = 2" is the table's second row, TVF-RISE its last
+        assert first == pytest.approx(vs_rise[1], abs=0.051), (finding, rows)
+        assert overall == pytest.approx(vs_rise[-1], abs=0.051), (finding, rows)
+        assert vs_rise[1] > 0 and first > 0  # the larger alpha1 lowers RMSE_x: positive in both
+
+
+def test_gain_figure_joints_distinct_and_hold_band_labelled(ablation_doc):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from hil.science import report
+
+    _, records = ablation_doc
+    rec = records["nominal"]["tvf_rise"]
+    fig = report.gain_figure(rec, "gain_ks", "e2", "K_s+1", "e2", None, "t")
+    try:
+        ax_t, ax_a = fig.axes[:2]
+        lines = [ln for ln in ax_t.get_lines() if ln.get_label().startswith("joint")]
+        assert len(lines) == 3
+        assert len({(ln.get_linestyle(), ln.get_linewidth(), ln.get_color()) for ln in lines}) == 3
+        y2, y3 = lines[1].get_ydata(), lines[2].get_ydata()
+        if np.allclose(y2, y3):  # the symmetric path: joint 2 drawn wider, under joint 3's dashes
+            assert lines[1].get_linewidth() > 2 * lines[2].get_linewidth()
+            assert lines[1].get_zorder() < lines[2].get_zorder()
+        marks = [ln for ln in ax_a.get_lines() if ln.get_label().startswith("joint")]
+        assert len({(ln.get_marker(), ln.get_markersize()) for ln in marks}) == 3
+        assert report.HOLD_LABEL in ax_t.get_legend_handles_labels()[1]
+    finally:
+        plt.close(fig)
+
+
+def test_results_json_written_atomically(tmp_path, monkeypatch):
+    import os
+
+    from hil.science import report
+
+    target = tmp_path / "results.json"
+    target.write_text('{"old": true}\n')
+
+    def interrupted(*_a):
+        raise KeyboardInterrupt  # Ctrl-C between the write and the rename
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        report.write_text_atomic(target, '{"new": true, "big": "' + "x" * 100_000 + '"}\n')
+    monkeypatch.undo()
+    assert json.loads(target.read_text()) == {"old": True}  # the previous file, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]  # no temp left
+    report.write_text_atomic(target, '{"new": true}\n')
+    assert json.loads(target.read_text()) == {"new": True}
+
+
+def test_interrupted_experiment_keeps_the_previous_results_json(ablation_doc, tmp_path, monkeypatch):
+    import os
+
+    from hil.science.experiments import write_outputs
+
+    doc, records = ablation_doc
+    (tmp_path / "results.json").write_text('{"old": true}\n')
+
+    def interrupted(*_a):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_outputs(tmp_path, doc, records, figures=False, save_runs=False)
+    monkeypatch.undo()
+    assert json.loads((tmp_path / "results.json").read_text()) == {"old": True}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+    write_outputs(tmp_path, doc, records, figures=False, save_runs=False)
+    assert json.loads((tmp_path / "results.json").read_text())["scenarios"] == json.loads(
+        json.dumps(doc["scenarios"])
+    )
