@@ -21,8 +21,8 @@ What counts as foreign:
 - when nothing of the rig is supposed to be on the bus yet (it starts its own emulator):
   anything from the drives' ids too (heartbeats, boot-ups, TPDOs, EMCY);
 - with real drives (or an external sim-target) their own heartbeats are expected; then two
-  producers for one id are foreign: two boot-ups, heartbeats faster than 1.5 x what one
-  producer at the configured period can send, or states that alternate (A, B, A).
+  producers for one id are foreign: two boot-ups, heartbeats more than one producer at the
+  configured period can send (by 1.5 frames), or states that alternate (A, B, A).
 """
 
 from __future__ import annotations
@@ -185,8 +185,10 @@ def foreign_traffic(
             if h.bootups >= 2:
                 signs.append(f"{h.bootups} boot-ups")
             if heartbeat_ms > 0:
-                one = w * 1000.0 / heartbeat_ms + 1.0  # the most one producer can send in the window
-                if h.heartbeats > 1.5 * one:
+                # One producer sends at most floor(W / P) + 1 in a window W (one more with
+                # jitter); two send at least 2 floor(W / P).
+                one = w * 1000.0 / heartbeat_ms + 1.0
+                if h.heartbeats >= one + 1.5:
                     signs.append(
                         f"{h.heartbeats} heartbeats where one producer at drives.heartbeat_ms = "
                         f"{heartbeat_ms} sends at most {int(one)}"

@@ -9,9 +9,10 @@ dashboard) is started with `child_popen_kwargs()`, and calls `watch_parent()` ea
   closes its recording, sim-target closes its bus and log);
 - a watchdog: the parent's pid travels in `HIL_PARENT_PID`; `watch_parent()` starts a daemon
   thread that compares os.getppid() with it every `poll_s` and, once they differ, sends the
-  same SIGTERM to its own process. It catches what the signal cannot: a parent that died
-  before the prctl ran (the fork-to-prctl window), or a parent-death signal that was not set
-  (a child started by hand with the variable).
+  same SIGTERM to its own process (once: see `watch_parent` for the kernel's repeats). It
+  catches what the signal cannot: a parent that died before the prctl ran (the
+  fork-to-prctl window), or a parent-death signal that was not set (a child started by hand
+  with the variable).
 
 The kernel sends the parent-death signal when the *thread* that started the child ends: start
 long-lived children from the thread that outlives them (the main thread does).
@@ -38,6 +39,7 @@ __all__ = ["PARENT_ENV", "child_env", "child_popen_kwargs", "parent_alive", "wat
 
 PARENT_ENV = "HIL_PARENT_PID"
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+PARENT_DEATH_SIGNAL = signal.SIGUSR2  # what watch_parent turns the kernel's signal into
 WATCH_POLL_S = 0.25
 
 _libc: Any = None
@@ -89,11 +91,17 @@ def watch_parent(
     sig: int = signal.SIGTERM,
     on_orphaned: Callable[[], None] | None = None,
 ) -> int | None:
-    """In a child started with `child_popen_kwargs()`: end this process (`sig` to itself, so
-    its handlers run) once its parent is gone. Returns the parent's pid, or None when this
+    """In a child started with `child_popen_kwargs()`: end this process (`sig` to itself, once,
+    so its handlers run) once its parent is gone. Returns the parent's pid, or None when this
     process was not started that way (PARENT_ENV unset or not a pid: nothing is watched).
 
-    `on_orphaned` replaces the signal (for callers that stop in their own way)."""
+    Call it from the main thread, early. The kernel sends the parent-death signal at every
+    re-parenting: a multi-threaded parent that dies hands its children to each of its
+    threads in turn before init, one signal each, the last one possibly after the child's
+    own handler is gone (Python restores the default at exit, mid-cleanup). So here the
+    parent-death signal becomes SIGUSR2, whose handler turns the signal off and sends `sig`
+    once; the watchdog thread goes through the same door. `on_orphaned` replaces sending
+    `sig` (for callers that stop in their own way)."""
     raw = os.environ.pop(PARENT_ENV, None)
     if raw is None:
         return None
@@ -103,16 +111,23 @@ def watch_parent(
         return None
     if parent <= 1:
         return None
-    # The parent-death signal again, for a child that was exec'ed through a launcher
-    # (e.g. a wrapper script) which did not inherit it: it is reset by nothing but fork.
-    with contextlib.suppress(OSError, AttributeError):
-        _prctl_pdeathsig(int(sig))
+    fired = threading.Lock()
 
     def orphaned() -> None:
+        if not fired.acquire(blocking=False):
+            return  # once
+        with contextlib.suppress(OSError):
+            _prctl_pdeathsig(0)
         if on_orphaned is not None:
             on_orphaned()
         else:
             os.kill(os.getpid(), sig)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(PARENT_DEATH_SIGNAL, lambda *_: orphaned())
+        with contextlib.suppress(OSError, AttributeError):
+            _prctl_pdeathsig(PARENT_DEATH_SIGNAL)
+    # else: the SIGTERM of the preexec stays (repeated, see above) and the watchdog acts
 
     if not parent_alive(parent):  # it died before we got here (before the prctl)
         orphaned()

@@ -248,8 +248,12 @@ def main(argv: list[str]) -> int:
     try:
         relay.run(lambda: stop.flag or os.getppid() != parent)
     finally:
+        # Stopped from outside (SIGTERM: the control process died, hil.procs) rather than
+        # closed by the control process: nobody else will remove the file. (getppid alone
+        # cannot tell: a dying multi-threaded parent still owns us for a moment.)
+        orphaned = not ring.ctrl[C_CLOSING] or os.getppid() != parent
         relay.close()
-        if os.getppid() != parent:  # orphaned: nobody else will remove the file
+        if orphaned:
             with contextlib.suppress(OSError):
                 os.unlink(path)
     return 0
