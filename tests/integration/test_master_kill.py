@@ -14,9 +14,10 @@ longest (1000 periods = 1 s) so that the heartbeat consumer, and nothing else, i
 reacts first. "Two periods" are two communication cycle periods (the loop's 1 ms): how late a
 drive may see the expiry, given that it checks once a cycle.
 
-The sim-target started by `hil run` would outlive it (its parent cannot stop it after
-SIGKILL): the test finds it among the run's children before the kill and kills it in a
-finally.
+The drives are a sim-target of the test's own, started first from the same file
+(`target = "drives"`, the two-terminal workflow): a sim-target started by `hil run` itself
+dies with it (hil.procs, tests/integration/test_lifetimes.py), as an emulator should, so it
+could not show what real drives do when their master dies. The test stops it in a finally.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def write_config(tmp_path: Path, port: int) -> Path:
         f"""
 [rig]
 name = "master-kill-test"
-target = "sim-target"
+target = "drives"              # the test's own sim-target, from this same file
 
 [loop]
 mode = "realtime"
@@ -115,20 +116,6 @@ class Recorder:
         self._recorder.close()
 
 
-def children_of(pid: int) -> list[int]:
-    out = []
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as f:
-                    stat = f.read()
-            except OSError:
-                continue
-            if int(stat[stat.rindex(")") + 2 :].split()[1]) == pid:
-                out.append(int(name))
-    return out
-
-
 def kill_sim_target(pid: int) -> None:
     """SIGKILL `pid` if it is still the sim-target the run started (not a reused pid)."""
     try:
@@ -164,6 +151,21 @@ def run_and_kill(tmp_path: Path, spawned: list[int]) -> tuple[float, Recorder, s
     live = tmp_path / "kill.live.npy"
     rec = Recorder(port)
     out: list[str] = []
+    target = subprocess.Popen(
+        [sys.executable, "-m", "sim_target", "--config", str(cfg)],
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    spawned.append(target.pid)
+    assert target.stdout is not None
+    ready = target.stdout.readline()
+    if "ready" not in ready:
+        target.kill()
+        rec.close()
+        pytest.fail(f"sim-target did not start: {ready}{target.stdout.read()}")
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -196,7 +198,6 @@ def run_and_kill(tmp_path: Path, spawned: list[int]) -> tuple[float, Recorder, s
                 except runlog.RunLogError:
                     pass  # the sidecar is written just after the file: next poll
             time.sleep(0.02)
-        spawned += children_of(proc.pid)
         if proc.poll() is not None or tracked < 300:
             proc.kill()
             proc.wait(10)
@@ -216,14 +217,14 @@ def run_and_kill(tmp_path: Path, spawned: list[int]) -> tuple[float, Recorder, s
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-        for pid in spawned:  # the sim-target: orphaned by the kill, it would run on
+        for pid in spawned:  # the test's sim-target
             kill_sim_target(pid)
+        target.wait(10)
 
 
 def test_sigkill_of_the_master_is_caught_by_every_drive_heartbeat_consumer(tmp_path):
     spawned: list[int] = []
     t_kill, rec, out = run_and_kill(tmp_path, spawned)
-    assert spawned, "no child process of hil run found: was sim-target started?"
     end = time.monotonic() + 5.0
     while running_sim_targets(spawned) and time.monotonic() < end:
         time.sleep(0.05)
