@@ -138,6 +138,10 @@ def listen(bus: can.BusABC, window_s: float) -> Census:
     return classify(frames, window_s)
 
 
+def _frames(n: int) -> str:
+    return f"{n} frame{'s' if n != 1 else ''}"
+
+
 def _ids(cobs: list[tuple[int, int]]) -> str:
     return ", ".join(f"0x{cob:03X} x {n}" for cob, n in cobs)
 
@@ -164,10 +168,10 @@ def foreign_traffic(
     out: list[str] = []
     n = census.by_cob.get(obj.SYNC_COB_ID, 0)
     if n:
-        out.append(f"a SYNC producer is on the bus (0x080, {n} frames in {w:.2f} s): another master")
+        out.append(f"a SYNC producer is on the bus (0x080, {_frames(n)} in {w:.2f} s): another master")
     n = census.by_cob.get(obj.NMT_COB_ID, 0)
     if n:
-        out.append(f"NMT commands are on the bus (0x000, {n} frames in {w:.2f} s): another master")
+        out.append(f"NMT commands are on the bus (0x000, {_frames(n)} in {w:.2f} s): another master")
     if master_node_id is not None and master_node_id in census.nodes:
         out.append(
             f"another master is on the bus: {census.node_text(master_node_id)} on this master's own "
