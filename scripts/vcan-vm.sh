@@ -169,7 +169,9 @@ EOF
 # its period in [loop] and [drives].
 scaled_config() {
     local out="$1" period_ms="$2" scale
-    scale=$(python -c "print(max(1.0, round($(grep '^guest_bench_s=' "$LOGDIR/results" | cut -d= -f2) / $(cat "$LOGDIR/host_bench_s"), 1)))")
+    # VCAN_VM_SCALE overrides the measured one (a host loaded while it measured itself gives a
+    # ratio too small: 4.9 instead of 16 once, and sim-target's start-up outlived its wait).
+    scale=${VCAN_VM_SCALE:-$(python -c "print(max(1.0, round($(grep '^guest_bench_s=' "$LOGDIR/results" | cut -d= -f2) / $(cat "$LOGDIR/host_bench_s"), 1)))")}
     python - "$REPO/configs/vcan.toml" "$out" "$scale" "$period_ms" <<'EOF'
 import sys
 import os
@@ -218,7 +220,8 @@ command -v bc >/dev/null || cannot "no bc"
 rm -rf "$LOGDIR/runs" "$LOGDIR/pytest" "$LOGDIR/tmp"
 mkdir -p "$LOGDIR"
 : >"$LOGDIR/results"
-PATH="$REPO/.venv/bin:$PATH" bench >"$LOGDIR/host_bench_s"
+# the fastest of three: the host's own figure, with as little of its other load as may be
+for _ in 1 2 3; do PATH="$REPO/.venv/bin:$PATH" bench; done | sort -g | head -n1 >"$LOGDIR/host_bench_s"
 # The guest's numba cache, compiled here for a generic x86-64 CPU (the emulated one is not
 # this host's): seconds here instead of many minutes under emulation.
 NUMBA_CACHE_DIR="$LOGDIR/numba-cache" NUMBA_CPU_NAME=generic "$REPO/.venv/bin/python" -c '
@@ -230,7 +233,7 @@ model.warmup(); plant.warmup(); controllers.warmup()' >"$LOGDIR/numba-warmup.log
 T0=$(date +%s.%N)
 PATH="$REPO/.venv/bin:$PATH" timeout --kill-after=30 "$TIMEOUT_S" \
     "$VNG" --disable-kvm -r "$KERNEL" --memory 4G --cpus 2 --rwdir="$REPO" --rwdir=/tmp \
-    -- "VCAN_VM_LOGDIR=$LOGDIR VCAN_VM_TIMEOUT_S=$TIMEOUT_S VCAN_VM_ONLY_RT='${VCAN_VM_ONLY_RT:-}' VCAN_VM_RT_PRIORITY='${VCAN_VM_RT_PRIORITY:-}' $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
+    -- "VCAN_VM_LOGDIR=$LOGDIR VCAN_VM_TIMEOUT_S=$TIMEOUT_S VCAN_VM_ONLY_RT='${VCAN_VM_ONLY_RT:-}' VCAN_VM_RT_PRIORITY='${VCAN_VM_RT_PRIORITY:-}' VCAN_VM_SCALE='${VCAN_VM_SCALE:-}' $REPO/scripts/vcan-vm.sh --guest" </dev/null >"$LOGDIR/guest.log" 2>&1
 VNG_RC=$?
 T1=$(date +%s.%N)
 
