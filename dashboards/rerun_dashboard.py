@@ -218,6 +218,15 @@ class RerunLogger:
 
 # --------------------------------------------------------------------------------------
 # sinks
+# Rerun's FileSink holds memory in proportion to what went through it (measured with
+# rerun-sdk 0.41: about 25 MB more RSS per 150 000 rows, given back only when the sink is
+# replaced). A long live recording is therefore written in segments: after `segment_rows`
+# rows the file is closed and the next one opened (FILE.rrd, FILE.001.rrd, FILE.002.rrd, ...),
+# one recording id for all, each segment self-contained (the static entities and the
+# blueprint logged again). `rerun FILE.rrd FILE.*.rrd` shows them as one recording.
+DEFAULT_SEGMENT_ROWS = 120_000  # 2 minutes at 1 kHz
+
+
 @dataclass
 class SinkOptions:
     save: str | None = None
@@ -226,7 +235,66 @@ class SinkOptions:
     connect_url: str | None = None
     spawn_allowed: bool = True
     serve_memory_limit: str = "1GiB"
+    viewer_memory_limit: str = "1GiB"  # a spawned native viewer drops its oldest data beyond it
+    segment_rows: int | None = DEFAULT_SEGMENT_ROWS  # None: one file, however long
     described: list[str] = field(default_factory=list)
+
+
+def segment_path(save: str | os.PathLike, index: int) -> str:
+    """FILE.rrd for segment 0, FILE.001.rrd, FILE.002.rrd, ... after it."""
+    p = str(save)
+    if index == 0:
+        return p
+    stem = p[:-4] if p.endswith(".rrd") else p
+    return f"{stem}.{index:03d}.rrd"
+
+
+def recording_segments(save: str | os.PathLike) -> list[str]:
+    """The files of a --save recording, in order (segment 0 first): the ones that exist."""
+    out = []
+    i = 0
+    while os.path.exists(segment_path(save, i)):
+        out.append(segment_path(save, i))
+        i += 1
+    return out
+
+
+class Segmenter:
+    """Rotates the --save file every `rows` rows (only when the file is the only sink: a
+    gRPC server or viewer connection is not re-made mid-run)."""
+
+    def __init__(self, opts: SinkOptions, recording_name: str) -> None:
+        only_file = bool(opts.save) and not opts.serve and not opts.connect_url
+        self.rows = opts.segment_rows if only_file else None
+        self.save = opts.save
+        self.name = recording_name
+        self.index = 0
+        self._since = 0
+        self.paths = [opts.save] if opts.save else []
+
+    def after(self, logger: RerunLogger, n: int) -> bool:
+        """Count n rows just logged; start the next segment when this one is full (True)."""
+        if self.rows is None:
+            return False
+        self._since += n
+        if self._since < self.rows:
+            return False
+        import rerun as rr
+
+        rec = logger.rec
+        rec.flush(timeout_sec=10.0)
+        self.index += 1
+        path = segment_path(self.save, self.index)
+        for stale in (path,):
+            if os.path.exists(stale):
+                os.unlink(stale)  # a segment of an older recording of the same name
+        rec.set_sinks(rr.FileSink(path), default_blueprint=bp.build_blueprint())
+        rec.send_recording_name(self.name)
+        logger.log_static()
+        logger.log_pose_styles()
+        self.paths.append(path)
+        self._since = 0
+        return True
 
 
 def display_available() -> bool:
@@ -255,7 +323,7 @@ def open_recording(opts: SinkOptions, recording_name: str) -> Any:
     if sinks:
         rec.set_sinks(*sinks, default_blueprint=blueprint)
     elif opts.spawn_allowed and display_available() and "PYTEST_CURRENT_TEST" not in os.environ:
-        rec.spawn(default_blueprint=blueprint)
+        rec.spawn(default_blueprint=blueprint, memory_limit=opts.viewer_memory_limit)
         opts.described.append("native viewer (spawned)")
     else:
         raise DashboardError(
@@ -285,6 +353,7 @@ class LiveOptions:
     pose_every: int = 20
     ring_capacity: int = 4096
     quiet: bool = False
+    silent_s: float = 5.0  # after this long with nothing on hil/<rig>/, say which rigs publish
 
 
 class _Stop:
@@ -320,6 +389,38 @@ def _open_zenoh(opts: LiveOptions, stop: _Stop, t_end: float | None) -> Any:
         time.sleep(OPEN_RETRY_S)
 
 
+def publishing_rigs(session: Any, timeout_s: float = 1.0) -> list[str]:
+    """The rigs that publish where this session reaches: every publisher (or relay) declares
+    the queryable hil/<rig>/schema, so one query on the key expression hil/*/schema finds
+    them all. Sorted names; [] if none answered within `timeout_s`."""
+    import zenoh
+
+    rigs = set()
+    try:
+        replies = session.get("hil/*/schema", zenoh.handlers.FifoChannel(64), timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                if len(parts) == 3 and parts[0] == "hil" and parts[2] == "schema":
+                    rigs.add(parts[1])
+    except zenoh.ZError:
+        pass
+    return sorted(rigs)
+
+
+def silent_rig_message(rig: str, rigs: list[str], waited_s: float, waiting: bool = True) -> str:
+    """What the dashboard says when nothing comes on hil/<rig>/."""
+    head = f"nothing on hil/{rig}/ after {waited_s:.0f} s"
+    others = [r for r in rigs if r != rig]
+    if others:
+        return f"{head}; rigs publishing here: {', '.join(others)} (give --rig {others[0]})"
+    if rig in rigs:
+        return f"{head}, though rig {rig} answers: its run has not started its loop"
+    return f"{head}, and no rig publishes here (no answer on hil/*/schema)" + (
+        "; still waiting" if waiting else ""
+    )
+
+
 def run_live(opts: LiveOptions, sinks: SinkOptions, params: DeltaParams | None = None) -> dict:
     """Subscribe to hil/<rig>/ and log to Rerun until the duration elapses or SIGINT/SIGTERM."""
     import zenoh
@@ -329,7 +430,16 @@ def run_live(opts: LiveOptions, sinks: SinkOptions, params: DeltaParams | None =
     t0 = time.monotonic()
     t_end = None if opts.duration_s is None else t0 + opts.duration_s
     keys = keys_for(opts.rig)
-    rec = open_recording(sinks, f"rig {opts.rig} (live)")
+    name = f"rig {opts.rig} (live)"
+    if sinks.save:
+        # segments of an earlier recording under this name would be shown with this one
+        import glob
+
+        stem = sinks.save[:-4] if sinks.save.endswith(".rrd") else sinks.save
+        for old_part in glob.glob(glob.escape(stem) + ".[0-9][0-9][0-9].rrd"):
+            os.unlink(old_part)
+    rec = open_recording(sinks, name)
+    segmenter = Segmenter(sinks, name)
     logger = RerunLogger(rec, params, opts.pose_every)
     logger.log_static()
     logger.log_pose_styles()
@@ -346,7 +456,9 @@ def run_live(opts: LiveOptions, sinks: SinkOptions, params: DeltaParams | None =
         sub_ev = session.declare_subscriber(keys["events"], ring(1024))
         sub_schema = session.declare_subscriber(keys["schema"], ring(8))
         _say(f"subscribed to hil/{opts.rig}/ via {opts.endpoint_text}", opts.quiet)
-        summary = _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts, stop, t_end)
+        summary = _live_loop(
+            session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts, stop, t_end, segmenter
+        )
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -360,14 +472,27 @@ def run_live(opts: LiveOptions, sinks: SinkOptions, params: DeltaParams | None =
         batches=decoder.batches,
         lost_batches=decoder.lost_batches,
         lost_rows=decoder.lost_rows,
+        missed_start_rows=decoder.missed_start_rows,
+        missed_start_batches=decoder.missed_start_batches,
+        first_seen=list(decoder.first_seen) if decoder.first_seen else None,
         restarts=decoder.restarts,
         bad_samples=decoder.bad_samples,
+        segments=segmenter.paths,
         wall_s=round(time.monotonic() - t0, 3),
     )
+    if decoder.missed_start_rows:
+        _say(
+            f"joined late: the first {decoder.missed_start_rows} rows ({decoder.missed_start_batches} "
+            f"batches) of the run went by before it subscribed; counted in lost_rows (the run "
+            "record RUN.parquet has them all)",
+            opts.quiet,
+        )
     return summary
 
 
-def _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts, stop, t_end) -> dict:
+def _live_loop(
+    session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts, stop, t_end, segmenter=None
+) -> dict:
     import zenoh
 
     pending: list[np.ndarray] = []
@@ -377,11 +502,22 @@ def _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts
     last_flush = time.monotonic()
     last_lost = -1  # log the count at the first flush (0), then whenever it changes
     last_t, last_cycle = 0.0, 0
+    t_open = time.monotonic()
+    next_silent = t_open + opts.silent_s
+    said_rigs: list[str] | None = None
+    rigs_seen: list[str] = []
     while not stop.flag:
         now = time.monotonic()
         if t_end is not None and now >= t_end:
             break
         busy = False
+        if decoder.batches == 0 and decoder.schema is None and now >= next_silent:
+            # the rig asked for is silent: say which rigs do publish (again only if that changes)
+            rigs_seen = publishing_rigs(session)
+            if rigs_seen != said_rigs:
+                _say(silent_rig_message(opts.rig, rigs_seen, now - t_open), opts.quiet)
+                said_rigs = rigs_seen
+            next_silent = time.monotonic() + max(opts.silent_s, 5.0)
         # schema: from the key (put at open) or from the queryable (a late start)
         s = sub_schema.try_recv()
         if s is None and schema_query is not None:
@@ -438,11 +574,21 @@ def _live_loop(session, keys, sub_tel, sub_ev, sub_schema, decoder, logger, opts
             if decoder.lost_rows != last_lost:
                 last_lost = decoder.lost_rows
                 logger.log_lost(last_t, last_cycle, last_lost)
+            if segmenter is not None and segmenter.after(logger, len(rows)):
+                last_lost = -1  # the new segment gets the count too
         if not busy:
             time.sleep(0.002)
     if pending:
         logger.log_rows(np.concatenate(pending))
-    return {"schema_version": decoder.schema.version if decoder.schema else None}
+    if decoder.batches == 0:
+        rigs_seen = publishing_rigs(session)
+        waited = time.monotonic() - t_open
+        # said even with --quiet: an empty recording must not pass unseen
+        _say(f"recorded no rows: {silent_rig_message(opts.rig, rigs_seen, waited, waiting=False)}")
+    return {
+        "schema_version": decoder.schema.version if decoder.schema else None,
+        "rigs_publishing": rigs_seen if decoder.batches == 0 else None,
+    }
 
 
 def _decode_into(decoder: BatchDecoder, item: tuple, pending: list, opts: LiveOptions) -> None:

@@ -78,6 +78,12 @@ class BatchDecoder:
 
     Lost batches are gaps in the sequence number; lost rows are gaps in k (the index of the
     first row). A sequence number going backwards means a new publisher (a new run).
+
+    What came before this reader joined is lost too: a publisher numbers its batches from 0
+    and its rows from cycle 0, so the first batch seen of a publisher (seq s, first row k0)
+    says that s batches and k0 rows were missed at its start. They are counted in
+    `missed_start_batches` / `missed_start_rows` and included in `lost_batches` / `lost_rows`
+    (a dashboard started after the run once reported lost_rows 0 for 240 missing rows).
     """
 
     def __init__(self) -> None:
@@ -88,6 +94,9 @@ class BatchDecoder:
         self.rows = 0
         self.lost_batches = 0
         self.lost_rows = 0
+        self.missed_start_batches = 0
+        self.missed_start_rows = 0
+        self.first_seen: tuple[int, int] | None = None  # (seq, first_k) of the first batch seen
         self.restarts = 0
         self.bad_samples = 0
 
@@ -106,12 +115,21 @@ class BatchDecoder:
             raise TelemetryDecodeError(
                 f"batch of {len(payload)} bytes does not hold {rows} rows of {dt.itemsize} bytes"
             )
+        new_publisher = self.next_seq is None or seq < self.next_seq
         if self.next_seq is not None and seq < self.next_seq:
             self.restarts += 1  # a new publisher: its numbering starts again
             self.next_k = None
         elif self.next_seq is not None and seq > self.next_seq:
             self.lost_batches += seq - self.next_seq
-        if self.next_k is not None and first_k > self.next_k:
+        if new_publisher:
+            if self.first_seen is None:
+                self.first_seen = (seq, first_k)
+            # batches 0..seq-1 and rows 0..first_k-1 of this publisher went by before we saw it
+            self.missed_start_batches += seq
+            self.missed_start_rows += max(first_k, 0)
+            self.lost_batches += seq
+            self.lost_rows += max(first_k, 0)
+        elif self.next_k is not None and first_k > self.next_k:
             self.lost_rows += first_k - self.next_k
         self.next_seq = seq + 1
         self.next_k = first_k + rows

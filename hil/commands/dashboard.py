@@ -22,7 +22,12 @@ HELP = "log a rig's telemetry (or a saved run) to Rerun: errors, torques, gains,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hil.telemetry.zenoh_config import DEFAULT_PEER_PORT
 
-    parser.add_argument("--rig", default="delta", help="rig name: key prefix hil/<rig>/ (default delta)")
+    parser.add_argument(
+        "--rig",
+        default="demo",
+        help="rig name: key prefix hil/<rig>/ (default demo, the rig of hil demo and configs/demo.toml; "
+        "when it is silent the dashboard says which rigs publish)",
+    )
     parser.add_argument(
         "--connect-zenoh",
         metavar="ENDPOINT",
@@ -60,6 +65,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--pose-every", type=int, default=20, help="draw the robot every N cycles (default 20: 50 Hz)"
+    )
+    parser.add_argument(
+        "--memory-limit",
+        default="1GiB",
+        metavar="SIZE",
+        help="memory limit of the spawned viewer and of the --serve server: beyond it the oldest "
+        "data is dropped (Rerun's own option; e.g. 512MiB, 25%%; default 1GiB)",
+    )
+    parser.add_argument(
+        "--segment-rows",
+        type=int,
+        default=120_000,
+        metavar="N",
+        help="live --save: start a new file every N rows (FILE.rrd, FILE.001.rrd, ...; one recording "
+        "for the viewer): the memory of a long recording stays bounded (default 120000: 2 min at "
+        "1 kHz; 0: one file)",
+    )
+    parser.add_argument(
+        "--silent-s",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="live: after S seconds with nothing from the rig, say which rigs publish (default 5)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
 
@@ -101,6 +129,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--pose-every {args.pose_every}: give 1..100000 cycles")
     if args.connect:
         _check_url(args.connect, args.allow_non_loopback)
+    if args.segment_rows < 0 or (0 < args.segment_rows < 1000):
+        raise CliError(f"--segment-rows {args.segment_rows}: give 0 (one file) or at least 1000 rows")
+    if not 0.5 <= args.silent_s <= 3600:
+        raise CliError(f"--silent-s {args.silent_s}: give 0.5..3600 s")
+    if not args.memory_limit.strip():
+        raise CliError("--memory-limit: give a size such as 1GiB or 25%")
     try:
         validate_rig_name(args.rig)
     except ZenohConfigError as exc:
@@ -117,7 +151,15 @@ def run(args: argparse.Namespace) -> int:
         wait_for_stop,
     )
 
-    sinks = SinkOptions(save=args.save, serve=args.serve, port=args.port, connect_url=args.connect)
+    sinks = SinkOptions(
+        save=args.save,
+        serve=args.serve,
+        port=args.port,
+        connect_url=args.connect,
+        serve_memory_limit=args.memory_limit,
+        viewer_memory_limit=args.memory_limit,
+        segment_rows=args.segment_rows or None,
+    )
     if args.replay:
         from pathlib import Path
 
@@ -176,10 +218,11 @@ def run(args: argparse.Namespace) -> int:
         flush_s=args.flush_ms / 1000.0,
         pose_every=args.pose_every,
         quiet=args.quiet,
+        silent_s=args.silent_s,
     )
     try:
         summary = run_live(live, sinks)
     except DashboardError as exc:
         raise CliError(str(exc)) from exc
     print(json.dumps(summary), flush=True)
-    return 0
+    return 0 if summary.get("rows") else 1  # an empty recording is not a success
