@@ -197,6 +197,12 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+        # Its last words: the emulator's counters (frames of other nodes, echoes, ...).
+        with contextlib.suppress(OSError, ValueError, TypeError):
+            rest = (proc.stdout.read() or b"").decode(errors="replace") if proc.stdout else ""
+            for line in rest.splitlines():
+                if line.startswith("sim-target: stopped") or "error" in line:
+                    log(line.strip())
 
 
 def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -329,6 +335,8 @@ def run_rig(
     try:
         check_bus_quiet(bus, cfg)  # before anything of this rig is on the bus
         with target_running(cfg, log) as target:
+            if target is not None and cfg.can.interface != "virtual":
+                check_bus_quiet(bus, cfg, emulator_started=True)
             if on_target is not None:
                 on_target(target)
             infos = _bring_up(bus, cfg, log)
@@ -385,15 +393,22 @@ def with_bus_port(cfg: RigConfig) -> RigConfig:
     return cfg.replace(can=dataclasses.replace(cfg.can, port=free_udp_port()))
 
 
-def check_bus_quiet(bus: can.BusABC, cfg: RigConfig) -> None:
+def check_bus_quiet(bus: can.BusABC, cfg: RigConfig, *, emulator_started: bool = False) -> None:
     """Listen for `drives.census_s` before this master sends anything (and before the rig
     starts its own emulator); RigError naming what was heard if another master, emulator or
-    device talks there (drivers.census)."""
+    device talks there (drivers.census).
+
+    `emulator_started`: the check again once the rig's own emulator runs, on a bus shared
+    between processes: two rigs that started at the same moment both heard a quiet bus, and
+    now two emulators answer for every node id."""
     d = cfg.drives
     if d.census_s <= 0:
         return
     own_target = cfg.rig.target != "drives"
     try:
+        if emulator_started:
+            while bus.recv(0) is not None:  # queued while it started: not in the window
+                pass
         heard = census.listen(bus, d.census_s)
     except (can.CanError, OSError) as exc:
         raise RigError(f"cannot listen on the CAN bus ({cfg.can.describe()}): {exc}") from exc
@@ -401,15 +416,20 @@ def check_bus_quiet(bus: can.BusABC, cfg: RigConfig) -> None:
         heard,
         node_ids=d.node_ids,
         master_node_id=d.master_node_id,
-        drives_present=not own_target,
+        drives_present=emulator_started or not own_target,
         rpdo_cob_ids=d.to_layout().command_cob_ids(),
-        heartbeat_ms=d.heartbeat_ms,
+        heartbeat_ms=cfg.emulator.drive.heartbeat_ms if emulator_started else d.heartbeat_ms,
         other_node_ids=d.other_node_ids,
     )
     if not problems:
         return
-    when = "before this rig started its emulator" if own_target else "before this master sent anything"
-    who = "another sim-target or master" if own_target else "another master or a second device"
+    if emulator_started:
+        when = "after this rig started its emulator"
+        who = "another rig that started at the same moment (or another sim-target)"
+    elif own_target:
+        when, who = "before this rig started its emulator", "another sim-target or master"
+    else:
+        when, who = "before this master sent anything", "another master or a second device"
     raise RigError(
         f"{'; '.join(problems)} {when}: {who} shares this bus ({cfg.can.describe()}). Stop it, or give "
         "this rig a bus of its own ([can] port, or another channel); drives.census_s = 0 skips this check"
@@ -445,6 +465,12 @@ def _bring_up(bus: can.BusABC, cfg: RigConfig, log: Callable[[str], None]) -> li
     try:
         infos = bring_up_from_config(bus, cfg.drives, cfg.can.bitrate)
     except (DriverError, CyclicConfigError) as exc:
+        # Another master that started at the same moment passes every census and then
+        # answers our SDO channel: say so rather than "is node 1 powered?".
+        try:
+            check_bus_quiet(bus, cfg, emulator_started=True)
+        except RigError as foreign:
+            raise RigError(f"{foreign} (drive bring-up failed meanwhile: {exc})") from exc
         raise RigError(f"drive bring-up failed: {exc}") from exc
     log(drives_text(infos, cfg.drives.node_ids))
     return infos

@@ -1,0 +1,89 @@
+"""One bus per rig (issue 12, item 2): two `hil demo` started at the same moment on this host
+(realtime, udp_multicast on the one interface-local group, each with its own sim-target) both
+complete, and neither hears the other.
+
+Before each demo had a bus of its own, both met on python-can's port 43113: a run counted 45
+echoes and 39 unknown ids, and the second demo's NMT reached the first one's drives. Here each
+run's own account must show no frame of the other: the sim-target's counters (echoes,
+unknown ids: printed only when not 0) and the master's (unexpected ids, duplicate TPDOs, and
+no more drive heartbeats than three drives send in the run's time).
+
+In lockstep and without the dashboard: what is tested is the buses, not the scheduling of two
+vCPUs. Two realtime demos are four SCHED_FIFO processes (two masters spinning on their reads
+at priority 80, two emulators at 70) on two CPUs: on this machine one of them stops on
+feedback loss within a few hundred cycles, with no frame of the other demo in its counters.
+In lockstep a frame of the other rig would show at once (its SYNCs would move this rig's
+robot). Their Zenoh ports are free ports of each demo too.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from hil.data import runlog
+from hil.procs import PARENT_ENV
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> None:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop(PARENT_ENV, None)
+    go = threading.Barrier(2)
+    results: dict[str, tuple[int, str]] = {}
+
+    def demo(name: str) -> None:
+        go.wait()
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "hil",
+                "demo",
+                "--lockstep",
+                "--no-dashboard",
+                "--cycles",
+                "1",
+                "--out",
+                str(tmp_path / name),
+            ],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+        results[name] = (p.returncode, p.stdout + p.stderr)
+
+    threads = [threading.Thread(target=demo, args=(n,)) for n in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(300)
+    ports = set()
+    for name in ("a", "b"):
+        code, out = results[name]
+        assert code == 0, f"demo {name} exited {code}:\n{out[-3000:]}"
+        port_line = next(line for line in out.splitlines() if line.startswith("emulator: sim-target process"))
+        ports.add(port_line.rsplit("port ", 1)[1])
+        stopped = next(line for line in out.splitlines() if line.startswith("sim-target: stopped: "))
+        emu = ast.literal_eval(stopped.split(": ", 2)[2])
+        assert emu.get("echoes", 0) == 0 and emu.get("unknown_id", 0) == 0, stopped
+        assert emu["syncs"] > 1000, stopped
+        (record,) = (tmp_path / name).glob("*.parquet")
+        _, meta = runlog.read_run(record)
+        c = meta["summary"]["counters"]
+        assert c["unexpected"] == 0, (name, c["last_unexpected_id"])
+        # Another rig's drives on this bus would send a second TPDO1 in every cycle; a few
+        # come from timing alone (a stalled cycle: two answers queued in the next one).
+        assert max(c["duplicate"]) <= 0.01 * c["cycles"], c
+        # three drives at 100 ms (and what queued during bring-up); twice that if another
+        # rig's drives were on the bus
+        run_s = c["cycles"] * 1e-3
+        assert c["heartbeats"] <= 1.5 * 3 * (run_s / 0.1 + 2), (c["heartbeats"], run_s)
+    assert len(ports) == 2, ports  # two buses
