@@ -13,8 +13,12 @@ telemetry as a client of the router (relay process). The first run of the contro
 the baseline: the same run with telemetry off. Each run's record is read back (every cycle
 must be there) and then deleted unless --keep-runs.
 
-Measured: RSS (VmRSS) of the control process at the end of every run and of the dashboard every
-`--sample-s` (growth: least-squares slope after the first runs / first minute, in MB per hour);
+Measured: RSS (VmRSS) of every process of a run: the control process at the end of every run,
+the dashboard and the router every `--sample-s` (growth: least-squares slope after the first
+runs / first minute, in MB per hour), and the sim-target and relay of each run (children of
+the control process, a new pair per run) every `--sample-s`: each one's slope after the first
+quarter of its life, and their end-of-life RSS across the runs. A slope within
+FLAT_MB_PER_H (30 MB/h) counts as flat; one line per process says which;
 missed deadlines and lateness per run (from the record); telemetry rows sent by the runs,
 rows the dashboard received, gaps it saw (lost rows), failed puts and relay slots lost. The
 last line is one JSON object; ratios are soak / baseline of the same session.
@@ -66,6 +70,65 @@ def slope_per_hour(ts: list[float], ys: list[float]) -> float | None:
     if den == 0:
         return None
     return 3600.0 * sum((t - mt) * (y - my) for t, y in zip(ts, ys, strict=True)) / den
+
+
+def children_of(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of the live processes whose parent is `pid`."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            if ppid != pid:
+                continue
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError, IndexError):
+            continue
+        out.append((int(d), cmd))
+    return out
+
+
+def role_of(cmdline: str) -> str | None:
+    """Which process of a run a child of the control process is."""
+    if "sim_target" in cmdline or "sim-target" in cmdline:
+        return "sim_target"
+    if "hil.telemetry.relay" in cmdline:
+        return "relay"
+    return None
+
+
+# RSS slope bound after warm-up (MB per hour) under which a process counts as flat. A Python
+# process's heap moves by a few MB with the allocator's arenas; 30 MB/h is 5 MB in 10 minutes:
+# a leak of 1 kB per second of 1 kHz loop (1 byte a cycle) stays under it, 10 kB/s does not.
+FLAT_MB_PER_H = 30.0
+
+
+def per_process_slopes(series: dict[int, list[tuple[float, float]]], warm_frac: float = 0.25) -> dict:
+    """For processes that come and go (one per run): each one's RSS slope after the first
+    `warm_frac` of its life, the median and worst over the processes, and the slope of their
+    RSS at the end of their lives across the runs (a leak that survives from run to run)."""
+    slopes, ends = [], []
+    for pts in series.values():
+        if len(pts) < 4:
+            continue
+        t0, t1 = pts[0][0], pts[-1][0]
+        warm = [(t, v) for t, v in pts if t >= t0 + warm_frac * (t1 - t0)]
+        s = slope_per_hour([t for t, _ in warm], [v for _, v in warm])
+        if s is not None:
+            slopes.append(s)
+        ends.append(pts[-1])
+    ends.sort()
+    across = slope_per_hour([t for t, _ in ends], [v for _, v in ends]) if len(ends) >= 3 else None
+    return {
+        "processes": len(series),
+        "slope_mb_per_h_median": None if not slopes else round(statistics.median(slopes), 1),
+        "slope_mb_per_h_worst": None if not slopes else round(max(slopes, key=abs), 1),
+        "end_rss_mb": [round(v, 1) for _, v in ends],
+        "end_rss_slope_across_runs_mb_per_h": None if across is None else round(across, 1),
+    }
 
 
 # ------------------------------------------------------------------------------- child
@@ -186,6 +249,8 @@ def monitor(args: argparse.Namespace) -> int:
     py = sys.executable
     procs: list[subprocess.Popen] = []
     samples: dict[str, list[tuple[float, float]]] = {"control": [], "dashboard": [], "router": []}
+    # processes of each run (a new sim-target and relay per run): pid -> samples
+    per_run: dict[str, dict[int, list[tuple[float, float]]]] = {"sim_target": {}, "relay": {}}
     runs: list[dict] = []
     try:
         router = _spawn([py, "-m", "hil", "router", "--listen", router_ep], stderr=subprocess.PIPE)
@@ -249,6 +314,11 @@ def monitor(args: argparse.Namespace) -> int:
                 v = rss_mb(p.pid)
                 if v is not None:
                     samples[name].append((t, v))
+            for pid, cmd in children_of(ctl.pid):
+                role = role_of(cmd)
+                v = rss_mb(pid) if role else None
+                if v is not None:
+                    per_run[role].setdefault(pid, []).append((t, v))
             time.sleep(args.sample_s)
         wall = time.monotonic() - t0
         reader.join(5)
@@ -334,6 +404,8 @@ def monitor(args: argparse.Namespace) -> int:
         | {"per_run_mb": [round(v, 1) for _, v in ctl_pts]},
         "dashboard_rss": mem([t for t, _ in dash_pts], [v for _, v in dash_pts]),
         "router_rss": mem([t for t, _ in samples["router"]], [v for _, v in samples["router"]]),
+        "sim_target_rss": per_process_slopes(per_run["sim_target"]),
+        "relay_rss": per_process_slopes(per_run["relay"]),
         "telemetry": {
             "rows_sent": rows_sent,
             "rows_received_by_dashboard": rows_got,
@@ -351,6 +423,20 @@ def monitor(args: argparse.Namespace) -> int:
         "dashboard_alive_at_end": dash_summary.get("alive_at_end"),
         "dashboard_stderr_tail": (dash_err or "")[-400:] if dash_rc else "",
     }
+    # every process of a run, one line each: the slope after warm-up and whether it is flat
+    slopes = {
+        "control": result["control_rss"].get("slope_mb_per_h"),
+        "dashboard": result["dashboard_rss"].get("slope_mb_per_h"),
+        "router": result["router_rss"].get("slope_mb_per_h"),
+        "sim_target": result["sim_target_rss"]["slope_mb_per_h_worst"],
+        "relay": result["relay_rss"]["slope_mb_per_h_worst"],
+    }
+    result["rss_slope_mb_per_h"] = slopes
+    result["flat_bound_mb_per_h"] = FLAT_MB_PER_H
+    result["flat"] = {k: None if v is None else abs(v) <= FLAT_MB_PER_H for k, v in slopes.items()}
+    for k, v in slopes.items():
+        verdict = "n/a" if v is None else ("flat" if abs(v) <= FLAT_MB_PER_H else "GROWS")
+        print(f"  rss slope {k:10s} {'n/a' if v is None else f'{v:+8.1f}'} MB/h  {verdict}", file=sys.stderr)
     b = result["baseline_telemetry_off"]
     for key, soak_v, base_v in (
         ("lateness_p99", result["lateness_p99_us_median_of_runs"], b["lateness_p99_us"]),
