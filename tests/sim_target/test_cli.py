@@ -180,3 +180,80 @@ def test_shipped_config_loads_and_stays_on_the_host() -> None:
     assert cfg["can"].interface == "udp_multicast"
     assert cfg["can"].channel == LOCAL_MULTICAST_GROUP
     assert cfg["emulator"].node_ids == (1, 2, 3)
+
+
+# ----------------------------------------------------------------------------- issue 12, item 3
+def test_version() -> None:
+    from hil import __version__
+
+    r = subprocess.run(
+        [sys.executable, "-m", "sim_target", "--version"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert r.returncode == 0 and r.stdout.strip() == f"sim-target {__version__}", (r.stdout, r.stderr)
+
+
+def test_every_shipped_config_serves_sim_target_and_both_sides_agree_on_the_port() -> None:
+    """A whole rig config is a sim-target config: the sections it does not use are ignored,
+    and the udp_multicast port it derives is the master's."""
+    from hil.rig import rigconfig
+    from sim_target.cli import RIG_SECTIONS_IGNORED, _load
+
+    assert RIG_SECTIONS_IGNORED | {"rig", "loop", "can", "emulator", "realtime"} == set(rigconfig.SCHEMA)
+    for path in sorted((ROOT / "configs").glob("*.toml")):
+        bus, emu, _rt = _load(path)
+        if path.name == "sim-target.toml":
+            continue  # no [rig]: the defaults ("delta") on both sides, checked below
+        master = rigconfig.load(path)
+        assert (bus.interface, bus.port) == (master.can.interface, master.can.port), path
+        assert emu.timing == master.emulator.timing == master.loop.mode, path
+        if bus.interface == "udp_multicast":
+            assert bus.channel in ("", LOCAL_MULTICAST_GROUP), path
+    bus, _, _ = _load(ROOT / "configs" / "sim-target.toml")
+    assert bus.port == rigconfig.default(can={"interface": "udp_multicast"}).can.port
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[rig]\nname = "x"\ntarget = "drives"\n[emulator]\npayload = 1.0\n', "emulator.payload"),
+        ("[rig]\n[loop]\n[controller]\n[drives]\n[frobnicate]\n", "frobnicate: unknown section"),
+        ('[loop]\nmode = "fast"\n', "loop.mode"),
+        ("[realtime]\npriority = 200\n", "realtime.priority"),
+        ("[can]\nport = 1\n[can.extra]\nport = 2\n", "port is set twice"),
+    ],
+)
+def test_a_rig_config_is_checked_where_sim_target_uses_it(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    r = subprocess.run(
+        [sys.executable, "-m", "sim_target", "--config", str(path)], capture_output=True, text=True, cwd=ROOT
+    )
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_config_on_stdin(tmp_path: Path) -> None:
+    """`--config -`: what a rig that starts sim-target does (no temporary file)."""
+    port = free_udp_port()
+    p = subprocess.Popen(
+        [sys.executable, "-m", "sim_target", "--config", "-"],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert p.stdin is not None and p.stdout is not None
+        p.stdin.write(_config(tmp_path, port).read_text())
+        p.stdin.close()
+        line = p.stdout.readline()
+        assert "ready" in line and f"port {port}" in line, (line, p.stderr.read() if p.poll() else "")
+        p.send_signal(signal.SIGTERM)
+        p.stdin = None  # closed above: communicate() must not flush it
+        out, err = p.communicate(timeout=10)
+        assert p.returncode == 0 and "stopped" in out, err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
