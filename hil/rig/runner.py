@@ -179,7 +179,7 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
     try:
         assert proc.stdin is not None
         try:
-            proc.stdin.write(sim_target_toml(cfg).encode())
+            proc.stdin.write(sim_target_toml(cfg, realtime=True).encode())
             proc.stdin.close()
         except BrokenPipeError:
             pass  # it exited at once: _wait_ready reports its output
@@ -225,9 +225,10 @@ def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> str:
     raise RigError(f"sim-target did not report ready within {timeout_s} s: {buf.decode()[-2000:]}")
 
 
-def sim_target_toml(cfg: RigConfig) -> str:
-    """The [can], [emulator] and [realtime] sections of cfg as a sim-target config file
-    (sim-target sets its own scheduling from [realtime], one priority below the loop's)."""
+def sim_target_toml(cfg: RigConfig, realtime: bool = False) -> str:
+    """The [can] and [emulator] sections of cfg as a sim-target config file, and [realtime]
+    if `realtime` (sim-target sets its own scheduling from it, one priority below the loop's;
+    without it, sim-target takes the [realtime] defaults)."""
     from hil.config import as_jsonable
 
     def toml_value(v: Any) -> str:
@@ -255,13 +256,9 @@ def sim_target_toml(cfg: RigConfig) -> str:
             lines += ["", *table(n, sub)]
         return lines
 
-    out = [
-        *table("can", as_jsonable(cfg.can)),
-        "",
-        *table("emulator", as_jsonable(cfg.emulator)),
-        "",
-        *table("realtime", as_jsonable(cfg.realtime)),
-    ]
+    out = [*table("can", as_jsonable(cfg.can)), "", *table("emulator", as_jsonable(cfg.emulator))]
+    if realtime:
+        out += ["", *table("realtime", as_jsonable(cfg.realtime))]
     return "\n".join(out) + "\n"
 
 
