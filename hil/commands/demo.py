@@ -5,8 +5,8 @@ scenario of the paper, Zenoh telemetry, the Rerun dashboard recorded next to the
 Where udp_multicast cannot work (no IPv6 multicast on loopback), the emulator runs in this
 process on a python-can virtual bus instead, and the demo says so.
 
-Each demo has a bus and a telemetry port of its own (a free udp_multicast port handed to its
-sim-target, a free loopback TCP port for Zenoh unless --zenoh-port is given), so demos of
+Each demo has a bus of its own (a free udp_multicast port handed to its sim-target) and its
+telemetry port (7448, or a free one when that is taken, e.g. by another demo), so demos of
 several users, or two of one user, run side by side on one host. Its children (sim-target,
 the telemetry relay, the dashboard) die with it, even after a kill -9 (hil.procs).
 """
@@ -24,6 +24,8 @@ from pathlib import Path
 
 NAME = "demo"
 HELP = "run the demo: emulator + realtime loop + telemetry + dashboard recording"
+
+DEFAULT_ZENOH_PORT = 7448  # configs/demo.toml's telemetry.listen
 
 SCENARIOS = {
     # name: (accel_g, payload_kg) -- section 5.5 and 5.6 of the paper
@@ -43,8 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--zenoh-port",
         type=int,
-        default=0,
-        help="loopback port of the telemetry peer (default 0: a free one, printed at start)",
+        default=DEFAULT_ZENOH_PORT,
+        help=f"loopback port of the telemetry peer (default {DEFAULT_ZENOH_PORT}, or a free one if "
+        "that is taken, e.g. by another demo; 0: a free one)",
     )
 
 
@@ -171,6 +174,18 @@ def print_demo_summary(outcome, stream=None) -> None:
     print(f"run record: {outcome.record_path}", file=stream)
 
 
+def tcp_port_free(port: int) -> bool:
+    """Whether 127.0.0.1:`port` can be listened on now (no other demo's telemetry on it)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
@@ -186,10 +201,13 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--cycles {args.cycles}: give 1..1000")
     if not 0 <= args.zenoh_port <= 65535:
         raise CliError(f"--zenoh-port {args.zenoh_port}: give 0 (a free port) or 1..65535")
-    if args.zenoh_port == 0:
+    if args.zenoh_port == 0 or (args.zenoh_port == DEFAULT_ZENOH_PORT and not tcp_port_free(args.zenoh_port)):
         from hil.ports import free_tcp_port
 
+        taken = args.zenoh_port
         args.zenoh_port = free_tcp_port()
+        if taken:
+            print(f"demo: telemetry port {taken} is taken (another demo or router?): using {args.zenoh_port}")
     transport = "virtual"
     if not args.embedded:
         why = udp_multicast_works()
