@@ -182,7 +182,8 @@ class DrivesConfig:
         metadata={
             "range": (0.0, 10.0),
             "help": "listen this long before bring-up (and before the rig starts its emulator) "
-            "and refuse to start on another master's or device's traffic (drivers.census) [s]; 0: off",
+            "and refuse to start on another master's or device's traffic (drivers.census) [s]; "
+            "at most 0.12 s on the in-process virtual bus; 0: off",
         },
     )
     other_node_ids: tuple[int, ...] = field(

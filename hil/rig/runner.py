@@ -382,6 +382,9 @@ def run_rig(
 
 
 # ----------------------------------------------------------------------------- run steps
+VIRTUAL_CENSUS_S = 0.12  # the census window on python-can's in-process virtual bus [s]
+
+
 def with_bus_port(cfg: RigConfig) -> RigConfig:
     """cfg with `can.port = 0` (udp_multicast, a free port) replaced by a port free now; the
     rig's own emulator (sim-target or embedded) gets the same one."""
@@ -399,14 +402,19 @@ def check_bus_quiet(bus: can.BusABC, cfg: RigConfig, *, emulator_started: bool =
     between processes: two rigs that started at the same moment both heard a quiet bus, and
     now two emulators answer for every node id."""
     d = cfg.drives
-    if d.census_s <= 0:
+    window_s = d.census_s
+    if cfg.can.interface == "virtual":
+        # in-process only: no other process can be on it, only another bus of this process on
+        # the same channel name; one heartbeat period of the emulator is enough to hear it
+        window_s = min(window_s, VIRTUAL_CENSUS_S)
+    if window_s <= 0:
         return
     own_target = cfg.rig.target != "drives"
     try:
         if emulator_started:
             while bus.recv(0) is not None:  # queued while it started: not in the window
                 pass
-        heard = census.listen(bus, d.census_s)
+        heard = census.listen(bus, window_s)
     except (can.CanError, OSError) as exc:
         raise RigError(f"cannot listen on the CAN bus ({cfg.can.describe()}): {exc}") from exc
     problems = census.foreign_traffic(

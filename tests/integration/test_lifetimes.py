@@ -282,3 +282,40 @@ def test_an_orphaned_sim_target_on_the_port_makes_the_next_run_refuse(tmp_path: 
         except subprocess.TimeoutExpired:
             orphan.kill()
             orphan.wait()
+
+
+def test_a_foreign_emulator_on_a_virtual_channel_is_refused_and_a_clean_run_is_not(
+    tmp_path: Path, vchannel: str
+) -> None:
+    """The census on the in-process virtual bus (its short window): another emulator on the
+    channel is refused before the rig starts its own; alone on it, the run completes."""
+    import can
+
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
+    from sim_target.emulator import DeltaEmulator
+    from sim_target.options import EmulatorOptions
+
+    def cfg_for(channel: str) -> rigconfig.RigConfig:
+        return rigconfig.default(
+            rig={"name": "virtual-census", "target": "embedded"},
+            loop={"mode": "lockstep"},
+            can={"interface": "virtual", "channel": channel},
+            trajectory={"cycles": 1},
+            telemetry={"enabled": False},
+        )
+
+    bus = can.Bus(interface="virtual", channel=vchannel)
+    other = DeltaEmulator(bus, EmulatorOptions(timing="lockstep"))
+    other.start()
+    try:
+        time.sleep(0.15)  # past its boot-ups: a heartbeat comes every 100 ms
+        with pytest.raises(rig.RigError) as err:
+            rig.run_rig(cfg_for(vchannel), out_dir=tmp_path, log=lambda _: None, install_signals=False)
+        assert "is already on the bus (heartbeat 0x70" in str(err.value), err.value
+        assert f"(virtual {vchannel})" in str(err.value), err.value
+    finally:
+        other.stop()
+        bus.shutdown()
+    out = rig.run_rig(cfg_for(vchannel + "-own"), out_dir=tmp_path, log=lambda _: None, install_signals=False)
+    assert out.result.end_reason == "completed", out.result.end_reason
