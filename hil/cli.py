@@ -82,8 +82,11 @@ class _ReportedByTheRun(logging.Filter):
 def _configure_logging(level: str, command: str) -> None:
     logging.basicConfig(level=level, format=f"hil {command} %(levelname)s %(name)s: %(message)s")
     logging.getLogger().setLevel(level)  # also when a handler was there already (embedded use)
+    tel = logging.getLogger("hil.telemetry")
+    for f in [f for f in tel.filters if isinstance(f, _ReportedByTheRun)]:
+        tel.removeFilter(f)  # main() may run several times in one process (tests, embedding)
     if level != "DEBUG":
-        logging.getLogger("hil.telemetry").addFilter(_ReportedByTheRun())
+        tel.addFilter(_ReportedByTheRun())
 
 
 @contextmanager
