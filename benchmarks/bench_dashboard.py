@@ -22,6 +22,8 @@ within 1.5 x + 20 us and the p99 of all calls within 1.5 x + 50 us of those with
 dashboard; the calls between batches under 5 us at p50.
 
 Usage: python benchmarks/bench_dashboard.py [--seconds 10]
+       python benchmarks/bench_dashboard.py --memory 150 [--segment-rows 30000]
+(--memory: the dashboard's RSS over a long 1 kHz --save recording, one file against segments.)
 The last line of output is one JSON object with the figures (medians, p99, ratios).
 """
 
@@ -198,10 +200,115 @@ def run_mode(relay: bool, seconds: float, ring: np.ndarray) -> dict:
     return out
 
 
+def rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def _slope_mb_per_h(pts: list[tuple[float, float]]) -> float | None:
+    if len(pts) < 3:
+        return None
+    t = np.array([p[0] for p in pts])
+    v = np.array([p[1] for p in pts])
+    return float(np.polyfit(t, v, 1)[0] * 3600.0)
+
+
+def memory_mode(seconds: float, segment_rows: int, ring: np.ndarray, warm_s: float = 10.0) -> dict:
+    """`hil dashboard --save` fed a paced 1 kHz stream for `seconds`: its RSS every 2 s, the
+    slope after `warm_s` (least squares, MB/h), first/last/max after warm-up."""
+    port = free_tcp_port()
+    rig = "bench-mem"
+    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+    with tempfile.TemporaryDirectory(prefix="hil-bench-mem-") as tmp:
+        argv = [
+            sys.executable,
+            "-c",
+            CLI,
+            "dashboard",
+            "--rig",
+            rig,
+            "--connect-zenoh",
+            f"tcp/127.0.0.1:{port}",
+        ]
+        argv += ["--save", f"{tmp}/m.rrd", "--quiet", "--segment-rows", str(segment_rows)]
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            t_end = time.monotonic() + 60
+            while not pub.has_subscribers():
+                pub.poll(dict)
+                if time.monotonic() > t_end or proc.poll() is not None:
+                    raise RuntimeError("the dashboard never subscribed")
+                time.sleep(0.01)
+            pts: list[tuple[float, float]] = []
+            k, t0 = 0, time.monotonic()
+            while (t := time.monotonic() - t0) < seconds:
+                paced(pub, ring, k, 2000)
+                k += 2000
+                v = rss_mb(proc.pid)
+                if v is not None:
+                    pts.append((t + 2.0, v))
+            pub.close()
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=60)
+            summary = json.loads(out.strip().splitlines()[-1])
+            files_mb = sum(os.path.getsize(f) for f in summary.get("segments", [])) / 1e6
+        finally:
+            pub.close()
+            if proc.poll() is None:
+                proc.kill()
+    warm = [p for p in pts if p[0] >= warm_s]
+    vals = [v for _, v in warm]
+    return {
+        "segment_rows": segment_rows,
+        "seconds": seconds,
+        "rows": summary.get("rows"),
+        "lost_rows": summary.get("lost_rows"),
+        "segments": len(summary.get("segments", [])),
+        "recording_mb": round(files_mb, 1),
+        "rss_after_warmup_first_mb": round(vals[0], 1) if vals else None,
+        "rss_last_mb": round(vals[-1], 1) if vals else None,
+        "rss_max_mb": round(max(vals), 1) if vals else None,
+        "rss_growth_mb": round(vals[-1] - vals[0], 1) if vals else None,
+        "rss_slope_mb_per_h": None if (sl := _slope_mb_per_h(warm)) is None else round(sl, 1),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0, help="length of the 1 kHz stream (default 10)")
+    ap.add_argument(
+        "--memory",
+        type=float,
+        metavar="S",
+        help="instead: the dashboard's RSS over S seconds of a 1 kHz --save recording, one file "
+        "(the baseline) against segments of --segment-rows",
+    )
+    ap.add_argument("--segment-rows", type=int, default=30_000, help="--memory: rows per segment (30000)")
     args = ap.parse_args()
+    if args.memory:
+        ring = synthetic(10_000)
+        one = memory_mode(args.memory, 0, ring)
+        print("one_file", json.dumps(one), flush=True)
+        seg = memory_mode(args.memory, args.segment_rows, ring)
+        print("segments", json.dumps(seg), flush=True)
+        b, s_ = one["rss_growth_mb"], seg["rss_growth_mb"]
+        print(
+            json.dumps(
+                {
+                    "benchmark": "dashboard_memory",
+                    "one_file": one,
+                    "segments": seg,
+                    "growth_segments_over_one_file": round(s_ / b, 2) if b else None,
+                }
+            )
+        )
+        return 0
     ring = synthetic(10_000)
     res = {}
     for relay in (True, False):
