@@ -5,8 +5,8 @@ complete, and neither hears the other.
 Before each demo had a bus of its own, both met on python-can's port 43113: a run counted 45
 echoes and 39 unknown ids, and the second demo's NMT reached the first one's drives. Here each
 run's own account must show no frame of the other: the sim-target's counters (echoes,
-unknown ids: printed only when not 0) and the master's (unexpected ids, duplicate TPDOs, and
-no more drive heartbeats than three drives send in the run's time).
+unknown ids: printed only when not 0: the other rig's drives' frames are echoes to it, its
+master's SDO and NMT unknown ids) and the master's (unexpected ids, duplicate TPDOs).
 
 In lockstep and without the dashboard: what is tested is the buses, not the scheduling of two
 vCPUs. Two realtime demos are four SCHED_FIFO processes (two masters spinning on their reads
@@ -82,8 +82,4 @@ def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> N
         # Another rig's drives on this bus would send a second TPDO1 in every cycle; a few
         # come from timing alone (a stalled cycle: two answers queued in the next one).
         assert max(c["duplicate"]) <= 0.01 * c["cycles"], c
-        # three drives at 100 ms (and what queued during bring-up); twice that if another
-        # rig's drives were on the bus
-        run_s = c["cycles"] * 1e-3
-        assert c["heartbeats"] <= 1.5 * 3 * (run_s / 0.1 + 2), (c["heartbeats"], run_s)
     assert len(ports) == 2, ports  # two buses
