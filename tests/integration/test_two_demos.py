@@ -5,8 +5,8 @@ complete, and neither hears the other.
 Before each demo had a bus of its own, both met on python-can's port 43113: a run counted 45
 echoes and 39 unknown ids, and the second demo's NMT reached the first one's drives. Here each
 run's own account must show no frame of the other: the sim-target's counters (echoes,
-unknown ids: printed only when not 0: the other rig's drives' frames are echoes to it, its
-master's SDO and NMT unknown ids) and the master's (unexpected ids, duplicate TPDOs).
+unknown ids, printed only when not 0: the other rig's frames show there, as the issue's 45
+and 39 did) and the master's (unexpected ids, duplicate TPDOs).
 
 In lockstep and without the dashboard: what is tested is the buses, not the scheduling of two
 vCPUs. Two realtime demos are four SCHED_FIFO processes (two masters spinning on their reads
