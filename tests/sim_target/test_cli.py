@@ -4,6 +4,8 @@ refuses bad input with a message and exit code 2."""
 
 from __future__ import annotations
 
+import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -253,6 +255,49 @@ def test_config_on_stdin(tmp_path: Path) -> None:
         p.stdin = None  # closed above: communicate() must not flush it
         out, err = p.communicate(timeout=10)
         assert p.returncode == 0 and "stopped" in out, err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+# root without CAP_SYS_NICE and with RLIMIT_RTPRIO 0: SCHED_FIFO is refused (EPERM)
+NO_RT_PRIVILEGE = ("prlimit", "--rtprio=0", "setpriv", "--bounding-set", "-sys_nice")
+NO_RT_PRIVILEGE += ("--inh-caps", "-sys_nice")
+
+
+@pytest.mark.skipif(
+    not (os.geteuid() == 0 and shutil.which("setpriv") and shutil.which("prlimit")),
+    reason="needs root with setpriv and prlimit, to run sim-target without CAP_SYS_NICE",
+)
+def test_realtime_refused_is_one_warning_and_the_emulator_runs(tmp_path: Path) -> None:
+    """sim-target asks for SCHED_FIFO itself; without the privilege (CAP_SYS_NICE dropped,
+    RLIMIT_RTPRIO 0) it prints hil run's own refusal message once, and runs."""
+    import errno
+
+    from hil.control.rt import _refused
+
+    cfg = _config(tmp_path, free_udp_port(), "realtime")
+    p = subprocess.Popen(
+        [*NO_RT_PRIVILEGE, sys.executable, "-m", "sim_target", "--config", str(cfg)],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert p.stdout is not None
+        lines = [p.stdout.readline() for _ in range(2)]
+        want = "sim-target: realtime: " + _refused(
+            "SCHED_FIFO priority 70", OSError(errno.EPERM, os.strerror(errno.EPERM))
+        )
+        assert lines[0].strip() == want, lines
+        assert "ready" in lines[1], lines
+        assert os.sched_getscheduler(p.pid) == os.SCHED_OTHER
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=10)
+        assert p.returncode == 0 and "stopped" in out and "refused" not in out, out
     finally:
         if p.poll() is None:
             p.kill()
