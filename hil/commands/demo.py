@@ -156,9 +156,10 @@ def print_demo_summary(outcome, stream=None) -> None:
     )
     missing = int(sum(c.get("missing", [0])))
     late = int(sum(c.get("late", [0])))
+    m = int(c.get("cycles", n))  # the master's SYNC cycles (one more than the loop's, the last)
     print(
-        f"  missing TPDOs: {missing} of {drives * n} expected samples ({drives} drives x {n} cycles, "
-        f"{pct(missing, drives * n)}): a drive's position/velocity frame had not arrived when the "
+        f"  missing TPDOs: {missing} of {drives * m} expected samples ({drives} drives x {m} cycles, "
+        f"{pct(missing, drives * m)}): a drive's position/velocity frame had not arrived when the "
         f"cycle's read window closed, so the loop used that drive's previous sample ({late} arrived "
         "in the next cycle)",
         file=stream,

@@ -31,6 +31,11 @@ from hil.procs import PARENT_ENV
 REPO = Path(__file__).resolve().parents[2]
 
 
+def _rows(record: Path):
+    rows, _ = runlog.read_run(record)
+    return rows
+
+
 def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> None:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop(PARENT_ENV, None)
@@ -82,4 +87,14 @@ def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> N
         # Another rig's drives on this bus would send a second TPDO1 in every cycle; a few
         # come from timing alone (a stalled cycle: two answers queued in the next one).
         assert max(c["duplicate"]) <= 0.01 * c["cycles"], c
+        # The summary (issue 12, item 7): the drive identity once, each count against its total.
+        assert out.count("vendor 0x") == 1, out
+        assert "drives: nodes 1, 2, 3, 3 x vendor 0x" in out, out
+        rows = _rows(record)
+        missed = int(rows["missed"].sum())
+        assert f"missed deadlines: {missed} of {len(rows)} cycles (" in out, out
+        n = c["cycles"]
+        missing = sum(c["missing"])
+        assert f"missing TPDOs: {missing} of {3 * n} expected samples (3 drives x {n} cycles, " in out, out
+        assert f"({sum(c['late'])} arrived in the next cycle)" in out, out
     assert len(ports) == 2, ports  # two buses
