@@ -19,7 +19,8 @@ emulator runs anyway. `realtime.priority = 0` leaves the scheduling alone.
 `--fault KIND:key=value,...` (repeatable) adds faults to those of the config
 (`sim_target.faults`; `--fault-seed` seeds them); a `kill` fault SIGKILLs this process. The
 process prints one line with "ready" once its drives have booted, runs until SIGINT or
-SIGTERM (or its parent's death, when a rig started it: hil.procs), then stops, closes the bus
+SIGTERM (when a rig started it: SIGTERM or the rig's death, hil.procs; Ctrl-C is the
+rig's, which stops first and then ends it), then stops, closes the bus
 and the CAN log, prints its counters (and what each fault did) and exits with 0. Bad
 configuration or fault spec, an unopenable bus or log: a message naming the problem and exit
 code 2; the bus failing while running: exit code 1.
@@ -251,6 +252,11 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if getattr(args, "rig_parent", None):
+        # Started by a rig: Ctrl-C (sent to the whole process group) is the master's, which
+        # stops in a controlled way and then ends us with SIGTERM; an emulator that died
+        # first would turn that stop into a feedback loss.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     emulator = None
     injector = None
     try:
@@ -293,8 +299,9 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     from hil.procs import watch_parent
 
-    watch_parent()  # started by a rig: end with it (SIGTERM: the normal stop below)
+    parent = watch_parent()  # started by a rig: end with it (SIGTERM: the normal stop below)
     args = build_parser().parse_args(argv)
+    args.rig_parent = parent
     logging.basicConfig(level=args.log_level, format="sim-target %(levelname)s %(name)s: %(message)s")
     if args.log_level != "DEBUG":
         # The library's SDO server logs every malformed request at ERROR: a babbling node

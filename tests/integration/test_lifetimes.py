@@ -319,3 +319,66 @@ def test_a_foreign_emulator_on_a_virtual_channel_is_refused_and_a_clean_run_is_n
         bus.shutdown()
     out = rig.run_rig(cfg_for(vchannel + "-own"), out_dir=tmp_path, log=lambda _: None, install_signals=False)
     assert out.result.end_reason == "completed", out.result.end_reason
+
+
+def test_ctrl_c_of_hil_run_is_a_controlled_stop_not_a_lost_emulator(tmp_path: Path) -> None:
+    """Ctrl-C reaches the whole process group: the rig's sim-target leaves it to the master,
+    which stops in a controlled way (its emulator still answering) and then ends it."""
+    port = free_udp_port()
+    conf = tmp_path / "ctrl-c.toml"
+    conf.write_text(
+        f'[rig]\nname = "ctrl-c"\ntarget = "sim-target"\n[loop]\nmode = "realtime"\n'
+        f'[can]\ninterface = "udp_multicast"\nport = {port}\n[drives]\nlayout = "shared_torque"\n'
+        "[trajectory]\ncycles = 20\n[emulator.drive]\nsync_timeout_cycles = 50\n"
+        "[safety]\nfeedback_loss_cycles = 10\n[telemetry]\nenabled = false\n"
+    )
+    out: list[str] = []
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hil",
+            "run",
+            "--config",
+            str(conf),
+            "--out",
+            str(tmp_path),
+            "--run-id",
+            "ctrl-c",
+        ],
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
+    )
+    reader = threading.Thread(target=lambda: out.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
+    reader.start()
+    children: list[int] = []
+    try:
+        live, tracked, deadline = tmp_path / "ctrl-c.live.npy", 0, time.monotonic() + 60.0
+        while time.monotonic() < deadline and proc.poll() is None and tracked < 200:
+            if live.exists():
+                try:
+                    rows, _ = runlog.read_live(live)
+                    tracked = int((rows["run_state"] == RUN_STATE_TRACK).sum())
+                except runlog.RunLogError:
+                    pass
+            time.sleep(0.05)
+        children = descendants(proc.pid)
+        assert proc.poll() is None and tracked >= 200, "".join(out)[-3000:]
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal does
+        proc.wait(60)
+        reader.join(5)
+        text = "".join(out)
+        assert "SIGINT received" in text, text[-3000:]
+        assert "feedback_loss" not in text, text[-3000:]
+        assert "sim-target: stopped" in text, text[-3000:]  # it stopped when the master ended it
+        assert not alive(children)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        _kill_all(children)
