@@ -230,9 +230,15 @@ def run(args: argparse.Namespace) -> int:
             sys.executable, "-m", "hil", "dashboard", "--rig", cfg.rig.name,
             "--connect-zenoh", f"tcp/127.0.0.1:{args.zenoh_port}", "--save", str(rrd), "--quiet",
         ]  # fmt: skip
-        # It dies with this process (hil.procs), closing its recording on the way.
+        # It dies with this process (hil.procs), closing its recording on the way. Its own
+        # session: a Ctrl-C of the demo stops the run in a controlled way first, and the
+        # demo then stops the dashboard itself, with the run's last rows recorded.
         dash = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, **child_popen_kwargs()
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            start_new_session=True,
+            **child_popen_kwargs(),
         )
         print(f"dashboard: recording to {rrd} (pid {dash.pid})")
     print(
