@@ -393,10 +393,12 @@ def with_bus_port(cfg: RigConfig) -> RigConfig:
     return cfg.replace(can=dataclasses.replace(cfg.can, port=free_udp_port()))
 
 
-def check_bus_quiet(bus: can.BusABC, cfg: RigConfig, *, emulator_started: bool = False) -> None:
+def check_bus_quiet(
+    bus: can.BusABC, cfg: RigConfig, *, emulator_started: bool = False
+) -> census.Census | None:
     """Listen for `drives.census_s` before this master sends anything (and before the rig
     starts its own emulator); RigError naming what was heard if another master, emulator or
-    device talks there (drivers.census).
+    device talks there (drivers.census). Returns what was heard (None: no census).
 
     `emulator_started`: the check again once the rig's own emulator runs, on a bus shared
     between processes: two rigs that started at the same moment both heard a quiet bus, and
@@ -408,7 +410,7 @@ def check_bus_quiet(bus: can.BusABC, cfg: RigConfig, *, emulator_started: bool =
         # the same channel name; one heartbeat period of the emulator is enough to hear it
         window_s = min(window_s, VIRTUAL_CENSUS_S)
     if window_s <= 0:
-        return
+        return None
     own_target = cfg.rig.target != "drives"
     try:
         if emulator_started:
@@ -427,7 +429,7 @@ def check_bus_quiet(bus: can.BusABC, cfg: RigConfig, *, emulator_started: bool =
         other_node_ids=d.other_node_ids,
     )
     if not problems:
-        return
+        return heard
     if emulator_started:
         when = "after this rig started its emulator"
         who = "another rig that started at the same moment (or another sim-target)"
@@ -473,10 +475,16 @@ def _bring_up(bus: can.BusABC, cfg: RigConfig, log: Callable[[str], None]) -> li
         # Another master that started at the same moment passes every census and then
         # answers our SDO channel: say so rather than "is node 1 powered?".
         try:
-            check_bus_quiet(bus, cfg, emulator_started=True)
+            heard = check_bus_quiet(bus, cfg, emulator_started=True)
         except RigError as foreign:
             raise RigError(f"{foreign} (drive bring-up failed meanwhile: {exc})") from exc
-        raise RigError(f"drive bring-up failed: {exc}") from exc
+        hint = ""
+        if heard is not None and heard.quiet and cfg.rig.target == "drives":
+            hint = (
+                f"; nothing at all is on the bus ({cfg.can.describe()}): with rig.target = "
+                f'"drives", are the drives (or `sim-target --config {cfg.source}`) running on it?'
+            )
+        raise RigError(f"drive bring-up failed: {exc}{hint}") from exc
     log(drives_text(infos, cfg.drives.node_ids))
     return infos
 

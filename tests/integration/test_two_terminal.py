@@ -89,3 +89,19 @@ def test_sim_target_then_hil_run_from_one_file(tmp_path: Path) -> None:
             rest, _ = target.communicate()
     assert target.returncode == 0, rest
     assert "sim-target: stopped" in rest
+
+
+def test_hil_run_without_its_sim_target_says_what_to_start(tmp_path: Path) -> None:
+    cfg = two_terminal_config(tmp_path, free_udp_port())
+    env = dict(os.environ)
+    env.pop(PARENT_ENV, None)
+    run = subprocess.run(
+        [sys.executable, "-m", "hil", "run", "--config", str(cfg), "--out", str(tmp_path)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 3, run.stdout + run.stderr
+    assert f"are the drives (or `sim-target --config {cfg}`) running on it?" in run.stderr, run.stderr
