@@ -18,6 +18,9 @@ The drives are a sim-target of the test's own, started first from the same file
 (`target = "drives"`, the two-terminal workflow): a sim-target started by `hil run` itself
 dies with it (hil.procs, tests/integration/test_lifetimes.py), as an emulator should, so it
 could not show what real drives do when their master dies. The test stops it in a finally.
+
+The other way a master ends early, Ctrl-C (SIGINT to its process group), is a controlled
+stop: the sim-target the rig started leaves SIGINT to the master and is ended by it after.
 """
 
 from __future__ import annotations
@@ -41,6 +44,8 @@ from hil.data import runlog
 from hil.data.record import RUN_STATE_TRACK
 from hil.ports import free_udp_port
 from tests.integration.bus_recorder import BusRecorder
+from tests.integration.test_lifetimes import ENV, alive, descendants
+from tests.integration.test_lifetimes import _kill_all as kill_all
 
 REPO = Path(__file__).resolve().parents[2]
 NODES = (1, 2, 3)
@@ -264,3 +269,66 @@ def test_sigkill_of_the_master_is_caught_by_every_drive_heartbeat_consumer(tmp_p
         assert t_left - t_hb <= limit, f"node {node}: left Operation enabled {(t_left - t_hb) * 1e3:.1f} ms"
         assert decode_state(left[-1][1]) is State.FAULT, (node, hex(left[-1][1]))  # 0x6007 = 1
     print("; ".join(report))
+
+
+def test_ctrl_c_of_hil_run_is_a_controlled_stop_not_a_lost_emulator(tmp_path: Path) -> None:
+    """Ctrl-C reaches the whole process group: the rig's sim-target leaves it to the master,
+    which stops in a controlled way (its emulator still answering) and then ends it."""
+    port = free_udp_port()
+    conf = tmp_path / "ctrl-c.toml"
+    conf.write_text(
+        f'[rig]\nname = "ctrl-c"\ntarget = "sim-target"\n[loop]\nmode = "realtime"\n'
+        f'[can]\ninterface = "udp_multicast"\nport = {port}\n[drives]\nlayout = "shared_torque"\n'
+        "[trajectory]\ncycles = 20\n[emulator.drive]\nsync_timeout_cycles = 50\n"
+        "[safety]\nfeedback_loss_cycles = 10\n[telemetry]\nenabled = false\n"
+    )
+    out: list[str] = []
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hil",
+            "run",
+            "--config",
+            str(conf),
+            "--out",
+            str(tmp_path),
+            "--run-id",
+            "ctrl-c",
+        ],
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
+    )
+    reader = threading.Thread(target=lambda: out.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
+    reader.start()
+    children: list[int] = []
+    try:
+        live, tracked, deadline = tmp_path / "ctrl-c.live.npy", 0, time.monotonic() + 60.0
+        while time.monotonic() < deadline and proc.poll() is None and tracked < 200:
+            if live.exists():
+                try:
+                    rows, _ = runlog.read_live(live)
+                    tracked = int((rows["run_state"] == RUN_STATE_TRACK).sum())
+                except runlog.RunLogError:
+                    pass
+            time.sleep(0.05)
+        children = descendants(proc.pid)
+        assert proc.poll() is None and tracked >= 200, "".join(out)[-3000:]
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal does
+        proc.wait(60)
+        reader.join(5)
+        text = "".join(out)
+        assert "SIGINT received" in text, text[-3000:]
+        assert "feedback_loss" not in text, text[-3000:]
+        assert "sim-target: stopped" in text, text[-3000:]  # it stopped when the master ended it
+        assert not alive(children)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        kill_all(children)
