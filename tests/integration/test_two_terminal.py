@@ -18,6 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from hil.data import runlog
 from hil.ports import free_udp_port
 from hil.procs import PARENT_ENV
@@ -105,3 +107,70 @@ def test_hil_run_without_its_sim_target_says_what_to_start(tmp_path: Path) -> No
     )
     assert run.returncode == 3, run.stdout + run.stderr
     assert f"are the drives (or `sim-target --config {cfg}`) running on it?" in run.stderr, run.stderr
+
+
+def test_a_second_master_on_the_bus_of_external_drives_is_refused(tmp_path: Path) -> None:
+    """target = "drives": the drives' own heartbeats are expected, another master's SYNC and
+    heartbeat are not; the run refuses before it sends anything."""
+    import threading
+    import time
+
+    import can
+
+    from drivers.bus import BusConfig, open_bus
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
+    from sim_target.emulator import DeltaEmulator
+    from sim_target.options import EmulatorOptions
+
+    port = free_udp_port()
+    drives_bus = open_bus(BusConfig(interface="udp_multicast", port=port))
+    master_bus = open_bus(BusConfig(interface="udp_multicast", port=port))
+    emu = DeltaEmulator(drives_bus, EmulatorOptions(timing="realtime"))
+    emu.start()
+    stop = threading.Event()
+
+    def other_master() -> None:
+        k = 0
+        while not stop.is_set():
+            master_bus.send(
+                can.Message(arbitration_id=0x080, data=bytes((k % 240 + 1,)), is_extended_id=False)
+            )
+            if k % 10 == 0:
+                master_bus.send(can.Message(arbitration_id=0x770, data=b"\x05", is_extended_id=False))
+            k += 1
+            time.sleep(0.01)
+
+    t = threading.Thread(target=other_master, daemon=True)
+    t.start()
+    cfg = rigconfig.default(
+        rig={"name": "second-master", "target": "drives"},
+        loop={"mode": "lockstep"},
+        can={"interface": "udp_multicast", "port": port},
+        telemetry={"enabled": False},
+    )
+    try:
+        with pytest.raises(rig.RigError) as err:
+            rig.run_rig(cfg, out_dir=tmp_path, log=lambda _: None, install_signals=False)
+    finally:
+        stop.set()
+        t.join(5)
+        emu.stop()
+        drives_bus.shutdown()
+        master_bus.shutdown()
+    msg = str(err.value)
+    assert msg.startswith("a SYNC producer is on the bus (0x080, "), msg
+    assert "another master is on the bus: heartbeat 0x770" in msg, msg
+    assert "before this master sent anything: another master or a second device shares this bus " in msg
+    assert f"(udp_multicast port {port})" in msg, msg
+    assert "node 1" not in msg  # the drives' own heartbeats are expected
+
+
+def test_port_0_needs_a_rig_that_starts_its_emulator() -> None:
+    from hil.config import ConfigError
+    from hil.rig import rigconfig
+
+    with pytest.raises(ConfigError, match=r"can\.port = 0 .* needs a rig that starts its own emulator"):
+        rigconfig.default(rig={"target": "drives"}, can={"interface": "udp_multicast", "port": 0})
+    cfg = rigconfig.default(rig={"target": "sim-target"}, can={"interface": "udp_multicast", "port": 0})
+    assert cfg.can.port == 0  # picked when the run starts (hil.rig.runner.with_bus_port)
