@@ -319,3 +319,15 @@ def test_a_foreign_emulator_on_a_virtual_channel_is_refused_and_a_clean_run_is_n
         bus.shutdown()
     out = rig.run_rig(cfg_for(vchannel + "-own"), out_dir=tmp_path, log=lambda _: None, install_signals=False)
     assert out.result.end_reason == "completed", out.result.end_reason
+
+
+def test_watch_parent_without_or_with_a_bad_variable_watches_nothing(monkeypatch) -> None:
+    from hil.procs import child_env, watch_parent
+
+    monkeypatch.delenv(PARENT_ENV, raising=False)
+    assert watch_parent() is None
+    for bad in ("", "abc", "1", "0"):
+        monkeypatch.setenv(PARENT_ENV, bad)
+        assert watch_parent() is None
+        assert PARENT_ENV not in os.environ  # removed: a grandchild does not inherit it
+    assert child_env({})[PARENT_ENV] == str(os.getpid())
