@@ -222,8 +222,8 @@ class RerunLogger:
 # rerun-sdk 0.41: about 25 MB more RSS per 150 000 rows, given back only when the sink is
 # replaced). A long live recording is therefore written in segments: after `segment_rows`
 # rows the file is closed and the next one opened (FILE.rrd, FILE.001.rrd, FILE.002.rrd, ...),
-# one recording id for all, each segment self-contained (the static entities and the
-# blueprint logged again). `rerun FILE.rrd FILE.*.rrd` shows them as one recording.
+# one recording id for all, each segment with its own static entities (the blueprint is in the
+# first). `rerun FILE.rrd FILE.*.rrd` shows them as one recording.
 DEFAULT_SEGMENT_ROWS = 120_000  # 2 minutes at 1 kHz
 
 
@@ -288,7 +288,10 @@ class Segmenter:
         for stale in (path,):
             if os.path.exists(stale):
                 os.unlink(stale)  # a segment of an older recording of the same name
-        rec.set_sinks(rr.FileSink(path), default_blueprint=bp.build_blueprint())
+        # No default_blueprint here: passing one to every set_sinks kept ~1 MB per rotation
+        # (measured, rerun-sdk 0.41); the first segment carries the blueprint, and the viewer
+        # applies it to all the segments of the recording.
+        rec.set_sinks(rr.FileSink(path))
         rec.send_recording_name(self.name)
         logger.log_static()
         logger.log_pose_styles()
