@@ -224,14 +224,17 @@ def test_every_shipped_config_serves_sim_target_and_both_sides_agree_on_the_port
         ("[can]\nport = 1\n[can.extra]\nport = 2\n", "port is set twice"),
     ],
 )
-def test_a_rig_config_is_checked_where_sim_target_uses_it(tmp_path: Path, text: str, message: str) -> None:
+def test_a_rig_config_is_checked_where_sim_target_uses_it(
+    tmp_path: Path, text: str, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """In process (sim_target.cli.main, as the command runs it): the checks come before any bus."""
+    from sim_target.cli import main
+
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    r = subprocess.run(
-        [sys.executable, "-m", "sim_target", "--config", str(path)], capture_output=True, text=True, cwd=ROOT
-    )
-    assert r.returncode == 2, r.stderr
-    assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert main(["--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
 
 
 def test_config_on_stdin(tmp_path: Path) -> None:
