@@ -635,11 +635,24 @@ def _sim_probe_main(npz_path: str, argv: list[str]) -> int:
     of the datagram (SO_TIMESTAMPNS, as python-can gives it), the time its handler started
     and ended; saved at exit with the process's context switch counts (getrusage)."""
     import atexit
+    import ctypes
 
     from sim_target import emulator as em
     from sim_target.cli import main as sim_main
 
     n = 1_000_000
+    ncpu = os.cpu_count() or 1
+    # Per handled SYNC, what the scheduler says of the emulator thread: its run time and its
+    # run-queue wait (/proc/thread-self/schedstat: a runnable task not run counts as wait) at
+    # the handler's start, the CPU it ran on, and every CPU's steal ticks (/proc/stat: time
+    # the hypervisor ran something else) read after the handler (not delaying the reply).
+    run_ns = np.zeros(n, dtype=np.int64)
+    wait_ns = np.zeros(n, dtype=np.int64)
+    cpu_of = np.zeros(n, dtype=np.int16)
+    steal = np.zeros((n, ncpu), dtype=np.int64)
+    libc = ctypes.CDLL(None, use_errno=True)
+    sched_fd: list[int] = []
+    stat_fd = os.open("/proc/stat", os.O_RDONLY)
     t_kernel = np.zeros(n)  # CLOCK_REALTIME [s]
     t_seen = np.zeros(n)  # CLOCK_REALTIME [s], when the emulator took the SYNC
     t_in = np.zeros(n, dtype=np.int64)  # CLOCK_MONOTONIC [ns], handler start
@@ -665,10 +678,18 @@ def _sim_probe_main(npz_path: str, argv: list[str]) -> int:
             i = kh[0]
             if i < n:
                 t_in[i] = mono()
+                if not sched_fd:  # the thread that handles SYNCs: open its own file
+                    sched_fd.append(os.open("/proc/thread-self/schedstat", os.O_RDONLY))
+                f = os.pread(sched_fd[0], 128, 0).split()
+                run_ns[i], wait_ns[i] = int(f[0]), int(f[1])
+                cpu_of[i] = libc.sched_getcpu()
             h(data, now)
             if i < n:
                 t_out[i] = mono()
                 kh[0] = i + 1
+                lines = os.pread(stat_fd, 8192, 0).split(b"\n")
+                for c in range(ncpu):
+                    steal[i, c] = int(lines[1 + c].split()[8])
 
         return on_sync
 
@@ -685,10 +706,30 @@ def _sim_probe_main(npz_path: str, argv: list[str]) -> int:
             t_out=t_out[: kh[0]],
             nivcsw=ru.ru_nivcsw,
             nvcsw=ru.ru_nvcsw,
+            run_ns=run_ns[: kh[0]],
+            wait_ns=wait_ns[: kh[0]],
+            cpu=cpu_of[: kh[0]],
+            steal=steal[: kh[0]],
         )
 
     atexit.register(save)
     return sim_main(argv)
+
+
+def _start_stall_watchers(tmp: Path, seconds: float) -> list[tuple[subprocess.Popen, Path]]:
+    """One `_stall_watch.py` per CPU, started and sampling before this returns."""
+    out = []
+    script = Path(__file__).with_name("_stall_watch.py")
+    for cpu in sorted(os.sched_getaffinity(0)):
+        npz = tmp / f"stall-cpu{cpu}.npz"
+        argv = [sys.executable, str(script), str(npz), str(cpu), str(seconds)]
+        out.append((subprocess.Popen(argv, stdin=subprocess.DEVNULL), npz))
+    t_end = time.monotonic() + 60
+    while not all(Path(f"{npz}.ready").exists() for _p, npz in out):
+        if time.monotonic() > t_end or any(p.poll() is not None for p, _n in out):
+            raise RuntimeError("the stall watchers did not start")
+        time.sleep(0.02)
+    return out
 
 
 def probe_emulator(seconds: float, out_dir: Path, tag: str, priority: int = 80) -> dict[str, Any]:
@@ -737,7 +778,18 @@ def probe_emulator(seconds: float, out_dir: Path, tag: str, priority: int = 80) 
             io.begin_cycle = begin_cycle
 
         drives = dict(table, rig=dict(table["rig"], target="drives"))
-        rec, _meta, outcome = run_block(drives, out_dir, f"probe{tag}-{os.getpid()}", on_loop=on_loop)
+        watchers = _start_stall_watchers(tmp, seconds + 20.0)
+        try:
+            rec, _meta, outcome = run_block(drives, out_dir, f"probe{tag}-{os.getpid()}", on_loop=on_loop)
+        finally:
+            for w, _npz in watchers:
+                w.send_signal(signal.SIGINT)  # the watcher saves its samples and ends
+        stalls_by_cpu: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for w, npz_w in watchers:
+            w.wait(timeout=30)
+            with contextlib.suppress(OSError, ValueError):
+                z = np.load(npz_w)
+                stalls_by_cpu[int(z["cpu"])] = (z["due"], z["late"])
     finally:
         if proc.poll() is None:
             proc.terminate()
@@ -747,11 +799,49 @@ def probe_emulator(seconds: float, out_dir: Path, tag: str, priority: int = 80) 
                 proc.kill()
                 proc.wait()
     d = np.load(npz)
-    return probe_figures(d, sync_mono[: k[0]], sync_wall[: k[0]], rec, outcome.result.end_reason)
+    return probe_figures(
+        d, sync_mono[: k[0]], sync_wall[: k[0]], rec, outcome.result.end_reason, stalls_by_cpu
+    )
 
 
-def probe_figures(d: Any, sync_mono: np.ndarray, sync_wall: np.ndarray, rec: np.ndarray, end: str) -> dict:
+def _watcher_stall_ms(
+    watch: dict[int, tuple[np.ndarray, np.ndarray]], cpu: int, t0: int, t1: int
+) -> float | None:
+    """The longest time the stall watcher pinned to `cpu` was not run, over the watcher's
+    deadlines in [t0, t1] (monotonic ns) [ms]; None without a watcher there."""
+    if cpu not in watch:
+        return None
+    due, late = watch[cpu]
+    sel = (due >= t0 - 1_000_000) & (due <= t1)
+    return float(late[sel].max() / 1e6) if sel.any() else 0.0
+
+
+def classify_gap(gap_ms: float, wait_ms: float, cpu_stall_ms: float | None, steal_ticks: int) -> str:
+    """Why the emulator handled no SYNC for gap_ms while our loop sent them on time:
+    - "runnable, not run": its run-queue wait grew by half the gap or more (another task of
+      this machine had its CPU: contention we can act on);
+    - "CPU not running": the stall watcher pinned to the CPU it woke on was itself not run
+      for half the gap or more, or the hypervisor counted steal ticks meanwhile (the vCPU
+      was paused: the machine's own stall);
+    - "wake-up late": neither (the datagram's wake-up came late to a CPU that ran)."""
+    if wait_ms >= 0.5 * gap_ms:
+        return "runnable, not run"
+    if (cpu_stall_ms is not None and cpu_stall_ms >= 0.5 * gap_ms) or steal_ticks > 0:
+        return "CPU not running"
+    return "wake-up late"
+
+
+def probe_figures(
+    d: Any,
+    sync_mono: np.ndarray,
+    sync_wall: np.ndarray,
+    rec: np.ndarray,
+    end: str,
+    watch: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict:
+    watch = watch or {}
     t_in = d["t_in"]
+    has_sched = "wait_ns" in d and len(d["wait_ns"]) == len(t_in)
     gaps_us = np.diff(t_in) / 1e3
     wake_us = (d["t_seen"] - d["t_kernel"]) * 1e6  # datagram in the socket -> emulator takes it
     per_us = np.diff(sync_mono) / 1e3  # our loop's SYNC to SYNC
@@ -760,13 +850,27 @@ def probe_figures(d: Any, sync_mono: np.ndarray, sync_wall: np.ndarray, rec: np.
         # our loop's periods around the emulator's gap: was the loop on time meanwhile?
         m = int(np.searchsorted(sync_mono, t_in[j]))
         around = per_us[max(0, m - 6) : m + 2]
-        stalls.append(
-            {
-                "gap_us": round(float(gaps_us[j]), 0),
-                "loop_max_period_us_around": round(float(around.max()), 0) if around.size else None,
-                "wake_delay_us_after": round(float(wake_us[j]), 0) if j < len(wake_us) else None,
-            }
-        )
+        g = {
+            "gap_us": round(float(gaps_us[j]), 0),
+            "loop_max_period_us_around": round(float(around.max()), 0) if around.size else None,
+            "wake_delay_us_after": round(float(wake_us[j]), 0) if j < len(wake_us) else None,
+        }
+        if has_sched:
+            cpu = int(d["cpu"][j])
+            wait_ms = float(d["wait_ns"][j] - d["wait_ns"][j - 1]) / 1e6
+            stall = _watcher_stall_ms(watch, cpu, int(t_in[j - 1]), int(t_in[j]))
+            others = [_watcher_stall_ms(watch, c, int(t_in[j - 1]), int(t_in[j])) for c in watch if c != cpu]
+            ticks = int((d["steal"][j] - d["steal"][j - 1]).sum())
+            g.update(
+                cpu_before=int(d["cpu"][j - 1]),
+                cpu=cpu,
+                run_queue_wait_ms=round(wait_ms, 3),
+                watcher_stall_ms_same_cpu=None if stall is None else round(stall, 3),
+                watcher_stall_ms_other_cpus=[round(x, 3) for x in others if x is not None],
+                steal_ticks=ticks,
+                cause=classify_gap(gaps_us[j] / 1e3, wait_ms, stall, ticks),
+            )
+        stalls.append(g)
     on_time = [
         s
         for s in stalls
@@ -790,6 +894,14 @@ def probe_figures(d: Any, sync_mono: np.ndarray, sync_wall: np.ndarray, rec: np.
         "emulator_gaps_over_2_5ms": len(stalls),
         "emulator_gaps_with_our_loop_on_time": len(on_time),
         "longest_gap_us": max((s["gap_us"] for s in stalls), default=0.0),
+        "causes_of_gaps_with_our_loop_on_time": {
+            c: sum(1 for s in on_time if s.get("cause") == c)
+            for c in ("runnable, not run", "CPU not running", "wake-up late")
+        },
+        "watcher_max_stall_ms": {
+            c: round(float(late.max() / 1e6), 3) if late.size else None for c, (_d, late) in watch.items()
+        },
+        "watcher_stalls_over_2_5ms": {c: int((late > 2_500_000).sum()) for c, (_d, late) in watch.items()},
         "gaps": stalls[:20],
     }
 
@@ -1043,7 +1155,8 @@ def probe_main(args: argparse.Namespace, out_dir: Path, tmp: tempfile.TemporaryD
             f"datagram median {w['median']:.0f} p99 {w['p99']:.0f} max {w['max']:.0f} us, "
             f"{r['emulator_gaps_over_2_5ms']} SYNC gaps > 2.5 ms ({r['emulator_gaps_with_our_loop_on_time']} "
             f"with our loop on time), longest {r['longest_gap_us'] / 1e3:.1f} ms, involuntary switches "
-            f"{r['emulator_involuntary_switches']}",
+            f"{r['emulator_involuntary_switches']}; causes {r['causes_of_gaps_with_our_loop_on_time']}; "
+            f"stall watchers: max {r['watcher_max_stall_ms']} ms, > 2.5 ms {r['watcher_stalls_over_2_5ms']}",
             flush=True,
         )
         print_foreign(r["foreign_rt"])
@@ -1061,7 +1174,14 @@ def probe_main(args: argparse.Namespace, out_dir: Path, tmp: tempfile.TemporaryD
             r["emulator_involuntary_switches"] for r in runs
         ),
         "loop_minutes": sum(r["cycles"] for r in runs) * PERIOD_S / 60.0,
+        "causes_of_gaps_with_our_loop_on_time": {
+            c: sum(r["causes_of_gaps_with_our_loop_on_time"][c] for r in runs)
+            for c in ("runnable, not run", "CPU not running", "wake-up late")
+        },
     }
+    result["stops_per_minute_of_loop"] = (
+        result["runs_stopped_early"] / result["loop_minutes"] if result["loop_minutes"] else None
+    )
     print(json.dumps(result))
     tmp.cleanup()
     return 0
