@@ -114,7 +114,7 @@ class DeltaEmulator:
     - `start()` / `stop()`: the emulator runs on its own (a thread of this process), which is
       what a master's bring-up needs: its SDO exchanges wait for the drives' answers;
     - `hand_over()` after `start()`: the caller runs it from then on, calling the returned
-      pump once per cycle right after its SYNC (a lockstep master in the same process);
+      pump once per cycle right after its SYNC (a master in the same process);
     - `serve(stop)`: it runs in the calling thread (the `sim-target` process);
     - `run_once()` / `pump()`: the caller runs it from the start (tests, a raw master).
     `plant` may be given (tests); by default a `DeltaPlant` built from the options.
@@ -253,8 +253,9 @@ class DeltaEmulator:
     def hand_over(self, timeout: float = 5.0) -> Callable[[], int]:
         """The caller runs the emulator from now on: returns the pump to call once per cycle,
         right after the SYNC is sent (it handles the RPDOs of the last cycle, then the SYNC,
-        and its TPDOs are queued when it returns). For a lockstep master in the same process:
-        one thread, no hand-over between threads each cycle, a run deterministic to the bit.
+        and its TPDOs are queued when it returns). For a master in the same process:
+        one thread, no hand-over between threads each cycle (lockstep: a run deterministic to
+        the bit; realtime: no GIL hand-over within the cycle).
 
         The emulator's own loop (`start()`) ends first; the drives stay powered and keep their
         state. `stop()` ends the emulator as before. Without a loop running (never started,

@@ -39,7 +39,7 @@ CycleHook = Callable[[int], None]
 class CanRobotIO:
     """Three CiA 402 drives in cyclic synchronous torque, as the loop's RobotIO.
 
-    `pump`: lockstep with the emulator in this process, called right after each SYNC (it
+    `pump`: the emulator in this process (lockstep or realtime), called right after each SYNC (it
     handles the RPDOs of the last cycle, then the SYNC) instead of handing over to a thread;
     its TPDOs are then waiting when `read` collects. `set_pump` sets it later (after bring-up,
     which needs the emulator running on its own).

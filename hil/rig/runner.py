@@ -357,9 +357,9 @@ def run_rig(
             )
             if on_loop is not None:
                 on_loop(loop)
-            # Lockstep with the emulator in this process: from here on the loop runs it right
-            # after each SYNC, in one thread (deterministic and fast). Until now it ran on its
-            # own: bring-up's SDO exchanges wait for its answers.
+            # The emulator in this process: from here on the loop runs it right after each
+            # SYNC, in one thread (no GIL hand-over in the cycle; see _pumped). Until now it
+            # ran on its own: bring-up's SDO exchanges wait for its answers.
             take_pump = target.hand_over if _pumped(cfg) else None
             result: RunResult | None = None
             rt_warnings: list[str] = []
@@ -591,8 +591,15 @@ def _plan_builder(
 
 
 def _pumped(cfg: RigConfig) -> bool:
-    """Whether the loop runs the emulator itself (see run_rig)."""
-    return cfg.rig.target == "embedded" and cfg.loop.mode == "lockstep"
+    """Whether the loop runs the emulator itself (see run_rig): always for the emulator in
+    this process. Lockstep: one thread, a run deterministic to the bit. Realtime too: as a
+    thread of this process the emulator answered each SYNC only when the loop let go of the
+    GIL, and the loop holds it while it polls the bus for the samples (read_spin_s), so
+    answers came after the read budget and runs stopped on feedback loss within 8-243
+    cycles (2 of 2 runs, and 2 of 2 with the emulator thread at SCHED_FIFO 70; without the
+    poll 1614-2344 cycles). Pumped right after the SYNC, its TPDOs are queued before the
+    loop reads: 4 of 4 runs completed, every sample fresh (benchmarks/bench_embedded.py)."""
+    return cfg.rig.target == "embedded"
 
 
 @contextlib.contextmanager

@@ -96,3 +96,36 @@ def test_hand_over_stops_the_emulator_thread_and_returns_its_pump(vchannel: str)
         emu.stop()
         emu_bus.shutdown()
         master.shutdown()
+
+
+def test_embedded_realtime_run_pumps_the_emulator_and_every_sample_is_fresh(tmp_path, vchannel: str) -> None:
+    # The emulator in the master's process, realtime: its thread answers bring-up, then the
+    # loop runs it right after each SYNC (no GIL hand-over in the cycle), so each cycle's
+    # TPDOs are queued before the loop reads them, whatever the machine's load: a sample is
+    # missing only if the emulator did not send it (as a thread, runs stopped on feedback
+    # loss within 8-243 cycles).
+    from hil.data import runlog
+    from hil.rig import rigconfig, runner
+
+    cfg = rigconfig.default(
+        rig={"name": "seam", "target": "embedded"},
+        loop={"mode": "realtime", "settle_s": 0.1, "hold_s": 0.05},
+        can={"interface": "virtual", "channel": vchannel},
+        realtime={"priority": 0, "lock_memory": False},
+        trajectory={"accel_g": 2.5, "cycles": 1},
+        telemetry={"enabled": False},
+    )
+    threads: list[bool] = []
+    emus = []
+
+    def hook(k: int) -> None:
+        if k in (0, 100):
+            threads.append(emus[0].running)
+
+    out = runner.run_rig(
+        cfg, out_dir=tmp_path, run_id="seam", log=lambda _m: None, on_target=emus.append, cycle_hook=hook
+    )
+    assert out.result.end_reason == "completed", out.result.end_reason
+    assert threads == [False, False]  # the emulator's own thread ended at the hand-over
+    rec, _meta = runlog.read_run(out.record_path)
+    assert len(rec) > 500 and (rec["fresh_mask"] == 0b111).all()
