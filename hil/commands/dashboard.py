@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
 
-    from hil.commands.router import check_endpoint_flags
+    from hil.commands.router import check_endpoint_flags, without_shared_memory
 
     check_endpoint_flags("--connect-zenoh", [args.connect_zenoh], args.allow_non_loopback)
     try:
@@ -212,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--connect-zenoh: {exc}") from exc
     live = LiveOptions(
         rig=args.rig,
-        zenoh_json5=build_config_json5(zopts),
+        zenoh_json5=without_shared_memory(build_config_json5(zopts)),
         endpoint_text=args.connect_zenoh,
         duration_s=args.duration,
         flush_s=args.flush_ms / 1000.0,

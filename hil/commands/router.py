@@ -9,6 +9,7 @@ peers.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
@@ -39,6 +40,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="accept non-loopback endpoints (the router is then reachable from the network)",
     )
     parser.add_argument("--duration", metavar="S", type=float, help="stop after S seconds")
+
+
+def without_shared_memory(config_json: str) -> str:
+    """The Zenoh config (JSON text, as hil.telemetry.zenoh_config builds it) with Zenoh's
+    shared-memory transport off. Zenoh 1.10 has it on, with a 16 MiB pool per session for
+    messages over 3 kB (a telemetry batch is 8.4 kB): every telemetry session that came and
+    went left about 16-19 MB mapped in the router and in the dashboard (measured: +19 MB per
+    session of 500 rows, 0 without data). Over loopback TCP the copy costs little."""
+    doc = json.loads(config_json)
+    doc.setdefault("transport", {})["shared_memory"] = {"enabled": False}
+    return json.dumps(doc)
 
 
 def check_endpoint_flags(flag: str, endpoints: tuple[str, ...] | list[str], allow_non_loopback: bool) -> None:
@@ -74,7 +86,9 @@ def run(args: argparse.Namespace) -> int:
     check_endpoint_flags("--listen", listen, args.allow_non_loopback)
     check_endpoint_flags("--connect", args.connect, args.allow_non_loopback)
     try:
-        text = router_config_json5(listen, tuple(args.connect), args.allow_non_loopback)
+        text = without_shared_memory(
+            router_config_json5(listen, tuple(args.connect), args.allow_non_loopback)
+        )
     except ZenohConfigError as exc:
         raise CliError(str(exc)) from exc
     if args.duration is not None and not args.duration > 0:
