@@ -115,7 +115,10 @@ def per_process_slopes(series: dict[int, list[tuple[float, float]]], warm_frac: 
         if len(pts) < 4:
             continue
         t0, t1 = pts[0][0], pts[-1][0]
-        warm = [(t, v) for t, v in pts if t >= t0 + warm_frac * (t1 - t0)]
+        # its start-up (imports, numba, mlockall) is not growth: skip at least 5 s of it
+        warm = [(t, v) for t, v in pts if t >= t0 + max(warm_frac * (t1 - t0), 5.0)]
+        if len(warm) < 4:
+            continue
         s = slope_per_hour([t for t, _ in warm], [v for _, v in warm])
         if s is not None:
             slopes.append(s)
@@ -428,15 +431,19 @@ def monitor(args: argparse.Namespace) -> int:
         "control": result["control_rss"].get("slope_mb_per_h"),
         "dashboard": result["dashboard_rss"].get("slope_mb_per_h"),
         "router": result["router_rss"].get("slope_mb_per_h"),
-        "sim_target": result["sim_target_rss"]["slope_mb_per_h_worst"],
-        "relay": result["relay_rss"]["slope_mb_per_h_worst"],
+        # a process per run: the median of their slopes within a life, and the slope of their
+        # end-of-life RSS across the runs (what a leak would carry from run to run)
+        "sim_target": result["sim_target_rss"]["slope_mb_per_h_median"],
+        "sim_target_across_runs": result["sim_target_rss"]["end_rss_slope_across_runs_mb_per_h"],
+        "relay": result["relay_rss"]["slope_mb_per_h_median"],
+        "relay_across_runs": result["relay_rss"]["end_rss_slope_across_runs_mb_per_h"],
     }
     result["rss_slope_mb_per_h"] = slopes
     result["flat_bound_mb_per_h"] = FLAT_MB_PER_H
     result["flat"] = {k: None if v is None else abs(v) <= FLAT_MB_PER_H for k, v in slopes.items()}
     for k, v in slopes.items():
         verdict = "n/a" if v is None else ("flat" if abs(v) <= FLAT_MB_PER_H else "GROWS")
-        print(f"  rss slope {k:10s} {'n/a' if v is None else f'{v:+8.1f}'} MB/h  {verdict}", file=sys.stderr)
+        print(f"  rss slope {k:22s} {'n/a' if v is None else f'{v:+8.1f}'} MB/h  {verdict}", file=sys.stderr)
     b = result["baseline_telemetry_off"]
     for key, soak_v, base_v in (
         ("lateness_p99", result["lateness_p99_us_median_of_runs"], b["lateness_p99_us"]),
