@@ -440,9 +440,11 @@ def monitor(args: argparse.Namespace) -> int:
     }
     result["rss_slope_mb_per_h"] = slopes
     result["flat_bound_mb_per_h"] = FLAT_MB_PER_H
-    result["flat"] = {k: None if v is None else abs(v) <= FLAT_MB_PER_H for k, v in slopes.items()}
+    # flat: it does not grow faster than the bound (a negative slope is the allocator giving
+    # memory back after a peak, not growth)
+    result["flat"] = {k: None if v is None else v <= FLAT_MB_PER_H for k, v in slopes.items()}
     for k, v in slopes.items():
-        verdict = "n/a" if v is None else ("flat" if abs(v) <= FLAT_MB_PER_H else "GROWS")
+        verdict = "n/a" if v is None else ("flat" if v <= FLAT_MB_PER_H else "GROWS")
         print(f"  rss slope {k:22s} {'n/a' if v is None else f'{v:+8.1f}'} MB/h  {verdict}", file=sys.stderr)
     b = result["baseline_telemetry_off"]
     for key, soak_v, base_v in (
