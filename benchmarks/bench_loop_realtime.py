@@ -816,6 +816,29 @@ def _watcher_stall_ms(
     return float(late[sel].max() / 1e6) if sel.any() else 0.0
 
 
+def _transit(sent_wall: np.ndarray, kernel_wall: np.ndarray) -> dict[str, float] | None:
+    """Our loop's SYNC sent -> in the emulator's socket [us], each received SYNC against the
+    last one sent before it (both CLOCK_REALTIME)."""
+    if not len(sent_wall) or not len(kernel_wall):
+        return None
+    m = np.searchsorted(sent_wall, kernel_wall) - 1
+    ok = m >= 0
+    us = (kernel_wall[ok] - sent_wall[m[ok]]) * 1e6
+    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
+
+
+def _in_window(w: tuple[np.ndarray, np.ndarray], t_in: np.ndarray, what: str) -> float | int | None:
+    due, late = w
+    if len(t_in) < 2:
+        return None
+    # from the second SYNC: the first gap is the start-up (our loop's mlockall at SCHED_FIFO
+    # 80 held a watcher for 186 ms there, between the bring-up's first SYNC and the loop's)
+    sel = (due >= t_in[1]) & (due <= t_in[-1])
+    if what == "count":
+        return int((late[sel] > 2_500_000).sum())
+    return round(float(late[sel].max() / 1e6), 3) if sel.any() else None
+
+
 def classify_gap(gap_ms: float, wait_ms: float, cpu_stall_ms: float | None, steal_ticks: int) -> str:
     """Why the emulator handled no SYNC for gap_ms while our loop sent them on time:
     - "runnable, not run": its run-queue wait grew by half the gap or more (another task of
@@ -870,6 +893,18 @@ def probe_figures(
                 steal_ticks=ticks,
                 cause=classify_gap(gaps_us[j] / 1e3, wait_ms, stall, ticks),
             )
+        # The SYNC that ended the gap: when our loop sent it and when it reached the
+        # emulator's socket (kernel timestamp), both CLOCK_REALTIME: a gap with the emulator
+        # ready and the SYNC late on the way is the network stack's, not the emulator's.
+        if j < len(d["t_kernel"]):
+            m_sent = int(np.searchsorted(sync_wall, d["t_kernel"][j])) - 1
+            if 0 <= m_sent < len(sync_wall):
+                g["sync_in_socket_after_sent_us"] = round(
+                    float((d["t_kernel"][j] - sync_wall[m_sent]) * 1e6), 0
+                )
+                # the loop's SYNCs sent during the gap, and how many reached the socket then
+                t0w, t1w = d["t_kernel"][j - 1], d["t_kernel"][j]
+                g["syncs_sent_in_gap"] = int(((sync_wall > t0w) & (sync_wall < t1w)).sum())
         stalls.append(g)
     on_time = [
         s
@@ -880,6 +915,9 @@ def probe_figures(
         "end_reason": end,
         "cycles": len(rec),
         "emulator_syncs": len(t_in),
+        "syncs_sent": len(sync_wall),
+        "syncs_in_emulator_socket": len(d["t_kernel"]),
+        "sync_transit_us": _transit(sync_wall, d["t_kernel"]),
         "emulator_involuntary_switches": int(d["nivcsw"]),
         "emulator_voluntary_switches": int(d["nvcsw"]),
         "wake_delay_us": {
@@ -898,10 +936,9 @@ def probe_figures(
             c: sum(1 for s in on_time if s.get("cause") == c)
             for c in ("runnable, not run", "CPU not running", "wake-up late")
         },
-        "watcher_max_stall_ms": {
-            c: round(float(late.max() / 1e6), 3) if late.size else None for c, (_d, late) in watch.items()
-        },
-        "watcher_stalls_over_2_5ms": {c: int((late > 2_500_000).sum()) for c, (_d, late) in watch.items()},
+        # over the emulator's SYNC handling only (see _in_window)
+        "watcher_max_stall_ms": {c: _in_window(w, t_in, "max") for c, w in watch.items()},
+        "watcher_stalls_over_2_5ms": {c: _in_window(w, t_in, "count") for c, w in watch.items()},
         "gaps": stalls[:20],
     }
 
@@ -1155,7 +1192,9 @@ def probe_main(args: argparse.Namespace, out_dir: Path, tmp: tempfile.TemporaryD
             f"datagram median {w['median']:.0f} p99 {w['p99']:.0f} max {w['max']:.0f} us, "
             f"{r['emulator_gaps_over_2_5ms']} SYNC gaps > 2.5 ms ({r['emulator_gaps_with_our_loop_on_time']} "
             f"with our loop on time), longest {r['longest_gap_us'] / 1e3:.1f} ms, involuntary switches "
-            f"{r['emulator_involuntary_switches']}; causes {r['causes_of_gaps_with_our_loop_on_time']}; "
+            f"{r['emulator_involuntary_switches']}; SYNCs sent {r['syncs_sent']}, in its socket "
+            f"{r['syncs_in_emulator_socket']}, transit {r['sync_transit_us']}; "
+            f"causes {r['causes_of_gaps_with_our_loop_on_time']}; "
             f"stall watchers: max {r['watcher_max_stall_ms']} ms, > 2.5 ms {r['watcher_stalls_over_2_5ms']}",
             flush=True,
         )
