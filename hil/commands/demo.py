@@ -20,7 +20,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 NAME = "demo"
 HELP = "run the demo: emulator + realtime loop + telemetry + dashboard recording"
@@ -192,7 +191,7 @@ def has_display() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.cli import CliError
+    from hil.cli import CliError, check_out_dir
     from hil.config import ConfigError
     from hil.procs import child_popen_kwargs
     from hil.rig import rigconfig
@@ -209,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         args.zenoh_port = free_tcp_port()
         if taken:
             print(f"demo: telemetry port {taken} is taken (another demo or router?): using {args.zenoh_port}")
+    out = check_out_dir(args.out)  # before the bus probe, the dashboard, the drives
     transport = "virtual"
     if not args.embedded:
         why = udp_multicast_works()
@@ -220,8 +220,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = rigconfig.build(demo_table(args, transport), source="hil demo")
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     run_id = rig.default_run_id(cfg)
     rrd = out / f"{run_id}.rrd"
     dash = None

@@ -126,8 +126,9 @@ def _no_bring_up(monkeypatch):
         ["experiment", "paper", "--quick", "--no-progress", "--out", "{bad}"],
         ["faults", "--only", "baseline", "--out", "{bad}"],
         ["tune", "--controller", "rise", "--trials", "2", "--no-progress", "--out", "{bad}"],
+        ["demo", "--out", "{bad}"],
     ],
-    ids=["run", "experiment", "faults", "tune"],
+    ids=["run", "experiment", "faults", "tune", "demo"],
 )
 def test_unwritable_out_refused_before_anything_moves(argv, tmp_path, capsys, monkeypatch):
     _no_bring_up(monkeypatch)

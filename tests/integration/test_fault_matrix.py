@@ -213,7 +213,11 @@ def test_dashboard_started_before_any_rig_waits_for_one(tmp_path: Path) -> None:
     finally:
         router.terminate()
         router.wait(10)
-    assert dash.returncode == 0 and "Traceback" not in dash.stderr, dash.stderr[-600:]
+    # It waited its 2 s, then said that it recorded nothing and why (exit 1: an empty
+    # recording is not a success), instead of dying on the closed channel.
+    assert "Traceback" not in dash.stderr, dash.stderr[-600:]
+    assert dash.returncode == 1 and "recorded no rows" in dash.stderr, dash.stderr[-600:]
+    assert "no rig publishes here" in dash.stderr
 
 
 # A late cycle, modelled deterministically: the loop wakes up `extra` periods late (as a
