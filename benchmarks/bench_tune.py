@@ -61,6 +61,8 @@ def main() -> int:
         t0 = time.perf_counter()
         doc = tn.tune(opts, d, workers=args.workers, progress=False, figures=False)
         tune_wall = time.perf_counter() - t0
+        # the trials the study holds, counted in the storage (complete ones of every stage)
+        ran, _best = tn._count_and_best(opts, tn.storage_url(opts, Path(d)))
     out = {
         "bench": "tune",
         "controller": args.controller,
@@ -71,10 +73,11 @@ def main() -> int:
         "simulate_realtime_factor": robot_s / sim_s,
         "trial_over_simulate": trial_s / sim_s,
         "trial_target_realtime_factor": 100.0,
-        "tune_trials": doc["trials"],
+        "tune_trials_asked": doc["trials"],
+        "tune_trials_complete": ran,
         "tune_workers": args.workers,
         "tune_wall_s": tune_wall,
-        "tune_s_per_trial": tune_wall / max(1, doc["trials"]),
+        "tune_s_per_trial": tune_wall / max(1, ran),
         "tune_target_wall_s_for_200": 60.0,
         "best_rmse_x_mm": doc["best"]["rmse_x_mm"] if doc["best"] else None,
         "baseline_rmse_x_mm": doc["baseline"]["rmse_x_mm"],

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--budget-trials", type=int, help="fair: tuning trials per controller (default 200)")
     parser.add_argument("--seeds", type=int, help="fair: seeds per held-out case (default 3)")
+    parser.add_argument(
+        "--tunes", type=int, help="fair: independent tunes per controller, sampler seeds 0.. (default 3)"
+    )
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
         "--accels", type=float, nargs="+", metavar="G", help="sweep accelerations in G (default 2.5 5 7.5 10)"
@@ -72,8 +75,9 @@ def _run_fair(args: argparse.Namespace) -> int:
 
     kw: dict = {}
     if args.quick:
-        kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,), seeds=2, cycles=1)
-    for arg in ("budget_trials", "seeds", "workers", "cycles"):
+        kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,))
+        kw.update(seeds=2, tunes=2, cycles=1)
+    for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles"):
         v = getattr(args, arg)
         if v is not None:
             kw[arg] = v
@@ -99,7 +103,8 @@ def _run_fair(args: argparse.Namespace) -> int:
     print(
         f"  tuned: TVF-RISE vs RISE {imp['mean']:+.1f} % "
         f"(95 % CI [{imp['ci95'][0]:+.1f}, {imp['ci95'][1]:+.1f}]),"
-        f" better in {imp['tvf_rise_wins']} of {imp['cases']} held-out cases"
+        f" better in {imp['tvf_rise_wins']} of {imp['cases']} held-out cases; each tune pair: "
+        + ", ".join("failed" if m is None else f"{m:+.1f} %" for m in imp["by_tune"])
     )
     t2 = doc["table2"]["improvement_pct"]
     print(f"  Table 2: {t2['mean']:+.1f} % (95 % CI [{t2['ci95'][0]:+.1f}, {t2['ci95'][1]:+.1f}])")

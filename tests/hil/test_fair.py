@@ -160,3 +160,13 @@ def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
     assert "95 % CI" in text and "Table 2" in text and "| alpha1 |" in text
     assert "RISE tune 1" in text and "spread between tunes" in text
     assert not list(tmp_path.glob("*.tmp*"))  # written atomically, no temp file left
+
+
+def test_cli_tunes_flag_reaches_the_options(tmp_path: Path, capsys) -> None:
+    from hil import cli
+
+    assert (
+        cli.main(["experiment", "fair", "--quick", "--no-progress", "--tunes", "0", "--out", str(tmp_path)])
+        == 2
+    )
+    assert "tunes = 0: an integer in [1, 20]" in capsys.readouterr().err
