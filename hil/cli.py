@@ -10,7 +10,7 @@ import os
 import pkgutil
 import sys
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -79,14 +79,27 @@ class _ReportedByTheRun(logging.Filter):
         return not (isinstance(record.msg, str) and record.msg.startswith("telemetry off"))
 
 
-def _configure_logging(level: str, command: str) -> None:
+def _configure_logging(level: str, command: str) -> Callable[[], None]:
+    """The command's logging; returns what undoes it (main() may run several times in one
+    process: tests, embedding; a filter left behind would hide the records from the next)."""
+    root = logging.getLogger()
+    prev_level = root.level
     logging.basicConfig(level=level, format=f"hil {command} %(levelname)s %(name)s: %(message)s")
-    logging.getLogger().setLevel(level)  # also when a handler was there already (embedded use)
+    root.setLevel(level)  # also when a handler was there already (embedded use)
     tel = logging.getLogger("hil.telemetry")
     for f in [f for f in tel.filters if isinstance(f, _ReportedByTheRun)]:
-        tel.removeFilter(f)  # main() may run several times in one process (tests, embedding)
+        tel.removeFilter(f)
+    added = None
     if level != "DEBUG":
-        tel.addFilter(_ReportedByTheRun())
+        added = _ReportedByTheRun()
+        tel.addFilter(added)
+
+    def undo() -> None:
+        if added is not None:
+            tel.removeFilter(added)
+        root.setLevel(prev_level)
+
+    return undo
 
 
 @contextmanager
@@ -128,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    _configure_logging(args.log_level, args.command)
+    undo_logging = _configure_logging(args.log_level, args.command)
     try:
         with _our_warnings_one_line(args.command):
             code = int(args._run(args) or 0)
@@ -142,6 +155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hil {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        undo_logging()
 
 
 if __name__ == "__main__":

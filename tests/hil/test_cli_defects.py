@@ -374,3 +374,16 @@ def test_non_loopback_hint_names_the_flag(argv, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert "--allow-non-loopback" in err and "allow_non_loopback=true" not in err, err
+
+
+def test_cli_main_leaves_no_logging_filter_behind(caplog):
+    # CI once failed here: a `hil` command run in-process left its "telemetry off" filter on
+    # the telemetry logger, and later tests (and embedders) lost those records.
+    import logging
+
+    assert cli.main(["check", "--config", str(LOCKSTEP)]) == 0
+    tel = logging.getLogger("hil.telemetry")
+    assert not [f for f in tel.filters if type(f).__name__ == "_ReportedByTheRun"]
+    with caplog.at_level(logging.WARNING, logger="hil.telemetry"):
+        tel.warning("telemetry off: a record after the command")
+    assert any(r.getMessage().startswith("telemetry off: a record") for r in caplog.records)

@@ -201,8 +201,11 @@ def test_batches_equal_the_rows_with_no_gap(peer_pub):
         assert wait_until(pub.has_subscribers, 5.0)
         for k in range(n):
             pub.publish_cycle(rec, k)
-            if k % 200 == 0:
-                time.sleep(0.01)  # let the link drain a little, as a paced loop would
+            if k % 20 == 19:
+                # A batch every 5 ms, 4x the pace of the 1 kHz loop (one per 20 ms). With
+                # 10 batches at once (the test before), zenoh's DROP congestion control lost
+                # a batch now and then on a busy machine (1 run in 6): not what a loop does.
+                time.sleep(0.005)
         assert pub.batches_sent == 50 and pub.rows_sent == 1000
         pub.flush()  # the last 10 rows
         got = []
