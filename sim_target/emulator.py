@@ -175,6 +175,7 @@ class DeltaEmulator:
         self.tap: FrameTap | None = None
         self.sample_hook: SampleHook | None = None
         self._tau = np.zeros(3)
+        self._tau_actual = np.zeros(3)  # the motor's torques, read after each integration
         self._pos = [0, 0, 0]  # the sample of t_k in each drive's counts
         self._vel = [0, 0, 0]
         self._q_meas = np.zeros(3)
@@ -634,7 +635,8 @@ class DeltaEmulator:
             return
         self.stats.plant_time_s += dt
         if self._lagged:
-            actual = self.plant.tau_actual_nm
+            actual = self._tau_actual
+            self.plant.read_tau_actual(actual)
             for i, d in enumerate(self.drives):
                 d.report_torque_actual(actual[i])
 

@@ -404,6 +404,14 @@ class Controller:
         controller_step(self.kind, self._p, q_d, qd_d, q, qd, dt, self._state, self._tau, self.diag.buf)
         return self._tau
 
+    def kernel_reset(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`kernel_args()` for a compiled loop that calls `controller_reset` itself (it knows
+        the first sample only inside the loop): the torque buffer is zeroed as `reset` does,
+        and `step` may follow once the loop has returned."""
+        self._tau[:] = 0.0
+        self._ready = True
+        return self.kernel_args()
+
     def kernel_args(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(kind, params, state, tau, diag) for calling `controller_reset`/`controller_step`
         from numba code; the buffers are this object's own, so `.diag` stays current."""

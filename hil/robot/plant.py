@@ -313,6 +313,10 @@ class DeltaPlant:
         copy; equal to `tau_applied_nm` when `current_loop_lag_s` is 0."""
         return self._tau_actual.copy()
 
+    def read_tau_actual(self, out_nm: np.ndarray) -> None:
+        """`tau_actual_nm` into `out_nm` (3,), without allocating (the emulator's SYNC path)."""
+        out_nm[:] = self._tau_actual
+
     @property
     def work_j(self) -> tuple[float, float]:
         """(input work int tau_act . qd dt, friction work int -tau_f . qd dt <= 0) since the

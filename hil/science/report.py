@@ -188,21 +188,6 @@ def _fig_torques(recs: Mapping[str, np.ndarray], limit_nm: float, title: str, pa
     return _save(fig, path)
 
 
-def _fig_gain(
-    rec: np.ndarray,
-    field: str,
-    arg_field: str,
-    ylabel: str,
-    xlabel: str,
-    curve: tuple[np.ndarray, np.ndarray] | None,
-    title: str,
-    path: Path,
-) -> Path:
-    """Paper Figs 9/10/13/14: (a) the gain against time, (b) against its argument."""
-    fig = gain_figure(rec, field, arg_field, ylabel, xlabel, curve, title)
-    return _save(fig, path)
-
-
 def gain_figure(
     rec: np.ndarray,
     field: str,
@@ -212,7 +197,7 @@ def gain_figure(
     curve: tuple[np.ndarray, np.ndarray] | None,
     title: str,
 ):
-    """The matplotlib figure of `_fig_gain` (not saved): one distinct style per joint, the
+    """Paper Figs 9/10/13/14 as a matplotlib figure (not saved): one distinct style per joint, the
     hold band labelled."""
     plt = _plt()
     fig, (ax_t, ax_a) = plt.subplots(1, 2, figsize=(12, 4.2))
@@ -296,18 +281,17 @@ def write_figures(
             e2 = np.linspace(-e2max, e2max, 801)
             s_max = max(float(np.abs(rec["int_e2"]).max()), 2 * tvf_gains.delta2)
             s = np.linspace(-s_max, s_max, 801)
-            figs[f"{tag}_gain_ks"] = _fig_gain(
+            # paper Figs 9/10/13/14: (a) the gain against time, (b) against its argument
+            figs[f"{tag}_gain_ks"] = _save(gain_figure(
                 rec, "gain_ks", "e2", "K_s(.) + 1", "e2 [rad/s]",
                 (e2, ks_gain(e2, tvf_gains) + 1.0),
                 f"{title}: nonlinear gain K_s(.)+1 (paper Fig. {9 if tag == 's1' else 13})",
-                out_dir / f"{tag}_gain_ks.png",
-            ).name  # fmt: skip
-            figs[f"{tag}_gain_alpha"] = _fig_gain(
+            ), out_dir / f"{tag}_gain_ks.png").name  # fmt: skip
+            figs[f"{tag}_gain_alpha"] = _save(gain_figure(
                 rec, "gain_alpha", "int_e2", "(k_s0 + 1) α2(.)", "∫e2 [rad]",
                 (s, (tvf_gains.ks0 + 1.0) * alpha2_gain(s, tvf_gains)),
                 f"{title}: nonlinear gain (k_s0+1)α2(.) (paper Fig. {10 if tag == 's1' else 14})",
-                out_dir / f"{tag}_gain_alpha.png",
-            ).name  # fmt: skip
+            ), out_dir / f"{tag}_gain_alpha.png").name  # fmt: skip
     sweep = list(results.get("sweep", []))
     if sweep:
         payloads = sorted({r["payload_kg"] for r in sweep})

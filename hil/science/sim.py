@@ -280,20 +280,18 @@ def _simulate_fused(
     12 us a cycle, several times the compiled work); the plant and the controller objects end
     in the state the Python loop leaves them in."""
     n = len(reference)
-    kind, p_ctrl, state, tau, dbuf = controller.kernel_args()
+    kind, p_ctrl, state, tau, dbuf = controller.kernel_reset()  # reset at k = 0 in the kernel
     try:
         pk = plant.kernel_args(dt)
     except PlantError as exc:  # where the Python loop fails: the first advance
         rec = _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 0)
         raise SimError(f"closed loop stopped at cycle 0 (t = 0.000 s): {exc}", rec, 0) from exc
     noise, stride = plant.noise_for(n)
-    controller._tau[:] = 0.0  # what Controller.reset does before its kernel
     done, st = _loop_kernel(
         kind, p_ctrl, state, tau, dbuf, q_d, qd_d, dt, *pk, noise, stride,
         np.zeros(3, dtype=np.int64), np.zeros(3, dtype=np.int64), limit, quantum,
         so.extra_delay_cycles, q_m, qd_m, tau_cmd, tau_sent, diag,
     )  # fmt: skip
-    controller._ready = True
     if st == model.ST_OK:
         plant.time_s = n * dt
         return _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, n)
