@@ -227,6 +227,12 @@ def run(args: argparse.Namespace) -> int:
     from sim_target import faults
     from sim_target.emulator import DeltaEmulator
 
+    if args.config == "-":
+        # Started early by a rig (hil.rig.runner.spawn_sim_target): the numba kernels load
+        # while the master sets itself up and listens to the bus; the config comes after.
+        from hil.robot import plant
+
+        plant.warmup()
     bus_cfg, options, rt = _load(args.config)
     options = _with_faults(options, args.fault, args.fault_seed)
     can_log = _open_logs(args.can_log) if args.can_log else None

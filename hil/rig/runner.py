@@ -106,7 +106,10 @@ def busload_text(cfg: RigConfig) -> str:
 
 
 def make_controller(cfg: RigConfig) -> controllers.Controller:
-    return controllers.make_controller(cfg.controller.kind, **dataclasses.asdict(cfg.controller.gains()))
+    law = controllers.make_controller(cfg.controller.kind, **dataclasses.asdict(cfg.controller.gains()))
+    if cfg.controller.feedforward != "none":
+        return controllers.ModelFeedforward(law, cfg.robot, cfg.controller.feedforward)
+    return law
 
 
 # ----------------------------------------------------------------------------- timing scale
@@ -146,8 +149,12 @@ def scaled_waits(cfg: RigConfig) -> RigConfig:
 
 # ----------------------------------------------------------------------------- target
 @contextlib.contextmanager
-def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
-    """Start what stands in for the robot (or nothing, for real drives) for the run."""
+def target_running(
+    cfg: RigConfig, log: Callable[[str], None], started: subprocess.Popen | None = None
+) -> Iterator[Any]:
+    """Start what stands in for the robot (or nothing, for real drives) for the run.
+    `started`: a sim-target process spawned already (`spawn_sim_target`), waiting for its
+    config."""
     target = cfg.rig.target
     if target == "drives":
         yield None
@@ -168,14 +175,7 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
     # sim-target: a child process with the same bus, emulator and realtime sections. The
     # config goes in on its stdin (no temporary file to leave behind if this process is
     # killed); the child dies with this process (hil.procs: parent-death signal + watchdog).
-    cmd = [sys.executable, "-m", "sim_target", "--config", "-"]
-    proc = subprocess.Popen(
-        cmd,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        **child_popen_kwargs(),
-    )
+    proc = started or spawn_sim_target()
     try:
         assert proc.stdin is not None
         try:
@@ -190,19 +190,38 @@ def target_running(cfg: RigConfig, log: Callable[[str], None]) -> Iterator[Any]:
         log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.describe()}")
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_sim_target(proc)
         # Its last words: the emulator's counters (frames of other nodes, echoes, ...).
         with contextlib.suppress(OSError, ValueError, TypeError):
             rest = (proc.stdout.read() or b"").decode(errors="replace") if proc.stdout else ""
             for line in rest.splitlines():
                 if line.startswith("sim-target: stopped") or "error" in line:
                     log(line.strip())
+
+
+def spawn_sim_target() -> subprocess.Popen:
+    """A sim-target process that imports its modules and loads its numba kernels, then waits
+    for its config on stdin (it opens no bus before): started as early as the rig can, its
+    set-up overlaps the master's own (3 s of each here, 3 minutes in the emulated vcan guest).
+    It dies with this process (hil.procs)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "sim_target", "--config", "-"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        **child_popen_kwargs(),
+    )
+
+
+def stop_sim_target(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 10 s; nothing if it has ended."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -320,6 +339,45 @@ def run_rig(
       (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
     """
     cfg = with_bus_port(scaled_waits(cfg))
+    # The sim-target sets itself up while this process does (it waits for its config, sent
+    # once the census below has heard a quiet bus); ended here if it never gets it.
+    early = spawn_sim_target() if cfg.rig.target == "sim-target" else None
+    try:
+        return _run_rig(
+            cfg,
+            early,
+            out_dir,
+            run_id,
+            log,
+            install_signals,
+            on_loop,
+            on_target,
+            controller,
+            wait_for_subscriber_s,
+            can_log,
+            cycle_hook,
+            wrap_bus,
+        )
+    finally:
+        if early is not None:
+            stop_sim_target(early)
+
+
+def _run_rig(
+    cfg: RigConfig,
+    early: subprocess.Popen | None,
+    out_dir: str | Path | None,
+    run_id: str | None,
+    log: Callable[[str], None],
+    install_signals: bool,
+    on_loop: Callable[[ControlLoop], None] | None,
+    on_target: Callable[[Any], None] | None,
+    controller: controllers.Controller | None,
+    wait_for_subscriber_s: float,
+    can_log: str | Path | None,
+    cycle_hook: CycleHook | None,
+    wrap_bus: Callable[[can.BusABC], can.BusABC] | None,
+) -> RunOutcome:
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
     controller = controller or make_controller(cfg)
@@ -331,7 +389,7 @@ def run_rig(
     bus = _open_bus(cfg, can_log, wrap_bus)
     try:
         check_bus_quiet(bus, cfg)  # before anything of this rig is on the bus
-        with target_running(cfg, log) as target:
+        with target_running(cfg, log, early) as target:
             if target is not None and cfg.can.interface != "virtual":
                 check_bus_quiet(bus, cfg, emulator_started=True)
             if on_target is not None:
