@@ -44,6 +44,7 @@ from numba import njit
 from hil.data.record import DIAG_E1, DIAG_E2, DIAG_GAIN_ALPHA, DIAG_GAIN_KS, DIAG_INT_E2, N_DIAG
 
 __all__ = [
+    "FEEDFORWARDS",
     "PAPER_PD",
     "PAPER_RISE",
     "PAPER_TVF_RISE",
@@ -54,6 +55,7 @@ __all__ = [
     "Diagnostics",
     "GainError",
     "GainWarning",
+    "ModelFeedforward",
     "PDGains",
     "RISEGains",
     "StaleKernelError",
@@ -455,6 +457,75 @@ class PD(Controller):
         if not isinstance(gains, PDGains):
             raise GainError(f"PD needs PDGains, got {type(gains).__name__}")
         super().__init__(gains)
+
+
+FEEDFORWARDS = ("none", "gravity", "inverse_dynamics")
+
+
+class ModelFeedforward(Controller):
+    """A law plus a model torque at the reference (eq. 41 on [robot]'s parameters):
+    "gravity", tau = law + G(q_d) (PD with gravity compensation, Takegaki & Arimoto), or
+    "inverse_dynamics", tau = law + M(q_d) qdd_d + C(q_d, qd_d) qd_d + G(q_d) (computed-torque
+    feedforward), qdd_d the backward difference of qd_d over the period (0 at the first step).
+
+    For control periods far from the paper's 1 ms (the software-emulated vcan guest holds tens
+    of ms, scripts/vcan-vm.sh). With the torque of sample k applied one period later, a PD is
+    stable only for kp dt^2 / J below about 0.15 and kd dt / J below about 1, and the RISE
+    laws not at all beyond about 12 ms here (their k_s + 1 >= 1 is kd dt / J > 0.7). Gains
+    that soft leave gravity (0.72 N m per joint at the start pose) and the reference's
+    inertial torque to the model, or the joints sag 0.2-1 rad off the reference. The law's own
+    state, diagnostics and gains are the inner law's."""
+
+    def __init__(self, law: Controller, params: Any, terms: str = "gravity") -> None:
+        from hil.robot import model
+
+        if terms not in FEEDFORWARDS[1:]:
+            raise GainError(f"feedforward {terms!r}: one of {list(FEEDFORWARDS[1:])}")
+        self.law = law
+        self.terms = terms
+        self.kind = law.kind
+        self.name = f"{law.name}+{terms}"
+        self.gains = law.gains
+        self.diag = law.diag
+        self._packed = model._packed(params, "lumped")
+        self._inv = model.inverse_dynamics_kernel
+        self._zero = np.zeros(3)
+        self._qd_prev = np.zeros(3)
+        self._qdd = np.zeros(3)
+        self._ff = np.zeros(3)
+        self._tau = np.zeros(3)
+        self._first = True
+
+    def reset(self, q_d0: np.ndarray, qd_d0: np.ndarray, q0: np.ndarray, qd0: np.ndarray) -> None:
+        self.law.reset(q_d0, qd_d0, q0, qd0)
+        self._tau[:] = 0.0
+        self._first = True
+
+    def step(self, q_d: np.ndarray, qd_d: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
+        tau = self.law.step(q_d, qd_d, q, qd, dt)
+        if self.terms == "gravity":
+            st = self._inv(self._packed, q_d, self._zero, self._zero, self._ff)
+        else:
+            if self._first:
+                self._qdd[:] = 0.0
+            else:
+                np.subtract(qd_d, self._qd_prev, out=self._qdd)
+                self._qdd /= dt
+            st = self._inv(self._packed, q_d, qd_d, self._qdd, self._ff)
+        self._qd_prev[:] = qd_d
+        self._first = False
+        if st != 0:
+            self._ff[:] = 0.0  # a reference outside the model's reach: the law alone
+        np.add(tau, self._ff, out=self._tau)
+        return self._tau
+
+    def kernel_reset(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        raise TypeError("ModelFeedforward runs in Python loops only (its step adds the model torque)")
+
+    kernel_args = kernel_reset
+
+    def __repr__(self) -> str:
+        return f"ModelFeedforward({self.law!r}, terms={self.terms!r})"
 
 
 _KINDS: dict[str, tuple[type[Controller], Any]] = {

@@ -96,6 +96,14 @@ class ControllerOptions:
     rise: RISEGains = field(default_factory=RISEGains, metadata={"help": "eq. 9 gains (Table 2)"})
     tvf_rise: TVFRISEGains = field(default_factory=TVFRISEGains, metadata={"help": "eq. 18-19 gains"})
     pd: PDGains = field(default_factory=PDGains, metadata={"help": "PD baseline gains"})
+    feedforward: Literal["none", "gravity", "inverse_dynamics"] = field(
+        default="none",
+        metadata={
+            "choices": ("none", "gravity", "inverse_dynamics"),
+            "help": "model torque at the reference added to the law ([robot]): G(q_d), or M qdd_d + "
+            "C qd_d + G; for periods far from 1 ms (hil.control.controllers.ModelFeedforward)",
+        },
+    )
 
     def gains(self) -> Any:
         return getattr(self, self.kind)
