@@ -6,10 +6,14 @@
 #      test must run, none may be skipped (its skip condition is "no vcan0", and vcan0 exists);
 #   2. lockstep runs of `hil run --config configs/vcan.toml --lockstep`, the emulator as its own
 #      process (sim-target);
-#   3. realtime runs of one trajectory cycle at 10, 5, 2 ms (20, 50, 100 ms if 10 ms is not
-#      held): the shortest period the guest held (the run ended normally, exit 0: its missed
-#      deadlines never reached the loop's own limit). A measurement of the guest, not a test:
-#      a period not held is reported with its outcome and fails nothing.
+#   3. realtime runs of one trajectory cycle at 50, 20, 10, 5 ms (100 ms if 50 ms is not held),
+#      while the time budget lasts: the shortest period the guest held (the run ended
+#      normally, exit 0, at the default safety thresholds: no feedback loss, its missed
+#      deadlines never reached the loop's limit). A measurement of the guest, not a test: a
+#      period not held is reported with its outcome and fails nothing. The law is one that is
+#      stable at the period (the paper's gains are for 1 ms: at 10 ms alpha1 dt = 3.6): PD with
+#      kp dt^2/J = 0.1, kd dt/J = 0.5 (J = 0.018 kg m2, the smallest eigenvalue of M at the start
+#      pose) and the model's inverse dynamics fed forward, on a gentle 0.1 G trajectory.
 # Prints ONE summary line and exits 0 when all passed, 1 when something failed in the guest,
 # 77 when no guest can be booted (no qemu, no kernel, no vng, not root): the line says why.
 #
@@ -24,8 +28,8 @@ set -uo pipefail
 
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 LOGDIR="${VCAN_VM_LOGDIR:-/tmp/vcan-vm}"
-DOWN_MS="${VCAN_VM_DOWN_MS:-10 5 2}"  # realtime periods tried, shortest held reported
-UP_MS="${VCAN_VM_UP_MS:-20 50 100}"  # tried if the first of DOWN_MS is not held
+DOWN_MS="${VCAN_VM_DOWN_MS:-50 20 10 5}"  # realtime periods tried, shortest held reported
+UP_MS="${VCAN_VM_UP_MS:-100}"  # tried if the first of DOWN_MS is not held
 SKIP_EXIT=77
 TIMEOUT_S="${VCAN_VM_TIMEOUT_S:-1140}"  # the whole VM step, boot included: under 20 minutes
 GUEST_BUDGET_S=$((TIMEOUT_S - 150))       # no realtime run is started that would end past this
@@ -106,13 +110,13 @@ EOF
         put lockstep_same "$(tail -n1 "$LOGDIR/lockstep-1.log" | cut -d, -f2-) == $(tail -n1 "$LOGDIR/lockstep-2.log" | cut -d, -f2-)"
     fi
 
-    # 3. realtime: the shortest period held, searched from 10 ms down (5, 2) or, if 10 ms is not
-    # held, up (20, 50): a few runs of one trajectory cycle each.
+    # 3. realtime: the shortest period held, searched from 50 ms down (20, 10, 5) or, if 50 ms
+    # is not held, up (100): a few runs of one trajectory cycle each.
     # A next run is started only while the guest's time budget lasts (a run costs minutes
     # here, most of it the two processes' imports over the guest's 9p file system).
     local p held=none
     for p in $DOWN_MS; do
-        [ "$held" = none ] || in_budget || break
+        in_budget || break
         realtime_run "$cfg" "$p" || break
         held="$p"
     done
@@ -181,10 +185,17 @@ if os.environ.get("VCAN_VM_RT_PRIORITY"):  # e.g. 0: the realtime runs without S
     add["realtime"] = [f"priority = {int(os.environ['VCAN_VM_RT_PRIORITY'])}"]
 if period_ms:
     p = float(period_ms) / 1000
-    # The 1 kHz loop's proportions: its samples are read until 0.65 of a period after the
-    # deadline (0.65 ms at 1 ms); the emulator's answer takes milliseconds under emulation.
-    add["loop"] = [f"period_s = {p}", f"read_budget_s = {0.65 * p}"]
+    # Samples are read until half a period after the deadline: the emulator answers a SYNC
+    # about 6 ms after it here, and the master's cycle computes for about 4 ms.
+    add["loop"] = [f"period_s = {p}", f"read_budget_s = {0.5 * p}"]
     add["drives"] = [f"period_s = {p}"]
+    # A law stable at this period (see the top of this script), and its stop law as soft.
+    j_min = 0.018
+    kp, kd = 0.1 * j_min / p**2, 0.5 * j_min / p
+    add["controller"] = ['kind = "pd"', 'feedforward = "inverse_dynamics"']
+    add["controller.pd"] = [f"kp = {kp:.6g}", f"kd = {kd:.6g}"]
+    add["safety"] = [f"hold_kp_nm_rad = {kp:.6g}", f"hold_kd_nm_s_rad = {kd:.6g}"]
+    add["trajectory"] = ["accel_g = 0.1"]
 lines = []
 for line in open(src).read().splitlines():
     lines.append(line)
@@ -217,7 +228,7 @@ VNG="$REPO/.venv/bin/vng"
 command -v busybox >/dev/null || cannot "no busybox for the initramfs (apt-get install busybox-static)"
 command -v bc >/dev/null || cannot "no bc"
 
-rm -rf "$LOGDIR/runs" "$LOGDIR/pytest" "$LOGDIR/tmp"
+rm -rf "$LOGDIR/runs" "$LOGDIR/pytest" "$LOGDIR/tmp" "$LOGDIR/host-warm" "$LOGDIR/numba-cache"
 mkdir -p "$LOGDIR"
 : >"$LOGDIR/results"
 # the fastest of three: the host's own figure, with as little of its other load as may be
@@ -229,6 +240,15 @@ from hil.control import controllers
 from hil.robot import model, plant
 model.warmup(); plant.warmup(); controllers.warmup()' >"$LOGDIR/numba-warmup.log" 2>&1 ||
     cannot "the numba warm-up failed on the host: $(tail -n2 "$LOGDIR/numba-warmup.log")"
+# ... and every kernel signature the guest's runs use, by the same runs here in lockstep on a
+# udp_multicast bus (a kernel the warm-ups above miss is compiled in the guest: a minute each).
+for p in "" "${DOWN_MS%% *}"; do
+    VCAN_VM_SCALE=1 scaled_config "$LOGDIR/host-warm.toml" "$p"
+    sed -i 's/^interface = "socketcan"/interface = "udp_multicast"/; s/^channel = "vcan0"/channel = ""\nport = 0/; s/^mode = "realtime"/mode = "lockstep"/' "$LOGDIR/host-warm.toml"
+    NUMBA_CACHE_DIR="$LOGDIR/numba-cache" NUMBA_CPU_NAME=generic "$REPO/.venv/bin/python" -m hil.cli run \
+        --config "$LOGDIR/host-warm.toml" --cycles 1 --out "$LOGDIR/host-warm" >>"$LOGDIR/numba-warmup.log" 2>&1 ||
+        cannot "the warm-up run on the host failed: $(tail -n3 "$LOGDIR/numba-warmup.log")"
+done
 
 T0=$(date +%s.%N)
 PATH="$REPO/.venv/bin:$PATH" timeout --kill-after=30 "$TIMEOUT_S" \
