@@ -20,6 +20,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 NAME = "demo"
 HELP = "run the demo: emulator + realtime loop + telemetry + dashboard recording"
@@ -192,10 +193,6 @@ def has_display() -> bool:
 
 def run(args: argparse.Namespace) -> int:
     from hil.cli import CliError, check_out_dir
-    from hil.config import ConfigError
-    from hil.procs import child_popen_kwargs
-    from hil.rig import rigconfig
-    from hil.rig import runner as rig
 
     if not 1 <= args.cycles <= 1000:
         raise CliError(f"--cycles {args.cycles}: give 1..1000")
@@ -209,6 +206,34 @@ def run(args: argparse.Namespace) -> int:
         if taken:
             print(f"demo: telemetry port {taken} is taken (another demo or router?): using {args.zenoh_port}")
     out = check_out_dir(args.out)  # before the bus probe, the dashboard, the drives
+    seat = None
+    if not args.embedded and not args.lockstep:
+        from hil.rig import spin_seats
+
+        # Kept through the run (run_rig takes the same one): no other demo of this host may
+        # take it in between.
+        seat = spin_seats.take_seat()
+        if seat is None:
+            print(
+                "hil demo: another realtime rig runs on this host and polls its bus (one such rig "
+                f"per two CPUs: {spin_seats.seat_count()} here): the emulator runs in this process, "
+                "stepped by the loop (as with --embedded), so that both rigs keep their cycles"
+            )
+            args.embedded = True
+    try:
+        return _run(args, out)
+    finally:
+        if seat is not None:
+            seat.release()
+
+
+def _run(args: argparse.Namespace, out: Path) -> int:
+    from hil.cli import CliError
+    from hil.config import ConfigError
+    from hil.procs import child_popen_kwargs
+    from hil.rig import rigconfig
+    from hil.rig import runner as rig
+
     transport = "virtual"
     if not args.embedded:
         why = udp_multicast_works()

@@ -342,6 +342,7 @@ def run_rig(
     # The sim-target sets itself up while this process does (it waits for its config, sent
     # once the census below has heard a quiet bus); ended here if it never gets it.
     early = spawn_sim_target() if cfg.rig.target == "sim-target" else None
+    cfg, seat = _take_spin_seat(cfg, log)
     try:
         return _run_rig(
             cfg,
@@ -361,6 +362,29 @@ def run_rig(
     finally:
         if early is not None:
             stop_sim_target(early)
+        if seat is not None:
+            seat.release()
+
+
+def _take_spin_seat(cfg: RigConfig, log: Callable[[str], None]) -> tuple[RigConfig, Any]:
+    """A host-wide seat for polling the bus (hil.rig.spin_seats), or cfg with read_spin_s = 0
+    when every seat is taken. Only a realtime master that waits for another process's (or real
+    drives') samples polls: an embedded emulator's come from the loop's own pump."""
+    from hil.rig import spin_seats
+
+    lo = cfg.loop
+    if lo.mode != "realtime" or lo.read_spin_s <= 0 or _pumped(cfg):
+        return cfg, None
+    seat = spin_seats.take_seat()
+    if seat is not None:
+        return cfg, seat
+    n = spin_seats.seat_count()
+    log(
+        f"realtime: other masters poll their buses on this host ({n} seat(s) for "
+        f"{max(2, 2 * n)} CPUs, hil.rig.spin_seats): this one waits for its samples without "
+        "polling (read_spin_s = 0)"
+    )
+    return cfg.replace(loop=dataclasses.replace(lo, read_spin_s=0.0)), None
 
 
 def _run_rig(

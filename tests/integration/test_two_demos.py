@@ -8,12 +8,18 @@ run's own account must show no frame of the other: the sim-target's counters (ec
 unknown ids, printed only when not 0: the other rig's frames show there, as the issue's 45
 and 39 did) and the master's (unexpected ids, duplicate TPDOs).
 
-In lockstep and without the dashboard: what is tested is the buses, not the scheduling of two
-vCPUs. Two realtime demos are four SCHED_FIFO processes (two masters spinning on their reads
-at priority 80, two emulators at 70) on two CPUs: on this machine one of them stops on
-feedback loss within a few hundred cycles, with no frame of the other demo in its counters.
-In lockstep a frame of the other rig would show at once (its SYNCs would move this rig's
-robot). Their Zenoh ports are free ports of each demo too.
+The first test runs them in lockstep and without the dashboard: what it tests is the buses,
+not the scheduling of two vCPUs (in lockstep a frame of the other rig would show at once: its
+SYNCs would move this rig's robot). Their Zenoh ports are free ports of each demo too.
+
+The second runs two default demos, realtime with their dashboards. Two masters polling their
+buses at SCHED_FIFO 80 and two emulators at 70 do not fit on this host's two CPUs: one demo
+stopped within a few hundred cycles with both polling (issue 12), and in 1 of 1 pair with one
+polling (the polling one); with neither polling, one demo stopped in 2 of 4 pairs (a tracking
+error; a drive fault on a SYNC lost for 50 ms). So a host has one polling seat per two CPUs
+(hil.rig.spin_seats); a demo that finds
+it taken runs its emulator in its own process, stepped by the loop (--embedded): 3 of 3 pairs
+of such demos both completed, and 3 of 3 pairs of a default and an --embedded demo.
 """
 
 from __future__ import annotations
@@ -98,3 +104,40 @@ def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> N
         assert f"missing TPDOs: {missing} of {3 * n} expected samples (3 drives x {n} cycles, " in out, out
         assert f"({sum(c['late'])} arrived in the next cycle)" in out, out
     assert len(ports) == 2, ports  # two buses
+
+
+def test_two_default_realtime_demos_at_once_both_complete(tmp_path: Path) -> None:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop(PARENT_ENV, None)
+    go = threading.Barrier(2)
+    results: dict[str, tuple[int, str]] = {}
+
+    def demo(name: str) -> None:
+        go.wait()
+        p = subprocess.run(
+            [sys.executable, "-m", "hil", "demo", "--cycles", "1", "--out", str(tmp_path / name)],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+        results[name] = (p.returncode, p.stdout + p.stderr)
+
+    threads = [threading.Thread(target=demo, args=(n,)) for n in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(300)
+    outs = {name: results[name][1] for name in ("a", "b")}
+    for name in ("a", "b"):
+        code, out = results[name]
+        assert code == 0, f"demo {name} exited {code}:\n{out[-3000:]}"
+        assert "end: completed (exit code 0)" in out, out
+        assert "dashboard recording: " in out, out
+        assert len(list((tmp_path / name).glob("*.rrd"))) == 1, out
+    # one took the host's polling seat and ran its emulator as its own process; the other,
+    # started at the same moment, found it taken and said so
+    seated = [n for n, out in outs.items() if "emulator: sim-target process" in out]
+    stepped = [n for n, out in outs.items() if "another realtime rig runs on this host" in out]
+    assert len(seated) == 1 and len(stepped) == 1 and seated != stepped, outs
