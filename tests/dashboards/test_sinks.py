@@ -16,6 +16,7 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hil.ports import free_tcp_port
@@ -147,3 +148,75 @@ def test_connect_streams_to_an_open_viewer(tmp_path, run):
     finally:
         stop(viewer)
     check_recording(read_back(out), rec)
+
+
+def test_serve_memory_limit_drops_the_oldest_rows_not_the_newest(tmp_path):
+    """--memory-limit bounds what the gRPC server keeps for its viewers: a viewer that joins
+    after 20000 rows gets the newest rows only, a contiguous tail up to the last (with the
+    default 1GiB, the test above, it gets every row)."""
+    from dashboards import blueprint as bp
+
+    rec = synthetic_run(20_000, seed=4)
+    parquet = _write_runlog(tmp_path, rec)
+    port, viewer_port = free_tcp_port(), free_tcp_port()
+    dash = subprocess.Popen(
+        [
+            *DASH,
+            "--replay",
+            parquet,
+            "--serve",
+            "--port",
+            str(port),
+            "--duration",
+            "60",
+            "--memory-limit",
+            "2MB",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(),
+    )
+    viewer = None
+    try:
+        assert dash.stderr is not None
+        for line in dash.stderr:  # the whole run is logged before the viewer joins
+            if "serving until" in line:
+                break
+        else:
+            raise AssertionError(f"the dashboard exited with {dash.wait()} before serving")
+        out = tmp_path / "late.rrd"
+        viewer = subprocess.Popen(
+            [RERUN, "--bind", "127.0.0.1", "--port", str(viewer_port), "--save", str(out), url(port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env(),
+        )
+        wait_file(out, viewer)
+    finally:
+        if viewer is not None:
+            stop(viewer)
+        stop(dash)
+    ents = read_back(out)
+    for path in (bp.JOINT_ERRORS, bp.TAU_CMD, *bp.SCATTERS):
+        cyc = ents[f"/{path}"]["cycle"]
+        assert 0 < len(cyc) < len(rec), (path, len(cyc))
+        assert np.array_equal(cyc, rec["cycle"][-len(cyc) :]), f"{path}: not the newest rows"
+
+
+def test_a_spawned_native_viewer_gets_the_memory_limit(monkeypatch):
+    """The native viewer needs a display (none here, and tests never spawn one): its spawn is
+    the one call replaced, to see what it is asked for."""
+    import rerun as rr
+
+    from dashboards import rerun_dashboard as rd
+
+    asked: list[dict] = []
+    monkeypatch.setattr(rd, "display_available", lambda: True)
+    monkeypatch.delenv("PYTEST_CURRENT_TEST", raising=False)
+    monkeypatch.setattr(rr.RecordingStream, "spawn", lambda self, **kw: asked.append(kw))
+    opts = rd.SinkOptions(viewer_memory_limit="300MB")
+    rec = rd.open_recording(opts, "spawn test")
+    assert [kw["memory_limit"] for kw in asked] == ["300MB"]
+    assert opts.described == ["native viewer (spawned)"]
+    rec.disconnect()
