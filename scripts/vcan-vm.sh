@@ -152,6 +152,8 @@ realtime_run() {
     rc=$?
     t1=$(date +%s.%N)
     LAST_RUN_S=$(echo "$t1 - $t0" | bc)
+    # its record out of the guest's tmpfs: each cycle's period, lateness, read and samples
+    cp "$LOGDIR/runs/rt-${p}ms.parquet" "$LOGDIR/" 2>/dev/null
     missed=$(grep -oE 'missed deadlines [0-9]+' "$log" | grep -oE '[0-9]+$')
     put "rt_${p}ms" "rc $rc, ${missed:-?} missed of $(grep -oE 'cycles [0-9]+' "$log" | head -n1 | grep -oE '[0-9]+') cycles, $(printf '%.0f' "$(echo "$t1 - $t0" | bc)") s"
     [ "$rc" -eq 0 ]
@@ -196,6 +198,11 @@ if period_ms:
     add["controller.pd"] = [f"kp = {kp:.6g}", f"kd = {kd:.6g}"]
     add["safety"] = [f"hold_kp_nm_rad = {kp:.6g}", f"hold_kd_nm_s_rad = {kd:.6g}"]
     add["trajectory"] = ["accel_g = 0.1"]
+    # The virtual robot integrates each period in RK4 steps of 0.25 ms (substeps 4 of 1 ms)
+    # before it answers the SYNC: 200 steps at 50 ms, 18.6 ms of the guest's time, past half
+    # the period with the TPDOs. Steps of 1 ms: RMSE_x 12.0437 vs 12.0430 mm at 50 ms, 0.9310
+    # vs 0.9287 mm at 20 ms (the same runs in lockstep on the host).
+    add["emulator.plant"] = ["substeps = 1"]
 lines = []
 for line in open(src).read().splitlines():
     lines.append(line)
