@@ -215,11 +215,17 @@ def run(args: argparse.Namespace) -> int:
         seat = spin_seats.take_seat()
         if seat is None:
             print(
-                "hil demo: another realtime rig runs on this host and polls its bus (one such rig "
-                f"per two CPUs: {spin_seats.seat_count()} here): the emulator runs in this process, "
-                "stepped by the loop (as with --embedded), so that both rigs keep their cycles"
+                "hil demo: another realtime rig runs on this host with its emulator as its own "
+                f"process (one such rig per two CPUs: {spin_seats.seat_count()} here): the emulator "
+                "runs in this process, stepped by the loop (as with --embedded), so that both rigs "
+                "keep their cycles"
             )
             args.embedded = True
+            if args.zenoh_port == DEFAULT_ZENOH_PORT:
+                # the other demo, started at the same moment, may have found 7448 free too
+                from hil.ports import free_tcp_port
+
+                args.zenoh_port = free_tcp_port()
     try:
         return _run(args, out)
     finally:

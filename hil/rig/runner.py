@@ -367,24 +367,29 @@ def run_rig(
 
 
 def _take_spin_seat(cfg: RigConfig, log: Callable[[str], None]) -> tuple[RigConfig, Any]:
-    """A host-wide seat for polling the bus (hil.rig.spin_seats), or cfg with read_spin_s = 0
-    when every seat is taken. Only a realtime master that waits for another process's (or real
-    drives') samples polls: an embedded emulator's come from the loop's own pump."""
+    """A host-wide seat for a realtime rig whose samples come from another process
+    (hil.rig.spin_seats), and cfg with read_spin_s = 0 unless the seat may poll (a host with
+    a CPU to spare for it). An embedded emulator's samples come from the loop's own pump: no
+    seat, nothing changed."""
     from hil.rig import spin_seats
 
     lo = cfg.loop
-    if lo.mode != "realtime" or lo.read_spin_s <= 0 or _pumped(cfg):
+    if lo.mode != "realtime" or _pumped(cfg):
         return cfg, None
     seat = spin_seats.take_seat()
-    if seat is not None:
+    if lo.read_spin_s <= 0:
         return cfg, seat
-    n = spin_seats.seat_count()
-    log(
-        f"realtime: other masters poll their buses on this host ({n} seat(s) for "
-        f"{max(2, 2 * n)} CPUs, hil.rig.spin_seats): this one waits for its samples without "
-        "polling (read_spin_s = 0)"
-    )
-    return cfg.replace(loop=dataclasses.replace(lo, read_spin_s=0.0)), None
+    if seat is None:
+        why = (
+            f"other realtime rigs run on this host ({spin_seats.seat_count()} seat(s), one per two "
+            "CPUs, hil.rig.spin_seats)"
+        )
+    elif not spin_seats.polling_allowed():
+        why = f"{spin_seats.cpu_count()} CPU(s): none to spare for polling (hil.rig.spin_seats)"
+    else:
+        return cfg, seat
+    log(f"realtime: {why}: this master waits for its samples without polling (read_spin_s = 0)")
+    return cfg.replace(loop=dataclasses.replace(lo, read_spin_s=0.0)), seat
 
 
 def _run_rig(

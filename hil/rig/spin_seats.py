@@ -1,12 +1,18 @@
-"""Host-wide seats for masters that busy-poll the bus for their samples (`loop.read_spin_s`).
+"""Host-wide seats for realtime rigs whose samples come from another process (a sim-target or
+real drives), and whether such a rig may busy-poll the bus for them (`loop.read_spin_s`).
 
-A realtime master polls without blocking for the last `read_spin_s` of each cycle's read
-window (a blocking wait pays an idle CPU's wake-up, ~50-100 us here). One such master costs
-a good part of a CPU at SCHED_FIFO; two of them, with their two emulators, on this 2-vCPU
-host starve each other and one stops on feedback loss within a few hundred cycles. So a host
-has one seat per two CPUs (at least one): a realtime rig takes a free seat and polls, or
-finds them all taken and blocks on its reads for the whole window (`read_spin_s = 0`), and
-says so.
+Each such rig is two busy realtime processes, its master and its emulator (SCHED_FIFO 80 and
+70). A host has one seat per two CPUs (at least one): `hil demo` takes one before it starts
+and, when every seat is taken, steps its emulator in its own process instead (`--embedded`:
+one realtime process), and says so. A rig without a seat runs as configured, without polling.
+
+Polling (for the last `read_spin_s` of each read window, instead of a blocking wait that pays
+a wake-up) keeps a CPU busy while the samples are awaited, so the master's own emulator and
+every other rig must make do with the rest: measured on this 2-vCPU host, a polling demo
+beside a second demo stopped (1 of 1 pairs with the other one blocking; in the suite, beside an
+--embedded demo, 34 % of its samples came a cycle late). A lone demo did as well without it
+(bench_loop_realtime 30 s x 2: 0 stops in 34,135 cycles, 0.044 % missed, as polling did). So a
+seated rig polls only on a host with at least POLL_MIN_CPUS CPUs.
 
 A seat is an `flock` on a file of a directory in the temporary directory shared by every user
 (mode 1777, like /tmp), so that the rigs of all users count. The kernel drops the lock when
@@ -24,14 +30,25 @@ from pathlib import Path
 SEAT_DIR = Path(tempfile.gettempdir()) / "delta-hil-spin-seats"
 
 
+POLL_MIN_CPUS = 4  # a seated rig polls its bus only on a host with this many CPUs or more
+
+
+def cpu_count() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def seat_count(cpus: int | None = None) -> int:
-    """One seat per two CPUs this process may run on, at least one."""
-    if cpus is None:
-        try:
-            cpus = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            cpus = os.cpu_count() or 1
-    return max(1, cpus // 2)
+    """One seat per two CPUs, at least one."""
+    return max(1, (cpu_count() if cpus is None else cpus) // 2)
+
+
+def polling_allowed(cpus: int | None = None) -> bool:
+    """Whether a seated rig may poll its bus: a CPU to spare for it."""
+    return (cpu_count() if cpus is None else cpus) >= POLL_MIN_CPUS
 
 
 class SpinSeat:

@@ -76,22 +76,33 @@ def _cfg(target: str, mode: str = "realtime") -> rigconfig.RigConfig:
     return rigconfig.build({"rig": {"target": target}, "loop": {"mode": mode}})
 
 
-def test_a_realtime_master_without_a_seat_does_not_poll(tmp_path: Path, monkeypatch) -> None:
+def test_a_realtime_master_polls_only_with_a_seat_and_a_cpu_to_spare(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(spin_seats, "SEAT_DIR", tmp_path)
+    monkeypatch.setattr(spin_seats, "cpu_count", lambda: 4)
+    assert spin_seats.seat_count() == 2 and spin_seats.polling_allowed()
     monkeypatch.setattr(spin_seats, "seat_count", lambda cpus=None: 1)
     logs: list[str] = []
     first, seat = runner._take_spin_seat(_cfg("sim-target"), logs.append)
-    assert seat is not None and first.loop.read_spin_s > 0 and logs == []
+    assert seat is not None and first.loop.read_spin_s == _cfg("sim-target").loop.read_spin_s > 0
+    assert logs == []
     seat.release()
-    other = _holder(tmp_path, 1)  # another master of this host polls
+    other = _holder(tmp_path, 1)  # another rig of this host holds the only seat
     try:
         assert other.stdout is not None and other.stdout.readline().strip() == "0"
         second, none = runner._take_spin_seat(_cfg("drives"), logs.append)
         assert none is None and second.loop.read_spin_s == 0.0
-        assert len(logs) == 1 and "without polling (read_spin_s = 0)" in logs[0]
+        assert len(logs) == 1 and "other realtime rigs run on this host" in logs[0]
+        assert "without polling (read_spin_s = 0)" in logs[0]
     finally:
         other.kill()
         other.wait()
+    # a seat, but two CPUs: none to spare for polling (this host)
+    monkeypatch.setattr(spin_seats, "cpu_count", lambda: 2)
+    logs.clear()
+    third, seat = runner._take_spin_seat(_cfg("sim-target"), logs.append)
+    assert seat is not None and third.loop.read_spin_s == 0.0
+    assert len(logs) == 1 and "2 CPU(s): none to spare for polling" in logs[0]
+    seat.release()
     # neither lockstep nor the embedded emulator (pumped by the loop itself) takes a seat
     for cfg in (_cfg("sim-target", "lockstep"), _cfg("embedded")):
         same, none = runner._take_spin_seat(cfg, logs.append)

@@ -12,14 +12,15 @@ The first test runs them in lockstep and without the dashboard: what it tests is
 not the scheduling of two vCPUs (in lockstep a frame of the other rig would show at once: its
 SYNCs would move this rig's robot). Their Zenoh ports are free ports of each demo too.
 
-The second runs two default demos, realtime with their dashboards. Two masters polling their
-buses at SCHED_FIFO 80 and two emulators at 70 do not fit on this host's two CPUs: one demo
-stopped within a few hundred cycles with both polling (issue 12), and in 1 of 1 pair with one
-polling (the polling one); with neither polling, one demo stopped in 2 of 4 pairs (a tracking
-error; a drive fault on a SYNC lost for 50 ms). So a host has one polling seat per two CPUs
-(hil.rig.spin_seats); a demo that finds
-it taken runs its emulator in its own process, stepped by the loop (--embedded): 3 of 3 pairs
-of such demos both completed, and 3 of 3 pairs of a default and an --embedded demo.
+The second runs two default demos, realtime with their dashboards. Two masters at SCHED_FIFO
+80 and two emulators at 70 do not fit on this host's two CPUs: one demo stopped within a few
+hundred cycles with both polling their buses (issue 12), and in 2 of 4 pairs with neither
+polling (a tracking error; a drive fault on a SYNC lost for 50 ms). So a host has one seat per
+two CPUs for a rig with its emulator as its own process (hil.rig.spin_seats); a demo that
+finds it taken steps its emulator in its own process (--embedded), and takes a free telemetry
+port. A seated rig polls only on a host with a CPU to spare (4 or more): beside an --embedded
+demo a polling one had 34 % of its samples a cycle late once here; without polling such pairs
+completed 4 of 4.
 """
 
 from __future__ import annotations
@@ -134,7 +135,7 @@ def test_two_default_realtime_demos_at_once_both_complete(tmp_path: Path) -> Non
         code, out = results[name]
         assert code == 0, f"demo {name} exited {code}:\n{out[-3000:]}"
         assert "end: completed (exit code 0)" in out, out
-        assert "dashboard recording: " in out, out
+        assert "dashboard recording: " in out and "telemetry off" not in out, out
         assert len(list((tmp_path / name).glob("*.rrd"))) == 1, out
     # one took the host's polling seat and ran its emulator as its own process; the other,
     # started at the same moment, found it taken and said so
