@@ -30,6 +30,7 @@ import ctypes
 import ctypes.util
 import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -78,6 +79,19 @@ def child_popen_kwargs(env: dict[str, str] | None = None, sig: int = signal.SIGT
     if _libc is None:  # load libc now, in the parent (see _preexec)
         _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
     return {"preexec_fn": _preexec(int(sig)), "env": child_env(env)}
+
+
+def stop_child(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> None:
+    """Ask a child to end (`sig`), SIGKILL it after `timeout_s`, and reap it; nothing if it
+    has ended."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def parent_alive(parent_pid: int) -> bool:

@@ -236,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, out: Path) -> int:
     from hil.cli import CliError
     from hil.config import ConfigError
-    from hil.procs import child_popen_kwargs
+    from hil.procs import child_popen_kwargs, stop_child
     from hil.rig import rigconfig
     from hil.rig import runner as rig
 
@@ -283,12 +283,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
     finally:
         if dash is not None:
             time.sleep(0.5)  # the last batches reach the dashboard
-            dash.send_signal(signal.SIGINT)
-            try:
-                dash.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                dash.kill()
-                dash.wait()
+            stop_child(dash, signal.SIGINT, timeout_s=20)
     print_demo_summary(outcome)
     if dash is not None:
         if rrd.exists():

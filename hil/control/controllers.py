@@ -483,6 +483,7 @@ class ModelFeedforward(Controller):
             raise GainError(f"feedforward {terms!r}: one of {list(FEEDFORWARDS[1:])}")
         self.law = law
         self.terms = terms
+        self._gravity_only = terms == "gravity"
         self.kind = law.kind
         self.name = f"{law.name}+{terms}"
         self.gains = law.gains
@@ -503,7 +504,7 @@ class ModelFeedforward(Controller):
 
     def step(self, q_d: np.ndarray, qd_d: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
         tau = self.law.step(q_d, qd_d, q, qd, dt)
-        if self.terms == "gravity":
+        if self._gravity_only:
             st = self._inv(self._packed, q_d, self._zero, self._zero, self._ff)
         else:
             if self._first:

@@ -35,7 +35,7 @@ from hil.control.clock import LockstepClock, RealtimeClock
 from hil.control.loop import ControlLoop, RunResult
 from hil.control.rt import configure_realtime, gc_paused
 from hil.ports import free_udp_port
-from hil.procs import child_popen_kwargs
+from hil.procs import child_popen_kwargs, stop_child
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
 from hil.robot import model, trajectory
@@ -190,7 +190,7 @@ def target_running(
         log(f"emulator: sim-target process pid {proc.pid} on {cfg.can.describe()}")
         yield proc
     finally:
-        stop_sim_target(proc)
+        stop_child(proc)  # SIGTERM: its own shutdown prints its counters
         # Its last words: the emulator's counters (frames of other nodes, echoes, ...).
         with contextlib.suppress(OSError, ValueError, TypeError):
             rest = (proc.stdout.read() or b"").decode(errors="replace") if proc.stdout else ""
@@ -211,17 +211,6 @@ def spawn_sim_target() -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         **child_popen_kwargs(),
     )
-
-
-def stop_sim_target(proc: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL after 10 s; nothing if it has ended."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def _wait_ready(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -361,7 +350,7 @@ def run_rig(
         )
     finally:
         if early is not None:
-            stop_sim_target(early)
+            stop_child(early)
         if seat is not None:
             seat.release()
 

@@ -94,6 +94,17 @@ def wait_file(path: Path, proc: subprocess.Popen, timeout: float = 20.0) -> None
     raise AssertionError(f"{path} never filled")
 
 
+def headless_viewer(port: int, viewer_port: int, out: Path) -> subprocess.Popen:
+    """The Rerun CLI as a viewer of the gRPC server on `port`, saving what it gets to `out`
+    (its own listener on `viewer_port`, 127.0.0.1)."""
+    return subprocess.Popen(
+        [RERUN, "--bind", "127.0.0.1", "--port", str(viewer_port), "--save", str(out), url(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env(),
+    )
+
+
 def test_serve_binds_loopback_and_a_viewer_reads_the_recording(tmp_path, run):
     rec, parquet = run
     port, viewer_port = free_tcp_port(), free_tcp_port()
@@ -109,12 +120,7 @@ def test_serve_binds_loopback_and_a_viewer_reads_the_recording(tmp_path, run):
         addrs = wait_listening(port, dash)
         assert addrs == ["0100007F"], f"the gRPC server listens on {addrs}, not 127.0.0.1 only"
         out = tmp_path / "viewer.rrd"
-        viewer = subprocess.Popen(
-            [RERUN, "--bind", "127.0.0.1", "--port", str(viewer_port), "--save", str(out), url(port)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env(),
-        )
+        viewer = headless_viewer(port, viewer_port, out)
         wait_file(out, viewer)
         assert all(a == "0100007F" for a in listeners(viewer_port))
     finally:
@@ -186,12 +192,7 @@ def test_serve_memory_limit_drops_the_oldest_rows_not_the_newest(tmp_path):
         else:
             raise AssertionError(f"the dashboard exited with {dash.wait()} before serving")
         out = tmp_path / "late.rrd"
-        viewer = subprocess.Popen(
-            [RERUN, "--bind", "127.0.0.1", "--port", str(viewer_port), "--save", str(out), url(port)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env(),
-        )
+        viewer = headless_viewer(port, viewer_port, out)
         wait_file(out, viewer)
     finally:
         if viewer is not None:

@@ -43,7 +43,9 @@ def _rows(record: Path):
     return rows
 
 
-def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> None:
+def _two_demos_at_once(tmp_path: Path, *options: str) -> dict[str, tuple[int, str]]:
+    """Demos "a" and "b" (`hil demo OPTIONS --cycles 1 --out tmp_path/NAME`) released at one
+    instant; their exit codes and outputs."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop(PARENT_ENV, None)
     go = threading.Barrier(2)
@@ -52,18 +54,7 @@ def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> N
     def demo(name: str) -> None:
         go.wait()
         p = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "hil",
-                "demo",
-                "--lockstep",
-                "--no-dashboard",
-                "--cycles",
-                "1",
-                "--out",
-                str(tmp_path / name),
-            ],
+            [sys.executable, "-m", "hil", "demo", *options, "--cycles", "1", "--out", str(tmp_path / name)],
             cwd=REPO,
             env=env,
             capture_output=True,
@@ -77,6 +68,11 @@ def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> N
         t.start()
     for t in threads:
         t.join(300)
+    return results
+
+
+def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> None:
+    results = _two_demos_at_once(tmp_path, "--lockstep", "--no-dashboard")
     ports = set()
     for name in ("a", "b"):
         code, out = results[name]
@@ -108,28 +104,7 @@ def test_two_demos_at_once_both_complete_without_cross_talk(tmp_path: Path) -> N
 
 
 def test_two_default_realtime_demos_at_once_both_complete(tmp_path: Path) -> None:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env.pop(PARENT_ENV, None)
-    go = threading.Barrier(2)
-    results: dict[str, tuple[int, str]] = {}
-
-    def demo(name: str) -> None:
-        go.wait()
-        p = subprocess.run(
-            [sys.executable, "-m", "hil", "demo", "--cycles", "1", "--out", str(tmp_path / name)],
-            cwd=REPO,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=240,
-        )
-        results[name] = (p.returncode, p.stdout + p.stderr)
-
-    threads = [threading.Thread(target=demo, args=(n,)) for n in ("a", "b")]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(300)
+    results = _two_demos_at_once(tmp_path)
     outs = {name: results[name][1] for name in ("a", "b")}
     for name in ("a", "b"):
         code, out = results[name]
