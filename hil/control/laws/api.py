@@ -1,0 +1,306 @@
+"""The control-law API: what a law declares, and what it must do in the 1 kHz loop.
+
+A law is a class:
+
+    @dataclass(frozen=True)
+    class MyGains:
+        kp: float = gain(400.0, 0.0, 1e5, "proportional gain [N m/rad]", scale="log")
+
+    class MyLaw(Law):
+        name = "my_law"
+        Gains = MyGains
+        diagnostics = (Signal("s", "rad/s", "sliding variable"),)
+
+        def reset(self, t, q_d, qd_d, qdd_d, q, qd):
+            ...                                   # zero the law's own state
+        def step(self, t, q_d, qd_d, qdd_d, q, qd, dt):
+            self.tau[:] = ...                     # write the torque [N m] ...
+            self.diag[0] = ...                    # ... and each declared diagnostic, per joint
+
+and it is found by `[controller] kind = "pkg.mod:MyLaw"`, or by an entry point in the group
+`hil.controllers`. The paper's laws (RISE, TVF-RISE, PD, the model feedforward) are written
+against this same API and registered the same way (`hil.control.laws.registry`).
+
+The contract (ros2_control's and Gymnasium's, for a 1 kHz loop in Python):
+- time and dt are passed in, never read; the law never gets the bus or the drives, only arrays;
+- every buffer is allocated before the loop: the base class allocates `tau` (3,) and `diag`
+  (n_diagnostics, 3); a law allocates its own state in `setup`, called once at construction;
+- `step` writes `tau` and `diag` in place and returns nothing; the caller reads them;
+- the first `step` after `reset` is at the same instant as the reset (t = t0);
+- an exception, a non-finite torque or a step over the compute budget is a fault of the run
+  (a controlled stop, `hil.control.loop`), never a crash.
+
+A law may also offer a compiled form (`kernels`, numba) for the fast paths (the direct
+closed loop of `hil.science.sim`, tuning): two njit functions of fixed signatures over a
+float64 parameter vector and a float64 state array. The Python `step` stays the reference;
+`tests/hil/test_laws.py` runs both on the same samples for every law that has them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+
+__all__ = [
+    "GainError",
+    "GainWarning",
+    "Kernels",
+    "Law",
+    "LawError",
+    "Signal",
+    "gain",
+    "gain_specs",
+]
+
+_IDENT = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+Scale = Literal["linear", "log"]
+
+
+class GainError(ValueError):
+    """A gain set that cannot be used (wrong type, non-finite, out of range, unknown name)."""
+
+
+class GainWarning(UserWarning):
+    """A gain set outside the range for which the law's stability analysis holds."""
+
+
+class LawError(TypeError):
+    """A law class that breaks the API (a bad declaration); raised when it is loaded."""
+
+
+@dataclass(frozen=True)
+class Signal:
+    """A per-joint diagnostic a law writes every step: one row of `Law.diag`, one record
+    column per joint (`diag_<name>_<j>`), one dashboard panel.
+
+    role "gain": a gain that evolves (the paper's Figs 9-10): drawn in the gain panels, and
+    only where the law ran (NaN elsewhere in the record)."""
+
+    name: str
+    unit: str
+    help: str = ""
+    role: Literal["signal", "gain"] = "signal"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _IDENT.match(self.name):
+            raise LawError(f"Signal name {self.name!r}: lower-case letters, digits and '_' (at most 32)")
+        if not isinstance(self.unit, str):
+            raise LawError(f'Signal {self.name!r}: unit must be a string ("1" for none)')
+        if self.role not in ("signal", "gain"):
+            raise LawError(f"Signal {self.name!r}: role {self.role!r}, one of 'signal', 'gain'")
+
+    def as_dict(self) -> dict[str, str]:
+        return {"name": self.name, "unit": self.unit, "help": self.help, "role": self.role}
+
+
+def gain(
+    default: float,
+    lo: float,
+    hi: float,
+    help: str,
+    *,
+    scale: Scale = "linear",
+    unit: str = "",
+    max_rate: float | None = None,
+) -> Any:
+    """A gain field of a law's frozen Gains dataclass: its default, its accepted range (checked
+    by `hil.config` with the key path, and the search space of `hil tune`), how to search it
+    (`scale="log"` for gains that span decades; needs lo > 0 for the search), its unit, and the
+    fastest change a live rig may make of it per second (`max_rate`, None: no limit)."""
+    if scale not in ("linear", "log"):
+        raise LawError(f"gain scale {scale!r}: 'linear' or 'log'")
+    if not lo <= default <= hi:
+        raise LawError(f"gain default {default!r} outside its range [{lo}, {hi}]")
+    meta = {"range": (lo, hi), "help": help, "scale": scale, "unit": unit, "max_rate": max_rate}
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class GainSpec:
+    name: str
+    default: Any
+    lo: float | None
+    hi: float | None
+    scale: Scale
+    unit: str
+    help: str
+    max_rate: float | None
+
+    @property
+    def tunable(self) -> bool:
+        """A number with a finite range (what `hil tune` can search)."""
+        if not isinstance(self.default, int | float) or isinstance(self.default, bool):
+            return False
+        if self.lo is None or self.hi is None or not self.lo < self.hi:
+            return False
+        return self.scale != "log" or self.lo > 0.0
+
+
+def gain_specs(gains_cls: type) -> tuple[GainSpec, ...]:
+    """The declared gains of a law's Gains dataclass, in order."""
+    out = []
+    for f in dataclasses.fields(gains_cls):
+        md = f.metadata
+        lo, hi = md.get("range", (None, None))
+        default = f.default if f.default is not dataclasses.MISSING else None
+        out.append(
+            GainSpec(
+                name=f.name,
+                default=default,
+                lo=lo,
+                hi=hi,
+                scale=md.get("scale", "linear"),
+                unit=md.get("unit", ""),
+                help=md.get("help", ""),
+                max_rate=md.get("max_rate"),
+            )
+        )
+    return tuple(out)
+
+
+def check_gains_in_range(gains: Any) -> None:
+    """GainError for a gain that is not a finite number within its declared range (what the
+    config loader checks too; here for gains built in code)."""
+    for spec in gain_specs(type(gains)):
+        v = getattr(gains, spec.name)
+        if isinstance(spec.default, bool) or not isinstance(spec.default, int | float):
+            continue
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise GainError(f"{type(gains).__name__}.{spec.name} must be a number, got {v!r}")
+        if not math.isfinite(v):
+            raise GainError(f"{type(gains).__name__}.{spec.name} must be finite, got {v!r}")
+        if (spec.lo is not None and v < spec.lo) or (spec.hi is not None and v > spec.hi):
+            raise GainError(
+                f"{type(gains).__name__}.{spec.name} = {v!r} is outside its range [{spec.lo}, {spec.hi}]"
+            )
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """A law's compiled form: numba njit functions (cache=True) of these signatures.
+
+        reset(p, state, t, q_d, qd_d, qdd_d, q, qd) -> None
+        step(p, state, t, q_d, qd_d, qdd_d, q, qd, dt, tau, diag) -> None
+
+    p: the law's float64 parameter vector (`Law.kernel_params`), state: its float64 state
+    array (`Law.kernel_state`), vectors (3,), tau (3,), diag (n_diagnostics, 3) written in
+    place, exactly as `Law.reset` / `Law.step` do."""
+
+    reset: Callable[..., None]
+    step: Callable[..., None]
+
+
+class Law:
+    """Base class of a control law (see the module docstring for the contract).
+
+    Class attributes a law declares: `name`, `Gains` (a frozen dataclass of `gain` fields),
+    `diagnostics` (a tuple of `Signal`), optionally `kernels` (+ `kernel_params` and
+    `kernel_state`) and `tuning` (the law's own search procedure for `hil tune`, see
+    `hil.science.tune`). `wraps = True` marks a law that wraps another (`inner`)."""
+
+    name: ClassVar[str] = ""
+    Gains: ClassVar[type] = type(None)
+    diagnostics: ClassVar[tuple[Signal, ...]] = ()
+    kernels: ClassVar[Kernels | None] = None
+    tuning: ClassVar[Any] = None
+    wraps: ClassVar[bool] = False
+
+    def __init__(self, gains: Any = None, *, params: Any = None) -> None:
+        check_law_class(type(self))
+        if gains is None:
+            gains = self.Gains()
+        if not isinstance(gains, self.Gains):
+            raise GainError(f"{self.name} needs {self.Gains.__name__}, got {type(gains).__name__}")
+        check_gains_in_range(gains)
+        self.gains = gains
+        self.params = params  # hil.robot.model.DeltaParams of [robot] (None: the law needs none)
+        self.tau = np.zeros(3)
+        self.diag = np.full((len(self.diagnostics), 3), math.nan)
+        self.setup()
+
+    # ------------------------------------------------------------------ the law's own
+    def setup(self) -> None:
+        """Allocate the law's state (called once, from __init__, after `gains` and `params`)."""
+
+    def reset(
+        self, t: float, q_d: np.ndarray, qd_d: np.ndarray, qdd_d: np.ndarray, q: np.ndarray, qd: np.ndarray
+    ) -> None:
+        """Start at t0 from these samples (zero integrals, latch initial conditions)."""
+        raise NotImplementedError
+
+    def step(
+        self,
+        t: float,
+        q_d: np.ndarray,
+        qd_d: np.ndarray,
+        qdd_d: np.ndarray,
+        q: np.ndarray,
+        qd: np.ndarray,
+        dt: float,
+    ) -> None:
+        """Write the torque of this sample into `self.tau` [N m] and the diagnostics into
+        `self.diag` (row i: `diagnostics[i]`, per joint). dt: time since the previous sample
+        [s] (the first step after reset is at t0: dt is the nominal period there)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ compiled form
+    def kernel_params(self) -> np.ndarray:
+        """The float64 parameter vector of the compiled form (default: the gains in order)."""
+        return np.array([float(getattr(self.gains, s.name)) for s in gain_specs(self.Gains)])
+
+    def kernel_state(self) -> np.ndarray:
+        """The float64 state array of the compiled form (this object's own: a compiled loop
+        leaves it where the Python loop would)."""
+        raise NotImplementedError(f"{self.name} declares kernels but no kernel_state")
+
+    # ------------------------------------------------------------------ declarations
+    @classmethod
+    def diagnostic_names(cls) -> tuple[str, ...]:
+        return tuple(s.name for s in cls.diagnostics)
+
+    @classmethod
+    def describe(cls) -> dict[str, Any]:
+        """The declaration as plain data (the run record, telemetry schema, `hil controllers`)."""
+        return {
+            "name": cls.name,
+            "gains": [
+                {k: v for k, v in dataclasses.asdict(s).items() if v not in (None, "")}
+                for s in gain_specs(cls.Gains)
+            ],
+            "diagnostics": [s.as_dict() for s in cls.diagnostics],
+            "compiled": cls.kernels is not None,
+        }
+
+    def gains_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self.gains)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.gains!r})"
+
+
+def check_law_class(cls: type) -> None:
+    """LawError naming what a law class gets wrong in its declaration."""
+    where = f"{cls.__module__}.{cls.__qualname__}"
+    if not isinstance(cls, type) or not issubclass(cls, Law):
+        raise LawError(f"{where} is not a subclass of hil.control.laws.Law")
+    if not isinstance(cls.name, str) or not _IDENT.match(cls.name.replace("+", "_")):
+        raise LawError(f"{where}.name = {cls.name!r}: a lower-case identifier, e.g. 'computed_torque'")
+    if not (dataclasses.is_dataclass(cls.Gains) and isinstance(cls.Gains, type)):
+        raise LawError(f"{where}.Gains must be a frozen dataclass (of hil.control.laws.gain fields)")
+    if not cls.Gains.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+        raise LawError(f"{where}.Gains ({cls.Gains.__name__}) must be frozen: gains in force are immutable")
+    if not isinstance(cls.diagnostics, tuple) or not all(isinstance(s, Signal) for s in cls.diagnostics):
+        raise LawError(f"{where}.diagnostics must be a tuple of hil.control.laws.Signal")
+    names = [s.name for s in cls.diagnostics]
+    if len(set(names)) != len(names):
+        raise LawError(f"{where}.diagnostics: names repeat: {names}")
+    if cls.step is Law.step or cls.reset is Law.reset:
+        raise LawError(f"{where} must define reset(t, q_d, qd_d, qdd_d, q, qd) and step(..., dt)")
+    if cls.kernels is not None and not isinstance(cls.kernels, Kernels):
+        raise LawError(f"{where}.kernels must be a hil.control.laws.Kernels or None")
