@@ -103,9 +103,9 @@ def resolve(spec: str, group: str, builtins: Mapping[str, str], what: str) -> tu
         return obj, PluginInfo(spec, ep.value, _ep_origin(ep))
     names = sorted(set(builtins) | set(eps))
     close = difflib.get_close_matches(key, names, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
     raise PluginError(
-        f"unknown {what} {spec!r}{hint} Known: {', '.join(names)}; or give 'package.module:Class', "
+        f"unknown {what} {spec!r}{hint}. Known: {', '.join(names)}; or give 'package.module:Class', "
         f"or install a distribution with an entry point in the group {group!r}"
     )
 

@@ -35,7 +35,9 @@ SCENARIOS = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--controller", choices=("tvf_rise", "rise", "pd"), default="tvf_rise")
+    p.add_argument(
+        "--controller", metavar="SPEC", default="tvf_rise", help="the law (`hil controllers` lists them)"
+    )
     p.add_argument("--scenario", choices=tuple(SCENARIOS), default="nominal")
     p.add_argument("--cycles", type=int, default=3, help="pick-and-place cycles (default 3)")
     p.add_argument("--out", default="out/demo", help="folder of the run record and recording")

@@ -7,7 +7,7 @@ import argparse
 NAME = "report"
 HELP = "summarise a run record (RUN.parquet) and write its plots"
 
-PLOTS = ("errors", "torques", "gains", "timing")
+PLOTS = ("errors", "torques", "diagnostics", "timing")  # diagnostics: when the law declares any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,12 +23,22 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _law_text(meta: dict) -> str:
+    law = meta.get("law") or {}
+    name = law.get("name") or (meta.get("metadata") or {}).get("controller") or "?"
+    gains = law.get("gains_in_force") or {}
+    text = name + (" (" + ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
+                                   for k, v in gains.items()) + ")" if gains else "")  # fmt: skip
+    return text
+
+
 def format_summary(summary: dict, meta: dict) -> str:
     """The human-readable summary printed by `hil report`."""
     t = summary["timing"]
     n = summary["cycles"]
     lines = [
         f"run {meta.get('run_id')}: {n} cycles, end reason: {meta.get('end_reason')}",
+        f"  law {_law_text(meta)}",
         f"  started {meta.get('start_time_utc')}, software {meta.get('software_version')}"
         + (f" ({meta['git_describe']})" if meta.get("git_describe") else ""),
         f"  RMSE_x   {_fmt(summary.get('rmse_x_mm'), '.4f')} mm   (eq. 43, "
@@ -119,7 +129,8 @@ def shade_phases(ax, t, run_state) -> None:
 
 
 def write_plots(records, meta: dict, out_dir, stem: str) -> list:
-    """Write STEM_errors/torques/gains/timing.png into out_dir; return the paths."""
+    """Write STEM_errors/torques/diagnostics/timing.png into out_dir (diagnostics: one panel per
+    diagnostic of the run's law, when it declares any); return the paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -162,25 +173,33 @@ def write_plots(records, meta: dict, out_dir, stem: str) -> list:
     axes[-1].set_xlabel("t [s]")
     save(fig, "torques")
 
+    # One panel per diagnostic the run's law declares (its gains first: the paper's Figs 9-10
+    # for the RISE laws), drawn only where the law ran: elsewhere the record holds NaN (older
+    # records 0, which plotted as a line read as K_s+1 = 0).
+    from hil.data.runlog import diagnostics_of
     from hil.science.report import JOINT_LINE
 
-    # The gains exist only where the controller ran (approach, track, hold): elsewhere the
-    # record holds 0, which plotted as a line read as K_s+1 = 0. NaN there leaves a gap.
     ran = controller_ran(records["run_state"])
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    for i in range(3):
-        for ax, name in ((axes[0], "gain_ks"), (axes[1], "gain_alpha")):
-            g = np.where(ran, records[name][:, i], np.nan)
-            ax.plot(*_envelope(t, g), label=f"joint {i + 1}", **JOINT_LINE[i])
-    axes[0].set_ylabel("K_s + 1 (eq. 19a)")
-    axes[1].set_ylabel("(k_s0+1) alpha_2 (eq. 19b)")
-    axes[1].set_xlabel("t [s]")
-    for ax in axes:
-        shade_phases(ax, t, records["run_state"])
-        ax.grid(alpha=0.3)
-    for ax in axes:
-        ax.legend(loc="upper right", fontsize=7, ncol=2)
-    save(fig, "gains")
+    decl = sorted(diagnostics_of(meta), key=lambda d: d.get("role") != "gain")
+    if decl:
+        fig, axes = plt.subplots(
+            len(decl), 1, figsize=(10, 2.2 + 1.9 * len(decl)), sharex=True, squeeze=False
+        )
+        index = {d["name"]: i for i, d in enumerate(diagnostics_of(meta))}
+        for ax, d in zip(axes[:, 0], decl, strict=True):
+            values = records["diag"][:, index[d["name"]]]
+            for i in range(3):
+                g = np.where(ran, values[:, i], np.nan)
+                ax.plot(*_envelope(t, g), label=f"joint {i + 1}", **JOINT_LINE[i])
+            unit = d.get("unit") or "1"
+            ax.set_ylabel(f"{d['name']} [{unit}]", fontsize=8)
+            if d.get("help"):
+                ax.set_title(d["help"], fontsize=8, loc="left")
+            shade_phases(ax, t, records["run_state"])
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper right", fontsize=7, ncol=2)
+        axes[-1, 0].set_xlabel("t [s]")
+        save(fig, "diagnostics")
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     cyc = records["cycle"].astype(np.float64)

@@ -18,7 +18,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", help="folder of the run record (default: record.out_dir of the config)")
     p.add_argument("--run-id", help="file stem of the run record")
-    p.add_argument("--controller", choices=("rise", "tvf_rise", "pd"), help="override controller.kind")
+    p.add_argument(
+        "--controller",
+        metavar="SPEC",
+        help="override controller.kind: a law by name (`hil controllers` lists them) or package.module:Class",
+    )
     p.add_argument("--cycles", type=int, help="override trajectory.cycles")
     p.add_argument("--can-log", help="log every CAN frame of the master (.log candump, .asc, .blf, ...)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
@@ -35,7 +39,9 @@ def apply_overrides(cfg, args):
             emulator=dataclasses.replace(cfg.emulator, timing="lockstep"),
         )
     if args.controller:
-        cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, kind=args.controller))
+        from hil.rig.rigconfig import with_controller
+
+        cfg = with_controller(cfg, args.controller)
     if args.cycles is not None:
         if not 1 <= args.cycles <= 10000:
             raise ConfigError(f"--cycles: {args.cycles} is outside [1, 10000]")

@@ -15,15 +15,23 @@ The supervisor (`hil.control.safety.SafetySupervisor`) makes every safety decisi
 checks, the stop category, the escalation to torque off, the law that holds and ramps the
 torque down. The loop carries them out: it switches phases and asks the IO for drive states.
 
-The control law reads no time but the injected clock's (the monotonic stamps only fill the
-record's timing fields); nothing allocates per cycle except what the IO layer needs to send
-frames.
+The control law (`hil.control.laws.Law`, the paper's or the user's) gets the cycle's time,
+the reference and the measurement as arrays, never the bus or the drives; it reads no time
+but the one passed in (the monotonic stamps only fill the record's timing fields). Its
+failures are faults of the run like any other (`_law_step`): an exception in `reset` or
+`step`, a torque of the wrong shape (LAW_FAULT) or a non-finite one (NON_FINITE_COMMAND) is a
+controlled stop of `safety.law_fault_category`, with the exception and the law's file:line in
+the end reason; `law_overrun_cycles` steps in a row over `law_budget_s` stop it (OVERRUNS).
+Nothing allocates per cycle except what the IO layer needs to send frames (and what a law in
+plain numpy allocates for itself).
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -132,7 +140,7 @@ class ControlLoop:
         *,
         io: hio.RobotIO,
         clock: Any,  # hil.control.clock.RealtimeClock | LockstepClock
-        controller: Any,  # hil.control.controllers.Controller
+        controller: Any,  # hil.control.laws.Law
         params: model.DeltaParams,
         limits: safety.SafetyLimits,
         options: LoopOptions,
@@ -166,7 +174,7 @@ class ControlLoop:
         self._sums = np.zeros(3)  # tracking: sum |x_d - x|^2, sum |e1|^2, cycles
         no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists
         self._ref_q_d = self._ref_qd_d = self._ref_qdd_d = self._ref_x_d = no_ref
-        record.warmup()
+        record.warmup(len(controller.diagnostics))
         self.stop_requested = False
         self.stop_detail = ""
         self.state = RUN_STATE_ENABLE
@@ -184,8 +192,9 @@ class ControlLoop:
         self._row_state = RUN_STATE_ENABLE
         self._ref_row = -1  # the plan row recorded as this cycle's reference, -1: none
         self._track = False  # this cycle counts in the tracking RMSE
-        self._step = controller.step
-        self._e1 = controller.diag.e1
+        self._e1 = np.zeros(3)  # q_d - q of this cycle (the loop's own, eq. 42)
+        self._plan_qdd_d = no_ref
+        self._bind_law()
         handlers = {
             RUN_STATE_ENABLE: self._enable,
             RUN_STATE_APPROACH: self._control,
@@ -201,6 +210,43 @@ class ControlLoop:
         self._phase = tuple(handlers[s] for s in range(n_states))
         # The phases that apply torque: every drive must stay in Operation enabled.
         self._torque_phase = tuple(s not in (RUN_STATE_ENABLE, RUN_STATE_DISABLE) for s in range(n_states))
+
+    def _bind_law(self) -> None:
+        """The law's step, buffers and compute budget as this run uses them."""
+        law = self.controller
+        self._step = law.fast_step()
+        self._law_tau = law.tau
+        self._law_diag = law.diag
+        self._law_file = inspect.getsourcefile(type(law)) or ""
+        self._budget_s = self.limits.law_budget_s or 0.5 * self.opt.period_s
+
+    def _law_error(self, exc: BaseException, where: str) -> str:
+        """'control law NAME: TYPE: message (in step, at file:line)': the innermost frame in
+        the law's own file, else the innermost one."""
+        frames = traceback.extract_tb(exc.__traceback__)
+        own = [f for f in frames if f.filename == self._law_file]
+        f = (own or frames or [None])[-1]
+        at = f" at {f.filename}:{f.lineno}" if f is not None else ""
+        msg = str(exc).splitlines()[0][:300] if str(exc) else ""
+        return f"control law {self.controller.name} raised {type(exc).__name__}: {msg} (in {where}{at})"
+
+    def _check_law_buffers(self, k: int) -> int:
+        """The law rebound its `tau` or `diag`: adopt arrays of the right shape, else a fault."""
+        law = self.controller
+        tau, diag = law.tau, law.diag
+        n = len(law.diagnostics)
+        ok_tau = isinstance(tau, np.ndarray) and tau.shape == (3,) and tau.dtype.kind == "f"
+        ok_diag = isinstance(diag, np.ndarray) and diag.shape == (n, 3) and diag.dtype == np.float64
+        if ok_tau and ok_diag:
+            self._law_tau = tau
+            self._law_diag = diag
+            return 0
+        what = (
+            f"tau of shape {getattr(tau, 'shape', type(tau).__name__)}, expected (3,)"
+            if not ok_tau
+            else f"diag of shape {getattr(diag, 'shape', type(diag).__name__)}, expected ({n}, 3)"
+        )
+        return self.supervisor.law_fault(k, f"control law {law.name} gave {what}")
 
     # ------------------------------------------------------------------ public
     def request_stop(self, detail: str = "operator stop") -> None:
@@ -241,9 +287,7 @@ class ControlLoop:
         torque_phase = self._torque_phase
         # The controller, IO and options as they are now (a hook of the caller may have
         # replaced them since the construction).
-        diag_buf = self.controller.diag.buf
-        self._step = self.controller.step
-        self._e1 = self.controller.diag.e1
+        self._bind_law()
         all_enabled = self._all_enabled = (1 << io.n_drives) - 1
         self._period = period
         self._enable_cycles = max(1, round(opt.enable_timeout_s / period))
@@ -304,7 +348,7 @@ class ControlLoop:
             # ---------------- record (row k), off the critical path: one kernel call
             record.store_row_kernel(
                 plain, k, k * period, self._row_state, self._ref_row,
-                self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d, diag_buf,
+                self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d, self._law_diag,
                 fb.q, fb.qd, x, tau_cmd, tau, fb.statusword,
                 dt_meas, late_ns * 1e-9, (t1 - t_read) * 1e-9, (t_read - t0) * 1e-9,
                 1 if clock.missed else 0, int(fb.fresh_mask), int(flags) | int(sup.latched),
@@ -401,10 +445,17 @@ class ControlLoop:
             self._plan_n = plan.n
             self._plan_q_d = plan.q_d
             self._plan_qd_d = plan.qd_d
+            self._plan_qdd_d = plan.qdd_d
             self._plan_states = plan.run_state
             self._plan_i = 0
             state = self.state = int(plan.run_state[0])
-            self.controller.reset(plan.q_d[0], plan.qd_d[0], fb.q, fb.qd)
+            try:
+                self.controller.reset(k * self._period, plan.q_d[0], plan.qd_d[0], plan.qdd_d[0], fb.q, fb.qd)
+            except Exception as exc:  # the user's code: a fault of the run, not a crash
+                flags |= self.supervisor.law_fault(k, self._law_error(exc, "reset"))
+                self._row_state = state
+                self._stop(k, flags, state)
+                return flags
             self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
             return self._control(k, flags)
         if k >= self._enable_cycles:
@@ -422,10 +473,27 @@ class ControlLoop:
         i = self._plan_i
         fb = self.fb
         tau = self._tau
-        tau_c = self._step(self._plan_q_d[i], self._plan_qd_d[i], fb.q, fb.qd, self._period)
-        tau[:] = tau_c
-        self._tau_cmd[:] = tau_c
-        flags |= self.supervisor.check_command(k, self._e1, tau, state == RUN_STATE_TRACK)
+        q_d = self._plan_q_d[i]
+        sup = self.supervisor
+        t0 = time.monotonic_ns()
+        try:
+            self._step(
+                k * self._period, q_d, self._plan_qd_d[i], self._plan_qdd_d[i], fb.q, fb.qd, self._period
+            )
+        except Exception as exc:  # the user's code: a fault of the run, not a crash
+            flags |= sup.law_fault(k, self._law_error(exc, "step"))
+            self._tau_cmd[:] = math.nan  # the law gave nothing; the last torque stays sent
+        else:
+            flags |= sup.check_law_time(k, (time.monotonic_ns() - t0) * 1e-9, self._budget_s)
+            law = self.controller
+            if law.tau is not self._law_tau or law.diag is not self._law_diag:
+                flags |= self._check_law_buffers(k)
+            if not flags & _STOP:
+                tau_c = self._law_tau
+                tau[:] = tau_c
+                self._tau_cmd[:] = tau_c
+        np.subtract(q_d, fb.q, out=self._e1)
+        flags |= sup.check_command(k, self._e1, tau, state == RUN_STATE_TRACK)
         self._row_state = state
         self._ref_row = i
         if flags & _STOP:

@@ -50,6 +50,7 @@ class Reason(enum.IntFlag):
     NON_FINITE_FEEDBACK = 1 << 12
     DRIVE_DISABLED = 1 << 13  # a drive left Operation enabled without an EMCY
     IMPLAUSIBLE_FEEDBACK = 1 << 14  # an encoder sample that breaks the plausibility limits
+    LAW_FAULT = 1 << 15  # the control law raised, or gave a torque of the wrong shape
 
 
 CONTROLLED_STOP_REASONS = (
@@ -59,6 +60,7 @@ CONTROLLED_STOP_REASONS = (
     | Reason.NON_FINITE_COMMAND
     | Reason.OVERRUNS
     | Reason.OPERATOR_STOP
+    | Reason.LAW_FAULT
 )
 IMMEDIATE_STOP_REASONS = (
     Reason.FEEDBACK_LOSS
@@ -84,6 +86,7 @@ _TRACKING = int(Reason.TRACKING_ERROR)
 _SATURATED = int(Reason.TORQUE_SATURATED)
 _OVERRUNS = int(Reason.OVERRUNS)
 _DRIVE_DISABLED = int(Reason.DRIVE_DISABLED)
+_LAW_FAULT = int(Reason.LAW_FAULT)
 _STOP = int(STOP_REASONS)
 _IMMEDIATE = int(IMMEDIATE_STOP_REASONS)
 
@@ -151,6 +154,21 @@ class SafetyLimits:
     overrun_limit_cycles: int = field(
         default=20, metadata={"range": (1, 100000), "help": "consecutive missed deadlines -> stop"}
     )
+    law_budget_s: float = _r(
+        0.0, 10.0, "compute budget of one step of the control law [s]; 0: half the control period", 0.0
+    )
+    law_overrun_cycles: int = field(
+        default=10,
+        metadata={"range": (1, 100000), "help": "consecutive law steps over law_budget_s -> stop (overruns)"},
+    )
+    law_fault_category: int = field(
+        default=1,
+        metadata={
+            "range": (0, 1),
+            "help": "stop category when the law raises or returns a torque of the wrong shape: 1 "
+            "(the supervisor's hold law brakes, then ramps the torque down) or 0 (torque off now)",
+        },
+    )
     hold_s: float = _r(0.0, 10.0, "controlled stop: time holding the pose before the ramp [s]", 0.3)
     ramp_s: float = _r(0.0, 10.0, "controlled stop and end of run: torque ramp to zero [s]", 0.5)
     blend_s: float = _r(0.0, 10.0, "blend from the last torque into the hold law, no step [s]", 0.1)
@@ -215,6 +233,8 @@ class SafetySupervisor:
         self.saturated_cycles = 0
         self.stale_samples = 0
         self.consecutive_overruns = 0
+        self.law_overruns = 0  # law steps over the compute budget, in all
+        self.consecutive_law_overruns = 0
         self.latched = Reason.NONE  # first stop reasons, kept for the record and the exit code
         self.latched_cycle = -1
         self.detail = ""
@@ -310,6 +330,29 @@ class SafetySupervisor:
             flags |= _DRIVE_DISABLED
         return flags
 
+    def check_law_time(self, k: int, step_s: float, budget_s: float) -> int:
+        """A law step that took longer than its budget is an overrun; `law_overrun_cycles` of
+        them in a row stop the run (OVERRUNS)."""
+        if step_s <= budget_s:
+            self.consecutive_law_overruns = 0
+            return 0
+        self.law_overruns += 1
+        self.consecutive_law_overruns += 1
+        if self.consecutive_law_overruns >= self.limits.law_overrun_cycles:
+            self._note(
+                k,
+                f"the control law's step took {step_s * 1e6:.0f} us > its {budget_s * 1e6:.0f} us budget "
+                f"{self.consecutive_law_overruns} cycles in a row (safety.law_budget_s, law_overrun_cycles)",
+            )
+            return _OVERRUNS
+        return 0
+
+    def law_fault(self, k: int, text: str) -> int:
+        """The law raised or broke its contract in cycle k: the reason, and the note (which
+        becomes the stop's detail)."""
+        self._note(k, text)
+        return _LAW_FAULT
+
     def drives_not_enabled(self, k: int) -> int:
         """The drives did not reach Operation enabled in the time allowed: the reason (for
         `start_stop`, which makes it a torque-off stop) and its note."""
@@ -323,8 +366,9 @@ class SafetySupervisor:
             return
         if self.latched_cycle < 0:
             self.latched_cycle = k
-            if detail:
-                self.detail = detail
+            # The stop's own words: the operator's, else the note of this very cycle (an older
+            # note belongs to another check, e.g. a drive's state change at start-up).
+            self.detail = detail or (self.last_note if self.last_note_cycle == k else "")
         self.latched |= Reason(stop)
 
     def start_stop(self, k: int, flags: int, detail: str = "", can_hold: bool = True) -> int:
@@ -335,6 +379,8 @@ class SafetySupervisor:
         category = stop_category(flags)
         if category is None:
             raise ValueError(f"start_stop without a stop reason (flags {describe(flags)})")
+        if flags & (_LAW_FAULT | _NON_FINITE_COMMAND) and self.limits.law_fault_category == 0:
+            category = 0
         if not can_hold:
             category = 0
         self.latch(k, flags, detail)
@@ -379,8 +425,6 @@ class SafetySupervisor:
     def _note(self, k: int, text: str) -> None:
         self.last_note = f"cycle {k}: {text}"
         self.last_note_cycle = k
-        if self.latched_cycle < 0 and not self.detail:
-            self.detail = self.last_note
 
 
 class StopLaw:

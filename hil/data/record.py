@@ -1,20 +1,31 @@
-"""The per-cycle record: one numpy structured dtype shared by the loop, the run log,
+"""The per-cycle record: one numpy structured dtype per run, shared by the loop, the run log,
 telemetry and the dashboard.
 
+The fields every run has (`BASE_FIELDS`: time, reference, measurement, errors, torques,
+timing, drive states) are followed by one field `diag` of shape (n, 3): the n per-joint
+diagnostics the run's control law declares (`hil.control.laws.Signal`: name, unit, role), in
+the law's order. The declaration travels with the dtype (`schema_json`), so a record, a
+telemetry batch and a Parquet file say what their diagnostics are; nobody knows them by
+position. A law that declares none gets one row of NaN (numpy has no (0, 3) field that numba
+can store into), which no reader shows.
+
 Version it: a change of fields bumps RECORD_SCHEMA_VERSION. Telemetry publishes
-`schema_json()` so that another tool can decode the raw batches with
-`np.frombuffer(payload, dtype=dtype_from_json(...))`.
+`schema_json(...)` so that another tool can decode the raw batches with
+`np.frombuffer(payload, dtype=dtype_from_json(...))`. Version 2 (the fields e2, int_e2,
+gain_ks, gain_alpha of the RISE laws in place of `diag`) still reads (`hil.data.runlog`).
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import numba
 import numpy as np
 
-RECORD_SCHEMA_VERSION = 2
+RECORD_SCHEMA_VERSION = 3
 
 # Drive/run state codes stored in `run_state`.
 RUN_STATE_APPROACH = 0
@@ -36,71 +47,117 @@ RUN_STATE_NAMES = {
 
 _V3 = (np.float64, (3,))
 
-CYCLE_DTYPE = np.dtype(
-    [
-        ("cycle", np.int64),  # master cycle index k (SYNC k)
-        ("t_s", np.float64),  # controller time since start of run [s]
-        ("run_state", np.int8),
-        ("q_d", _V3),  # joint reference [rad]
-        ("qd_d", _V3),  # [rad/s]
-        ("qdd_d", _V3),  # [rad/s^2]
-        ("q", _V3),  # measured joint position [rad]
-        ("qd", _V3),  # measured joint velocity [rad/s]
-        ("e1", _V3),  # q_d - q [rad], eq. 42
-        ("x_d", _V3),  # Cartesian reference [m]
-        ("x", _V3),  # Cartesian position from FK of measured q [m]
-        ("e_x", _V3),  # x_d - x [m]
-        ("e2", _V3),  # eq. 5a
-        ("int_e2", _V3),  # integral of e2
-        ("gain_ks", _V3),  # K_s(.) + 1 (eq. 19a); k_s + 1 for RISE
-        ("gain_alpha", _V3),  # (k_s0 + 1) alpha_2(.) (eq. 19b); (k_s+1) alpha_2 for RISE
-        ("tau_cmd_nm", _V3),  # controller output [N m]
-        ("tau_applied_nm", _V3),  # after the safety limits, as sent [N m]
-        ("period_s", np.float64),  # measured time since the previous cycle start
-        ("lateness_s", np.float64),  # wake-up time minus deadline
-        ("compute_s", np.float64),  # samples in -> torques out (update + write) [s]
-        ("read_s", np.float64),  # SYNC sent -> samples in (the wait for the drives) [s]
-        ("missed", np.uint8),  # 1 if this cycle overran its deadline
-        ("fresh_mask", np.uint8),  # bit i set: a fresh TPDO arrived from drive i
-        ("statusword", (np.uint16, (3,))),
-        ("safety_flags", np.uint32),  # bit set of hil.control.safety reasons active this cycle
-    ]
-)
-
-VECTOR_FIELDS = tuple(n for n in CYCLE_DTYPE.names if CYCLE_DTYPE[n].shape == (3,))
-
-
-def schema_json() -> str:
-    """The dtype as JSON: {"version": ..., "descr": numpy descr, "itemsize": ...}."""
-    return json.dumps(
-        {
-            "name": "delta-hil.cycle",
-            "version": RECORD_SCHEMA_VERSION,
-            "byteorder": "little",
-            "itemsize": CYCLE_DTYPE.itemsize,
-            "descr": [[n, CYCLE_DTYPE[n].base.str, list(CYCLE_DTYPE[n].shape)] for n in CYCLE_DTYPE.names],
-        }
-    )
+BASE_FIELDS: list[tuple[Any, ...]] = [
+    ("cycle", np.int64),  # master cycle index k (SYNC k)
+    ("t_s", np.float64),  # controller time since start of run [s]
+    ("run_state", np.int8),
+    ("q_d", *_V3),  # joint reference [rad]
+    ("qd_d", *_V3),  # [rad/s]
+    ("qdd_d", *_V3),  # [rad/s^2]
+    ("q", *_V3),  # measured joint position [rad]
+    ("qd", *_V3),  # measured joint velocity [rad/s]
+    ("e1", *_V3),  # q_d - q [rad], eq. 42
+    ("x_d", *_V3),  # Cartesian reference [m]
+    ("x", *_V3),  # Cartesian position from FK of measured q [m]
+    ("e_x", *_V3),  # x_d - x [m]
+    ("tau_cmd_nm", *_V3),  # controller output [N m]
+    ("tau_applied_nm", *_V3),  # after the safety limits, as sent [N m]
+    ("period_s", np.float64),  # measured time since the previous cycle start
+    ("lateness_s", np.float64),  # wake-up time minus deadline
+    ("compute_s", np.float64),  # samples in -> torques out (update + write) [s]
+    ("read_s", np.float64),  # SYNC sent -> samples in (the wait for the drives) [s]
+    ("missed", np.uint8),  # 1 if this cycle overran its deadline
+    ("fresh_mask", np.uint8),  # bit i set: a fresh TPDO arrived from drive i
+    ("statusword", np.uint16, (3,)),
+    ("safety_flags", np.uint32),  # bit set of hil.control.safety reasons active this cycle
+]
+BASE_NAMES = tuple(f[0] for f in BASE_FIELDS)
+VECTOR_FIELDS = tuple(f[0] for f in BASE_FIELDS if len(f) == 3 and f[1] is np.float64)
+# Units of the base fields, for the Parquet schema and other tools.
+BASE_UNITS = {
+    "t_s": "s", "q_d": "rad", "qd_d": "rad/s", "qdd_d": "rad/s^2", "q": "rad", "qd": "rad/s",
+    "e1": "rad", "x_d": "m", "x": "m", "e_x": "m", "tau_cmd_nm": "N m", "tau_applied_nm": "N m",
+    "period_s": "s", "lateness_s": "s", "compute_s": "s", "read_s": "s",
+}  # fmt: skip
 
 
-def dtype_from_json(text: str) -> np.dtype:
-    """Rebuild the record dtype published by `schema_json`."""
-    doc = json.loads(text)
+def cycle_dtype(n_diag: int) -> np.dtype:
+    """The record dtype of a run whose law declares `n_diag` diagnostics."""
+    if isinstance(n_diag, bool) or not isinstance(n_diag, int | np.integer) or not 0 <= n_diag <= 64:
+        raise ValueError(f"n_diag must be an integer in [0, 64], got {n_diag!r}")
+    return np.dtype([*BASE_FIELDS, ("diag", np.float64, (max(int(n_diag), 1), 3))])
+
+
+def diagnostics_decl(diagnostics: Sequence[Any]) -> list[dict[str, str]]:
+    """Plain dicts {name, unit, help, role, against} from Signals (or dicts): the schema's form."""
+    out = []
+    for s in diagnostics:
+        d = s.as_dict() if hasattr(s, "as_dict") else dict(s)
+        out.append({k: str(d.get(k, "")) for k in ("name", "unit", "help", "role", "against")})
+    return out
+
+
+def schema_dict(dtype: np.dtype, law: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The dtype and the law's declaration: {"version", "descr", "itemsize", "units",
+    "diagnostics": [{name, unit, help, role, against}], "law": {name, gains, ...}}."""
+    law = dict(law or {})
+    return {
+        "name": "delta-hil.cycle",
+        "version": RECORD_SCHEMA_VERSION,
+        "byteorder": "little",
+        "itemsize": dtype.itemsize,
+        "descr": [[n, dtype[n].base.str, list(dtype[n].shape)] for n in dtype.names],
+        "units": BASE_UNITS,
+        "diagnostics": diagnostics_decl(law.get("diagnostics", [])),
+        "law": {k: v for k, v in law.items() if k != "diagnostics"},
+    }
+
+
+def schema_json(dtype: np.dtype, law: dict[str, Any] | None = None) -> str:
+    """`schema_dict` as JSON (`dtype_from_json` reads it back)."""
+    return json.dumps(schema_dict(dtype, law), default=str)
+
+
+def dtype_from_json(text: str | dict) -> np.dtype:
+    """Rebuild the record dtype published by `schema_json` (the text or its parsed dict)."""
+    doc = json.loads(text) if isinstance(text, str) else text
     return np.dtype([(n, s, tuple(shape)) if shape else (n, s) for n, s, shape in doc["descr"]])
 
 
-def allocate(n_cycles: int) -> np.ndarray:
+def allocate(n_cycles: int, n_diag: int) -> np.ndarray:
     """A zeroed record buffer for n cycles, allocated before the loop starts."""
-    return np.zeros(n_cycles, dtype=CYCLE_DTYPE)
+    return np.zeros(n_cycles, dtype=cycle_dtype(n_diag))
 
 
-# The controller diagnostics buffer (N_DIAG, 3), one row per record field of DIAG_FIELDS in
-# this order: `hil.control.controllers` writes it (`Diagnostics.buf`), the row kernel below and
-# the direct loop (`hil.science.sim`) read it. Defined here because the record is what the rows
-# are for, and this package imports nothing of ours.
-DIAG_FIELDS = ("e1", "e2", "int_e2", "gain_ks", "gain_alpha")
-DIAG_E1, DIAG_E2, DIAG_INT_E2, DIAG_GAIN_KS, DIAG_GAIN_ALPHA = range(len(DIAG_FIELDS))
-N_DIAG = len(DIAG_FIELDS)
+def diag_names(diagnostics: Sequence[Any]) -> list[str]:
+    return [s["name"] if isinstance(s, dict) else s.name for s in diagnostics]
+
+
+def diag_index(diagnostics: Sequence[Any], name: str) -> int:
+    """Row of the diagnostic `name` in `diag` (KeyError naming those that exist)."""
+    names = diag_names(diagnostics)
+    try:
+        return names.index(name)
+    except ValueError:
+        raise KeyError(f"no diagnostic {name!r} in this record (it has {names})") from None
+
+
+def diag_field(rows: np.ndarray, diagnostics: Sequence[Any], name: str) -> np.ndarray:
+    """The (N, 3) values of the diagnostic `name` in record rows (a view)."""
+    return rows["diag"][:, diag_index(diagnostics, name)]
+
+
+def named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
+    """A copy of record rows with one (3,) field `diag_<name>` per declared diagnostic in place
+    of `diag` (the Parquet file's layout, for code that reads a diagnostic by name)."""
+    names = diag_names(diagnostics)
+    dt = np.dtype([*BASE_FIELDS, *((f"diag_{n}", np.float64, (3,)) for n in names)])
+    out = np.zeros(rows.shape[0], dtype=dt)
+    for f in BASE_NAMES:
+        out[f] = rows[f]
+    for i, n in enumerate(names):
+        out[f"diag_{n}"] = rows["diag"][:, i]
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -109,9 +166,10 @@ def store_row_kernel(
     period_s, lateness_s, compute_s, read_s, missed, fresh_mask, safety_flags, track, sums,
 ):  # fmt: skip  # pragma: no cover - numba
     """Row k of the record in one call (one store each from Python costs more than the
-    stores). `ref_row` < 0: no reference this cycle (q_d, x_d, e_x, e1 NaN, the other
-    controller fields left as they are). `track`: add this cycle to the running tracking
-    sums: sums[0] += |x_d - x|^2, sums[1] += |e1|^2, sums[2] += 1."""
+    stores). `ref_row` < 0: no law ran this cycle (q_d, x_d, e_x, e1 and every diagnostic
+    NaN: a gain is drawn only where the law ran). `track`: add this cycle to the running
+    tracking sums: sums[0] += |x_d - x|^2, sums[1] += |e1|^2, sums[2] += 1. e1 = q_d - q is
+    the loop's own (eq. 42), not the law's."""
     r = rows[k]
     r.cycle = k
     r.t_s = t_s
@@ -124,12 +182,10 @@ def store_row_kernel(
             r.qd_d[j] = qd_d[ref_row, j]
             r.qdd_d[j] = qdd_d[ref_row, j]
             r.x_d[j] = x_d[ref_row, j]
-            e1 = diag[DIAG_E1, j]
+            e1 = q_d[ref_row, j] - q[j]
             r.e1[j] = e1
-            r.e2[j] = diag[DIAG_E2, j]
-            r.int_e2[j] = diag[DIAG_INT_E2, j]
-            r.gain_ks[j] = diag[DIAG_GAIN_KS, j]
-            r.gain_alpha[j] = diag[DIAG_GAIN_ALPHA, j]
+            for i in range(diag.shape[0]):
+                r.diag[i, j] = diag[i, j]
             ex = x_d[ref_row, j] - x[j]
             r.e_x[j] = ex
             ssx += ex * ex
@@ -144,6 +200,9 @@ def store_row_kernel(
             r.x_d[j] = math.nan
             r.e_x[j] = math.nan
             r.e1[j] = math.nan
+        for i in range(r.diag.shape[0]):
+            for j in range(3):
+                r.diag[i, j] = math.nan
     for j in range(3):
         r.q[j] = q[j]
         r.qd[j] = qd[j]
@@ -160,15 +219,15 @@ def store_row_kernel(
     r.safety_flags = safety_flags
 
 
-def warmup() -> None:
+def warmup(n_diag: int) -> None:
     """Compile (or load from the numba cache) `store_row_kernel` for the loop's argument
-    types, so that no cycle pays for it."""
-    rows = allocate(1)
+    types (the record dtype of a law with `n_diag` diagnostics), so that no cycle pays for it."""
+    rows = allocate(1, n_diag)
     ref = np.zeros((1, 3))
     v = np.zeros(3)
     sw = np.zeros(3, dtype=np.uint16)
     for ref_row, track in ((0, True), (-1, False)):
         store_row_kernel(
-            rows, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((N_DIAG, 3)), v, v, v, v, v, sw,
+            rows, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((n_diag, 3)), v, v, v, v, v, sw,
             0.0, 0.0, 0.0, 0.0, 0, 0, 0, track, np.zeros(3),
         )  # fmt: skip

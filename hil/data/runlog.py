@@ -1,6 +1,7 @@
 """The complete run record: every cycle of a run, kept even when the process is killed.
 
-During the run the rows (`hil.data.record.CYCLE_DTYPE`) go into a preallocated memory-mapped file
+During the run the rows (`hil.data.record.cycle_dtype`: the base fields and the law's declared
+diagnostics) go into a preallocated memory-mapped file
 `RUN.live.npy`, sized for the run's maximum number of cycles, so that recording a cycle is a
 store into memory: no syscall, no allocation, no I/O wait in the 1 kHz path. The kernel
 writes the pages back in its own time; a process that dies (SIGKILL, a crash) leaves all its
@@ -10,10 +11,12 @@ the row itself, so a reader never sees a half-written committed row. A JSON side
 `RUN.live.json` holds the metadata written at start.
 
 `finalize(end_reason, summary)` writes `RUN.parquet` (one row per cycle, vector fields
-flattened to `<name>_0.._2`, the run metadata as JSON in the schema metadata under
-`delta_hil.run`) and removes the live files. `recover(live_path)` does the same for the live
-file of a process that was killed, with end reason "recovered". `read_run` reads a Parquet
-run back into records and refuses, with `RunLogError`, a file that is not one of ours.
+flattened to `<name>_0.._2`, each declared diagnostic as `diag_<name>_0.._2` with its unit
+in the field's metadata, the run metadata as JSON in the schema metadata under
+`delta_hil.run`, the law's declaration under its "law" key) and removes the live files.
+`recover(live_path)` does the same for the live file of a process that was killed, with end
+reason "recovered". `read_run` reads a Parquet run back into records and refuses, with
+`RunLogError`, a file that is not one of ours.
 
 Hot path, measured (benchmarks/bench_runlog.py): `append(scratch)` of a 0-d record that the
 loop filled in place (the out= buffers of controller and plant being views of its fields)
@@ -41,7 +44,18 @@ from typing import Any
 import numpy as np
 
 from hil import __version__
-from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, RUN_STATE_NAMES, RUN_STATE_TRACK, schema_json
+from hil.data import record as _record
+from hil.data.record import (
+    BASE_FIELDS,
+    BASE_UNITS,
+    RECORD_SCHEMA_VERSION,
+    RUN_STATE_NAMES,
+    RUN_STATE_TRACK,
+    cycle_dtype,
+    diag_names,
+    dtype_from_json,
+    schema_dict,
+)
 
 RUN_FORMAT = "delta-hil.run"
 RUN_FORMAT_VERSION = 1
@@ -133,41 +147,94 @@ def _live_paths(live_path: Path) -> tuple[str, Path, Path]:
     return run_id, live_path, live_path.with_name(run_id + SIDECAR_SUFFIX)
 
 
-def _flatten(records: np.ndarray) -> dict[str, np.ndarray]:
-    """Columns of a record array: scalar fields by name, vector fields as name_0.. name_n."""
-    cols: dict[str, np.ndarray] = {}
-    for name in CYCLE_DTYPE.names:
-        shape = CYCLE_DTYPE[name].shape
-        col = records[name]
-        if shape == ():
-            cols[name] = np.ascontiguousarray(col)
+# The record of schema version 2 held the RISE laws' diagnostics as fields of their own.
+LEGACY_V2_DIAGNOSTICS = [
+    {"name": "e2", "unit": "rad/s", "help": "e2 = e1dot + alpha1 e1 (eq. 5a)", "role": "signal"},
+    {"name": "int_e2", "unit": "rad", "help": "∫e2", "role": "signal"},
+    {
+        "name": "gain_ks",
+        "unit": "1",
+        "help": "K_s(.) + 1 (eq. 19a); k_s + 1 for RISE",
+        "role": "gain",
+        "against": "e2",
+    },
+    {
+        "name": "gain_alpha",
+        "unit": "1/s",
+        "help": "(k_s0 + 1) alpha_2(.) (eq. 19b)",
+        "role": "gain",
+        "against": "int_e2",
+    },
+]
+
+
+def _base_columns() -> list[tuple[str, str, int | None]]:
+    """(column, field, element or None) of the base fields, in order."""
+    out: list[tuple[str, str, int | None]] = []
+    for f in BASE_FIELDS:
+        name = f[0]
+        if len(f) == 2:
+            out.append((name, name, None))
         else:
-            for i in range(shape[0]):
-                cols[f"{name}_{i}"] = np.ascontiguousarray(col[:, i])
+            out.extend((f"{name}_{i}", name, i) for i in range(f[2][0]))
+    return out
+
+
+def column_names(diagnostics: list[dict] | None = None) -> list[str]:
+    """The Parquet columns of a run record, in order: the base fields (vectors as name_0..
+    name_2), then every declared diagnostic as diag_<name>_0.. _2."""
+    names = [c for c, _, _ in _base_columns()]
+    for d in diag_names(diagnostics or []):
+        names.extend(f"diag_{d}_{j}" for j in range(3))
+    return names
+
+
+def _flatten(records: np.ndarray, diagnostics: list[dict]) -> dict[str, np.ndarray]:
+    """Columns of a record array (see `column_names`)."""
+    cols: dict[str, np.ndarray] = {}
+    for col, name, i in _base_columns():
+        cols[col] = np.ascontiguousarray(records[name] if i is None else records[name][:, i])
+    for row, d in enumerate(diag_names(diagnostics)):
+        for j in range(3):
+            cols[f"diag_{d}_{j}"] = np.ascontiguousarray(records["diag"][:, row, j])
     return cols
 
 
-def records_from_table(table: Any) -> np.ndarray:
+def records_from_table(table: Any, diagnostics: list[dict]) -> np.ndarray:
     """The record rows of a pyarrow table in the Parquet layout (the inverse of `_flatten`).
     Raises what pyarrow/numpy raise for a column of the wrong type: callers name the file."""
-    rec = np.zeros(table.num_rows, dtype=CYCLE_DTYPE)
-    for name in CYCLE_DTYPE.names:
-        shape = CYCLE_DTYPE[name].shape
-        if shape == ():
-            rec[name] = table.column(name).to_numpy()
+    rec = np.zeros(table.num_rows, dtype=cycle_dtype(len(diagnostics)))
+    for col, name, i in _base_columns():
+        values = table.column(col).to_numpy()
+        if i is None:
+            rec[name] = values
         else:
-            for i in range(shape[0]):
-                rec[name][:, i] = table.column(f"{name}_{i}").to_numpy()
+            rec[name][:, i] = values
+    if not diagnostics:
+        rec["diag"] = np.nan
+    for row, d in enumerate(diag_names(diagnostics)):
+        for j in range(3):
+            rec["diag"][:, row, j] = table.column(f"diag_{d}_{j}").to_numpy()
     return rec
 
 
-def column_names() -> list[str]:
-    """The Parquet columns of a run record, in order (vector fields as name_0.. name_n)."""
-    names = []
-    for name in CYCLE_DTYPE.names:
-        shape = CYCLE_DTYPE[name].shape
-        names.extend([name] if shape == () else [f"{name}_{i}" for i in range(shape[0])])
-    return names
+def _legacy_v2_table(table: Any) -> Any:
+    """A schema-2 table with its RISE diagnostic columns renamed to the diag_ layout."""
+    names = [f"diag_{c}" if c.split("_")[0] in ("e2", "int", "gain") and not c.startswith("e1") else c
+             for c in table.column_names]  # fmt: skip
+    return table.rename_columns(names)
+
+
+def diagnostics_of(meta: dict) -> list[dict]:
+    """The diagnostics a run's record declares (its law's), from its metadata."""
+    if meta.get("record_schema_version") == 2:
+        return list(LEGACY_V2_DIAGNOSTICS)
+    return list((meta.get("record_dtype") or {}).get("diagnostics", []))
+
+
+def diag(records: np.ndarray, meta: dict, name: str) -> np.ndarray:
+    """The (N, 3) column of the diagnostic `name` (KeyError naming those that exist)."""
+    return records["diag"][:, _record.diag_index(diagnostics_of(meta), name)]
 
 
 # --------------------------------------------------------------------------------------
@@ -191,8 +258,13 @@ class RunLog:
         run_id: str,
         n_max: int,
         metadata: dict | None = None,
+        *,
+        law: dict | None = None,
     ) -> RunLog:
         """Allocate the live file for up to `n_max` cycles and write the JSON sidecar.
+
+        `law`: the run's law declaration (`Law.declaration()`: name, gains, diagnostics); the
+        record's dtype holds its diagnostics. None: a record without a law (no diagnostics).
 
         `metadata` keys with a meaning: `config_toml` (the config text; parsed into `config`
         if that is not given), `config` (parsed, JSON-able). Anything else JSON-able is kept
@@ -219,11 +291,14 @@ class RunLog:
                 config = tomllib.loads(config_toml)
             except tomllib.TOMLDecodeError as exc:
                 raise RunLogError(f"metadata['config_toml'] is not valid TOML: {exc}") from exc
+        law = dict(law or {})
+        dtype = cycle_dtype(len(law.get("diagnostics", [])))
         doc = {
             "format": RUN_FORMAT,
             "run_format_version": RUN_FORMAT_VERSION,
             "record_schema_version": RECORD_SCHEMA_VERSION,
-            "record_dtype": json.loads(schema_json()),
+            "record_dtype": schema_dict(dtype, law),
+            "law": {k: v for k, v in law.items() if k != "diagnostics"},
             "run_id": run_id,
             "software_version": __version__,
             "git_describe": git_describe(),
@@ -249,10 +324,10 @@ class RunLog:
                 raise RunLogError(f"{p} already exists: choose another run id (never overwrite a run)")
 
         try:
-            arr = np.lib.format.open_memmap(live, mode="w+", dtype=CYCLE_DTYPE, shape=(n_max,))
+            arr = np.lib.format.open_memmap(live, mode="w+", dtype=dtype, shape=(n_max,))
             header = arr.offset
             del arr
-            data_end = header + n_max * CYCLE_DTYPE.itemsize
+            data_end = header + n_max * dtype.itemsize
             with open(live, "r+b") as f:
                 f.truncate(data_end + TRAILER_BYTES)
                 try:
@@ -282,9 +357,11 @@ class RunLog:
         self.doc = doc
         self.n_max = n_max
         self._header = header
-        self.rows = np.memmap(live, dtype=CYCLE_DTYPE, mode="r+", offset=header, shape=(n_max,))
+        self.dtype = dtype_from_json(doc["record_dtype"])
+        self.diagnostics = doc["record_dtype"]["diagnostics"]
+        self.rows = np.memmap(live, dtype=self.dtype, mode="r+", offset=header, shape=(n_max,))
         self._trailer = np.memmap(
-            live, dtype="<u8", mode="r+", offset=header + n_max * CYCLE_DTYPE.itemsize, shape=(2,)
+            live, dtype="<u8", mode="r+", offset=header + n_max * self.dtype.itemsize, shape=(2,)
         )
         # ctypes view of the count: storing it is a plain 8-byte store, no numpy dispatch.
         self._count_c = ctypes.c_uint64.from_buffer(self._trailer, 8)
@@ -319,7 +396,7 @@ class RunLog:
         self._count_c.value = k + 1  # after the row: a reader never sees a partial row
 
     def append(self, rec: np.ndarray) -> int:
-        """Copy one filled record (0-d or 1-element CYCLE_DTYPE array) as the next row."""
+        """Copy one filled record (0-d or 1-element array of this run's dtype) as the next row."""
         k = self._count
         if k >= self.n_max:
             raise RunLogError(f"run log full: {self.n_max} rows allocated")
@@ -349,7 +426,7 @@ class RunLog:
         meta_text = _dumps(doc)
         self.rows.flush()
         self._trailer.flush()
-        _write_parquet(self.path_final, np.asarray(self.rows[: self._count]), meta_text)
+        _write_parquet(self.path_final, np.asarray(self.rows[: self._count]), meta_text, self.diagnostics)
         self._finalized = True
         self.close()
         for p in (self.path_live, self.path_sidecar):
@@ -375,12 +452,20 @@ class RunLog:
             self.finalize(reason)
 
 
-def _write_parquet(path: Path, records: np.ndarray, meta_text: str) -> None:
+def _write_parquet(path: Path, records: np.ndarray, meta_text: str, diagnostics: list[dict]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    cols = _flatten(records)
-    table = pa.table(cols).replace_schema_metadata({META_KEY: meta_text.encode()})
+    cols = _flatten(records, diagnostics)
+    units = {f"diag_{d['name']}_{j}": d["unit"] for d in diagnostics for j in range(3)}
+    for col, name, _ in _base_columns():
+        if name in BASE_UNITS:
+            units[col] = BASE_UNITS[name]
+    fields = [
+        pa.field(c, pa.from_numpy_dtype(a.dtype), metadata={"unit": units[c]} if c in units else None)
+        for c, a in cols.items()
+    ]
+    table = pa.table(cols, schema=pa.schema(fields)).replace_schema_metadata({META_KEY: meta_text.encode()})
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(table, tmp, compression="zstd", compression_level=1)
@@ -394,8 +479,9 @@ def _write_parquet(path: Path, records: np.ndarray, meta_text: str) -> None:
 
 # --------------------------------------------------------------------------------------
 def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
-    """Read RUN.parquet back: (records of CYCLE_DTYPE, metadata dict). RunLogError if the
-    file is missing, truncated, not Parquet, or not a Delta HIL run of this schema version."""
+    """Read RUN.parquet back: (records of the run's dtype, metadata dict). RunLogError if the
+    file is missing, truncated, not Parquet, or not a Delta HIL run of a schema version this
+    software reads (3, and 2 whose RISE diagnostics become the `diag` field)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -422,24 +508,35 @@ def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             f"{p}: run format version {meta.get('run_format_version')!r}, this software reads "
             f"version {RUN_FORMAT_VERSION}"
         )
-    if meta.get("record_schema_version") != RECORD_SCHEMA_VERSION:
+    version = meta.get("record_schema_version")
+    if version not in (2, RECORD_SCHEMA_VERSION):
         raise RunLogError(
-            f"{p}: record schema version {meta.get('record_schema_version')!r}, this software "
-            f"reads version {RECORD_SCHEMA_VERSION}"
+            f"{p}: record schema version {version!r}, this software reads versions 2 and "
+            f"{RECORD_SCHEMA_VERSION}"
         )
+    diagnostics = diagnostics_of(meta)
+    legacy = version == 2
     names = set(pf.schema_arrow.names)
-    missing = [c for c in column_names() if c not in names]
+    if legacy:
+        names = {f"diag_{c}" if c.split("_")[0] in ("e2", "int", "gain") else c for c in names}
+    wanted = column_names(diagnostics)
+    missing = [c for c in wanted if c not in names]
     if missing:
         raise RunLogError(f"{p}: columns missing from the run record: {', '.join(missing[:8])}")
     try:
-        table = pf.read(columns=column_names())
+        table = pf.read()
     except (pa.ArrowException, OSError) as exc:
         raise RunLogError(f"{p}: the data pages cannot be read (corrupted file): {exc}") from exc
+    if legacy:
+        table = _legacy_v2_table(table)
+        meta = dict(
+            meta, record_dtype=schema_dict(cycle_dtype(len(diagnostics)), {"diagnostics": diagnostics})
+        )
     n = table.num_rows
     if isinstance(meta.get("n_cycles"), int) and meta["n_cycles"] != n:
         raise RunLogError(f"{p}: {n} rows but the metadata says {meta['n_cycles']} cycles")
     try:
-        rec = records_from_table(table)
+        rec = records_from_table(table.select(wanted), diagnostics)
     except (pa.ArrowException, ValueError, TypeError) as exc:
         raise RunLogError(f"{p}: a column has the wrong type: {exc}") from exc
     return rec, meta
@@ -465,15 +562,19 @@ def read_live(live_path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             f"software reads version {RECORD_SCHEMA_VERSION}"
         )
     try:
+        dtype = dtype_from_json(doc["record_dtype"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunLogError(f"{sidecar}: no usable record dtype in the sidecar: {exc}") from exc
+    try:
         header = _header_len(live)
         arr = np.load(live, mmap_mode="r")
     except (OSError, ValueError) as exc:
         raise RunLogError(f"{live}: not a readable .npy live run file: {exc}") from exc
-    if arr.dtype != CYCLE_DTYPE or arr.ndim != 1:
-        raise RunLogError(f"{live}: dtype or shape is not the cycle record's")
+    if arr.dtype != dtype or arr.ndim != 1:
+        raise RunLogError(f"{live}: dtype or shape is not the cycle record's of its sidecar")
     n_max = arr.shape[0]
     size = live.stat().st_size
-    end = header + n_max * CYCLE_DTYPE.itemsize
+    end = header + n_max * dtype.itemsize
     if size < end + TRAILER_BYTES:
         raise RunLogError(f"{live}: truncated ({size} bytes, expected {end + TRAILER_BYTES})")
     trailer = np.fromfile(live, dtype="<u8", count=2, offset=end)
@@ -511,7 +612,7 @@ def recover(live_path: str | os.PathLike, *, force: bool = False) -> Path:
     doc["recovered_time_utc"] = _utc_now_iso()
     doc["n_cycles"] = int(records.shape[0])
     doc["summary"] = {}
-    _write_parquet(final, records, _dumps(doc))
+    _write_parquet(final, records, _dumps(doc), doc["record_dtype"].get("diagnostics", []))
     live.unlink(missing_ok=True)
     sidecar.unlink(missing_ok=True)
     return final

@@ -21,7 +21,8 @@ from typing import Any, Literal
 from drivers.bringup import DrivesConfig
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, udp_port_for
 from hil import config as cfgmod
-from hil.control.controllers import PDGains, RISEGains, TVFRISEGains
+from hil.control.laws import LawError, find_law
+from hil.control.laws.feedforward import FEEDFORWARDS
 from hil.control.loop import LoopOptions
 from hil.control.rt import RtOptions
 from hil.control.safety import SafetyLimits
@@ -40,6 +41,7 @@ __all__ = [
     "build",
     "default",
     "load",
+    "with_controller",
 ]
 # LOCAL_MULTICAST_GROUP (drivers.bus): can.channel of a udp_multicast bus that never leaves this
 # host, for rigs run across processes on one machine; here for hil.science, which imports no
@@ -88,25 +90,83 @@ class TrajectoryOptions:
     cycles: int = field(default=2, metadata={"range": (1, 10000), "help": "go-and-return cycles"})
 
 
+# The sections in which configs before the law API held the gains of the three built-in laws
+# ([controller.rise] ...): still read, as the gains of the law they name.
+_LEGACY_GAIN_SECTIONS = ("rise", "tvf_rise", "pd")
+
+
 @dataclass(frozen=True)
 class ControllerOptions:
-    kind: Literal["rise", "tvf_rise", "pd"] = field(
-        default="tvf_rise", metadata={"choices": ("rise", "tvf_rise", "pd"), "help": "control law"}
+    """[controller]: the law and its gains. `kind` names the law (a built-in, an import path
+    'package.module:Class', an entry point of the group hil.controllers); [controller.gains]
+    holds its gains, validated against the law's own Gains dataclass (`resolve_controller`
+    replaces the table by that dataclass; `law_origin` says where the law was found)."""
+
+    kind: str = field(
+        default="tvf_rise",
+        metadata={
+            "help": "control law: a built-in name (`hil controllers` lists them), "
+            "'package.module:Class', or an entry point of the group hil.controllers"
+        },
     )
-    rise: RISEGains = field(default_factory=RISEGains, metadata={"help": "eq. 9 gains (Table 2)"})
-    tvf_rise: TVFRISEGains = field(default_factory=TVFRISEGains, metadata={"help": "eq. 18-19 gains"})
-    pd: PDGains = field(default_factory=PDGains, metadata={"help": "PD baseline gains"})
+    gains: Any = field(default=None, metadata={"help": "the law's gains, [controller.gains]"})
     feedforward: Literal["none", "gravity", "inverse_dynamics"] = field(
         default="none",
         metadata={
-            "choices": ("none", "gravity", "inverse_dynamics"),
+            "choices": FEEDFORWARDS,
             "help": "model torque at the reference added to the law ([robot]): G(q_d), or M qdd_d + "
-            "C qd_d + G; for periods far from 1 ms (hil.control.controllers.ModelFeedforward)",
+            "C qd_d + G; for periods far from 1 ms (hil.control.laws.feedforward)",
         },
     )
+    # Configs written before the law API: [controller.rise], [controller.tvf_rise], [controller.pd].
+    rise: dict[str, Any] | None = field(default=None, metadata={"help": "old form of [controller.gains]"})
+    tvf_rise: dict[str, Any] | None = field(default=None, metadata={"help": "old form of [controller.gains]"})
+    pd: dict[str, Any] | None = field(default=None, metadata={"help": "old form of [controller.gains]"})
+    law_origin: str = field(default="", metadata={"help": "where the law was found (set when loaded)"})
 
-    def gains(self) -> Any:
-        return getattr(self, self.kind)
+
+def resolve_controller(opts: ControllerOptions) -> ControllerOptions:
+    """`opts` with its law found and its gains validated against the law's Gains (a ConfigError
+    naming `controller.kind` or `controller.gains.<key>` otherwise). The legacy sections are
+    read as the gains of the law they name; a gain given in both forms is an error."""
+    try:
+        cls, info = find_law(opts.kind)
+    except (LookupError, LawError) as exc:
+        raise cfgmod.ConfigError(f"controller.kind: {exc}") from None
+    if cls.wraps:
+        raise cfgmod.ConfigError(
+            f"controller.kind = {opts.kind!r} wraps another law: name the law, and set "
+            "controller.feedforward for the model feedforward"
+        )
+    if dataclasses.is_dataclass(opts.gains) and isinstance(opts.gains, cls.Gains):
+        return dataclasses.replace(opts, kind=cls.name, law_origin=opts.law_origin or info.origin)
+    problems: list[str] = []
+    table = dict(opts.gains or {})
+    path = "controller.gains"
+    for legacy in _LEGACY_GAIN_SECTIONS:
+        old = getattr(opts, legacy)
+        if old is None:
+            continue
+        if legacy != cls.name:
+            # another built-in's gains, kept by an old config: still checked, not used
+            try:
+                other, _ = find_law(legacy)
+                cfgmod.load_section(other.Gains, old, f"controller.{legacy}")
+            except cfgmod.ConfigError as exc:
+                problems.extend(exc.problems)
+            continue
+        both = sorted(set(old) & set(table))
+        if both:
+            problems.append(
+                f"controller.{legacy} and controller.gains both set {both}: keep [controller.gains] "
+                f"(the new form; [controller.{legacy}] is the old one)"
+            )
+        table = {**old, **table}
+        path = f"controller.{legacy}" if not opts.gains else path
+    if problems:
+        raise cfgmod.ConfigError(problems)
+    gains = cfgmod.load_section(cls.Gains, table, path)
+    return dataclasses.replace(opts, kind=cls.name, gains=gains, law_origin=info.origin)
 
 
 @dataclass(frozen=True)
@@ -185,6 +245,7 @@ def _cross_checks(c: dict[str, Any]) -> list[str]:
 def build(table: dict[str, Any], source: str = "<dict>", text: str = "") -> RigConfig:
     """A validated RigConfig from a parsed TOML table (ConfigError on any problem)."""
     sections = cfgmod.load_config(table, SCHEMA)
+    sections["controller"] = resolve_controller(sections["controller"])
     problems = _cross_checks(sections)
     if problems:
         raise cfgmod.ConfigError(problems, source)
@@ -218,6 +279,21 @@ def load(path: str | Path) -> RigConfig:
         if exc.source is None:
             exc = cfgmod.ConfigError(exc.problems, str(p))
         raise exc from None
+
+
+def with_controller(cfg: RigConfig, kind: str, gains: dict[str, Any] | None = None) -> RigConfig:
+    """cfg running the law `kind` instead (its default gains, or `gains`); ConfigError naming
+    the law or the gain otherwise. Keeps the config's gains when `kind` is its own law."""
+    c = cfg.controller
+    if gains is None:
+        try:
+            same = find_law(kind)[0].name == c.kind
+        except (LookupError, LawError):
+            same = False
+        if same:
+            return cfg
+    opts = dataclasses.replace(c, kind=kind, gains=dict(gains or {}), rise=None, tvf_rise=None, pd=None)
+    return cfg.replace(controller=resolve_controller(opts))
 
 
 def default(**sections: dict[str, Any]) -> RigConfig:

@@ -30,10 +30,13 @@ from drivers.bringup import bring_up_from_config
 from drivers.bus import open_bus
 from drivers.cyclic import CyclicMaster
 from drivers.errors import CyclicConfigError, DriverError
-from hil.control import controllers, plan
+from hil.control import plan
 from hil.control.clock import LockstepClock, RealtimeClock
+from hil.control.laws import GainError, Law, LawError, find_law
+from hil.control.laws.feedforward import ModelFeedforward
 from hil.control.loop import ControlLoop, RunResult
 from hil.control.rt import configure_realtime, gc_paused
+from hil.plugins import source_location
 from hil.ports import free_udp_port
 from hil.procs import child_popen_kwargs, stop_child
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
@@ -105,10 +108,23 @@ def busload_text(cfg: RigConfig) -> str:
     return load.summary()
 
 
-def make_controller(cfg: RigConfig) -> controllers.Controller:
-    law = controllers.make_controller(cfg.controller.kind, **dataclasses.asdict(cfg.controller.gains()))
-    if cfg.controller.feedforward != "none":
-        return controllers.ModelFeedforward(law, cfg.robot, cfg.controller.feedforward)
+def make_controller(cfg: RigConfig) -> Law:
+    """The config's law with its gains (and the model feedforward if asked); a RigError (exit
+    2) if a user's law cannot be built."""
+    c = cfg.controller
+    try:
+        cls, _ = find_law(c.kind)
+        law = cls(c.gains, params=cfg.robot)
+        if c.feedforward != "none":
+            law = ModelFeedforward(law, c.feedforward, params=cfg.robot)
+    except (LookupError, LawError, GainError) as exc:
+        raise RigError(f"controller: {exc}", 2) from exc
+    except Exception as exc:  # the user's constructor or setup: refused before anything moves
+        raise RigError(
+            f"controller {c.kind!r} could not be built: {type(exc).__name__}: {exc} "
+            f"({source_location(type(exc))})",
+            2,
+        ) from exc
     return law
 
 
@@ -291,11 +307,11 @@ def _n_max(cfg: RigConfig, ref: trajectory.Reference) -> int:
 _run_counter = itertools.count(1)
 
 
-def default_run_id(cfg: RigConfig) -> str:
+def default_run_id(cfg: RigConfig, law_name: str = "") -> str:
     """<rig>-<controller>-<UTC time to the ms>-<pid>-<n>: unique for runs of one process."""
     t = _dt.datetime.now(_dt.UTC)
     now = t.strftime("%Y%m%dT%H%M%S") + f".{t.microsecond // 1000:03d}"
-    return f"{cfg.rig.name}-{cfg.controller.kind}-{now}-{os.getpid()}-{next(_run_counter)}"
+    return f"{cfg.rig.name}-{law_name or cfg.controller.kind}-{now}-{os.getpid()}-{next(_run_counter)}"
 
 
 def run_rig(
@@ -307,7 +323,7 @@ def run_rig(
     install_signals: bool = True,
     on_loop: Callable[[ControlLoop], None] | None = None,
     on_target: Callable[[Any], None] | None = None,
-    controller: controllers.Controller | None = None,
+    controller: Law | None = None,
     wait_for_subscriber_s: float = 0.0,
     can_log: str | Path | None = None,
     cycle_hook: CycleHook | None = None,
@@ -317,7 +333,7 @@ def run_rig(
     record is finalized whatever happens once the loop has started.
 
     The seams for harnesses (tests, the fault matrix, benchmarks), each optional:
-    - `controller` replaces the one of the config (custom control laws);
+    - `controller` replaces the one of the config (a `hil.control.laws.Law` built in code);
     - `wrap_bus(bus) -> bus` wraps the bus the run opened (after `can_log`'s logger): the
       wrapped bus is the one bring-up and the cyclic master are built with, and the one shut
       down at the end (hil.rig.bus_faults.FaultableBus: bus-off, the interface going away);
@@ -390,7 +406,7 @@ def _run_rig(
     install_signals: bool,
     on_loop: Callable[[ControlLoop], None] | None,
     on_target: Callable[[Any], None] | None,
-    controller: controllers.Controller | None,
+    controller: Law | None,
     wait_for_subscriber_s: float,
     can_log: str | Path | None,
     cycle_hook: CycleHook | None,
@@ -399,10 +415,16 @@ def _run_rig(
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
     controller = controller or make_controller(cfg)
+    if not isinstance(controller, Law):
+        raise RigError(
+            f"controller: {type(controller).__name__} is not a hil.control.laws.Law (see README, "
+            "'Write your own controller')",
+            2,
+        )
     model.warmup()
-    controllers.warmup()  # numba kernels compiled (or loaded) now, not in the first cycle
+    _warm_up_law(controller)  # numba kernels compiled (or loaded) now, not in the first cycle
     out = Path(out_dir or cfg.record.out_dir)
-    rid = run_id or cfg.record.run_id or default_run_id(cfg)
+    rid = run_id or cfg.record.run_id or default_run_id(cfg, controller.name.replace("+", "-"))
 
     bus = _open_bus(cfg, can_log, wrap_bus)
     try:
@@ -413,8 +435,9 @@ def _run_rig(
             if on_target is not None:
                 on_target(target)
             infos = _bring_up(bus, cfg, log)
-            telemetry = _open_telemetry(cfg, log, wait_for_subscriber_s)
-            record = _create_record(cfg, out, rid, ref, load_text)
+            law_decl = _law_declaration(controller)
+            record = _create_record(cfg, out, rid, ref, load_text, law_decl)
+            telemetry = _open_telemetry(cfg, log, wait_for_subscriber_s, record.dtype, law_decl)
             # The cyclic master arms the heartbeat consumer: built after the slow set-up above
             # (telemetry, record file), so that no heartbeat goes unread for its timeout.
             master = _build_master(bus, cfg, infos, record, telemetry)
@@ -574,12 +597,16 @@ def drives_text(infos: list, node_ids: tuple[int, ...]) -> str:
     return "drives: " + "; ".join(f"node {n}: {t}" for n, t in zip(node_ids, texts, strict=False))
 
 
-def _open_telemetry(cfg: RigConfig, log: Callable[[str], None], wait_for_subscriber_s: float) -> Any:
+def _open_telemetry(
+    cfg: RigConfig, log: Callable[[str], None], wait_for_subscriber_s: float, dtype: Any, law: dict[str, Any]
+) -> Any:
     """The run's telemetry publisher (off, with the reason logged, when it cannot be); waits up
-    to `wait_for_subscriber_s` for a subscriber (a dashboard started with the run)."""
+    to `wait_for_subscriber_s` for a subscriber (a dashboard started with the run). Its schema
+    is the record's dtype with the law's declaration."""
+    from hil.data.record import schema_json
     from hil.telemetry.publisher import TelemetryPublisher
 
-    telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name)
+    telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name, schema=schema_json(dtype, law))
     if not telemetry.enabled:
         log(f"telemetry off: {telemetry.off_reason}")
         return telemetry
@@ -593,8 +620,28 @@ def _open_telemetry(cfg: RigConfig, log: Callable[[str], None], wait_for_subscri
     return telemetry
 
 
-def _create_record(cfg: RigConfig, out: Path, rid: str, ref: trajectory.Reference, load_text: str) -> Any:
-    """The run record, sized for the longest run the plan allows, with the config in it."""
+def _law_declaration(law: Law) -> dict[str, Any]:
+    """The law's declaration for the record and telemetry (JSON-able gains)."""
+    from hil.config import as_jsonable
+
+    return as_jsonable(law.declaration())
+
+
+def _warm_up_law(law: Law) -> None:
+    """Compile (or load) the law's kernels now, not in the first cycle (RigError, exit 2, if
+    the user's kernels do not compile)."""
+    try:
+        law.warmup()
+    except Exception as exc:
+        what = f"{type(exc).__name__}: {exc}"
+        raise RigError(f"controller {law.name}: its compiled form fails: {what}", 2) from exc
+
+
+def _create_record(
+    cfg: RigConfig, out: Path, rid: str, ref: trajectory.Reference, load_text: str, law: dict[str, Any]
+) -> Any:
+    """The run record, sized for the longest run the plan allows, with the config and the
+    law's declaration (name, gains, diagnostics) in it."""
     from hil.data import runlog
 
     return runlog.RunLog.create(
@@ -605,9 +652,10 @@ def _create_record(cfg: RigConfig, out: Path, rid: str, ref: trajectory.Referenc
             "config_toml": cfg.text or None,
             "config": _jsonable_config(cfg),
             "rig": cfg.rig.name,
-            "controller": cfg.controller.kind,
+            "controller": law["name"],
             "busload": load_text,
         },
+        law=law,
     )
 
 

@@ -220,9 +220,9 @@ def plan_runs(opts: ExperimentOptions) -> list[RunSpec]:
 
 def run_one(spec: RunSpec, opts: ExperimentOptions) -> dict[str, Any]:
     """One run: its indices and diagnostics, and its record if `spec.keep_record`."""
-    from hil.control.controllers import make_controller
+    from hil.control.laws import make_law
     from hil.data import metrics
-    from hil.data.record import RUN_STATE_TRACK
+    from hil.data.record import RUN_STATE_TRACK, diag_field, named
     from hil.robot.model import DeltaParams
     from hil.robot.trajectory import PickAndPlace
     from hil.science import sim
@@ -240,7 +240,7 @@ def run_one(spec: RunSpec, opts: ExperimentOptions) -> dict[str, Any]:
     )
     hold_s = opts.hold_s if spec.hold_s is None else spec.hold_s
     ref, states = sim.hold_then(traj.tabulate(opts.dt_s), hold_s)
-    ctl = make_controller(spec.controller, **dict(spec.gains))
+    ctl = make_law(spec.controller, dict(spec.gains))
     po = plant_options_for(opts, spec.plant_effects, _noise_seed(opts.seed, spec.accel_g, spec.payload_kg))
     so = sim.SimOptions(torque_quantum_nm=opts.torque_quantum_nm)
     out: dict[str, Any] = {"spec": spec, "peak_speed_mps": traj.peak_speed_mps, "error": None}
@@ -261,20 +261,25 @@ def run_one(spec: RunSpec, opts: ExperimentOptions) -> dict[str, Any]:
         out["peak_error_mm"] = metrics.peak_error_mm(track["e_x"])
         out["saturated_fraction"] = metrics.saturated_fraction(track["tau_cmd_nm"], params.torque_limit_nm)
         out["energy_per_s_nm"] = metrics.energy_per_s_nm(track["tau_applied_nm"], opts.dt_s)
-        gk = track["gain_ks"]
-        out["mean_gain_ks"] = float(gk.mean())
-        out["mean_gain_alpha"] = float(track["gain_alpha"].mean())
-        if spec.controller == "tvf_rise":
-            g = ctl.gains
-            out["deadzone_e2_fraction"] = float(np.mean(np.abs(track["e2"]) <= g.delta1))
-            out["deadzone_int_e2_fraction"] = float(np.mean(np.abs(track["int_e2"]) <= g.delta2))
-            out["int_e2_range"] = [float(track["int_e2"].min()), float(track["int_e2"].max())]
-        out["median_abs_e2"] = float(np.median(np.abs(track["e2"])))
+        # The RISE laws' diagnostics, by the names they declare (the paper's Figs 9-10, 13-14).
+        names = set(ctl.diagnostic_names())
+        d = {n: diag_field(track, ctl.diagnostics, n) for n in ("gain_ks", "gain_alpha", "e2", "int_e2")
+             if n in names}  # fmt: skip
+        if "gain_ks" in d and "gain_alpha" in d:
+            out["mean_gain_ks"] = float(d["gain_ks"].mean())
+            out["mean_gain_alpha"] = float(d["gain_alpha"].mean())
+        g = ctl.gains
+        if "e2" in d and "int_e2" in d and hasattr(g, "delta1") and hasattr(g, "delta2"):
+            out["deadzone_e2_fraction"] = float(np.mean(np.abs(d["e2"]) <= g.delta1))
+            out["deadzone_int_e2_fraction"] = float(np.mean(np.abs(d["int_e2"]) <= g.delta2))
+            out["int_e2_range"] = [float(d["int_e2"].min()), float(d["int_e2"].max())]
+        if "e2" in d:
+            out["median_abs_e2"] = float(np.median(np.abs(d["e2"])))
     else:
         for k in ("rmse_x_mm", "rmse_j_deg", "energy_nm", "peak_error_mm", "saturated_fraction"):
             out[k] = None
     if spec.keep_record:
-        out["record"] = rec
+        out["record"] = named(rec, ctl.diagnostics)  # diagnostics by name: diag_gain_ks, ...
     return out
 
 
@@ -706,7 +711,7 @@ def _meta(
 ) -> dict[str, Any]:
     """The document's "meta": how it was made, what it assumes, the per-run extras."""
     from hil import __version__
-    from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE
+    from hil.control.laws import find_law
 
     peak_speeds = {r["spec"].accel_g: r["peak_speed_mps"] for r in results if r["spec"].group == "main"}
     errors = [
@@ -725,7 +730,7 @@ def _meta(
         "dt_s": opts.dt_s,
         "torque_limit_nm": results[0]["torque_limit_nm"],
         "peak_speed_mps": {f"{a:g}": v for a, v in sorted(peak_speeds.items())},
-        "gains": {"rise": asdict(PAPER_RISE), "tvf_rise": asdict(PAPER_TVF_RISE)},
+        "gains": {k: asdict(find_law(k)[0].Gains()) for k in ("rise", "tvf_rise")},
         "scenario_extra": extra,
         "tvf_diagnostics": tvf_diag,
         "errors": errors,

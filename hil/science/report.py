@@ -252,7 +252,7 @@ def write_figures(
     out_dir: Path,
 ) -> dict[str, str]:
     """All PNG figures; returns {figure key: file name} (names relative to out_dir)."""
-    from hil.control.controllers import TVFRISEGains, alpha2_gain, ks_gain
+    from hil.control.laws.tvf_rise import TVFRISEGains, alpha2_gain, ks_gain
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -277,18 +277,18 @@ def write_figures(
         ).name
         if "tvf_rise" in recs:
             rec = recs["tvf_rise"]
-            e2max = max(float(np.abs(rec["e2"]).max()), 2 * tvf_gains.delta1)
+            e2max = max(float(np.abs(rec["diag_e2"]).max()), 2 * tvf_gains.delta1)
             e2 = np.linspace(-e2max, e2max, 801)
-            s_max = max(float(np.abs(rec["int_e2"]).max()), 2 * tvf_gains.delta2)
+            s_max = max(float(np.abs(rec["diag_int_e2"]).max()), 2 * tvf_gains.delta2)
             s = np.linspace(-s_max, s_max, 801)
             # paper Figs 9/10/13/14: (a) the gain against time, (b) against its argument
             figs[f"{tag}_gain_ks"] = _save(gain_figure(
-                rec, "gain_ks", "e2", "K_s(.) + 1", "e2 [rad/s]",
+                rec, "diag_gain_ks", "diag_e2", "K_s(.) + 1", "e2 [rad/s]",
                 (e2, ks_gain(e2, tvf_gains) + 1.0),
                 f"{title}: nonlinear gain K_s(.)+1 (paper Fig. {9 if tag == 's1' else 13})",
             ), out_dir / f"{tag}_gain_ks.png").name  # fmt: skip
             figs[f"{tag}_gain_alpha"] = _save(gain_figure(
-                rec, "gain_alpha", "int_e2", "(k_s0 + 1) α2(.)", "∫e2 [rad]",
+                rec, "diag_gain_alpha", "diag_int_e2", "(k_s0 + 1) α2(.)", "∫e2 [rad]",
                 (s, (tvf_gains.ks0 + 1.0) * alpha2_gain(s, tvf_gains)),
                 f"{title}: nonlinear gain (k_s0+1)α2(.) (paper Fig. {10 if tag == 's1' else 14})",
             ), out_dir / f"{tag}_gain_alpha.png").name  # fmt: skip

@@ -30,15 +30,16 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
-from hil.control.controllers import Controller, controller_reset, controller_step
 from hil.control.io import SW_OPERATION_ENABLED
-from hil.data.record import CYCLE_DTYPE, DIAG_FIELDS, N_DIAG, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.control.laws import Law
+from hil.data.record import RUN_STATE_HOLD, RUN_STATE_TRACK, cycle_dtype
 from hil.robot import model
-from hil.robot.model import DeltaParams, integrate_kernel
-from hil.robot.plant import DeltaPlant, PlantError, PlantOptions, measure_kernel, saturate_kernel
+from hil.robot.model import DeltaParams
+from hil.robot.plant import DeltaPlant, PlantError, PlantOptions
 from hil.robot.trajectory import Reference
+from hil.science import fused_loop
+from hil.science.fused_loop import wire_torque as _wire_torque
 
 __all__ = ["SimError", "SimInputError", "SimOptions", "hold_then", "simulate", "warmup"]
 
@@ -105,58 +106,6 @@ class SimOptions:
             raise SimInputError(f"SimOptions.torque_limit_nm = {lim!r} is outside (0, 1000] N m")
 
 
-@njit(cache=True)
-def _wire_torque(tau_cmd, limit, quantum, out):
-    """Master-side limits and wire format: clip to +-limit, then round to the quantum
-    (round half to even, as Python's round() in drivers.units)."""
-    for i in range(3):
-        t = min(max(tau_cmd[i], -limit), limit)
-        if quantum > 0.0:
-            t = np.rint(t / quantum) * quantum
-        out[i] = t
-
-
-@njit(cache=True)
-def _loop_kernel(
-    kind, p_ctrl, state, tau, dbuf,  # the controller (`Controller.kernel_args`)
-    q_d, qd_d, dt,
-    p_plant, q, qd, tau_applied, friction, lag_s, tau_actual, h, n_sub,  # the plant's own buffers
-    q_min, q_max, min_parallel, max_speed, work, plant_limit,
-    counts_per_rad, vres, pos_std, vel_std, noise, noise_stride, pos_counts, vel_counts,
-    limit, quantum, delay,
-    q_m, qd_m, tau_cmd, tau_sent, diag,
-):  # fmt: skip
-    """The whole closed loop of `simulate` in one compiled call, the same steps in the same
-    order as its Python loop (so bit-identical records): measure, control, wire, integrate.
-    Returns (cycles completed, status): status model.ST_OK, or -1 for a non-finite torque, or
-    the integrator's status of the failing cycle."""
-    n = q_d.shape[0]
-    zero = np.zeros(3)
-    for k in range(n):
-        measure_kernel(
-            q, qd, counts_per_rad, vres, pos_std, vel_std, noise, noise_stride * k,
-            pos_counts, vel_counts, q_m[k], qd_m[k],
-        )  # fmt: skip
-        if k == 0:
-            controller_reset(kind, p_ctrl, q_d[0], qd_d[0], q_m[0], qd_m[0], state)
-        controller_step(kind, p_ctrl, q_d[k], qd_d[k], q_m[k], qd_m[k], dt, state, tau, dbuf)
-        tau_cmd[k] = tau
-        diag[k] = dbuf
-        _wire_torque(tau, limit, quantum, tau_sent[k])
-        # [t_k, t_k+1) under the torque latched at SYNC k: the one sent in cycle k-1-delay
-        j = k - 1 - delay
-        hold = tau_sent[j] if j >= 0 else zero
-        if saturate_kernel(hold, plant_limit, tau_applied) < 0:
-            return k, -1
-        st = integrate_kernel(
-            p_plant, q, qd, tau_applied, friction, lag_s, tau_actual, h, n_sub,
-            q_min, q_max, min_parallel, max_speed, work,
-        )  # fmt: skip
-        if st != model.ST_OK:
-            return k, st
-    return n, model.ST_OK
-
-
 def hold_then(reference: Reference, hold_s: float) -> tuple[Reference, np.ndarray]:
     """`reference` preceded by `hold_s` of standing still at its first sample, and the
     matching run_state per cycle (HOLD, then TRACK). The hold lets the integral terms take
@@ -191,7 +140,7 @@ def hold_then(reference: Reference, hold_s: float) -> tuple[Reference, np.ndarra
 def simulate(
     params: DeltaParams,
     reference: Reference,
-    controller: Controller,
+    controller: Law,
     plant_options: PlantOptions | None = None,
     *,
     sim_options: SimOptions | None = None,
@@ -199,8 +148,9 @@ def simulate(
     q0: np.ndarray | None = None,
     qd0: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Run `controller` on the plant along `reference` (one cycle per sample, dt =
-    reference.dt_s) and return the record array (CYCLE_DTYPE), one row per cycle.
+    """Run the law `controller` on the plant along `reference` (one cycle per sample, dt =
+    reference.dt_s) and return the record array (`cycle_dtype` of the law's diagnostics), one
+    row per cycle. A law with a compiled form runs in one fused kernel; any other in Python.
 
     The robot starts at rest at q0 (default: the first reference sample). `run_state`
     (int8 per cycle) is copied into the record (default: all TRACK).
@@ -209,8 +159,8 @@ def simulate(
         raise SimInputError(f"params must be DeltaParams, got {type(params).__name__}")
     if not isinstance(reference, Reference):
         raise SimInputError(f"reference must be a Reference, got {type(reference).__name__}")
-    if not isinstance(controller, Controller):
-        raise SimInputError(f"controller must be a Controller, got {type(controller).__name__}")
+    if not isinstance(controller, Law):
+        raise SimInputError(f"controller must be a hil.control.laws.Law, got {type(controller).__name__}")
     so = SimOptions() if sim_options is None else sim_options
     n = len(reference)
     dt = float(reference.dt_s)
@@ -229,25 +179,27 @@ def simulate(
     # separate specialisation for read-only arrays, which would land in the first cycle).
     q_d = np.array(reference.q_d, dtype=np.float64, order="C")
     qd_d = np.array(reference.qd_d, dtype=np.float64, order="C")
+    qdd_d = np.array(reference.qdd_d, dtype=np.float64, order="C")
     q_m = np.zeros((n, 3))
     qd_m = np.zeros((n, 3))
     tau_cmd = np.zeros((n, 3))
     tau_sent = np.zeros((n, 3))
-    diag = np.zeros((n, N_DIAG, 3))
+    n_diag = len(controller.diagnostics)
+    diag = np.zeros((n, n_diag, 3))
     zero = np.zeros(3)
 
     plant.reset(q_d[0] if q0 is None else q0, zero if qd0 is None else qd0)
-    if type(controller).step is Controller.step:  # a law of its own kernel: the fused loop
+    if controller.kernels is not None:  # a law with a compiled form: the fused loop
         return _simulate_fused(
             params, reference, run_state, controller, plant, so, limit, quantum, dt,
-            q_d, qd_d, q_m, qd_m, tau_cmd, tau_sent, diag,
+            q_d, qd_d, qdd_d, q_m, qd_m, tau_cmd, tau_sent, diag,
         )  # fmt: skip
     if so.extra_delay_cycles:
         raise SimInputError(
-            f"extra_delay_cycles needs a controller of the kernel's laws (RISE, TVF-RISE, PD), "
-            f"not {type(controller).__name__}"
+            f"extra_delay_cycles needs a law with a compiled form (Law.kernels), not {controller.name}"
         )
-    dbuf = controller.diag.buf
+    dbuf = controller.diag
+    ltau = controller.tau
     step = controller.step
     measure = plant.measure
     advance = plant.advance
@@ -259,11 +211,11 @@ def simulate(
             qdk = qd_m[k]
             measure(qk, qdk)  # sample of t_k
             if k == 0:
-                controller.reset(q_d[0], qd_d[0], qk, qdk)
-            tau = step(q_d[k], qd_d[k], qk, qdk, dt)
-            tau_cmd[k] = tau
+                controller.reset(0.0, q_d[0], qd_d[0], qdd_d[0], qk, qdk)
+            step(k * dt, q_d[k], qd_d[k], qdd_d[k], qk, qdk, dt)
+            tau_cmd[k] = ltau
             diag[k] = dbuf
-            _wire_torque(tau, limit, quantum, tau_sent[k])  # the RPDO of cycle k
+            _wire_torque(ltau, limit, quantum, tau_sent[k])  # the RPDO of cycle k
             advance(tau_hold, dt)  # [t_k, t_k+1) under the torque latched at SYNC k
             tau_hold = tau_sent[k]  # the drives take it at SYNC k+1
     except PlantError as exc:
@@ -274,21 +226,24 @@ def simulate(
 
 def _simulate_fused(
     params, reference, run_state, controller, plant, so, limit, quantum, dt,
-    q_d, qd_d, q_m, qd_m, tau_cmd, tau_sent, diag,
+    q_d, qd_d, qdd_d, q_m, qd_m, tau_cmd, tau_sent, diag,
 ) -> np.ndarray:  # fmt: skip
-    """`simulate`'s loop as one `_loop_kernel` call (the per-cycle Python calls cost about
-    12 us a cycle, several times the compiled work); the plant and the controller objects end
-    in the state the Python loop leaves them in."""
+    """`simulate`'s loop as one call of the law's fused kernel (`fused_loop.kernel_for`; the
+    per-cycle Python calls cost about 12 us a cycle, several times the compiled work); the
+    plant and the law objects end in the state the Python loop leaves them in (the law's own
+    state array and buffers are used)."""
     n = len(reference)
-    kind, p_ctrl, state, tau, dbuf = controller.kernel_reset()  # reset at k = 0 in the kernel
+    k_ = controller.kernels
+    p_ctrl, state = controller.kernel_params(), controller.kernel_state()
+    tau, dbuf = controller.tau, controller.diag
     try:
         pk = plant.kernel_args(dt)
     except PlantError as exc:  # where the Python loop fails: the first advance
         rec = _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 0)
         raise SimError(f"closed loop stopped at cycle 0 (t = 0.000 s): {exc}", rec, 0) from exc
     noise, stride = plant.noise_for(n)
-    done, st = _loop_kernel(
-        kind, p_ctrl, state, tau, dbuf, q_d, qd_d, dt, *pk, noise, stride,
+    done, st = fused_loop.kernel_for(k_)(
+        p_ctrl, state, tau, dbuf, q_d, qd_d, qdd_d, dt, *pk, noise, stride,
         np.zeros(3, dtype=np.int64), np.zeros(3, dtype=np.int64), limit, quantum,
         so.extra_delay_cycles, q_m, qd_m, tau_cmd, tau_sent, diag,
     )  # fmt: skip
@@ -305,7 +260,8 @@ def _simulate_fused(
 
 def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, n) -> np.ndarray:
     """Assemble the record rows 0..n-1 from the loop's buffers (vectorised, after the loop)."""
-    rec = np.zeros(n, dtype=CYCLE_DTYPE)
+    n_diag = diag.shape[1]
+    rec = np.zeros(n, dtype=cycle_dtype(n_diag))
     if n == 0:
         return rec
     rec["cycle"] = np.arange(n)
@@ -316,8 +272,11 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
     rec["qdd_d"] = reference.qdd_d[:n]
     rec["q"] = q_m[:n]
     rec["qd"] = qd_m[:n]
-    for row, name in enumerate(DIAG_FIELDS):
-        rec[name] = diag[:n, row]
+    if n_diag:
+        rec["diag"] = diag[:n]
+    else:
+        rec["diag"] = np.nan
+    rec["e1"] = reference.q_d[:n] - q_m[:n]  # eq. 42
     rec["x_d"] = reference.x_d[:n]
     x = np.zeros((n, 3))
     bad = model.fk_rows_kernel(params.as_array(), np.ascontiguousarray(q_m[:n]), x)
@@ -334,11 +293,9 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
 
 
 def warmup() -> None:
-    """Compile (or load) the kernels of the loop: model, plant, controllers and our own."""
-    from hil.control import controllers
+    """Compile (or load) the kernels of the loop: model, plant and our own."""
     from hil.robot import plant
 
     plant.warmup()
-    controllers.warmup()
     out = np.zeros(3)
     _wire_torque(np.ones(3), 23.0, 0.01, out)

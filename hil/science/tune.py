@@ -246,9 +246,9 @@ def stages_for(kind: str) -> list[Stage]:
 def table2_gains(kind: str) -> dict[str, float]:
     from dataclasses import asdict
 
-    from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE
+    from hil.control.laws import find_law
 
-    return asdict(PAPER_RISE if kind == "rise" else PAPER_TVF_RISE)
+    return asdict(find_law(kind)[0].Gains())
 
 
 # ---------------------------------------------------------------------------- one trial
@@ -276,7 +276,7 @@ def _setup(sc: Scenario):
 
 def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]:
     """One closed-loop run on the direct loop; its indices (over the tracking cycles)."""
-    from hil.control.controllers import make_controller
+    from hil.control.laws import make_law
     from hil.data import metrics
     from hil.data.record import RUN_STATE_TRACK
     from hil.robot.plant import PlantOptions
@@ -285,7 +285,7 @@ def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]
     params, ref, states = _setup(sc)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the procedure passes through alpha2 = 0 on purpose
-        ctl = make_controller(kind, **gains)
+        ctl = make_law(kind, gains, params=params)
     po = PlantOptions(period_s=sc.dt_s, seed=sc.seed, **sc.plant)
     try:
         so = sim.SimOptions(extra_delay_cycles=sc.extra_delay_cycles)
@@ -298,7 +298,8 @@ def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]
         rec = sim.simulate(params, ref, ctl, po, sim_options=so, run_state=states, q0=q0)
     except sim.SimError as exc:
         return {"failed": True, "reason": str(exc)}
-    return indices(rec[rec["run_state"] == RUN_STATE_TRACK], params.torque_limit_nm, sc.dt_s, metrics)
+    track = rec[rec["run_state"] == RUN_STATE_TRACK]
+    return indices(track, params.torque_limit_nm, sc.dt_s, metrics, ctl.diagnostics)
 
 
 def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] | Scenario) -> dict[str, Any]:
@@ -314,29 +315,38 @@ def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] 
     for k in ("rmse_x_mm", "energy_nm", "chatter_nm_s", "saturated_fraction"):
         out[k] = float(np.mean([r[k] for r in runs]))
     for k in ("e2_max", "int_e2_max"):
-        out[k] = float(max(r[k] for r in runs))
+        if all(k in r for r in runs):
+            out[k] = float(max(r[k] for r in runs))
     if len(runs) > 1:
         out["per_scenario_rmse_x_mm"] = [r["rmse_x_mm"] for r in runs]
     return out
 
 
-def indices(track: np.ndarray, limit_nm: float, dt_s: float, metrics: Any = None) -> dict[str, Any]:
-    """RMSE_x, E_Gamma, chattering, saturation, (e2)max, (∫e2)max of tracking rows."""
+def indices(
+    track: np.ndarray, limit_nm: float, dt_s: float, metrics: Any = None, diagnostics: Any = ()
+) -> dict[str, Any]:
+    """RMSE_x, E_Gamma, chattering, saturation of tracking rows, and (e2)max, (∫e2)max where
+    the law declares the diagnostics e2 and int_e2 (the RISE laws: section 5.3's thresholds)."""
     if metrics is None:
         from hil.data import metrics
     if track.shape[0] < 2 or not np.all(np.isfinite(track["e_x"])):
         return {"failed": True, "reason": "no finite tracking samples"}
+    from hil.data.record import diag_field, diag_names
+
     tau = track["tau_applied_nm"]
     dur = track.shape[0] * dt_s
-    return {
+    out = {
         "failed": False,
         "rmse_x_mm": metrics.rmse_x_mm(track["e_x"]),
         "energy_nm": metrics.energy_nm(tau),
         "chatter_nm_s": float(np.abs(np.diff(tau, axis=0)).sum() / dur),
         "saturated_fraction": metrics.saturated_fraction(track["tau_cmd_nm"], limit_nm),
-        "e2_max": float(np.abs(track["e2"]).max()),
-        "int_e2_max": float(np.abs(track["int_e2"]).max()),
     }
+    names = diag_names(diagnostics)
+    for name in ("e2", "int_e2"):
+        if name in names:
+            out[f"{name}_max"] = float(np.abs(diag_field(track, diagnostics, name)).max())
+    return out
 
 
 def objective_value(res: dict[str, Any], chatter0: float) -> float:
@@ -357,7 +367,7 @@ def rig_evaluator(config_path: str, out_dir: Path, time_guard_s: float, margin_m
     run with the drives at rest: its end-of-run ramp to zero torque, then disable."""
     import dataclasses
 
-    from hil.control.controllers import make_controller
+    from hil.control.laws import make_law
     from hil.data import runlog
     from hil.data.record import RUN_STATE_TRACK
     from hil.rig import rigconfig
@@ -381,7 +391,7 @@ def rig_evaluator(config_path: str, out_dir: Path, time_guard_s: float, margin_m
         counter[0] += 1
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ctl = make_controller(kind, **gains)
+            ctl = make_law(kind, gains, params=cfg.robot)
         c = cfg.replace(safety=safety, telemetry=dataclasses.replace(cfg.telemetry, enabled=False))
         t0 = time.monotonic()
 
@@ -404,14 +414,14 @@ def rig_evaluator(config_path: str, out_dir: Path, time_guard_s: float, margin_m
             return {"failed": True, "reason": f"{type(exc).__name__}: {exc}"}
         if out.result.end_reason != "completed":
             return {"failed": True, "reason": f"supervisor: {out.result.end_reason}"}
-        rows, _meta = runlog.read_run(out.record_path)
+        rows, meta = runlog.read_run(out.record_path)
         # at rest before the next trial: run_rig ends with the torque ramped to zero and the
         # drives disabled; if the arms still move in the last cycle, let them settle
         end_qd = float(np.abs(rows["qd"][-1]).max()) if rows.shape[0] else 0.0
         if end_qd > REST_QD_RAD_S:
             time.sleep(SETTLE_S)
         track = rows[rows["run_state"] == RUN_STATE_TRACK]
-        res = indices(track, cfg.robot.torque_limit_nm, cfg.loop.period_s)
+        res = indices(track, cfg.robot.torque_limit_nm, cfg.loop.period_s, None, runlog.diagnostics_of(meta))
         res["end_qd_max_rad_s"] = end_qd
         return res
 

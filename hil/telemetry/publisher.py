@@ -2,11 +2,12 @@
 docs/telemetry.md, encoded by `hil.telemetry.wire`).
 
 Keys, under `hil/<rig>/`:
-- `telemetry`: raw little-endian `CYCLE_DTYPE` rows, a batch of about 20 cycles per sample;
-  the attachment is a 32-byte header (`wire.HEADER`: magic, header version, schema version,
+- `telemetry`: raw little-endian rows of the run's record dtype, a batch of about 20 cycles
+  per sample; the attachment is a 32-byte header (`wire.HEADER`: magic, header version, schema version,
   row size, row count, batch sequence number, index k of the first row).
-- `schema`: `hil.data.record.schema_json()`, put once at open and answered as a queryable, so a
-  subscriber that starts late gets it with a `get`.
+- `schema`: `hil.data.record.schema_json(...)` (the dtype and the law's declaration), put
+  once at open and answered as a queryable, so a subscriber that starts late gets it with a
+  `get`.
 - `events`: JSON objects (state changes, faults, safety reactions).
 - `status`: a queryable answered with a JSON object built by the loop's status provider.
 
@@ -60,7 +61,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
+from hil.data.record import RECORD_SCHEMA_VERSION, cycle_dtype, dtype_from_json, schema_json
 from hil.procs import child_popen_kwargs
 from hil.telemetry.shm import (
     C_BATCH_W,
@@ -106,12 +107,15 @@ ROOT = Path(__file__).resolve().parents[2]  # the folder that holds `hil/`, for 
 class TelemetryPublisher:
     """Publishes a run's records, events and status; see the module docstring."""
 
-    def __init__(self, rig: str, options: ZenohOptions, dtype: np.dtype = CYCLE_DTYPE) -> None:
+    def __init__(self, rig: str, options: ZenohOptions, schema: str | None = None) -> None:
         # use TelemetryPublisher.open(); __init__ only sets up the "off" state
         self.rig = rig
         self.options = options
         self.keys = keys_for(rig) if rig != "invalid" else {}
-        self.dtype = np.dtype(dtype)
+        # The schema (hil.data.record.schema_json: the run's dtype and its law's declaration);
+        # without one, a record of no law (no diagnostics).
+        self._schema_text = schema if schema is not None else schema_json(cycle_dtype(0))
+        self.dtype = dtype_from_json(self._schema_text)
         self.enabled = False
         self.off_reason: str | None = "not opened"
         self._off = True
@@ -119,7 +123,6 @@ class TelemetryPublisher:
         self._link: ZenohLink | None = None
         self._shm: Ring | None = None
         self._proc: subprocess.Popen | None = None
-        self._schema_text = schema_json()
         self._batch = options.batch_cycles
         self._max_rows = options.batch_cycles * MAX_BATCH_FACTOR
         isz = self.dtype.itemsize
@@ -156,7 +159,7 @@ class TelemetryPublisher:
     # ------------------------------------------------------------------ opening
     @classmethod
     def open(
-        cls, options: ZenohOptions | None = None, rig: str | None = None, *, dtype: np.dtype = CYCLE_DTYPE
+        cls, options: ZenohOptions | None = None, rig: str | None = None, *, schema: str | None = None
     ) -> TelemetryPublisher:
         """Open Zenoh (here or in the relay) and declare everything; never raises for a Zenoh or
         option problem: the publisher is then off and says why."""
@@ -164,10 +167,10 @@ class TelemetryPublisher:
         try:
             rig_name = validate_rig_name(rig if rig is not None else options.rig)
         except ZenohConfigError as exc:
-            self = cls("invalid", options, dtype)
+            self = cls("invalid", options, schema)
             self._go_off(str(exc))
             return self
-        self = cls(rig_name, options, dtype)
+        self = cls(rig_name, options, schema)
         if not options.enabled:
             self._go_off("disabled in the configuration (enabled = false)")
             return self
@@ -212,7 +215,7 @@ class TelemetryPublisher:
         opts = dataclasses.asdict(self.options)
         opts.update(rig=self.rig, relay=False)
         argv = [sys.executable, "-m", RELAY_MODULE, str(self._shm.path), json.dumps(opts)]
-        argv.append(json.dumps(self.dtype.descr))
+        argv.append(self._schema_text)
         env = dict(os.environ)
         env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.data.record import RECORD_SCHEMA_VERSION, schema_json
+from hil.data.record import RECORD_SCHEMA_VERSION, dtype_from_json
 from hil.procs import watch_parent
 from hil.telemetry.link import ZenohLink, open_failure_reason
 from hil.telemetry.shm import (
@@ -60,7 +60,7 @@ RELAY_STATUS_TIMEOUT_S = 2.0  # a status query the control loop has not answered
 RELAY_IDLE_SLEEP_S = 0.001
 INFO_PERIOD_S = 0.1  # links, subscribers and the heartbeat written to the ring this often
 
-USAGE = "usage: python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON"
+USAGE = "usage: python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON SCHEMA_JSON"
 
 
 class _Stop:
@@ -78,11 +78,6 @@ def _install_signals() -> _Stop:
     return stop
 
 
-def _dtype_from_descr(descr_json: str) -> np.dtype:
-    # JSON turned numpy's descr tuples (and subarray shapes) into lists
-    return np.dtype([tuple(d) if len(d) == 2 else (d[0], d[1], tuple(d[2])) for d in json.loads(descr_json)])
-
-
 def attach(path: str, options: ZenohOptions, dtype: np.dtype) -> Ring:
     """Map the control process's ring and say who the relay is."""
     ring = Ring.attach(Path(path), dtype.itemsize, options.batch_cycles * MAX_BATCH_FACTOR)
@@ -90,11 +85,11 @@ def attach(path: str, options: ZenohOptions, dtype: np.dtype) -> Ring:
     return ring
 
 
-def open_link(ring: Ring, options: ZenohOptions) -> ZenohLink | None:
+def open_link(ring: Ring, options: ZenohOptions, schema_text: str) -> ZenohLink | None:
     """The Zenoh link, with STATE_ON in the ring; None (and STATE_OFF with the reason) if it
     cannot open: the control process then runs with telemetry off."""
     try:
-        link = ZenohLink(options, keys_for(options.rig), schema_json())
+        link = ZenohLink(options, keys_for(options.rig), schema_text)
     except Exception as exc:
         ring.set_reason(open_failure_reason(options, exc))
         ring.ctrl[C_STATE] = STATE_OFF
@@ -231,14 +226,14 @@ def main(argv: list[str]) -> int:
     if len(argv) != 3:
         print(USAGE, file=sys.stderr)
         return 2
-    path, options_json, descr_json = argv
+    path, options_json, schema_text = argv
     stop = _install_signals()
     # Started by TelemetryPublisher (hil.procs): SIGTERM, and so the stop below, when the
     # control process dies, even if it died before this line (then getppid is already init's).
     parent = watch_parent() or os.getppid()
     options = ZenohOptions(**json.loads(options_json))
-    ring = attach(path, options, _dtype_from_descr(descr_json))
-    link = open_link(ring, options)
+    ring = attach(path, options, dtype_from_json(schema_text))
+    link = open_link(ring, options, schema_text)
     if link is None:
         if os.getppid() != parent:  # orphaned meanwhile: nobody else will remove the file
             with contextlib.suppress(OSError):

@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
@@ -54,8 +55,11 @@ __all__ = [
     "Law",
     "LawError",
     "Signal",
+    "check_gains_in_range",
+    "check_law_class",
     "gain",
     "gain_specs",
+    "warn_gain",
 ]
 
 _IDENT = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
@@ -80,12 +84,15 @@ class Signal:
     column per joint (`diag_<name>_<j>`), one dashboard panel.
 
     role "gain": a gain that evolves (the paper's Figs 9-10): drawn in the gain panels, and
-    only where the law ran (NaN elsewhere in the record)."""
+    only where the law ran (NaN elsewhere in the record). `against`: the name of another
+    diagnostic that is this one's argument (K_s(e2) against e2): the dashboard and the report
+    then also draw it versus that argument (panel (b) of the paper's Figs 9-10)."""
 
     name: str
     unit: str
     help: str = ""
     role: Literal["signal", "gain"] = "signal"
+    against: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _IDENT.match(self.name):
@@ -96,7 +103,13 @@ class Signal:
             raise LawError(f"Signal {self.name!r}: role {self.role!r}, one of 'signal', 'gain'")
 
     def as_dict(self) -> dict[str, str]:
-        return {"name": self.name, "unit": self.unit, "help": self.help, "role": self.role}
+        return {
+            "name": self.name,
+            "unit": self.unit,
+            "help": self.help,
+            "role": self.role,
+            "against": self.against,
+        }
 
 
 def gain(
@@ -108,16 +121,28 @@ def gain(
     scale: Scale = "linear",
     unit: str = "",
     max_rate: float | None = None,
+    search: tuple[float, float] | None = None,
 ) -> Any:
     """A gain field of a law's frozen Gains dataclass: its default, its accepted range (checked
     by `hil.config` with the key path, and the search space of `hil tune`), how to search it
     (`scale="log"` for gains that span decades; needs lo > 0 for the search), its unit, and the
-    fastest change a live rig may make of it per second (`max_rate`, None: no limit)."""
+    fastest change a live rig may make of it per second (`max_rate`, None: no limit).
+    `search`: the interval `hil tune` searches when it is narrower than the accepted range
+    (a log search needs a lower bound > 0)."""
     if scale not in ("linear", "log"):
         raise LawError(f"gain scale {scale!r}: 'linear' or 'log'")
     if not lo <= default <= hi:
         raise LawError(f"gain default {default!r} outside its range [{lo}, {hi}]")
-    meta = {"range": (lo, hi), "help": help, "scale": scale, "unit": unit, "max_rate": max_rate}
+    if search is not None and not (lo <= search[0] < search[1] <= hi):
+        raise LawError(f"gain search interval {search!r} must lie within its range [{lo}, {hi}]")
+    meta = {
+        "range": (lo, hi),
+        "help": help,
+        "scale": scale,
+        "unit": unit,
+        "max_rate": max_rate,
+        "search": search,
+    }
     return field(default=default, metadata=meta)
 
 
@@ -131,15 +156,22 @@ class GainSpec:
     unit: str
     help: str
     max_rate: float | None
+    search: tuple[float, float] | None = None
+
+    @property
+    def search_range(self) -> tuple[float, float] | None:
+        """The interval `hil tune` searches: `search` if declared, else the accepted range;
+        None when it cannot be searched (not a number, an open bound, a log scale from 0)."""
+        if not isinstance(self.default, int | float) or isinstance(self.default, bool):
+            return None
+        lo, hi = self.search if self.search is not None else (self.lo, self.hi)
+        if lo is None or hi is None or not lo < hi or (self.scale == "log" and lo <= 0.0):
+            return None
+        return float(lo), float(hi)
 
     @property
     def tunable(self) -> bool:
-        """A number with a finite range (what `hil tune` can search)."""
-        if not isinstance(self.default, int | float) or isinstance(self.default, bool):
-            return False
-        if self.lo is None or self.hi is None or not self.lo < self.hi:
-            return False
-        return self.scale != "log" or self.lo > 0.0
+        return self.search_range is not None
 
 
 def gain_specs(gains_cls: type) -> tuple[GainSpec, ...]:
@@ -159,9 +191,24 @@ def gain_specs(gains_cls: type) -> tuple[GainSpec, ...]:
                 unit=md.get("unit", ""),
                 help=md.get("help", ""),
                 max_rate=md.get("max_rate"),
+                search=md.get("search"),
             )
         )
     return tuple(out)
+
+
+# One registry for every gain warning, at one fixed location: Python's "default" filter then
+# shows a message once, however many copies of a gain set are built (the config loader builds
+# it, each dataclasses.replace rebuilds it). A changed filter (pytest.warns, catch_warnings)
+# resets the registry, so each test still sees its warning.
+_WARNING_REGISTRY: dict = {}
+
+
+def warn_gain(msg: str) -> None:
+    """Warn (GainWarning) of gains outside the law's stability conditions (name the equation)."""
+    warnings.warn_explicit(
+        msg, GainWarning, filename=__file__, lineno=0, module=__name__, registry=_WARNING_REGISTRY
+    )
 
 
 def check_gains_in_range(gains: Any) -> None:
@@ -259,10 +306,47 @@ class Law:
         leaves it where the Python loop would)."""
         raise NotImplementedError(f"{self.name} declares kernels but no kernel_state")
 
+    def fast_step(self) -> Callable[[float, Any, Any, Any, Any, Any, float], None]:
+        """What a loop calls every cycle, `step`'s signature: the compiled form bound to this
+        object's buffers when the law has one (one numba call, about a microsecond), else
+        `step` itself. Bind it after `reset`-independent set-up; the state is shared, so
+        `reset` (Python) and the compiled step may be mixed."""
+        k = self.kernels
+        if k is None:
+            return self.step
+        kstep, p, state, tau, diag = k.step, self.kernel_params(), self.kernel_state(), self.tau, self.diag
+
+        def step(t: float, q_d: Any, qd_d: Any, qdd_d: Any, q: Any, qd: Any, dt: float) -> None:
+            kstep(p, state, t, q_d, qd_d, qdd_d, q, qd, dt, tau, diag)
+
+        return step
+
+    def warmup(self) -> None:
+        """Compile (or load from numba's cache) the compiled form for the loop's argument types,
+        on scratch copies of this law's buffers (its own state is left as it is)."""
+        k = self.kernels
+        if k is None:
+            return
+        p = self.kernel_params().copy()
+        state = self.kernel_state().copy()
+        tau, diag = self.tau.copy(), self.diag.copy()
+        z = np.zeros(3)
+        k.reset(p, state, 0.0, z, z, z, z, z)
+        k.step(p, state, 0.0, z, z, z, z, z, 1e-3, tau, diag)
+
     # ------------------------------------------------------------------ declarations
     @classmethod
     def diagnostic_names(cls) -> tuple[str, ...]:
         return tuple(s.name for s in cls.diagnostics)
+
+    def declaration(self) -> dict[str, Any]:
+        """This law object's declaration and gains in force (the run record's "law" entry)."""
+        doc = type(self).describe()
+        doc["name"] = self.name
+        doc["diagnostics"] = [s.as_dict() for s in self.diagnostics]
+        doc["gains_in_force"] = self.gains_dict()
+        doc["class"] = f"{type(self).__module__}:{type(self).__qualname__}"
+        return doc
 
     @classmethod
     def describe(cls) -> dict[str, Any]:
@@ -300,6 +384,11 @@ def check_law_class(cls: type) -> None:
     names = [s.name for s in cls.diagnostics]
     if len(set(names)) != len(names):
         raise LawError(f"{where}.diagnostics: names repeat: {names}")
+    for s in cls.diagnostics:
+        if s.against and s.against not in names:
+            raise LawError(
+                f"{where}.diagnostics: {s.name!r} is against {s.against!r}, which it does not declare"
+            )
     if cls.step is Law.step or cls.reset is Law.reset:
         raise LawError(f"{where} must define reset(t, q_d, qd_d, qdd_d, q, qd) and step(..., dt)")
     if cls.kernels is not None and not isinstance(cls.kernels, Kernels):
