@@ -96,5 +96,26 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(doc, indent=2, allow_nan=True))
     else:
         print(f"# {args.config}: valid. The resolved config (defaults filled in), as `hil run` uses it:")
+        for line in law_lines(cfg):
+            print(f"# {line}")
         print(to_toml(doc))
     return 0
+
+
+def law_lines(cfg: Any) -> list[str]:
+    """The resolved law: where it was found, its gains in force, its diagnostics."""
+    import dataclasses
+
+    from hil.control.laws import find_law
+    from hil.plugins import source_location
+
+    c = cfg.controller
+    cls, info = find_law(c.kind)
+    gains = ", ".join(f"{k} = {v!r}" for k, v in dataclasses.asdict(c.gains).items())
+    ff = f", plus the model feedforward ({c.feedforward})" if c.feedforward != "none" else ""
+    diag = ", ".join(f"{s.name} [{s.unit}]" for s in cls.diagnostics) or "none"
+    return [
+        f"law: {cls.name}{ff}: {info.target} ({info.origin}, {source_location(cls)})",
+        f"gains: {gains}",
+        f"diagnostics: {diag}",
+    ]

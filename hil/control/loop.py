@@ -226,7 +226,7 @@ class ControlLoop:
         frames = traceback.extract_tb(exc.__traceback__)
         own = [f for f in frames if f.filename == self._law_file]
         f = (own or frames or [None])[-1]
-        at = f" at {f.filename}:{f.lineno}" if f is not None else ""
+        at = f", at {f.filename}:{f.lineno}" if f is not None else ""
         msg = str(exc).splitlines()[0][:300] if str(exc) else ""
         return f"control law {self.controller.name} raised {type(exc).__name__}: {msg} (in {where}{at})"
 

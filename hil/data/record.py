@@ -160,6 +160,19 @@ def named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
     return out
 
 
+def from_named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
+    """The inverse of `named`: rows in the record's own layout (`diag` field)."""
+    names = diag_names(diagnostics)
+    out = np.zeros(rows.shape[0], dtype=cycle_dtype(len(names)))
+    for f in BASE_NAMES:
+        out[f] = rows[f]
+    if not names:
+        out["diag"] = np.nan
+    for i, n in enumerate(names):
+        out["diag"][:, i] = rows[f"diag_{n}"]
+    return out
+
+
 @numba.njit(cache=True, nogil=True)
 def store_row_kernel(
     rows, k, t_s, run_state, ref_row, q_d, qd_d, qdd_d, x_d, diag, q, qd, x, tau_cmd, tau, statusword,

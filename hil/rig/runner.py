@@ -782,6 +782,7 @@ def _finalize(
         end_reason = result.end_reason
     else:
         end_reason = aborted or "aborted by an error"
+    summary["end_reason"] = end_reason  # a law's fault: its exception and file:line are here
     summary["telemetry"] = telemetry.stats()
     summary["rt_warnings"] = rt_warnings
     path = record.finalize(end_reason, summary)

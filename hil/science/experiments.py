@@ -804,7 +804,10 @@ def write_outputs(
 
 
 def _save_runs(run_dir, doc: dict[str, Any], records: dict[str, dict[str, np.ndarray]]) -> list:
+    from hil.config import as_jsonable
+    from hil.control.laws import make_law
     from hil.data import runlog
+    from hil.data.record import from_named
 
     saved = []
     for scen, recs in records.items():
@@ -812,6 +815,8 @@ def _save_runs(run_dir, doc: dict[str, Any], records: dict[str, dict[str, np.nda
             run_id = f"{scen}_{c}"
             for suffix in (".parquet", ".live.npy", ".live.json"):
                 (run_dir / (run_id + suffix)).unlink(missing_ok=True)  # a rerun replaces its own files
+            law = make_law(c, doc["meta"]["gains"].get(c))
+            rec = from_named(rec, law.diagnostics)
             log = runlog.RunLog.create(
                 run_dir,
                 run_id,
@@ -822,6 +827,7 @@ def _save_runs(run_dir, doc: dict[str, Any], records: dict[str, dict[str, np.nda
                     "controller": c,
                     "options": doc["meta"]["options"],
                 },
+                law=as_jsonable(law.declaration()),
             )
             with log:
                 for k in range(rec.shape[0]):

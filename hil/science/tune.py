@@ -1002,7 +1002,7 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
 
 def gains_toml(kind: str, gains: dict[str, float]) -> str:
     lines = [f"# tuned by hil tune ({kind}); paste into a rig config", "[controller]", f'kind = "{kind}"', ""]
-    lines.append(f"[controller.{kind}]")
+    lines.append("[controller.gains]")
     for k, v in gains.items():
         lines.append(f"{k} = {float(v)!r}")
     return "\n".join(lines) + "\n"

@@ -98,7 +98,8 @@ def test_telemetry_off_said_once(eps_run):
 
 def test_gain_warning_registry_still_lets_each_test_see_it():
     # The once-only registry must not swallow the warning from a later, reset filter context.
-    from hil.control.controllers import GainWarning, TVFRISEGains
+    from hil.control.laws import GainWarning
+    from hil.control.laws.tvf_rise import TVFRISEGains
 
     for _ in range(2):
         with warnings.catch_warnings(record=True) as got:
@@ -166,7 +167,7 @@ def _write_run(directory: Path, records: np.ndarray, run_id: str = "r", end: str
 def _track_record(n: int = 400) -> np.ndarray:
     from hil.data.record import allocate
 
-    rec = allocate(n)
+    rec = allocate(n, 0)
     rec["cycle"] = np.arange(n)
     rec["t_s"] = np.arange(n) * 1e-3
     rec["run_state"] = RUN_STATE_TRACK
@@ -248,7 +249,7 @@ def test_gains_plotted_only_where_the_controller_ran(early_run, tmp_path, monkey
     monkeypatch.setattr(plt, "close", lambda fig: figs.append(fig))  # keep them to look at
     rec, meta = runlog.read_run(early_run)
     report.write_plots(rec, meta, tmp_path, "early")
-    gains = next(f for f in figs if f._suptitle.get_text().endswith(": gains"))
+    gains = next(f for f in figs if f._suptitle.get_text().endswith(": diagnostics"))
     ax = gains.axes[0]
     ran = report.controller_ran(rec["run_state"])
     assert ran.any() and not ran.all()
@@ -271,7 +272,7 @@ import numpy as np
 from hil.data import runlog
 from hil.data.record import allocate, RUN_STATE_TRACK
 log = runlog.RunLog.create(sys.argv[1], "killed", n_max=5000)
-rec = allocate(1)
+rec = allocate(1, 0)
 for k in range(1234):
     rec["cycle"] = k; rec["t_s"] = k * 1e-3; rec["run_state"] = RUN_STATE_TRACK
     rec["e_x"] = 2e-4; rec["period_s"] = 1e-3
@@ -322,7 +323,8 @@ def test_check_prints_a_resolved_config_that_reads_back_the_same(tmp_path, capsy
         for f in dataclasses.fields(first):
             if f.name not in ("source", "text"):
                 assert getattr(again, f.name) == getattr(first, f.name), (name, f.name)
-        assert "[controller.tvf_rise]" in text and "alpha1 = 450.0" in text  # defaults filled in
+        assert "[controller.gains]" in text and "alpha1 = 450.0" in text  # defaults filled in
+        assert "# law: tvf_rise: hil.control.laws.tvf_rise:TVFRISE (built-in" in text
 
 
 def test_check_refuses_a_bad_config_with_its_message(tmp_path, capsys):

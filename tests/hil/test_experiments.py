@@ -161,7 +161,7 @@ def test_gain_figure_joints_distinct_and_hold_band_labelled(ablation_doc):
 
     _, records = ablation_doc
     rec = records["nominal"]["tvf_rise"]
-    fig = report.gain_figure(rec, "gain_ks", "e2", "K_s+1", "e2", None, "t")
+    fig = report.gain_figure(rec, "diag_gain_ks", "diag_e2", "K_s+1", "e2", None, "t")
     try:
         ax_t, ax_a = fig.axes[:2]
         lines = [ln for ln in ax_t.get_lines() if ln.get_label().startswith("joint")]

@@ -8,48 +8,47 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.control import controllers
+from hil.control.laws import GainError, make_law
+from hil.control.laws.feedforward import ModelFeedforward
 from hil.rig import rigconfig, runner
 from hil.robot import model
 
 P = model.DeltaParams()
 Q_D = model.ik(P, [0.01, -0.02, -0.42])
+Z = np.zeros(3)
 
 
 def test_gravity_feedforward_adds_g_at_the_reference() -> None:
-    law = controllers.make_controller("pd", kp=5.0, kd=0.1)
-    alone = controllers.make_controller("pd", kp=5.0, kd=0.1)
-    ff = controllers.ModelFeedforward(law, P, "gravity")
+    law = make_law("pd", kp=5.0, kd=0.1)
+    alone = make_law("pd", kp=5.0, kd=0.1)
+    ff = ModelFeedforward(law, "gravity", params=P)
     q, qd, qd_d = Q_D + 0.01, np.array([0.1, -0.2, 0.3]), np.array([0.5, 0.2, -0.1])
     for c in (ff, alone):
-        c.reset(Q_D, qd_d, q, qd)
+        c.reset(0.0, Q_D, qd_d, Z, q, qd)
     for _ in range(3):
-        want = alone.step(Q_D, qd_d, q, qd, 0.05).copy() + model.gravity(P, Q_D)
-        np.testing.assert_allclose(ff.step(Q_D, qd_d, q, qd, 0.05), want, rtol=0, atol=1e-12)
-    assert ff.diag is law.diag and ff.name == "pd+gravity"
+        alone.step(0.0, Q_D, qd_d, Z, q, qd, 0.05)
+        ff.step(0.0, Q_D, qd_d, Z, q, qd, 0.05)
+        want = alone.tau + model.gravity(P, Q_D)
+        np.testing.assert_allclose(ff.tau, want, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ff.diag[-1], model.gravity(P, Q_D), atol=1e-12)  # tau_ff
+        np.testing.assert_array_equal(ff.diag[:-1], alone.diag)  # the inner law's diagnostics
+    assert ff.name == "pd+gravity" and ff.diagnostic_names() == ("e1dot", "tau_ff")
 
 
-def test_inverse_dynamics_feedforward_uses_the_backward_difference_of_qd_d() -> None:
-    ff = controllers.ModelFeedforward(
-        controllers.make_controller("pd", kp=0.0, kd=0.0), P, "inverse_dynamics"
-    )
-    dt = 0.02
-    qd_0, qd_1 = np.array([0.0, 0.1, -0.1]), np.array([0.3, -0.2, 0.4])
-    ff.reset(Q_D, qd_0, Q_D, qd_0)
-    # first step: no previous reference, qdd_d = 0
-    M, cqd, g = model.dynamics_terms(P, Q_D, qd_0)
-    np.testing.assert_allclose(ff.step(Q_D, qd_0, Q_D, qd_0, dt), cqd + g, atol=1e-12)
-    M, cqd, g = model.dynamics_terms(P, Q_D, qd_1)
-    want = M @ ((qd_1 - qd_0) / dt) + cqd + g
-    np.testing.assert_allclose(ff.step(Q_D, qd_1, Q_D, qd_0, dt), want, atol=1e-12)
+def test_inverse_dynamics_feedforward_uses_the_references_acceleration() -> None:
+    ff = ModelFeedforward(make_law("pd", kp=0.0, kd=0.0), "inverse_dynamics", params=P)
+    qd_d, qdd_d = np.array([0.3, -0.2, 0.4]), np.array([2.0, -1.0, 0.5])
+    ff.reset(0.0, Q_D, qd_d, qdd_d, Q_D, qd_d)
+    ff.step(0.0, Q_D, qd_d, qdd_d, Q_D, qd_d, 0.02)
+    M, cqd, g = model.dynamics_terms(P, Q_D, qd_d)
+    np.testing.assert_allclose(ff.tau, M @ qdd_d + cqd + g, atol=1e-12)  # eq. 41 at the reference
 
 
-def test_unknown_terms_and_compiled_loops_are_refused() -> None:
-    law = controllers.make_controller("pd")
-    with pytest.raises(controllers.GainError, match="feedforward"):
-        controllers.ModelFeedforward(law, P, "coriolis")
-    with pytest.raises(TypeError, match="Python loops"):
-        controllers.ModelFeedforward(law, P).kernel_args()
+def test_unknown_terms_are_refused_and_the_wrapper_has_no_compiled_form() -> None:
+    law = make_law("pd")
+    with pytest.raises(GainError, match="feedforward"):
+        ModelFeedforward(law, "coriolis")
+    assert ModelFeedforward(law).kernels is None  # the direct loop runs it in Python
 
 
 def _run_at_50_ms(tmp_path, feedforward: str):
@@ -61,7 +60,7 @@ def _run_at_50_ms(tmp_path, feedforward: str):
             "loop": {"mode": "lockstep", "period_s": period},
             "drives": {"period_s": period},
             "can": {"interface": "virtual", "channel": f"ff-{feedforward}"},
-            "controller": {"kind": "pd", "feedforward": feedforward, "pd": {"kp": kp, "kd": kd}},
+            "controller": {"kind": "pd", "feedforward": feedforward, "gains": {"kp": kp, "kd": kd}},
             "safety": {"hold_kp_nm_rad": kp, "hold_kd_nm_s_rad": kd},
             "trajectory": {"accel_g": 0.1, "cycles": 1},
             "telemetry": {"enabled": False},

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from drivers import cia402
-from hil.control import controllers, plan, safety
 from hil.control import io as hio
+from hil.control import plan, safety
 from hil.control.clock import LockstepClock
+from hil.control.laws import make_law
 from hil.control.loop import ControlLoop, LoopOptions
 from hil.control.safety import Reason
 from hil.control.sim_io import SimIO
@@ -29,19 +30,21 @@ PERIOD = 1e-3
 PARAMS = model.DeltaParams()
 
 
-def make_loop(q0_offset=0.0, limits=None, kind="tvf_rise", accel_g=2.5, cycles=1, opts=None, clock=None):
+def make_loop(
+    q0_offset=0.0, limits=None, kind="tvf_rise", accel_g=2.5, cycles=1, opts=None, clock=None, law=None
+):
     traj = trajectory.PickAndPlace(PARAMS, accel_g, cycles=cycles, dwell_s=0.05)
     ref = traj.tabulate(PERIOD)
     plant = DeltaPlant(PARAMS, PlantOptions())
     q0 = ref.q_d[0] + q0_offset
     plant.reset(q0, np.zeros(3))
     io = SimIO(plant, PERIOD)
-    rows = allocate(6000)
+    rows = allocate(6000, len((law or make_law(kind)).diagnostics))
     committed = []
     loop = ControlLoop(
         io=io,
         clock=clock or LockstepClock(PERIOD),
-        controller=controllers.make_controller(kind),
+        controller=law if law is not None else make_law(kind),
         params=PARAMS,
         limits=limits or safety.SafetyLimits(),
         options=opts or LoopOptions(mode="lockstep", settle_s=0.3, hold_s=0.1),

@@ -21,16 +21,18 @@ import pytest
 from hil import __version__
 from hil.cli import main as hil_main
 from hil.data.record import (
-    CYCLE_DTYPE,
     RECORD_SCHEMA_VERSION,
     RUN_STATE_APPROACH,
     RUN_STATE_TRACK,
+    cycle_dtype,
     dtype_from_json,
 )
 from hil.data.runlog import (
     META_KEY,
     RunLog,
     RunLogError,
+    diag,
+    diagnostics_of,
     find_orphans,
     read_live,
     read_run,
@@ -39,16 +41,27 @@ from hil.data.runlog import (
 )
 
 ROOT = Path(__file__).resolve().parents[2]
+CYCLE_DTYPE = cycle_dtype(0)  # the record of a run without a law: no diagnostics
+# A law's declaration as the runner puts it in the record (Law.declaration()).
+LAW = {
+    "name": "toy",
+    "gains_in_force": {"k": 2.0},
+    "diagnostics": [
+        {"name": "s", "unit": "rad/s", "help": "sliding variable", "role": "signal", "against": ""},
+        {"name": "k_eff", "unit": "1", "help": "effective gain", "role": "gain", "against": "s"},
+    ],
+}
+LAW_DTYPE = cycle_dtype(2)
 CONFIG_TOML = '[controller]\nkind = "tvf_rise"\nalpha1 = 1.5\n\n[trajectory]\naccel_g = 2.5\n'
 
 
-def random_records(n: int, seed: int = 0) -> np.ndarray:
+def random_records(n: int, seed: int = 0, dtype: np.dtype = CYCLE_DTYPE) -> np.ndarray:
     """Every field of every row random (bytes-level), so a lost or mixed column shows."""
     rng = np.random.default_rng(seed)
-    rec = np.zeros(n, dtype=CYCLE_DTYPE)
-    for name in CYCLE_DTYPE.names:
-        base = CYCLE_DTYPE[name].base
-        shape = (n, *CYCLE_DTYPE[name].shape)
+    rec = np.zeros(n, dtype=dtype)
+    for name in dtype.names:
+        base = dtype[name].base
+        shape = (n, *dtype[name].shape)
         if base.kind == "f":
             rec[name] = rng.normal(size=shape)
         else:
@@ -56,20 +69,22 @@ def random_records(n: int, seed: int = 0) -> np.ndarray:
             rec[name] = rng.integers(info.min, info.max, size=shape, dtype=base, endpoint=True)
     rec["cycle"] = np.arange(n)
     rec["t_s"][5] = np.nan  # NaN survives (a diverged run must be recorded as it was)
+    if dtype == CYCLE_DTYPE:
+        rec["diag"] = np.nan  # no diagnostics declared: the placeholder row, never stored
     return rec
 
 
 def fill(log: RunLog, rec: np.ndarray) -> None:
     for k in range(rec.shape[0]):
         r = log.row(k)
-        for name in CYCLE_DTYPE.names:
+        for name in rec.dtype.names:
             r[name] = rec[k][name]
         log.commit(k)
 
 
 def assert_records_equal(a: np.ndarray, b: np.ndarray) -> None:
-    assert a.dtype == b.dtype == CYCLE_DTYPE and a.shape == b.shape
-    for name in CYCLE_DTYPE.names:
+    assert a.dtype == b.dtype and a.shape == b.shape
+    for name in a.dtype.names:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
@@ -374,7 +389,9 @@ def test_read_run_missing_column(tmp_path, good_run):
 # -- summary and hil report -----------------------------------------------------------
 def synthetic_run(n_track: int = 2000, n_approach: int = 500) -> np.ndarray:
     n = n_track + n_approach
-    rec = np.zeros(n, dtype=CYCLE_DTYPE)
+    rec = np.zeros(n, dtype=LAW_DTYPE)
+    rec["diag"][:, 0] = np.sin(np.arange(n) * 1e-2)[:, None]
+    rec["diag"][:, 1] = 10.0
     rec["cycle"] = np.arange(n)
     rec["t_s"] = np.arange(n) * 1e-3
     rec["run_state"][:n_approach] = RUN_STATE_APPROACH
@@ -384,14 +401,62 @@ def synthetic_run(n_track: int = 2000, n_approach: int = 500) -> np.ndarray:
     rec["e1"][n_approach:] = np.radians((0.1, 0.0, 0.0))
     rec["tau_applied_nm"][n_approach:] = (1.0, -2.0, 0.5)
     rec["tau_cmd_nm"] = rec["tau_applied_nm"]
-    rec["gain_ks"] = 10.0
-    rec["gain_alpha"] = 2.0
     rec["period_s"] = 1e-3
     rec["period_s"][0] = 0.0
     rec["lateness_s"] = np.linspace(0, 100e-6, n)
     rec["compute_s"] = 50e-6
     rec["missed"][[7, 8]] = 1
     return rec
+
+
+def test_a_laws_diagnostics_round_trip_by_name_with_their_units(tmp_path):
+    rec = random_records(300, seed=4, dtype=LAW_DTYPE)
+    log = RunLog.create(tmp_path, "law", n_max=400, law=LAW)
+    assert log.rows.dtype == LAW_DTYPE
+    fill(log, rec)
+    path = log.finalize("completed")
+    back, meta = read_run(path)
+    assert_records_equal(back, rec)
+    assert meta["law"]["name"] == "toy" and meta["law"]["gains_in_force"] == {"k": 2.0}
+    assert [d["name"] for d in diagnostics_of(meta)] == ["s", "k_eff"]
+    np.testing.assert_array_equal(diag(back, meta, "k_eff"), rec["diag"][:, 1])
+    with pytest.raises(KeyError, match="no diagnostic 'e2'"):
+        diag(back, meta, "e2")
+    schema = pq.read_schema(path)
+    assert {n for n in schema.names if n.startswith("diag_")} == {
+        f"diag_{d}_{j}" for d in ("s", "k_eff") for j in range(3)
+    }
+    assert schema.field("diag_s_2").metadata == {b"unit": b"rad/s"}
+    assert schema.field("q_0").metadata == {b"unit": b"rad"}
+    # an independent reader: pandas/pyarrow see plain named columns
+    table = pq.read_table(path)
+    np.testing.assert_array_equal(table.column("diag_k_eff_0").to_numpy(), rec["diag"][:, 1, 0])
+
+
+def test_a_schema_2_record_still_reads_its_rise_diagnostics(tmp_path):
+    """A record written before the law API (schema 2: e2, int_e2, gain_ks, gain_alpha as
+    columns of their own) reads back with them as the declared diagnostics."""
+    n = 20
+    rec = random_records(n, seed=9)
+    cols = {}
+    for name in rec.dtype.names:
+        if name == "diag":
+            continue
+        col = rec[name]
+        if col.ndim == 1:
+            cols[name] = col
+        else:
+            for i in range(col.shape[1]):
+                cols[f"{name}_{i}"] = np.ascontiguousarray(col[:, i])
+    names = ("e2", "int_e2", "gain_ks", "gain_alpha")
+    old = {f"{d}_{j}": np.full(n, float(i + 1)) for i, d in enumerate(names) for j in range(3)}
+    meta = {"format": "delta-hil.run", "run_format_version": 1, "record_schema_version": 2, "run_id": "old"}
+    table = pa.table({**cols, **old}).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
+    pq.write_table(table, tmp_path / "old.parquet")
+    back, meta2 = read_run(tmp_path / "old.parquet")
+    assert [d["name"] for d in diagnostics_of(meta2)] == ["e2", "int_e2", "gain_ks", "gain_alpha"]
+    np.testing.assert_array_equal(diag(back, meta2, "gain_ks"), 3.0)
+    np.testing.assert_array_equal(back["q"], rec["q"])
 
 
 def test_summarize_known_figures():
@@ -410,7 +475,7 @@ def test_summarize_known_figures():
 
 
 def test_hil_report_prints_and_plots(tmp_path, capsys):
-    log = RunLog.create(tmp_path, "rep", n_max=3000, metadata={"config_toml": CONFIG_TOML})
+    log = RunLog.create(tmp_path, "rep", n_max=3000, metadata={"config_toml": CONFIG_TOML}, law=LAW)
     rec = synthetic_run()
     for k in range(rec.shape[0]):
         log.rows[k] = rec[k]
@@ -424,7 +489,8 @@ def test_hil_report_prints_and_plots(tmp_path, capsys):
     assert "missed deadlines 2 (0.080 %)" in out and "2500 cycles" in out
     import matplotlib.image as mpimg
 
-    for name in ("errors", "torques", "gains", "timing"):
+    assert "law toy (k = 2)" in out
+    for name in ("errors", "torques", "diagnostics", "timing"):
         png = out_dir / f"rep_{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         img = mpimg.imread(png)
@@ -433,7 +499,7 @@ def test_hil_report_prints_and_plots(tmp_path, capsys):
 
 
 def test_hil_report_json(tmp_path, capsys):
-    log = RunLog.create(tmp_path, "js", n_max=3000)
+    log = RunLog.create(tmp_path, "js", n_max=3000, law=LAW)
     for k, r in enumerate(synthetic_run()):
         log.rows[k] = r
         log.commit(k)

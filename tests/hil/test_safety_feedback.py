@@ -119,14 +119,14 @@ def test_kernel_matches_the_python_reference_cycle_by_cycle(seed):
         want = ref.check(k, q, qd, x, fresh, dt)
         assert got == want, f"cycle {k}"
         if len(ref.notes) > n_before:
-            # The supervisor keeps the last note of the cycle (and the first one as detail).
+            # The supervisor keeps the last note of the cycle.
             assert sup.last_note == ref.notes[-1], f"cycle {k}"
             notes.append(sup.last_note)
         else:
             assert sup.last_note == note_before, f"cycle {k}"  # no new note
         seen |= got
     assert sup.stale_samples == ref.stale_samples > 0
-    assert sup.detail == ref.notes[0]
+    assert sup.detail == ""  # nothing latched: a note alone is no stop's reason
     for flag in (_STALE, _LOSS, _IMPLAUSIBLE, _NON_FINITE, _JOINT_RANGE, _WORKSPACE):
         assert seen & flag, f"the stream never exercised flag {flag:#x}"
 
@@ -142,7 +142,35 @@ def test_overruns_stop_only_after_the_limit_of_consecutive_misses():
     got = [sup.check_cycle(k, missed, True, SW, True) for k, missed in enumerate([1, 1, 0, 1, 1, 1, 1])]
     assert got == [0, 0, 0, 0, 0, int(R.OVERRUNS), int(R.OVERRUNS)]
     assert sup.last_note == "cycle 6: 4 consecutive missed deadlines"
-    assert sup.detail == "cycle 5: 3 consecutive missed deadlines"  # the first note, nothing latched
+    assert sup.detail == ""  # nothing latched yet
+    sup.start_stop(6, int(R.OVERRUNS))
+    assert sup.detail == "cycle 6: 4 consecutive missed deadlines"  # the note of the stop's cycle
+
+
+def test_a_stop_carries_its_own_cycles_note_not_an_older_unrelated_one():
+    """Issue 17: a NaN torque's stop said "cycle 0: drive state: node 1: 'Unknown' -> 'Switch
+    on disabled'", the first note of the run. The stop's detail is its own cycle's note."""
+    sup = SafetySupervisor(SafetyLimits())
+    sup.on_io_event(0, 0, "drive state: node 1: 'Unknown' -> 'Switch on disabled'")  # no stop reason
+    assert sup.detail == "" and sup.latched == R.NONE
+    flags = sup.check_command(1500, np.zeros(3), np.array([np.nan, 0.0, 0.0]), True)
+    assert flags == int(R.NON_FINITE_COMMAND)
+    assert sup.start_stop(1500, flags) == 1
+    assert sup.detail == "cycle 1500: non-finite controller output"
+    assert "Switch on disabled" not in sup.describe_stop()
+
+
+def test_a_law_fault_stops_in_the_configured_category_and_law_overruns_are_counted():
+    for category in (1, 0):
+        sup = SafetySupervisor(SafetyLimits(law_fault_category=category))
+        flags = sup.law_fault(7, "control law x raised ValueError: boom (in step, at law.py:12)")
+        assert flags == int(R.LAW_FAULT)
+        assert sup.start_stop(7, flags) == category
+        assert "ValueError: boom" in sup.describe_stop() and "law.py:12" in sup.describe_stop()
+    sup = SafetySupervisor(SafetyLimits(law_overrun_cycles=3))
+    got = [sup.check_law_time(k, s, 1e-3) for k, s in enumerate([2e-3, 2e-3, 0.0, 2e-3, 2e-3, 2e-3])]
+    assert got == [0, 0, 0, 0, 0, int(R.OVERRUNS)] and sup.law_overruns == 5
+    assert "3 cycles in a row" in sup.last_note
 
 
 def test_a_drive_out_of_operation_enabled_stops_only_in_a_torque_phase():

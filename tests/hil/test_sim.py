@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.control.controllers import make_controller
-from hil.data.record import CYCLE_DTYPE, RUN_STATE_HOLD, RUN_STATE_TRACK
+from hil.control.laws import make_law
+from hil.data.record import RUN_STATE_HOLD, RUN_STATE_TRACK, cycle_dtype, diag_field
 from hil.robot import model
 from hil.robot.model import DeltaParams
 from hil.robot.plant import DeltaPlant, PlantOptions
@@ -28,11 +28,11 @@ def ref():
 
 
 def test_same_inputs_same_record_bit_for_bit(ref):
-    a = simulate(PARAMS, ref, make_controller("tvf_rise"), NOISY)
-    b = simulate(PARAMS, ref, make_controller("tvf_rise"), NOISY)
-    assert a.dtype == CYCLE_DTYPE and a.shape == (len(ref),)
+    a = simulate(PARAMS, ref, make_law("tvf_rise"), NOISY)
+    b = simulate(PARAMS, ref, make_law("tvf_rise"), NOISY)
+    assert a.dtype == cycle_dtype(4) and a.shape == (len(ref),)
     assert a.tobytes() == b.tobytes()
-    c = simulate(PARAMS, ref, make_controller("tvf_rise"), PlantOptions(position_noise_counts=3.0, seed=43))
+    c = simulate(PARAMS, ref, make_law("tvf_rise"), PlantOptions(position_noise_counts=3.0, seed=43))
     assert not np.array_equal(a["q"], c["q"])  # the seed matters
 
 
@@ -50,7 +50,7 @@ def _replay(ref, tau_over_period: np.ndarray, options: PlantOptions) -> np.ndarr
 
 
 def test_torque_of_cycle_k_acts_over_the_next_period(ref):
-    rec = simulate(PARAMS, ref, make_controller("rise"), NOISY)
+    rec = simulate(PARAMS, ref, make_law("rise"), NOISY)
     sent = rec["tau_applied_nm"]
     delayed = np.vstack([np.zeros((1, 3)), sent[:-1]])  # zero until the first RPDO
     np.testing.assert_array_equal(_replay(ref, delayed, NOISY), rec["q"])
@@ -60,7 +60,8 @@ def test_torque_of_cycle_k_acts_over_the_next_period(ref):
 
 def test_record_contents(ref):
     ref_h, states = hold_then(ref, 0.1)
-    rec = simulate(PARAMS, ref_h, make_controller("tvf_rise"), NOISY, run_state=states)
+    law = make_law("tvf_rise")
+    rec = simulate(PARAMS, ref_h, law, NOISY, run_state=states)
     n = len(ref_h)
     assert n == len(ref) + 100
     np.testing.assert_array_equal(rec["cycle"], np.arange(n))
@@ -74,7 +75,8 @@ def test_record_contents(ref):
         np.testing.assert_allclose(rec["x"][k], model.fk(PARAMS, rec["q"][k]), atol=1e-12)
     np.testing.assert_allclose(rec["e_x"], rec["x_d"] - rec["x"], atol=1e-15)
     np.testing.assert_array_equal(rec["tau_cmd_nm"][0], 0.0)  # u(0) = 0
-    assert (rec["gain_ks"] > 1.0).all() and np.isfinite(rec["gain_alpha"]).all()
+    assert (diag_field(rec, law.diagnostics, "gain_ks") > 1.0).all()
+    assert np.isfinite(diag_field(rec, law.diagnostics, "gain_alpha")).all()
     assert (rec["period_s"] == 1e-3).all() and (rec["fresh_mask"] == 0b111).all()
     # the hold holds: start-point reference, and the robot stays within a fraction of a mm
     assert np.abs(rec["e_x"][:100]).max() < 1e-3
@@ -85,7 +87,7 @@ def test_wire_quantisation_and_clip(ref):
     rec = simulate(
         PARAMS,
         ref,
-        make_controller("rise"),
+        make_law("rise"),
         sim_options=SimOptions(torque_quantum_nm=quantum, torque_limit_nm=limit),
     )
     sent, cmd = rec["tau_applied_nm"], rec["tau_cmd_nm"]
@@ -97,50 +99,58 @@ def test_wire_quantisation_and_clip(ref):
 
 
 def test_quantised_loop_stays_close_to_the_exact_one(ref):
-    exact = simulate(PARAMS, ref, make_controller("tvf_rise"))
-    quant = simulate(PARAMS, ref, make_controller("tvf_rise"), sim_options=SimOptions(torque_quantum_nm=0.01))
+    exact = simulate(PARAMS, ref, make_law("tvf_rise"))
+    quant = simulate(PARAMS, ref, make_law("tvf_rise"), sim_options=SimOptions(torque_quantum_nm=0.01))
     assert not np.array_equal(exact["q"], quant["q"])
     assert np.abs(exact["e_x"] - quant["e_x"]).max() < 5e-5  # 0.05 mm
 
 
 def test_both_laws_track_the_path(ref):
     for kind in ("rise", "tvf_rise"):
-        rec = simulate(PARAMS, ref, make_controller(kind), NOISY)
+        rec = simulate(PARAMS, ref, make_law(kind), NOISY)
         err = np.linalg.norm(rec["e_x"], axis=1)
         assert np.sqrt(np.mean(err**2)) < 0.01 * 0.20  # below 1 % of the 0.20 m path length
 
 
 def test_unstable_loop_raises_with_partial_record(ref):
     with pytest.raises(SimError) as info:
-        simulate(PARAMS, ref, make_controller("pd", kp=2e5, kd=5.0))
+        simulate(PARAMS, ref, make_law("pd", kp=2e5, kd=5.0))
     exc = info.value
     assert 0 < exc.cycle < len(ref)
-    assert exc.record.shape == (exc.cycle,) and exc.record.dtype == CYCLE_DTYPE
+    assert exc.record.shape == (exc.cycle,) and exc.record.dtype == cycle_dtype(1)
     assert "cycle" in str(exc)
 
 
 def test_bad_inputs(ref):
     with pytest.raises(SimInputError, match="Reference"):
-        simulate(PARAMS, "path", make_controller("rise"))
-    with pytest.raises(SimInputError, match="Controller"):
+        simulate(PARAMS, "path", make_law("rise"))
+    with pytest.raises(SimInputError, match="Law"):
         simulate(PARAMS, ref, object())
     with pytest.raises(SimInputError, match="run_state"):
-        simulate(PARAMS, ref, make_controller("rise"), run_state=np.zeros(3))
+        simulate(PARAMS, ref, make_law("rise"), run_state=np.zeros(3))
     with pytest.raises(SimInputError, match="torque_quantum_nm"):
         SimOptions(torque_quantum_nm=-1.0)
     with pytest.raises(SimInputError, match="hold_s"):
         hold_then(ref, -0.1)
 
 
-def _python_loop(ctl):
-    """The same law through a subclass that overrides `step`: `simulate` then runs its
-    per-cycle Python loop, the reference the fused kernel is checked against."""
+def _python_loop(law):
+    """The same law's compiled steps called from Python, in a subclass without `kernels`:
+    `simulate` then runs its per-cycle Python loop, the reference the fused kernel is checked
+    against (the same arithmetic, so bit for bit)."""
+    base = type(law)
 
-    class Stepped(type(ctl)):
-        def step(self, q_d, qd_d, q, qd, dt):
-            return super().step(q_d, qd_d, q, qd, dt)
+    class Stepped(base):
+        kernels = None
 
-    return Stepped(ctl.gains)
+        def reset(self, t, q_d, qd_d, qdd_d, q, qd):
+            base.kernels.reset(self.kernel_params(), self.kernel_state(), t, q_d, qd_d, qdd_d, q, qd)
+
+        def step(self, t, q_d, qd_d, qdd_d, q, qd, dt):
+            p, st = self.kernel_params(), self.kernel_state()
+            base.kernels.step(p, st, t, q_d, qd_d, qdd_d, q, qd, dt, self.tau, self.diag)
+
+    return Stepped(law.gains)
 
 
 @pytest.mark.parametrize("kind", ["rise", "tvf_rise", "pd"])
@@ -149,17 +159,17 @@ def test_fused_loop_equals_the_python_loop_bit_for_bit(ref, kind):
     long_ref, states = hold_then(ref, 4.5)
     assert len(long_ref) > 4096
     so = SimOptions(torque_quantum_nm=0.023)
-    fused_ctl, py_ctl = make_controller(kind), _python_loop(make_controller(kind))
+    fused_ctl, py_ctl = make_law(kind), _python_loop(make_law(kind))
     a = simulate(PARAMS, long_ref, fused_ctl, NOISY, sim_options=so, run_state=states)
     b = simulate(PARAMS, long_ref, py_ctl, NOISY, sim_options=so, run_state=states)
     assert a.tobytes() == b.tobytes()
-    assert fused_ctl._state.tobytes() == py_ctl._state.tobytes()  # the objects end alike too
-    np.testing.assert_array_equal(fused_ctl.diag.buf, py_ctl.diag.buf)
+    assert fused_ctl.kernel_state().tobytes() == py_ctl.kernel_state().tobytes()  # the objects end alike
+    np.testing.assert_array_equal(fused_ctl.diag, py_ctl.diag)
 
 
 def test_fused_loop_fails_where_the_python_loop_fails(ref):
     errs = []
-    for ctl in (make_controller("pd", kp=2e5, kd=5.0), _python_loop(make_controller("pd", kp=2e5, kd=5.0))):
+    for ctl in (make_law("pd", kp=2e5, kd=5.0), _python_loop(make_law("pd", kp=2e5, kd=5.0))):
         with pytest.raises(SimError) as info:
             simulate(PARAMS, ref, ctl, NOISY)
         errs.append(info.value)
@@ -169,9 +179,7 @@ def test_fused_loop_fails_where_the_python_loop_fails(ref):
 
 @pytest.mark.parametrize("extra", [1, 2])
 def test_extra_transport_delay_holds_each_torque_later(ref, extra):
-    rec = simulate(
-        PARAMS, ref, make_controller("rise"), NOISY, sim_options=SimOptions(extra_delay_cycles=extra)
-    )
+    rec = simulate(PARAMS, ref, make_law("rise"), NOISY, sim_options=SimOptions(extra_delay_cycles=extra))
     sent = rec["tau_applied_nm"]
     delayed = np.vstack([np.zeros((1 + extra, 3)), sent[: -1 - extra]])
     np.testing.assert_array_equal(_replay(ref, delayed, NOISY), rec["q"])
@@ -185,6 +193,4 @@ def test_extra_delay_needs_a_kernel_law_and_a_valid_count(ref):
     with pytest.raises(SimInputError, match="extra_delay_cycles"):
         SimOptions(extra_delay_cycles=1.5)
     with pytest.raises(SimInputError, match="extra_delay_cycles needs"):
-        simulate(
-            PARAMS, ref, _python_loop(make_controller("rise")), sim_options=SimOptions(extra_delay_cycles=1)
-        )
+        simulate(PARAMS, ref, _python_loop(make_law("rise")), sim_options=SimOptions(extra_delay_cycles=1))

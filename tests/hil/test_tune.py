@@ -115,7 +115,7 @@ def test_tune_rise_writes_outputs_and_resumes(tmp_path: Path) -> None:
     cfg = rigconfig.build(table)
     assert cfg.controller.kind == "rise"
     for k, v in doc["best"]["gains"].items():
-        assert getattr(cfg.controller.rise, k) == pytest.approx(v)
+        assert getattr(cfg.controller.gains, k) == pytest.approx(v)
     # resumable: the same study goes on, the earlier trials kept
     first = {(h["stage"], h["number"]): h["value"] for h in doc["history"]}
     doc2 = tn.tune(

@@ -10,8 +10,8 @@ a quantum. Position and velocity travel as encoder increments in both loops.
 import numpy as np
 import pytest
 
-from hil.control import controllers
 from hil.control import plan as planmod
+from hil.control.laws import make_law
 from hil.data import runlog
 from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
 from hil.rig import rigconfig
@@ -56,7 +56,7 @@ def run_both(vchannel, tmp_path, layout, kind, accel_g=5.0, payload_kg=0.0):
     direct = sim.simulate(
         cfg.robot.with_payload(payload_kg),  # the plant carries the payload, the controller knows nothing
         direct_ref,
-        controllers.make_controller(kind),
+        make_law(kind),
         cfg.emulator.plant,
         sim_options=sim.SimOptions(torque_quantum_nm=TORQUE_QUANTUM_NM),
         run_state=plan.run_state,
@@ -71,7 +71,7 @@ def run_both(vchannel, tmp_path, layout, kind, accel_g=5.0, payload_kg=0.0):
 def test_lockstep_over_can_equals_the_direct_loop(vchannel, tmp_path, kind, accel_g, payload_kg):
     can, direct, plan = run_both(vchannel, tmp_path, "per_drive", kind, accel_g, payload_kg)
     assert len(can) == len(direct) == plan.n
-    for name in ("q", "qd", "e1", "e2", "int_e2", "gain_ks", "gain_alpha", "tau_cmd_nm", "e_x"):
+    for name in ("q", "qd", "e1", "diag", "tau_cmd_nm", "e_x"):  # diag: every diagnostic of the law
         np.testing.assert_array_equal(can[name], direct[name], err_msg=name)
     dtau = np.abs(can["tau_applied_nm"] - direct["tau_applied_nm"])
     assert dtau.max() <= TORQUE_QUANTUM_NM / 2 + 1e-12

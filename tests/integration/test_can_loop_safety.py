@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drivers import objects as obj
-from hil.control import controllers
+from hil.control.laws.tvf_rise import TVFRISE
 from hil.control.safety import EXIT_CONTROLLED_STOP, EXIT_IMMEDIATE_STOP, EXIT_OK, EXIT_OPERATOR_STOP, Reason
 from hil.data import runlog
 from hil.data.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING, RUN_STATE_TRACK
@@ -152,17 +152,18 @@ def test_tracking_error_limit_is_a_controlled_stop(vchannel, tmp_path):
     assert np.abs(np.diff(tau[s - 1 : first(rec, RUN_STATE_DISABLE)], axis=0)).max() < 0.5  # no torque step
 
 
-class NanAt(controllers.TVFRISE):
+class NanAt(TVFRISE):
+    kernels = None  # its own step, in Python: the compiled form would bypass it
+
     def __init__(self, k):
-        super().__init__(controllers.PAPER_TVF_RISE)
+        super().__init__()
         self.k, self.n = k, 0
 
     def step(self, *a):
-        tau = super().step(*a)
+        super().step(*a)
         self.n += 1
         if self.n == self.k:
-            tau[1] = np.nan
-        return tau
+            self.tau[1] = np.nan
 
 
 def test_non_finite_command_is_a_controlled_stop(vchannel, tmp_path):

@@ -248,7 +248,8 @@ class _LateOnceClock:
 
 
 def _sim_loop(clock_for, late_at: int | None, extra: int):
-    from hil.control import controllers, plan, safety
+    from hil.control import plan, safety
+    from hil.control.laws import make_law
     from hil.control.loop import ControlLoop, LoopOptions
     from hil.control.sim_io import SimIO
     from hil.data.record import allocate
@@ -268,11 +269,12 @@ def _sim_loop(clock_for, late_at: int | None, extra: int):
             io.sample_late(extra * period)
 
     io.set_cycle_hook(late)
-    rows = allocate(6000)
+    law = make_law("tvf_rise")
+    rows = allocate(6000, len(law.diagnostics))
     loop = ControlLoop(
         io=io,
         clock=clock_for(period),
-        controller=controllers.make_controller("tvf_rise"),
+        controller=law,
         params=params,
         limits=safety.SafetyLimits(),
         options=LoopOptions(mode="realtime", settle_s=0.3, hold_s=0.1),

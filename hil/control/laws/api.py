@@ -335,9 +335,9 @@ class Law:
         k.step(p, state, 0.0, z, z, z, z, z, 1e-3, tau, diag)
 
     # ------------------------------------------------------------------ declarations
-    @classmethod
-    def diagnostic_names(cls) -> tuple[str, ...]:
-        return tuple(s.name for s in cls.diagnostics)
+    def diagnostic_names(self) -> tuple[str, ...]:
+        """The names of this law object's diagnostics (a wrapper's include its inner law's)."""
+        return tuple(s.name for s in self.diagnostics)
 
     def declaration(self) -> dict[str, Any]:
         """This law object's declaration and gains in force (the run record's "law" entry)."""

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from hil.control.laws.api import Kernels, Law, Signal, gain
+from hil.control.laws.api import Kernels, Law, Signal, check_gains_in_range, gain
 
 __all__ = ["PAPER_PD", "PD", "PDGains"]
 
@@ -20,6 +20,9 @@ class PDGains:
 
     kp: float = gain(486.0, 0.0, 1e6, "proportional gain", scale="log", unit="N m/rad", search=(1.0, 1e4))
     kd: float = gain(1.35, 0.0, 1e4, "derivative gain", scale="log", unit="N m s/rad", search=(0.01, 100.0))
+
+    def __post_init__(self) -> None:
+        check_gains_in_range(self)
 
 
 PAPER_PD = PDGains()

@@ -14,7 +14,7 @@ from numba import njit
 
 from hil.control.laws import _rise_common as rc
 from hil.control.laws._rise_common import sgn
-from hil.control.laws.api import Kernels, Law, gain, warn_gain
+from hil.control.laws.api import Kernels, Law, check_gains_in_range, gain, warn_gain
 
 __all__ = ["PAPER_RISE", "RISE", "RISEGains"]
 
@@ -29,6 +29,7 @@ class RISEGains:
     beta: float = gain(1.5, 0.0, 1e3, "robust term beta ∫sgn(e2) (eq. 9)", scale="log", unit="N m/s")
 
     def __post_init__(self) -> None:
+        check_gains_in_range(self)  # types and declared ranges first: the checks below compare
         # Section 2 (after eq. 14): the RISE analysis needs alpha1, alpha2 > 1/2.
         if self.alpha1 <= 0.5:
             warn_gain(f"RISE alpha1 = {self.alpha1} <= 1/2: eq. 14 (Xian et al.) needs alpha1 > 1/2")

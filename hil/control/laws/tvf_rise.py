@@ -17,7 +17,7 @@ from numba import njit
 
 from hil.control.laws import _rise_common as rc
 from hil.control.laws._rise_common import sgn
-from hil.control.laws.api import GainError, Kernels, Law, gain, warn_gain
+from hil.control.laws.api import GainError, Kernels, Law, check_gains_in_range, gain, warn_gain
 
 __all__ = ["PAPER_TVF_RISE", "TVFRISE", "TVFRISEGains", "alpha2_gain", "ks_gain"]
 
@@ -36,6 +36,7 @@ class TVFRISEGains:
     delta2: float = gain(0.12, 0.0, 1e3, "|∫e2| threshold of alpha_2(.) (eq. 19b)", scale="log", unit="rad")
 
     def __post_init__(self) -> None:
+        check_gains_in_range(self)  # types and declared ranges first: the checks below compare
         if not self.delta1 > 0.0:
             raise GainError(f"TVF-RISE delta1 = {self.delta1}: eq. 19a needs delta1 > 0")
         if not self.delta2 > 0.0:
