@@ -39,6 +39,8 @@ def apply_overrides(cfg, args):
     if args.cycles is not None:
         if not 1 <= args.cycles <= 10000:
             raise ConfigError(f"--cycles: {args.cycles} is outside [1, 10000]")
+        if cfg.trajectory.options is not None:  # a kind other than the pick-and-place
+            raise ConfigError(f"--cycles: only for the pick_and_place, not kind {cfg.trajectory.kind!r}")
         cfg = cfg.replace(trajectory=dataclasses.replace(cfg.trajectory, cycles=args.cycles))
     return cfg
 

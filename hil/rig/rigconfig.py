@@ -25,7 +25,10 @@ from hil.control.controllers import PDGains, RISEGains, TVFRISEGains
 from hil.control.loop import LoopOptions
 from hil.control.rt import RtOptions
 from hil.control.safety import SafetyLimits
+from hil.robot import paths
 from hil.robot.model import DeltaParams
+from hil.robot.paths import DEFAULT_KIND
+from hil.robot.paths.pick_and_place import PickAndPlaceOptions
 from hil.telemetry.zenoh_config import ZenohOptions
 from sim_target.options import EmulatorOptions
 
@@ -76,16 +79,34 @@ class RigOptions:
 
 
 @dataclass(frozen=True)
-class TrajectoryOptions:
-    """The semi-ellipse pick-and-place of section 5.1 (hil.robot.trajectory.PickAndPlace)."""
+class TrajectoryOptions(PickAndPlaceOptions):
+    """[trajectory]: the kind of path (hil.robot.paths) and its options.
 
-    accel_g: float = field(default=2.5, metadata={"range": (0.1, 20.0), "help": "peak acceleration [G]"})
-    length_m: float = field(default=0.20, metadata={"range": (1e-3, 1.0), "help": "pick to place [m]"})
-    height_m: float = field(default=0.05, metadata={"range": (0.0, 0.5), "help": "semi-ellipse height [m]"})
-    z_m: float = field(default=-0.40, metadata={"range": (-1.5, 0.0), "help": "pick/place height [m]"})
-    center_xy: tuple[float, float] = field(default=(0.0, 0.0), metadata={"range": (-1.0, 1.0)})
-    dwell_s: float = field(default=0.10, metadata={"range": (0.0, 60.0), "help": "rest at each end [s]"})
-    cycles: int = field(default=2, metadata={"range": (1, 10000), "help": "go-and-return cycles"})
+    The default kind, the pick-and-place of section 5.1, takes its options directly in
+    [trajectory] (accel_g, cycles, ...: the fields inherited here). Any other kind takes them
+    from the sub-table named after it, `[trajectory.<name>]` (e.g. [trajectory.waypoints]), or
+    `[trajectory.options]`, validated against that kind's own Options dataclass by `build`.
+    `options` holds the result (None for the pick-and-place); `kind_options()` gives the
+    options of either form."""
+
+    kind: str = field(
+        default=DEFAULT_KIND,
+        metadata={
+            "help": "trajectory kind: pick_and_place, waypoints, multisine, hold, "
+            "'package.module:Class' or an entry point of the group hil.trajectories"
+        },
+    )
+    options: Any = field(
+        default=None, metadata={"help": "the kind's options, from [trajectory.<kind>] (pick_and_place: none)"}
+    )
+
+    def kind_options(self) -> Any:
+        """The Options instance the trajectory class is built with."""
+        if self.options is not None:
+            return self.options
+        return PickAndPlaceOptions(
+            **{f.name: getattr(self, f.name) for f in dataclasses.fields(PickAndPlaceOptions)}
+        )
 
 
 @dataclass(frozen=True)
@@ -182,9 +203,96 @@ def _cross_checks(c: dict[str, Any]) -> list[str]:
     return problems
 
 
-def build(table: dict[str, Any], source: str = "<dict>", text: str = "") -> RigConfig:
-    """A validated RigConfig from a parsed TOML table (ConfigError on any problem)."""
-    sections = cfgmod.load_config(table, SCHEMA)
+_PP_KEYS = tuple(f.name for f in dataclasses.fields(PickAndPlaceOptions))
+_PP_DEFAULTS = PickAndPlaceOptions()
+
+
+def _trajectory_options(
+    table: dict[str, Any], base_dir: Path | None, problems: list[str]
+) -> tuple[dict[str, Any], Any]:
+    """The table without the trajectory kind's sub-table, and that sub-table validated
+    against the kind's Options (None for the pick-and-place, whose keys are in [trajectory]
+    itself). Problems are appended with their key paths."""
+    raw = table.get("trajectory")
+    if not isinstance(raw, dict) or not isinstance(raw.get("kind", DEFAULT_KIND), str):
+        return table, None  # load_config reports the wrong type
+    raw = dict(raw)
+    spec = raw.get("kind", DEFAULT_KIND)
+    if "options" in raw and not isinstance(raw["options"], dict):
+        problems.append("trajectory.options: expected a table [trajectory.options] (the kind's options)")
+        raw.pop("options")
+    try:
+        cls, _info = paths.resolve(spec)
+    except paths.PathError as exc:
+        problems.append(f"trajectory.kind: {exc}")
+        return {**table, "trajectory": {k: v for k, v in raw.items() if not isinstance(v, dict)}}, None
+    name = cls.name
+    subs = [k for k in (name, "options") if isinstance(raw.get(k), dict) and k not in _PP_KEYS]
+    is_pp = cls is paths.resolve(DEFAULT_KIND)[0]
+    for key, value in list(raw.items()):
+        if isinstance(value, dict) and key not in subs and key in paths.BUILTINS:
+            problems.append(
+                f"trajectory.{key}: the options of kind {key!r}, but trajectory.kind = {spec!r}"
+                + (f"; its options go in [trajectory.{name}]" if not is_pp else "")
+            )
+            raw.pop(key)
+    if is_pp:
+        for key in subs:
+            problems.append(
+                f"trajectory.{key}: kind {DEFAULT_KIND!r} takes its options directly in [trajectory] "
+                f"({', '.join(_PP_KEYS)})"
+            )
+            raw.pop(key)
+        return {**table, "trajectory": raw}, None
+    for key in _PP_KEYS:
+        if key in raw and raw[key] != cfgmod.as_jsonable(getattr(_PP_DEFAULTS, key)):
+            problems.append(
+                f"trajectory.{key}: an option of kind {DEFAULT_KIND!r}, but trajectory.kind = {spec!r}; "
+                f"its options go in [trajectory.{name}]"
+            )
+    if len(subs) > 1:
+        problems.append(
+            f"trajectory: give the options of kind {spec!r} once, in [trajectory.{name}] or "
+            "[trajectory.options]"
+        )
+    key = subs[0] if subs else name
+    sub = raw.pop(key, {})
+    for other in subs[1:]:
+        raw.pop(other)
+    try:
+        options = cfgmod.load_section(cls.Options, sub, f"trajectory.{key}")
+    except cfgmod.ConfigError as exc:
+        problems.extend(exc.problems)
+        return {**table, "trajectory": raw}, None
+    # Files the kind reads: relative to the config file's folder (not to where hil runs).
+    changes = {}
+    for f in paths.api.path_fields(cls.Options):
+        v = getattr(options, f)
+        if isinstance(v, Path) and not v.is_absolute() and base_dir is not None:
+            changes[f] = (base_dir / v).resolve()
+    if changes:
+        options = dataclasses.replace(options, **changes)
+    return {**table, "trajectory": raw}, options
+
+
+def build(
+    table: dict[str, Any], source: str = "<dict>", text: str = "", base_dir: str | Path | None = None
+) -> RigConfig:
+    """A validated RigConfig from a parsed TOML table (ConfigError on any problem).
+    `base_dir`: the folder relative file names (a trajectory's CSV) are taken from; None: the
+    working directory."""
+    problems: list[str] = []
+    table, traj_options = _trajectory_options(
+        table, Path(base_dir) if base_dir is not None else None, problems
+    )
+    try:
+        sections = cfgmod.load_config(table, SCHEMA)
+    except cfgmod.ConfigError as exc:
+        raise cfgmod.ConfigError([*problems, *exc.problems], source) from None
+    if problems:
+        raise cfgmod.ConfigError(problems, source)
+    if traj_options is not None:
+        sections["trajectory"] = dataclasses.replace(sections["trajectory"], options=traj_options)
     problems = _cross_checks(sections)
     if problems:
         raise cfgmod.ConfigError(problems, source)
@@ -213,7 +321,7 @@ def load(path: str | Path) -> RigConfig:
     except OSError:
         text = ""
     try:
-        return build(table, source=str(p), text=text)
+        return build(table, source=str(p), text=text, base_dir=p.parent)
     except cfgmod.ConfigError as exc:
         if exc.source is None:
             exc = cfgmod.ConfigError(exc.problems, str(p))

@@ -38,7 +38,8 @@ from hil.ports import free_udp_port
 from hil.procs import child_popen_kwargs, stop_child
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
-from hil.robot import model, trajectory
+from hil.robot import model, paths, trajectory
+from hil.robot.paths.checks import PathLimits, PathRefusedError, check_reference
 
 
 class RigError(RuntimeError):
@@ -60,39 +61,64 @@ class RunOutcome:
 
 
 # ----------------------------------------------------------------------------- checks
+def path_limits(cfg: RigConfig) -> PathLimits:
+    """The limits a reference must stay within on this rig: the supervisor's (joint range,
+    speed, workspace, torque saturation), named by their config keys for the messages."""
+    s = cfg.safety
+    return PathLimits(
+        torque_limit_nm=s.torque_limit_nm,
+        q_min_rad=s.joint_min_rad,
+        q_max_rad=s.joint_max_rad,
+        qd_max_radps=s.max_speed_rad_s,
+        workspace_radius_m=s.workspace_radius_m,
+        z_min_m=s.workspace_z_min_m,
+        z_max_m=s.workspace_z_max_m,
+        period_s=cfg.loop.period_s,
+        keys={
+            "torque_limit_nm": "safety.torque_limit_nm",
+            "q_min_rad": "safety.joint_min_rad",
+            "q_max_rad": "safety.joint_max_rad",
+            "qd_max_radps": "safety.max_speed_rad_s",
+            "workspace_radius_m": "safety.workspace_radius_m",
+            "z_min_m": "safety.workspace_z_min_m",
+            "z_max_m": "safety.workspace_z_max_m",
+        },
+    )
+
+
 def reference_for(cfg: RigConfig) -> trajectory.Reference:
-    """The tabulated trajectory, refused (RigError) if it leaves the workspace or needs more
-    torque than the motors have (inverse dynamics of the exact reference, with the payload)."""
+    """The tabulated trajectory of [trajectory] (any kind, hil.robot.paths), refused (RigError,
+    exit 2) before anything moves at its first sample that leaves the workspace or a
+    singularity margin, the joint range or speed, or needs more torque than the motors have
+    (inverse dynamics of the exact reference, with the heaviest payload): `check_path`."""
     t = cfg.trajectory
     try:
-        traj = trajectory.PickAndPlace(
-            cfg.robot,
-            t.accel_g,
-            length_m=t.length_m,
-            height_m=t.height_m,
-            z_m=t.z_m,
-            center_xy=t.center_xy,
-            dwell_s=t.dwell_s,
-            cycles=t.cycles,
-        )
-        ref = traj.tabulate(cfg.loop.period_s)
+        cls, _info = paths.resolve(t.kind)
+        ref = cls(cfg.robot, t.kind_options()).tabulate(cfg.loop.period_s)
     except (trajectory.TrajectoryError, model.ModelError) as exc:
         raise RigError(f"trajectory refused before anything moves: {exc}", 2) from exc
-    params = cfg.robot.with_payload(max(cfg.robot.payload_kg, cfg.emulator.payload_kg))
-    p = params.as_array()
-    tau = np.zeros(3)
-    peak = 0.0
-    for i in range(0, len(ref.q_d), 5):
-        model.inverse_dynamics_kernel(p, ref.q_d[i], ref.qd_d[i], ref.qdd_d[i], tau)
-        peak = max(peak, float(np.abs(tau).max()))
-    if peak > cfg.safety.torque_limit_nm:
+    except Exception as exc:  # a user's kind that fails in its own code: not a crash
         raise RigError(
-            f"trajectory refused before anything moves: at {t.accel_g} G with a "
-            f"{params.payload_kg} kg payload it needs {peak:.1f} N m, above the "
-            f"{cfg.safety.torque_limit_nm} N m torque limit (safety.torque_limit_nm)",
+            f"trajectory refused before anything moves: kind {t.kind!r} raised {type(exc).__name__}: {exc}", 2
+        ) from exc
+    if not isinstance(ref, trajectory.Reference):
+        raise RigError(
+            f"trajectory refused before anything moves: kind {t.kind!r} returned "
+            f"{type(ref).__name__}, not a hil.robot.trajectory.Reference",
             2,
         )
+    check_path(cfg, ref)
     return ref
+
+
+def check_path(cfg: RigConfig, ref: trajectory.Reference) -> None:
+    """RigError (exit 2) at the first sample of `ref` that breaks this rig's limits
+    (`path_limits`, hil.robot.paths.checks); the torque with the heaviest payload configured."""
+    params = cfg.robot.with_payload(max(cfg.robot.payload_kg, cfg.emulator.payload_kg))
+    try:
+        check_reference(params, ref, path_limits(cfg))
+    except PathRefusedError as exc:
+        raise RigError(f"trajectory refused before anything moves: {exc}", 2) from exc
 
 
 def busload_text(cfg: RigConfig) -> str:
