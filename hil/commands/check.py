@@ -92,9 +92,37 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     doc = resolved(cfg)
+    doc["trajectory"], traj_note = _trajectory(cfg)
     if args.json:
         print(json.dumps(doc, indent=2, allow_nan=True))
     else:
         print(f"# {args.config}: valid. The resolved config (defaults filled in), as `hil run` uses it:")
+        print(f"# {traj_note}")
         print(to_toml(doc))
     return 0
+
+
+def _trajectory(cfg: Any) -> tuple[dict[str, Any], str]:
+    """[trajectory] as it is written: the kind, then the pick-and-place's keys or the kind's
+    own sub-table; and a line on the kind resolved and its reference checked (CliError, exit 2,
+    if it is refused: `hil run` would refuse it before anything moves)."""
+    from hil.cli import CliError
+    from hil.config import as_jsonable
+    from hil.rig import runner
+    from hil.robot import paths
+
+    t = cfg.trajectory
+    cls, info = paths.resolve(t.kind)
+    if t.options is None:
+        table = {"kind": t.kind, **as_jsonable(t.kind_options())}
+    else:
+        table = {"kind": t.kind, cls.name: as_jsonable(t.options)}
+    try:
+        ref = runner.reference_for(cfg)
+    except runner.RigError as exc:
+        raise CliError(str(exc)) from None
+    note = (
+        f"trajectory: kind {info.name!r} ({info.origin}, {info.target}), {ref.duration_s:.3f} s, "
+        f"{len(ref)} samples at {ref.dt_s} s: within the workspace, joint range, speed and torque limits"
+    )
+    return table, note

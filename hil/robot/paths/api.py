@@ -99,7 +99,10 @@ class Trajectory:
     def __init__(self, params: DeltaParams, options: Any = None) -> None:
         check_trajectory_class(type(self))
         if options is None:
-            options = self.Options()
+            try:
+                options = self.Options()
+            except TypeError as exc:  # a required option (e.g. a file)
+                raise PathError(f"{self.name} needs its options ({self.Options.__name__}): {exc}") from None
         if not isinstance(options, self.Options):
             raise PathError(f"{self.name} needs {self.Options.__name__}, got {type(options).__name__}")
         if not isinstance(params, DeltaParams):
