@@ -62,23 +62,45 @@ class RunOutcome:
 
 # ----------------------------------------------------------------------------- checks
 def path_limits(cfg: RigConfig) -> PathLimits:
-    """The limits a reference must stay within on this rig: the supervisor's (joint range,
-    speed, workspace, torque saturation), named by their config keys for the messages."""
+    """The limits a reference must stay within on this rig, each the tightest of the
+    supervisor's ([safety]: it would stop the run), the motors' ([robot] torque) and, on an
+    emulated robot, the plant's ([emulator.plant]: it would fail); named by their config keys
+    for the messages."""
     s = cfg.safety
+    emulated = cfg.rig.target != "drives"
+    plant = cfg.emulator.plant
+    torque = [
+        (s.torque_limit_nm, "safety.torque_limit_nm"),
+        (cfg.robot.torque_limit_nm, "robot.torque_limit_nm"),
+    ]
+    q_min = [(s.joint_min_rad, "safety.joint_min_rad")]
+    q_max = [(s.joint_max_rad, "safety.joint_max_rad")]
+    speed = [(s.max_speed_rad_s, "safety.max_speed_rad_s")]
+    if emulated:
+        if plant.torque_limit_nm is not None:
+            torque.append((plant.torque_limit_nm, "emulator.plant.torque_limit_nm"))
+        q_min.append((plant.q_min_rad, "emulator.plant.q_min_rad"))
+        q_max.append((plant.q_max_rad, "emulator.plant.q_max_rad"))
+        speed.append((plant.max_speed_radps, "emulator.plant.max_speed_radps"))
+    # min() of (value, key) takes the first key on a tie: the supervisor's, listed first
+    tau, tau_key = min(torque, key=lambda v: v[0])
+    lo, lo_key = max(q_min, key=lambda v: v[0])
+    hi, hi_key = min(q_max, key=lambda v: v[0])
+    qd, qd_key = min(speed, key=lambda v: v[0])
     return PathLimits(
-        torque_limit_nm=s.torque_limit_nm,
-        q_min_rad=s.joint_min_rad,
-        q_max_rad=s.joint_max_rad,
-        qd_max_radps=s.max_speed_rad_s,
+        torque_limit_nm=tau,
+        q_min_rad=lo,
+        q_max_rad=hi,
+        qd_max_radps=qd,
         workspace_radius_m=s.workspace_radius_m,
         z_min_m=s.workspace_z_min_m,
         z_max_m=s.workspace_z_max_m,
         period_s=cfg.loop.period_s,
         keys={
-            "torque_limit_nm": "safety.torque_limit_nm",
-            "q_min_rad": "safety.joint_min_rad",
-            "q_max_rad": "safety.joint_max_rad",
-            "qd_max_radps": "safety.max_speed_rad_s",
+            "torque_limit_nm": tau_key,
+            "q_min_rad": lo_key,
+            "q_max_rad": hi_key,
+            "qd_max_radps": qd_key,
             "workspace_radius_m": "safety.workspace_radius_m",
             "z_min_m": "safety.workspace_z_min_m",
             "z_max_m": "safety.workspace_z_max_m",

@@ -601,3 +601,39 @@ def test_hil_check_prints_the_kind_its_options_and_refuses_a_bad_path(tmp_path):
         in out.stderr
     )
     assert "(safety.workspace_z_max_m)" in out.stderr
+
+
+def test_the_rig_checks_against_the_tightest_limit_and_names_its_key():
+    from hil.rig import rigconfig, runner
+
+    base = {"trajectory": {"kind": "hold"}, "telemetry": {"enabled": False}}
+    lim = runner.path_limits(rigconfig.build(base))
+    assert (lim.torque_limit_nm, lim.keys["torque_limit_nm"]) == (23.0, "safety.torque_limit_nm")
+    assert (lim.q_max_rad, lim.keys["q_max_rad"]) == (1.5, "safety.joint_max_rad")  # tighter than the plant's
+    cfg = rigconfig.build(
+        {**base, "robot": {"torque_limit_nm": 0.1}, "emulator": {"plant": {"q_max_rad": 1.0}}}
+    )
+    lim = runner.path_limits(cfg)
+    assert (lim.torque_limit_nm, lim.keys["torque_limit_nm"]) == (0.1, "robot.torque_limit_nm")
+    assert (lim.q_max_rad, lim.keys["q_max_rad"]) == (1.0, "emulator.plant.q_max_rad")
+    with pytest.raises(
+        runner.RigError,
+        match=r"at t = 0\.000 s joint 1 needs 0\.7 N m, above the 0\.1 N m torque limit "
+        r"\(robot\.torque_limit_nm\)",
+    ):
+        runner.reference_for(cfg)
+    # real drives: the emulator's plant is not the robot
+    drives = rigconfig.build({**base, "rig": {"target": "drives"}, "emulator": {"plant": {"q_max_rad": 1.0}}})
+    assert runner.path_limits(drives).q_max_rad == 1.5
+
+
+@pytest.mark.parametrize("name", ["waypoints.toml", "multisine.toml"])
+def test_the_shipped_example_configs_pass_the_checks(name):
+    from pathlib import Path
+
+    from hil.rig import rigconfig, runner
+
+    cfg = rigconfig.load(Path(__file__).resolve().parents[2] / "configs" / name)
+    assert cfg.trajectory.kind == name.removesuffix(".toml") and cfg.loop.mode == "lockstep"
+    assert cfg.rig.target == "embedded" and cfg.can.interface == "virtual"
+    assert runner.reference_for(cfg).duration_s > 2.0
