@@ -261,12 +261,16 @@ def _trajectory_options(
         raw.pop(other)
     try:
         options = cfgmod.load_section(cls.Options, sub, f"trajectory.{key}")
+        files = paths.api.path_fields(cls.Options)
     except cfgmod.ConfigError as exc:
         problems.extend(exc.problems)
         return {**table, "trajectory": raw}, None
+    except (TypeError, NameError) as exc:  # a kind's Options that hil.config cannot read
+        problems.append(f"trajectory.kind: {spec!r}: its Options ({cls.Options.__qualname__}): {exc}")
+        return {**table, "trajectory": raw}, None
     # Files the kind reads: relative to the config file's folder (not to where hil runs).
     changes = {}
-    for f in paths.api.path_fields(cls.Options):
+    for f in files:
         v = getattr(options, f)
         if isinstance(v, Path) and not v.is_absolute() and base_dir is not None:
             changes[f] = (base_dir / v).resolve()
