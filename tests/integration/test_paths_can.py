@@ -92,3 +92,49 @@ def test_a_path_over_the_torque_limit_is_refused_before_anything_moves(tmp_path,
         rig.run_rig(cfg, out_dir=tmp_path / "runs", run_id="t", log=lambda s: None, install_signals=False)
     assert e.value.exit_code == 2
     assert not (tmp_path / "runs").exists()  # no record: nothing started
+
+
+@pytest.mark.parametrize(
+    ("trajectory", "csv", "expect"),
+    [
+        (
+            '[trajectory]\nkind = "waypoints"\n[trajectory.waypoints]\nfile = "p.csv"\n',
+            "t, x, y, z\n0, 0, 0, -0.4\n0.5, 0, 0.01, nan\n1.0, 0, 0, -0.4\n",
+            "trajectory refused before anything moves: waypoints: p.csv line 3 (t = 0.500 s): z is not",
+        ),
+        (
+            '[trajectory]\nkind = "waypoints"\n[trajectory.waypoints]\nfile = "p.csv"\n',
+            "t, x, y, z\n0, 0, 0, -0.4\n0.6, 0.25, 0.25, -0.4\n1.2, 0, 0, -0.4\n",
+            "before anything moves: at t = 0.468 s the plate is 0.3002 m from the axis, beyond the "
+            "workspace radius 0.3 m (safety.workspace_radius_m)",
+        ),
+        (
+            '[trajectory]\nkind = "waypoints"\n[trajectory.waypoints]\nfile = "p.csv"\nmax_sped = 1.0\n',
+            "",
+            "trajectory.waypoints.max_sped: unknown key; did you mean 'max_speed'?",
+        ),
+        ('[trajectory]\nkind = "spiral"\n', "", "trajectory.kind: unknown trajectory kind 'spiral'"),
+    ],
+    ids=["nan-in-csv", "outside-workspace", "unknown-key", "unknown-kind"],
+)
+def test_hil_run_refuses_a_bad_trajectory_with_exit_2_and_no_record(
+    tmp_path, vchannel, trajectory, csv, expect
+):
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "p.csv").write_text(csv)
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(RIG.format(channel=vchannel) + trajectory)
+    out = tmp_path / "runs"
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "run", "--config", str(cfg), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert expect in proc.stderr
+    assert not out.exists() or not any(out.iterdir())  # nothing started, no record
