@@ -104,7 +104,12 @@ def _grid(f_min: float, f_max: float, period_s: float) -> np.ndarray:
 
 
 class Multisine(Trajectory):
-    """Sum-of-sines joint excitation in a band, distinct lines per joint, faded in and out."""
+    """Sum-of-sines joint excitation in a band, distinct lines per joint, faded in and out.
+
+    After construction, for an identification: `frequencies_hz` (3, L) the lines of each
+    joint, `lines` (3, L) their numbers m on the grid m / period_s, `phases_rad` (3, L),
+    `q_center` (3,), `scale` (3,) the peaks S_j, `steady_window_s` (t0, t1) the whole periods
+    at full amplitude (t0 = fade_s), `duration_s`."""
 
     name = "multisine"
     Options = MultisineOptions
