@@ -81,6 +81,7 @@ __all__ = [
     "kinematics_kernel",
     "mass_matrix",
     "plate_joint_positions",
+    "rows_margins_torque_kernel",
     "singularity_margins",
     "warmup",
     "workspace_check",
@@ -679,6 +680,22 @@ def margins_kernel(p, q, out):
     return ST_OK
 
 
+@njit(cache=True)
+def rows_margins_torque_kernel(p, Q, QD, QDD, out_margins, out_tau):
+    """margins_kernel and inverse_dynamics_kernel over the rows of a reference (N x 3 arrays)
+    into out_margins (N, 4) and out_tau (N, 3): the checks of a whole path before it runs
+    (hil.robot.paths.checks) without a Python call per row. Returns (row, status) of the first
+    row the model cannot take, (-1, ST_OK) when all rows are fine."""
+    for k in range(Q.shape[0]):
+        st = margins_kernel(p, Q[k], out_margins[k])
+        if st != ST_OK:
+            return k, st
+        st = inverse_dynamics_kernel(p, Q[k], QD[k], QDD[k], out_tau[k])
+        if st != ST_OK:
+            return k, st
+    return -1, ST_OK
+
+
 # Columns of the per-joint friction table given to integrate_kernel (shape (3, N_FRICTION)).
 F_VISCOUS = 0  # b [N m s/rad]
 F_COULOMB = 1  # c [N m]
@@ -1160,3 +1177,5 @@ def warmup() -> None:
     )
     X = x.reshape(1, 3).copy()
     ik_derivatives_kernel(p, X, X * 0.0, X * 0.0, X.copy(), X.copy(), X.copy())
+    Q = q.reshape(1, 3).copy()
+    rows_margins_torque_kernel(p, Q, Q * 0.0, Q * 0.0, np.empty((1, 4)), np.empty((1, 3)))

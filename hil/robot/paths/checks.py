@@ -157,45 +157,48 @@ def check_reference(params: DeltaParams, ref: Reference, limits: PathLimits) -> 
             f"joint {j + 1} moves at {abs(qd[k, j]):.4g} rad/s, above the speed limit "
             f"{limits.qd_max_radps} rad/s{limits.key('qd_max_radps')}",
         )
-    # Per sample through the model's kernels (a Python loop: kernels that loop over rows would
-    # have to live in hil.robot.model, see docs/ARCHITECTURE.md on the numba cache); stop at
-    # the earliest sample found so far, nothing after it can be first.
-    stop = min((f[0] for f in found), default=n - 1)
-    p = params._packed
-    m = np.empty(4)
-    tau = np.empty(3)
-    qdd = ref.qdd_d
+    # The model along the whole path, in one kernel: the singularity margins and the torque
+    # of eq. 41 at the reference (M qdd_d + C qd_d + G), with the payload of `params`.
+    margins = np.empty((n, 4))
+    tau = np.empty((n, 3))
+    row, st = model.rows_margins_torque_kernel(
+        params._packed,
+        np.ascontiguousarray(q),
+        np.ascontiguousarray(qd),
+        np.ascontiguousarray(ref.qdd_d),
+        margins,
+        tau,
+    )
+    m_ok = n if row < 0 else row  # rows before a failure hold valid margins and torques
+    if row >= 0:
+        note(row, 0, f"the joints q = {np.round(q[row], 4).tolist()} rad cannot be assembled (status {st})")
+    near = margins[:m_ok].min(axis=1) < limits.min_margin
+    k = _first(near)
+    if k is not None:
+        m = margins[k]
+        kinds = []
+        if m[:3].min() < limits.min_margin:
+            kinds.append(f"serial (forearm {int(np.argmin(m[:3])) + 1} aligned with its rear arm)")
+        if m[3] < limits.min_margin:
+            kinds.append("parallel (forearms coplanar)")
+        note(
+            k,
+            0,
+            f"the plate at x = ({x[k, 0]:.4g}, {x[k, 1]:.4g}, {x[k, 2]:.4g}) m is within the margin "
+            f"{limits.min_margin} of a {' and a '.join(kinds)} singularity (margins "
+            f"{np.round(m, 4).tolist()})",
+        )
     lim = limits.torque_limit_nm
-    for i in range(stop + 1):
-        st = model.margins_kernel(p, q[i], m)
-        if st != model.ST_OK:
-            note(i, 0, f"the joints q = {np.round(q[i], 4).tolist()} rad cannot be assembled (status {st})")
-            break
-        if m.min() < limits.min_margin:
-            kinds = []
-            if m[:3].min() < limits.min_margin:
-                kinds.append(f"serial (forearm {int(np.argmin(m[:3])) + 1} aligned with its rear arm)")
-            if m[3] < limits.min_margin:
-                kinds.append("parallel (forearms coplanar)")
-            note(
-                i,
-                0,
-                f"the plate at x = ({x[i, 0]:.4g}, {x[i, 1]:.4g}, {x[i, 2]:.4g}) m is within the margin "
-                f"{limits.min_margin} of a {' and a '.join(kinds)} singularity (margins "
-                f"{np.round(m, 4).tolist()})",
-            )
-            break
-        model.inverse_dynamics_kernel(p, q[i], qd[i], qdd[i], tau)
-        if np.abs(tau).max() > lim:
-            j = _worst_joint(tau)
-            load = f" with a {params.payload_kg} kg payload" if params.payload_kg > 0 else ""
-            note(
-                i,
-                4,
-                f"joint {j + 1} needs {abs(tau[j]):.1f} N m{load}, above the {lim} N m torque "
-                f"limit{limits.key('torque_limit_nm')}",
-            )
-            break
+    k = _first(np.abs(tau[:m_ok]) > lim)
+    if k is not None:
+        j = _worst_joint(tau[k])
+        load = f" with a {params.payload_kg} kg payload" if params.payload_kg > 0 else ""
+        note(
+            k,
+            4,
+            f"joint {j + 1} needs {abs(tau[k, j]):.1f} N m{load}, above the {lim} N m torque "
+            f"limit{limits.key('torque_limit_nm')}",
+        )
     if found:
         k, _, reason = min(found)
         raise PathRefusedError(float(t[k]), reason)
