@@ -341,9 +341,11 @@ def test_check_refuses_a_path_over_the_torque_limit_at_its_first_time():
         check_reference(heavy, ref, lim)
     assert e.value.t_s == pytest.approx(k * DT, abs=1e-12)
     j = int(np.argmax(np.abs(tau[k])))
+    kp, jp = np.unravel_index(int(np.argmax(np.abs(tau))), tau.shape)
     assert e.value.reason == (
         f"joint {j + 1} needs {abs(tau[k, j]):.1f} N m with a 2.0 kg payload, above the {limit} N m "
-        "torque limit (safety.torque_limit_nm)"
+        f"torque limit (safety.torque_limit_nm); the path's peak is {abs(tau[kp, jp]):.1f} N m (joint "
+        f"{jp + 1} at t = {kp * DT:.3f} s)"
     )
     check_reference(P, ref, PathLimits(torque_limit_nm=float(np.abs(tau).max())))  # lighter: passes
 

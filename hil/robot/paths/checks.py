@@ -193,11 +193,14 @@ def check_reference(params: DeltaParams, ref: Reference, limits: PathLimits) -> 
     if k is not None:
         j = _worst_joint(tau[k])
         load = f" with a {params.payload_kg} kg payload" if params.payload_kg > 0 else ""
+        a = np.abs(tau[:m_ok])
+        kp, jp = np.unravel_index(int(np.argmax(a)), a.shape)
         note(
             k,
             4,
             f"joint {j + 1} needs {abs(tau[k, j]):.1f} N m{load}, above the {lim} N m torque "
-            f"limit{limits.key('torque_limit_nm')}",
+            f"limit{limits.key('torque_limit_nm')}; the path's peak is {a[kp, jp]:.1f} N m (joint "
+            f"{jp + 1} at t = {t[kp]:.3f} s)",
         )
     if found:
         k, _, reason = min(found)
