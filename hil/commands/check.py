@@ -113,10 +113,11 @@ def _trajectory(cfg: Any) -> tuple[dict[str, Any], str]:
 
     t = cfg.trajectory
     cls, info = paths.resolve(t.kind)
-    if t.options is None:
-        table = {"kind": t.kind, **as_jsonable(t.kind_options())}
+    opts = t.kind_options()
+    if t.options is None and opts is not None:  # the pick-and-place: its keys in [trajectory]
+        table = {"kind": t.kind, **as_jsonable(opts)}
     else:
-        table = {"kind": t.kind, cls.name: as_jsonable(t.options)}
+        table = {"kind": t.kind, cls.name: as_jsonable(opts) if opts is not None else {}}
     try:
         ref = runner.reference_for(cfg)
     except runner.RigError as exc:

@@ -101,9 +101,13 @@ class TrajectoryOptions(PickAndPlaceOptions):
     )
 
     def kind_options(self) -> Any:
-        """The Options instance the trajectory class is built with."""
+        """The Options instance the trajectory class is built with: `options`, the fields above
+        for the pick-and-place, or (None, set in code) the kind's defaults."""
         if self.options is not None:
             return self.options
+        cls, _ = paths.resolve(self.kind)
+        if cls is not paths.resolve(DEFAULT_KIND)[0]:
+            return None  # the kind's own defaults (paths.Trajectory builds them)
         return PickAndPlaceOptions(
             **{f.name: getattr(self, f.name) for f in dataclasses.fields(PickAndPlaceOptions)}
         )

@@ -639,3 +639,15 @@ def test_the_shipped_example_configs_pass_the_checks(name):
     assert cfg.trajectory.kind == name.removesuffix(".toml") and cfg.loop.mode == "lockstep"
     assert cfg.rig.target == "embedded" and cfg.can.interface == "virtual"
     assert runner.reference_for(cfg).duration_s > 2.0
+
+
+def test_a_kind_set_in_code_without_options_gets_its_defaults():
+    import dataclasses
+
+    from hil.rig import runner
+    from hil.robot.paths.hold import HoldOptions
+
+    cfg = _cfg()
+    cfg = cfg.replace(trajectory=dataclasses.replace(cfg.trajectory, kind="hold"))
+    assert cfg.trajectory.kind_options() is None
+    assert runner.reference_for(cfg).duration_s == pytest.approx(HoldOptions().duration_s)
