@@ -651,3 +651,40 @@ def test_a_kind_set_in_code_without_options_gets_its_defaults():
     cfg = cfg.replace(trajectory=dataclasses.replace(cfg.trajectory, kind="hold"))
     assert cfg.trajectory.kind_options() is None
     assert runner.reference_for(cfg).duration_s == pytest.approx(HoldOptions().duration_s)
+
+
+@pytest.mark.parametrize(
+    ("safety", "match"),
+    [
+        (
+            {"joint_max_rad": 0.2},
+            r"joint \d at 0\.2\d* rad is above its range limit 0\.2 rad \(safety\.joint_max_rad\)",
+        ),
+        (
+            {"joint_min_rad": 0.05},
+            r"joint \d at 0\.0\d* rad is below its range limit 0\.05 rad \(safety\.joint_min_rad\)",
+        ),
+        (
+            {"max_speed_rad_s": 0.3},
+            r"joint \d moves at 0\.3\d* rad/s, above the speed limit 0\.3 rad/s \(safety\.max_speed_rad_s\)",
+        ),
+    ],
+)
+def test_the_rig_refuses_a_path_over_its_joint_range_or_speed_with_the_key(safety, match):
+    from hil.rig import rigconfig, runner
+    from hil.robot.paths.checks import PathRefusedError, check_reference
+
+    ms = {"amplitude_rad": 0.15, "period_s": 4.0, "periods": 1, "lines_per_joint": 4, "fade_s": 0.5}
+    cfg = rigconfig.build({"trajectory": {"kind": "multisine", "multisine": ms}, "safety": safety})
+    with pytest.raises(runner.RigError, match=r"before anything moves: at t = \d\.\d{3} s " + match) as e:
+        runner.reference_for(cfg)
+    assert e.value.exit_code == 2
+    # the time is the first sample over the limit (the reference itself, without the rig)
+    ref = Multisine(P, MultisineOptions(**ms)).tabulate(DT)
+    with pytest.raises(PathRefusedError) as first:
+        check_reference(P, ref, runner.path_limits(cfg))
+    k = round(first.value.t_s / DT)
+    lim = runner.path_limits(cfg)
+    over = (ref.q_d > lim.q_max_rad) | (ref.q_d < lim.q_min_rad) | (np.abs(ref.qd_d) > lim.qd_max_radps)
+    assert over[k].any() and not over[:k].any()
+    assert f"at t = {first.value.t_s:.3f} s" in str(e.value)

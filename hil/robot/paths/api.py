@@ -118,22 +118,6 @@ class Trajectory:
         """The whole reference sampled at t = k dt, k = 0..N-1 (see the module docstring)."""
         raise NotImplementedError
 
-    @classmethod
-    def describe(cls) -> dict[str, Any]:
-        """The declaration as plain data: name and options with their ranges and help."""
-        opts = []
-        for f in dataclasses.fields(cls.Options):
-            d: dict[str, Any] = {"name": f.name}
-            if f.default is not dataclasses.MISSING:
-                d["default"] = f.default
-            elif f.default_factory is not dataclasses.MISSING:
-                d["default"] = f.default_factory()
-            else:
-                d["required"] = True
-            d.update({k: v for k, v in f.metadata.items() if k in ("range", "choices", "help")})
-            opts.append(d)
-        return {"name": cls.name, "options": opts}
-
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.options!r})"
 
