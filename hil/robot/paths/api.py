@@ -11,7 +11,7 @@ A trajectory kind is a class:
         Options = CircleOptions
 
         def tabulate(self, dt):
-            t = time_grid(duration_s, dt)
+            t = time_grid(2.0, dt)                 # 2 s from t = 0, every dt
             x, xd, xdd = ...                      # N x 3, exact derivatives
             return reference_from_task(self.params, t, x, xd, xdd, dt)
 
