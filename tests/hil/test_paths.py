@@ -511,7 +511,7 @@ def test_todays_pick_and_place_keys_keep_working():
     [
         (
             {"kind": "multisin"},
-            r"trajectory\.kind: unknown trajectory kind 'multisin'; did you mean 'multisine'",
+            r"trajectory\.kind: unknown trajectory kind 'multisin' \(did you mean 'multisine'\?\)",
         ),
         (
             {"kind": "multisine", "multisine": {"amplitude_rad": 2.0}},

@@ -28,7 +28,10 @@ def find_law(spec: str) -> tuple[type[Law], PluginInfo]:
     where it came from; PluginError (a LookupError) or LawError with a message naming it."""
     key = spec.strip().lower().replace("-", "_") if isinstance(spec, str) else spec
     spec = _ALIASES.get(key, spec) if isinstance(key, str) else spec
-    obj, info = resolve(spec, ENTRY_POINT_GROUP, BUILTIN_LAWS, "controller")
+    try:
+        obj, info = resolve(spec, ENTRY_POINT_GROUP, BUILTIN_LAWS, "controller")
+    except PluginError as exc:
+        raise PluginError(f"{exc} (`hil controllers` lists every law found)") from exc.__cause__
     if not (isinstance(obj, type) and issubclass(obj, Law)):
         raise LawError(
             f"controller {spec!r} ({info.target}, {info.origin}) is a {type(obj).__name__}, not a "
