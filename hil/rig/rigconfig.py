@@ -150,12 +150,18 @@ class ControllerOptions:
     law_origin: str = field(default="", metadata={"help": "where the law was found (set when loaded)"})
 
 
-def resolve_controller(opts: ControllerOptions) -> ControllerOptions:
+def _resolvable(cls: type, info: Any) -> str:
+    """The kind to keep: one that finds the same law from any folder (a file's absolute path;
+    a built-in's own name)."""
+    return info.target if info.origin == "file" else (cls.name if info.origin == "built-in" else info.name)
+
+
+def resolve_controller(opts: ControllerOptions, base_dir: Path | None = None) -> ControllerOptions:
     """`opts` with its law found and its gains validated against the law's Gains (a ConfigError
     naming `controller.kind` or `controller.gains.<key>` otherwise). The legacy sections are
     read as the gains of the law they name; a gain given in both forms is an error."""
     try:
-        cls, info = find_law(opts.kind)
+        cls, info = find_law(opts.kind, base_dir)
     except (LookupError, LawError) as exc:
         raise cfgmod.ConfigError(f"controller.kind: {exc}") from None
     if cls.wraps:
@@ -164,7 +170,9 @@ def resolve_controller(opts: ControllerOptions) -> ControllerOptions:
             "controller.feedforward for the model feedforward"
         )
     if dataclasses.is_dataclass(opts.gains) and isinstance(opts.gains, cls.Gains):
-        return dataclasses.replace(opts, kind=cls.name, law_origin=opts.law_origin or info.origin)
+        return dataclasses.replace(
+            opts, kind=_resolvable(cls, info), law_origin=opts.law_origin or info.origin
+        )
     problems: list[str] = []
     table = dict(opts.gains or {})
     path = "controller.gains"
@@ -190,8 +198,13 @@ def resolve_controller(opts: ControllerOptions) -> ControllerOptions:
         path = f"controller.{legacy}" if not opts.gains else path
     if problems:
         raise cfgmod.ConfigError(problems)
-    gains = cfgmod.load_section(cls.Gains, table, path)
-    return dataclasses.replace(opts, kind=cls.name, gains=gains, law_origin=info.origin)
+    try:
+        gains = cfgmod.load_section(cls.Gains, table, path)
+    except (TypeError, NameError) as exc:  # a user's Gains that hil.config cannot read
+        raise cfgmod.ConfigError(
+            f"controller.kind: {opts.kind!r}: its Gains ({cls.Gains.__qualname__}): {exc}"
+        ) from None
+    return dataclasses.replace(opts, kind=_resolvable(cls, info), gains=gains, law_origin=info.origin)
 
 
 @dataclass(frozen=True)
@@ -362,7 +375,9 @@ def build(
     if traj_options is not None:
         sections["trajectory"] = dataclasses.replace(sections["trajectory"], options=traj_options)
     try:
-        sections["controller"] = resolve_controller(sections["controller"])
+        sections["controller"] = resolve_controller(
+            sections["controller"], Path(base_dir) if base_dir is not None else None
+        )
     except cfgmod.ConfigError as exc:
         raise cfgmod.ConfigError(exc.problems, source) from None
     problems = _cross_checks(sections)
@@ -406,7 +421,7 @@ def with_controller(cfg: RigConfig, kind: str, gains: dict[str, Any] | None = No
     c = cfg.controller
     if gains is None:
         try:
-            same = find_law(kind)[0].name == c.kind
+            same = _resolvable(*find_law(kind)) == c.kind
         except (LookupError, LawError):
             same = False
         if same:

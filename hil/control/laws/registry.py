@@ -23,13 +23,14 @@ BUILTIN_LAWS: dict[str, str] = {
 _ALIASES = {"tvfrise": "tvf_rise"}
 
 
-def find_law(spec: str) -> tuple[type[Law], PluginInfo]:
-    """The law class named by `spec` (built-in name, 'package.module:Class', entry point) and
-    where it came from; PluginError (a LookupError) or LawError with a message naming it."""
+def find_law(spec: str, base_dir: Any = None) -> tuple[type[Law], PluginInfo]:
+    """The law class named by `spec` (built-in name, 'package.module:Class', 'file.py:Class'
+    relative to `base_dir`, entry point) and where it came from; PluginError (a LookupError)
+    or LawError with a message naming it."""
     key = spec.strip().lower().replace("-", "_") if isinstance(spec, str) else spec
     spec = _ALIASES.get(key, spec) if isinstance(key, str) else spec
     try:
-        obj, info = resolve(spec, ENTRY_POINT_GROUP, BUILTIN_LAWS, "controller")
+        obj, info = resolve(spec, ENTRY_POINT_GROUP, BUILTIN_LAWS, "controller", base_dir)
     except PluginError as exc:
         raise PluginError(f"{exc} (`hil controllers` lists every law found)") from exc.__cause__
     if not (isinstance(obj, type) and issubclass(obj, Law)):
