@@ -145,3 +145,29 @@ def test_the_plugin_installs_and_is_found_through_its_entry_point(tmp_path):
     missing = subprocess.run([sys.executable, "-m", "hil", "controllers", "super_twisting"],
                              capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)  # fmt: skip
     assert missing.returncode == 2 and "unknown controller 'super_twisting'" in missing.stderr
+
+
+def _readme_block(lang: str) -> str:
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("### Write your own controller") :]
+    start = section.index(f"```{lang}\n") + len(lang) + 4
+    return section[start : section.index("```", start)]
+
+
+def test_the_readmes_law_runs_as_written_from_its_config_line(tmp_path):
+    code = _readme_block("python")
+    assert len(code.strip().splitlines()) <= 30  # the README's promise: a complete law in 30 lines
+    (tmp_path / "my_laws.py").write_text(code)
+    controller = tomllib.loads(_readme_block("toml"))["controller"]
+    assert controller["kind"] == "my_laws.py:ComputedTorque"
+    (tmp_path / "rig.toml").write_text(
+        f'[controller]\nkind = "{controller["kind"]}"\n[controller.gains]\nkp = {controller["gains"]["kp"]}\n'
+        f'[loop]\nmode = "lockstep"\n[can]\ninterface = "virtual"\nchannel = "readme-{os.getpid()}"\n'
+        "[trajectory]\ncycles = 1\n[telemetry]\nenabled = false\n"
+    )
+    cfg = rigconfig.load(tmp_path / "rig.toml")  # the file is found relative to the config
+    out = rig.run_rig(cfg, out_dir=tmp_path / "runs", log=lambda s: None, install_signals=False)
+    assert out.result.exit_code == 0, out.result.end_reason
+    _rec, meta = runlog.read_run(out.record_path)
+    assert meta["law"]["name"] == "computed_torque" and meta["law"]["gains_in_force"]["kp"] == 2500.0
+    assert out.summary["rmse_x_mm"] < 1.0
