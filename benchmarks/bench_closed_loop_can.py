@@ -62,17 +62,17 @@ def one_run(table: dict, pumped: bool = True) -> dict:
 
 
 def direct_baseline(cycles: int) -> dict:
-    from hil.control import controllers
+    from hil.control.laws import make_law
     from hil.robot import model, trajectory
     from hil.robot.plant import PlantOptions
     from hil.science import sim
 
     p = model.DeltaParams()
     ref = trajectory.PickAndPlace(p, 2.5, cycles=cycles).tabulate(1e-3)
-    ctl = controllers.make_controller("tvf_rise")
+    ctl = make_law("tvf_rise")
     sim.simulate(p, ref, ctl, PlantOptions())  # warm
     t0 = time.perf_counter()
-    rec = sim.simulate(p, ref, controllers.make_controller("tvf_rise"), PlantOptions())
+    rec = sim.simulate(p, ref, make_law("tvf_rise"), PlantOptions())
     wall = time.perf_counter() - t0
     return {"rtf": len(rec) * 1e-3 / wall, "us_per_cycle": 1e6 * wall / len(rec)}
 

@@ -1,5 +1,6 @@
-"""Controller step cost: the numba kernel (through `Controller.step`, as the loop calls it)
-against a plain numpy implementation of the same discretised law, measured in the same run.
+"""Controller step cost: each built-in law's compiled form (`Law.fast_step`, as the loop calls
+it) against its own Python form (`Law.step`, numpy) and against an independent plain numpy
+implementation of the same discretised law, measured in the same run.
 
 Prints one JSON object on its last line; times are medians over repeats, in microseconds.
 Target: a controller step <= 20 us (2 % of the 1 ms period).
@@ -13,7 +14,9 @@ import time
 
 import numpy as np
 
-from hil.control.controllers import PAPER_RISE, PAPER_TVF_RISE, RISE, TVFRISE, warmup
+from hil.control.laws import Law, make_law
+from hil.control.laws.rise import PAPER_RISE
+from hil.control.laws.tvf_rise import PAPER_TVF_RISE
 
 DT = 1e-3
 
@@ -86,19 +89,42 @@ def _signals(n: int):
     return [np.ascontiguousarray(a) for a in (q_d, qd_d, q, qd)]
 
 
+class _AsLaw:
+    """A law behind the numpy baselines' (q_d, qd_d, q, qd, dt) -> tau interface."""
+
+    def __init__(self, law: Law, compiled: bool) -> None:
+        self.law, self.compiled, self.z = law, compiled, np.zeros(3)
+
+    def reset(self, q_d0, qd_d0, q0, qd0) -> None:
+        self.law.reset(0.0, q_d0, qd_d0, self.z, q0, qd0)
+        self._step = self.law.fast_step() if self.compiled else self.law.step
+
+    def step(self, q_d, qd_d, q, qd, dt) -> np.ndarray:
+        self._step(0.0, q_d, qd_d, self.z, q, qd, dt)
+        return self.law.tau
+
+
 def _time_per_step_us(ctl, sig, repeats: int) -> tuple[float, np.ndarray]:
     q_d, qd_d, q, qd = sig
     n = q.shape[0]
     rows = [(q_d[k], qd_d[k], q[k], qd[k]) for k in range(n)]
     out = np.zeros((n, 3))
     times = []
+    z = np.zeros(3)
     for _ in range(repeats):
         ctl.reset(*rows[0])
-        step = ctl.step
-        t0 = time.perf_counter()
-        for k in range(n):
-            a, b, c, d = rows[k]
-            step(a, b, c, d, DT)
+        if isinstance(ctl, _AsLaw):  # as the loop calls a law: its bound step, 7 arguments
+            step = ctl._step
+            t0 = time.perf_counter()
+            for k in range(n):
+                a, b, c, d = rows[k]
+                step(0.0, a, b, z, c, d, DT)
+        else:
+            step = ctl.step
+            t0 = time.perf_counter()
+            for k in range(n):
+                a, b, c, d = rows[k]
+                step(a, b, c, d, DT)
         times.append((time.perf_counter() - t0) / n * 1e6)
     ctl.reset(*rows[0])
     for k in range(n):
@@ -107,23 +133,24 @@ def _time_per_step_us(ctl, sig, repeats: int) -> tuple[float, np.ndarray]:
 
 
 def main() -> None:
-    warmup()
     n, repeats = 20000, 7
     sig = _signals(n)
     res: dict[str, float] = {}
-    for name, fast, slow in (
-        ("tvf_rise", TVFRISE(), NumpyTVFRISE()),
-        ("rise", RISE(), NumpyRISE()),
-    ):
+    for name, slow in (("tvf_rise", NumpyTVFRISE()), ("rise", NumpyRISE())):
+        make_law(name).warmup()
+        fast, python = _AsLaw(make_law(name), True), _AsLaw(make_law(name), False)
         t_fast, tau_fast = _time_per_step_us(fast, sig, repeats)
+        t_py, tau_py = _time_per_step_us(python, sig, repeats)
         t_slow, tau_slow = _time_per_step_us(slow, sig, repeats)
-        err = float(np.max(np.abs(tau_fast - tau_slow)))
-        if err > 1e-9 * max(1.0, float(np.max(np.abs(tau_slow)))):
-            raise SystemExit(f"{name}: numba and numpy disagree by {err}")
+        for other, label in ((tau_slow, "the numpy baseline"), (tau_py, "its Python form")):
+            err = float(np.max(np.abs(tau_fast - other)))
+            if err > 1e-9 * max(1.0, float(np.max(np.abs(other)))):
+                raise SystemExit(f"{name}: the compiled form and {label} disagree by {err}")
         res[f"{name}_numba_step_us"] = round(t_fast, 3)
+        res[f"{name}_python_form_step_us"] = round(t_py, 3)
         res[f"{name}_numpy_step_us"] = round(t_slow, 3)
         res[f"{name}_speedup_vs_numpy"] = round(t_slow / t_fast, 2)
-        print(f"{name}: numba {t_fast:.2f} us/step, numpy {t_slow:.2f} us/step, max |diff| {err:.1e}")
+        print(f"{name}: compiled {t_fast:.2f} us/step, Python form {t_py:.2f}, numpy baseline {t_slow:.2f}")
     res["target_step_us"] = 20.0
     res["steps_per_repeat"] = n
     res["repeats"] = repeats

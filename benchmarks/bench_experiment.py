@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_controllers import NumpyTVFRISE
 from bench_model import NumpyDelta
 
-from hil.control.controllers import make_controller
+from hil.control.laws import make_law
 from hil.robot.model import DeltaParams
 from hil.robot.plant import PlantOptions
 from hil.robot.trajectory import PickAndPlace
@@ -63,7 +63,7 @@ def _rtf(params: DeltaParams, accel_g: float, repeats: int) -> tuple[float, int]
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        sim.simulate(params, ref, make_controller("tvf_rise"), PlantOptions(), run_state=states)
+        sim.simulate(params, ref, make_law("tvf_rise"), PlantOptions(), run_state=states)
         times.append(time.perf_counter() - t0)
     return len(ref) * 1e-3 / statistics.median(times), len(ref)
 

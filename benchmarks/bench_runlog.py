@@ -27,15 +27,25 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hil.control.laws import make_law
 from hil.control.rt import RtOptions, realtime
-from hil.data.record import CYCLE_DTYPE, allocate
+from hil.data.record import allocate, cycle_dtype
 from hil.data.runlog import RunLog, read_run
+
+LAW = make_law("tvf_rise").declaration()  # the record of a TVF-RISE run: 4 diagnostics
+CYCLE_DTYPE = cycle_dtype(len(LAW["diagnostics"]))
 
 # The loops below pause (untimed) every 50 rows: a SCHED_FIFO task that runs flat out for
 # 0.95 s of a second is throttled for 50 ms by the kernel (sched_rt_runtime_us), a stall the
 # real loop, asleep most of each period, never sees.
 PAUSE_S = 5e-4
 sleep = time.sleep
+
+def _law() -> dict:
+    from hil.config import as_jsonable
+
+    return as_jsonable(LAW)
+
 
 VEC = [n for n in CYCLE_DTYPE.names if CYCLE_DTYPE[n].shape == (3,)]
 SCALARS = [n for n in CYCLE_DTYPE.names if CYCLE_DTYPE[n].shape == ()]
@@ -168,17 +178,17 @@ def main() -> int:
     ctx = realtime(RtOptions()) if args.rt else None
     rep = ctx.__enter__() if ctx else None
     try:
-        ram = allocate(n)
+        ram = allocate(n, len(LAW["diagnostics"]))
         res["baseline_ram_row_view"] = _stats(fill_rows(ram.__getitem__, lambda k: None, n))
         t0 = time.perf_counter()
-        log_row = RunLog.create(base, "bench-row", n, metadata={"config_toml": "[x]\na = 1\n"})
+        log_row = RunLog.create(base, "bench-row", n, metadata={"config_toml": "[x]\na = 1\n"}, law=_law())
         res["create_s"] = time.perf_counter() - t0
         res["memmap_row_view"] = _stats(fill_rows(log_row.row, log_row.commit, n))
-        log_col = RunLog.create(base, "bench-col", n)
+        log_col = RunLog.create(base, "bench-col", n, law=_law())
         res["memmap_column_views"] = _stats(fill_columns(log_col, n))
-        log_app = RunLog.create(base, "bench-append", n)
+        log_app = RunLog.create(base, "bench-append", n, law=_law())
         res["memmap_append"] = _stats(fill_append(log_app, n))
-        log_com = RunLog.create(base, "bench-commit", n)
+        log_com = RunLog.create(base, "bench-commit", n, law=_law())
         res["commit_only"] = _stats(commit_only(log_com, n))
     finally:
         if ctx:

@@ -34,7 +34,7 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=20)
     args = ap.parse_args()
 
-    from hil.control.controllers import make_controller
+    from hil.control.laws import make_law
     from hil.science import sim
     from hil.science import tune as tn
 
@@ -48,7 +48,7 @@ def main() -> int:
         t0 = time.perf_counter()
         r = tn.evaluate(args.controller, gains, sc)
         t_trial.append(time.perf_counter() - t0)
-        ctl = make_controller(args.controller)
+        ctl = make_law(args.controller)
         t0 = time.perf_counter()
         sim.simulate(params, ref, ctl, run_state=states)
         t_sim.append(time.perf_counter() - t0)

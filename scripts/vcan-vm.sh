@@ -243,9 +243,12 @@ for _ in 1 2 3; do PATH="$REPO/.venv/bin:$PATH" bench; done | sort -g | head -n1
 # The guest's numba cache, compiled here for a generic x86-64 CPU (the emulated one is not
 # this host's): seconds here instead of many minutes under emulation.
 NUMBA_CACHE_DIR="$LOGDIR/numba-cache" NUMBA_CPU_NAME=generic "$REPO/.venv/bin/python" -c '
-from hil.control import controllers
+from hil.control.laws import list_laws, make_law
 from hil.robot import model, plant
-model.warmup(); plant.warmup(); controllers.warmup()' >"$LOGDIR/numba-warmup.log" 2>&1 ||
+model.warmup(); plant.warmup()
+for info, cls, _ in list_laws():
+    if cls is not None and not cls.wraps:
+        make_law(info.name).warmup()' >"$LOGDIR/numba-warmup.log" 2>&1 ||
     cannot "the numba warm-up failed on the host: $(tail -n2 "$LOGDIR/numba-warmup.log")"
 # ... and every kernel signature the guest's runs use, by the same runs here in lockstep on a
 # udp_multicast bus (a kernel the warm-ups above miss is compiled in the guest: a minute each).
