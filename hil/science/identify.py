@@ -387,6 +387,7 @@ class _Fit:
     weights: np.ndarray
     joint_n: list[int]
     joint_ms: list[float]
+    rank_dropped: list[str] = field(default_factory=list)
 
 
 _UNITS = {
@@ -439,97 +440,138 @@ def _fit(prep: _Prepared, params, forearm, opt, fr_names, fr_cols, priors) -> _F
         if sv.size == 0 or sv[-1] >= opt.rank_tol * sv[0]:
             break
         active[np.flatnonzero(active)[int(np.argmax(np.abs(Vt[-1])))]] = False
-    if not active.any():
-        raise IdentifyError("the records excite none of the parameters (no motion, no torque)")
-    fixed = {nm: float(priors.get(nm, 0.0)) for i, nm in enumerate(names) if not active[i]}
-    fixed_vec = np.array([fixed.get(nm, 0.0) for nm in names])
-    cols = np.flatnonzero(active)
-    Xa = X[:, cols]
-    scale = norms[cols]
-    cond = float(sv[0] / sv[-1])
-    base = known + X @ fixed_vec
+    rank_dropped = [nm for i, nm in enumerate(names) if not active[i]]
 
-    def solve(tau: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def estimate(active: np.ndarray) -> _Fit:
+        if not active.any():
+            raise IdentifyError("the records excite none of the parameters (no motion, no torque)")
+        fixed = {nm: float(priors.get(nm, 0.0)) for i, nm in enumerate(names) if not active[i]}
+        fixed_vec = np.array([fixed.get(nm, 0.0) for nm in names])
+        cols = np.flatnonzero(active)
+        Xa = X[:, cols]
+        scale = norms[cols]
+        sv_a = np.linalg.svd(Xa / scale, compute_uv=False)
+        cond = float(sv_a[0] / sv_a[-1])
+        base = known + X @ fixed_vec
+
+        def solve(tau: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            W = w[joint]
+            rhs = tau - base
+            res = optimize.lsq_linear(
+                (Xa / scale) * W[:, None], rhs * W, bounds=(lb[cols] * scale, ub[cols] * scale), method="bvls"
+            )
+            th = res.x / scale
+            return th, rhs - Xa @ th
+
+        def weights_for(r: np.ndarray) -> np.ndarray:
+            s = np.array(
+                [np.sqrt(np.mean(r[joint == j] ** 2)) if np.any(joint == j) else 1.0 for j in range(3)]
+            )
+            return 1.0 / np.maximum(s, 1e-12)
+
+        def tau_at(lag: float) -> np.ndarray:
+            return _torque(prep, lag).reshape(-1)[mask]
+
+        # weights from an ordinary fit at the configured lag
+        _, r0 = solve(tau_at(float(priors.get("current_loop_lag_s", 0.0))), np.ones(3))
+        w = weights_for(r0)
+        if opt.identify_lag:
+            # variable projection: the weighted residual of the linear problem at each lag
+            # (unconstrained inside the search, by one QR of the fixed weighted regressor)
+            W = w[joint]
+            Qm = np.linalg.qr(Xa * W[:, None] / scale)[0]
+
+            def obj(lag: float) -> float:
+                b = (tau_at(lag) - base) * W
+                return float(b @ b - np.sum((Qm.T @ b) ** 2))
+
+            lo, hi = opt.lag_bounds_s
+            grid = np.linspace(lo, hi, 21)
+            vals = [obj(g) for g in grid]
+            i = int(np.argmin(vals))
+            res = optimize.minimize_scalar(
+                obj, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]), method="bounded",
+                options={"xatol": 1e-8},
+            )  # fmt: skip
+            lag = float(res.x) if res.fun <= vals[i] else float(grid[i])
+        else:
+            lag = float(priors.get("current_loop_lag_s", 0.0))
+        tau = tau_at(lag)
+        th, r = solve(tau, w)
+        w = weights_for(r)
+        th, r = solve(tau, w)
         W = w[joint]
-        rhs = tau - base
-        res = optimize.lsq_linear(
-            (Xa / scale) * W[:, None], rhs * W, bounds=(lb[cols] * scale, ub[cols] * scale), method="bvls"
+        rss = float(np.sum((r * W) ** 2))
+        # covariance of (theta_active, lag) from the Jacobian of the weighted residual
+        Jfull = -Xa * W[:, None]
+        if opt.identify_lag:
+            h = 1e-6
+            lo_h = max(lag - h, 0.0)
+            d = (tau_at(lag + h) - tau_at(lo_h)) / (lag + h - lo_h)
+            Jfull = np.hstack([Jfull, (d * W)[:, None]])
+        cov = _hac_covariance(Jfull, r * W, sample[mask], opt.hac_lags, len(r))
+        theta = fixed_vec.copy()
+        theta[cols] = th
+        sig = np.full(len(names), np.nan)
+        sig[cols] = np.sqrt(np.maximum(np.diag(cov)[: len(cols)], 0.0))
+        lag_sig = float(np.sqrt(max(cov[-1, -1], 0.0))) if opt.identify_lag else float("nan")
+        pred_all = (known3 + X3 @ theta).reshape(-1)
+        meas_all = _torque(prep, lag).reshape(-1)
+        resid = np.where(mask, meas_all - pred_all, np.nan).reshape(-1, 3)
+        return _Fit(
+            theta=theta,
+            names=names,
+            units=units,
+            lag=lag,
+            rss=rss,
+            cov=cov,
+            sigma=np.append(sig, lag_sig),
+            cond=cond,
+            dropped=[nm for i, nm in enumerate(names) if not active[i]],
+            resid_rms=_rms_columns(resid),
+            measured=meas_all.reshape(-1, 3),
+            predicted=pred_all.reshape(-1, 3),
+            n=int(mask.sum()),
+            fixed=fixed,
+            weights=w,
+            joint_n=[int(np.sum(joint == j)) for j in range(3)],
+            joint_ms=[float(np.mean(r[joint == j] ** 2)) if np.any(joint == j) else 1.0 for j in range(3)],
         )
-        th = res.x / scale
-        return th, rhs - Xa @ th
 
-    def weights_for(r: np.ndarray) -> np.ndarray:
-        s = np.array([np.sqrt(np.mean(r[joint == j] ** 2)) if np.any(joint == j) else 1.0 for j in range(3)])
-        return 1.0 / np.maximum(s, 1e-12)
+    # a parameter the data cannot tell within its own size (95 % half-width above the
+    # scale of such parameters) is not identified either: held, and the rest fitted again
+    fit = estimate(active)
+    for _ in range(len(names)):
+        half = 1.96 * fit.sigma[: len(names)]
+        ratio = np.array([half[i] / _scale(nm, priors) if active[i] else 0.0 for i, nm in enumerate(names)])
+        ratio[~np.isfinite(ratio)] = np.inf
+        worst = int(np.argmax(ratio))
+        if not ratio[worst] > 0.5:  # a relative standard error above about 25 %
+            break
+        active[worst] = False  # the worst first: without it, others may be told apart
+        fit = estimate(active)
+    fit.rank_dropped = rank_dropped
+    return fit
 
-    def tau_at(lag: float) -> np.ndarray:
-        return _torque(prep, lag).reshape(-1)[mask]
 
-    # weights from an ordinary fit at the configured lag
-    _, r0 = solve(tau_at(float(priors.get("current_loop_lag_s", 0.0))), np.ones(3))
-    w = weights_for(r0)
-    if opt.identify_lag:
-        # variable projection: the weighted residual of the linear problem at each lag
-        # (unconstrained inside the search, by one QR of the fixed weighted regressor)
-        W = w[joint]
-        Qm = np.linalg.qr(Xa * W[:, None] / scale)[0]
+_SCALES = {"kg m2": 1e-3, "kg": 0.05, "N m s/rad": 0.05, "N m": 0.05}
 
-        def obj(lag: float) -> float:
-            b = (tau_at(lag) - base) * W
-            return float(b @ b - np.sum((Qm.T @ b) ** 2))
 
-        lo, hi = opt.lag_bounds_s
-        grid = np.linspace(lo, hi, 21)
-        vals = [obj(g) for g in grid]
-        i = int(np.argmin(vals))
-        res = optimize.minimize_scalar(
-            obj, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]), method="bounded",
-            options={"xatol": 1e-8},
-        )  # fmt: skip
-        lag = float(res.x) if res.fun <= vals[i] else float(grid[i])
-    else:
-        lag = float(priors.get("current_loop_lag_s", 0.0))
-    tau = tau_at(lag)
-    th, r = solve(tau, w)
-    w = weights_for(r)
-    th, r = solve(tau, w)
-    W = w[joint]
-    rss = float(np.sum((r * W) ** 2))
-    # covariance of (theta_active, lag) from the Jacobian of the weighted residual
-    Jfull = -Xa * W[:, None]
-    if opt.identify_lag:
-        h = 1e-6
-        lo_h = max(lag - h, 0.0)
-        d = (tau_at(lag + h) - tau_at(lo_h)) / (lag + h - lo_h)
-        Jfull = np.hstack([Jfull, (d * W)[:, None]])
-    cov = _hac_covariance(Jfull, r * W, sample[mask], opt.hac_lags, len(r))
-    theta = fixed_vec.copy()
-    theta[cols] = th
-    sig = np.full(len(names), np.nan)
-    sig[cols] = np.sqrt(np.maximum(np.diag(cov)[: len(cols)], 0.0))
-    lag_sig = float(np.sqrt(max(cov[-1, -1], 0.0))) if opt.identify_lag else float("nan")
-    pred_all = (known3 + X3 @ theta).reshape(-1)
-    meas_all = _torque(prep, lag).reshape(-1)
-    resid = np.where(mask, meas_all - pred_all, np.nan).reshape(-1, 3)
-    return _Fit(
-        theta=theta,
-        names=names,
-        units=units,
-        lag=lag,
-        rss=rss,
-        cov=cov,
-        sigma=np.append(sig, lag_sig),
-        cond=cond,
-        dropped=[nm for i, nm in enumerate(names) if not active[i]],
-        resid_rms=np.sqrt(np.nanmean(resid**2, axis=0)),
-        measured=meas_all.reshape(-1, 3),
-        predicted=pred_all.reshape(-1, 3),
-        n=int(mask.sum()),
-        fixed=fixed,
-        weights=w,
-        joint_n=[int(np.sum(joint == j)) for j in range(3)],
-        joint_ms=[float(np.mean(r[joint == j] ** 2)) if np.any(joint == j) else 1.0 for j in range(3)],
-    )
+def _scale(name: str, priors: dict[str, float]) -> float:
+    """The size of a parameter, its configured value or a typical one for its kind (this
+    robot's Table 1 scale): identified only if its 95 % half-width stays below half of it."""
+    unit = _UNITS[name] if name in _UNITS else _UNITS[name[:-2]]
+    return max(abs(priors.get(name, 0.0)), _SCALES[unit])
+
+
+def _rms_columns(a: np.ndarray) -> np.ndarray:
+    """RMS of each column over its finite entries (NaN for a column with none)."""
+    out = np.full(a.shape[1], np.nan)
+    for j in range(a.shape[1]):
+        c = a[:, j][np.isfinite(a[:, j])]
+        if c.size:
+            out[j] = float(np.sqrt(np.mean(c * c)))
+    return out
 
 
 def _hac_covariance(J: np.ndarray, r: np.ndarray, sample: np.ndarray, lags: int, n_eq: int) -> np.ndarray:
@@ -661,19 +703,38 @@ def _result(fit: _Fit, forearm, params, plant, opt, fr_names, notes, test, pri) 
             "unit": "kg",
             "std": pl["std"],
         }
+    lag = fit.lag
     if opt.identify_lag:
         s = fit.sigma[-1]
+        if not 1.96 * s <= 0.5 * max(pri.get("current_loop_lag_s", 0.0), 5e-4):
+            lag = float(pri.get("current_loop_lag_s", 0.0))
+            fit.dropped.append("current_loop_lag_s")
+            notes.append(
+                f"current-loop lag not identifiable from these records (95 % half-width "
+                f"{1.96 * s:.3g} s); held at the configured {lag:g} s"
+            )
+            out["current_loop_lag_s"] = {"value": None, "ci95": None, "unit": "s", "std": None}
+    if opt.identify_lag and "current_loop_lag_s" not in fit.dropped:
         out["current_loop_lag_s"] = {
             "value": fit.lag,
-            "ci95": [fit.lag - z * s, fit.lag + z * s],
+            "ci95": [max(fit.lag - z * s, 0.0), fit.lag + z * s],
             "unit": "s",
             "std": float(s),
         }
     if fit.dropped:
-        notes.append(
-            "not identifiable from these records (singular value of the scaled regressor below "
-            f"{opt.rank_tol:g} of the largest): {', '.join(fit.dropped)}; held at the configured values"
-        )
+        rank = [nm for nm in fit.dropped if nm in fit.rank_dropped]
+        loose = [nm for nm in fit.dropped if nm not in fit.rank_dropped]
+        if rank:
+            notes.append(
+                "not identifiable from these records (the regressor's columns are dependent: a "
+                f"singular value of the column-scaled regressor below {opt.rank_tol:g} of the "
+                f"largest): {', '.join(rank)}; held at the configured values"
+            )
+        if loose:
+            notes.append(
+                "not identifiable from these records (95 % interval wider than half the "
+                f"parameter's size): {', '.join(loose)}; held at the configured values"
+            )
 
     def val(nm: str) -> float:
         e = out.get(nm)
@@ -707,7 +768,7 @@ def _result(fit: _Fit, forearm, params, plant, opt, fr_names, notes, test, pri) 
         "forearm": forearm,
         "viscous_nms": per_joint("viscous_nms"),
         "coulomb_nm": per_joint("coulomb_nm"),
-        "current_loop_lag_s": min(max(fit.lag, 0.0), 0.1),
+        "current_loop_lag_s": min(max(lag, 0.0), 0.1),
     }
     if "stribeck_nm" in fr_names:
         kw["stribeck_nm"] = per_joint("stribeck_nm")
