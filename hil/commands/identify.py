@@ -114,8 +114,11 @@ def _robot_and_plant(cfg: dict) -> tuple[Any, Any, float]:
     from hil.robot.model import DeltaParams
     from hil.robot.plant import PlantOptions
 
-    robot = cfgmod.load_section(DeltaParams, cfg.get("robot", {}) or {}, "robot")
-    plant_t = ((cfg.get("emulator") or {}).get("plant")) or {}
+    def given(t: Any) -> dict:  # the record's config as JSON: None stands for "unset"
+        return {k: v for k, v in (t or {}).items() if v is not None}
+
+    robot = cfgmod.load_section(DeltaParams, given(cfg.get("robot")), "robot")
+    plant_t = given((cfg.get("emulator") or {}).get("plant"))
     plant = cfgmod.load_section(PlantOptions, plant_t, "emulator.plant")
     period = float((cfg.get("loop") or {}).get("period_s", 1e-3))
     return robot, plant, period

@@ -743,7 +743,10 @@ def _result(fit: _Fit, forearm, params, plant, opt, fr_names, notes, test, pri) 
     load = val("plate_load_kg")
     plate = params.plate_mass_kg
     payload = load - plate
-    if payload < 0.0:
+    up = (out.get("payload_kg") or {}).get("ci95") or [0.0, 0.0]
+    if payload < 0.0 and up[1] >= 0.0:
+        payload = 0.0  # no payload, within the interval
+    elif payload < 0.0:
         plate, payload = load, 0.0
         notes.append(f"plate load {load:.4g} kg is below the configured plate mass: written as plate_mass_kg")
     new_params = DeltaParams(
