@@ -1,0 +1,98 @@
+"""Identification over CAN in lockstep: `hil excite` runs the multisine on a rig (embedded
+emulator, python-can virtual bus), `hil identify` identifies the plant from its record; and a
+true plant unlike Table 1 (rod forearms, actuator inertia +30 %, 150 g, friction, a 0.5 ms
+current-loop lag, encoder noise) is recovered from lockstep records within the stated
+tolerances, the truth inside the 95 % intervals.
+
+The emulator builds its plant from Table 1 and [emulator] payload_kg (no config key sets its
+other masses), so the +30 % inertia is put in through run_rig's on_target seam."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hil.data import runlog
+from hil.robot.model import DeltaParams
+from hil.robot.plant import DeltaPlant, PlantOptions
+from hil.science import identify as idf
+from tests.hil.test_identify import TABLE1, TOLERANCE, TRUE_PARAMS, TRUE_PLANT, TRUTH
+
+MULTISINE = dict(f_min_hz=0.2, f_max_hz=3.0, amplitude_rad=0.2, lines_per_joint=6, period_s=10.0, phases="random")
+
+
+def _toml(d: dict, prefix: str = "") -> str:
+    lines, subs = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            subs.append((f"{prefix}{k}", v))
+        else:
+            lines.append(f"{k} = {json.dumps(v)}")
+    out = (f"[{prefix[:-1]}]\n" if prefix else "") + "\n".join(lines) + "\n"
+    for name, sub in subs:
+        out += "\n" + _toml(sub, name + ".")
+    return out
+
+
+def test_hil_excite_then_identify(vchannel, tmp_path, capsys):
+    from hil.cli import main
+
+    cfg = {
+        "loop": {"mode": "lockstep"},
+        "can": {"interface": "virtual", "channel": vchannel},
+        "telemetry": {"enabled": False},
+        "emulator": {"payload_kg": 0.15, "seed": 7, "plant": TRUE_PLANT},
+    }
+    rig = tmp_path / "rig.toml"
+    rig.write_text(_toml(cfg))
+    runs = tmp_path / "runs"
+    assert main(["excite", "--config", str(rig), "--out", str(runs), "--amplitude-rad", "0.2", "--seed", "3"]) == 0
+    (record,) = runs.glob("*.parquet")
+    rows, meta = runlog.read_run(record)
+    assert meta["config"]["trajectory"]["kind"] == "multisine"
+    out = tmp_path / "id"
+    assert main(["identify", str(record), "--out", str(out)]) == 0
+    doc = json.loads((out / "identify.json").read_text())["parameters"]
+    # this truth is what a config can say: Table 1 masses, the payload, rod forearms, friction, lag
+    truth = {**TRUTH, "actuator_inertia_kgm2": 1.82e-3}
+    for name, t in truth.items():
+        v, (lo, hi) = doc[name]["value"], doc[name]["ci95"]
+        assert abs(v - t) <= TOLERANCE[name], (name, v, t)
+        assert lo <= t <= hi, (name, lo, t, hi)
+
+
+def test_true_plant_recovered_over_can(vchannel, tmp_path):
+    from hil.rig import rigconfig, runner
+
+    def true_plant(emu) -> None:
+        plant = DeltaPlant(TRUE_PARAMS, emu.plant.options)
+        plant.reset(emu.q0, np.zeros(3))
+        emu.plant = plant
+
+    runs = []
+    for i, seed in enumerate((5, 6)):
+        cfg = rigconfig.build(
+            {
+                "loop": {"mode": "lockstep"},
+                "can": {"interface": "virtual", "channel": f"{vchannel}-{i}"},
+                "telemetry": {"enabled": False},
+                "trajectory": {"kind": "multisine", "multisine": {**MULTISINE, "periods": 2, "seed": seed}},
+                "emulator": {"payload_kg": 0.15, "seed": seed, "plant": TRUE_PLANT},
+            }
+        )
+        out = runner.run_rig(
+            cfg, out_dir=tmp_path, run_id=f"x{i}", log=lambda _s: None, install_signals=False, on_target=true_plant
+        )
+        assert out.result.exit_code == 0, out.result.end_reason
+        runs.append(idf.Run(runlog.read_run(out.record_path)[0], 1e-3, f"x{i}"))
+    res = idf.identify(runs, TABLE1, PlantOptions())
+    assert res.forearm == "rod" and res.not_identifiable == []
+    for name, t in TRUTH.items():
+        e = res.parameters[name]
+        lo, hi = e["ci95"]
+        assert abs(e["value"] - t) <= TOLERANCE[name], (name, e["value"], t)
+        assert lo <= t <= hi, (name, lo, t, hi)
+        assert (hi - lo) / 2 <= TOLERANCE[name], (name, lo, hi)
+    assert isinstance(res.params, DeltaParams)
