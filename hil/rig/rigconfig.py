@@ -101,9 +101,13 @@ class TrajectoryOptions(PickAndPlaceOptions):
     )
 
     def kind_options(self) -> Any:
-        """The Options instance the trajectory class is built with."""
+        """The Options instance the trajectory class is built with: `options`, the fields above
+        for the pick-and-place, or (None, set in code) the kind's defaults."""
         if self.options is not None:
             return self.options
+        cls, _ = paths.resolve(self.kind)
+        if cls is not paths.resolve(DEFAULT_KIND)[0]:
+            return None  # the kind's own defaults (paths.Trajectory builds them)
         return PickAndPlaceOptions(
             **{f.name: getattr(self, f.name) for f in dataclasses.fields(PickAndPlaceOptions)}
         )
@@ -261,12 +265,16 @@ def _trajectory_options(
         raw.pop(other)
     try:
         options = cfgmod.load_section(cls.Options, sub, f"trajectory.{key}")
+        files = paths.api.path_fields(cls.Options)
     except cfgmod.ConfigError as exc:
         problems.extend(exc.problems)
         return {**table, "trajectory": raw}, None
+    except (TypeError, NameError) as exc:  # a kind's Options that hil.config cannot read
+        problems.append(f"trajectory.kind: {spec!r}: its Options ({cls.Options.__qualname__}): {exc}")
+        return {**table, "trajectory": raw}, None
     # Files the kind reads: relative to the config file's folder (not to where hil runs).
     changes = {}
-    for f in paths.api.path_fields(cls.Options):
+    for f in files:
         v = getattr(options, f)
         if isinstance(v, Path) and not v.is_absolute() and base_dir is not None:
             changes[f] = (base_dir / v).resolve()
