@@ -243,8 +243,10 @@ def _segments(run: Run, delay: int, edge: int, min_len: int) -> list[_Segment]:
     ok = np.isin(rec["run_state"], CONTROLLED_STATES)
     ok &= np.isfinite(rec["q"]).all(axis=1) & np.isfinite(rec["qd"]).all(axis=1)
     ok &= np.isfinite(rec["tau_applied_nm"]).all(axis=1)
-    if "fresh_mask" in names:
+    if "fresh_mask" in names:  # a stale sample (the drive's TPDO missing) is not the robot's
         ok &= rec["fresh_mask"] == 0b111
+    if "period_s" in names:  # a late cycle (realtime) held the torque longer: cut there
+        ok &= np.abs(rec["period_s"] - run.dt_s) <= 0.1 * run.dt_s
     # row k needs the torque of row k - delay from a controlled cycle too
     good = ok.copy()
     for d in range(1, delay + 1):

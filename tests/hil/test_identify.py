@@ -281,3 +281,14 @@ def test_hil_identify_bad_input(record_files, tmp_path, capsys):
     pq.write_table(t.select(keep).replace_schema_metadata(t.schema.metadata), cut)
     assert main(["identify", str(cut), "--out", out]) == 2
     assert "tau_applied_nm" in capsys.readouterr().err
+
+
+def test_late_cycles_and_stale_samples_cut_the_record(truth_runs):
+    rec = truth_runs[0].records.copy()
+    full = idf._segments(idf.Run(rec), 1, 250, 200)
+    assert len(full) == 1
+    rec["period_s"][8000] = 5e-3  # a realtime cycle 4 ms late: the torque was held 5 ms
+    rec["fresh_mask"][15000] = 0b101  # drive 2's sample missing
+    cut = idf._segments(idf.Run(rec), 1, 250, 200)
+    assert len(cut) == 3
+    assert sum(len(s.q) for s in cut) < sum(len(s.q) for s in full)
