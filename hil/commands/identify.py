@@ -31,6 +31,9 @@ GEOMETRY_KEYS = (
 )
 
 
+SCALES = {"kg m2": 1e-3, "kg": 0.05, "N m s/rad": 0.05, "N m": 0.05, "s": 1e-3}  # for the plot
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", metavar="RUN.parquet", help="run records of one rig")
     parser.add_argument("--out", required=True, help="folder for plant.toml, identify.json, report.md")
@@ -231,11 +234,15 @@ def _plots(result: Any, out: Path) -> list[str]:
         e = result.parameters[nm]
         v = e["value"]
         lo, hi = e["ci95"]
-        s = abs(v) if v else max(abs(lo), abs(hi), 1e-12)
-        ax.errorbar([1.0 if v else 0.0], [i], xerr=[[(v - lo) / s], [(hi - v) / s]], fmt="o", capsize=3)
-        ax.text(1.02 + max(hi - v, 0) / s, i, f"{v:.4g} {e['unit']}", va="center", fontsize=8)
+        s = max(abs(v), SCALES.get(e["unit"], 1e-12))  # offsets, friction near 0: a typical size
+        ax.errorbar([v / s], [i], xerr=[[(v - lo) / s], [(hi - v) / s]], fmt="o", capsize=3)
+        ax.text(
+            max(hi / s, 1.0) + 0.02, i, f"{v:.4g} {e['unit']} [{lo:.3g}, {hi:.3g}]", va="center", fontsize=7
+        )
     ax.set_yticks(range(len(names)), names, fontsize=8)
-    ax.set_xlabel("value / |value| with the 95 % interval")
+    ax.set_xlim(-1.2, 2.2)
+    ax.axvline(0.0, color="0.8", lw=0.8)
+    ax.set_xlabel("value / max(|value|, typical size) with the 95 % interval")
     ax.set_title("Identified parameters")
     fig.tight_layout()
     fig.savefig(out / "parameters.png", dpi=110)
