@@ -292,3 +292,22 @@ def test_late_cycles_and_stale_samples_cut_the_record(truth_runs):
     cut = idf._segments(idf.Run(rec), 1, 250, 200)
     assert len(cut) == 3
     assert sum(len(s.q) for s in cut) < sum(len(s.q) for s in full)
+
+
+def test_stribeck_where_the_data_support_it():
+    """With a Stribeck velocity v_s of 0.5 rad/s (known from the plant's config, as v_c) the
+    excitation moves at 0.1-1 rad/s often enough: the Stribeck bump is identified; with the
+    default 0.1 rad/s it is not (fixture fit: a note says why)."""
+    rec = run_truth(1, stribeck_nm=0.05, stribeck_velocity_radps=0.5)
+    res = idf.identify([idf.Run(rec)], TABLE1, PlantOptions(stribeck_velocity_radps=0.5))
+    for j in range(3):
+        e = res.parameters[f"stribeck_nm_{j}"]
+        assert e["value"] == pytest.approx(0.05, abs=0.002)
+        assert e["ci95"][0] <= 0.05 <= e["ci95"][1]
+        assert res.parameters[f"coulomb_nm_{j}"]["value"] == pytest.approx(0.1, abs=TOLERANCE["coulomb_nm_0"])
+    assert np.allclose(res.plant_options.stribeck_nm, 0.05, atol=0.002)
+
+
+def test_stribeck_not_claimed_without_support(fit_one):
+    assert not any(k.startswith("stribeck") for k in fit_one.parameters)
+    assert any(n.startswith("Stribeck not identified") for n in fit_one.notes)
