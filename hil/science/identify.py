@@ -38,7 +38,9 @@ Estimation (Gautier's IDIM with parallel filtering; Khalil & Dombre ch. 12): q a
 low-passed zero-phase (Butterworth, forward-backward), qdd is the central difference of the
 filtered qd; the regressor and the torque are then filtered by the same zero-phase low pass
 (parallel filtering: the equation is linear in the parameters, so it holds for the filtered
-signals) and decimated. Weighted least squares (one weight per joint from its residual
+signals) and decimated; the torque is filtered as often as the motion and the regressor were.
+A joint's equations are dropped where it moves slower than `min_speed_radps` (at rest, friction
+is stiction, not a function of the speed). Weighted least squares (one weight per joint from its residual
 variance of an ordinary first pass), bounded (`scipy.optimize.lsq_linear`) for physical
 consistency. The lag T enters nonlinearly: variable projection, a bounded scalar search
 (`scipy.optimize.minimize_scalar`) of the weighted residual over T with the linear
@@ -68,7 +70,9 @@ __all__ = [
     "IdentifyError",
     "IdentifyOptions",
     "Run",
+    "base_parameters",
     "base_regressor",
+    "friction_columns",
     "identify",
     "parameter_columns",
 ]
