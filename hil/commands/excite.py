@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     except rig.RigError as exc:
         print(f"hil excite: {exc}", file=sys.stderr)
         return exc.exit_code
-    print_summary(outcome)
+    print_summary(outcome, stream=sys.stdout)  # the current stdout, not the one at import
     if outcome.result.exit_code == 0:
         print(f"next: hil identify {outcome.record_path} --out DIR")
     return outcome.result.exit_code
