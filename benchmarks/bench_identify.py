@@ -17,12 +17,18 @@ import json
 import statistics
 import time
 
-from hil.control import controllers
 from hil.robot.model import DeltaParams
 from hil.robot.paths.multisine import Multisine, MultisineOptions
 from hil.robot.plant import PlantOptions
 from hil.science import identify as idf
 from hil.science import sim
+
+
+def make_controller(kind: str = "tvf_rise"):
+    """The one place this benchmark builds a control law (the law API is being reworked)."""
+    from hil.control import controllers
+
+    return controllers.make_controller(kind)
 
 
 def main() -> None:
@@ -42,7 +48,7 @@ def main() -> None:
             forearm="rod", viscous_nms=0.05, coulomb_nm=0.1, current_loop_lag_s=5e-4,
             position_noise_counts=2.0, velocity_noise_counts_s=200.0, seed=seed,
         )  # fmt: skip
-        rec = sim.simulate(truth, ref, controllers.make_controller("tvf_rise"), plant)
+        rec = sim.simulate(truth, ref, make_controller(), plant)
         runs.append(idf.Run(rec, 1e-3, f"run-{seed}"))
     n = sum(len(r.records) for r in runs)
     times = []

@@ -17,7 +17,7 @@ from hil.data import runlog
 from hil.robot.model import DeltaParams
 from hil.robot.plant import DeltaPlant, PlantOptions
 from hil.science import identify as idf
-from tests.hil.test_identify import TABLE1, TOLERANCE, TRUE_PARAMS, TRUE_PLANT, TRUTH
+from tests.hil.test_identify import TABLE1, TOLERANCE, TRUE_PARAMS, TRUE_PLANT, TRUTH, make_controller
 
 MULTISINE = dict(
     f_min_hz=0.2, f_max_hz=3.0, amplitude_rad=0.2, lines_per_joint=6, period_s=10.0, phases="random"
@@ -110,7 +110,6 @@ def test_true_plant_recovered_over_can(vchannel, tmp_path):
     # the true plant: the identified plant's closed loop against Table 1's default plant
     from dataclasses import replace
 
-    from hil.control import controllers
     from hil.control import plan as planmod
     from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
     from hil.robot.trajectory import Reference
@@ -142,7 +141,7 @@ def test_true_plant_recovered_over_can(vchannel, tmp_path):
 
     def closed_loop(params, plant):
         return sim.simulate(
-            params, direct, controllers.make_controller("tvf_rise"), plant,
+            params, direct, make_controller("tvf_rise"), plant,
             sim_options=sim.SimOptions(torque_quantum_nm=0.01), run_state=plan.run_state,
         )  # fmt: skip
 
