@@ -49,10 +49,14 @@ gains = tn.table2_gains("tvf_rise")
 tn.evaluate("tvf_rise", gains, sc)  # compile / load the kernels first
 trial, direct = [], []
 for _ in range(reps):
-    t0 = time.perf_counter(); r = tn.evaluate("tvf_rise", gains, sc); trial.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    r = tn.evaluate("tvf_rise", gains, sc)
+    trial.append(time.perf_counter() - t0)
     assert not r["failed"]
     law = make_law("tvf_rise")
-    t0 = time.perf_counter(); sim.simulate(params, ref, law, run_state=states); direct.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    sim.simulate(params, ref, law, run_state=states)
+    direct.append(time.perf_counter() - t0)
 cfg = rigconfig.build({"loop": {"mode": "lockstep"}, "can": {"interface": "virtual", "channel": "bench-law"},
                        "trajectory": {"cycles": 1}, "telemetry": {"enabled": False}})
 with tempfile.TemporaryDirectory() as d:
@@ -172,10 +176,13 @@ def realtime(seconds: float, rounds: int) -> dict:
         for r in range(rounds):
             for name, spec in (("tvf_rise", "tvf_rise"), ("computed_torque", CT_SPEC)):
                 out = Path(tmp) / f"{name}-{r}"
+                argv = [sys.executable, "-m", "hil", "run", "--config", str(cfg), "--controller", spec]
                 proc = subprocess.run(
-                    [sys.executable, "-m", "hil", "run", "--config", str(cfg), "--controller", spec, "--out", str(out)],
-                    capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
-                )  # fmt: skip
+                    [*argv, "--out", str(out)],
+                    capture_output=True,
+                    text=True,
+                    env={**os.environ, "PYTHONPATH": str(REPO)},
+                )
                 d = per.setdefault(name, {"missed": [], "cycles": [], "compute": [], "exit": []})
                 d["exit"].append(proc.returncode)
                 path = next(out.glob("*.parquet"), None)
@@ -210,15 +217,18 @@ def main() -> None:
     res: dict = {"bench": "law_api"}
     if args.baseline:
         res.update(compare_revisions(args.baseline, args.rounds, args.reps))
-        print(f"old vs new API: trial x{res['trial_s_new_over_baseline']}, direct x{res['direct_s_new_over_baseline']}, "
-              f"lockstep x{res['lockstep_us_per_cycle_new_over_baseline']} (new / baseline time)")  # fmt: skip
+        ratios = [res[f"{k}_new_over_baseline"] for k in ("trial_s", "direct_s", "lockstep_us_per_cycle")]
+        print("old vs new API (new / baseline time): trial x{}, direct x{}, lockstep x{}".format(*ratios))
     res.update(python_law_trials(args.reps))
     print(f"pure-Python law: {res['computed_torque_python_direct_trials_per_s']} direct trials/s, "
           f"{res['computed_torque_tune_trials_per_s']} tune trials/s")  # fmt: skip
     if args.realtime > 0:
         res.update(realtime(args.realtime, max(2, args.rounds)))
-        print(f"realtime: missed tvf_rise {res.get('tvf_rise_missed')} / computed_torque {res.get('computed_torque_missed')}, "
-              f"compute p99 {res.get('tvf_rise_compute_p99_us')} / {res.get('computed_torque_compute_p99_us')} us")  # fmt: skip
+        for name in ("tvf_rise", "computed_torque"):
+            print(
+                f"realtime {name}: missed {res.get(f'{name}_missed')} of {res.get(f'{name}_cycles')}, "
+                f"compute p99 {res.get(f'{name}_compute_p99_us')} us"
+            )
     print(json.dumps(res))
 
 
