@@ -26,9 +26,9 @@ from hil.science import sim
 
 def make_controller(kind: str = "tvf_rise"):
     """The one place this benchmark builds a control law (the law API is being reworked)."""
-    from hil.control import controllers
+    from hil.control.laws import make_law
 
-    return controllers.make_controller(kind)
+    return make_law(kind)
 
 
 def main() -> None:

@@ -74,9 +74,9 @@ QUANTUM_NM = 0.01  # the wire: per mille of the drives' rated torque 0x6076 = 10
 
 def make_controller(kind: str = "tvf_rise"):
     """The one place this script builds a control law (the law API is being reworked)."""
-    from hil.control import controllers
+    from hil.control.laws import make_law
 
-    return controllers.make_controller(kind)
+    return make_law(kind)
 
 
 def direct_excitation(seed: int, periods: int) -> np.ndarray:

@@ -424,7 +424,7 @@ def _take_spin_seat(cfg: RigConfig, log: Callable[[str], None]) -> tuple[RigConf
     (hil.rig.spin_seats), and cfg with read_spin_s = 0 unless the seat may poll (a host with
     a CPU to spare for it). An embedded emulator's samples come from the loop's own pump: no
     seat, nothing changed."""
-    from hil.rig import spin_seats
+    import hil.rig.spin_seats as spin_seats
 
     lo = cfg.loop
     if lo.mode != "realtime" or _pumped(cfg):

@@ -60,9 +60,9 @@ TOLERANCE = {
 
 def make_controller(kind: str = "tvf_rise"):
     """The one place tests build a control law (the law API is being reworked)."""
-    from hil.control import controllers
+    from hil.control.laws import make_law
 
-    return controllers.make_controller(kind)
+    return make_law(kind)
 
 
 def excitation(seed: int, amplitude: float = 0.2, periods: int = 2):

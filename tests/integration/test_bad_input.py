@@ -128,7 +128,10 @@ CASES = [
         ("--cycles: 0 is outside [1, 10000]",),
     ),
     Bad(
-        "bad --controller", ("run", "--config", "{cfg}", "--controller", "lqr"), 2, ("unknown controller 'lqr'", "hil controllers")
+        "bad --controller",
+        ("run", "--config", "{cfg}", "--controller", "lqr"),
+        2,
+        ("unknown controller 'lqr'", "hil controllers"),
     ),
     Bad("unknown command", ("rnu",), 2, ("invalid choice: 'rnu'",)),
     Bad(
