@@ -2,10 +2,23 @@
 
 Timelines: `t` (controller time of the run, a duration) and `cycle` (the master's cycle
 index). Every entity below is logged by `dashboards.rerun_dashboard.RerunLogger`.
+
+The panels of the control law's diagnostics are not fixed here: they are derived from the
+law's declaration (the `diagnostics` list of the telemetry schema, or of the run record's
+metadata: `{name, unit, help, role, against}` each, see `hil.data.record`), one panel per
+diagnostic, by `diagnostic_panels`:
+- a time series per joint, `diagnostics/<name>` (role "signal") or `gains/<name>` (role
+  "gain", in the gains group), its unit in the panel's name;
+- a diagnostic that declares `against` (a gain K(.) against its argument) also gets panel (b),
+  a scatter of (argument, value) per joint, `versus/<name>_vs_<against>/points`, accumulated
+  up to the time cursor (the paper's Figs 9-b and 10-b come from this, for any law).
+Nothing here knows a law or a diagnostic by name.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 # time series (rr.Scalars, one series per column, columnar per batch)
@@ -14,16 +27,13 @@ CART_ERRORS = "errors/cartesian_mm"  # e_x = x_d - x [mm]
 TAU_CMD = "torque/cmd_nm"
 TAU_APPLIED = "torque/applied_nm"
 TAU_LIMIT = "torque/limit_nm"  # +limit, -limit (23 N m)
-GAIN_KS = "gains/ks_plus_1"  # K_s(.) + 1, eq. 19a
-GAIN_ALPHA = "gains/ks0_plus_1_alpha2"  # (k_s0 + 1) alpha_2(.), eq. 19b
 TIMING = "timing/ms"  # period, lateness, compute [ms]
 LOST_ROWS = "telemetry/lost_rows"  # cumulative rows lost in transit (live only)
 
-# gains against their arguments (Figs 9-b and 10-b of the paper): rr.Points2D, 3 per cycle
-KS_VS_E2_VIEW = "gains_vs_args/ks_vs_e2"
-KS_VS_E2 = "gains_vs_args/ks_vs_e2/points"  # (e2_i, K_s+1 of joint i)
-ALPHA_VS_INT_VIEW = "gains_vs_args/alpha_vs_int_e2"
-ALPHA_VS_INT = "gains_vs_args/alpha_vs_int_e2/points"  # (int e2_i, (k_s0+1) alpha_2 of joint i)
+# the law's diagnostics (one entity each, derived from the declaration: `diagnostic_panels`)
+DIAGNOSTICS = "diagnostics"  # role "signal": diagnostics/<name>
+GAINS = "gains"  # role "gain": gains/<name>
+VERSUS = "versus"  # a diagnostic against its argument: versus/<name>_vs_<against>/points
 
 # the robot in 3D (z up, base plane z = 0, plate below)
 ROBOT = "robot"
@@ -36,12 +46,12 @@ PATH_ACTUAL = "robot/path/actual"  # x per cycle
 
 EVENTS = "events"  # rr.TextLog
 
-TIME_SERIES = (JOINT_ERRORS, CART_ERRORS, TAU_CMD, TAU_APPLIED, TAU_LIMIT, GAIN_KS, GAIN_ALPHA, TIMING)
-SCATTERS = (KS_VS_E2, ALPHA_VS_INT)
+TIME_SERIES = (JOINT_ERRORS, CART_ERRORS, TAU_CMD, TAU_APPLIED, TAU_LIMIT, TIMING)
 ROBOT_POSE = (ROBOT_ARMS, ROBOT_FOREARMS, ROBOT_PLATE)
 PATHS = (PATH_DESIRED, PATH_ACTUAL)
-# every entity the blueprint shows that carries per-cycle (or per-pose) data
-DATA_ENTITIES = (*TIME_SERIES, *SCATTERS, *ROBOT_POSE, *PATHS)
+# every entity of every run that the blueprint shows and that carries per-cycle (or per-pose)
+# data; the law's diagnostics add theirs (`DiagPanel.entities`)
+DATA_ENTITIES = (*TIME_SERIES, *ROBOT_POSE, *PATHS)
 ALL_ENTITIES = (*DATA_ENTITIES, ROBOT_BASE, EVENTS, LOST_ROWS)
 
 JOINT_NAMES = ("joint 1", "joint 2", "joint 3")
@@ -52,8 +62,117 @@ TIMING_NAMES = ("period", "lateness", "compute")
 PATH_HISTORY_S = 10.0  # the 3D paths show the last seconds before the time cursor
 
 
-def build_blueprint(path_history_s: float = PATH_HISTORY_S) -> Any:
-    """The dashboard layout: errors and torques | gains | robot, events and timing."""
+@dataclass(frozen=True)
+class DiagPanel:
+    """The panel(s) of one declared diagnostic: row `index` of the record's `diag` field."""
+
+    index: int
+    name: str
+    unit: str
+    help: str
+    role: str  # "signal" or "gain"
+    path: str  # its time series entity
+    title: str  # the time series panel's name (with the unit)
+    against: str = ""  # the diagnostic it is drawn against in panel (b), "" for none
+    against_index: int = -1
+    against_unit: str = ""
+    scatter_path: str = ""  # (argument, value) per joint, "" for none
+    scatter_view: str = ""  # the scatter's view origin (parent of scatter_path)
+    scatter_title: str = ""
+
+    @property
+    def entities(self) -> tuple[str, ...]:
+        return (self.path, self.scatter_path) if self.scatter_path else (self.path,)
+
+    def series_names(self) -> list[str]:
+        return [f"{self.name} {j}" + (f" ({self.unit})" if self.unit else "") for j in JOINT_NAMES]
+
+
+def _unit(unit: str) -> str:
+    return f" [{unit}]" if unit else ""
+
+
+def diagnostic_panels(diagnostics: Iterable[Any]) -> list[DiagPanel]:
+    """One `DiagPanel` per declared diagnostic, in declaration order (dicts {name, unit, help,
+    role, against} or objects with those attributes, e.g. `hil.control.laws.Signal`)."""
+    decl = [d if isinstance(d, dict) else d.as_dict() for d in diagnostics]
+    names = [str(d["name"]) for d in decl]
+    out = []
+    for i, d in enumerate(decl):
+        name, unit = str(d["name"]), str(d.get("unit", "") or "")
+        role = "gain" if d.get("role") == "gain" else "signal"
+        against = str(d.get("against", "") or "")
+        path = f"{GAINS if role == 'gain' else DIAGNOSTICS}/{name}"
+        title = f"{name}{_unit(unit)} vs time"
+        kw: dict[str, Any] = {}
+        if against and against in names:
+            j = names.index(against)
+            a_unit = str(decl[j].get("unit", "") or "")
+            view = f"{VERSUS}/{name}_vs_{against}"
+            title = f"(a) {title}"
+            kw = dict(
+                against=against,
+                against_index=j,
+                against_unit=a_unit,
+                scatter_path=f"{view}/points",
+                scatter_view=view,
+                scatter_title=f"(b) {name}{_unit(unit)} vs {against}{_unit(a_unit)}",
+            )
+        out.append(
+            DiagPanel(
+                index=i, name=name, unit=unit, help=str(d.get("help", "") or ""), role=role,
+                path=path, title=title, **kw,
+            )
+        )  # fmt: skip
+    return out
+
+
+def _whole_run() -> Any:
+    """The time axis of a time series view: the whole recording, on whichever timeline. Left
+    to itself the viewer (rerun 0.41, its TimeAxis view_range fallback) shows only the cursor
+    +- 1000 on a sequence timeline spanning more than 2000 (cycle) and +- 30 s on a time
+    timeline spanning more than a minute: a finished run opened on its last second (the
+    hold). Independent: not the shared global range, which the viewer may also narrow."""
+    import rerun.blueprint as rrb
+    from rerun.encodings import TimeRange
+
+    everything = TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    return rrb.TimeAxis(link="Independent", view_range=everything)
+
+
+def _history() -> list:
+    """Everything up to the time cursor (the scatter panels accumulate, as in Figs 9-b, 10-b)."""
+    import rerun.blueprint as rrb
+
+    return [
+        rrb.VisibleTimeRange(
+            tl, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
+        )
+        for tl in ("t", "cycle")
+    ]
+
+
+def _diagnostic_views(panels: Sequence[DiagPanel]) -> list:
+    """The middle column: the signals, then the gains group (each gain (a), and (b) if any)."""
+    import rerun.blueprint as rrb
+
+    def views(p: DiagPanel) -> list:
+        v = [rrb.TimeSeriesView(origin=p.path, name=p.title, axis_x=_whole_run())]
+        if p.scatter_path:
+            v.append(rrb.Spatial2DView(origin=p.scatter_view, name=p.scatter_title, time_ranges=_history()))
+        return v
+
+    groups = []
+    for role, label in (("signal", "Diagnostics"), ("gain", "Gains")):
+        members = [v for p in panels if p.role == role for v in views(p)]
+        if members:
+            groups.append(rrb.Vertical(*members, name=label))
+    return groups
+
+
+def build_blueprint(diagnostics: Iterable[Any] = (), path_history_s: float = PATH_HISTORY_S) -> Any:
+    """The dashboard layout: errors and torques | the law's diagnostics and gains (from its
+    declaration) | robot, events and timing. Every time series view shows the whole run."""
     import rerun.blueprint as rrb
 
     trail = rrb.VisibleTimeRanges(
@@ -70,30 +189,15 @@ def build_blueprint(path_history_s: float = PATH_HISTORY_S) -> Any:
             ),
         ]
     )
-    # the scatter plots accumulate everything up to the cursor, as in Figs 9-b and 10-b
-    history = [
-        rrb.VisibleTimeRange(
-            tl, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
-        )
-        for tl in ("t", "cycle")
-    ]
+
+    def series(**kw: Any) -> Any:
+        return rrb.TimeSeriesView(axis_x=_whole_run(), **kw)
+
     left = rrb.Vertical(
-        rrb.TimeSeriesView(origin=JOINT_ERRORS, name="Joint errors e1 (deg)"),
-        rrb.TimeSeriesView(origin=CART_ERRORS, name="Cartesian errors (mm)"),
-        rrb.TimeSeriesView(
-            origin="torque", contents=[f"/{TAU_APPLIED}", f"/{TAU_LIMIT}"], name="Torques applied (N m)"
-        ),
-        rrb.TimeSeriesView(
-            origin="torque", contents=[f"/{TAU_CMD}", f"/{TAU_LIMIT}"], name="Torques commanded (N m)"
-        ),
-    )
-    middle = rrb.Vertical(
-        rrb.TimeSeriesView(origin=GAIN_KS, name="(Ks+1) vs time (Fig 9-a)"),
-        rrb.Spatial2DView(origin=KS_VS_E2_VIEW, name="(Ks+1) vs e2 (Fig 9-b)", time_ranges=history),
-        rrb.TimeSeriesView(origin=GAIN_ALPHA, name="(ks0+1) alpha2 vs time (Fig 10-a)"),
-        rrb.Spatial2DView(
-            origin=ALPHA_VS_INT_VIEW, name="(ks0+1) alpha2 vs int e2 (Fig 10-b)", time_ranges=history
-        ),
+        series(origin=JOINT_ERRORS, name="Joint errors e1 (deg)"),
+        series(origin=CART_ERRORS, name="Cartesian errors (mm)"),
+        series(origin="torque", contents=[f"/{TAU_APPLIED}", f"/{TAU_LIMIT}"], name="Torques applied (N m)"),
+        series(origin="torque", contents=[f"/{TAU_CMD}", f"/{TAU_LIMIT}"], name="Torques commanded (N m)"),
     )
     right = rrb.Vertical(
         rrb.Spatial3DView(
@@ -101,9 +205,15 @@ def build_blueprint(path_history_s: float = PATH_HISTORY_S) -> Any:
             name="Delta robot (measured pose, desired and actual paths)",
             overrides={f"/{PATH_DESIRED}": trail, f"/{PATH_ACTUAL}": trail},
         ),
-        rrb.TimeSeriesView(origin=TIMING, name="Loop timing (ms): period, lateness, compute"),
+        series(origin=TIMING, name="Loop timing (ms): period, lateness, compute"),
         rrb.TextLogView(origin=EVENTS, name="Events"),
-        rrb.TimeSeriesView(origin=LOST_ROWS, name="Telemetry rows lost in transit"),
+        series(origin=LOST_ROWS, name="Telemetry rows lost in transit"),
         row_shares=[3, 2, 2, 1],
     )
-    return rrb.Blueprint(rrb.Horizontal(left, middle, right, column_shares=[3, 3, 3]), collapse_panels=False)
+    middle = _diagnostic_views(diagnostic_panels(diagnostics))
+    columns = [left, rrb.Vertical(*middle), right] if middle else [left, right]
+    return rrb.Blueprint(
+        rrb.Horizontal(*columns, column_shares=[3] * len(columns)),
+        rrb.TimePanel(timeline="t"),
+        collapse_panels=False,
+    )

@@ -36,9 +36,21 @@ class DashboardError(Exception):
 # --------------------------------------------------------------------------------------
 # Rerun side
 class RerunLogger:
-    """Logs record rows, events and link statistics to one Rerun recording stream."""
+    """Logs record rows, events and link statistics to one Rerun recording stream.
 
-    def __init__(self, rec: Any, params: DeltaParams | None = None, pose_every: int = 20) -> None:
+    The law's diagnostics (`diagnostics`: the declaration of the schema or of the run's
+    metadata) are drawn one entity each (`dashboards.blueprint.diagnostic_panels`), and only
+    where the law ran: the record holds NaN in every diagnostic on the rows where no law ran
+    (enable, stopping, ramp-down, disable). Rows with no finite value are not sent (rerun 0.41
+    passes a NaN scalar through to the plot as it is: no gap is promised), and the first row
+    of each such stretch gets an `rr.Clear` on the entity, which the viewer's time series draw
+    as a break in the line (not a line to 0, nor one across the gap). The same holds for every
+    time series (e1 and e_x are NaN there too) and for the 3D paths and the scatter panels.
+    """
+
+    def __init__(
+        self, rec: Any, params: DeltaParams | None = None, pose_every: int = 20, diagnostics: Any = ()
+    ) -> None:
         if pose_every < 1:
             raise ValueError(f"pose_every must be >= 1, got {pose_every}")
         self.rec = rec
@@ -49,6 +61,25 @@ class RerunLogger:
         self.rows_logged = 0
         self.events_logged = 0
         self.poses_logged = 0
+        self.gaps_logged = 0
+        self.diagnostics: list[dict] = []
+        self.panels: list[bp.DiagPanel] = []
+        self._ran: dict[str, bool] = {}  # per time series: its last row had a finite value
+        self._static_done = False
+        self.set_diagnostics(diagnostics, log=False)
+
+    def set_diagnostics(self, diagnostics: Any, log: bool = True) -> bool:
+        """Take the law's declaration ({name, unit, help, role, against} each); log the static
+        parts of its panels (when `log` and the static entities are already logged). True if
+        it changed."""
+        decl = [d if isinstance(d, dict) else d.as_dict() for d in (diagnostics or ())]
+        if decl == self.diagnostics:
+            return False
+        self.diagnostics = decl
+        self.panels = bp.diagnostic_panels(decl)
+        if log and self._static_done:
+            self._log_diag_static()
+        return True
 
     def log_static(self) -> None:
         import rerun as rr
@@ -61,8 +92,6 @@ class RerunLogger:
             (bp.CART_ERRORS, [f"e_{a} (mm)" for a in bp.AXIS_NAMES]),
             (bp.TAU_CMD, [f"tau_cmd {n} (N m)" for n in joint]),
             (bp.TAU_APPLIED, [f"tau {n} (N m)" for n in joint]),
-            (bp.GAIN_KS, [f"Ks+1 {n}" for n in joint]),
-            (bp.GAIN_ALPHA, [f"(ks0+1) alpha2 {n}" for n in joint]),
         ):
             rec.log(path, rr.SeriesLines(names=names, colors=colors), static=True)
         rec.log(
@@ -83,18 +112,71 @@ class RerunLogger:
             static=True,
         )
         rec.log(bp.LOST_ROWS, rr.SeriesLines(names=["rows lost"], colors=[[230, 60, 60]]), static=True)
-        for path in bp.SCATTERS:
-            # the 2D views draw y downwards: mirror so that a larger gain is drawn higher
-            rec.log(path, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-            rec.log(path, rr.Points2D.from_fields(colors=colors, radii=[-2.0]), static=True)
         self.drawing.log_static(rec)
+        self._static_done = True
+        self._log_diag_static()
 
-    def _series(self, path: str, idx: list, values: np.ndarray) -> None:
+    def _log_diag_static(self) -> None:
         import rerun as rr
 
-        n, m = values.shape
+        rec = self.rec
+        colors = [list(c) for c in bp.JOINT_COLORS]
+        for p in self.panels:
+            rec.log(p.path, rr.SeriesLines(names=p.series_names(), colors=colors), static=True)
+            if p.scatter_path:
+                # the 2D views draw y downwards: mirror so that a larger value is drawn higher
+                rec.log(p.scatter_path, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+                rec.log(p.scatter_path, rr.Points2D.from_fields(colors=colors, radii=[-2.0]), static=True)
+
+    @staticmethod
+    def _index(t: np.ndarray, cyc: np.ndarray, sel: Any = slice(None)) -> list:
+        import rerun as rr
+
+        return [rr.TimeColumn("t", duration=t[sel]), rr.TimeColumn("cycle", sequence=cyc[sel])]
+
+    def _series(self, path: str, t: np.ndarray, cyc: np.ndarray, values: np.ndarray) -> None:
+        """Rows of (n, m) values as m series; rows with no finite value are left out, and an
+        rr.Clear marks where each such stretch starts (a break in the line)."""
+        import rerun as rr
+
+        values = np.ascontiguousarray(values, dtype=np.float64)
+        ok = np.isfinite(values).any(axis=1)
+        before = self._ran.get(path, False)
+        if ok.all():
+            sel: Any = slice(None)
+        else:
+            prev = np.concatenate([[before], ok[:-1]])
+            starts = np.flatnonzero(prev & ~ok)
+            if starts.size:
+                self.rec.send_columns(
+                    path,
+                    indexes=self._index(t, cyc, starts),
+                    columns=rr.Clear.columns(is_recursive=np.zeros(starts.size, dtype=bool)),
+                )
+                self.gaps_logged += int(starts.size)
+            sel = np.flatnonzero(ok)
+        self._ran[path] = bool(ok[-1])
+        shown = values[sel]
+        k, m = shown.shape
+        if k == 0:
+            return
         self.rec.send_columns(
-            path, indexes=idx, columns=rr.Scalars.columns(scalars=values.reshape(-1)).partition([m] * n)
+            path,
+            indexes=self._index(t, cyc, sel),
+            columns=rr.Scalars.columns(scalars=shown.reshape(-1)).partition([m] * k),
+        )
+
+    def _points(self, kind: Any, path: str, t: np.ndarray, cyc: np.ndarray, pts: np.ndarray) -> None:
+        """(n, p, d) positions, p points per row; rows with a non-finite coordinate left out."""
+        n, per = pts.shape[0], pts.shape[1]
+        ok = np.isfinite(pts.reshape(n, -1)).all(axis=1)
+        sel = np.flatnonzero(ok)
+        if sel.size == 0:
+            return
+        flat = np.ascontiguousarray(pts[sel]).reshape(sel.size * per, -1)
+        cols = kind.columns(positions=flat)
+        self.rec.send_columns(
+            path, indexes=self._index(t, cyc, sel), columns=cols.partition([per] * sel.size)
         )
 
     def log_rows(self, rows: np.ndarray) -> None:
@@ -107,45 +189,39 @@ class RerunLogger:
         names = set(rows.dtype.names or ())
         t = np.ascontiguousarray(rows["t_s"], dtype=np.float64)
         cyc = np.ascontiguousarray(rows["cycle"], dtype=np.int64)
-        idx = [rr.TimeColumn("t", duration=t), rr.TimeColumn("cycle", sequence=cyc)]
-        rec = self.rec
 
         def have(*fields: str) -> bool:
             return all(f in names for f in fields)
 
         if have("e1"):
-            self._series(bp.JOINT_ERRORS, idx, np.degrees(rows["e1"]))
+            self._series(bp.JOINT_ERRORS, t, cyc, np.degrees(rows["e1"]))
         if have("e_x"):
-            self._series(bp.CART_ERRORS, idx, rows["e_x"] * 1e3)
+            self._series(bp.CART_ERRORS, t, cyc, rows["e_x"] * 1e3)
         if have("tau_cmd_nm"):
-            self._series(bp.TAU_CMD, idx, np.ascontiguousarray(rows["tau_cmd_nm"]))
+            self._series(bp.TAU_CMD, t, cyc, rows["tau_cmd_nm"])
         if have("tau_applied_nm"):
-            self._series(bp.TAU_APPLIED, idx, np.ascontiguousarray(rows["tau_applied_nm"]))
-        if have("gain_ks"):
-            self._series(bp.GAIN_KS, idx, np.ascontiguousarray(rows["gain_ks"]))
-        if have("gain_alpha"):
-            self._series(bp.GAIN_ALPHA, idx, np.ascontiguousarray(rows["gain_alpha"]))
+            self._series(bp.TAU_APPLIED, t, cyc, rows["tau_applied_nm"])
         if have("period_s", "lateness_s", "compute_s"):
             timing = np.column_stack([rows["period_s"], rows["lateness_s"], rows["compute_s"]]) * 1e3
-            self._series(bp.TIMING, idx, timing)
+            self._series(bp.TIMING, t, cyc, timing)
         # the limits as two flat lines over the span of this block
-        ends = [0, n - 1] if n > 1 else [0]
-        lim_idx = [rr.TimeColumn("t", duration=t[ends]), rr.TimeColumn("cycle", sequence=cyc[ends])]
-        self._series(bp.TAU_LIMIT, lim_idx, np.tile([self.limit_nm, -self.limit_nm], (len(ends), 1)))
-        if have("e2", "gain_ks"):
-            pts = np.stack([rows["e2"], rows["gain_ks"]], axis=-1).reshape(-1, 2)
-            rec.send_columns(
-                bp.KS_VS_E2, indexes=idx, columns=rr.Points2D.columns(positions=pts).partition([3] * n)
-            )
-        if have("int_e2", "gain_alpha"):
-            pts = np.stack([rows["int_e2"], rows["gain_alpha"]], axis=-1).reshape(-1, 2)
-            rec.send_columns(
-                bp.ALPHA_VS_INT, indexes=idx, columns=rr.Points2D.columns(positions=pts).partition([3] * n)
-            )
+        ends = np.array([0, n - 1] if n > 1 else [0])
+        self._series(
+            bp.TAU_LIMIT, t[ends], cyc[ends], np.tile([self.limit_nm, -self.limit_nm], (len(ends), 1))
+        )
+        if have("diag") and self.panels:
+            diag = rows["diag"]
+            for p in self.panels:
+                if p.index >= diag.shape[1]:
+                    continue
+                self._series(p.path, t, cyc, diag[:, p.index])
+                if p.scatter_path and p.against_index < diag.shape[1]:
+                    pts = np.stack([diag[:, p.against_index], diag[:, p.index]], axis=-1)  # (n, 3, 2)
+                    self._points(rr.Points2D, p.scatter_path, t, cyc, pts)
         if have("x_d"):
-            rec.send_columns(bp.PATH_DESIRED, indexes=idx, columns=rr.Points3D.columns(positions=rows["x_d"]))
+            self._points(rr.Points3D, bp.PATH_DESIRED, t, cyc, rows["x_d"][:, None, :])
         if have("x"):
-            rec.send_columns(bp.PATH_ACTUAL, indexes=idx, columns=rr.Points3D.columns(positions=rows["x"]))
+            self._points(rr.Points3D, bp.PATH_ACTUAL, t, cyc, rows["x"][:, None, :])
         if have("q", "x"):
             self._log_poses(rows, t, cyc)
         self.rows_logged += n
@@ -304,8 +380,15 @@ def display_available() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def open_recording(opts: SinkOptions, recording_name: str) -> Any:
-    """A recording stream with the requested sinks and the dashboard's blueprint."""
+def send_blueprint(rec: Any, diagnostics: Any) -> None:
+    """The dashboard's blueprint for a law declaring `diagnostics`, sent on `rec` (and made the
+    active and default one): live, once the schema has said what the diagnostics are."""
+    rec.send_blueprint(bp.build_blueprint(diagnostics), make_active=True, make_default=True)
+
+
+def open_recording(opts: SinkOptions, recording_name: str, diagnostics: Any = None) -> Any:
+    """A recording stream with the requested sinks and the dashboard's blueprint for a law
+    declaring `diagnostics` (None: not known yet, live; `send_blueprint` once it is)."""
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID, recording_id=None)
@@ -322,7 +405,7 @@ def open_recording(opts: SinkOptions, recording_name: str) -> Any:
     if opts.connect_url:
         sinks.append(rr.GrpcSink(opts.connect_url))
         opts.described.append(f"viewer at {opts.connect_url}")
-    blueprint = bp.build_blueprint()
+    blueprint = bp.build_blueprint(diagnostics) if diagnostics is not None else None
     if sinks:
         rec.set_sinks(*sinks, default_blueprint=blueprint)
     elif opts.spawn_allowed and display_available() and "PYTEST_CURRENT_TEST" not in os.environ:
@@ -441,7 +524,7 @@ def run_live(opts: LiveOptions, sinks: SinkOptions, params: DeltaParams | None =
         stem = sinks.save[:-4] if sinks.save.endswith(".rrd") else sinks.save
         for old_part in glob.glob(glob.escape(stem) + ".[0-9][0-9][0-9].rrd"):
             os.unlink(old_part)
-    rec = open_recording(sinks, name)
+    rec = open_recording(sinks, name)  # the blueprint comes with the schema (the law's panels)
     segmenter = Segmenter(sinks, name)
     logger = RerunLogger(rec, params, opts.pose_every)
     logger.log_static()
@@ -509,6 +592,8 @@ def _live_loop(
     next_silent = t_open + opts.silent_s
     said_rigs: list[str] | None = None
     rigs_seen: list[str] = []
+    blueprint_for: list | None = None  # the declaration the blueprint sent was built from
+    laws_seen: list = []
     while not stop.flag:
         now = time.monotonic()
         if t_end is not None and now >= t_end:
@@ -532,10 +617,20 @@ def _live_loop(
             s = r.ok if r is not None else None
         if s is not None:
             try:
-                decoder.set_schema(s.payload.to_bytes())
+                schema = decoder.set_schema(s.payload.to_bytes())
                 schema_query = None
             except TelemetryDecodeError as exc:
                 _say(f"ignoring a schema: {exc}", opts.quiet)
+            else:
+                if blueprint_for is None or schema.diagnostics != logger.diagnostics:
+                    # the rows so far were decoded with the law before: log them with its panels
+                    if pending:
+                        logger.log_rows(pending[0] if len(pending) == 1 else np.concatenate(pending))
+                        pending.clear()
+                    logger.set_diagnostics(schema.diagnostics)
+                    send_blueprint(logger.rec, schema.diagnostics)  # the panels of this law
+                    blueprint_for = schema.diagnostics
+                    laws_seen.append(schema.law.get("name"))
         if decoder.schema is None and now >= next_query:
             schema_query = session.get(keys["schema"], zenoh.handlers.FifoChannel(4), timeout=SCHEMA_RETRY_S)
             next_query = now + SCHEMA_RETRY_S
@@ -591,6 +686,8 @@ def _live_loop(
     return {
         "schema_version": decoder.schema.version if decoder.schema else None,
         "rigs_publishing": rigs_seen if decoder.batches == 0 else None,
+        "laws": laws_seen,
+        "diagnostics": [d["name"] for d in logger.diagnostics],
     }
 
 

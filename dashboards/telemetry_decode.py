@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,6 +35,31 @@ class Schema:
     version: int
     dtype: np.dtype
     text: str
+    # the law's declared diagnostics, the rows of the `diag` field in order: {name, unit,
+    # help, role, against} each ([] for a schema without them, as version 2's)
+    diagnostics: list[dict] = field(default_factory=list)
+    law: dict = field(default_factory=dict)  # the law's name, gains in force, ...
+
+
+_DIAG_KEYS = ("name", "unit", "help", "role", "against")
+
+
+def _diagnostics(doc: dict, dtype: np.dtype) -> list[dict]:
+    raw = doc.get("diagnostics", [])
+    if not isinstance(raw, list) or not all(
+        isinstance(d, dict) and isinstance(d.get("name"), str) for d in raw
+    ):
+        raise TelemetryDecodeError("schema 'diagnostics' is not a list of {name, unit, ...} objects")
+    out = [{k: str(d.get(k, "") or "") for k in _DIAG_KEYS} for d in raw]
+    names = [d["name"] for d in out]
+    if len(set(names)) != len(names):
+        raise TelemetryDecodeError(f"schema diagnostics repeat a name: {names}")
+    rows = dtype["diag"].shape[0] if "diag" in (dtype.names or ()) else 0
+    if out and len(out) != rows:
+        raise TelemetryDecodeError(
+            f"schema declares {len(out)} diagnostics but its 'diag' field has {rows} rows"
+        )
+    return out
 
 
 def parse_schema(text: str | bytes) -> Schema:
@@ -56,7 +81,8 @@ def parse_schema(text: str | bytes) -> Schema:
         raise TelemetryDecodeError(
             f"schema itemsize {doc.get('itemsize')} disagrees with its fields ({dtype.itemsize} bytes)"
         )
-    return Schema(int(doc["version"]), dtype, text)
+    law = doc.get("law") if isinstance(doc.get("law"), dict) else {}
+    return Schema(int(doc["version"]), dtype, text, _diagnostics(doc, dtype), law)
 
 
 def parse_header(buf: bytes | None) -> tuple[int, int, int, int, int]:

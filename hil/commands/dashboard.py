@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         except ReplayError as exc:
             raise CliError(str(exc)) from exc
         try:
-            rec = open_recording(sinks, f"replay of {args.replay}")
+            rec = open_recording(sinks, f"replay of {args.replay}", diagnostics=loaded.diagnostics)
         except DashboardError as exc:
             raise CliError(str(exc)) from exc
         try:
