@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -12,12 +13,11 @@ import numpy as np
 import pytest
 
 from dashboards.telemetry_decode import HEADER, parse_schema
-from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, schema_json
+from hil.data.record import BASE_NAMES, RECORD_SCHEMA_VERSION, cycle_dtype, schema_json
 from hil.ports import free_tcp_port
-from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.wire import pack_header
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import synthetic_run
+from tests.dashboards.helpers import LAW, open_publisher, synthetic_run
 
 pytestmark = pytest.mark.timeout(60)
 DOC = Path(__file__).resolve().parents[2] / "docs" / "telemetry.md"
@@ -39,14 +39,29 @@ def test_example_is_about_ten_lines_and_uses_no_code_of_ours():
 
 def test_documented_golden_bytes_and_schema_match_the_code():
     text = DOC.read_text()
+    dtype = cycle_dtype(len(LAW["diagnostics"]))  # the documented example: a TVF-RISE run
     golden = re.search(r"`((?:[0-9a-f]+ ){6}[0-9a-f]+)` \(hex\)", text).group(1)
     assert bytes.fromhex(golden.replace(" ", "")) == pack_header(
-        RECORD_SCHEMA_VERSION, CYCLE_DTYPE.itemsize, 20, 7, 140
+        RECORD_SCHEMA_VERSION, dtype.itemsize, 20, 7, 140
     )
     assert HEADER.format == "<4sHHIIQq" and "`<4sHHIIQq`" in text
-    assert f'"itemsize": {CYCLE_DTYPE.itemsize}' in text
-    assert parse_schema(schema_json()).dtype == CYCLE_DTYPE
-    for name in CYCLE_DTYPE.names:  # every field is in the table
+    assert f'"version": {RECORD_SCHEMA_VERSION}' in text
+    assert (
+        f'"itemsize": {dtype.itemsize}' in text and f'["diag", "<f8", [{len(LAW["diagnostics"])}, 3]]' in text
+    )
+    # the documented row sizes: 349 + 24 (n - 1) for n >= 1 diagnostics, 349 for none
+    assert cycle_dtype(0).itemsize == 349 and all(
+        cycle_dtype(n).itemsize == 349 + 24 * (n - 1) for n in range(1, 9)
+    )
+    doc = json.loads(schema_json(dtype, LAW))
+    schema = parse_schema(json.dumps(doc))
+    assert schema.dtype == dtype and schema.law["name"] == LAW["name"]
+    assert schema.diagnostics == LAW["diagnostics"]
+    for key in ("name", "unit", "help", "role", "against"):  # every key of a diagnostic is told
+        assert f'"{key}":' in text and f"`{key}`" in text
+    first = LAW["diagnostics"][0]
+    assert f'{{"name": "{first["name"]}", "unit": "{first["unit"]}"' in text
+    for name in (*BASE_NAMES, "diag", "diagnostics", "law", "units"):  # every field is described
         assert f"`{name}`" in text, name
 
 
@@ -54,7 +69,7 @@ def test_decoder_example_runs_against_a_live_publisher():
     port = free_tcp_port()
     code = example_code().replace("tcp/127.0.0.1:7448", f"tcp/127.0.0.1:{port}")
     code = code.replace("hil/delta/", "hil/doc1/")
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "doc1")
+    pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "doc1")
     assert pub.enabled, pub.off_reason
     rec = synthetic_run(3000, seed=9)
     proc = subprocess.Popen(
