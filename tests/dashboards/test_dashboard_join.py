@@ -22,11 +22,11 @@ import pytest
 from dashboards import blueprint as bp
 from dashboards.rerun_dashboard import recording_segments, segment_path
 from dashboards.telemetry_decode import HEADER, BatchDecoder
-from hil.data.record import CYCLE_DTYPE, schema_json
+from hil.data.record import RECORD_SCHEMA_VERSION, allocate, schema_json
 from hil.ports import free_tcp_port
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import column, read_rrd, synthetic_run
+from tests.dashboards.helpers import LAW, column, open_publisher, read_rrd, synthetic_run
 from tests.dashboards.test_dashboard_live import paced, wait_until
 
 pytestmark = pytest.mark.timeout(90)
@@ -46,14 +46,17 @@ def finish(proc: subprocess.Popen) -> tuple[dict, str]:
 
 
 # ----------------------------------------------------------------------------- decoder
+DTYPE = allocate(1, len(LAW["diagnostics"])).dtype
+
+
 def _batch(seq: int, k0: int, rows: int = 20) -> tuple[bytes, bytes]:
-    payload = np.zeros(rows, CYCLE_DTYPE).tobytes()
-    return payload, HEADER.pack(b"DHTB", 1, 2, CYCLE_DTYPE.itemsize, rows, seq, k0)
+    payload = np.zeros(rows, DTYPE).tobytes()
+    return payload, HEADER.pack(b"DHTB", 1, RECORD_SCHEMA_VERSION, DTYPE.itemsize, rows, seq, k0)
 
 
 def test_decoder_counts_what_went_by_before_it_joined():
     d = BatchDecoder()
-    d.set_schema(schema_json())
+    d.set_schema(schema_json(DTYPE, LAW))
     d.decode(*_batch(12, 240))  # joined at the 13th batch: 12 batches, 240 rows missed
     d.decode(*_batch(13, 260))
     assert (d.lost_rows, d.lost_batches, d.missed_start_rows, d.missed_start_batches) == (240, 12, 240, 12)
@@ -75,7 +78,7 @@ def test_late_dashboard_reports_the_rows_it_missed(tmp_path):
     port = free_tcp_port()
     rig = "late-join"
     rec = synthetic_run(1000, seed=5)  # the publisher reads row k mod 1000
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+    pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
     assert pub.enabled, pub.off_reason
     rrd = tmp_path / "late.rrd"
     proc = dashboard(port, "--rig", rig, "--save", str(rrd), "--duration", "60")
@@ -162,7 +165,7 @@ def test_long_recording_in_segments_reads_back_whole(tmp_path):
     rig = "segments"
     n = 2600
     rec = synthetic_run(n, seed=9)
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+    pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
     rrd = tmp_path / "long.rrd"
     stale = segment_path(rrd, 7)
     open(stale, "wb").close()  # left by an older recording of this name: must not be read as ours

@@ -19,7 +19,7 @@ from hil.data.record import RECORD_SCHEMA_VERSION
 from hil.ports import free_tcp_port
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import column, read_rrd, synthetic_run, texts
+from tests.dashboards.helpers import column, open_publisher, read_rrd, synthetic_run, texts
 from tests.dashboards.test_logger_and_replay import check_recording
 
 pytestmark = pytest.mark.timeout(90)
@@ -66,7 +66,7 @@ def test_live_dashboard_records_every_entity_without_gap(tmp_path):
     rig = "live1"
     n = 2510  # 125 full batches and a partial one sent at close
     rec = synthetic_run(n, seed=11)
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+    pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
     assert pub.enabled, pub.off_reason
     rrd = tmp_path / "live.rrd"
     proc = start_dashboard(rig, port, rrd)
@@ -116,7 +116,7 @@ def test_killing_the_dashboard_leaves_the_publisher_unaffected(tmp_path, relay):
     rec = synthetic_run(1000, seed=2)
     ring = np.resize(rec, 1000)  # indexed k mod 1000 by the publisher
     batch = 20  # ZenohOptions().batch_cycles
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=relay), rig)
+    pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=relay), rig)
     proc = start_dashboard(rig, port, tmp_path / "killed.rrd", "--quiet")
     try:
         wait_subscribed(pub, proc)
@@ -181,7 +181,7 @@ def test_dashboard_waits_for_a_rig_that_starts_later(tmp_path):
         time.sleep(0.5)
         assert proc.poll() is None
         rec = synthetic_run(400, seed=4)
-        pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+        pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
         try:
             wait_subscribed(pub, proc)
             paced(pub, rec, 0, 400)

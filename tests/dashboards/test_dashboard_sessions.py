@@ -12,9 +12,8 @@ import time
 import pytest
 
 from hil.ports import free_tcp_port
-from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import synthetic_run
+from tests.dashboards.helpers import open_publisher, synthetic_run
 from tests.dashboards.test_dashboard_join import CLI, dashboard, finish
 from tests.dashboards.test_dashboard_live import paced, wait_until
 
@@ -44,7 +43,7 @@ def test_router_and_dashboard_keep_no_memory_per_telemetry_session(tmp_path):
         rec = synthetic_run(1000, seed=3)
         rss = []
         for _ in range(4):
-            pub = TelemetryPublisher.open(ZenohOptions(mode="client", connect=(ep,), listen=()), "sessions")
+            pub = open_publisher(ZenohOptions(mode="client", connect=(ep,), listen=()), "sessions")
             assert wait_until(pub.has_subscribers, 40.0, pub)
             paced(pub, rec, 0, 500)
             pub.close()

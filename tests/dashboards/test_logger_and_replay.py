@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,54 +14,77 @@ from dashboards import blueprint as bp
 from dashboards.replay import derived_events, load_run, read_parquet_records
 from dashboards.rerun_dashboard import RerunLogger, SinkOptions, close_recording, open_recording
 from hil.cli import main as hil_main
-from hil.data.record import CYCLE_DTYPE
 from hil.robot.model import DeltaParams, base_joint_positions, elbow_positions, plate_joint_positions
-from tests.dashboards.helpers import column, read_rrd, synthetic_run, texts
+from tests.dashboards.helpers import LAW, column, read_rrd, synthetic_run, texts
 
 pytestmark = pytest.mark.timeout(120)
 N = 1234  # not a multiple of the 20-cycle pose step or of a flush
 
 
-def check_recording(ents: dict, rec: np.ndarray, pose_every: int = 20) -> None:
-    """Every data entity of the blueprint holds exactly the rows of `rec`, converted."""
+def finite_rows(values: np.ndarray) -> np.ndarray:
+    """Rows (of (n, m) values) with a finite value: the ones the dashboard sends."""
+    return np.isfinite(values.reshape(len(values), -1)).any(axis=1)
+
+
+def check_series(ents: dict, path: str, rec: np.ndarray, want: np.ndarray) -> None:
+    """The time series `path` holds the rows of `want` that have a value, and only those, at
+    their cycles and times; an rr.Clear where each stretch without a value starts."""
+    ok = finite_rows(want)
+    e = ents[f"/{path}"]
+    assert np.array_equal(e["cycle"], rec["cycle"][ok]), (
+        f"{path}: cycles differ (gap, or rows without a value)"
+    )
+    got = column(e, "Scalars:scalars", (want.shape[1],)) if ok.any() else np.zeros((0, want.shape[1]))
+    np.testing.assert_array_equal(got, want[ok], err_msg=path)
+    assert np.all(np.isfinite(got).any(axis=1)), f"{path}: a row without a value was sent"
+    starts = rec["cycle"][~ok & np.concatenate([[False], ok[:-1]])]
+    assert e["clears"].tolist() == starts.tolist(), f"{path}: clears at {e['clears']}, gaps start at {starts}"
+
+
+def check_recording(
+    ents: dict, rec: np.ndarray, diagnostics: list | None = None, pose_every: int = 20
+) -> None:
+    """Every data entity of the blueprint holds exactly the rows of `rec`, converted, where
+    they have a value; one entity per declared diagnostic (LAW's by default)."""
+    diagnostics = LAW["diagnostics"] if diagnostics is None else diagnostics
+    panels = bp.diagnostic_panels(diagnostics)
     cyc = rec["cycle"]
-    for path in (*bp.TIME_SERIES, *bp.SCATTERS, *bp.PATHS):
+    for path in (*bp.TIME_SERIES, *bp.PATHS, *(e for p in panels for e in p.entities)):
         assert f"/{path}" in ents, f"entity {path} missing from the recording"
-    for path in bp.TIME_SERIES:
-        if path == bp.TAU_LIMIT:
-            continue
-        assert np.array_equal(ents[f"/{path}"]["cycle"], cyc), f"{path}: cycles differ (gap?)"
     expect = {
         bp.JOINT_ERRORS: np.degrees(rec["e1"]),
         bp.CART_ERRORS: rec["e_x"] * 1e3,
         bp.TAU_CMD: rec["tau_cmd_nm"],
         bp.TAU_APPLIED: rec["tau_applied_nm"],
-        bp.GAIN_KS: rec["gain_ks"],
-        bp.GAIN_ALPHA: rec["gain_alpha"],
         bp.TIMING: np.column_stack([rec["period_s"], rec["lateness_s"], rec["compute_s"]]) * 1e3,
     }
+    for p in panels:
+        expect[p.path] = rec["diag"][:, p.index]
     for path, want in expect.items():
-        got = column(ents[f"/{path}"], "Scalars:scalars", (3,))
-        np.testing.assert_array_equal(got, want, err_msg=path)
+        check_series(ents, path, rec, want)
     lim = column(ents[f"/{bp.TAU_LIMIT}"], "Scalars:scalars", (2,))
     assert np.all(lim == [23.0, -23.0])
     assert ents[f"/{bp.TAU_LIMIT}"]["cycle"].min() == cyc[0]
     assert ents[f"/{bp.TAU_LIMIT}"]["cycle"].max() == cyc[-1]
     # time line t equals the record's t_s (ns)
-    t_ns = ents[f"/{bp.JOINT_ERRORS}"]["t_ns"]
+    t_ns = ents[f"/{bp.TAU_CMD}"]["t_ns"]
     assert np.all(np.abs(t_ns - rec["t_s"] * 1e9) <= 1)
-    # scatter: (argument, gain) per joint, float32 positions
-    for path, a, g in ((bp.KS_VS_E2, "e2", "gain_ks"), (bp.ALPHA_VS_INT, "int_e2", "gain_alpha")):
-        e = ents[f"/{path}"]
-        assert np.array_equal(e["cycle"], cyc)
+    # scatter (panel b): (argument, value) per joint, float32 positions, where both have one
+    for p in panels:
+        if not p.scatter_path:
+            continue
+        pts = np.stack([rec["diag"][:, p.against_index], rec["diag"][:, p.index]], axis=-1)
+        ok = np.isfinite(pts.reshape(len(rec), -1)).all(axis=1)
+        e = ents[f"/{p.scatter_path}"]
+        assert np.array_equal(e["cycle"], cyc[ok]), p.scatter_path
         got = column(e, "Points2D:positions", (3, 2), np.float32)
-        want = np.stack([rec[a], rec[g]], axis=-1).astype(np.float32)
-        np.testing.assert_array_equal(got, want, err_msg=path)
+        np.testing.assert_array_equal(got, pts[ok].astype(np.float32), err_msg=p.scatter_path)
     for path, f in ((bp.PATH_DESIRED, "x_d"), (bp.PATH_ACTUAL, "x")):
         e = ents[f"/{path}"]
-        assert np.array_equal(e["cycle"], cyc)
+        ok = np.isfinite(rec[f]).all(axis=1)
+        assert np.array_equal(e["cycle"], cyc[ok])
         got = column(e, "Points3D:positions", (3,), np.float32)
-        np.testing.assert_array_equal(got, rec[f].astype(np.float32), err_msg=path)
+        np.testing.assert_array_equal(got, rec[f][ok].astype(np.float32), err_msg=path)
     # the robot every pose_every cycles, built from hil.robot.model's geometry helpers
     sel = rec[cyc % pose_every == 0]
     p = DeltaParams()
@@ -81,10 +106,10 @@ def check_recording(ents: dict, rec: np.ndarray, pose_every: int = 20) -> None:
 
 
 def test_logger_writes_every_blueprint_entity(tmp_path):
-    rec = synthetic_run(N)
+    rec = synthetic_run(N, idle=60)
     path = tmp_path / "direct.rrd"
-    stream = open_recording(SinkOptions(save=str(path)), "test")
-    lg = RerunLogger(stream)
+    stream = open_recording(SinkOptions(save=str(path)), "test", diagnostics=LAW["diagnostics"])
+    lg = RerunLogger(stream, diagnostics=LAW["diagnostics"])
     lg.log_static()
     lg.log_pose_styles()
     for i in range(0, N, 97):  # uneven blocks, as flushes of a live stream are
@@ -103,10 +128,45 @@ def test_logger_writes_every_blueprint_entity(tmp_path):
 
 
 def test_blueprint_builds_and_names_all_entities():
-    b = bp.build_blueprint()
-    assert b is not None
+    for diagnostics in ([], LAW["diagnostics"]):
+        assert bp.build_blueprint(diagnostics) is not None
     assert len(set(bp.ALL_ENTITIES)) == len(bp.ALL_ENTITIES)
     assert set(bp.DATA_ENTITIES) <= set(bp.ALL_ENTITIES)
+    panels = bp.diagnostic_panels(LAW["diagnostics"])
+    paths = [e for p in panels for e in p.entities]
+    assert len(set(paths)) == len(paths) and not set(paths) & set(bp.ALL_ENTITIES)
+
+
+def test_panels_are_derived_from_the_declaration_alone():
+    """One panel per declared diagnostic, whatever its name: the time series in the gains
+    group for a gain, the unit in the panel's name, panel (b) for one drawn against another."""
+    decl = [
+        {"name": "zeta", "unit": "m", "help": "", "role": "signal", "against": ""},
+        {"name": "kappa", "unit": "N/m", "help": "a gain", "role": "gain", "against": "zeta"},
+        {"name": "omega", "unit": "", "help": "", "role": "gain", "against": ""},
+    ]
+    panels = bp.diagnostic_panels(decl)
+    assert [(p.index, p.path) for p in panels] == [
+        (0, "diagnostics/zeta"),
+        (1, "gains/kappa"),
+        (2, "gains/omega"),
+    ]
+    assert [p.title for p in panels] == ["zeta [m] vs time", "(a) kappa [N/m] vs time", "omega vs time"]
+    k = panels[1]
+    assert (k.against_index, k.scatter_path) == (0, "versus/kappa_vs_zeta/points")
+    assert k.scatter_title == "(b) kappa [N/m] vs zeta [m]"
+    assert not panels[0].scatter_path and not panels[2].scatter_path
+    # the dashboard's modules know no law: no built-in law's name, no diagnostic's
+    import hil.control.laws.registry as registry
+
+    names = set(registry.BUILTIN_LAWS) | {"tvfrise", "TVF", "RISE"}
+    for spec in registry.BUILTIN_LAWS:
+        names |= set(registry.find_law(spec)[0].diagnostic_names())
+    names.add("tau_ff")  # the feedforward wrapper's
+    for src in sorted(Path(bp.__file__).parent.glob("*.py")):
+        text = src.read_text()
+        for name in names:
+            assert not re.search(rf"\b{name}\b", text), f"{src.name} knows {name!r}"
 
 
 def test_derived_events():
@@ -120,31 +180,35 @@ def test_derived_events():
     assert [e["state"] for e in st] == ["track", "hold"]
 
 
-def _write_runlog(tmp_path, rec) -> str:
+def _write_runlog(tmp_path, rec, law: dict | None = None) -> str:
     from hil.data.runlog import RunLog
 
-    log = RunLog.create(tmp_path, "run-test", n_max=len(rec) + 10, metadata={"note": "test"})
+    law = LAW if law is None else law
+    log = RunLog.create(tmp_path, "run-test", n_max=len(rec) + 10, metadata={"note": "test"}, law=law)
     for r in rec:
         log.append(r)
     return str(log.finalize("completed", {}))
 
 
 def test_replay_through_the_cli(tmp_path, capsys):
-    rec = synthetic_run(N, seed=3)
+    rec = synthetic_run(N, seed=3, idle=50)
     run = _write_runlog(tmp_path, rec)
-    back, meta, reader = load_run(run)
+    back, meta, reader, diagnostics = load_run(run)
     assert reader == "hil.data.runlog" and back.tobytes() == rec.tobytes() and meta["run_id"] == "run-test"
+    assert diagnostics == LAW["diagnostics"]
     out = tmp_path / "replay.rrd"
     assert hil_main(["dashboard", "--replay", run, "--save", str(out), "--quiet"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["rows"] == N and summary["reader"] == "hil.data.runlog"
+    assert summary["diagnostics"] == [d["name"] for d in LAW["diagnostics"]]
     ents = read_rrd(out)
     check_recording(ents, rec)
     lines = texts(ents[f"/{bp.EVENTS}"])
-    assert lines[0] == 'state: {"state"="track"}'
+    assert lines[0] == 'state: {"state"="enable"}'
     assert any(t.startswith("overrun") for t in lines)
     assert any(t.startswith("safety") for t in lines)
-    assert "run-test" in ents["/events/run"]["static"]["TextLog:text"][0][0]
+    info = ents["/events/run"]["static"]["TextLog:text"][0][0]
+    assert "run-test" in info and LAW["name"] in info
 
 
 def test_own_reader_matches_the_documented_layout(tmp_path):
@@ -152,19 +216,31 @@ def test_own_reader_matches_the_documented_layout(tmp_path):
     import pyarrow.parquet as pq
 
     rec = synthetic_run(300, seed=5)
-    cols = {}
-    for name in CYCLE_DTYPE.names:
-        if CYCLE_DTYPE[name].shape == ():
+    names = [d["name"] for d in LAW["diagnostics"]]
+    cols, fields = {}, []
+    for name in rec.dtype.names:
+        if name == "diag":
+            for i, d in enumerate(LAW["diagnostics"]):
+                for j in range(3):
+                    cols[f"diag_{d['name']}_{j}"] = np.ascontiguousarray(rec["diag"][:, i, j])
+                    fields.append(
+                        pa.field(f"diag_{d['name']}_{j}", pa.float64(), metadata={"unit": d["unit"]})
+                    )
+        elif rec.dtype[name].shape == ():
             cols[name] = rec[name]
+            fields.append(pa.field(name, pa.from_numpy_dtype(rec.dtype[name])))
         else:
             for i in range(3):
                 cols[f"{name}_{i}"] = np.ascontiguousarray(rec[name][:, i])
+                fields.append(pa.field(f"{name}_{i}", pa.from_numpy_dtype(rec.dtype[name].base)))
     path = tmp_path / "foreign.parquet"
-    pq.write_table(pa.table(cols), path)  # no run metadata: another tool's export
-    back, meta = read_parquet_records(path)
+    pq.write_table(pa.table(cols, schema=pa.schema(fields)), path)  # no run metadata: another tool's export
+    back, meta, diagnostics = read_parquet_records(path)
     assert back.tobytes() == rec.tobytes() and meta == {}
-    back2, _, reader = load_run(path)  # hil.data.runlog refuses it; our reader takes it
-    assert reader == "dashboards.replay" and back2.tobytes() == rec.tobytes()
+    assert [d["name"] for d in diagnostics] == names  # from the diag_<name>_<j> columns ...
+    assert [d["unit"] for d in diagnostics] == [d["unit"] for d in LAW["diagnostics"]]  # ... and their units
+    loaded = load_run(path)  # hil.data.runlog refuses it; our reader takes it
+    assert loaded.reader == "dashboards.replay" and loaded.records.tobytes() == rec.tobytes()
 
 
 @pytest.mark.parametrize(

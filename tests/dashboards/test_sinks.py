@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from hil.ports import free_tcp_port
-from tests.dashboards.helpers import read_rrd, synthetic_run
+from tests.dashboards.helpers import LAW, read_rrd, synthetic_run
 from tests.dashboards.test_logger_and_replay import _write_runlog, check_recording
 
 pytestmark = pytest.mark.timeout(90)
@@ -199,7 +199,9 @@ def test_serve_memory_limit_drops_the_oldest_rows_not_the_newest(tmp_path):
             stop(viewer)
         stop(dash)
     ents = read_back(out)
-    for path in (bp.JOINT_ERRORS, bp.TAU_CMD, *bp.SCATTERS):
+    scatters = [p.scatter_path for p in bp.diagnostic_panels(LAW["diagnostics"]) if p.scatter_path]
+    assert scatters  # the law's gains, each against its argument
+    for path in (bp.JOINT_ERRORS, bp.TAU_CMD, *scatters):
         cyc = ents[f"/{path}"]["cycle"]
         assert 0 < len(cyc) < len(rec), (path, len(cyc))
         assert np.array_equal(cyc, rec["cycle"][-len(cyc) :]), f"{path}: not the newest rows"

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.data.record import CYCLE_DTYPE, RECORD_SCHEMA_VERSION, allocate, dtype_from_json, schema_json
+from hil.control.laws import make_law
+from hil.data.record import RECORD_SCHEMA_VERSION, allocate, cycle_dtype, dtype_from_json, schema_json
 from hil.ports import free_tcp_port
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.shm import RELAY_SLOTS, Ring
@@ -27,6 +28,16 @@ from hil.telemetry.wire import ENCODING_TELEMETRY, HEADER, keys_for, pack_header
 from hil.telemetry.zenoh_config import ZenohOptions, build_config_json5
 
 pytestmark = pytest.mark.timeout(60)
+
+# The runs here are a TVF-RISE law's: its record (4 diagnostics) and the schema it publishes.
+LAW = make_law("tvf_rise").declaration()
+CYCLE_DTYPE = cycle_dtype(len(LAW["diagnostics"]))
+SCHEMA = schema_json(CYCLE_DTYPE, LAW)
+
+
+def open_pub(options: ZenohOptions, rig: str) -> TelemetryPublisher:
+    """A publisher of the law's records (its schema: the dtype and the law's declaration)."""
+    return TelemetryPublisher.open(options, rig, schema=SCHEMA)
 
 
 def client_session(port: int):
@@ -37,7 +48,7 @@ def client_session(port: int):
 
 def make_record(n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    rec = allocate(n)
+    rec = allocate(n, len(LAW["diagnostics"]))
     rec["cycle"] = np.arange(n)
     rec["t_s"] = np.arange(n) * 1e-3
     for name in CYCLE_DTYPE.names:
@@ -73,7 +84,7 @@ def drain(sub) -> list:
 @pytest.fixture(params=[True, False], ids=["relay", "in-process"])
 def peer_pub(request):
     port = free_tcp_port()
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=request.param), "t1")
+    pub = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=request.param), "t1")
     assert pub.enabled, pub.off_reason
     assert pub.stats()["relay"] is request.param
     assert (pub.ring_path is not None) is request.param
@@ -134,7 +145,7 @@ def test_relay_command_line_says_its_usage():
         timeout=30,
     )
     assert out.returncode == 2
-    assert "usage: python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON DTYPE_DESCR_JSON" in out.stderr
+    assert "usage: python -m hil.telemetry.relay SHM_PATH OPTIONS_JSON SCHEMA_JSON" in out.stderr
 
 
 # ---------------------------------------------------------------------------- the ring
@@ -245,7 +256,7 @@ def test_only_a_completed_batch_copies(peer_pub):
 def test_ring_buffer_record_and_restart(relay):
     port = free_tcp_port()
     opts = ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=4, relay=relay)
-    pub = TelemetryPublisher.open(opts, "t2")
+    pub = open_pub(opts, "t2")
     ring = make_record(10)  # a 10-row ring: k indexes it mod 10
     try:
         with client_session(port) as s:
@@ -272,7 +283,7 @@ def test_schema_is_put_at_open_and_queryable_later():
     early = zenoh.open(zenoh.Config.from_json5(build_config_json5(opts)))
     try:
         sub = early.declare_subscriber(keys_for("t3")["schema"], zenoh.handlers.FifoChannel(8))
-        pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t3")
+        pub = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t3")
         try:
             got = []
             # the early peer connects within its retry period; the put at open may come
@@ -289,13 +300,50 @@ def test_schema_is_put_at_open_and_queryable_later():
 
             assert wait_until(answered, 5.0, pub)
             text = reply.ok.payload.to_string()
-            assert text == schema_json()
+            assert text == SCHEMA
             assert dtype_from_json(text) == CYCLE_DTYPE
             assert json.loads(text)["version"] == RECORD_SCHEMA_VERSION
         finally:
             pub.close()
     finally:
         early.close()
+
+
+@pytest.mark.parametrize("relay", [True, False], ids=["relay", "in-process"])
+def test_schema_carries_the_laws_declaration(relay):
+    """What the dashboard builds its panels from: the law's name, gains and diagnostics
+    (name, unit, help, role, against), whichever process owns the Zenoh session."""
+    port = free_tcp_port()
+    pub = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), relay=relay), "t8")
+    try:
+        assert pub.enabled, pub.off_reason
+        with client_session(port) as s:
+            reply = None
+
+            def answered() -> bool:  # in process the publisher answers from poll(), between cycles
+                nonlocal reply
+                reply = reply or query.try_recv()
+                return reply is not None
+
+            query = s.get(pub.keys["schema"], zenoh.handlers.FifoChannel(4), timeout=10.0)
+            assert wait_until(answered, 15.0, pub)
+            doc = json.loads(reply.ok.payload.to_string())
+    finally:
+        pub.close()
+    assert doc["diagnostics"] == LAW["diagnostics"]
+    assert [d["name"] for d in doc["diagnostics"]] == ["e2", "int_e2", "gain_ks", "gain_alpha"]
+    assert {d["name"]: d["against"] for d in doc["diagnostics"] if d["role"] == "gain"} == {
+        "gain_ks": "e2",
+        "gain_alpha": "int_e2",
+    }
+    assert doc["law"]["name"] == "tvf_rise" and doc["law"]["gains_in_force"] == LAW["gains_in_force"]
+    assert dtype_from_json(doc)["diag"].shape == (4, 3)
+
+
+def test_a_publisher_without_a_law_publishes_the_record_of_no_law():
+    pub = TelemetryPublisher.open(ZenohOptions(enabled=False), "t9")
+    assert pub.dtype == cycle_dtype(0)  # one row of NaN for diagnostics, none declared
+    assert json.loads(schema_json(pub.dtype))["diagnostics"] == []
 
 
 def test_schema_put_reaches_a_subscriber_connected_before_open():
@@ -305,7 +353,7 @@ def test_schema_put_reaches_a_subscriber_connected_before_open():
     s = zenoh.open(zenoh.Config.from_json5(build_config_json5(lst)))
     try:
         sub = s.declare_subscriber(keys_for("t4")["schema"], zenoh.handlers.FifoChannel(8))
-        pub = TelemetryPublisher.open(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "t4")
+        pub = open_pub(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "t4")
         try:
             got = []
             assert wait_until(lambda: (got.extend(drain(sub)) or True) and len(got) > 0, 5.0, pub)
@@ -421,7 +469,7 @@ def test_no_router_means_telemetry_off_and_a_cheap_no_op(caplog):
     port = free_tcp_port()  # nothing listens there
     rec = make_record(100)
     with caplog.at_level(logging.WARNING, logger="hil.telemetry"):
-        pub = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "off1")
+        pub = open_pub(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "off1")
     assert not pub.enabled
     assert pub.off_reason.startswith(f"no Zenoh router reachable at tcp/127.0.0.1:{port}")
     assert any(r.getMessage().startswith("telemetry off: no Zenoh router") for r in caplog.records)
@@ -440,7 +488,7 @@ def test_no_router_means_telemetry_off_and_a_cheap_no_op(caplog):
 
 def test_off_publisher_costs_no_more_than_an_idle_cycle_of_a_live_one(peer_pub):
     pub, _ = peer_pub
-    off = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{free_tcp_port()}"), "off2")
+    off = open_pub(ZenohOptions.client_of(f"tcp/127.0.0.1:{free_tcp_port()}"), "off2")
     rec = make_record(100)
     off_cost = _cost_us(lambda i: off.publish_cycle(rec, i % 100))
     # the live publisher's calls between batches (19 of 20): rows staged only on the 20th
@@ -450,17 +498,17 @@ def test_off_publisher_costs_no_more_than_an_idle_cycle_of_a_live_one(peer_pub):
 
 def test_port_in_use_means_telemetry_off(peer_pub):
     _pub, port = peer_pub
-    other = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t1")
+    other = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "t1")
     assert not other.enabled
     assert "could not open" in other.off_reason and str(port) in other.off_reason
     other.publish_cycle(make_record(30), 25)  # still callable
 
 
 def test_disabled_and_bad_record():
-    pub = TelemetryPublisher.open(ZenohOptions(enabled=False), "t5")
+    pub = open_pub(ZenohOptions(enabled=False), "t5")
     assert not pub.enabled and "disabled" in pub.off_reason
     port = free_tcp_port()
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=2), "t6")
+    pub = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=2), "t6")
     try:
         wrong = np.zeros(10, dtype=[("a", np.float64)])
         pub.publish_cycle(wrong, 0)
@@ -507,7 +555,7 @@ def test_client_resumes_when_the_router_comes_back():
     port = free_tcp_port()
     router = _router(port)
     rec = make_record(2000)
-    pub = TelemetryPublisher.open(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "rc1")
+    pub = open_pub(ZenohOptions.client_of(f"tcp/127.0.0.1:{port}"), "rc1")
     sub_s = client_session(port)
     try:
         assert pub.enabled, pub.off_reason
@@ -530,7 +578,7 @@ def test_peer_reaches_a_router_that_starts_later():
     port = free_tcp_port()
     rec = make_record(2000)
     # peer mode with a connect endpoint opens without the router and keeps retrying
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "rc2")
+    pub = open_pub(ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "rc2")
     router = None
     sub_s = None
     try:
@@ -575,7 +623,7 @@ def test_relay_owns_zenoh_and_the_control_process_does_not_import_it():
 
 def test_relay_killed_mid_run_the_loop_goes_on(caplog):
     port = free_tcp_port()
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "rk")
+    pub = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "rk")
     rec = make_record(1000)
     shm_path = pub.ring_path
     assert shm_path is not None and shm_path.exists()
@@ -620,7 +668,7 @@ def test_relay_ignores_ctrl_c_and_leaves_with_its_parent(tmp_path):
 
 def test_status_times_out_when_the_loop_does_not_poll():
     port = free_tcp_port()
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "to")
+    pub = open_pub(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), "to")
     try:
         with client_session(port) as s:
             assert wait_until(lambda: linked(pub), 5.0)
