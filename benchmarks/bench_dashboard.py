@@ -41,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.data.record import allocate
+from hil.control.laws import make_law
+from hil.data.record import allocate, schema_json
 from hil.ports import free_tcp_port
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import ZenohOptions
@@ -57,20 +58,31 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICK  # fields 14 and 15 of stat(5)
 
 
+# The stream is a TVF-RISE run's (as the demo's): its four diagnostics, two of them gains drawn
+# against their arguments, so the dashboard draws what it draws for the demo.
+LAW = make_law("tvf_rise").declaration()
+
+
 def synthetic(n: int) -> np.ndarray:
     rng = np.random.default_rng(0)
-    rec = allocate(n)
+    rec = allocate(n, len(LAW["diagnostics"]))
     rec["cycle"] = np.arange(n)
     rec["t_s"] = np.arange(n) * 1e-3
-    for name in ("e1", "e_x", "e2", "int_e2", "tau_cmd_nm", "tau_applied_nm", "qd", "q_d"):
+    for name in ("e1", "e_x", "tau_cmd_nm", "tau_applied_nm", "qd", "q_d"):
         rec[name] = rng.normal(scale=0.01, size=(n, 3))
+    for i, d in enumerate(LAW["diagnostics"]):
+        gain = d["role"] == "gain"
+        rec["diag"][:, i] = 1.4 + rng.random((n, 3)) if gain else rng.normal(scale=0.01, size=(n, 3))
     rec["q"] = 0.5 + rng.normal(scale=0.01, size=(n, 3))
     rec["x"] = [0.0, 0.0, -0.40]
     rec["x_d"] = [0.0, 0.0, -0.40]
-    rec["gain_ks"] = 1.4 + rng.random((n, 3))
-    rec["gain_alpha"] = 0.3 + rng.random((n, 3))
     rec["period_s"] = 1e-3
     return rec
+
+
+def open_publisher(opts: ZenohOptions, rig: str | None = None) -> TelemetryPublisher:
+    """A publisher of the law's records (its schema: the record dtype and the declaration)."""
+    return TelemetryPublisher.open(opts, rig, schema=schema_json(synthetic(1).dtype, LAW))
 
 
 def paced(pub: TelemetryPublisher, ring: np.ndarray, k0: int, n: int) -> np.ndarray:
@@ -113,7 +125,7 @@ def run_mode(relay: bool, seconds: float, ring: np.ndarray) -> dict:
     port = free_tcp_port()
     rig = "bench"
     opts = ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rig=rig, relay=relay)
-    pub = TelemetryPublisher.open(opts)
+    pub = open_publisher(opts)
     if not pub.enabled:
         raise SystemExit(f"telemetry off: {pub.off_reason}")
     out: dict = {}
@@ -223,7 +235,7 @@ def memory_mode(seconds: float, segment_rows: int, ring: np.ndarray, warm_s: flo
     slope after `warm_s` (least squares, MB/h), first/last/max after warm-up."""
     port = free_tcp_port()
     rig = "bench-mem"
-    pub = TelemetryPublisher.open(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
+    pub = open_publisher(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), rig)
     with tempfile.TemporaryDirectory(prefix="hil-bench-mem-") as tmp:
         argv = [
             sys.executable,
