@@ -27,7 +27,15 @@ from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_RAMP_D
 from hil.data.runlog import diagnostics_of, read_run
 from hil.ports import free_tcp_port
 from hil.telemetry.zenoh_config import ZenohOptions
-from tests.dashboards.helpers import column, law_run, open_publisher, read_blueprint, read_rrd, synthetic_run
+from tests.dashboards.helpers import (
+    LAW,
+    column,
+    law_run,
+    open_publisher,
+    read_blueprint,
+    read_rrd,
+    synthetic_run,
+)
 from tests.dashboards.test_dashboard_live import paced, wait_subscribed
 from tests.dashboards.test_logger_and_replay import check_recording
 
@@ -235,3 +243,55 @@ def test_hil_dashboard_replay_of_a_user_law_in_process(tmp_path, capsys):
     assert summary["diagnostics"] == ["s", "k_eff"]
     rec, meta = read_run(run)
     check_recording(read_rrd(out), rec, diagnostics_of(meta))
+
+
+def test_a_new_run_with_another_law_gets_its_own_panels(tmp_path):
+    """Two runs one after the other on one rig (through a router), the paper's TVF-RISE then a
+    user's law: each run's rows are drawn with its own law's panels, and the second schema
+    brings a second blueprint, built from its declaration."""
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen(
+        [sys.executable, "-c", CLI, "router", "--listen", ep, "--duration", "120"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    user = SlidingPD().declaration()
+    runs = [(LAW, synthetic_run(600, seed=1, idle=40)), (user, synthetic_run(700, seed=2, law=user, idle=50))]
+    rrd = tmp_path / "two.rrd"
+    dash = None
+    try:
+        assert "listening on" in router.stderr.readline()
+        argv = [sys.executable, "-c", CLI, "dashboard", "--rig", "two", "--connect-zenoh", ep]
+        dash = subprocess.Popen(
+            [*argv, "--save", str(rrd), "--duration", "100"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for law, rec in runs:
+            pub = open_publisher(ZenohOptions(mode="client", connect=(ep,), listen=()), "two", law=law)
+            try:
+                wait_subscribed(pub, dash, timeout=40.0)
+                paced(pub, rec, 0, len(rec))
+            finally:
+                pub.close()
+            time.sleep(0.8)
+        summary, _ = _finish(dash)
+    finally:
+        if dash is not None and dash.poll() is None:
+            dash.kill()
+        router.send_signal(signal.SIGINT)
+        router.wait(timeout=20)
+    assert summary["rows"] == 1300 and summary["laws"] == ["tvf_rise", "sliding_pd"], summary
+    assert summary["diagnostics"] == ["s", "k_eff"]
+    ents = read_rrd(rrd)
+    for law, rec in runs:
+        for p in bp.diagnostic_panels(law["diagnostics"]):
+            ran = np.isfinite(rec["diag"][:, p.index]).any(axis=1)
+            assert np.array_equal(ents[f"/{p.path}"]["cycle"], rec["cycle"][ran]), p.path
+            np.testing.assert_array_equal(
+                column(ents[f"/{p.path}"], "Scalars:scalars", (3,)), rec["diag"][ran, p.index]
+            )
+    names = {v["display_name"] for v in _views(read_blueprint(rrd)).values()}
+    assert {"(b) gain_ks [1] vs e2 [rad/s]", "(b) k_eff [N m s/rad] vs s [rad/s]"} <= names
