@@ -82,9 +82,12 @@ def test_recording_of_a_run_equals_its_record(vchannel, tmp_path):
     assert out.result.exit_code == 0, out.result.end_reason
     assert dash.returncode == 0, se
     summary = json.loads(so.strip().splitlines()[-1])
-    rec, _ = runlog.read_run(out.record_path)
+    rec, meta = runlog.read_run(out.record_path)
     assert summary["rows"] == len(rec) and summary["lost_rows"] == 0, summary
-    check_recording(read_rrd(rrd), rec)  # every blueprint entity, every cycle, the record's values
+    diagnostics = runlog.diagnostics_of(meta)  # the run's law's, drawn from the schema it published
+    assert summary["diagnostics"] == [d["name"] for d in diagnostics]
+    # every blueprint entity, every cycle where it has a value, the record's values
+    check_recording(read_rrd(rrd), rec, diagnostics)
     assert out.telemetry["enabled"] and out.telemetry.get("failed_puts", 0) == 0
 
 
