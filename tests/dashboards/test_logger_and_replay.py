@@ -265,3 +265,31 @@ def test_cli_errors(tmp_path, capsys, argv, fragment):
     assert hil_main(argv) == 2
     err = capsys.readouterr().err
     assert fragment in err, err
+
+
+def test_a_schema_2_record_replays_its_gains_only_where_the_law_ran(tmp_path, capsys):
+    """Records of schema version 2 held the RISE laws' diagnostics as fields of their own, with
+    0 where no law ran: the replay draws them from the declaration runlog gives them, and not
+    on those rows (the K_s+1 = 0 after tracking of the issue)."""
+    import pyarrow.parquet as pq
+
+    rec = synthetic_run(N, seed=8, idle=80)
+    v3 = _write_runlog(tmp_path, rec)
+    table = pq.read_table(v3)
+    meta = json.loads(table.schema.metadata[b"delta_hil.run"])
+    meta["record_schema_version"] = 2
+    del meta["record_dtype"]
+    legacy = table.rename_columns([c.removeprefix("diag_") for c in table.column_names])
+    for c in legacy.column_names:  # a schema-2 record has 0, not NaN, where no law ran
+        if c.split("_")[0] in ("e2", "int", "gain"):
+            col = legacy.column(c).to_numpy().copy()
+            col[np.isnan(col)] = 0.0
+            legacy = legacy.set_column(legacy.column_names.index(c), c, [col])
+    v2 = tmp_path / "v2.parquet"
+    pq.write_table(legacy.replace_schema_metadata({b"delta_hil.run": json.dumps(meta).encode()}), v2)
+    loaded = load_run(v2)
+    assert [d["name"] for d in loaded.diagnostics] == [d["name"] for d in LAW["diagnostics"]]
+    np.testing.assert_array_equal(loaded.records["diag"], rec["diag"])  # NaN again where no law ran
+    out = tmp_path / "v2.rrd"
+    assert hil_main(["dashboard", "--replay", str(v2), "--save", str(out), "--quiet"]) == 0
+    check_recording(read_rrd(out), rec, loaded.diagnostics)
