@@ -142,7 +142,10 @@ class DeltaEmulator:
         self.stats = EmulatorStats()
         seed = options.plant.seed if options.seed is None else options.seed
         self.rng = np.random.default_rng(seed + 1)  # fault injection's stream, not the plant's
-        self.params = DeltaParams().with_payload(options.payload_kg)
+        # The robot the emulator stands in for: Table 1, or the one of [emulator.robot] (an
+        # identified twin), carrying the payload of [emulator] (the master's [robot] is only
+        # what the master believes).
+        self.params = (options.robot or DeltaParams()).with_payload(options.payload_kg)
         if plant is None:
             warmup()  # numba kernels loaded now, not on the first SYNC (~6 ms otherwise)
             plant = DeltaPlant(self.params, dataclasses.replace(options.plant, seed=seed))

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 from typing import Literal
 
 from drivers import objects as obj
+from hil.robot.model import DeltaParams
 from hil.robot.plant import PlantOptions
 from sim_target import faults as _faults
 
@@ -176,6 +177,13 @@ class EmulatorOptions:
     )
     payload_kg: float = field(
         default=0.0, metadata={"range": (0.0, 100.0), "help": "payload on the plate (paper: 0.225 kg)"}
+    )
+    robot: DeltaParams | None = field(
+        default=None,
+        metadata={
+            "help": "the emulated robot's own parameters, [emulator.robot] (e.g. from `hil identify`); "
+            "unset: Table 1. payload_kg is what its plate carries"
+        },
     )
     initial_x_m: tuple[float, float, float] = field(
         default=DEFAULT_INITIAL_X_M,

@@ -140,7 +140,8 @@ def _toml_value(v: Any) -> str:
 
 
 def plant_toml(result: Any, runs: list[str]) -> str:
-    """[robot], [emulator] payload_kg and [emulator.plant] of the identified plant."""
+    """[robot], [emulator] payload_kg, [emulator.robot] and [emulator.plant] of the identified
+    plant."""
     from dataclasses import fields
 
     p = result.params
@@ -162,10 +163,16 @@ def plant_toml(result: Any, runs: list[str]) -> str:
         lines.append(f"{f.name} = {_toml_value(getattr(p, f.name))}")
     lines += [
         "",
-        "# The emulator's plant is Table 1 with this payload (sim_target.emulator); its other masses",
-        "# come from no config key.",
+        "# The emulator's robot: the same identified parameters ([emulator.robot]), carrying this",
+        "# payload ([emulator] payload_kg): a twin of the robot the records come from.",
         "[emulator]",
         f"payload_kg = {_toml_value(p.payload_kg)}",
+        "",
+        "[emulator.robot]",
+    ]
+    for f in fields(p):
+        lines.append(f"{f.name} = {_toml_value(getattr(p, f.name))}")
+    lines += [
         "",
         "[emulator.plant]",
         f"forearm = {_toml_value(po.forearm)}",

@@ -238,6 +238,7 @@ def test_hil_identify_writes_a_loadable_plant(record_files, tmp_path, capsys):
     assert cfg.emulator.plant.current_loop_lag_s == pytest.approx(5e-4, rel=0.05)
     assert cfg.emulator.payload_kg == pytest.approx(0.15, abs=0.003)
     assert cfg.robot.actuator_inertia_kgm2 == pytest.approx(2.366e-3, rel=0.05)
+    assert cfg.emulator.robot == cfg.robot  # the emulator stands in for the identified robot
     assert np.allclose(cfg.emulator.plant.coulomb_nm, 0.1, atol=0.002)
     doc = json.loads((out / "identify.json").read_text())
     assert set(doc) == {"parameters", "condition_number", "runs", "residual_rms_nm"}

@@ -4,8 +4,9 @@ true plant unlike Table 1 (rod forearms, actuator inertia +30 %, 150 g, friction
 current-loop lag, encoder noise) is recovered from lockstep records within the stated
 tolerances, the truth inside the 95 % intervals.
 
-The emulator builds its plant from Table 1 and [emulator] payload_kg (no config key sets its
-other masses), so the +30 % inertia is put in through run_rig's on_target seam."""
+The true plant reaches the emulator as a user would give it: [emulator.robot] (the robot it
+stands in for, here the +30 % inertia and the rod's masses), [emulator] payload_kg and
+[emulator.plant]; the master's [robot] stays Table 1."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from hil.data import runlog
 from hil.robot.model import DeltaParams
-from hil.robot.plant import DeltaPlant, PlantOptions
+from hil.robot.plant import PlantOptions
 from hil.science import identify as idf
 from tests.hil.test_identify import TABLE1, TOLERANCE, TRUE_PARAMS, TRUE_PLANT, TRUTH, make_controller
 
@@ -68,12 +69,10 @@ def test_hil_excite_then_identify(vchannel, tmp_path, capsys):
 
 
 def test_true_plant_recovered_over_can(vchannel, tmp_path):
+    from hil.config import as_jsonable
     from hil.rig import rigconfig, runner
 
-    def true_plant(emu) -> None:
-        plant = DeltaPlant(TRUE_PARAMS, emu.plant.options)
-        plant.reset(emu.q0, np.zeros(3))
-        emu.plant = plant
+    true_robot = as_jsonable(TRUE_PARAMS)
 
     runs = []
     for i, seed in enumerate((5, 6)):
@@ -83,16 +82,11 @@ def test_true_plant_recovered_over_can(vchannel, tmp_path):
                 "can": {"interface": "virtual", "channel": f"{vchannel}-{i}"},
                 "telemetry": {"enabled": False},
                 "trajectory": {"kind": "multisine", "multisine": {**MULTISINE, "periods": 2, "seed": seed}},
-                "emulator": {"payload_kg": 0.15, "seed": seed, "plant": TRUE_PLANT},
+                "emulator": {"payload_kg": 0.15, "seed": seed, "plant": TRUE_PLANT, "robot": true_robot},
             }
         )
         out = runner.run_rig(
-            cfg,
-            out_dir=tmp_path,
-            run_id=f"x{i}",
-            log=lambda _s: None,
-            install_signals=False,
-            on_target=true_plant,
+            cfg, out_dir=tmp_path, run_id=f"x{i}", log=lambda _s: None, install_signals=False
         )
         assert out.result.exit_code == 0, out.result.end_reason
         runs.append(idf.Run(runlog.read_run(out.record_path)[0], 1e-3, f"x{i}"))
@@ -120,12 +114,10 @@ def test_true_plant_recovered_over_can(vchannel, tmp_path):
             "loop": {"mode": "lockstep"},
             "can": {"interface": "virtual", "channel": f"{vchannel}-pp"},
             "telemetry": {"enabled": False},
-            "emulator": {"payload_kg": 0.15, "seed": 9, "plant": TRUE_PLANT},
+            "emulator": {"payload_kg": 0.15, "seed": 9, "plant": TRUE_PLANT, "robot": true_robot},
         }
     )
-    out = runner.run_rig(
-        cfg, out_dir=tmp_path, run_id="pp", log=lambda _s: None, install_signals=False, on_target=true_plant
-    )
+    out = runner.run_rig(cfg, out_dir=tmp_path, run_id="pp", log=lambda _s: None, install_signals=False)
     assert out.result.exit_code == 0
     rec = runlog.read_run(out.record_path)[0]
     ref = runner.reference_for(cfg)
