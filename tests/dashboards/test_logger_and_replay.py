@@ -161,7 +161,7 @@ def test_panels_are_derived_from_the_declaration_alone():
 
     names = set(registry.BUILTIN_LAWS) | {"tvfrise", "TVF", "RISE"}
     for spec in registry.BUILTIN_LAWS:
-        names |= set(registry.find_law(spec)[0].diagnostic_names())
+        names |= {s.name for s in registry.find_law(spec)[0].diagnostics}
     names.add("tau_ff")  # the feedforward wrapper's
     for src in sorted(Path(bp.__file__).parent.glob("*.py")):
         text = src.read_text()
