@@ -177,6 +177,14 @@ class DrivesConfig:
         },
     )
     sdo_timeout_s: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
+    eds: str = field(
+        default="",
+        metadata={
+            "help": "EDS (or DCF) of the drives, for object names and types in `hil drives` and a "
+            "check of the drives against it; empty: the standard CiA 301/402 objects only (the "
+            "master needs no EDS)"
+        },
+    )
     census_s: float = field(
         default=0.35,
         metadata={
@@ -325,6 +333,20 @@ class _Node:
                 subindex=sub,
             ) from exc
 
+    def exists(self, step: str, index: int, sub: int = 0) -> bool:
+        """Whether the drive has the object (an SDO read; the drive's answer, not an EDS's)."""
+        try:
+            self.node.sdo.upload(index, sub)
+        except Exception as exc:
+            import canopen
+
+            if isinstance(exc, canopen.SdoAbortedError) and exc.code in _ABSENT:
+                return False
+            if isinstance(exc, canopen.SdoAbortedError):
+                return True  # there, but not readable now (write-only, ...)
+            raise self._fail(step, index, sub, exc, f"read 0x{index:04X}:{sub:02X}") from exc
+        return True
+
     def read_optional(self, step: str, index: int, sub: int = 0) -> int | None:
         """None when the drive says the object does not exist."""
         try:
@@ -456,7 +478,7 @@ def bring_up(
     """
     import canopen
 
-    from drivers.eds import load_od
+    from drivers.eds import EdsError, od_for
 
     if not 0 <= heartbeat_ms <= MAX_HEARTBEAT_MS:
         raise BringUpError("configuration", f"heartbeat_ms must be 0..{MAX_HEARTBEAT_MS}, got {heartbeat_ms}")
@@ -500,7 +522,10 @@ def bring_up(
     try:
         drives = []
         for node_id, scaling, max_nm in zip(layout.node_ids, scalings, max_torques, strict=True):
-            od = load_od(node_id, eds_path)
+            try:
+                od = od_for(node_id, eds_path)
+            except EdsError as exc:
+                raise BringUpError("EDS", str(exc), node_id=node_id) from exc
             remote = canopen.RemoteNode(node_id, od)
             remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
             remote.sdo.MAX_RETRIES = max(1, sdo_attempts)
@@ -621,6 +646,12 @@ class _Drive:
     mode_display: int = 0
     max_torque_permille: int = 0
     statusword: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def note(self, text: str) -> None:
+        """An optional object the drive lacks and what bring-up did instead (logged, kept)."""
+        self.notes.append(text)
+        log.warning("node %d: %s", self.n.id, text)
 
     def info(self, nmt_state: str) -> DriveInfo:
         return DriveInfo(
@@ -635,6 +666,7 @@ class _Drive:
             statusword=self.statusword,
             nmt_state=nmt_state,
             emcy=tuple(describe_emcy(e.code, e.register) for e in list(self.n.node.emcy.log)),
+            notes=tuple(self.notes),
         )
 
 
@@ -690,9 +722,22 @@ def _check_supported_modes(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _check_scaling(d: _Drive, plan: _Plan, step: str) -> None:
     n, want = d.n, d.scaling_expected
-    increments = n.read(step, obj.POSITION_ENCODER_RESOLUTION, 1)
-    revolutions = n.read(step, obj.POSITION_ENCODER_RESOLUTION, 2)
-    rated = n.read(step, obj.RATED_TORQUE)
+    # 0x608F and 0x6076 are optional in CiA 402: without them the drive cannot tell its units,
+    # and the configuration's (drives.counts_per_rev, rated_torque_mnm) are taken as they are.
+    increments = n.read_optional(step, obj.POSITION_ENCODER_RESOLUTION, 1)
+    revolutions = (
+        n.read_optional(step, obj.POSITION_ENCODER_RESOLUTION, 2) if increments is not None else None
+    )
+    if increments is None or revolutions is None:
+        d.note(f"no 0x608F (position encoder resolution): {want.counts_per_rev} increments/rev taken from "
+               "drives.counts_per_rev")  # fmt: skip
+        increments, revolutions = want.counts_per_rev, 1
+    rated = n.read_optional(step, obj.RATED_TORQUE)
+    if rated is None:
+        d.note(
+            f"no 0x6076 (motor rated torque): {want.rated_torque_mnm} mN m taken from drives.rated_torque_mnm"
+        )
+        rated = want.rated_torque_mnm
     if revolutions <= 0 or increments <= 0 or increments % revolutions:
         raise BringUpError(
             step,
@@ -737,10 +782,32 @@ def _map_pdos(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _set_communication_cycle(d: _Drive, plan: _Plan, step: str) -> None:
     n, layout = d.n, plan.layout
-    n.write_checked(step, obj.COB_ID_SYNC, 0, obj.SYNC_COB_ID)  # consumer of 0x080, not producer
-    n.write(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, 0)  # 0x1019 may only change while 0x1006 = 0
-    n.write_checked(step, obj.SYNC_COUNTER_OVERFLOW, 0, layout.sync_overflow if layout.sync_counter else 0)
-    n.write_checked(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, plan.period_us)
+    # Each of 0x1005, 0x1006, 0x1019 is optional in CiA 301: a drive without it is adapted to
+    # where that is safe (0x1005: the SYNC COB-ID is then the default 0x080), refused where not.
+    if n.exists(step, obj.COB_ID_SYNC):
+        n.write_checked(step, obj.COB_ID_SYNC, 0, obj.SYNC_COB_ID)  # consumer of 0x080, not producer
+    else:
+        d.note(f"no 0x1005 (COB-ID SYNC): the drive consumes SYNC on the default 0x{obj.SYNC_COB_ID:03X}")
+    has_period = n.exists(step, obj.COMMUNICATION_CYCLE_PERIOD)
+    if has_period:
+        n.write(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, 0)  # 0x1019 may only change while 0x1006 = 0
+    if n.exists(step, obj.SYNC_COUNTER_OVERFLOW):
+        n.write_checked(
+            step, obj.SYNC_COUNTER_OVERFLOW, 0, layout.sync_overflow if layout.sync_counter else 0
+        )
+    elif layout.sync_counter:
+        raise BringUpError(
+            step,
+            "the drive has no 0x1019 (synchronous counter overflow value): it takes no SYNC counter, "
+            "and a SYNC with one may be refused; set drives.sync_counter = false",
+            node_id=n.id,
+            index=obj.SYNC_COUNTER_OVERFLOW,
+            subindex=0,
+        )
+    if has_period:
+        n.write_checked(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, plan.period_us)
+    else:
+        d.note("no 0x1006 (communication cycle period): the drive cannot time its SYNC-loss supervision")
 
 
 def _set_heartbeat(d: _Drive, plan: _Plan, step: str) -> None:
@@ -750,6 +817,9 @@ def _set_heartbeat(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _set_master_consumer(d: _Drive, plan: _Plan, step: str) -> None:
     n = d.n
+    if plan.master_consumer and not n.exists(step, obj.CONSUMER_HEARTBEAT_TIME, 1):
+        d.note("no 0x1016 (consumer heartbeat time): the drive does not supervise the master's heartbeat")
+        return
     if plan.master_consumer:
         # CiA 301: an entry may only change to another node id while it is 0 (else abort
         # 0x06040043); the drive starts monitoring at the first heartbeat after the write.
@@ -761,8 +831,12 @@ def _set_master_consumer(d: _Drive, plan: _Plan, step: str) -> None:
 
 
 def _set_abort_connection(d: _Drive, plan: _Plan, step: str) -> None:
-    if plan.abort_connection is not None:
-        d.n.write_checked(step, obj.ABORT_CONNECTION_OPTION_CODE, 0, plan.abort_connection)
+    if plan.abort_connection is None:
+        return
+    if not d.n.exists(step, obj.ABORT_CONNECTION_OPTION_CODE):
+        d.note("no 0x6007 (abort connection option code): its reaction to a lost master is the vendor's")
+        return
+    d.n.write_checked(step, obj.ABORT_CONNECTION_OPTION_CODE, 0, plan.abort_connection)
 
 
 def _set_cyclic_synchronous_torque(d: _Drive, plan: _Plan, step: str) -> None:
@@ -852,4 +926,5 @@ def bring_up_from_config(bus: can.BusABC, cfg: DrivesConfig, bitrate: int) -> li
         master_consumer_ms=cfg.master_consumer_ms,
         abort_connection=cfg.abort_connection_code(),
         sdo_timeout_s=cfg.sdo_timeout_s,
+        eds_path=cfg.eds or None,
     )

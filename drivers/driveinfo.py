@@ -37,6 +37,7 @@ class DriveInfo:
     statusword: int
     nmt_state: str  # as last reported by a heartbeat ("unconfirmed" without heartbeats)
     emcy: tuple[str, ...] = ()  # EMCY seen during bring-up, decoded
+    notes: tuple[str, ...] = ()  # optional objects the drive lacks, and what bring-up did instead
 
     @property
     def max_torque_nm(self) -> float:

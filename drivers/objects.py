@@ -176,3 +176,111 @@ EMCY_DESCRIPTIONS: Final = {
     EMCY_SYNC_ERROR: "sync controller (SYNC lost)",
     EMCY_SOFTWARE_POSITION_LIMIT: "software position limit exceeded",
 }
+
+# --- SDO abort codes (CiA 301 table 22) the master tells apart ---
+ABORT_OBJECT_DOES_NOT_EXIST: Final = 0x0602_0000
+ABORT_SUBINDEX_DOES_NOT_EXIST: Final = 0x0609_0011
+ABORT_VALUE_RANGE: Final = 0x0609_0030
+ABORTS_ABSENT: Final = (ABORT_OBJECT_DOES_NOT_EXIST, ABORT_SUBINDEX_DOES_NOT_EXIST)
+
+# --- CiA 301 data types (7.4.7.1) ---
+BOOLEAN: Final = 0x0001
+INTEGER8: Final = 0x0002
+INTEGER16: Final = 0x0003
+INTEGER32: Final = 0x0004
+UNSIGNED8: Final = 0x0005
+UNSIGNED16: Final = 0x0006
+UNSIGNED32: Final = 0x0007
+VISIBLE_STRING: Final = 0x0009
+DATA_TYPE_NAMES: Final = {
+    BOOLEAN: "BOOLEAN",
+    INTEGER8: "INTEGER8",
+    INTEGER16: "INTEGER16",
+    INTEGER32: "INTEGER32",
+    UNSIGNED8: "UNSIGNED8",
+    UNSIGNED16: "UNSIGNED16",
+    UNSIGNED32: "UNSIGNED32",
+    VISIBLE_STRING: "VISIBLE_STRING",
+}
+# Short names accepted on the command line (`hil drives sdo ... --type u16`).
+DATA_TYPE_SHORT: Final = {
+    "bool": BOOLEAN,
+    "i8": INTEGER8,
+    "i16": INTEGER16,
+    "i32": INTEGER32,
+    "u8": UNSIGNED8,
+    "u16": UNSIGNED16,
+    "u32": UNSIGNED32,
+    "str": VISIBLE_STRING,
+}
+
+# --- The standard objects a master uses, with the names and types CiA 301 / CiA 402 give them.
+# The master needs no drive's EDS: every object it reads or writes is one of these (a
+# vendor's EDS, when given, only adds names and its manufacturer objects). Tuple: (index,
+# sub or None for a plain variable, name, data type, access). Records list their subs.
+STANDARD_VARIABLES: Final = (
+    (DEVICE_TYPE, "Device type", UNSIGNED32, "ro"),
+    (ERROR_REGISTER, "Error register", UNSIGNED8, "ro"),
+    (COB_ID_SYNC, "COB-ID SYNC message", UNSIGNED32, "rw"),
+    (COMMUNICATION_CYCLE_PERIOD, "Communication cycle period", UNSIGNED32, "rw"),
+    (MANUFACTURER_DEVICE_NAME, "Manufacturer device name", VISIBLE_STRING, "const"),
+    (0x1009, "Manufacturer hardware version", VISIBLE_STRING, "const"),
+    (0x100A, "Manufacturer software version", VISIBLE_STRING, "const"),
+    (COB_ID_EMCY, "COB-ID EMCY", UNSIGNED32, "rw"),
+    (PRODUCER_HEARTBEAT_TIME, "Producer heartbeat time", UNSIGNED16, "rw"),
+    (SYNC_COUNTER_OVERFLOW, "Synchronous counter overflow value", UNSIGNED8, "rw"),
+    (ABORT_CONNECTION_OPTION_CODE, "Abort connection option code", INTEGER16, "rw"),
+    (ERROR_CODE, "Error code", UNSIGNED16, "ro"),
+    (CONTROLWORD, "Controlword", UNSIGNED16, "rw"),
+    (STATUSWORD, "Statusword", UNSIGNED16, "ro"),
+    (QUICK_STOP_OPTION_CODE, "Quick stop option code", INTEGER16, "rw"),
+    (MODES_OF_OPERATION, "Modes of operation", INTEGER8, "rw"),
+    (MODES_OF_OPERATION_DISPLAY, "Modes of operation display", INTEGER8, "ro"),
+    (POSITION_ACTUAL_VALUE, "Position actual value", INTEGER32, "ro"),
+    (VELOCITY_ACTUAL_VALUE, "Velocity actual value", INTEGER32, "ro"),
+    (TARGET_TORQUE, "Target torque", INTEGER16, "rw"),
+    (MAX_TORQUE, "Max torque", UNSIGNED16, "rw"),
+    (RATED_TORQUE, "Motor rated torque", UNSIGNED32, "rw"),
+    (TORQUE_ACTUAL_VALUE, "Torque actual value", INTEGER16, "ro"),
+    (SUPPORTED_DRIVE_MODES, "Supported drive modes", UNSIGNED32, "ro"),
+)
+# (index, name, sub 0 name, ((sub, name, type, access), ...))
+STANDARD_RECORDS: Final = (
+    (
+        PREDEFINED_ERROR_FIELD,
+        "Pre-defined error field",
+        "Number of errors",
+        tuple((k, f"Standard error field {k}", UNSIGNED32, "ro") for k in range(1, 9)),
+    ),
+    (
+        CONSUMER_HEARTBEAT_TIME,
+        "Consumer heartbeat time",
+        "Number of entries",
+        tuple((k, f"Consumer heartbeat time {k}", UNSIGNED32, "rw") for k in range(1, 5)),
+    ),
+    (
+        IDENTITY,
+        "Identity object",
+        "Number of entries",
+        (
+            (IDENTITY_VENDOR_ID, "Vendor-ID", UNSIGNED32, "ro"),
+            (IDENTITY_PRODUCT_CODE, "Product code", UNSIGNED32, "ro"),
+            (IDENTITY_REVISION, "Revision number", UNSIGNED32, "ro"),
+            (IDENTITY_SERIAL, "Serial number", UNSIGNED32, "ro"),
+        ),
+    ),
+    (
+        SOFTWARE_POSITION_LIMIT,
+        "Software position limit",
+        "Highest sub-index supported",
+        ((1, "Min position limit", INTEGER32, "rw"), (2, "Max position limit", INTEGER32, "rw")),
+    ),
+    (
+        POSITION_ENCODER_RESOLUTION,
+        "Position encoder resolution",
+        "Highest sub-index supported",
+        ((1, "Encoder increments", UNSIGNED32, "rw"), (2, "Motor revolutions", UNSIGNED32, "rw")),
+    ),
+)
+STANDARD_PDO_COUNT: Final = 4  # PDOs 1-4 of each direction (the pre-defined connection set)
+PDO_MAP_ENTRIES: Final = 8

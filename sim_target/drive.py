@@ -191,8 +191,21 @@ LIVE_SLOTS: Final = {
 RX_SLOTS: Final = frozenset((L_CONTROLWORD, L_TARGET_TORQUE, L_MODE))
 STRUCT_CODES: Final = {2: "b", 3: "h", 4: "i", 5: "B", 6: "H", 7: "I"}  # CiA 301 data types
 DUMMY_BITS: Final = {0x0002: 8, 0x0003: 16, 0x0004: 32, 0x0005: 8, 0x0006: 16, 0x0007: 32}
-N_RPDO, N_TPDO, MAX_MAP_ENTRIES = 2, 2, 4
+MAX_PDOS, MAX_MAP_ENTRIES = 4, 4  # PDOs per direction (as many of 1-4 as the EDS has)
 SUPPORTED_MODES: Final = (0, obj.MODE_CYCLIC_SYNC_TORQUE)
+# The values the drive's logic works with when its EDS lacks an object (or gives it no
+# default): what a drive without the object does. An absent object is not answered by SDO
+# (abort 0x06020000, as a real drive answers); these are only the drive's inner values.
+ABSENT_VALUES: Final = {
+    (obj.COB_ID_SYNC, 0): obj.SYNC_COB_ID,
+    (obj.SYNC_COUNTER_OVERFLOW, 0): 0,
+    (obj.MAX_TORQUE, 0): 1000,
+    (obj.RATED_TORQUE, 0): 10_000,
+    (obj.POSITION_ENCODER_RESOLUTION, 1): 2**20,
+    (obj.POSITION_ENCODER_RESOLUTION, 2): 1,
+    (obj.QUICK_STOP_OPTION_CODE, 0): 2,
+    (obj.ABORT_CONNECTION_OPTION_CODE, 0): obj.ABORT_CONNECTION_FAULT,
+}
 TORQUE_STATES: Final = frozenset((S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE))
 RPDO_TRANS_OK: Final = frozenset((*range(0, 241), 254, 255))
 TPDO_TRANS_OK: Final = frozenset((*range(0, 241), 254, 255))
@@ -438,6 +451,7 @@ class EmulatedDrive:
         period_us: int = 1000,
         eds_path: str | Path | None = None,
         on_torque_change: Callable[[float], None] | None = None,
+        od_values: dict[tuple[int, int], int] | None = None,
     ) -> None:
         if isinstance(node_id, bool) or not isinstance(node_id, int):
             raise DriveError(f"node id must be an integer, got {node_id!r}")
@@ -461,6 +475,51 @@ class EmulatedDrive:
         except Exception as exc:  # canopen raises a variety of errors for a bad file
             raise DriveError(f"cannot read the EDS {eds_path}: {exc}") from exc
         self._node = canopen.LocalNode(node_id, od)
+        self._od = od
+        # What the EDS gives this drive: its PDOs (1-4 of each that it has), its dummy objects
+        # (DummyUsage), its supported modes (0x6502's default; the emulator's own, cyclic
+        # synchronous torque, where the EDS leaves it open).
+        self._n_rpdo = sum(
+            1 for n in range(MAX_PDOS) if obj.RPDO_COMM_BASE + n in od and obj.RPDO_MAP_BASE + n in od
+        )
+        self._n_tpdo = sum(
+            1 for n in range(MAX_PDOS) if obj.TPDO_COMM_BASE + n in od and obj.TPDO_MAP_BASE + n in od
+        )
+        self._od_values = dict(od_values or {})
+        for (index, sub), value in self._od_values.items():
+            try:
+                var = od.get_variable(index, sub)
+                if var is None:
+                    raise KeyError(index)
+                var.encode_raw(value)
+            except Exception as exc:
+                raise DriveError(
+                    f"node {node_id}: od value 0x{index:04X}:{sub:02X} = {value}: "
+                    + ("not an object of the EDS" if isinstance(exc, KeyError) else f"{exc}")
+                ) from None
+        # Objects a vendor's EDS leaves without a value that a real drive answers from its
+        # firmware: the identity from [DeviceInfo], the name; answered only if the EDS has them.
+        info = od.device_information
+        self._firmware_values: dict[tuple[int, int], Any] = {}
+        for key, value in (
+            ((obj.IDENTITY, obj.IDENTITY_VENDOR_ID), info.vendor_number or 0),
+            ((obj.IDENTITY, obj.IDENTITY_PRODUCT_CODE), info.product_number or 0),
+            ((obj.IDENTITY, obj.IDENTITY_REVISION), info.revision_number or 0),
+            ((obj.IDENTITY, obj.IDENTITY_SERIAL), node_id),
+            ((obj.MANUFACTURER_DEVICE_NAME, 0), info.product_name or "emulated drive"),
+        ):
+            var = od.get_variable(*key)
+            if var is not None and var.value is None and var.default is None:
+                self._firmware_values[key] = value
+        mask = self._od_values.get((obj.SUPPORTED_DRIVE_MODES, 0))
+        if mask is None and obj.SUPPORTED_DRIVE_MODES in od:
+            mask = od[obj.SUPPORTED_DRIVE_MODES].value or od[obj.SUPPORTED_DRIVE_MODES].default or None
+        self.supported_modes_mask = obj.SUPPORTED_MODE_CST_BIT if mask is None else int(mask)
+        self.supported_modes = (
+            (0, obj.MODE_CYCLIC_SYNC_TORQUE)
+            if self.supported_modes_mask & obj.SUPPORTED_MODE_CST_BIT
+            else (0,)
+        )
         # The library's NMT slave, a write callback of its own, starts a heartbeat task on a
         # 0x1017 write: `_network_for`'s `send_periodic` answers it with one that sends nothing.
         self._node.add_read_callback(self._on_sdo_read)
@@ -468,7 +527,6 @@ class EmulatedDrive:
         self._node.add_write_callback(self._on_sdo_write)
         self._network = _network_for(self)
         self._network.add_node(self._node)
-        self._od = od
         self.stats = DriveStats()
         self._sdo_rx = obj.SDO_RX_BASE + node_id
         self._hb_cob = obj.HEARTBEAT_BASE + node_id
@@ -1021,7 +1079,7 @@ class EmulatedDrive:
             live[L_MODE] = value
             # 0x6061 mirrors 0x6060 for a supported mode; an unsupported one (possible only
             # through a PDO, SDO writes are refused) leaves the drive in "no mode".
-            live[L_MODE_DISPLAY] = value if value in SUPPORTED_MODES else 0
+            live[L_MODE_DISPLAY] = value if value in self.supported_modes else 0
             self._update_monitoring(now)
             self._set_torque(now)
             self._update_statusword(now)
@@ -1227,6 +1285,7 @@ class EmulatedDrive:
         self._sync_wd: list[Any] | None = None
         self._rpdo_missed = 0
         self._torque_rx = False
+        self._store_od_values(communication=False)
         self._read_application_params()
         self._update_statusword(self._now)
         nxt, _ = cia402.AUTOMATIC_TRANSITIONS[S.NOT_READY_TO_SWITCH_ON]  # self-test done
@@ -1237,6 +1296,7 @@ class EmulatedDrive:
         store = self._node.data_store
         store.setdefault(obj.COMMUNICATION_CYCLE_PERIOD, {})[0] = struct.pack("<I", self._power_on_period_us)
         store.setdefault(obj.PRODUCER_HEARTBEAT_TIME, {})[0] = struct.pack("<H", self.options.heartbeat_ms)
+        self._store_od_values(communication=True)
         self._hb_timer: list[Any] | None = None
         self._tpdos: list[_Tpdo] = []
         self._sync_tpdos: list[_Tpdo] = []
@@ -1254,10 +1314,42 @@ class EmulatedDrive:
 
     # ---------------------------------------------------------------- OD access
     def _value(self, index: int, sub: int = 0) -> int:
-        o = self._od[index]
-        if not hasattr(o, "decode_raw"):
-            o = o[sub]
-        return o.decode_raw(self._node.get_data(index, sub))
+        """The value of an object now; `_absent_value` when the EDS lacks it or gives none."""
+        from canopen.sdo import SdoAbortedError
+
+        o = self._od.get(index)
+        if o is not None and not hasattr(o, "decode_raw"):
+            o = o.get(sub) if sub in o else None
+        if o is None:
+            return self._absent_value(index, sub)
+        try:
+            return o.decode_raw(self._node.get_data(index, sub))
+        except SdoAbortedError:  # in the EDS without a default value
+            return self._absent_value(index, sub)
+
+    def _absent_value(self, index: int, sub: int) -> int:
+        if index == obj.COMMUNICATION_CYCLE_PERIOD:
+            return self._power_on_period_us
+        if index == obj.PRODUCER_HEARTBEAT_TIME:
+            return self.options.heartbeat_ms
+        if index == obj.COB_ID_EMCY:
+            return obj.EMCY_BASE + self.node_id
+        if index & 0xFE00 in (obj.RPDO_COMM_BASE, obj.TPDO_COMM_BASE) and sub == obj.PDO_COMM_COB_ID:
+            return obj.PDO_COB_ID_INVALID
+        if (
+            index & 0xFE00 in (obj.RPDO_COMM_BASE, obj.TPDO_COMM_BASE)
+            and sub == obj.PDO_COMM_TRANSMISSION_TYPE
+        ):
+            return obj.TRANS_EVENT_PROFILE
+        return ABSENT_VALUES.get((index, sub), 0)
+
+    def _store_od_values(self, communication: bool) -> None:
+        """The drive's stored parameters (`od_values`) over the EDS defaults, for the
+        communication area (0x1000-0x1FFF) or the rest, as a reset restores them."""
+        store = self._node.data_store
+        for (index, sub), value in self._od_values.items():
+            if (0x1000 <= index <= 0x1FFF) == communication:
+                store.setdefault(index, {})[sub] = self._od.get_variable(index, sub).encode_raw(value)
 
     def _read_comm_params(self) -> None:
         self._period_us = self._value(obj.COMMUNICATION_CYCLE_PERIOD)
@@ -1277,15 +1369,18 @@ class EmulatedDrive:
         self._pos_max = self._value(obj.SOFTWARE_POSITION_LIMIT, 2)
         self._limits_active = self._pos_min < self._pos_max  # min >= max: limits off
         self._qs_code = self._value(obj.QUICK_STOP_OPTION_CODE)
-        try:
-            self._abort_connection_code = self._value(obj.ABORT_CONNECTION_OPTION_CODE)
-        except KeyError:  # an EDS without 0x6007
-            self._abort_connection_code = ABORT_CONNECTION_DEFAULT
+        self._abort_connection_code = self._value(obj.ABORT_CONNECTION_OPTION_CODE)
 
     def _on_sdo_read(self, index: int, subindex: int, od: Any) -> int | None:
         slot = LIVE_SLOTS.get(index)
         if slot is not None:
             return self._live[slot]
+        if index == obj.SUPPORTED_DRIVE_MODES:
+            return self.supported_modes_mask
+        if (index, subindex) in self._firmware_values and subindex not in self._node.data_store.get(
+            index, {}
+        ):
+            return self._firmware_values[(index, subindex)]
         if index == obj.PREDEFINED_ERROR_FIELD:
             if subindex == 0:
                 return len(self._history)
@@ -1319,10 +1414,10 @@ class EmulatedDrive:
             obj.COB_ID_EMCY: self._write_emcy_cob_id,
             obj.PREDEFINED_ERROR_FIELD: self._write_error_history,
         }
-        for n in range(N_RPDO):
+        for n in range(MAX_PDOS):
             writers[obj.RPDO_COMM_BASE + n] = functools.partial(self._check_comm_write, rx=True)
             writers[obj.RPDO_MAP_BASE + n] = functools.partial(self._check_map_write, rx=True)
-        for n in range(N_TPDO):
+        for n in range(MAX_PDOS):
             writers[obj.TPDO_COMM_BASE + n] = functools.partial(self._check_comm_write, rx=False)
             writers[obj.TPDO_MAP_BASE + n] = functools.partial(self._check_map_write, rx=False)
         return writers
@@ -1334,7 +1429,7 @@ class EmulatedDrive:
         self._apply_input(L_TARGET_TORQUE, value, self._now)
 
     def _write_mode(self, index: int, subindex: int, value: int) -> None:
-        if value not in SUPPORTED_MODES:
+        if value not in self.supported_modes:
             raise _sdo_abort(ABORT_VALUE_RANGE)
         self._apply_input(L_MODE, value, self._now)
 
@@ -1508,10 +1603,11 @@ class EmulatedDrive:
             raise _sdo_abort(ABORT_CANNOT_MAP)
         index, sub, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
         if index in DUMMY_BITS:
-            if not rx or sub != 0 or bits != DUMMY_BITS[index]:
+            # only the dummies the EDS declares ([DummyUsage]: canopen adds those to the OD)
+            if not rx or sub != 0 or bits != DUMMY_BITS[index] or index not in self._od:
                 raise _sdo_abort(ABORT_CANNOT_MAP)
             return
-        if index not in LIVE_SLOTS or sub != 0:
+        if index not in LIVE_SLOTS or sub != 0 or index not in self._od:
             raise _sdo_abort(ABORT_CANNOT_MAP)
         o = self._od[index]
         if len(o) != bits or not o.pdo_mappable:
@@ -1543,7 +1639,7 @@ class EmulatedDrive:
         self._stop_tpdo_timers()
         rpdos: list[_Rpdo] = []
         tpdos: list[_Tpdo] = []
-        for n in range(N_RPDO):
+        for n in range(self._n_rpdo):
             try:
                 cob = self._value(obj.RPDO_COMM_BASE + n, obj.PDO_COMM_COB_ID)
                 if cob & obj.PDO_COB_ID_INVALID:
@@ -1556,7 +1652,7 @@ class EmulatedDrive:
             except Exception:
                 self.stats.pdo_compile_errors += 1
                 log.warning("node %d: RPDO%d not usable", self.node_id, n + 1, exc_info=True)
-        for n in range(N_TPDO):
+        for n in range(self._n_tpdo):
             try:
                 base = obj.TPDO_COMM_BASE + n
                 cob = self._value(base, obj.PDO_COMM_COB_ID)

@@ -165,6 +165,7 @@ class DeltaEmulator:
                 period_us=options.period_us,
                 eds_path=eds,
                 on_torque_change=self._torque_changing,
+                od_values=options.od_values_for(n),
             )
             for n in options.node_ids
         )
@@ -320,6 +321,8 @@ class DeltaEmulator:
         now = self._clock()
         for d in self.drives:
             d.power_on(now)
+            if d.node_id in self.options.fault_at_power_on:
+                d.inject_fault(obj.EMCY_DEVICE_HARDWARE, now, b"POWER")
         self._powered = True
 
     def run_once(self, timeout: float = 0.0) -> int:

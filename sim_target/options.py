@@ -139,6 +139,25 @@ class FaultOptions:
         return _faults.parse_all(self.inject)
 
 
+def parse_od_value(spec: str) -> tuple[int, int, int, int]:
+    """'[NODE/]INDEX[:SUB]=VALUE' (numbers in any Python base) -> (node or 0, index, sub, value)."""
+    try:
+        where, value = spec.split("=", 1)
+        node = 0
+        if "/" in where:
+            n, where = where.split("/", 1)
+            node = int(n, 0)
+        index_s, _, sub_s = where.partition(":")
+        index, sub, v = int(index_s, 0), int(sub_s or "0", 0), int(value, 0)
+    except (ValueError, AttributeError):
+        raise OptionsError(
+            f"od_values {spec!r}: expected '[NODE/]INDEX[:SUB]=VALUE', e.g. '0x6076=10000'"
+        ) from None
+    if not 0 <= index <= 0xFFFF or not 0 <= sub <= 0xFF or not 0 <= node <= obj.NODE_ID_MAX:
+        raise OptionsError(f"od_values {spec!r}: index 0..0xFFFF, sub 0..0xFF, node 1..127")
+    return node, index, sub, v
+
+
 Timing = Literal["lockstep", "realtime"]
 TIMING_CHOICES = ("lockstep", "realtime")
 
@@ -196,7 +215,29 @@ class EmulatorOptions:
             "unset: plant.seed",
         },
     )
-    eds_path: str = field(default="", metadata={"help": "EDS of the drives; empty: the shipped one"})
+    eds_path: str = field(
+        default="",
+        metadata={
+            "help": "EDS (or DCF) the drives' object dictionary comes from (a vendor's file: its "
+            "objects, default mappings, PDO count, dummies, 0x6502); empty: the shipped one"
+        },
+    )
+    od_values: tuple[str, ...] = field(
+        default=(),
+        metadata={
+            "help": "the drives' stored parameters over the EDS defaults, as a vendor's tool leaves "
+            "them: '[NODE/]0xINDEX[:SUB]=VALUE', e.g. '0x6076=10000', '0x608F:1=1048576', "
+            "'2/0x1018:1=0x1234' (node 2 only: a drive of another vendor)"
+        },
+    )
+    fault_at_power_on: tuple[int, ...] = field(
+        default=(),
+        metadata={
+            "range": (obj.NODE_ID_MIN, obj.NODE_ID_MAX),
+            "help": "node ids of drives that are in Fault when they power on (EMCY 0x5000, device "
+            "hardware): a bad bus for the commissioning tools and bring-up",
+        },
+    )
     holding_brakes: bool = field(
         default=True,
         metadata={
@@ -225,11 +266,33 @@ class EmulatorOptions:
             v = getattr(self, name)
             if not isinstance(v, cls):
                 raise OptionsError(f"EmulatorOptions.{name} must be a {cls.__name__}, got {type(v).__name__}")
+        if isinstance(self.od_values, str):
+            raise OptionsError(
+                "od_values must be a list of 'INDEX[:SUB]=VALUE', got one string: put it in [ ]"
+            )
+        for spec in self.od_values:
+            node = parse_od_value(spec)[0]
+            if node and node not in ids:
+                raise OptionsError(f"od_values {spec!r}: node {node} is not one of node_ids {tuple(ids)}")
+        for node in self.fault_at_power_on:
+            if node not in ids:
+                raise OptionsError(f"fault_at_power_on: node {node} is not one of node_ids {tuple(ids)}")
         for i, spec in enumerate(self.faults.specs()):
             if spec.node and spec.node not in ids:
                 raise OptionsError(
                     f"faults.inject[{i}] {spec}: node {spec.node} is not one of node_ids {tuple(ids)}"
                 )
+
+    def od_values_for(self, node_id: int) -> dict[tuple[int, int], int]:
+        """(index, sub) -> value of `od_values` for one drive (a node's own entries last)."""
+        out: dict[tuple[int, int], int] = {}
+        for node_first in (True, False):
+            for spec in self.od_values:
+                node, index, sub, value = parse_od_value(spec)
+                if (node == 0) == node_first or node not in (0, node_id):
+                    continue
+                out[(index, sub)] = value
+        return out
 
     @property
     def period_us(self) -> int:
