@@ -42,7 +42,7 @@ from pathlib import Path
 
 import can
 
-from drivers import busload
+from drivers import busload, cia402
 from drivers import objects as obj
 from drivers.driveinfo import DriveInfo, Identity
 from drivers.errors import BringUpError, CyclicConfigError, sdo_abort_text
@@ -177,6 +177,13 @@ class DrivesConfig:
         },
     )
     sdo_timeout_s: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
+    reset_faults_at_start: bool = field(
+        default=False,
+        metadata={
+            "help": "a drive found in Fault at bring-up is reset by the master and enabled; false: "
+            "bring-up refuses it, naming its 0x603F (`hil drives reset-faults` after the cause is fixed)"
+        },
+    )
     eds: str = field(
         default="",
         metadata={
@@ -400,7 +407,22 @@ def _configure_pdo(n: _Node, pdo: Pdo, event_timer_ms: int) -> None:
         n.write_checked(step, comm, obj.PDO_COMM_EVENT_TIMER, event_timer_ms)
     n.write(step, mapping, 0, 0)
     for k, entry in enumerate(entries, start=1):
-        n.write(step, mapping, k, entry)
+        try:
+            n.write(step, mapping, k, entry)
+        except BringUpError as exc:
+            if 0x0001 <= entry >> 16 <= 0x0007 and exc.abort_code is not None:
+                # CiA 301 dummy mapping is optional ([DummyUsage] of the drive's EDS)
+                raise BringUpError(
+                    step,
+                    f"{exc.reason}: 0x{entry:08X} is the dummy object 0x{entry >> 16:04X}, which this "
+                    f"drive does not map (no dummy mapping); use a layout without it (drives.layout = "
+                    '"per_drive")',
+                    node_id=n.id,
+                    index=mapping,
+                    subindex=k,
+                    abort_code=exc.abort_code,
+                ) from exc
+            raise
     n.write(step, mapping, 0, len(entries))
     got = [n.read(step, mapping, k) for k in range(1, len(entries) + 1)]
     if n.read(step, mapping, 0) != len(entries) or got != entries:
@@ -465,6 +487,7 @@ def bring_up(
     mode_timeout_s: float = 0.5,
     confirm_timeout_s: float | None = None,
     eds_path: str | Path | None = None,
+    reset_faults_at_start: bool = False,
 ) -> list[DriveInfo]:
     """Bring the drives of `layout` up to NMT operational in mode 10 (see the module docstring).
 
@@ -509,6 +532,7 @@ def bring_up(
         abort_connection=abort_connection,
         expected_identity=expected_identity,
         mode_timeout_s=mode_timeout_s,
+        reset_faults=reset_faults_at_start,
     )
 
     network = canopen.Network(bus)
@@ -629,6 +653,7 @@ class _Plan:
     abort_connection: int | None  # 0x6007 value; None: not written
     expected_identity: ExpectedIdentity | None
     mode_timeout_s: float
+    reset_faults: bool = False  # a drive in Fault at bring-up: reset by the cyclic master, or refused
 
 
 @dataclass
@@ -748,7 +773,13 @@ def _check_scaling(d: _Drive, plan: _Plan, step: str) -> None:
         )
     counts_per_rev = increments // revolutions
     if rated <= 0:
-        raise BringUpError(step, "rated torque 0x6076 is 0", node_id=n.id, index=obj.RATED_TORQUE)
+        raise BringUpError(
+            step,
+            "rated torque 0x6076 is 0: the drive's motor data are not set (the vendor's tool, or "
+            "`hil drives sdo NODE write 0x6076 MNM` and the drive's store command)",
+            node_id=n.id,
+            index=obj.RATED_TORQUE,
+        )
     if counts_per_rev != want.counts_per_rev or rated != want.rated_torque_mnm:
         raise BringUpError(
             step,
@@ -878,6 +909,21 @@ def _set_max_torque(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _read_statusword(d: _Drive, plan: _Plan, step: str) -> None:
     d.statusword = d.n.read(step, obj.STATUSWORD)
+    state = cia402.decode_state(d.statusword)
+    if state in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE) and not plan.reset_faults:
+        # A drive in Fault before this master enabled anything faulted for a reason of its
+        # own (power stage, encoder, a previous run): resetting it blindly and moving would
+        # hide that reason. The cyclic master would reset it; bring-up stops first.
+        code = d.n.read_optional(step, obj.ERROR_CODE)
+        what = f"0x603F = 0x{code:04X}, {describe_emcy(code, 0).split(';')[0]}" if code else "no 0x603F"
+        raise BringUpError(
+            step,
+            f"the drive is in {state.value} ({what}) before anything was enabled: find the cause, then "
+            "`hil drives reset-faults` (or drives.reset_faults_at_start = true)",
+            node_id=d.n.id,
+            index=obj.STATUSWORD,
+            subindex=0,
+        )
 
 
 # One drive's bring-up as CiA 301 / CiA 402 order it: configure only in pre-operational;
@@ -927,4 +973,5 @@ def bring_up_from_config(bus: can.BusABC, cfg: DrivesConfig, bitrate: int) -> li
         abort_connection=cfg.abort_connection_code(),
         sdo_timeout_s=cfg.sdo_timeout_s,
         eds_path=cfg.eds or None,
+        reset_faults_at_start=cfg.reset_faults_at_start,
     )

@@ -502,6 +502,7 @@ class EmulatedDrive:
         info = od.device_information
         self._firmware_values: dict[tuple[int, int], Any] = {}
         for key, value in (
+            ((obj.DEVICE_TYPE, 0), obj.DEVICE_PROFILE_402),
             ((obj.IDENTITY, obj.IDENTITY_VENDOR_ID), info.vendor_number or 0),
             ((obj.IDENTITY, obj.IDENTITY_PRODUCT_CODE), info.product_number or 0),
             ((obj.IDENTITY, obj.IDENTITY_REVISION), info.revision_number or 0),
@@ -576,7 +577,7 @@ class EmulatedDrive:
         """0x6077 from the motor's torque [N m] (the plant's current-loop state), for an
         emulator that models a current loop of finite bandwidth: real drives report what
         the motor produces, which lags the command."""
-        pm = round(tau_nm / self._nm_per_pm)
+        pm = round(tau_nm / self._nm_per_pm) if self._nm_per_pm else 0
         self._live[L_TORQUE_ACTUAL] = max(-INT16_MAX - 1, min(INT16_MAX, pm))
 
     @property
@@ -595,11 +596,13 @@ class EmulatedDrive:
     def _rescale(self) -> None:
         """The hot path's factors, from `drivers.units.Scaling` (the one place of the
         formulas) built on 0x608F and 0x6076."""
-        sc = Scaling(counts_per_rev=self._counts_per_rev, rated_torque_mnm=self._rated_mnm)
+        # A drive whose EDS says 0x6076 = 0 (a vendor's file before commissioning) has no torque
+        # unit: it applies none (and a master refuses it at bring-up).
+        sc = Scaling(counts_per_rev=max(1, self._counts_per_rev), rated_torque_mnm=max(1, self._rated_mnm))
         self._scaling = sc
         self._rad_per_count = sc.rad_per_count
         self.counts_per_rad = 1.0 / sc.rad_per_count
-        self._nm_per_pm = sc.nm_per_permille
+        self._nm_per_pm = sc.nm_per_permille if self._rated_mnm > 0 else 0.0
         self.tau_applied_nm = self._applied_pm * self._nm_per_pm
 
     @property
@@ -1041,7 +1044,7 @@ class EmulatedDrive:
         the torque-mode reading of "stop on the quick stop ramp"."""
         qd = self._live[L_VELOCITY] * self._rad_per_count
         limit_pm = self._max_pm // 2 if self._qs_code in (1, 5) else self._max_pm
-        tau_pm = -self.options.quick_stop_damping_nm_s * qd / self._nm_per_pm
+        tau_pm = -self.options.quick_stop_damping_nm_s * qd / self._nm_per_pm if self._nm_per_pm else 0.0
         return int(max(-limit_pm, min(limit_pm, tau_pm)))
 
     def _fault(self, error_code: int, now: float, info: bytes = b"") -> None:
