@@ -176,6 +176,9 @@ class DeltaEmulator:
         self.tap: FrameTap | None = None
         self.sample_hook: SampleHook | None = None
         self._tau = np.zeros(3)
+        # How each drive's motor and encoder are mounted on its joint (drive axis = dir x model axis).
+        self._enc_dir = tuple(int(d) for d in options.encoder_direction)
+        self._enc_off = tuple(int(o) for o in options.encoder_offset_counts)
         self._tau_actual = np.zeros(3)  # the motor's torques, read after each integration
         self._pos = [0, 0, 0]  # the sample of t_k in each drive's counts
         self._vel = [0, 0, 0]
@@ -616,8 +619,9 @@ class DeltaEmulator:
             self.plant_failure = None
         tau = self._tau
         braked = False
+        enc_dir = self._enc_dir
         for i, d in enumerate(self.drives):
-            tau[i] = d.tau_applied_nm
+            tau[i] = d.tau_applied_nm * enc_dir[i]
             if d.state not in TORQUE_STATES:
                 braked = True
         max_dt = self._max_dt
@@ -641,7 +645,7 @@ class DeltaEmulator:
             actual = self._tau_actual
             self.plant.read_tau_actual(actual)
             for i, d in enumerate(self.drives):
-                d.report_torque_actual(actual[i])
+                d.report_torque_actual(actual[i] * self._enc_dir[i])
 
     def _plant_failed(self, why: str) -> None:
         """The robot left what the model can represent (a rear arm past its stop, a pose
@@ -683,7 +687,8 @@ class DeltaEmulator:
         qd = self._qd_meas
         pos = self._pos
         vel = self._vel
+        enc_dir, enc_off = self._enc_dir, self._enc_off
         for i, d in enumerate(self.drives):
-            cpr = d.counts_per_rad
-            pos[i] = math.floor(q[i] * cpr + 0.5)
+            cpr = d.counts_per_rad * enc_dir[i]
+            pos[i] = math.floor(q[i] * cpr + 0.5) + enc_off[i]
             vel[i] = math.floor(qd[i] * cpr + 0.5)

@@ -230,6 +230,18 @@ class EmulatorOptions:
             "'2/0x1018:1=0x1234' (node 2 only: a drive of another vendor)"
         },
     )
+    encoder_offset_counts: tuple[int, int, int] = field(
+        default=(0, 0, 0),
+        metadata={
+            "range": (-(2**30), 2**30),
+            "help": "what each drive's encoder reads at q = 0 [increments]: where the motor's "
+            "encoder was mounted (what `hil drives zero` finds)",
+        },
+    )
+    encoder_direction: tuple[int, int, int] = field(
+        default=(1, 1, 1),
+        metadata={"range": (-1, 1), "help": "+1: the drive's positive direction is the model's +q; -1: not"},
+    )
     fault_at_power_on: tuple[int, ...] = field(
         default=(),
         metadata={
@@ -266,6 +278,10 @@ class EmulatorOptions:
             v = getattr(self, name)
             if not isinstance(v, cls):
                 raise OptionsError(f"EmulatorOptions.{name} must be a {cls.__name__}, got {type(v).__name__}")
+        if len(self.encoder_offset_counts) != 3 or len(self.encoder_direction) != 3:
+            raise OptionsError("EmulatorOptions.encoder_offset_counts and encoder_direction need 3 values")
+        if any(d not in (1, -1) for d in self.encoder_direction):
+            raise OptionsError(f"EmulatorOptions.encoder_direction {self.encoder_direction}: each +1 or -1")
         if isinstance(self.od_values, str):
             raise OptionsError(
                 "od_values must be a list of 'INDEX[:SUB]=VALUE', got one string: put it in [ ]"

@@ -68,11 +68,73 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _common(s)
     s.add_argument("nodes", nargs="*", type=int, help="node ids (default: drives.node_ids)")
 
+    s = sub.add_parser("zero", help="find position_offset_counts and direction at a known pose")
+    _common(s)
+    s.add_argument("--pose", default="0,0,0", help="the known pose q1,q2,q3 [rad] (a jig at q = 0: 0,0,0)")
+    s.add_argument(
+        "--out", required=True, help="the copy of the config to write (the config itself is untouched)"
+    )
+    _motion(s, deadman="none")
+    s.add_argument("--yes", action="store_true", help="do not ask to confirm that the arms are at the pose")
+
+    s = sub.add_parser(
+        "jog", help="a slow move of one joint or to a pose, at a low torque limit, with a dead-man"
+    )
+    _common(s)
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--joint", type=int, choices=(1, 2, 3), help="the joint to move (with --by)")
+    g.add_argument("--to", help="joint target q1,q2,q3 [rad]")
+    g.add_argument("--pose", help="plate target x,y,z [m] (inverse kinematics)")
+    s.add_argument("--by", type=float, help="with --joint: move it by this much [rad]")
+    _motion(s, deadman="stdin")
+
     s = sub.add_parser("dump", help="every object of a node's dictionary as the drive reports it")
     _common(s)
     s.add_argument("node", type=int, help="node id")
     s.add_argument("--out", required=True, help="text file")
     s.add_argument("--dcf", help="also a DCF (the EDS with the drive's values) to this file")
+
+
+def _motion(s: argparse.ArgumentParser, deadman: str) -> None:
+    s.add_argument(
+        "--torque-limit", type=float, default=5.0, help="written to the drives' 0x6072 [N m] (default 5)"
+    )
+    s.add_argument("--speed", type=float, default=0.1, help="joint speed [rad/s] (default 0.1)")
+    s.add_argument(
+        "--deadman",
+        default=deadman,
+        help="stdin: moves while bytes arrive (a held key, a client writing) and stops when stdin closes "
+        "or 0.3 s pass without one; udp:PORT: while datagrams arrive on 127.0.0.1:PORT; none"
+        f" (default {deadman})",
+    )
+
+
+def parse_floats(text: str, n: int, what: str) -> list[float]:
+    from hil.cli import CliError
+
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != n:
+        raise CliError(f"{what} {text!r}: expected {n} numbers separated by commas")
+    return v
+
+
+def make_deadman(spec: str):
+    from hil.cli import CliError
+    from hil.rig import motion
+
+    if spec == "none":
+        return motion.Always()
+    if spec == "stdin":
+        return motion.stdin_deadman()
+    if spec.startswith("udp:"):
+        try:
+            return motion.udp_deadman(int(spec[4:]))
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--deadman {spec}: {exc}") from None
+    raise CliError(f"--deadman {spec!r}: stdin, udp:PORT or none")
 
 
 def parse_ids(text: str) -> list[int]:
@@ -152,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
         # canopen logs every abort it answers as an ERROR: the tools report them themselves
         logging.getLogger("canopen").setLevel(logging.CRITICAL)
-    tool = {"scan": _scan, "sdo": _sdo, "reset-faults": _reset_faults, "dump": _dump}[args.drives_command]
+    tool = {"scan": _scan, "sdo": _sdo, "reset-faults": _reset_faults, "dump": _dump, "zero": _zero,
+            "jog": _jog}[args.drives_command]  # fmt: skip
     try:
         return tool(args, cfg)
     except ToolFailedError as exc:
@@ -275,3 +338,115 @@ def _dump(args: argparse.Namespace, cfg) -> int:
         msg += f", DCF {args.dcf}"
     print(msg)
     return 0
+
+
+def _motion_options(args: argparse.Namespace, cfg):
+    from hil.cli import CliError
+    from hil.rig import motion
+
+    if not 0.01 <= args.torque_limit <= 50:
+        raise CliError(f"--torque-limit {args.torque_limit}: 0.01..50 N m")
+    if not 0.001 <= args.speed <= 1.0:
+        raise CliError(f"--speed {args.speed}: 0.001..1 rad/s (a commissioning move is slow)")
+    if args.torque_limit > cfg.drives.max_torque_nm:
+        raise CliError(
+            f"--torque-limit {args.torque_limit} is above drives.max_torque_nm {cfg.drives.max_torque_nm}"
+        )
+    return motion.MotionOptions(torque_limit_nm=args.torque_limit, speed_rad_s=args.speed)
+
+
+def _zero(args: argparse.Namespace, cfg) -> int:
+    import numpy as np
+
+    from hil.cli import CliError
+    from hil.config import ConfigError
+    from hil.rig import motion, rigconfig
+
+    q_known = np.array(parse_floats(args.pose, 3, "--pose"))
+    out = Path(args.out)
+    if args.config and out.resolve() == Path(args.config).resolve():
+        raise CliError("--out is the config itself: the zero is written to a copy, give another file")
+    if not out.parent.is_dir():
+        raise CliError(f"--out {out}: folder {out.parent} does not exist")
+    opts = _motion_options(args, cfg)
+    print(f"zero: 1. put the arms at the known pose q = {q_known.tolist()} rad (mechanical stops or a jig)")
+    if not args.yes:
+        input("        then press Enter (Ctrl-C to stop) ")
+    with on_the_bus(cfg) as bus:
+        dm = make_deadman(args.deadman)
+        try:
+            with motion.MotionSession(bus, cfg, opts, dm, axis="drive") as s:
+                print("zero: 2. positions read; direction check: a soft hold, the arms sag a little")
+                r = motion.find_zero(s, q_known)
+        except motion.MotionError as exc:
+            raise ToolFailedError(str(exc)) from exc
+    for i, n in enumerate(cfg.drives.node_ids):
+        print(
+            f"  node {n}: {r.counts_at_pose[i]} increments at the pose, sagged {r.sag_counts[i]:+d}: "
+            f"direction {r.direction[i]:+d}, offset {r.offset_counts[i]}"
+        )
+    motion.write_zero(Path(args.config) if args.config else None, out, r.offset_counts, r.direction)
+    try:
+        check = rigconfig.load(out)
+    except ConfigError as exc:
+        raise ToolFailedError(f"the copy {out} does not load: {exc}") from exc
+    sc = check.drives.expected_scalings()
+    assert [x.position_offset_counts for x in sc] == r.offset_counts and [
+        x.direction for x in sc
+    ] == r.direction
+    print(
+        f"zero: 3. verified: back at the pose with the new zero, the plate is {r.x_error_m * 1000:.3f} mm "
+        f"from FK(q_known); written to {out} (the config given is unchanged)"
+    )
+    return 0
+
+
+def _jog(args: argparse.Namespace, cfg) -> int:
+    import numpy as np
+
+    from hil.cli import CliError
+    from hil.rig import motion
+    from hil.robot import model
+
+    opts = _motion_options(args, cfg)
+    if args.joint is not None and args.by is None:
+        raise CliError("--joint needs --by RAD")
+    if args.joint is None and args.by is not None:
+        raise CliError("--by goes with --joint")
+    if args.joint is not None and abs(args.by) > 0.5:
+        raise CliError(f"--by {args.by}: at most 0.5 rad in one jog")
+    if not (cfg.drives.position_offset_counts and cfg.drives.direction) and cfg.rig.target == "drives":
+        raise CliError(
+            "drives.position_offset_counts and drives.direction are not set: run `hil drives zero` first "
+            "(a jog moves in the model's axes)"
+        )
+    with on_the_bus(cfg) as bus:
+        dm = make_deadman(args.deadman)
+        try:
+            with motion.MotionSession(bus, cfg, opts, dm) as s:
+                q_now = s.sample().q_rad.copy()
+                if args.joint is not None:
+                    target = q_now.copy()
+                    target[args.joint - 1] += args.by
+                elif args.to is not None:
+                    target = np.array(parse_floats(args.to, 3, "--to"))
+                else:
+                    try:
+                        target = model.ik(cfg.robot, parse_floats(args.pose, 3, "--pose"))
+                    except model.ModelError as exc:
+                        raise CliError(f"--pose {args.pose}: {exc}") from None
+                print(
+                    f"jog: from q = {np.round(q_now, 4).tolist()} to {np.round(target, 4).tolist()} rad at "
+                    f"{opts.speed_rad_s} rad/s, torque limit {opts.torque_limit_nm} N m, "
+                    f"dead-man {args.deadman}"
+                )
+                r = motion.jog(s, target)
+        except motion.MotionError as exc:
+            raise ToolFailedError(str(exc)) from exc
+    x = model.fk(cfg.robot, r.q_end)
+    where = f"q = {np.round(r.q_end, 4).tolist()} rad, plate at {np.round(x * 1000, 1).tolist()} mm"
+    if r.stopped_by:
+        print(f"jog: stopped ({r.stopped_by}) at {where}; drives disabled")
+        return 1
+    print(f"jog: {'reached' if r.reached else 'ended near'} {where}; drives disabled")
+    return 0 if r.reached else 1
