@@ -121,7 +121,7 @@ def test_jog_refuses_a_target_outside_the_joint_limits(session_parts) -> None:
     cfg, bus, emu = session_parts
     with (
         motion.MotionSession(bus, cfg, motion.MotionOptions(), motion.Always(), log=lambda m: None) as s,
-        pytest.raises(motion.MotionError, match="outside safety.joint_min_rad"),
+        pytest.raises(motion.MotionError, match=r"outside safety\.joint_min_rad"),
     ):
         motion.jog(s, np.array([0.0, 0.0, 2.0]))
     assert all(d.stats.transitions.get(4, 0) == 0 for d in emu.drives)  # never enabled
@@ -149,7 +149,7 @@ def test_deadman_released_stops_the_jog(session_parts) -> None:
 
 
 def test_client_heartbeat_deadman(session_parts) -> None:
-    cfg, bus, emu = session_parts
+    cfg, bus, _ = session_parts
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -178,7 +178,8 @@ def test_jog_cli_stops_when_stdin_closes(tmp_path: Path, vchannel: str) -> None:
         config_text(vchannel, drives=f"position_offset_counts = {OFFSETS}\ndirection = {DIRECTIONS}")
     )
     p = subprocess.Popen(
-        [sys.executable, "-m", "hil", "drives", "jog", "--config", str(cfg), "--to", "0.4,0.4,0.4", "--speed", "0.2"],
+        [sys.executable, "-m", "hil", "drives", "jog", "--config", str(cfg), "--to", "0.4,0.4,0.4",
+         "--speed", "0.2"],
         cwd=REPO, env=ENV, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert p.stdin is not None and p.stdout is not None
