@@ -777,7 +777,11 @@ def probe_emulator(seconds: float, out_dir: Path, tag: str, priority: int = 80) 
 
             io.begin_cycle = begin_cycle
 
-        drives = dict(table, rig=dict(table["rig"], target="drives"))
+        drives = dict(
+            table,
+            rig=dict(table["rig"], target="drives"),
+            drives=dict(table.get("drives", {}), first_run_check=False),  # a sim-target (hil.rig.first_run)
+        )
         watchers = _start_stall_watchers(tmp, seconds + 20.0)
         try:
             rec, _meta, outcome = run_block(drives, out_dir, f"probe{tag}-{os.getpid()}", on_loop=on_loop)

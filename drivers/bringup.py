@@ -177,6 +177,13 @@ class DrivesConfig:
         },
     )
     sdo_timeout_s: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
+    first_run_check: bool = field(
+        default=True,
+        metadata={
+            "help": "rig.target = \"drives\": check the zero, the limits and a slow first run before "
+            "tracking (hil.rig.first_run); false only where the drives are known (a sim-target)"
+        },
+    )
     reset_faults_at_start: bool = field(
         default=False,
         metadata={

@@ -22,6 +22,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=int, help="override trajectory.cycles")
     p.add_argument("--can-log", help="log every CAN frame of the master (.log candump, .asc, .blf, ...)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
+    p.add_argument(
+        "--first-run",
+        action="store_true",
+        help="real drives: the slow first run (at most 0.5 G, approach 0.2 rad/s, one cycle; hil.rig.first_run)",
+    )
+    p.add_argument(
+        "--skip-first-run-check",
+        action="store_true",
+        help="real drives: skip the first-run check (explicitly)",
+    )
 
 
 def apply_overrides(cfg, args):
@@ -40,6 +50,12 @@ def apply_overrides(cfg, args):
         if not 1 <= args.cycles <= 10000:
             raise ConfigError(f"--cycles: {args.cycles} is outside [1, 10000]")
         cfg = cfg.replace(trajectory=dataclasses.replace(cfg.trajectory, cycles=args.cycles))
+    if getattr(args, "first_run", False):
+        from hil.rig import first_run
+
+        cfg = first_run.slow(cfg)
+    if getattr(args, "skip_first_run_check", False):
+        cfg = cfg.replace(drives=dataclasses.replace(cfg.drives, first_run_check=False))
     return cfg
 
 

@@ -36,6 +36,7 @@ from hil.control.loop import ControlLoop, RunResult
 from hil.control.rt import configure_realtime, gc_paused
 from hil.ports import free_udp_port
 from hil.procs import child_popen_kwargs, stop_child
+from hil.rig import first_run
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
 from hil.robot import model, trajectory
@@ -328,12 +329,13 @@ def run_rig(
       (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
     """
     cfg = with_bus_port(scaled_waits(cfg))
+    first_run.check(cfg)  # real drives: zero, limits, a slow first run (before anything opens)
     # The sim-target sets itself up while this process does (it waits for its config, sent
     # once the census below has heard a quiet bus); ended here if it never gets it.
     early = spawn_sim_target() if cfg.rig.target == "sim-target" else None
     cfg, seat = _take_spin_seat(cfg, log)
     try:
-        return _run_rig(
+        outcome = _run_rig(
             cfg,
             early,
             out_dir,
@@ -348,6 +350,8 @@ def run_rig(
             cycle_hook,
             wrap_bus,
         )
+        first_run.record(cfg, outcome.result.exit_code)
+        return outcome
     finally:
         if early is not None:
             stop_child(early)

@@ -65,6 +65,7 @@ def _configs(tmp: Path, port: int) -> tuple[Path, Path]:
         # A short run (~1200 cycles): the logs' properties do not need a long one.
         '[loop]\nmode = "lockstep"\nsettle_s = 0.05\nhold_s = 0.05\n'
         + can_section
+        + "[drives]\nfirst_run_check = false\n"  # the drives are a sim-target (hil.rig.first_run)
         + '[controller]\nkind = "pd"\n'
         + "[trajectory]\naccel_g = 2.5\ncycles = 1\ndwell_s = 0.02\nlength_m = 0.1\n"
         + f'[telemetry]\nenabled = false\n[record]\nout_dir = "{tmp / "runs"}"\n'

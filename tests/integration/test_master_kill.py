@@ -78,6 +78,7 @@ port = {port}
 
 [drives]
 layout = "shared_torque"
+first_run_check = false        # the drives are the test's sim-target (hil.rig.first_run)
 master_node_id = {MASTER_NODE_ID}
 master_heartbeat_ms = {MASTER_HEARTBEAT_MS}
 master_consumer_ms = {CONSUMER_MS}
