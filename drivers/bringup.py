@@ -180,7 +180,7 @@ class DrivesConfig:
     first_run_check: bool = field(
         default=True,
         metadata={
-            "help": "rig.target = \"drives\": check the zero, the limits and a slow first run before "
+            "help": 'rig.target = "drives": check the zero, the limits and a slow first run before '
             "tracking (hil.rig.first_run); false only where the drives are known (a sim-target)"
         },
     )

@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--first-run",
         action="store_true",
-        help="real drives: the slow first run (at most 0.5 G, approach 0.2 rad/s, one cycle; hil.rig.first_run)",
+        help="real drives: the slow first run (at most 0.5 G, approach 0.2 rad/s, one cycle)",
     )
     p.add_argument(
         "--skip-first-run-check",

@@ -84,13 +84,13 @@ def problems(cfg: RigConfig) -> list[str]:
             f"safety.tracking_error_limit_rad {s.tracking_error_limit_rad} is above "
             f"{MAX_FIRST_TRACKING_ERROR_RAD} rad: a first run should stop early on a wrong zero"
         )
-    if not passed_before(cfg):
-        if t.accel_g > SLOW_ACCEL_G or lo.approach_speed_rad_s > SLOW_APPROACH_RAD_S:
-            out.append(
-                f"no slow run of this rig with this zero has completed yet: the first one at most "
-                f"{SLOW_ACCEL_G} G and an approach at most {SLOW_APPROACH_RAD_S} rad/s (this one: "
-                f"{t.accel_g} G, {lo.approach_speed_rad_s} rad/s): `hil run --config F --first-run`"
-            )
+    fast = t.accel_g > SLOW_ACCEL_G or lo.approach_speed_rad_s > SLOW_APPROACH_RAD_S
+    if fast and not passed_before(cfg):
+        out.append(
+            f"no slow run of this rig with this zero has completed yet: the first one at most "
+            f"{SLOW_ACCEL_G} G and an approach at most {SLOW_APPROACH_RAD_S} rad/s (this one: "
+            f"{t.accel_g} G, {lo.approach_speed_rad_s} rad/s): `hil run --config F --first-run`"
+        )
     return out
 
 
@@ -105,7 +105,8 @@ def check(cfg: RigConfig) -> None:
         raise RigError(
             'first-run check on rig.target = "drives" failed, nothing moved:\n  - '
             + "\n  - ".join(found)
-            + "\n(skip it only if you know why: hil run --skip-first-run-check, or drives.first_run_check = false)",
+            + "\n(skip it only if you know why: hil run --skip-first-run-check, "
+            "or drives.first_run_check = false)",
             2,
         )
 
@@ -129,8 +130,8 @@ def record(cfg: RigConfig, exit_code: int, identities: list[str] | None = None) 
     if p is None:
         return None
     try:
-        p.write_text(json.dumps({"zero": _zero(cfg), "accel_g": cfg.trajectory.accel_g, "drives": identities or []},
-                                indent=1))  # fmt: skip
+        stamp = {"zero": _zero(cfg), "accel_g": cfg.trajectory.accel_g, "drives": identities or []}
+        p.write_text(json.dumps(stamp, indent=1))
     except OSError:
         return None
     return p
