@@ -59,8 +59,8 @@ def test_cli_refuses_before_opening_anything(tmp_path: Path, vchannel: str) -> N
     assert "first-run check" in r.stderr and "the zero is not set" in r.stderr and "Traceback" not in r.stderr
     assert not list(tmp_path.glob("*.parquet"))
     r = subprocess.run(
-        [sys.executable, "-m", "hil", "run", "--config", str(cfg), "--skip-first-run-check"], cwd=REPO, env=env,
-        capture_output=True, text=True, timeout=120,
+        [sys.executable, "-m", "hil", "run", "--config", str(cfg), "--skip-first-run-check"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     # skipped: it goes on to the bus, where nothing answers (no drives on this channel)
     assert r.returncode == 3 and "first-run check" not in r.stderr, r.stdout + r.stderr
