@@ -86,6 +86,14 @@ ABORT_CONNECTION_OPTIONS = {
 }
 
 
+# EMCY codes (0x603F) of the faults a drive takes when its master goes away (0x6007 "fault"
+# on a heartbeat loss, a SYNC loss, an RPDO timeout, an NMT change while enabled): the next
+# master resets them; a drive in any other fault at bring-up is refused.
+MASTER_LOSS_FAULTS = frozenset(
+    (obj.EMCY_HEARTBEAT_ERROR, obj.EMCY_SYNC_ERROR, obj.EMCY_RPDO_TIMEOUT, obj.EMCY_COMMUNICATION)
+)
+
+
 class BusLoadWarning(UserWarning):
     """The layout fits the cycle but with little margin (above drivers.busload.WARN_LOAD)."""
 
@@ -918,10 +926,16 @@ def _read_statusword(d: _Drive, plan: _Plan, step: str) -> None:
     d.statusword = d.n.read(step, obj.STATUSWORD)
     state = cia402.decode_state(d.statusword)
     if state in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE) and not plan.reset_faults:
-        # A drive in Fault before this master enabled anything faulted for a reason of its
-        # own (power stage, encoder, a previous run): resetting it blindly and moving would
-        # hide that reason. The cyclic master would reset it; bring-up stops first.
+        # A drive in Fault before this master enabled anything: if the fault is what a master
+        # going away causes (its heartbeat, SYNC or RPDOs stopped: the previous run ended),
+        # the cyclic master resets it as it always did. Any other fault (power stage, encoder,
+        # temperature, ...) has a reason of its own that a blind reset would hide: refused.
         code = d.n.read_optional(step, obj.ERROR_CODE)
+        if code in MASTER_LOSS_FAULTS:
+            d.note(
+                f"in Fault from a previous master's end (0x603F = 0x{code:04X}): reset by the cyclic master"
+            )
+            return
         what = f"0x603F = 0x{code:04X}, {describe_emcy(code, 0).split(';')[0]}" if code else "no 0x603F"
         raise BringUpError(
             step,

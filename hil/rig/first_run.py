@@ -2,7 +2,7 @@
 
 A rig whose drives were just commissioned must not go from `hil drives jog` straight to the
 paper's 2.5 G trajectory. Before a run on target = "drives" this checks, before anything
-moves (`check`, a RigError with exit code 2 listing every problem):
+moves (`refusal`, raised by hil.rig.runner as a RigError with exit code 2, every problem listed):
 - the zero is set: drives.position_offset_counts and drives.direction are given (by `hil
   drives zero`), not left to their defaults;
 - the limits are plausible: the software torque limit within the drives' (0x6072), joint
@@ -94,21 +94,20 @@ def problems(cfg: RigConfig) -> list[str]:
     return out
 
 
-def check(cfg: RigConfig) -> None:
-    """RigError (exit 2, nothing opened, nothing moved) if the first-run check fails."""
-    from hil.rig.runner import RigError
-
+def refusal(cfg: RigConfig) -> str | None:
+    """The refusal of this run (None: it may go); hil.rig.runner raises it as a RigError with
+    exit code 2 before anything opens or moves."""
     if not applies(cfg):
-        return
+        return None
     found = problems(cfg)
-    if found:
-        raise RigError(
-            'first-run check on rig.target = "drives" failed, nothing moved:\n  - '
-            + "\n  - ".join(found)
-            + "\n(skip it only if you know why: hil run --skip-first-run-check, "
-            "or drives.first_run_check = false)",
-            2,
-        )
+    if not found:
+        return None
+    return (
+        'first-run check on rig.target = "drives" failed, nothing moved:\n  - '
+        + "\n  - ".join(found)
+        + "\n(skip it only if you know why: hil run --skip-first-run-check, "
+        "or drives.first_run_check = false)"
+    )
 
 
 def slow(cfg: RigConfig) -> RigConfig:

@@ -329,7 +329,9 @@ def run_rig(
       (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
     """
     cfg = with_bus_port(scaled_waits(cfg))
-    first_run.check(cfg)  # real drives: zero, limits, a slow first run (before anything opens)
+    refused = first_run.refusal(cfg)  # real drives: zero, limits, a slow first run
+    if refused:
+        raise RigError(refused, 2)
     # The sim-target sets itself up while this process does (it waits for its config, sent
     # once the census below has heard a quiet bus); ended here if it never gets it.
     early = spawn_sim_target() if cfg.rig.target == "sim-target" else None

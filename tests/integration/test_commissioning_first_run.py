@@ -43,9 +43,9 @@ def test_the_check_lists_every_problem(tmp_path: Path, vchannel: str) -> None:
     assert err.value.exit_code == 2 and "nothing moved" in str(err.value)
     assert first_run.problems(first_run.slow(rigconfig.load(write(tmp_path, vchannel, ZERO)))) == []
     skipped = rigconfig.load(write(tmp_path, vchannel, "first_run_check = false\n"))
-    first_run.check(skipped)  # explicitly skipped: no error
+    assert first_run.refusal(skipped) is None  # explicitly skipped
     embedded = cfg.replace(rig=cfg.rig.__class__(name="x", target="embedded"))
-    first_run.check(embedded)  # the emulator in-process is not a first run on real drives
+    assert first_run.refusal(embedded) is None  # the emulator in-process: not real drives
 
 
 def test_cli_refuses_before_opening_anything(tmp_path: Path, vchannel: str) -> None:
@@ -82,12 +82,11 @@ def test_slow_first_run_then_the_paper_trajectory(tmp_path: Path, vchannel: str)
         assert out.result.exit_code == 0, out.result.end_reason
         stamp = first_run.stamp_path(cfg)
         assert stamp is not None and stamp.is_file()
-        first_run.check(cfg)  # now the 2.5 G run may go
+        assert first_run.refusal(cfg) is None  # now the 2.5 G run may go
         # a new zero is a new rig: slow again
         moved = cfg.replace(drives=cfg.drives.__class__(census_s=0.0, position_offset_counts=(5, 0, 0),
                                                         direction=(1, 1, 1)))  # fmt: skip
-        with pytest.raises(rig.RigError, match="no slow run"):
-            first_run.check(moved)
+        assert "no slow run" in (first_run.refusal(moved) or "")
     finally:
         emu.stop()
         ebus.shutdown()
