@@ -171,3 +171,52 @@ def test_two_terminal_scan_sdo_reset(two_terminal: Path) -> None:
     r = hil("drives", "sdo", "9", "read", "0x1000", "--config", cfg)
     no_traceback(r)
     assert r.returncode == 3 and "node 9: no SDO answer" in r.stderr
+
+
+VCAN_SKIP = (
+    "no vcan0: scripts/setup-vcan.sh makes it on a Linux host with SocketCAN; "
+    "scripts/vcan-vm.sh runs these tests in a VM that has it"
+)
+
+
+@pytest.mark.vcan
+def test_vcan_two_processes_scan_sdo_reset(tmp_path: Path) -> None:
+    """The same tools on SocketCAN (vcan0, in the vcan guest): sim-target as its own process.
+    The guest is an order of magnitude slower than the host: generous waits, no time bound."""
+    if not Path("/sys/class/net/vcan0").exists():
+        pytest.skip(VCAN_SKIP)
+    cfg = tmp_path / "vcan.toml"
+    cfg.write_text(
+        '[rig]\nname = "commission-vcan"\ntarget = "drives"\n[loop]\nmode = "lockstep"\n'
+        '[can]\ninterface = "socketcan"\nchannel = "vcan0"\n[telemetry]\nenabled = false\n'
+        "[drives]\nsdo_timeout_s = 5.0\n[emulator]\nfault_at_power_on = [2]\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_target", "--config", str(cfg)], cwd=REPO, env=ENV,
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        seen: list[str] = []
+        while not seen or "ready" not in seen[-1]:
+            line = proc.stdout.readline()
+            assert line, f"sim-target exited: {''.join(seen)}"
+            seen.append(line)
+        r = hil(
+            "drives", "scan", "--config", str(cfg), "--ids", "1-8", "--window", "3", "--json", timeout=900
+        )
+        no_traceback(r)
+        j = json.loads(r.stdout)
+        by_id = {n["node_id"]: n for n in j["nodes"]}
+        assert sorted(by_id) == [1, 2, 3] and by_id[2]["state"] == "Fault" and by_id[1]["ok"], r.stdout
+        r = hil("drives", "reset-faults", "--config", str(cfg), "2", timeout=900)
+        assert r.returncode == 0 and "node 2: fault reset" in r.stdout, r.stdout + r.stderr
+        r = hil("drives", "sdo", "2", "read", "0x6041", "--config", str(cfg), timeout=900)
+        assert r.returncode == 0 and "Switch on disabled" in r.stdout, r.stdout + r.stderr
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
