@@ -2,7 +2,8 @@
 
 A rig whose drives were just commissioned must not go from `hil drives jog` straight to the
 paper's 2.5 G trajectory. Before a run on target = "drives" this checks, before anything
-moves (`refusal`, raised by hil.rig.runner as a RigError with exit code 2, every problem listed):
+moves (`refusal`, raised by hil.rig.runner as a RigError with exit code 2, every problem
+listed, right after the bus census: before this master sends anything):
 - the zero is set: drives.position_offset_counts and drives.direction are given (by `hil
   drives zero`), not left to their defaults;
 - the limits are plausible: the software torque limit within the drives' (0x6072), joint

@@ -329,9 +329,6 @@ def run_rig(
       (hil.rig.can_io.CycleHookedIO). An exception it raises ends the run like a loop error.
     """
     cfg = with_bus_port(scaled_waits(cfg))
-    refused = first_run.refusal(cfg)  # real drives: zero, limits, a slow first run
-    if refused:
-        raise RigError(refused, 2)
     # The sim-target sets itself up while this process does (it waits for its config, sent
     # once the census below has heard a quiet bus); ended here if it never gets it.
     early = spawn_sim_target() if cfg.rig.target == "sim-target" else None
@@ -413,6 +410,9 @@ def _run_rig(
     bus = _open_bus(cfg, can_log, wrap_bus)
     try:
         check_bus_quiet(bus, cfg)  # before anything of this rig is on the bus
+        refused = first_run.refusal(cfg)  # real drives: zero, limits, a slow first run
+        if refused:
+            raise RigError(refused, 2)
         with target_running(cfg, log, early) as target:
             if target is not None and cfg.can.interface != "virtual":
                 check_bus_quiet(bus, cfg, emulator_started=True)

@@ -48,7 +48,7 @@ def test_the_check_lists_every_problem(tmp_path: Path, vchannel: str) -> None:
     assert first_run.refusal(embedded) is None  # the emulator in-process: not real drives
 
 
-def test_cli_refuses_before_opening_anything(tmp_path: Path, vchannel: str) -> None:
+def test_cli_refuses_before_sending_anything(tmp_path: Path, vchannel: str) -> None:
     cfg = write(tmp_path, vchannel)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     r = subprocess.run(
