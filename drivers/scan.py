@@ -52,6 +52,7 @@ class ScanExpectation:
     rated_torque_mnm: int | None = None
     eds: EdsIdentity | None = None
     eds_name: str = ""
+    eds_objects: frozenset[int] = frozenset()  # the indices the EDS lists (empty: not checked)
 
 
 @dataclass
@@ -259,6 +260,10 @@ def _judge(s: NodeScan, want: ScanExpectation) -> None:
     if want.eds is not None:
         for m in want.eds.mismatches(s.device_type, s.vendor_id, s.product_code, s.revision):
             p.append(f"does not match the EDS {want.eds_name}: {m}")
+    for m in s.missing:
+        index = int(m.split(":")[0], 16)
+        if index in want.eds_objects:
+            p.append(f"does not match the EDS {want.eds_name}: it lists {m}, the drive does not have it")
     if s.state in (cia402.State.FAULT.value, cia402.State.FAULT_REACTION_ACTIVE.value):
         code = (
             f" 0x603F = 0x{s.error_code:04X} ({describe_emcy(s.error_code, s.error_register or 0)})"

@@ -249,6 +249,7 @@ def expectation(cfg):
         rated_torque_mnm=d.rated_torque_mnm,
         eds=eds_identity(od_for(None, d.eds)) if d.eds else None,
         eds_name=Path(d.eds).name if d.eds else "",
+        eds_objects=frozenset(od_for(None, d.eds).keys()) if d.eds else frozenset(),
     )
 
 

@@ -111,3 +111,30 @@ def test_scan_of_elmo_drives_against_their_eds(vchannel: str) -> None:
     ), p3
     assert by_id[1].counts_per_rev == 2**20 and by_id[1].rated_torque_mnm == 10_000
     assert by_id[2].device_type & 0xFFFF == obj.DEVICE_PROFILE_402
+
+
+def test_scan_names_the_objects_a_drive_lacks_against_the_eds_given(vchannel: str) -> None:
+    """ros2_canopen's fake slave scanned against our EDS: it has no 0x1003, 0x603F, 0x6076."""
+    import can
+
+    from drivers.eds import EDS_PATH, od_for
+    from sim_target.emulator import DeltaEmulator
+    from sim_target.options import EmulatorOptions
+
+    ebus = can.Bus(interface="virtual", channel=vchannel)
+    bus = can.Bus(interface="virtual", channel=vchannel)
+    emu = DeltaEmulator(ebus, EmulatorOptions(eds_path=str(ROS2_SLAVE)))
+    emu.start()
+    try:
+        want = scan.ScanExpectation(
+            eds_objects=frozenset(od_for(None, EDS_PATH).keys()), eds_name="delta_drive.eds"
+        )
+        r = scan.scan(bus, [1], expect=want)
+    finally:
+        emu.stop()
+        ebus.shutdown()
+        bus.shutdown()
+    p = r.nodes[0].problems
+    for index in ("0x1003", "0x603F", "0x6076"):
+        assert f"does not match the EDS delta_drive.eds: it lists {index}, the drive does not have it" in p, p
+    assert any("no cyclic synchronous torque" in x for x in p), p
