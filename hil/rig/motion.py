@@ -148,6 +148,11 @@ class MotionOptions:
     kp_nm_rad: float = 40.0
     kd_nm_s_rad: float = 1.5
     stop_s: float = 0.3  # hold where it is after the dead-man let go, then disable
+    # The SYNC period of a commissioning move (written to 0x1006 for it): a slow move needs no
+    # 1 kHz, and 4 ms leave this Python loop (and an emulator in its process) room on a busy
+    # host; the soft gains are stable there (kp dt^2 / J = 0.08, kd dt / J = 0.7 for the arm).
+    period_s: float = 0.004
+    max_missing_cycles: int = 10  # samples missing in a row that stop the move (40 ms)
     enable_timeout_s: float = 2.0
 
 
@@ -161,7 +166,7 @@ class MotionSession:
         self.axis = axis
         self.params = cfg.robot
         self._p = cfg.robot.as_array()
-        self.period = cfg.drives.period_s
+        self.period = opts.period_s
         self.master: CyclicMaster | None = None
         self._M = np.zeros((3, 3))
         self._c = np.zeros(3)
@@ -171,7 +176,7 @@ class MotionSession:
         d = self.cfg.drives
         if self.axis == "drive":
             d = dataclasses.replace(d, position_offset_counts=(), direction=())
-        d = dataclasses.replace(d, max_torque_nm=self.opts.torque_limit_nm)
+        d = dataclasses.replace(d, max_torque_nm=self.opts.torque_limit_nm, period_s=self.opts.period_s)
         try:
             infos = bring_up_from_config(self.bus, d, self.cfg.can.bitrate)
             self.master = CyclicMaster.from_bring_up(
@@ -210,7 +215,7 @@ class MotionSession:
         else:
             self._next = time.monotonic()
         m.send_sync()
-        fb = m.collect(time.monotonic_ns() + int(max(self.period, 0.002) * 0.8e9))
+        fb = m.collect(time.monotonic_ns() + int(self.period * 0.8e9))
         m.send_torques(np.zeros(3) if tau is None else tau)
         for ev in m.supervisor.drain():
             text = str(ev)
@@ -248,8 +253,9 @@ class MotionSession:
     def stopped(self) -> str | None:
         return None if self.deadman.alive() else (self.deadman.why or "dead-man released")
 
-    def check_feedback(self, fb, max_missing: int = 5) -> None:
+    def check_feedback(self, fb) -> None:
         # an odd late sample is held (as in a run); several in a row stop the move
+        max_missing = self.opts.max_missing_cycles
         self._missing = 0 if fb.all_fresh else getattr(self, "_missing", 0) + 1
         if self._missing >= max_missing:
             raise MotionError(
