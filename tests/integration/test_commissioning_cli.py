@@ -6,6 +6,7 @@ Bad input gives a message and exit 2, an unreachable node exit 3, never a traceb
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -119,12 +120,18 @@ def test_bad_input(tmp_path: Path, vchannel: str, argv: list[str], message: str)
 def two_terminal(tmp_path: Path) -> Iterator[Path]:
     """sim-target in its own process on udp_multicast (interface-local group, a free port),
     and the config file both sides read (target = "drives": the tools start nothing)."""
+    with sim_target_running(tmp_path, "[emulator]\nfault_at_power_on = [3]\n") as cfg:
+        yield cfg
+
+
+@contextlib.contextmanager
+def sim_target_running(tmp_path: Path, sections: str, mode: str = "lockstep") -> Iterator[Path]:
     port = free_udp_port()
     cfg = tmp_path / "two.toml"
     cfg.write_text(
-        f'[rig]\nname = "commission-two"\ntarget = "drives"\n[loop]\nmode = "lockstep"\n'
+        f'[rig]\nname = "commission-two"\ntarget = "drives"\n[loop]\nmode = "{mode}"\n'
         f'[can]\ninterface = "udp_multicast"\nchannel = ""\nport = {port}\n[telemetry]\nenabled = false\n'
-        "[emulator]\nfault_at_power_on = [3]\n"
+        + sections
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_target", "--config", str(cfg)],
@@ -151,6 +158,44 @@ def two_terminal(tmp_path: Path) -> Iterator[Path]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def test_two_terminal_elmo_drives_scan_against_their_eds(tmp_path: Path) -> None:
+    """Drives of another vendor's EDS as a sim-target process; the scan with that EDS."""
+    elmo = REPO / "tests" / "data" / "eds" / "elmo_gold_v002.dcf"
+    sections = (
+        f'[drives]\neds = "{elmo}"\ncounts_per_rev = 1048576\n'
+        f'[emulator]\neds_path = "{elmo}"\nod_values = ["0x6076=10000", "0x608F:1=1048576"]\n'
+    )
+    with sim_target_running(tmp_path, sections) as cfg:
+        r = hil("drives", "scan", "--config", str(cfg))
+        no_traceback(r)
+        assert r.returncode == 0 and "verdict: ok" in r.stdout, r.stdout + r.stderr
+        assert "0x0000009A/0x00030923/0x000103F6" in r.stdout  # the Elmo's identity from its EDS
+        r = hil("drives", "sdo", "1", "read", "0x6072", "--config", str(cfg))
+        assert r.returncode == 0 and "0x6072:00 max_torque [UNSIGNED16] = 50000" in r.stdout, (
+            r.stdout + r.stderr
+        )
+
+
+def test_two_terminal_zero_then_jog(tmp_path: Path) -> None:
+    """`hil drives zero` and `hil drives jog` against a sim-target process in realtime, whose
+    encoders are mounted off zero and one reversed."""
+    sections = (
+        "[drives]\ncensus_s = 0.2\nfirst_run_check = false\n[emulator]\ninitial_q_rad = [0.0, 0.0, 0.0]\n"
+        "encoder_offset_counts = [3000, -4000, 5000]\nencoder_direction = [-1, 1, 1]\n"
+        "[emulator.drive]\nsync_timeout_cycles = 50\n"
+    )
+    with sim_target_running(tmp_path, sections, mode="realtime") as cfg:
+        out = tmp_path / "zeroed.toml"
+        r = hil("drives", "zero", "--config", str(cfg), "--out", str(out), "--yes", timeout=120)
+        no_traceback(r)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "direction -1, offset 3000" in r.stdout and "direction +1, offset -4000" in r.stdout, r.stdout
+        r = hil("drives", "jog", "--config", str(out), "--joint", "3", "--by", "0.05", "--deadman", "none",
+                timeout=120)  # fmt: skip
+        no_traceback(r)
+        assert r.returncode == 0 and "jog: reached" in r.stdout, r.stdout + r.stderr
 
 
 def test_two_terminal_scan_sdo_reset(two_terminal: Path) -> None:
