@@ -24,7 +24,16 @@ drive of the layout, in the order CiA 301 and CiA 402 want them:
 then NMT start for all, confirmed by an OPERATIONAL heartbeat when heartbeats are on.
 
 Each failing step raises `BringUpError` naming the node, the step, the object and the SDO
-abort text. The layout's COB-IDs and bus load are checked first (`Layout.check_ids`,
+abort text. The master needs no EDS: it types the standard objects itself (`drivers.eds.
+standard_od`; `[drives] eds` only adds names). Optional objects a drive lacks are adapted
+to and noted (`DriveInfo.notes`, a log warning naming the object): no 0x1005 (the default SYNC
+COB-ID), no 0x1006, no 0x1016 (the drive does not supervise the master), no 0x6007, no
+0x608F / 0x6076 (the configuration's units); refused where that is not safe: no 0x1019 with a
+SYNC counter, no dummy mapping for a layout that needs it, 0x6076 = 0. A drive found in Fault
+is refused unless its 0x603F is what a master's end causes (`MASTER_LOSS_FAULTS`: the cyclic
+master resets those) or `reset_faults_at_start` is set.
+
+The layout's COB-IDs and bus load are checked first (`Layout.check_ids`,
 `drivers.busload.check_fits`): a layout that cannot fit is refused, above 80 % a
 `BusLoadWarning` is issued.
 """

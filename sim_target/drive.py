@@ -8,7 +8,9 @@ The emulator (`sim_target.emulator`) owns the bus, the plant and the place where
 tapped (fault injection).
 
 What the standards say and how it is done here:
-- Object dictionary from the shipped EDS (`drivers.eds.load_od`), served by a canopen
+- Object dictionary from an EDS (the shipped one, or a vendor's: its objects, PDO count,
+  dummies, 0x6502 and default mappings; objects it lacks are not answered, and the drive's
+  logic takes `ABSENT_VALUES` for them; `od_values` are its stored parameters), served by a canopen
   `LocalNode` (SDO server). Process values (statusword, position, torque, ...) are live
   attributes answered by a read callback; writes with side effects (controlword, mode, PDO
   parameters, heartbeat, limits) go through a write callback that checks them and aborts the

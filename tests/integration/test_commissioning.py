@@ -206,3 +206,15 @@ def test_parse_object_and_value() -> None:
         sdo_tool.parse_value("200", obj.INTEGER8)
     with pytest.raises(sdo_tool.SdoInputError, match="not an integer"):
         sdo_tool.parse_value("ten", obj.UNSIGNED32)
+
+
+def test_a_fault_left_by_the_previous_master_is_reset_not_refused(vchannel: str) -> None:
+    """0x8130 (heartbeat of the master lost) is what a run that ended leaves: bring-up goes on,
+    noting it, and the cyclic master resets it (as before the power-on fault rule)."""
+    cfg = DrivesConfig(census_s=0.0)
+    with emulators(vchannel, EmulatorOptions()) as (bus, emus):
+        emus[0].inject_fault(1, obj.EMCY_HEARTBEAT_ERROR)
+        time.sleep(0.05)
+        assert emus[0].by_node[1].state is S.FAULT
+        infos = bring_up_from_config(bus, cfg, 1_000_000)
+    assert any("previous master" in n and "0x8130" in n for n in infos[0].notes), infos[0].notes
