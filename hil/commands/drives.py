@@ -1,6 +1,8 @@
 """Commission the drives of a rig, one tool at a time, before the first run: scan the bus,
-read and write objects, reset faults, dump a drive's object dictionary. None of these enables a
-drive or sends NMT, SYNC or PDOs (a fault reset leaves the drive in Switch on disabled).
+read and write objects, reset faults, dump a drive's object dictionary (these four enable
+nothing and send no NMT, SYNC or PDO; a fault reset leaves the drive in Switch on disabled),
+then find the zero and jog (these two enable the drives, at a low torque limit written to
+their 0x6072; the jog only while its dead-man is held).
 
 The bus and the drives are the rig config's ([can], [drives]; `--eds` names the drives' EDS
 for object names and types). With rig.target = "embedded" the emulator runs in this process
@@ -12,9 +14,12 @@ a sim-target started in another terminal from the same file) nothing is started.
     hil drives sdo 1 write 0x6072 1000 --config ...
     hil drives reset-faults --config ... [NODE ...]
     hil drives dump 1 --out node1.txt [--dcf node1.dcf] --config ...
+    hil drives zero --config F --out F.zeroed.toml [--pose q1,q2,q3]
+    hil drives jog --config F.zeroed.toml --joint 2 --by 0.1 | --to q1,q2,q3 | --pose x,y,z
 
-Exit status: 0 done (scan: no problem found), 1 the scan found problems or a fault stayed,
-2 bad arguments or config, 3 the bus or a drive could not be reached or refused.
+Exit status: 0 done (scan: no problem found), 1 the scan found problems, a fault stayed or a
+jog was stopped short, 2 bad arguments or config, 3 the bus or a drive could not be reached or
+refused, or a move was refused or stopped.
 """
 
 from __future__ import annotations
