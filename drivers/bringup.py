@@ -24,7 +24,16 @@ drive of the layout, in the order CiA 301 and CiA 402 want them:
 then NMT start for all, confirmed by an OPERATIONAL heartbeat when heartbeats are on.
 
 Each failing step raises `BringUpError` naming the node, the step, the object and the SDO
-abort text. The layout's COB-IDs and bus load are checked first (`Layout.check_ids`,
+abort text. The master needs no EDS: it types the standard objects itself (`drivers.eds.
+standard_od`; `[drives] eds` only adds names). Optional objects a drive lacks are adapted
+to and noted (`DriveInfo.notes`, a log warning naming the object): no 0x1005 (the default SYNC
+COB-ID), no 0x1006, no 0x1016 (the drive does not supervise the master), no 0x6007, no
+0x608F / 0x6076 (the configuration's units); refused where that is not safe: no 0x1019 with a
+SYNC counter, no dummy mapping for a layout that needs it, 0x6076 = 0. A drive found in Fault
+is refused unless its 0x603F is what a master's end causes (`MASTER_LOSS_FAULTS`: the cyclic
+master resets those) or `reset_faults_at_start` is set.
+
+The layout's COB-IDs and bus load are checked first (`Layout.check_ids`,
 `drivers.busload.check_fits`): a layout that cannot fit is refused, above 80 % a
 `BusLoadWarning` is issued.
 """
@@ -42,7 +51,7 @@ from pathlib import Path
 
 import can
 
-from drivers import busload
+from drivers import busload, cia402
 from drivers import objects as obj
 from drivers.driveinfo import DriveInfo, Identity
 from drivers.errors import BringUpError, CyclicConfigError, sdo_abort_text
@@ -84,6 +93,14 @@ ABORT_CONNECTION_OPTIONS = {
     "disable_voltage": obj.ABORT_CONNECTION_DISABLE_VOLTAGE,
     "quick_stop": obj.ABORT_CONNECTION_QUICK_STOP,
 }
+
+
+# EMCY codes (0x603F) of the faults a drive takes when its master goes away (0x6007 "fault"
+# on a heartbeat loss, a SYNC loss, an RPDO timeout, an NMT change while enabled): the next
+# master resets them; a drive in any other fault at bring-up is refused.
+MASTER_LOSS_FAULTS = frozenset(
+    (obj.EMCY_HEARTBEAT_ERROR, obj.EMCY_SYNC_ERROR, obj.EMCY_RPDO_TIMEOUT, obj.EMCY_COMMUNICATION)
+)
 
 
 class BusLoadWarning(UserWarning):
@@ -177,6 +194,28 @@ class DrivesConfig:
         },
     )
     sdo_timeout_s: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
+    first_run_check: bool = field(
+        default=True,
+        metadata={
+            "help": 'rig.target = "drives": check the zero, the limits and a slow first run before '
+            "tracking (hil.rig.first_run); false only where the drives are known (a sim-target)"
+        },
+    )
+    reset_faults_at_start: bool = field(
+        default=False,
+        metadata={
+            "help": "a drive found in Fault at bring-up is reset by the master and enabled; false: "
+            "bring-up refuses it, naming its 0x603F (`hil drives reset-faults` after the cause is fixed)"
+        },
+    )
+    eds: str = field(
+        default="",
+        metadata={
+            "help": "EDS (or DCF) of the drives, for object names and types in `hil drives` and a "
+            "check of the drives against it; empty: the standard CiA 301/402 objects only (the "
+            "master needs no EDS)"
+        },
+    )
     census_s: float = field(
         default=0.35,
         metadata={
@@ -325,6 +364,20 @@ class _Node:
                 subindex=sub,
             ) from exc
 
+    def exists(self, step: str, index: int, sub: int = 0) -> bool:
+        """Whether the drive has the object (an SDO read; the drive's answer, not an EDS's)."""
+        try:
+            self.node.sdo.upload(index, sub)
+        except Exception as exc:
+            import canopen
+
+            if isinstance(exc, canopen.SdoAbortedError) and exc.code in _ABSENT:
+                return False
+            if isinstance(exc, canopen.SdoAbortedError):
+                return True  # there, but not readable now (write-only, ...)
+            raise self._fail(step, index, sub, exc, f"read 0x{index:04X}:{sub:02X}") from exc
+        return True
+
     def read_optional(self, step: str, index: int, sub: int = 0) -> int | None:
         """None when the drive says the object does not exist."""
         try:
@@ -378,7 +431,22 @@ def _configure_pdo(n: _Node, pdo: Pdo, event_timer_ms: int) -> None:
         n.write_checked(step, comm, obj.PDO_COMM_EVENT_TIMER, event_timer_ms)
     n.write(step, mapping, 0, 0)
     for k, entry in enumerate(entries, start=1):
-        n.write(step, mapping, k, entry)
+        try:
+            n.write(step, mapping, k, entry)
+        except BringUpError as exc:
+            if 0x0001 <= entry >> 16 <= 0x0007 and exc.abort_code is not None:
+                # CiA 301 dummy mapping is optional ([DummyUsage] of the drive's EDS)
+                raise BringUpError(
+                    step,
+                    f"{exc.reason}: 0x{entry:08X} is the dummy object 0x{entry >> 16:04X}, which this "
+                    f"drive does not map (no dummy mapping); use a layout without it (drives.layout = "
+                    '"per_drive")',
+                    node_id=n.id,
+                    index=mapping,
+                    subindex=k,
+                    abort_code=exc.abort_code,
+                ) from exc
+            raise
     n.write(step, mapping, 0, len(entries))
     got = [n.read(step, mapping, k) for k in range(1, len(entries) + 1)]
     if n.read(step, mapping, 0) != len(entries) or got != entries:
@@ -443,6 +511,7 @@ def bring_up(
     mode_timeout_s: float = 0.5,
     confirm_timeout_s: float | None = None,
     eds_path: str | Path | None = None,
+    reset_faults_at_start: bool = False,
 ) -> list[DriveInfo]:
     """Bring the drives of `layout` up to NMT operational in mode 10 (see the module docstring).
 
@@ -456,7 +525,7 @@ def bring_up(
     """
     import canopen
 
-    from drivers.eds import load_od
+    from drivers.eds import EdsError, od_for
 
     if not 0 <= heartbeat_ms <= MAX_HEARTBEAT_MS:
         raise BringUpError("configuration", f"heartbeat_ms must be 0..{MAX_HEARTBEAT_MS}, got {heartbeat_ms}")
@@ -487,6 +556,7 @@ def bring_up(
         abort_connection=abort_connection,
         expected_identity=expected_identity,
         mode_timeout_s=mode_timeout_s,
+        reset_faults=reset_faults_at_start,
     )
 
     network = canopen.Network(bus)
@@ -500,7 +570,10 @@ def bring_up(
     try:
         drives = []
         for node_id, scaling, max_nm in zip(layout.node_ids, scalings, max_torques, strict=True):
-            od = load_od(node_id, eds_path)
+            try:
+                od = od_for(node_id, eds_path)
+            except EdsError as exc:
+                raise BringUpError("EDS", str(exc), node_id=node_id) from exc
             remote = canopen.RemoteNode(node_id, od)
             remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
             remote.sdo.MAX_RETRIES = max(1, sdo_attempts)
@@ -604,6 +677,7 @@ class _Plan:
     abort_connection: int | None  # 0x6007 value; None: not written
     expected_identity: ExpectedIdentity | None
     mode_timeout_s: float
+    reset_faults: bool = False  # a drive in Fault at bring-up: reset by the cyclic master, or refused
 
 
 @dataclass
@@ -621,6 +695,12 @@ class _Drive:
     mode_display: int = 0
     max_torque_permille: int = 0
     statusword: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def note(self, text: str) -> None:
+        """An optional object the drive lacks and what bring-up did instead (logged, kept)."""
+        self.notes.append(text)
+        log.warning("node %d: %s", self.n.id, text)
 
     def info(self, nmt_state: str) -> DriveInfo:
         return DriveInfo(
@@ -635,6 +715,7 @@ class _Drive:
             statusword=self.statusword,
             nmt_state=nmt_state,
             emcy=tuple(describe_emcy(e.code, e.register) for e in list(self.n.node.emcy.log)),
+            notes=tuple(self.notes),
         )
 
 
@@ -690,9 +771,22 @@ def _check_supported_modes(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _check_scaling(d: _Drive, plan: _Plan, step: str) -> None:
     n, want = d.n, d.scaling_expected
-    increments = n.read(step, obj.POSITION_ENCODER_RESOLUTION, 1)
-    revolutions = n.read(step, obj.POSITION_ENCODER_RESOLUTION, 2)
-    rated = n.read(step, obj.RATED_TORQUE)
+    # 0x608F and 0x6076 are optional in CiA 402: without them the drive cannot tell its units,
+    # and the configuration's (drives.counts_per_rev, rated_torque_mnm) are taken as they are.
+    increments = n.read_optional(step, obj.POSITION_ENCODER_RESOLUTION, 1)
+    revolutions = (
+        n.read_optional(step, obj.POSITION_ENCODER_RESOLUTION, 2) if increments is not None else None
+    )
+    if increments is None or revolutions is None:
+        d.note(f"no 0x608F (position encoder resolution): {want.counts_per_rev} increments/rev taken from "
+               "drives.counts_per_rev")  # fmt: skip
+        increments, revolutions = want.counts_per_rev, 1
+    rated = n.read_optional(step, obj.RATED_TORQUE)
+    if rated is None:
+        d.note(
+            f"no 0x6076 (motor rated torque): {want.rated_torque_mnm} mN m taken from drives.rated_torque_mnm"
+        )
+        rated = want.rated_torque_mnm
     if revolutions <= 0 or increments <= 0 or increments % revolutions:
         raise BringUpError(
             step,
@@ -703,7 +797,13 @@ def _check_scaling(d: _Drive, plan: _Plan, step: str) -> None:
         )
     counts_per_rev = increments // revolutions
     if rated <= 0:
-        raise BringUpError(step, "rated torque 0x6076 is 0", node_id=n.id, index=obj.RATED_TORQUE)
+        raise BringUpError(
+            step,
+            "rated torque 0x6076 is 0: the drive's motor data are not set (the vendor's tool, or "
+            "`hil drives sdo NODE write 0x6076 MNM` and the drive's store command)",
+            node_id=n.id,
+            index=obj.RATED_TORQUE,
+        )
     if counts_per_rev != want.counts_per_rev or rated != want.rated_torque_mnm:
         raise BringUpError(
             step,
@@ -737,10 +837,32 @@ def _map_pdos(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _set_communication_cycle(d: _Drive, plan: _Plan, step: str) -> None:
     n, layout = d.n, plan.layout
-    n.write_checked(step, obj.COB_ID_SYNC, 0, obj.SYNC_COB_ID)  # consumer of 0x080, not producer
-    n.write(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, 0)  # 0x1019 may only change while 0x1006 = 0
-    n.write_checked(step, obj.SYNC_COUNTER_OVERFLOW, 0, layout.sync_overflow if layout.sync_counter else 0)
-    n.write_checked(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, plan.period_us)
+    # Each of 0x1005, 0x1006, 0x1019 is optional in CiA 301: a drive without it is adapted to
+    # where that is safe (0x1005: the SYNC COB-ID is then the default 0x080), refused where not.
+    if n.exists(step, obj.COB_ID_SYNC):
+        n.write_checked(step, obj.COB_ID_SYNC, 0, obj.SYNC_COB_ID)  # consumer of 0x080, not producer
+    else:
+        d.note(f"no 0x1005 (COB-ID SYNC): the drive consumes SYNC on the default 0x{obj.SYNC_COB_ID:03X}")
+    has_period = n.exists(step, obj.COMMUNICATION_CYCLE_PERIOD)
+    if has_period:
+        n.write(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, 0)  # 0x1019 may only change while 0x1006 = 0
+    if n.exists(step, obj.SYNC_COUNTER_OVERFLOW):
+        n.write_checked(
+            step, obj.SYNC_COUNTER_OVERFLOW, 0, layout.sync_overflow if layout.sync_counter else 0
+        )
+    elif layout.sync_counter:
+        raise BringUpError(
+            step,
+            "the drive has no 0x1019 (synchronous counter overflow value): it takes no SYNC counter, "
+            "and a SYNC with one may be refused; set drives.sync_counter = false",
+            node_id=n.id,
+            index=obj.SYNC_COUNTER_OVERFLOW,
+            subindex=0,
+        )
+    if has_period:
+        n.write_checked(step, obj.COMMUNICATION_CYCLE_PERIOD, 0, plan.period_us)
+    else:
+        d.note("no 0x1006 (communication cycle period): the drive cannot time its SYNC-loss supervision")
 
 
 def _set_heartbeat(d: _Drive, plan: _Plan, step: str) -> None:
@@ -750,6 +872,9 @@ def _set_heartbeat(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _set_master_consumer(d: _Drive, plan: _Plan, step: str) -> None:
     n = d.n
+    if plan.master_consumer and not n.exists(step, obj.CONSUMER_HEARTBEAT_TIME, 1):
+        d.note("no 0x1016 (consumer heartbeat time): the drive does not supervise the master's heartbeat")
+        return
     if plan.master_consumer:
         # CiA 301: an entry may only change to another node id while it is 0 (else abort
         # 0x06040043); the drive starts monitoring at the first heartbeat after the write.
@@ -761,8 +886,12 @@ def _set_master_consumer(d: _Drive, plan: _Plan, step: str) -> None:
 
 
 def _set_abort_connection(d: _Drive, plan: _Plan, step: str) -> None:
-    if plan.abort_connection is not None:
-        d.n.write_checked(step, obj.ABORT_CONNECTION_OPTION_CODE, 0, plan.abort_connection)
+    if plan.abort_connection is None:
+        return
+    if not d.n.exists(step, obj.ABORT_CONNECTION_OPTION_CODE):
+        d.note("no 0x6007 (abort connection option code): its reaction to a lost master is the vendor's")
+        return
+    d.n.write_checked(step, obj.ABORT_CONNECTION_OPTION_CODE, 0, plan.abort_connection)
 
 
 def _set_cyclic_synchronous_torque(d: _Drive, plan: _Plan, step: str) -> None:
@@ -804,6 +933,27 @@ def _set_max_torque(d: _Drive, plan: _Plan, step: str) -> None:
 
 def _read_statusword(d: _Drive, plan: _Plan, step: str) -> None:
     d.statusword = d.n.read(step, obj.STATUSWORD)
+    state = cia402.decode_state(d.statusword)
+    if state in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE) and not plan.reset_faults:
+        # A drive in Fault before this master enabled anything: if the fault is what a master
+        # going away causes (its heartbeat, SYNC or RPDOs stopped: the previous run ended),
+        # the cyclic master resets it as it always did. Any other fault (power stage, encoder,
+        # temperature, ...) has a reason of its own that a blind reset would hide: refused.
+        code = d.n.read_optional(step, obj.ERROR_CODE)
+        if code in MASTER_LOSS_FAULTS:
+            d.note(
+                f"in Fault from a previous master's end (0x603F = 0x{code:04X}): reset by the cyclic master"
+            )
+            return
+        what = f"0x603F = 0x{code:04X}, {describe_emcy(code, 0).split(';')[0]}" if code else "no 0x603F"
+        raise BringUpError(
+            step,
+            f"the drive is in {state.value} ({what}) before anything was enabled: find the cause, then "
+            "`hil drives reset-faults` (or drives.reset_faults_at_start = true)",
+            node_id=d.n.id,
+            index=obj.STATUSWORD,
+            subindex=0,
+        )
 
 
 # One drive's bring-up as CiA 301 / CiA 402 order it: configure only in pre-operational;
@@ -852,4 +1002,6 @@ def bring_up_from_config(bus: can.BusABC, cfg: DrivesConfig, bitrate: int) -> li
         master_consumer_ms=cfg.master_consumer_ms,
         abort_connection=cfg.abort_connection_code(),
         sdo_timeout_s=cfg.sdo_timeout_s,
+        eds_path=cfg.eds or None,
+        reset_faults_at_start=cfg.reset_faults_at_start,
     )

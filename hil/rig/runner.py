@@ -39,6 +39,7 @@ from hil.control.rt import configure_realtime, gc_paused
 from hil.plugins import source_location
 from hil.ports import free_udp_port
 from hil.procs import child_popen_kwargs, stop_child
+from hil.rig import first_run
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
 from hil.robot import model, paths, trajectory
@@ -397,7 +398,7 @@ def run_rig(
     early = spawn_sim_target() if cfg.rig.target == "sim-target" else None
     cfg, seat = _take_spin_seat(cfg, log)
     try:
-        return _run_rig(
+        outcome = _run_rig(
             cfg,
             early,
             out_dir,
@@ -412,6 +413,8 @@ def run_rig(
             cycle_hook,
             wrap_bus,
         )
+        first_run.record(cfg, outcome.result.exit_code)
+        return outcome
     finally:
         if early is not None:
             stop_child(early)
@@ -477,6 +480,9 @@ def _run_rig(
     bus = _open_bus(cfg, can_log, wrap_bus)
     try:
         check_bus_quiet(bus, cfg)  # before anything of this rig is on the bus
+        refused = first_run.refusal(cfg)  # real drives: zero, limits, a slow first run
+        if refused:
+            raise RigError(refused, 2)
         with target_running(cfg, log, early) as target:
             if target is not None and cfg.can.interface != "virtual":
                 check_bus_quiet(bus, cfg, emulator_started=True)
