@@ -41,6 +41,7 @@ CYCLE_DTYPE = cycle_dtype(len(LAW["diagnostics"]))
 PAUSE_S = 5e-4
 sleep = time.sleep
 
+
 def _law() -> dict:
     from hil.config import as_jsonable
 
