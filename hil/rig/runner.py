@@ -25,6 +25,7 @@ from typing import Any
 import can
 import numpy as np
 
+import hil.rig.first_run as first_run
 from drivers import census
 from drivers.bringup import bring_up_from_config
 from drivers.bus import open_bus
@@ -39,7 +40,6 @@ from hil.control.rt import configure_realtime, gc_paused
 from hil.plugins import source_location
 from hil.ports import free_udp_port
 from hil.procs import child_popen_kwargs, stop_child
-from hil.rig import first_run
 from hil.rig.can_io import CanRobotIO, CycleHook, CycleHookedIO
 from hil.rig.rigconfig import RigConfig
 from hil.robot import model, paths, trajectory
