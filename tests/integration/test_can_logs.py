@@ -12,9 +12,10 @@ The master is `hil run --lockstep --can-log` (its own process) for the .blf that
 crash python-can's writer, and `run_rig` in this process for all formats at once (the same
 `LoggedBus`, fed to every writer); the emulator is `sim-target --can-log ... --can-log ...`
 as its own process. Independent readers: cantools.logreader (candump .log, PCAN .trc),
-can-utils' asc2log then cantools (.asc), the csv module (.csv), asammdf (.mf4), and for .blf,
-which no installable tool here reads, `blf_reader`: a reader written from Vector's object
-layout that shares no code with python-can's.
+the csv module (.csv), asammdf (.mf4), and for .blf and .asc, which no installable tool reads
+(PyPI's readers of them are python-can's or wrap it), `blf_reader` and `asc_reader`: readers
+written from Vector's layouts that share no code with python-can's. Where can-utils is
+installed, its asc2log (then cantools) reads the .asc logs too, as a cross-check.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import base64
 import csv
 import io
+import re
 import shutil
 import signal
 import subprocess
@@ -39,6 +41,7 @@ from drivers.canlog import LoggedBus, log_channel_of, open_loggers
 from hil.ports import free_udp_port
 from hil.rig import rigconfig
 from hil.rig.runner import run_rig
+from tests.integration.asc_reader import AscError, read_asc
 from tests.integration.blf_reader import read_blf
 
 REPO = Path(__file__).resolve().parents[2]
@@ -172,11 +175,7 @@ def read_other_tool(path: Path) -> list[Frame] | None:
     if suffix in (".log", ".trc"):
         return _cantools_frames(path.read_text())
     if suffix == ".asc":
-        asc2log = shutil.which("asc2log")
-        if asc2log is None:
-            pytest.fail("can-utils' asc2log is not installed (apt-get install can-utils)")
-        text = subprocess.run([asc2log, "-I", str(path)], capture_output=True, text=True, check=True).stdout
-        return _cantools_frames(text)
+        return read_asc(path)  # written from Vector's ASC layout, no code of python-can
     if suffix == ".csv":
         with path.open(newline="") as f:
             return [
@@ -242,6 +241,14 @@ def check(frames: list[Frame], what: str) -> dict[str, int]:
     return {"frames": len(frames), "syncs": syncs, "tpdo1": tpdos, "sdo_replies": replies}
 
 
+def _same_frames(ours: list[Frame], other: list[Frame], name: str) -> None:
+    assert [(f[1], f[2]) for f in other] == [(f[1], f[2]) for f in ours], f"{name}: readers disagree"
+    # The same instants, to the format's resolution (1 us for candump, asc and trc).
+    base_ours, base_other = ours[0][0], other[0][0]
+    worst = max(abs((a[0] - base_ours) - (b[0] - base_other)) for a, b in zip(ours, other, strict=True))
+    assert worst < 2e-6, f"{name}: relative timestamps differ by {worst:.6f} s between readers"
+
+
 @pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".trc", ".csv", ".mf4"])
 @pytest.mark.parametrize("side", ["master", "sim"])
 def test_log_reads_back_in_two_tools_one_channel_monotone_causal(logs, side, suffix):
@@ -251,12 +258,20 @@ def test_log_reads_back_in_two_tools_one_channel_monotone_causal(logs, side, suf
     other = read_other_tool(path)
     assert other is not None, f"{path.name}: no second reader for {suffix}"
     check(other, f"{path.name} (other tool)")
-    assert [(f[1], f[2]) for f in other] == [(f[1], f[2]) for f in ours], f"{path.name}: readers disagree"
-    # The same instants, to the format's resolution (1 us for candump, asc and trc).
-    base_ours, base_other = ours[0][0], other[0][0]
-    worst = max(abs((a[0] - base_ours) - (b[0] - base_other)) for a, b in zip(ours, other, strict=True))
-    assert worst < 2e-6, f"{path.name}: relative timestamps differ by {worst:.6f} s between readers"
+    _same_frames(ours, other, path.name)
     assert figures["frames"] == len(other)
+
+
+@pytest.mark.skipif(shutil.which("asc2log") is None, reason="can-utils' asc2log is not installed")
+@pytest.mark.parametrize("side", ["master", "sim"])
+def test_asc_log_reads_back_in_can_utils_too(logs, side):
+    """A third reader of the .asc logs where the system has one: asc2log, then cantools."""
+    path = logs[f"{side}.asc"]
+    text = subprocess.run(["asc2log", "-I", str(path)], capture_output=True, text=True, check=True).stdout
+    other = _cantools_frames(text)
+    check(other, f"{path.name} (asc2log)")
+    _same_frames(read_python_can(path), other, path.name)
+    _same_frames(read_asc(path), other, path.name)
 
 
 def test_cli_master_blf_is_complete_and_causal(logs):
@@ -291,3 +306,57 @@ def test_udp_log_channel_is_the_writers_default():
     finally:
         bus.shutdown()
     assert log_channel_of(object()) is None
+
+
+CANOE_ASC = """date Wed Dec 23 11:05:43.310 pm 2026
+base hex  timestamps relative
+no internal events logged
+// version 13.0.0
+Begin Triggerblock Wed Dec 23 11:05:43.310 pm 2026
+   0.000000 Start of measurement
+   0.001000 1  80              Rx   d 0  Length = 0 BitCount = 0 ID = 128
+   0.000250 1  181             Rx   d 8 00 01 02 03 04 05 06 A7  Length = 228000 BitCount = 118 ID = 385
+   0.000100 2  1ABCDEFx        Tx   d 1 FF
+   0.000100 1  123             Rx   r
+End TriggerBlock
+"""
+
+
+def test_asc_reader_reads_the_format_as_canoe_writes_it(tmp_path: Path) -> None:
+    path = tmp_path / "canoe.asc"
+    path.write_text(CANOE_ASC)
+    frames = read_asc(path)
+    assert [f[1:] for f in frames] == [
+        (0x80, b"", 0),
+        (0x181, bytes([0, 1, 2, 3, 4, 5, 6, 0xA7]), 0),
+        (0x1ABCDEF, b"\xff", 1),
+        (0x123, b"", 0),
+    ]
+    assert [round(f[0], 6) for f in frames] == [0.001, 0.00125, 0.00135, 0.00145]  # relative: summed
+    dec = CANOE_ASC.replace("base hex", "base dec").replace("00 01 02 03 04 05 06 A7", "0 1 2 3 4 5 6 167")
+    for hex_, dec_ in [("FF", "255"), ("1ABCDEFx", "28036591x"), (" 181 ", " 385 "), (" 80 ", " 128 ")]:
+        dec = dec.replace(hex_, dec_)
+    path.write_text(dec.replace(" 123 ", " 291 "))
+    assert [f[1:] for f in read_asc(path)] == [f[1:] for f in frames]
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("d 1 FF", "d 2 FF"), "DLC 2 but 1 data bytes"),
+        (("d 1 FF", "d 1 FG"), "are not bytes in base 16"),
+        (("1  123 ", "1  ErrorFrame ;"), "not an event of a classic CAN log"),
+        (("1  123 ", "1  923 "), "out of range for a 11-bit id"),
+        (("1  123 ", "0  123 "), "channels count from 1"),
+        (("End TriggerBlock\n", ""), "the file is cut off"),
+        (("End TriggerBlock\n", "End TriggerBlock\n   0.1 1  80 Rx d 0\n"), "a line after"),
+        (("base hex  timestamps", "base oct  timestamps"), "expected 'base hex|dec"),
+        (("Begin Triggerblock Wed", "Begin Triggerblock Wod"), "not a date"),
+    ],
+)
+def test_asc_reader_refuses_what_is_not_a_classic_can_log(tmp_path: Path, edit, message) -> None:
+    path = tmp_path / "bad.asc"
+    assert edit[0] in CANOE_ASC
+    path.write_text(CANOE_ASC.replace(*edit, 1))
+    with pytest.raises(AscError, match=re.escape(message)):
+        read_asc(path)
