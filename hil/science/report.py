@@ -426,16 +426,26 @@ def _sensitivity_table(sens: Mapping[str, Mapping[str, Any]]) -> list[str]:
     return lines
 
 
-def write_markdown(
-    results: Mapping[str, Any],
-    figures: Mapping[str, str],
-    out_dir: Path,
-    findings: list[str] | None = None,
-) -> Path:
-    """DIR/report.md: Tables 3 and 4 beside the paper's, the sweep, the assumptions, figures."""
-    out_dir = Path(out_dir)
-    meta = results.get("meta", {})
-    sc = results["scenarios"]
+# The report's figures in the order shown: (key in write_figures' result, caption).
+FIGURE_CAPTIONS = [
+    ("reference", "Desired trajectory (paper Figs 5-6)"),
+    ("s1_path", "Scenario 1: 3D path"),
+    ("s1_errors", "Scenario 1: tracking errors (paper Fig. 7)"),
+    ("s1_torques", "Scenario 1: input torques (paper Fig. 8)"),
+    ("s1_gain_ks", "Scenario 1: K_s(.)+1 (paper Fig. 9)"),
+    ("s1_gain_alpha", "Scenario 1: (k_s0+1) α2(.) (paper Fig. 10)"),
+    ("s2_path", "Scenario 2: 3D path"),
+    ("s2_errors", "Scenario 2: tracking errors (paper Fig. 11)"),
+    ("s2_torques", "Scenario 2: input torques (paper Fig. 12)"),
+    ("s2_gain_ks", "Scenario 2: K_s(.)+1 (paper Fig. 13)"),
+    ("s2_gain_alpha", "Scenario 2: (k_s0+1) α2(.) (paper Fig. 14)"),
+    ("sweep_no_payload", "RMSE_x vs acceleration, no payload (paper Fig. 15)"),
+    ("sweep_payload", "RMSE_x vs acceleration, 225 g (paper Fig. 16)"),
+]
+
+
+def _md_intro(meta: Mapping[str, Any], findings: list[str] | None) -> list[str]:
+    """The title, the command that made the report, what it measures, the findings."""
     L: list[str] = ["# The paper's experiments, reproduced in simulation", ""]
     if "command" in meta:
         L += [f"Produced by `{meta['command']}` (delta-hil {meta.get('version', '?')}).", ""]
@@ -448,8 +458,12 @@ def write_markdown(
     ]
     if findings:
         L += ["## Findings", ""] + [f"- {f}" for f in findings] + [""]
+    return L
 
-    L += ["## Table 3. Scenario 1: nominal case (no payload, 2.5 G)", ""]
+
+def _md_paper_tables(sc: Mapping[str, Any]) -> list[str]:
+    """Tables 3 and 4: ours beside the paper's."""
+    L = ["## Table 3. Scenario 1: nominal case (no payload, 2.5 G)", ""]
     L += _table("nominal", sc["nominal"], [("rmse_x_mm", "RMSE_x [mm]"), ("rmse_j_deg", "RMSE_J [deg]")])
     L += [""]
     L += ["## Table 4. Scenario 2: 225 g payload, 7.5 G", ""]
@@ -458,11 +472,14 @@ def write_markdown(
         sc["payload_high_speed"],
         [("rmse_x_mm", "RMSE_x [mm]"), ("rmse_j_deg", "RMSE_J [deg]"), ("energy_nm", "E_Γ [N m]")],
     )
-    L += [""]
+    return [*L, ""]
 
-    # Extra indices, not in the paper's tables.
-    L += ["### Further indices (ours)", ""]
-    L += [
+
+def _md_further_indices(sc: Mapping[str, Any], meta: Mapping[str, Any]) -> list[str]:
+    """Extra indices, not in the paper's tables."""
+    L = [
+        "### Further indices (ours)",
+        "",
         "| scenario | controller | peak error [mm] | saturated cycles | E_Γ [N m] | E_Γ per second [N m/s] |",
         "|---|---|---|---|---|---|",
     ]
@@ -475,76 +492,105 @@ def write_markdown(
                 f"| {scen} | {LABEL[c]} | {_f(r['peak_error_mm'])} | {100 * r['saturated_fraction']:.2f} % | "
                 f"{_f(r['energy_nm'])} | {_f(eps)} |"
             )
-    L += [""]
+    return [*L, ""]
+
+
+def _md_energy_note(sc: Mapping[str, Any], meta: Mapping[str, Any]) -> list[str]:
+    """Why E_Γ (eq. 45) depends on the run length, and the paper's figure at our torque level."""
     run = meta.get("run", {})
-    if run:
-        L += [
-            "### About E_Γ (eq. 45) and the run length",
-            "",
-            "E_Γ is a plain sum of |Γ_i(j)| over the three actuators and the N samples of a run, so it",
-            "grows with the run length and the sample rate. The paper does not state its run length.",
-            f"Ours: {run.get('n_samples_note', '')}",
-        ]
-        pe = PAPER["payload_high_speed"]
-        for c in ("rise", "tvf_rise"):
-            ours = sc["payload_high_speed"][c]
-            eps = extra.get("payload_high_speed", {}).get(c, {}).get("energy_per_s_nm")
-            if eps:
-                e_paper = pe[c]["energy_nm"]
-                mean_tau = eps * meta.get("dt_s", 1e-3) / 3
-                L.append(
-                    f"- {LABEL[c]}: ours {ours['energy_nm']:.5g} N m. The paper's {e_paper:.5g} N m would be "
-                    f"{e_paper / eps:.2f} s of run at our torque level ({eps:.4g} N m per second of run, a "
-                    f"mean |Γ| of {mean_tau:.3g} N m per motor)."
-                )
-        L += [
-            "",
-            "The ratio between the controllers (the improvement line of Table 4) does not depend on",
-            "the run length as long as both runs have the same length, which ours do.",
-            "",
-        ]
+    if not run:
+        return []
+    L = [
+        "### About E_Γ (eq. 45) and the run length",
+        "",
+        "E_Γ is a plain sum of |Γ_i(j)| over the three actuators and the N samples of a run, so it",
+        "grows with the run length and the sample rate. The paper does not state its run length.",
+        f"Ours: {run.get('n_samples_note', '')}",
+    ]
+    extra = meta.get("scenario_extra", {})
+    pe = PAPER["payload_high_speed"]
+    for c in ("rise", "tvf_rise"):
+        ours = sc["payload_high_speed"][c]
+        eps = extra.get("payload_high_speed", {}).get(c, {}).get("energy_per_s_nm")
+        if eps:
+            e_paper = pe[c]["energy_nm"]
+            mean_tau = eps * meta.get("dt_s", 1e-3) / 3
+            L.append(
+                f"- {LABEL[c]}: ours {ours['energy_nm']:.5g} N m. The paper's {e_paper:.5g} N m would be "
+                f"{e_paper / eps:.2f} s of run at our torque level ({eps:.4g} N m per second of run, a "
+                f"mean |Γ| of {mean_tau:.3g} N m per motor)."
+            )
+    return [
+        *L,
+        "",
+        "The ratio between the controllers (the improvement line of Table 4) does not depend on",
+        "the run length as long as both runs have the same length, which ours do.",
+        "",
+    ]
 
-    L += ["## Sweep: RMSE against the operating acceleration (paper section 5.7)", ""]
+
+def _md_sweep(results: Mapping[str, Any], meta: Mapping[str, Any]) -> list[str]:
+    L = ["## Sweep: RMSE against the operating acceleration (paper section 5.7)", ""]
     L += _sweep_table(list(results.get("sweep", [])), list(meta.get("sweep_extra", [])))
-    L += [""]
-    if results.get("ablation"):
-        L += [
-            "## Ablation (ours): where does the TVF-RISE advantage come from?",
-            "",
-            "The Table 2 gain sets differ in more than the nonlinear gains: the TVF-RISE also has",
-            "alpha1 = 450 (RISE: 360) and beta = 2 (RISE: 1.5). The middle rows separate the parts.",
-            "",
-        ]
-        L += _ablation_table(results["ablation"])
-        L += [""]
-    if results.get("sensitivity"):
-        L += ["## Sensitivity (ours): the two scenarios under other assumptions", ""]
-        L += _sensitivity_table(results["sensitivity"])
-        L += [""]
+    return [*L, ""]
 
+
+def _md_ablation(results: Mapping[str, Any]) -> list[str]:
+    if not results.get("ablation"):
+        return []
+    L = [
+        "## Ablation (ours): where does the TVF-RISE advantage come from?",
+        "",
+        "The Table 2 gain sets differ in more than the nonlinear gains: the TVF-RISE also has",
+        "alpha1 = 450 (RISE: 360) and beta = 2 (RISE: 1.5). The middle rows separate the parts.",
+        "",
+    ]
+    return [*L, *_ablation_table(results["ablation"]), ""]
+
+
+def _md_sensitivity(results: Mapping[str, Any]) -> list[str]:
+    if not results.get("sensitivity"):
+        return []
+    L = ["## Sensitivity (ours): the two scenarios under other assumptions", ""]
+    return [*L, *_sensitivity_table(results["sensitivity"]), ""]
+
+
+def _md_assumptions(meta: Mapping[str, Any]) -> list[str]:
     assumptions = meta.get("assumptions", [])
-    if assumptions:
-        L += ["## Assumptions (stated plainly)", ""] + [f"- {a}" for a in assumptions] + [""]
+    if not assumptions:
+        return []
+    return ["## Assumptions (stated plainly)", "", *[f"- {a}" for a in assumptions], ""]
 
-    if figures:
-        L += ["## Figures", ""]
-        order = [
-            ("reference", "Desired trajectory (paper Figs 5-6)"),
-            ("s1_path", "Scenario 1: 3D path"),
-            ("s1_errors", "Scenario 1: tracking errors (paper Fig. 7)"),
-            ("s1_torques", "Scenario 1: input torques (paper Fig. 8)"),
-            ("s1_gain_ks", "Scenario 1: K_s(.)+1 (paper Fig. 9)"),
-            ("s1_gain_alpha", "Scenario 1: (k_s0+1) α2(.) (paper Fig. 10)"),
-            ("s2_path", "Scenario 2: 3D path"),
-            ("s2_errors", "Scenario 2: tracking errors (paper Fig. 11)"),
-            ("s2_torques", "Scenario 2: input torques (paper Fig. 12)"),
-            ("s2_gain_ks", "Scenario 2: K_s(.)+1 (paper Fig. 13)"),
-            ("s2_gain_alpha", "Scenario 2: (k_s0+1) α2(.) (paper Fig. 14)"),
-            ("sweep_no_payload", "RMSE_x vs acceleration, no payload (paper Fig. 15)"),
-            ("sweep_payload", "RMSE_x vs acceleration, 225 g (paper Fig. 16)"),
-        ]
-        for key, caption in order:
-            if key in figures:
-                L += [f"### {caption}", "", f"![{caption}]({figures[key]})", ""]
-    path = write_text_atomic(out_dir / "report.md", "\n".join(L) + "\n")
-    return path
+
+def _md_figures(figures: Mapping[str, str]) -> list[str]:
+    if not figures:
+        return []
+    L = ["## Figures", ""]
+    for key, caption in FIGURE_CAPTIONS:
+        if key in figures:
+            L += [f"### {caption}", "", f"![{caption}]({figures[key]})", ""]
+    return L
+
+
+def write_markdown(
+    results: Mapping[str, Any],
+    figures: Mapping[str, str],
+    out_dir: Path,
+    findings: list[str] | None = None,
+) -> Path:
+    """DIR/report.md: Tables 3 and 4 beside the paper's, the sweep, the assumptions, figures."""
+    meta = results.get("meta", {})
+    sc = results["scenarios"]
+    sections = [
+        _md_intro(meta, findings),
+        _md_paper_tables(sc),
+        _md_further_indices(sc, meta),
+        _md_energy_note(sc, meta),
+        _md_sweep(results, meta),
+        _md_ablation(results),
+        _md_sensitivity(results),
+        _md_assumptions(meta),
+        _md_figures(figures),
+    ]
+    text = "\n".join(line for section in sections for line in section) + "\n"
+    return write_text_atomic(Path(out_dir) / "report.md", text)
