@@ -12,7 +12,6 @@ import hashlib
 import os
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import pytest
 from hil.data import runlog
 from hil.rig import rigconfig
 from hil.rig import runner as rig
+from tests.forkrun import Command, run_forked
 
 ROOT = Path(__file__).resolve().parents[2]
 GOOD = "[telemetry]\nenabled = false\n[trajectory]\ncycles = 1\n[loop]\nsettle_s = 0.2\nhold_s = 0.1\n"
@@ -245,29 +245,30 @@ def records(tmp_path_factory) -> tuple[Path, dict[str, str]]:
     return d, {p.name: _sha(p) for p in d.glob("*.parquet")}
 
 
+# Imported once by the warm interpreter the cases are forked from (tests/forkrun.py): what
+# `hil run` and `sim-target` import before they read their configuration.
+PRELOAD = ("hil.cli", "hil.rig.rigconfig", "hil.rig.runner", "hil.commands.report", "sim_target.cli")
+
+
 @pytest.fixture(scope="module")
 def outcomes(tmp_path_factory, records) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
-    """Every case in its own process, four at a time (each costs ~1 s of start-up)."""
+    """Every case as `python -m hil|sim_target ARGS` in a process of its own, forked from one
+    warm interpreter (tests/forkrun.py: each case pays for its own work, not for the imports)."""
     rec_dir, _ = records
     base = tmp_path_factory.mktemp("cli")
-
-    def one(case: Bad) -> tuple[subprocess.CompletedProcess, Path]:
+    commands, outs = [], {}
+    for case in CASES:
         d = base / case.id.replace(" ", "-")
         d.mkdir()
         cfg = d / "rig.toml"
         cfg.write_text(case.config)
-        out = d / "out"
+        outs[case.id] = out = d / "out"
         argv = [a.format(cfg=cfg, out=out, run=f"{rec_dir}/") for a in case.argv]
         mod = "hil" if case.prog == "hil" else "sim_target"
-        env = dict(os.environ, PYTHONWARNINGS="ignore")
-        p = subprocess.run(
-            [sys.executable, "-m", mod, *argv], capture_output=True, text=True, cwd=ROOT, timeout=120, env=env
-        )
-        return p, out
-
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        results = list(pool.map(one, CASES))
-    return {c.id: r for c, r in zip(CASES, results, strict=True)}
+        commands.append(Command(case.id, mod, argv, d / "console"))
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    done = run_forked(commands, PRELOAD, cwd=ROOT, env=env, jobs=2, timeout_s=120)
+    return {c.id: (done[c.id], outs[c.id]) for c in CASES}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
