@@ -191,12 +191,15 @@ def test_tune_on_the_lockstep_rig(tmp_path: Path, vchannel: str) -> None:
         tune(TuneOptions("rise", trials=3, config=str(cfg)), tmp_path / "o2", workers=2, progress=False)
 
 
+# An opener imports, says it is ready, reads the start time from its stdin, sleeps to just
+# before it and spins to it (all four leave the line at the same instant), then opens.
 OPENER = """
-import pathlib, sys, time
+import sys, time
 from hil.science.tune import open_storage
-bar = pathlib.Path({bar!r})
-t_go = float(sys.argv[1])
+print("ready", flush=True)
+t_go = float(sys.stdin.readline())
 late = time.time() > t_go
+time.sleep(max(0.0, t_go - time.time() - 0.02))
 while time.time() < t_go:
     pass
 open_storage({url!r})
@@ -208,21 +211,34 @@ print("LATE" if late else "OPENED")
 def test_processes_opening_a_fresh_sqlite_file_at_once_all_succeed(tmp_path: Path, round_: int) -> None:
     # CI once failed here: two workers on a new study.db both inserted alembic's version row
     # ('UNIQUE constraint failed: alembic_version.version_num'). Four openers released at the
-    # same instant (after their imports) on one fresh file.
+    # same instant (after their imports, when all four are ready) on one fresh file.
     url = f"sqlite:///{tmp_path / 'study.db'}"
-    code = OPENER.format(bar=str(tmp_path), url=url)
-    t_go = time.time() + 8.0  # after the imports of all four (about 2 s each on this machine)
+    code = OPENER.format(url=url)
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", code, repr(t_go)],
+            [sys.executable, "-c", code],
             cwd=ROOT,
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
         for _ in range(4)
     ]
-    outs = [p.communicate(timeout=120) for p in procs]
+    try:
+        for p in procs:
+            assert p.stdout is not None and p.stdout.readline().strip() == "ready", p.communicate()[1][-3000:]
+        t_go = time.time() + 0.5  # a margin for the four to wake from their read
+        for p in procs:
+            assert p.stdin is not None
+            p.stdin.write(f"{t_go!r}\n")
+            p.stdin.flush()
+        outs = [p.communicate(timeout=120) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     for p, (out, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err[-3000:]
         assert "OPENED" in out, "an opener was late at the start line: the test proves nothing"
