@@ -8,14 +8,16 @@ checked for what standard tools need:
 - causal: each TPDO1 after its SYNC (at most one TPDO1 per node between two SYNCs, none
   before the first), each SDO reply after a request of its node that it answers.
 
-The master is `hil run --lockstep --can-log` (its own process) for the .blf that used to
-crash python-can's writer, and `run_rig` in this process for all formats at once (the same
-`LoggedBus`, fed to every writer); the emulator is `sim-target --can-log ... --can-log ...`
-as its own process. Independent readers: cantools.logreader (candump .log, PCAN .trc),
-the csv module (.csv), asammdf (.mf4), and for .blf and .asc, which no installable tool reads
-(PyPI's readers of them are python-can's or wrap it), `blf_reader` and `asc_reader`: readers
-written from Vector's layouts that share no code with python-can's. Where can-utils is
-installed, its asc2log (then cantools) reads the .asc logs too, as a cross-check.
+The master is `run_rig` in this process for all formats at once (the same `LoggedBus`, fed
+to every writer), and, at the same time on a bus and emulator of its own, `hil run --lockstep
+--can-log` (its own process) for the .blf that used to crash python-can's writer; the
+emulator is `sim-target --can-log ... --can-log ...` as its own process.
+
+Independent readers: cantools.logreader (candump .log, PCAN .trc), the csv module (.csv),
+asammdf (.mf4), and for .blf and .asc, which no installable tool reads (PyPI's readers of
+them are python-can's or wrap it), `blf_reader` and `asc_reader`: readers written from
+Vector's layouts that share no code with python-can's. Where can-utils is installed, its
+asc2log (then cantools) reads the .asc logs too, as a cross-check.
 """
 
 from __future__ import annotations
@@ -75,9 +77,9 @@ def _configs(tmp: Path, port: int) -> tuple[Path, Path]:
     return sim, rig
 
 
-def _start_sim_target(config: Path, logs: list[Path]) -> subprocess.Popen:
+def _spawn_sim_target(config: Path, logs: list[Path]) -> subprocess.Popen:
     args = [a for p in logs for a in ("--can-log", str(p))]
-    proc = subprocess.Popen(
+    return subprocess.Popen(
         [sys.executable, "-m", "sim_target", "--config", str(config), *args],
         cwd=REPO,
         stdin=subprocess.DEVNULL,
@@ -85,12 +87,15 @@ def _start_sim_target(config: Path, logs: list[Path]) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         text=True,
     )
+
+
+def _wait_ready(proc: subprocess.Popen) -> None:
     deadline = time.monotonic() + 30
     assert proc.stdout is not None
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if "ready" in line:
-            return proc
+            return
         if not line and proc.poll() is not None:
             raise AssertionError(f"sim-target exited {proc.returncode}")
     proc.kill()
@@ -107,14 +112,31 @@ def _stop(proc: subprocess.Popen) -> str:
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> dict[str, Path]:
-    """One lockstep run: {"master.blf": path, "sim.blf": path, "cli-master.blf": ..., ...}."""
+    """One lockstep run: {"master.blf": path, "sim.blf": path, ...}, and beside it, at the same
+    time on a bus of its own with a sim-target of its own, `hil run --can-log`: "cli-master.blf"."""
     tmp = tmp_path_factory.mktemp("can-logs")
     sim_cfg, rig_cfg = _configs(tmp, free_udp_port())
+    (tmp / "cli").mkdir()
+    cli_sim_cfg, cli_rig_cfg = _configs(tmp / "cli", free_udp_port())
     out: dict[str, Path] = {}
     sim_logs = [tmp / f"sim{s}" for s in FORMATS]
     master_logs = [tmp / f"master{s}" for s in FORMATS]
-    sim = _start_sim_target(sim_cfg, sim_logs)
+    cli_log = tmp / "cli-master.blf"
+    sims = [_spawn_sim_target(sim_cfg, sim_logs), _spawn_sim_target(cli_sim_cfg, [])]
+    cli = None
     try:
+        for sim in sims:
+            _wait_ready(sim)
+        # The master as `hil run --can-log` (its own process), .blf.
+        argv = ["run", "--config", str(cli_rig_cfg), "--lockstep", "--can-log", str(cli_log)]
+        cli = subprocess.Popen(
+            [sys.executable, "-m", "hil", *argv],
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         # The master in this process, logging every format at once (same LoggedBus as --can-log).
         buses: list[LoggedBus] = []
 
@@ -126,30 +148,17 @@ def logs(tmp_path_factory) -> dict[str, Path]:
         outcome = run_rig(rigconfig.load(rig_cfg), log=lambda _: None, install_signals=False, wrap_bus=wrap)
         assert outcome.result.exit_code == 0, outcome.result
         assert buses[0].stats.write_errors == 0 and buses[0].stats.late_frames == 0
-        # The master as `hil run --can-log` (its own process), .blf.
-        cli_log = tmp / "cli-master.blf"
-        run = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "hil",
-                "run",
-                "--config",
-                str(rig_cfg),
-                "--lockstep",
-                "--can-log",
-                str(cli_log),
-            ],
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert run.returncode == 0, run.stdout + run.stderr
+        cli_out, _ = cli.communicate(timeout=120)
+        assert cli.returncode == 0, cli_out
         out["cli-master.blf"] = cli_log
     finally:
-        sim_out = _stop(sim)
-    assert "stopped" in sim_out
+        if cli is not None and cli.poll() is None:
+            cli.kill()
+            cli.wait()
+        for sim in sims:
+            sim.send_signal(signal.SIGTERM)
+        sim_out = [_stop(sim) for sim in sims]
+    assert all("stopped" in o for o in sim_out)
     out.update({f"master{p.suffix}": p for p in master_logs})
     out.update({f"sim{p.suffix}": p for p in sim_logs})
     return out
