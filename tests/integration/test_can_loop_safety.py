@@ -99,11 +99,18 @@ class DropTx:
         send(can_id, data)
 
 
+# A cycle whose sample was dropped waits lockstep_timeout_s for it (the default 0.2 s: 50 drops
+# took 10 s); the embedded emulator answers a SYNC at once, so a quarter of it, as in
+# test_fault_matrix, changes nothing but the wait for the frames that never come.
+DROPS_WAIT = {"lockstep_timeout_s": 0.05}
+
+
 @pytest.mark.parametrize("node", [1, 3])
 def test_tpdo_loss_stops_within_the_loss_threshold(vchannel, tmp_path, node):
     tap = DropTx(node, start_sync=900, count=50)
     hook = AtCycle(0, lambda emu: emu.set_tap(tap))
-    out, rec = run(config(vchannel, safety={"feedback_loss_cycles": 3}), tmp_path, hook)
+    cfg = config(vchannel, safety={"feedback_loss_cycles": 3}, loop=DROPS_WAIT)
+    out, rec = run(cfg, tmp_path, hook)
     assert out.result.stop_flags & Reason.FEEDBACK_LOSS and out.result.stop_category == 0
     assert out.result.exit_code == EXIT_IMMEDIATE_STOP
     lost = np.flatnonzero((rec["fresh_mask"] & (1 << (node - 1))) == 0)
@@ -116,7 +123,7 @@ def test_tpdo_loss_stops_within_the_loss_threshold(vchannel, tmp_path, node):
 def test_isolated_tpdo_losses_are_tolerated_and_counted(vchannel, tmp_path):
     tap = DropTx(2, start_sync=600, count=0, every=97)
     hook = AtCycle(0, lambda emu: emu.set_tap(tap))
-    out, _ = run(config(vchannel), tmp_path, hook)
+    out, _ = run(config(vchannel, loop=DROPS_WAIT), tmp_path, hook)
     assert out.result.exit_code == EXIT_OK, out.result.end_reason
     assert out.result.counters["missing"][1] == tap.dropped > 10
 
