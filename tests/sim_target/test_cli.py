@@ -19,6 +19,7 @@ import pytest
 from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
 from hil.ports import free_udp_port
+from tests.forkrun import Command, run_forked
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -136,39 +137,52 @@ def test_sigint_exits_cleanly(tmp_path: Path) -> None:
         proc.kill()
 
 
-@pytest.mark.parametrize(
-    ("text", "message"),
-    [
-        ('[emulator]\ntiming = "fast"\n', "emulator.timing"),
-        ("[emulator]\nnode_ids = [1, 2, 200]\n", "emulator.node_ids"),
-        ("[emulator.drive]\nrpdo_timeout_cycles = 0\n", "rpdo_timeout_cycles"),
-        ("[emulator]\ninitial_x_m = [1.0, 0.0, 0.0]\n", "unreachable"),
-        ('[can]\ninterface = "udp_multicast"\nchannel = "ff15::1"\n', "not interface-local"),
-        ("[emulatr]\n", "unknown section"),
-        ("this is not toml", "TOML syntax error"),
-    ],
-)
-def test_bad_config_is_refused_with_exit_code_2(tmp_path: Path, text: str, message: str) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    r = subprocess.run(
-        [sys.executable, "-m", "sim_target", "--config", str(path)], capture_output=True, text=True, cwd=ROOT
-    )
+BAD_CONFIGS = [
+    ('[emulator]\ntiming = "fast"\n', "emulator.timing"),
+    ("[emulator]\nnode_ids = [1, 2, 200]\n", "emulator.node_ids"),
+    ("[emulator.drive]\nrpdo_timeout_cycles = 0\n", "rpdo_timeout_cycles"),
+    ("[emulator]\ninitial_x_m = [1.0, 0.0, 0.0]\n", "unreachable"),
+    ('[can]\ninterface = "udp_multicast"\nchannel = "ff15::1"\n', "not interface-local"),
+    ("[emulatr]\n", "unknown section"),
+    ("this is not toml", "TOML syntax error"),
+]
+# (argv with {cfg} for a good config and {tmp} for the test's folder, message)
+BAD_ARGS = [
+    (["--config", "{cfg}", "--can-log", "{tmp}/x.pcap"], "unknown log format"),
+    (["--config", "{cfg}", "--can-log", "{tmp}/no/x.log"], "does not exist"),
+    (["--config", "{tmp}/missing.toml"], "no such config file"),
+]
+
+
+@pytest.fixture(scope="module")
+def refusals(tmp_path_factory) -> dict[str, subprocess.CompletedProcess]:
+    """Every bad config and bad argument list as `python -m sim_target ...`, each in a process
+    of its own forked from one warm interpreter (tests/forkrun.py)."""
+    tmp = tmp_path_factory.mktemp("refusals")
+    cfg = _config(tmp, free_udp_port())
+    commands = []
+    for i, (text, _) in enumerate(BAD_CONFIGS):
+        (tmp / f"bad{i}.toml").write_text(text)
+        commands.append(
+            Command(f"config {i}", "sim_target", ["--config", str(tmp / f"bad{i}.toml")], tmp / f"c{i}")
+        )
+    for i, (argv, _) in enumerate(BAD_ARGS):
+        args = [a.format(cfg=cfg, tmp=tmp) for a in argv]
+        commands.append(Command(f"args {i}", "sim_target", args, tmp / f"a{i}"))
+    return run_forked(commands, ("sim_target.cli", "sim_target.emulator", "can"), cwd=ROOT)
+
+
+@pytest.mark.parametrize(("i", "message"), [(i, m) for i, (_, m) in enumerate(BAD_CONFIGS)])
+def test_bad_config_is_refused_with_exit_code_2(refusals, i: int, message: str) -> None:
+    r = refusals[f"config {i}"]
     assert r.returncode == 2
     assert message in r.stderr
     assert "Traceback" not in r.stderr
 
 
-def test_bad_can_log_and_missing_config(tmp_path: Path) -> None:
-    cfg = _config(tmp_path, free_udp_port())
-    for args, message in [
-        (["--config", str(cfg), "--can-log", str(tmp_path / "x.pcap")], "unknown log format"),
-        (["--config", str(cfg), "--can-log", str(tmp_path / "no" / "x.log")], "does not exist"),
-        (["--config", str(tmp_path / "missing.toml")], "no such config file"),
-    ]:
-        r = subprocess.run(
-            [sys.executable, "-m", "sim_target", *args], capture_output=True, text=True, cwd=ROOT
-        )
+def test_bad_can_log_and_missing_config(refusals) -> None:
+    for i, (_, message) in enumerate(BAD_ARGS):
+        r = refusals[f"args {i}"]
         assert r.returncode == 2, r.stderr
         assert message in r.stderr and "Traceback" not in r.stderr
 
