@@ -19,6 +19,9 @@ udp_multicast, two rules of this project:
   receiver and every log writer sees the frame as python-can wrote it.
   `receive_own_messages=True` delivers own frames instead, with `is_rx=False`, as socketcan
   and virtual do.
+- Both sockets are bound to the group's address (`bind_to_group`), never to the wildcard
+  address python-can binds to: a unicast datagram from anywhere to the bus's port would
+  reach the bus there (a forged TPDO to the master, a forged RPDO to the emulator).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
+from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS as _SO_TIMESTAMPNS
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from drivers.errors import BusConfigError, BusOpenError
@@ -240,6 +244,11 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
     except Exception as exc:  # python-can raises CanError, OSError, even NameError (kvaser)
         raise BusOpenError(cfg.interface, channel, _hint(cfg, channel, exc)) from exc
     if cfg.interface == "udp_multicast":
+        try:
+            bind_to_group(bus)
+        except OSError as exc:
+            bus.shutdown()
+            raise BusOpenError(cfg.interface, channel, f"cannot bind to the group: {exc}") from exc
         _enlarge_receive_buffer(bus)
         return OwnFrameFilterBus(bus, receive_own_messages=cfg.receive_own_messages, channel=channel)
     return bus
@@ -303,6 +312,83 @@ _new_message = can.Message.__new__
 UDP_RECEIVE_BUFFER_BYTES = 1 << 20
 
 
+def group_interface(group: str) -> int:
+    """The index of the interface a socket joins `group` on when it asks for none (python-can
+    joins with index 0): the kernel's route for the group, as in /proc/net/ipv6_route (the
+    longest prefix, then the lowest metric); 0 where that table is not there (not Linux)."""
+    target = int(ipaddress.IPv6Address(group))
+    best: tuple[int, int, str] | None = None
+    try:
+        with open("/proc/net/ipv6_route") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return 0
+    for line in lines:
+        cells = line.split()
+        if len(cells) < 10:
+            continue
+        dest, plen, metric, dev = int(cells[0], 16), int(cells[1], 16), int(cells[5], 16), cells[9]
+        if plen and (dest ^ target) >> (128 - plen) == 0 and (best is None or (-plen, metric) < best[:2]):
+            best = (-plen, metric, dev)
+    if best is None:
+        return 0
+    try:
+        return socket.if_nametoindex(best[2])
+    except OSError:
+        return 0
+
+
+def group_address(multicast: Any) -> tuple:
+    """The group's socket address: (group, port) for IPv4, (group, port, 0, interface) for
+    IPv6, whose scoped groups (interface-local, link-local) need the interface to bind to."""
+    if multicast._socket.family == socket.AF_INET6:
+        return (multicast.group, multicast.port, 0, group_interface(multicast.group))
+    return (multicast.group, multicast.port)
+
+
+def bind_to_group(bus: can.BusABC) -> None:
+    """Make a python-can udp_multicast bus receive only its group: python-can binds its socket
+    to the wildcard address (`("", port)`), so a unicast datagram from anywhere to that port
+    reaches the bus. This replaces that socket by one configured as python-can configures its
+    own (`GeneralPurposeUdpMulticastBus._create_socket`: hop limit, SO_REUSEADDR/PORT,
+    SO_TIMESTAMPNS, the group joined) but bound to the group's address, on the interface the
+    kernel joins the group on by default: it is what python-can's `_create_socket` could do
+    itself (`sock.bind(group address)` instead of `sock.bind(("", port))`, on the systems that
+    allow binding to a multicast address, Linux and the BSDs)."""
+    multicast = getattr(bus, "_multicast", None)
+    old = getattr(multicast, "_socket", None)
+    if not isinstance(old, socket.socket):
+        raise OSError(errno.ENOTSUP, f"{type(bus).__name__} has no python-can multicast socket")
+    family = old.family
+    address = group_address(multicast)
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        hops = struct.pack("@I", multicast.hop_limit)
+        if family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
+        else:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hops)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        if multicast.timestamp_nanosecond:  # python-can reads the stamps its recv asked for
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        sock.bind(address)
+        group = socket.inet_pton(family, multicast.group)
+        if family == socket.AF_INET6:
+            request = group + struct.pack("@I", address[3])
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, request)
+        else:
+            request = group + struct.pack("@I", socket.INADDR_ANY)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, request)
+    except OSError:
+        sock.close()
+        raise
+    multicast._socket = sock
+    multicast._last_send_timeout = None  # python-can's send sets the new socket's timeout
+    old.close()
+
+
 def _udp_socket(bus: can.BusABC) -> socket.socket | None:
     # python-can has no option for the receive buffer, so this reaches its socket; if that
     # attribute moves, the default buffer stays (and test_bus fails, naming it).
@@ -364,7 +450,7 @@ class OwnFrameFilterBus(can.BusABC):
         self._fd = getattr(inner, "_can_protocol", can.CanProtocol.CAN_20) is can.CanProtocol.CAN_FD
         self._tx = _send_socket(multicast)
         self._tx_port = self._tx.getsockname()[1]
-        self._destination = (multicast.group, multicast.port)
+        self._destination = group_address(multicast)
         self._last_send_timeout: float | None = None
         self.channel_info = f"{type(inner).__name__} {self._inner_channel} (own frames filtered)"
         self._can_protocol = getattr(inner, "_can_protocol", can.CanProtocol.CAN_20)
@@ -445,11 +531,14 @@ def _send_socket(multicast: Any) -> socket.socket:
             sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
         else:
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hops)
-        # The wildcard address, as python-can's own socket: a send to an interface-local
-        # group from ::1 is not delivered, and connect() to it needs a scope id. Nothing
-        # ever reads this socket, so its receive buffer is made as small as the kernel allows.
+        # Bound to the group's address (an ephemeral port, on the group's interface), as the
+        # receiving socket: never to the wildcard address, where a unicast datagram from
+        # anywhere would reach it (a send from ::1 to an interface-local group is not
+        # delivered). It has not joined the group and nothing ever reads it, so its receive
+        # buffer is made as small as the kernel allows.
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)
-        sock.bind(("::" if family == socket.AF_INET6 else "", 0))
+        group, _port, *scope = group_address(multicast)
+        sock.bind((group, 0, *scope))
     except OSError:
         sock.close()
         raise
