@@ -102,9 +102,8 @@ def _wait_ready(proc: subprocess.Popen) -> None:
     raise AssertionError("sim-target: no ready line within 30 s")
 
 
-def _stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+def _stopped(proc: subprocess.Popen) -> str:
+    """The output of a sim-target sent SIGTERM once (a second one would kill it mid-exit)."""
     out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out
     return out
@@ -155,9 +154,10 @@ def logs(tmp_path_factory) -> dict[str, Path]:
         if cli is not None and cli.poll() is None:
             cli.kill()
             cli.wait()
-        for sim in sims:
-            sim.send_signal(signal.SIGTERM)
-        sim_out = [_stop(sim) for sim in sims]
+        for sim in sims:  # both at once: they stop at the same time
+            if sim.poll() is None:
+                sim.send_signal(signal.SIGTERM)
+        sim_out = [_stopped(sim) for sim in sims]
     assert all("stopped" in o for o in sim_out)
     out.update({f"master{p.suffix}": p for p in master_logs})
     out.update({f"sim{p.suffix}": p for p in sim_logs})
