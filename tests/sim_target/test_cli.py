@@ -5,7 +5,6 @@ refuses bad input with a message and exit code 2."""
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import struct
 import subprocess
@@ -278,15 +277,32 @@ def test_config_on_stdin(tmp_path: Path) -> None:
             p.wait()
 
 
-# root without CAP_SYS_NICE and with RLIMIT_RTPRIO 0: SCHED_FIFO is refused (EPERM)
-NO_RT_PRIVILEGE = ("prlimit", "--rtprio=0", "setpriv", "--bounding-set", "-sys_nice")
-NO_RT_PRIVILEGE += ("--inh-caps", "-sys_nice")
+# Without CAP_SYS_NICE and with RLIMIT_RTPRIO 0, SCHED_FIFO is refused (EPERM): what
+# `prlimit --rtprio=0 setpriv --bounding-set -sys_nice --inh-caps -sys_nice` does (util-linux),
+# in Python, then exec of the command in argv. As root, the capability leaves the bounding and
+# inheritable sets (an exec'd root process gets exactly their union); the ambient set is
+# cleared for anyone.
+NO_RT_PRIVILEGE_PY = r"""
+import ctypes, os, resource, sys
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+libc = ctypes.CDLL(None, use_errno=True)
+CAP_SYS_NICE, PR_CAPBSET_DROP, PR_CAP_AMBIENT, PR_CAP_AMBIENT_CLEAR_ALL = 23, 24, 47, 4
+def check(rc, what):
+    if rc != 0:
+        raise OSError(ctypes.get_errno(), what)
+check(libc.prctl(PR_CAP_AMBIENT, PR_CAP_AMBIENT_CLEAR_ALL, 0, 0, 0), "PR_CAP_AMBIENT_CLEAR_ALL")
+if os.geteuid() == 0:
+    check(libc.prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0), "PR_CAPBSET_DROP")
+    header = (ctypes.c_uint32 * 2)(0x20080522, 0)  # _LINUX_CAPABILITY_VERSION_3, this process
+    data = (ctypes.c_uint32 * 6)()  # 2 x (effective, permitted, inheritable)
+    check(libc.capget(header, data), "capget")
+    data[2] &= ~(1 << CAP_SYS_NICE)
+    check(libc.capset(header, data), "capset")
+os.execv(sys.argv[1], sys.argv[1:])
+"""
+NO_RT_PRIVILEGE = (sys.executable, "-c", NO_RT_PRIVILEGE_PY)
 
 
-@pytest.mark.skipif(
-    not (os.geteuid() == 0 and shutil.which("setpriv") and shutil.which("prlimit")),
-    reason="needs root with setpriv and prlimit, to run sim-target without CAP_SYS_NICE",
-)
 def test_realtime_refused_is_one_warning_and_the_emulator_runs(tmp_path: Path) -> None:
     """sim-target asks for SCHED_FIFO itself; without the privilege (CAP_SYS_NICE dropped,
     RLIMIT_RTPRIO 0) it prints hil run's own refusal message once, and runs."""
