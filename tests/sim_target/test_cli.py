@@ -5,7 +5,6 @@ refuses bad input with a message and exit code 2."""
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import struct
 import subprocess
@@ -19,6 +18,7 @@ import pytest
 from drivers import objects as obj
 from drivers.bus import LOCAL_MULTICAST_GROUP, BusConfig, open_bus
 from hil.ports import free_udp_port
+from tests.forkrun import Command, run_forked
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -136,39 +136,52 @@ def test_sigint_exits_cleanly(tmp_path: Path) -> None:
         proc.kill()
 
 
-@pytest.mark.parametrize(
-    ("text", "message"),
-    [
-        ('[emulator]\ntiming = "fast"\n', "emulator.timing"),
-        ("[emulator]\nnode_ids = [1, 2, 200]\n", "emulator.node_ids"),
-        ("[emulator.drive]\nrpdo_timeout_cycles = 0\n", "rpdo_timeout_cycles"),
-        ("[emulator]\ninitial_x_m = [1.0, 0.0, 0.0]\n", "unreachable"),
-        ('[can]\ninterface = "udp_multicast"\nchannel = "ff15::1"\n', "not interface-local"),
-        ("[emulatr]\n", "unknown section"),
-        ("this is not toml", "TOML syntax error"),
-    ],
-)
-def test_bad_config_is_refused_with_exit_code_2(tmp_path: Path, text: str, message: str) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    r = subprocess.run(
-        [sys.executable, "-m", "sim_target", "--config", str(path)], capture_output=True, text=True, cwd=ROOT
-    )
+BAD_CONFIGS = [
+    ('[emulator]\ntiming = "fast"\n', "emulator.timing"),
+    ("[emulator]\nnode_ids = [1, 2, 200]\n", "emulator.node_ids"),
+    ("[emulator.drive]\nrpdo_timeout_cycles = 0\n", "rpdo_timeout_cycles"),
+    ("[emulator]\ninitial_x_m = [1.0, 0.0, 0.0]\n", "unreachable"),
+    ('[can]\ninterface = "udp_multicast"\nchannel = "ff15::1"\n', "not interface-local"),
+    ("[emulatr]\n", "unknown section"),
+    ("this is not toml", "TOML syntax error"),
+]
+# (argv with {cfg} for a good config and {tmp} for the test's folder, message)
+BAD_ARGS = [
+    (["--config", "{cfg}", "--can-log", "{tmp}/x.pcap"], "unknown log format"),
+    (["--config", "{cfg}", "--can-log", "{tmp}/no/x.log"], "does not exist"),
+    (["--config", "{tmp}/missing.toml"], "no such config file"),
+]
+
+
+@pytest.fixture(scope="module")
+def refusals(tmp_path_factory) -> dict[str, subprocess.CompletedProcess]:
+    """Every bad config and bad argument list as `python -m sim_target ...`, each in a process
+    of its own forked from one warm interpreter (tests/forkrun.py)."""
+    tmp = tmp_path_factory.mktemp("refusals")
+    cfg = _config(tmp, free_udp_port())
+    commands = []
+    for i, (text, _) in enumerate(BAD_CONFIGS):
+        (tmp / f"bad{i}.toml").write_text(text)
+        commands.append(
+            Command(f"config {i}", "sim_target", ["--config", str(tmp / f"bad{i}.toml")], tmp / f"c{i}")
+        )
+    for i, (argv, _) in enumerate(BAD_ARGS):
+        args = [a.format(cfg=cfg, tmp=tmp) for a in argv]
+        commands.append(Command(f"args {i}", "sim_target", args, tmp / f"a{i}"))
+    return run_forked(commands, ("sim_target.cli", "sim_target.emulator", "can"), cwd=ROOT)
+
+
+@pytest.mark.parametrize(("i", "message"), [(i, m) for i, (_, m) in enumerate(BAD_CONFIGS)])
+def test_bad_config_is_refused_with_exit_code_2(refusals, i: int, message: str) -> None:
+    r = refusals[f"config {i}"]
     assert r.returncode == 2
     assert message in r.stderr
     assert "Traceback" not in r.stderr
 
 
-def test_bad_can_log_and_missing_config(tmp_path: Path) -> None:
-    cfg = _config(tmp_path, free_udp_port())
-    for args, message in [
-        (["--config", str(cfg), "--can-log", str(tmp_path / "x.pcap")], "unknown log format"),
-        (["--config", str(cfg), "--can-log", str(tmp_path / "no" / "x.log")], "does not exist"),
-        (["--config", str(tmp_path / "missing.toml")], "no such config file"),
-    ]:
-        r = subprocess.run(
-            [sys.executable, "-m", "sim_target", *args], capture_output=True, text=True, cwd=ROOT
-        )
+def test_bad_can_log_and_missing_config(refusals) -> None:
+    for i, (_, message) in enumerate(BAD_ARGS):
+        r = refusals[f"args {i}"]
         assert r.returncode == 2, r.stderr
         assert message in r.stderr and "Traceback" not in r.stderr
 
@@ -264,15 +277,32 @@ def test_config_on_stdin(tmp_path: Path) -> None:
             p.wait()
 
 
-# root without CAP_SYS_NICE and with RLIMIT_RTPRIO 0: SCHED_FIFO is refused (EPERM)
-NO_RT_PRIVILEGE = ("prlimit", "--rtprio=0", "setpriv", "--bounding-set", "-sys_nice")
-NO_RT_PRIVILEGE += ("--inh-caps", "-sys_nice")
+# Without CAP_SYS_NICE and with RLIMIT_RTPRIO 0, SCHED_FIFO is refused (EPERM): what
+# `prlimit --rtprio=0 setpriv --bounding-set -sys_nice --inh-caps -sys_nice` does (util-linux),
+# in Python, then exec of the command in argv. As root, the capability leaves the bounding and
+# inheritable sets (an exec'd root process gets exactly their union); the ambient set is
+# cleared for anyone.
+NO_RT_PRIVILEGE_PY = r"""
+import ctypes, os, resource, sys
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+libc = ctypes.CDLL(None, use_errno=True)
+CAP_SYS_NICE, PR_CAPBSET_DROP, PR_CAP_AMBIENT, PR_CAP_AMBIENT_CLEAR_ALL = 23, 24, 47, 4
+def check(rc, what):
+    if rc != 0:
+        raise OSError(ctypes.get_errno(), what)
+check(libc.prctl(PR_CAP_AMBIENT, PR_CAP_AMBIENT_CLEAR_ALL, 0, 0, 0), "PR_CAP_AMBIENT_CLEAR_ALL")
+if os.geteuid() == 0:
+    check(libc.prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0), "PR_CAPBSET_DROP")
+    header = (ctypes.c_uint32 * 2)(0x20080522, 0)  # _LINUX_CAPABILITY_VERSION_3, this process
+    data = (ctypes.c_uint32 * 6)()  # 2 x (effective, permitted, inheritable)
+    check(libc.capget(header, data), "capget")
+    data[2] &= ~(1 << CAP_SYS_NICE)
+    check(libc.capset(header, data), "capset")
+os.execv(sys.argv[1], sys.argv[1:])
+"""
+NO_RT_PRIVILEGE = (sys.executable, "-c", NO_RT_PRIVILEGE_PY)
 
 
-@pytest.mark.skipif(
-    not (os.geteuid() == 0 and shutil.which("setpriv") and shutil.which("prlimit")),
-    reason="needs root with setpriv and prlimit, to run sim-target without CAP_SYS_NICE",
-)
 def test_realtime_refused_is_one_warning_and_the_emulator_runs(tmp_path: Path) -> None:
     """sim-target asks for SCHED_FIFO itself; without the privilege (CAP_SYS_NICE dropped,
     RLIMIT_RTPRIO 0) it prints hil run's own refusal message once, and runs."""
