@@ -10,8 +10,10 @@ default plant options (what a user's config says), never the truth.
 A. Direct loop (hil.science.sim): 1, 2 and 4 runs of 22 s: estimate, 95 % interval, error
    against the truth and the tolerance, per parameter; the intervals as data is added.
 B. Over CAN in lockstep (hil.rig.runner.run_rig, embedded emulator on a python-can virtual
-   bus; the emulator's plant replaced by the true one through run_rig's on_target seam: the
-   emulator takes no [robot] masses from a config): 2 runs, the same table.
+   bus; the true robot given to the emulator as [emulator.robot]): 2 runs, the same table.
+D. Over CAN in realtime (the 1 kHz loop on the wall clock, the emulator pumped in the loop's
+   thread as configs/embedded.toml has it): 1 run, the same table (late cycles and stale
+   samples are cut out of the equations by the identification).
 C. Prediction: a held-out pick-and-place (the default trajectory, 2.5 G, 2 cycles) with
    TVF-RISE over CAN on the true plant is recorded; the direct loop then runs the same plan on
    the identified plant (B) and on Table 1's default plant: RMSE_x predicted against recorded,
@@ -38,7 +40,7 @@ from hil.data import runlog
 from hil.data.record import RUN_STATE_APPROACH, RUN_STATE_HOLD, RUN_STATE_TRACK
 from hil.robot.model import DeltaParams
 from hil.robot.paths.multisine import Multisine, MultisineOptions
-from hil.robot.plant import DeltaPlant, PlantOptions
+from hil.robot.plant import PlantOptions
 from hil.science import identify as idf
 from hil.science import sim
 
@@ -87,34 +89,34 @@ def direct_excitation(seed: int, periods: int) -> np.ndarray:
     )
 
 
-def can_config(channel: str, trajectory: dict, seed: int):
+def can_config(channel: str, trajectory: dict, seed: int, mode: str = "lockstep"):
+    from hil.config import as_jsonable
     from hil.rig import rigconfig
 
-    return rigconfig.build(
-        {
-            "loop": {"mode": "lockstep"},
-            "can": {"interface": "virtual", "channel": channel},
-            "telemetry": {"enabled": False},
-            "controller": {"kind": "tvf_rise"},
-            "trajectory": trajectory,
-            "emulator": {"payload_kg": 0.15, "seed": seed, "plant": TRUE_PLANT},
-        }
-    )
+    table = {
+        "loop": {"mode": mode},
+        "can": {"interface": "virtual", "channel": channel},
+        "telemetry": {"enabled": False},
+        "controller": {"kind": "tvf_rise"},
+        "trajectory": trajectory,
+        "emulator": {
+            "payload_kg": 0.15,
+            "seed": seed,
+            "plant": TRUE_PLANT,
+            "robot": as_jsonable(TRUE_PARAMS),
+        },
+    }
+    if mode == "realtime":  # as configs/embedded.toml: a shared torque frame, a tolerant SYNC watchdog
+        table["drives"] = {"layout": "shared_torque"}
+        table["emulator"]["drive"] = {"sync_timeout_cycles": 50}
+    return rigconfig.build(table)
 
 
 def run_can(cfg, out: Path, run_id: str) -> tuple[np.ndarray, Path]:
-    """One lockstep run on the embedded emulator, its plant the true one (the emulator builds
-    Table 1 with the payload; on_target swaps in the true masses before bring-up)."""
+    """One run on the embedded emulator, the true robot ([emulator.robot] of the config)."""
     from hil.rig import runner
 
-    def true_plant(emu) -> None:
-        plant = DeltaPlant(TRUE_PARAMS, emu.plant.options)
-        plant.reset(emu.q0, np.zeros(3))
-        emu.plant = plant
-
-    outcome = runner.run_rig(
-        cfg, out_dir=out, run_id=run_id, log=lambda _s: None, install_signals=False, on_target=true_plant
-    )
+    outcome = runner.run_rig(cfg, out_dir=out, run_id=run_id, log=lambda _s: None, install_signals=False)
     if outcome.result.exit_code != 0:
         raise SystemExit(f"{run_id}: {outcome.result.end_reason}")
     rec, _meta = runlog.read_run(outcome.record_path)
@@ -242,6 +244,16 @@ def main() -> int:
         out_lines.append(f"| {name} | {pr:.4f} | {err:+.2f} % | {trms:.4f} |")
         pred_figs[name] = {"rmse_x_mm": pr, "error_pct": err, "torque_rms_nm": trms}
     figures["prediction"] = pred_figs
+    # D. over CAN in realtime
+    traj = {"kind": "multisine", "multisine": {**MULTISINE, "periods": periods, "seed": 51}}
+    rec_rt, path_rt = run_can(can_config("idval-rt", traj, 51, mode="realtime"), tmp, "excite-rt")
+    missed = int(np.count_nonzero(rec_rt["missed"]))
+    res_rt = idf.identify([idf.Run(rec_rt, 1e-3, path_rt.name)], TABLE1, PlantOptions())
+    lines, figs = table(
+        res_rt, f"D. over CAN in realtime, 1 run ({len(rec_rt)} cycles, {missed} missed deadlines)"
+    )
+    out_lines += ["", *lines, ""]
+    figures["realtime"] = {**figs, "missed": missed, "cycles": len(rec_rt)}
     print("\n".join(out_lines))
     print(json.dumps(figures, default=float))
     return 0
