@@ -225,9 +225,19 @@ VCAN_SKIP = (
 
 
 @pytest.mark.vcan
-def test_vcan_two_processes_scan_sdo_reset(tmp_path: Path) -> None:
+@pytest.mark.timeout(1200)
+def test_vcan_two_processes_scan_sdo_reset(tmp_path: Path, capsys) -> None:
     """The same tools on SocketCAN (vcan0, in the vcan guest): sim-target as its own process.
-    The guest is an order of magnitude slower than the host: generous waits, no time bound."""
+    The guest is an order of magnitude slower than the host (an interpreter's imports take a
+    minute there): the commands run in this process, through the CLI's own entry point, and
+    the waits are generous, with no time bound on the steps."""
+    from hil.cli import main as hil_main
+
+    def cli(*argv: str) -> subprocess.CompletedProcess:
+        rc = hil_main(list(argv))
+        got = capsys.readouterr()
+        return subprocess.CompletedProcess(argv, rc, got.out, got.err)
+
     if not Path("/sys/class/net/vcan0").exists():
         pytest.skip(VCAN_SKIP)
     cfg = tmp_path / "vcan.toml"
@@ -247,16 +257,14 @@ def test_vcan_two_processes_scan_sdo_reset(tmp_path: Path) -> None:
             line = proc.stdout.readline()
             assert line, f"sim-target exited: {''.join(seen)}"
             seen.append(line)
-        r = hil(
-            "drives", "scan", "--config", str(cfg), "--ids", "1-8", "--window", "3", "--json", timeout=900
-        )
+        r = cli("drives", "scan", "--config", str(cfg), "--ids", "1-8", "--window", "3", "--json")
         no_traceback(r)
         j = json.loads(r.stdout)
         by_id = {n["node_id"]: n for n in j["nodes"]}
         assert sorted(by_id) == [1, 2, 3] and by_id[2]["state"] == "Fault" and by_id[1]["ok"], r.stdout
-        r = hil("drives", "reset-faults", "--config", str(cfg), "2", timeout=900)
+        r = cli("drives", "reset-faults", "--config", str(cfg), "2")
         assert r.returncode == 0 and "node 2: fault reset" in r.stdout, r.stdout + r.stderr
-        r = hil("drives", "sdo", "2", "read", "0x6041", "--config", str(cfg), timeout=900)
+        r = cli("drives", "sdo", "2", "read", "0x6041", "--config", str(cfg))
         assert r.returncode == 0 and "Switch on disabled" in r.stdout, r.stdout + r.stderr
     finally:
         proc.terminate()
