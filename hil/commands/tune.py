@@ -1,9 +1,12 @@
-"""Tune RISE or TVF-RISE the paper's way (section 5.3, step by step) with Optuna.
+"""Tune any law whose gains declare ranges, with Optuna: RISE and TVF-RISE the paper's way
+(section 5.3, step by step, as the laws declare it), any other law by a search over its
+declared gain ranges (TPE, then CMA-ES near the best).
 
 `hil tune --controller rise --trials 200 --out DIR` runs the staged procedure on the direct
 loop (scenario 2 by default) and writes DIR/tune.json, DIR/gains.toml and the plots. The
 study lives in DIR/study.db (SQLite): running the same command again continues it.
---workers K shares the study between K processes; --storage takes any Optuna storage URL
+--workers K evaluates each batch of --batch asks on K processes: the same seed gives the same
+tune with any K; --storage takes any Optuna storage URL
 (postgresql://..., sqlite:///..., or journal:///path/file.log for a journal file).
 --config RIG runs every trial as one run of that rig (lockstep CAN or real drives).
 """
@@ -13,12 +16,19 @@ from __future__ import annotations
 import argparse
 
 NAME = "tune"
-HELP = "tune a controller's gains the paper's way (section 5.3) with Optuna"
+HELP = "tune a law's gains with Optuna (the paper's laws: their section 5.3 steps)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--controller", required=True, choices=["rise", "tvf_rise"], help="control law")
+    parser.add_argument(
+        "--controller",
+        required=True,
+        metavar="SPEC",
+        help="the law: a built-in name, 'pkg.mod:Class', 'file.py:Class' or an entry point "
+        "(`hil controllers`); the paper's laws run their section 5.3 steps, any other law a "
+        "search over its declared gain ranges",
+    )
     parser.add_argument(
         "--scenario",
         default="payload_high_speed",
@@ -33,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--patience", type=int, help="stop a stage after this many trials without improvement"
     )
     parser.add_argument("--seed", type=int, default=0, help="sampler seed")
+    parser.add_argument(
+        "--batch", type=int, default=4, help="asks per batch (the result depends on it, not on --workers)"
+    )
     parser.add_argument("--time-guard-s", type=float, default=60.0, help="per-trial wall time guard on a rig")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -52,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
             patience=args.patience,
             config=args.config,
             time_guard_s=args.time_guard_s,
+            batch=args.batch,
         )
         doc = tune(opts, args.out, workers=args.workers, progress=not args.no_progress)
     except TuneError as exc:
@@ -67,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {args.out}/tune.json ({doc['trials']} trials, {doc['wall_time_s']:.1f} s, "
         f"storage {doc['storage']})"
     )
-    print(f"  Table 2: RMSE_x {b0['rmse_x_mm']:.4f} mm, E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}")
+    print(f"  defaults (Table 2's for the paper's laws): RMSE_x {b0['rmse_x_mm']:.4f} mm, E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}")
     if b is None:
         print("  no successful trial")
         return 1

@@ -1,12 +1,24 @@
-"""Automatic tuning of RISE and TVF-RISE following the paper's procedures (section 5.3).
+"""Automatic tuning of any law whose gains declare ranges (`hil tune --controller SPEC`).
 
-Each numbered step of 5.3.1 (RISE) and 5.3.2 (TVF-RISE) is a `Stage`: the gains it fixes,
-the gains it moves (with their search ranges), where it starts (the previous stage's best,
-evaluated as the first trial) and its stopping rule (a share of the trial budget, and no
-improvement for `patience` trials). A stage's search is an Optuna study (TPE for one or two
-gains, CMA-ES for more; a gain that an earlier stage tuned is searched within a factor REFINE
-of its best, so CMA-ES's initial mean, the centre of the log range, is that best), one study
-per stage in the same storage, so the whole procedure is resumable and can be shared by several processes.
+A law's procedure is its own declaration (`Law.tuning`, a tuple of
+`hil.control.laws.api.TuningStage`): RISE and TVF-RISE declare the steps of sections 5.3.1 and
+5.3.2; a law that declares none gets a search over its tunable gains (`GainSpec.search_range`,
+log or linear as declared): TPE over the declared ranges, then CMA-ES near the best. Each
+stage has the gains it fixes (`sets`), the gains it moves (with their search ranges), where it
+starts (the previous stage's best, evaluated as the first trial) and its stopping rule (a share
+of the trial budget, and no improvement for `patience` trials). A stage's search is an Optuna
+study (TPE for one or two new gains, CMA-ES for more or for a refinement; a gain that an
+earlier stage tuned is searched within a factor REFINE of its best, so CMA-ES's initial mean,
+the centre of the log range, is that best), one study per stage in the same storage, so the
+whole procedure is resumable.
+
+Reproducible: one driver (`run_study`) asks each stage's trials in fixed batches
+(`TuneOptions.batch`), the sampler seeded from the tune's seed, the stage and the number of
+trials told; a pool of any size evaluates a batch and the driver tells the results in trial
+order; every stopping rule counts trials, none reads a clock. The same options give the same
+trials and the same best with 1 or N workers, loaded machine or idle. (`run_worker` is the
+other mode: independent processes, on other machines too, sharing one `--storage`: every trial
+stored once and the budgets kept, but which trials run depends on timing.)
 
 Objective (the same in every stage, so stages compare; "weighed as steps 4 and 7 weigh them":
 tracking first, then a smoother input and no saturation):
@@ -14,14 +26,14 @@ tracking first, then a smoother input and no saturation):
     J = RMSE_x [mm] * (1 + W_CHATTER * C / C_0 + W_SAT * s)
 
 with C = total variation of the applied torque per second of tracking, sum over the three
-joints of |tau_k - tau_k-1| / T [N m/s], C_0 the same for Table 2's gains on the same scenario
-(so the chattering term is 1 W_CHATTER at the paper's level), and s the fraction of tracking
-cycles where a motor saturates. A trial whose run fails (the plant leaves its range, a
-supervisor stop on a rig, a guard) is told to Optuna as FAIL.
+joints of |tau_k - tau_k-1| / T [N m/s], C_0 the same for the law's default gains (Table 2's
+for the paper's laws) on the same scenario (so the chattering term is 1 W_CHATTER at that
+level), and s the fraction of tracking cycles where a motor saturates. A trial whose run fails
+(the plant leaves its range, a supervisor stop on a rig, a guard) is told to Optuna as FAIL.
 
-The TVF-RISE step 4 is a computation, not a search: delta1 and delta2 are half of the
-(e2)max and (∫e2)max of the best trial so far (the controller's diagnostics e2 and int_e2,
-over the tracking cycles). Step 6 repeats steps 4 and 5 once.
+A computed step (`TuningStage.measure`, TVF-RISE's step 4) sets gains to a fraction of the
+measured max of a diagnostic on the best gains so far (delta1, delta2 = halves of (e2)max and
+(∫e2)max); TVF-RISE's step 6 repeats steps 4 and 5 once.
 """
 
 from __future__ import annotations
@@ -37,6 +49,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from hil.control.laws.api import TuningStage
 
 __all__ = [
     "OBJECTIVE_FORMULA",
@@ -125,130 +139,78 @@ def scenarios_for(name: str) -> tuple[Scenario, ...]:
     raise TuneError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS) + sorted(SCENARIO_SETS)}")
 
 
-@dataclass(frozen=True)
-class Stage:
-    """One step of the procedure. `moves`: gain -> (lo, hi, log); `sets`: fixed gains set at
-    this step; `share`: share of the trial budget; `derive`: a computed step (TVF-RISE 4)."""
+# A stage is the law's own declaration (`Law.tuning`, hil.control.laws.api.TuningStage):
+# the paper's laws declare their section 5.3 steps there; tune.py knows no law by name.
+Stage = TuningStage
 
-    name: str
-    step: str
-    text: str
-    moves: dict[str, tuple[float, float, bool]] = field(default_factory=dict)
-    sets: dict[str, float] = field(default_factory=dict)
-    share: float = 0.0
-    derive: str | None = None
-    start: dict[str, float] = field(default_factory=dict)  # start values (else previous best)
+GENERIC_EXPLORE_SHARE = 0.5  # a law without its own procedure: TPE over the declared ranges,
+# then CMA-ES (with two gains or more) within REFINE of the best for the rest of the budget
 
 
-# alpha2 (alpha20) searched above 1/2: the RISE analysis needs alpha2 > 1/2 (section 2, after
-# eq. 14); step 1 sets it to 0 for steps 1-2 only, as the paper does.
+def _law(spec: str):
+    from hil.control.laws import LawError, find_law
+    from hil.plugins import PluginError
+
+    try:
+        return find_law(spec)[0]
+    except (PluginError, LawError) as exc:
+        raise TuneError(f"unknown controller {spec!r}: {exc}") from exc
 
 
-def _around(lo: float, hi: float) -> tuple[float, float, bool]:
-    return (lo, hi, True)
+def generic_stages(law: Any) -> list[Stage]:
+    """The search of a law that declares no procedure of its own: its tunable gains
+    (`GainSpec.search_range`, log or linear as declared), explored by TPE, then refined by
+    CMA-ES near the best (one stage only for a single gain)."""
+    from hil.control.laws import gain_specs
+
+    moves = {
+        g.name: (g.search_range[0], g.search_range[1], g.scale == "log")
+        for g in gain_specs(law.Gains)
+        if g.tunable
+    }
+    if not moves:
+        raise TuneError(
+            f"controller {law.name!r} declares no tunable gain (a gain(...) field with a finite range,"
+            " lo > 0 on a log scale, or search=(lo, hi))"
+        )
+    explore = Stage(
+        "explore",
+        "search (1)",
+        "TPE over the declared ranges of every tunable gain, from the defaults",
+        moves=dict(moves),
+        share=GENERIC_EXPLORE_SHARE if len(moves) > 1 else 1.0,
+        sampler="tpe",
+    )
+    if len(moves) == 1:
+        return [explore]
+    refine = Stage(
+        "refine",
+        "search (2)",
+        f"CMA-ES within a factor {REFINE} of the best (log gains) over every tunable gain",
+        moves=dict(moves),
+        share=1.0 - GENERIC_EXPLORE_SHARE,
+        sampler="cmaes",
+    )
+    return [explore, refine]
 
 
 def stages_for(kind: str) -> list[Stage]:
-    """The stages of section 5.3.1 (rise) or 5.3.2 (tvf_rise)."""
-    # 5.3.2 step 5, run again as step 6: the exponents within the paper's intervals, and the
-    # compromise with k_s0 and alpha20.
-    step5 = {
-        "eps1": (0.5, 1.0, False),
-        "eps2": (1.0, 1.5, False),
-        "ks0": _around(0.01, 20.0),
-        "alpha20": (0.5, 30.0, True),
-    }
-    if kind == "rise":
-        return [
-            Stage("s1", "5.3.1 (1)", "set alpha2 = 0 and beta = 0", sets={"alpha2": 0.0, "beta": 0.0}),
-            Stage(
-                "s2",
-                "5.3.1 (2)",
-                "tune alpha1 and k_s as a PD (kp = alpha1 (k_s+1), kd = k_s+1)",
-                moves={"alpha1": _around(20.0, 3000.0), "ks": _around(0.01, 20.0)},
-                share=0.35,
-            ),
-            Stage(
-                "s3",
-                "5.3.1 (3)",
-                "increase alpha2, modifying again alpha1 and k_s",
-                moves={
-                    "alpha2": (0.5, 30.0, True),
-                    "alpha1": _around(20.0, 3000.0),
-                    "ks": _around(0.01, 20.0),
-                },
-                share=0.40,
-                start={"alpha2": 0.66},
-            ),
-            Stage(
-                "s4",
-                "5.3.1 (4)",
-                "increase beta for a less chattering input and a better index",
-                moves={"beta": (0.0, 30.0, False)},
-                share=0.25,
-            ),
-        ]
-    if kind == "tvf_rise":
-        return [
-            Stage(
-                "s1",
-                "5.3.2 (1)",
-                "eps1 = eps2 = 1, alpha20 = 0, beta = 0",
-                sets={"eps1": 1.0, "eps2": 1.0, "alpha20": 0.0, "beta": 0.0},
-            ),
-            Stage(
-                "s2",
-                "5.3.2 (2)",
-                "increase alpha1 and k_s0 from (near) zero to an acceptable tracking",
-                moves={"alpha1": _around(20.0, 3000.0), "ks0": _around(0.01, 20.0)},
-                share=0.2,
-                start={"alpha1": 20.0, "ks0": 0.01},
-            ),
-            Stage(
-                "s3",
-                "5.3.2 (3)",
-                "increase alpha20, trade-off between alpha1, k_s0 and alpha20",
-                moves={
-                    "alpha20": (0.5, 30.0, True),
-                    "alpha1": _around(20.0, 3000.0),
-                    "ks0": _around(0.01, 20.0),
-                },
-                share=0.2,
-                start={"alpha20": 0.66},
-            ),
-            Stage("s4", "5.3.2 (4)", "delta1, delta2 = halves of (e2)max, (int e2)max", derive="deltas"),
-            Stage(
-                "s5",
-                "5.3.2 (5)",
-                "eps1 down in [0.5, 1], eps2 up in [1, 1.5], compromise with k_s0 and alpha20",
-                moves=dict(step5),
-                share=0.2,
-            ),
-            Stage("s6a", "5.3.2 (6)->(4)", "repeat step 4 on the new best", derive="deltas"),
-            Stage(
-                "s6b",
-                "5.3.2 (6)->(5)",
-                "repeat step 5",
-                moves=dict(step5),
-                share=0.2,
-            ),
-            Stage(
-                "s7",
-                "5.3.2 (7)",
-                "increase beta for a better index",
-                moves={"beta": (0.0, 30.0, False)},
-                share=0.2,
-            ),
-        ]
-    raise TuneError(f"unknown controller {kind!r}; choose rise or tvf_rise")
+    """The stages of a law: its own declared procedure (`Law.tuning`: the paper's laws declare
+    sections 5.3.1 / 5.3.2), else the generic search over its declared gain ranges."""
+    law = _law(kind)
+    if law.tuning:
+        return list(law.tuning)
+    return generic_stages(law)
 
 
 def table2_gains(kind: str) -> dict[str, float]:
+    """The law's default gains (Table 2's for the paper's laws): the baseline of a tune."""
     from dataclasses import asdict
 
-    from hil.control.laws import find_law
+    return asdict(_law(kind).Gains())
 
-    return asdict(find_law(kind)[0].Gains())
+
+default_gains = table2_gains
 
 
 # ---------------------------------------------------------------------------- one trial
@@ -303,7 +265,7 @@ def evaluate(kind: str, gains: dict[str, float], sc: Scenario) -> dict[str, Any]
 
 
 def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] | Scenario) -> dict[str, Any]:
-    """`evaluate` on each scenario: the means of the indices (the maxima of e2 and int e2);
+    """`evaluate` on each scenario: the means of the indices (the maxima of the `_max` ones);
     failed if any run fails."""
     if isinstance(scs, Scenario):
         return evaluate(kind, gains, scs)
@@ -314,8 +276,8 @@ def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] 
     out: dict[str, Any] = {"failed": False}
     for k in ("rmse_x_mm", "energy_nm", "chatter_nm_s", "saturated_fraction"):
         out[k] = float(np.mean([r[k] for r in runs]))
-    for k in ("e2_max", "int_e2_max"):
-        if all(k in r for r in runs):
+    for k in runs[0]:
+        if k.endswith("_max") and all(k in r for r in runs):
             out[k] = float(max(r[k] for r in runs))
     if len(runs) > 1:
         out["per_scenario_rmse_x_mm"] = [r["rmse_x_mm"] for r in runs]
@@ -325,8 +287,9 @@ def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] 
 def indices(
     track: np.ndarray, limit_nm: float, dt_s: float, metrics: Any = None, diagnostics: Any = ()
 ) -> dict[str, Any]:
-    """RMSE_x, E_Gamma, chattering, saturation of tracking rows, and (e2)max, (∫e2)max where
-    the law declares the diagnostics e2 and int_e2 (the RISE laws: section 5.3's thresholds)."""
+    """RMSE_x, E_Gamma, chattering, saturation of tracking rows, and the largest |value| of
+    each of the law's diagnostics, as `<name>_max` (a `SetFromMeasured` step reads them: the
+    (e2)max and (∫e2)max of section 5.3.2)."""
     if metrics is None:
         from hil.data import metrics
     if track.shape[0] < 2 or not np.all(np.isfinite(track["e_x"])):
@@ -342,10 +305,10 @@ def indices(
         "chatter_nm_s": float(np.abs(np.diff(tau, axis=0)).sum() / dur),
         "saturated_fraction": metrics.saturated_fraction(track["tau_cmd_nm"], limit_nm),
     }
-    names = diag_names(diagnostics)
-    for name in ("e2", "int_e2"):
-        if name in names:
-            out[f"{name}_max"] = float(np.abs(diag_field(track, diagnostics, name)).max())
+    for name in diag_names(diagnostics):
+        v = np.abs(np.asarray(diag_field(track, diagnostics, name), dtype=np.float64))
+        if np.isfinite(v).any():
+            out[f"{name}_max"] = float(np.nanmax(v))
     return out
 
 
@@ -446,6 +409,7 @@ class TuneOptions:
     config: str | None = None
     time_guard_s: float = 60.0
     scenarios: tuple[Scenario, ...] | None = None  # explicit scenarios (then `scenario` names them)
+    batch: int = 4  # asks per batch (fixed: the trials do not depend on the number of workers)
 
     def __post_init__(self) -> None:
         stages_for(self.controller)
@@ -464,6 +428,8 @@ class TuneOptions:
                 f"trials = {self.trials}: {self.controller} has {n_search} searching stages, "
                 "one trial each at least"
             )
+        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or not 1 <= self.batch <= 256:
+            raise TuneError(f"batch = {self.batch!r}: an integer in [1, 256]")
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise TuneError(f"patience = {self.patience!r}: an integer >= 1")
 
@@ -657,12 +623,23 @@ def _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, worker) -> 
     }
 
 
-def _sampler(stage: Stage, seed: int):
+def sampler_name(stage: Stage) -> str:
+    """The Optuna sampler of a stage: its declared one, or TPE for one or two gains and
+    CMA-ES for three or more ("auto")."""
+    if stage.sampler != "auto":
+        return "CMA-ES" if stage.sampler == "cmaes" and len(stage.moves) >= 2 else "TPE"
+    return "CMA-ES" if len(stage.moves) >= 3 else "TPE"
+
+
+def _sampler(stage: Stage, seed: int, x0: dict[str, float] | None = None):
+    """The stage's sampler (`sampler_name`); CMA-ES starts at `x0`, the stage's start point
+    (evaluated as its first trial)."""
     import optuna
 
-    if len(stage.moves) >= 3:
-        # started from the previous best, evaluated first (CMA-ES's x0 is deprecated since Optuna 4.9)
-        return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    if sampler_name(stage) == "CMA-ES":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # x0: deprecated since Optuna 4.9, kept until 6.0
+            return optuna.samplers.CmaEsSampler(x0=x0, seed=seed, warn_independent_sampling=False)
     return optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(5, max(2, len(stage.moves) * 2)))
 
 
@@ -697,7 +674,7 @@ def run_worker(
     for stage in stages:
         gains.update(stage.sets)
         name = _study_name(opts, stage)
-        if stage.derive or not stage.moves:
+        if stage.measure or not stage.moves:
             study = optuna.create_study(
                 study_name=name, storage=storage, direction="minimize", load_if_exists=True
             )
@@ -711,8 +688,8 @@ def run_worker(
             except optuna.exceptions.DuplicatedStudyError:
                 study = optuna.load_study(study_name=name, storage=storage)
                 claimed = not _wait_attr(study, "fixed")  # its creator died before: take over
-        if stage.derive == "deltas":
-            gains.update(_derive_deltas(study, gains, opts, stage, ev, sc, chatter0))
+        if stage.measure:
+            gains.update(_measure_step(study, gains, opts, stage, ev, sc))
             continue
         if not stage.moves:
             continue
@@ -775,29 +752,145 @@ def _baseline(opts: TuneOptions, storage, ev, sc: Scenario) -> dict[str, Any]:
     return got
 
 
-def _derive_deltas(study, gains, opts, stage, ev, sc, chatter0) -> dict[str, float]:
-    """TVF-RISE step 4: delta1, delta2 from the best trial so far (kept in the stage's study,
-    so every worker derives the same values)."""
-    got = study.user_attrs.get("deltas")
+def _measure_step(study, gains, opts, stage, ev, sc) -> dict[str, float]:
+    """A computed step (`TuningStage.measure`, TVF-RISE step 4): each gain set to a fraction of
+    the measured max of a diagnostic on the best gains so far (kept in the stage's study, so
+    every worker and every resume derives the same values)."""
+    got = study.user_attrs.get("derived")
     if got is None:
         res = ev(opts.controller, gains, sc)
         if res.get("failed"):
-            raise TuneError(f"step 4: the best gains so far fail: {res['reason']}")
-        got = {"delta1": max(0.5 * res["e2_max"], 1e-6), "delta2": max(0.5 * res["int_e2_max"], 1e-6)}
-        study.set_user_attr("deltas", got)
-        study.set_user_attr("measured", {"e2_max": res["e2_max"], "int_e2_max": res["int_e2_max"]})
+            raise TuneError(f"step {stage.step or stage.name}: the best gains so far fail: {res['reason']}")
+        got, measured = {}, {}
+        for m in stage.measure:
+            key = f"{m.diagnostic}_max"
+            if key not in res:
+                raise TuneError(f"step {stage.name}: no measured {key} (the law writes no {m.diagnostic})")
+            measured[key] = res[key]
+            got[m.gain] = max(m.fraction * res[key], m.floor)
+        study.set_user_attr("derived", got)
+        study.set_user_attr("measured", measured)
     return dict(got)
 
 
+# ---------------------------------------------------------------------------- the deterministic driver
+
+
+def _batch_seed(seed: int, stage_index: int, n_told: int) -> int:
+    """The sampler seed of one batch of asks: a function of the tune's seed, the stage and how
+    many of its trials are told, nothing else (not the worker, not the clock)."""
+    return int(np.random.SeedSequence([int(seed), stage_index, n_told]).generate_state(1)[0])
+
+
+def _start_point(study) -> dict[str, float] | None:
+    for t in study.get_trials(deepcopy=False):
+        if t.user_attrs.get("r", {}).get("start"):
+            return dict(t.params)
+    return None
+
+
+def _tell(study, trial: tuple, g: dict[str, float], res: dict[str, Any], chatter0: float, extra: dict):
+    import optuna
+
+    trial_number, trial_id, _ = trial
+    # one user attribute (one storage write) for all of the trial's results
+    study._storage.set_trial_user_attr(trial_id, "r", {**res, "gains": g, **extra})
+    if res.get("failed"):
+        study.tell(trial_number, state=optuna.trial.TrialState.FAIL)
+        return None
+    value = objective_value(res, chatter0)
+    study.tell(trial_number, value)
+    return value
+
+
+def run_study(
+    opts: TuneOptions,
+    out_dir: str | Path,
+    *,
+    evaluate_batch: Callable[[list[tuple[str, dict[str, float], Any]]], list[dict[str, Any]]] | None = None,
+    evaluator: Callable[[str, dict[str, float], Any], dict[str, Any]] | None = None,
+    on_trial: Callable[[dict[str, Any]], None] | None = None,
+) -> None:
+    """Walk the stages as one driver: each searching stage asks `opts.batch` trials at a time
+    (the sampler seeded from the tune's seed, the stage and the trials told so far), has them
+    evaluated by `evaluate_batch` (in order: in this process, or a pool of any size), tells
+    them in trial order, and stops on trial counts only (its budget, `patience` told trials
+    without improvement, checked between batches). So the same options give the same trials,
+    gains and results with any number of workers, on an idle or a loaded machine.
+
+    Resumable: trials a killed driver left RUNNING are evaluated with their stored parameters
+    first, so a resumed study tells what an uninterrupted one would have told."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    storage = open_storage(storage_url(opts, out))
+    stages = stages_for(opts.controller)
+    budget = _stage_budget(opts, stages)
+    ev = evaluator or evaluate_many
+    if evaluate_batch is None:
+
+        def evaluate_batch(items):
+            return [ev(*it) for it in items]
+
+    sc = opts.scenario_list() if opts.config is None else ()
+    chatter0 = _baseline(opts, storage, ev, sc)["chatter_nm_s"]
+    gains = table2_gains(opts.controller)
+    tuned: set[str] = set()
+    running = optuna.trial.TrialState.RUNNING
+    for index, stage in enumerate(stages):
+        gains.update(stage.sets)
+        study = optuna.create_study(
+            study_name=_study_name(opts, stage), storage=storage, direction="minimize", load_if_exists=True
+        )
+        if stage.measure:
+            gains.update(_measure_step(study, gains, opts, stage, ev, sc))
+            continue
+        if not stage.moves:
+            continue
+        if "fixed" not in study.user_attrs:
+            _, info = _start_stage(study, stage, gains, tuned, opts, ev, sc, chatter0, 0)
+            if on_trial:
+                on_trial({"stage": stage.name, **info})
+        moves = {k: tuple(v) for k, v in study.user_attrs["moves"].items()}
+        fixed = dict(study.user_attrs["fixed"])
+        patience = opts.patience or max(8, budget[stage.name] // 3)
+        x0 = _start_point(study)
+        while True:
+            left = [t for t in study.get_trials(deepcopy=False) if t.state == running]
+            if not left:
+                done, _why = _stage_done(study, budget[stage.name], patience)
+                if done:
+                    break
+                n_told = len(_finished(study.get_trials(deepcopy=False)))
+                n_started = len([t for t in study.get_trials(deepcopy=False)])
+                k = min(opts.batch, budget[stage.name] - n_started)
+                study.sampler = _sampler(stage, _batch_seed(opts.sampler_seed, index, n_told), x0)
+                left = []
+                for _ in range(k):
+                    trial = study.ask()
+                    for name, (lo, hi, log) in moves.items():
+                        trial.suggest_float(name, lo, hi, log=log)
+                    left.append((trial.number, trial._trial_id, dict(trial.params)))
+            else:
+                left = [(t.number, t._trial_id, dict(t.params)) for t in left]
+            left.sort(key=lambda t: t[0])
+            batch = [{**fixed, **{n: float(p[n]) for n in moves}} for _, _, p in left]
+            t0 = time.perf_counter()
+            results = evaluate_batch([(opts.controller, g, sc) for g in batch])
+            wall = (time.perf_counter() - t0) / max(1, len(batch))
+            for t, g, res in zip(left, batch, results, strict=True):
+                value = _tell(study, t, g, res, chatter0, {"batch_wall_s": wall})
+                if on_trial:
+                    on_trial({"stage": stage.name, "number": t[0], "value": value, **res})
+        tuned.update(stage.moves)
+        b = _best(study)
+        if b is not None:
+            gains.update(b.user_attrs["r"]["gains"])
+
+
 # ---------------------------------------------------------------------------- the whole
-
-
-def _worker_proc(opts: TuneOptions, out_dir: str, worker: int, q) -> None:
-    try:
-        mine = run_worker(opts, out_dir, worker=worker, evaluator=_proc_evaluator(opts, out_dir))
-        q.put(("ok", worker, mine))
-    except Exception as exc:  # reported to the parent, which raises
-        q.put(("error", worker, f"{type(exc).__name__}: {exc}"))
 
 
 def _proc_evaluator(opts: TuneOptions, out_dir: str):
@@ -806,20 +899,79 @@ def _proc_evaluator(opts: TuneOptions, out_dir: str):
     return rig_evaluator(opts.config, Path(out_dir), opts.time_guard_s)[0]
 
 
-def tune(
-    opts: TuneOptions, out_dir: str | Path, *, workers: int = 1, progress: bool = True, figures: bool = True
-) -> dict[str, Any]:
-    """Run (or continue) the staged study with `workers` processes, then write tune.json,
-    gains.toml and the plots into `out_dir`. Returns the tune.json document."""
-    import multiprocessing as mp
+def _pool_init() -> None:
+    import warnings as _w
 
+    from hil.science import sim
+
+    _w.simplefilter("ignore")
+    sim.warmup()
+
+
+def _pool_eval(item: tuple[str, dict[str, float], Any]) -> dict[str, Any]:
+    return evaluate_many(*item)
+
+
+class EvalPool:
+    """Where the trials of a batch run: in this process (workers = 1) or in a pool of
+    `workers` processes (spawn: each imports what the parent's sys.path finds, so a law loaded
+    from a file or a plugin folder is found there too). `map` returns the results in the
+    order of the items, whatever process ran which: the tune does not depend on it."""
+
+    def __init__(self, workers: int = 1) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
+            raise TuneError(f"workers = {workers!r}: an integer in [1, 64]")
+        self.workers = workers
+        self._pool = None
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        if self.workers == 1 or len(items) <= 1:
+            return [fn(i) for i in items]
+        if self._pool is None:
+            import multiprocessing as mp
+
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_pool_init)
+        return self._pool.map(fn, items, chunksize=1)
+
+    def evaluate_batch(self, items: list[tuple[str, dict[str, float], Any]]) -> list[dict[str, Any]]:
+        return self.map(_pool_eval, items)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> EvalPool:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+
+def tune(
+    opts: TuneOptions,
+    out_dir: str | Path,
+    *,
+    workers: int = 1,
+    progress: bool = True,
+    figures: bool = True,
+    pool: EvalPool | None = None,
+) -> dict[str, Any]:
+    """Run (or continue) the staged study (`run_study`: one driver, batches of asks evaluated
+    by `workers` processes, or by `pool`), then write tune.json, gains.toml and the plots into
+    `out_dir`. Returns the tune.json document. The same options give the same document with
+    any number of workers (the wall time and the worker count aside)."""
     from hil.science import sim
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if not isinstance(workers, int) or not 1 <= workers <= 64:
         raise TuneError(f"workers = {workers!r}: an integer in [1, 64]")
-    if opts.config is not None and workers > 1:
+    if opts.config is not None and (workers > 1 or (pool is not None and pool.workers > 1)):
         raise TuneError("a rig is one robot: --config runs its trials one at a time (--workers 1)")
     sim.warmup()
     url = storage_url(opts, out)
@@ -830,71 +982,31 @@ def tune(
         from tqdm import tqdm
 
         bar = tqdm(total=opts.trials, desc=f"tune {opts.controller}", unit="trial")
+    best = [math.inf]
+
+    def tick(info: dict[str, Any]) -> None:
+        if bar is not None:
+            if info.get("rmse_x_mm") is not None and not info.get("failed"):
+                best[0] = min(best[0], info["rmse_x_mm"])
+            bar.set_postfix_str(f"best RMSE_x {best[0]:.4f} mm")
+            bar.update(1)
+
     t0 = time.perf_counter()
-    if workers == 1:
-        best = [math.inf]
-
-        def tick(info: dict[str, Any]) -> None:
-            if bar is not None:
-                if info.get("rmse_x_mm") is not None and not info.get("failed"):
-                    best[0] = min(best[0], info["rmse_x_mm"])
-                bar.set_postfix_str(f"best RMSE_x {best[0]:.4f} mm")
-                bar.update(1)
-
-        run_worker(opts, out, worker=0, evaluator=ev, on_trial=tick)
-    else:
-        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
-        q = ctx.Queue()
-        procs = [ctx.Process(target=_worker_proc, args=(opts, str(out), w, q)) for w in range(workers)]
-        for p in procs:
-            p.start()
-        errors, left = [], workers
-        while left:
-            try:
-                status, w, payload = q.get(timeout=0.5)
-                left -= 1
-                if status == "error":
-                    errors.append(f"worker {w}: {payload}")
-            except Exception:
-                if not any(p.is_alive() for p in procs) and q.empty():
-                    break
-            if bar is not None:
-                n, bx = _count_and_best(opts, url)
-                bar.n = n
-                bar.set_postfix_str(f"best RMSE_x {bx:.4f} mm")
-                bar.refresh()
-        for p in procs:
-            p.join()
-        if errors:
-            raise TuneError("; ".join(errors))
+    own = pool is None
+    pl = EvalPool(workers) if own else pool
+    try:
+        batch = None if opts.config is not None else pl.evaluate_batch
+        run_study(opts, out, evaluate_batch=batch, evaluator=ev, on_trial=tick)
+    finally:
+        if own:
+            pl.close()
     if bar is not None:
         bar.close()
     doc = summarize(opts, out)
     doc["wall_time_s"] = time.perf_counter() - t0
-    doc["workers"] = workers
+    doc["workers"] = pl.workers
     write_outputs(doc, out, figures=figures)
     return doc
-
-
-def _count_and_best(opts: TuneOptions, url: str) -> tuple[int, float]:
-    import optuna
-
-    storage = open_storage(url)
-    n, best = 0, math.inf
-    for s in stages_for(opts.controller):
-        if not s.moves:
-            continue
-        try:
-            st = optuna.load_study(study_name=_study_name(opts, s), storage=storage)
-        except KeyError:
-            continue
-        for t in st.get_trials(deepcopy=False):
-            if t.state == optuna.trial.TrialState.COMPLETE:
-                n += 1
-                best = min(best, t.user_attrs.get("r", {}).get("rmse_x_mm", math.inf))
-            elif t.state == optuna.trial.TrialState.FAIL:
-                n += 1
-    return n, best
 
 
 def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
@@ -915,8 +1027,8 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
         except KeyError:
             stages_doc.append({**entry, "status": "not started"})
             continue
-        if s.derive:
-            entry.update(st.user_attrs.get("measured", {}), derived=st.user_attrs.get("deltas"))
+        if s.measure:
+            entry.update(st.user_attrs.get("measured", {}), derived=st.user_attrs.get("derived"))
             stages_doc.append(entry)
             continue
         if not s.moves:
@@ -928,7 +1040,7 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
         done, why = _stage_done(st, budget[s.name], patience)
         entry.update(
             moves=st.user_attrs.get("moves"),
-            sampler="CMA-ES" if len(s.moves) >= 3 else "TPE",
+            sampler=sampler_name(s),
             budget=budget[s.name],
             patience=patience,
             trials=len(trials),

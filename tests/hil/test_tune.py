@@ -24,12 +24,21 @@ def test_stages_follow_the_paper() -> None:
     assert set(rise[1].moves) == {"alpha1", "ks"} and set(rise[3].moves) == {"beta"}
     tvf = tn.stages_for("tvf_rise")
     assert tvf[0].sets == {"eps1": 1.0, "eps2": 1.0, "alpha20": 0.0, "beta": 0.0}
-    assert [s.derive for s in tvf].count("deltas") == 2  # step 4 and its repeat (6)
+    measured = [s for s in tvf if s.measure]  # step 4 and its repeat (6)
+    assert [s.name for s in measured] == ["s4", "s6a"]
+    assert {(m.gain, m.diagnostic, m.fraction) for m in measured[0].measure} == {
+        ("delta1", "e2", 0.5),
+        ("delta2", "int_e2", 0.5),
+    }
     s5 = next(s for s in tvf if s.name == "s5")
     assert s5.moves["eps1"][:2] == (0.5, 1.0) and s5.moves["eps2"][:2] == (1.0, 1.5)
     assert set(tvf[-1].moves) == {"beta"}
-    with pytest.raises(tn.TuneError):
-        tn.stages_for("pd")
+    # a law without a procedure of its own: the generic search over its declared ranges
+    pd = tn.stages_for("pd")
+    assert [s.name for s in pd] == ["explore", "refine"]
+    assert pd[0].moves == {"kp": (1.0, 1e4, True), "kd": (0.01, 100.0, True)}
+    with pytest.raises(tn.TuneError, match="unknown controller"):
+        tn.stages_for("no_such_law")
 
 
 def test_budget_shares_add_up() -> None:
@@ -52,7 +61,7 @@ def test_objective_weighs_chattering_and_saturation() -> None:
 
 def test_bad_options_are_named() -> None:
     with pytest.raises(tn.TuneError, match="unknown controller"):
-        tn.TuneOptions("pd")
+        tn.TuneOptions("no_such_law")
     with pytest.raises(tn.TuneError, match="scenario"):
         tn.TuneOptions("rise", scenario="moon")
     with pytest.raises(tn.TuneError, match="trials"):

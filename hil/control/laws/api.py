@@ -54,7 +54,9 @@ __all__ = [
     "Kernels",
     "Law",
     "LawError",
+    "SetFromMeasured",
     "Signal",
+    "TuningStage",
     "check_gains_in_range",
     "check_law_class",
     "gain",
@@ -197,6 +199,60 @@ def gain_specs(gains_cls: type) -> tuple[GainSpec, ...]:
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class SetFromMeasured:
+    """A computed tuning step: set gain `gain` to `fraction` times the largest |value| of the
+    diagnostic `diagnostic` measured over the tracking cycles of the best gains so far (at
+    least `floor`). TVF-RISE step 4 (section 5.3.2): delta1 = (e2)max / 2."""
+
+    gain: str
+    diagnostic: str
+    fraction: float = 0.5
+    floor: float = 1e-6
+
+
+@dataclass(frozen=True)
+class TuningStage:
+    """One step of a law's own tuning procedure (`Law.tuning`, a tuple of these), run in order
+    by `hil tune`; a law without one gets a single search over its tunable gains.
+
+    `moves`: gain -> (lo, hi, log): the gains this step searches and their intervals (a gain
+    an earlier step searched is searched again near its best); `sets`: gains fixed here for
+    this and the later steps; `start`: where the search starts (else the best so far);
+    `share`: this step's share of the trial budget; `measure`: a computed step (no search);
+    `sampler`: "tpe", "cmaes" (started at the step's start point), or "auto" (TPE for one or
+    two gains, CMA-ES for more)."""
+
+    name: str
+    step: str = ""
+    text: str = ""
+    moves: dict[str, tuple[float, float, bool]] = field(default_factory=dict)
+    sets: dict[str, float] = field(default_factory=dict)
+    share: float = 0.0
+    start: dict[str, float] = field(default_factory=dict)
+    measure: tuple[SetFromMeasured, ...] = ()
+    sampler: Literal["auto", "tpe", "cmaes"] = "auto"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _IDENT.match(self.name):
+            raise LawError(f"TuningStage name {self.name!r}: lower-case letters, digits and '_'")
+        if self.sampler not in ("auto", "tpe", "cmaes"):
+            raise LawError(f"TuningStage {self.name}: sampler {self.sampler!r}: 'auto', 'tpe' or 'cmaes'")
+        for k, v in self.moves.items():
+            if len(v) != 3 or not v[0] < v[1] or (v[2] and v[0] <= 0.0):
+                raise LawError(
+                    f"TuningStage {self.name}: moves[{k!r}] = {v!r}: (lo < hi, log), lo > 0 if log"
+                )
+        if self.moves and not self.share > 0.0:
+            raise LawError(f"TuningStage {self.name}: a searching step needs a share > 0")
+        if self.moves and self.measure:
+            raise LawError(f"TuningStage {self.name}: a step either searches or measures, not both")
+
+    @property
+    def searches(self) -> bool:
+        return bool(self.moves)
+
+
 # One registry for every gain warning, at one fixed location: Python's "default" filter then
 # shows a message once, however many copies of a gain set are built (the config loader builds
 # it, each dataclasses.replace rebuilds it). A changed filter (pytest.warns, catch_warnings)
@@ -248,14 +304,15 @@ class Law:
 
     Class attributes a law declares: `name`, `Gains` (a frozen dataclass of `gain` fields),
     `diagnostics` (a tuple of `Signal`), optionally `kernels` (+ `kernel_params` and
-    `kernel_state`) and `tuning` (the law's own search procedure for `hil tune`, see
-    `hil.science.tune`). `wraps = True` marks a law that wraps another (`inner`)."""
+    `kernel_state`) and `tuning` (the law's own search procedure for `hil tune`: a tuple of
+    `TuningStage`; None: one search over the gains' declared ranges). `wraps = True` marks a
+    law that wraps another (`inner`)."""
 
     name: ClassVar[str] = ""
     Gains: ClassVar[type] = type(None)
     diagnostics: ClassVar[tuple[Signal, ...]] = ()
     kernels: ClassVar[Kernels | None] = None
-    tuning: ClassVar[Any] = None
+    tuning: ClassVar[tuple[TuningStage, ...] | None] = None
     wraps: ClassVar[bool] = False
 
     def __init__(self, gains: Any = None, *, params: Any = None) -> None:
@@ -393,3 +450,13 @@ def check_law_class(cls: type) -> None:
         raise LawError(f"{where} must define reset(t, q_d, qd_d, qdd_d, q, qd) and step(..., dt)")
     if cls.kernels is not None and not isinstance(cls.kernels, Kernels):
         raise LawError(f"{where}.kernels must be a hil.control.laws.Kernels or None")
+    if cls.tuning is not None:
+        if not isinstance(cls.tuning, tuple) or not all(isinstance(s, TuningStage) for s in cls.tuning):
+            raise LawError(f"{where}.tuning must be a tuple of hil.control.laws.TuningStage or None")
+        gains = {f.name for f in dataclasses.fields(cls.Gains)}
+        for st in cls.tuning:
+            named = set(st.moves) | set(st.sets) | set(st.start) | {m.gain for m in st.measure}
+            if named - gains:
+                raise LawError(f"{where}.tuning step {st.name}: unknown gain(s) {sorted(named - gains)}")
+            if {m.diagnostic for m in st.measure} - set(names):
+                raise LawError(f"{where}.tuning step {st.name}: measures an undeclared diagnostic")

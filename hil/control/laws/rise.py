@@ -14,7 +14,7 @@ from numba import njit
 
 from hil.control.laws import _rise_common as rc
 from hil.control.laws._rise_common import sgn
-from hil.control.laws.api import Kernels, Law, check_gains_in_range, gain, warn_gain
+from hil.control.laws.api import Kernels, Law, TuningStage, check_gains_in_range, gain, warn_gain
 
 __all__ = ["PAPER_RISE", "RISE", "RISEGains"]
 
@@ -80,6 +80,34 @@ class RISE(Law):
     Gains = RISEGains
     diagnostics = rc.rise_diagnostics("k_s + 1, constant (eq. 9)", "(k_s + 1) alpha_2, constant (eq. 9)")
     kernels = Kernels(reset=rise_reset, step=rise_step)
+    # `hil tune`'s procedure: section 5.3.1, one stage per step. alpha2 is searched above 1/2
+    # (the RISE analysis needs alpha2 > 1/2, section 2 after eq. 14); step 1 sets it to 0 for
+    # step 2 only, as the paper does.
+    tuning = (
+        TuningStage("s1", "5.3.1 (1)", "set alpha2 = 0 and beta = 0", sets={"alpha2": 0.0, "beta": 0.0}),
+        TuningStage(
+            "s2",
+            "5.3.1 (2)",
+            "tune alpha1 and k_s as a PD (kp = alpha1 (k_s+1), kd = k_s+1)",
+            moves={"alpha1": (20.0, 3000.0, True), "ks": (0.01, 20.0, True)},
+            share=0.35,
+        ),
+        TuningStage(
+            "s3",
+            "5.3.1 (3)",
+            "increase alpha2, modifying again alpha1 and k_s",
+            moves={"alpha2": (0.5, 30.0, True), "alpha1": (20.0, 3000.0, True), "ks": (0.01, 20.0, True)},
+            share=0.40,
+            start={"alpha2": 0.66},
+        ),
+        TuningStage(
+            "s4",
+            "5.3.1 (4)",
+            "increase beta for a less chattering input and a better index",
+            moves={"beta": (0.0, 30.0, False)},
+            share=0.25,
+        ),
+    )
 
     def setup(self) -> None:
         self._state = np.zeros((rc.N_STATE, 3))

@@ -17,7 +17,16 @@ from numba import njit
 
 from hil.control.laws import _rise_common as rc
 from hil.control.laws._rise_common import sgn
-from hil.control.laws.api import GainError, Kernels, Law, check_gains_in_range, gain, warn_gain
+from hil.control.laws.api import (
+    GainError,
+    Kernels,
+    Law,
+    SetFromMeasured,
+    TuningStage,
+    check_gains_in_range,
+    gain,
+    warn_gain,
+)
 
 __all__ = ["PAPER_TVF_RISE", "TVFRISE", "TVFRISEGains", "alpha2_gain", "ks_gain"]
 
@@ -145,6 +154,15 @@ def alpha2_gain(int_e2: np.ndarray, gains: TVFRISEGains = PAPER_TVF_RISE) -> np.
     return gains.alpha20 * np.maximum(a, gains.delta2) ** (gains.eps2 - 1.0)
 
 
+_DELTAS = (SetFromMeasured("delta1", "e2", 0.5), SetFromMeasured("delta2", "int_e2", 0.5))
+_STEP5 = {  # the exponents within the paper's intervals, and the compromise with k_s0, alpha20
+    "eps1": (0.5, 1.0, False),
+    "eps2": (1.0, 1.5, False),
+    "ks0": (0.01, 20.0, True),
+    "alpha20": (0.5, 30.0, True),
+}
+
+
 class TVFRISE(Law):
     """Time-varying feedback RISE, eq. 18 with the gains of eq. 19a-19b per joint."""
 
@@ -152,6 +170,50 @@ class TVFRISE(Law):
     Gains = TVFRISEGains
     diagnostics = rc.rise_diagnostics("K_s(e2) + 1 (eq. 19a)", "(k_s0 + 1) alpha_2(∫e2) (eq. 19b)")
     kernels = Kernels(reset=tvf_rise_reset, step=tvf_rise_step)
+    # `hil tune`'s procedure: section 5.3.2, one stage per step. Step 4 is a computation:
+    # delta1, delta2 = halves of (e2)max, (∫e2)max of the best gains so far; step 6 repeats
+    # steps 4 and 5 once.
+    tuning = (
+        TuningStage(
+            "s1",
+            "5.3.2 (1)",
+            "eps1 = eps2 = 1, alpha20 = 0, beta = 0",
+            sets={"eps1": 1.0, "eps2": 1.0, "alpha20": 0.0, "beta": 0.0},
+        ),
+        TuningStage(
+            "s2",
+            "5.3.2 (2)",
+            "increase alpha1 and k_s0 from (near) zero to an acceptable tracking",
+            moves={"alpha1": (20.0, 3000.0, True), "ks0": (0.01, 20.0, True)},
+            share=0.2,
+            start={"alpha1": 20.0, "ks0": 0.01},
+        ),
+        TuningStage(
+            "s3",
+            "5.3.2 (3)",
+            "increase alpha20, trade-off between alpha1, k_s0 and alpha20",
+            moves={"alpha20": (0.5, 30.0, True), "alpha1": (20.0, 3000.0, True), "ks0": (0.01, 20.0, True)},
+            share=0.2,
+            start={"alpha20": 0.66},
+        ),
+        TuningStage("s4", "5.3.2 (4)", "delta1, delta2 = halves of (e2)max, (int e2)max", measure=_DELTAS),
+        TuningStage(
+            "s5",
+            "5.3.2 (5)",
+            "eps1 down in [0.5, 1], eps2 up in [1, 1.5], compromise with k_s0 and alpha20",
+            moves=dict(_STEP5),
+            share=0.2,
+        ),
+        TuningStage("s6a", "5.3.2 (6)->(4)", "repeat step 4 on the new best", measure=_DELTAS),
+        TuningStage("s6b", "5.3.2 (6)->(5)", "repeat step 5", moves=dict(_STEP5), share=0.2),
+        TuningStage(
+            "s7",
+            "5.3.2 (7)",
+            "increase beta for a better index",
+            moves={"beta": (0.0, 30.0, False)},
+            share=0.2,
+        ),
+    )
 
     def setup(self) -> None:
         self._state = np.zeros((rc.N_STATE, 3))
