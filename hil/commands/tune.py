@@ -81,7 +81,10 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {args.out}/tune.json ({doc['trials']} trials, {doc['wall_time_s']:.1f} s, "
         f"storage {doc['storage']})"
     )
-    print(f"  defaults (Table 2's for the paper's laws): RMSE_x {b0['rmse_x_mm']:.4f} mm, E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}")
+    print(
+        f"  defaults (Table 2's for the paper's laws): RMSE_x {b0['rmse_x_mm']:.4f} mm, "
+        f"E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}"
+    )
     if b is None:
         print("  no successful trial")
         return 1
