@@ -33,6 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tunes", type=int, help="fair: independent tunes per controller, sampler seeds 0.. (default 3)"
     )
+    parser.add_argument(
+        "--controllers",
+        nargs=2,
+        metavar=("A", "B"),
+        help="fair, sensitivity: the two laws compared, B against A (any law specs; default rise tvf_rise)",
+    )
+    parser.add_argument("--batch", type=int, help="fair: asks per batch of every tune (default 4)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
         "--accels", type=float, nargs="+", metavar="G", help="sweep accelerations in G (default 2.5 5 7.5 10)"
@@ -77,13 +84,17 @@ def _run_fair(args: argparse.Namespace) -> int:
     if args.quick:
         kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,))
         kw.update(seeds=2, tunes=2, cycles=1)
-    for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles"):
+    for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles", "batch"):
         v = getattr(args, arg)
         if v is not None:
             kw[arg] = v
+    if args.controllers:
+        kw["controllers"] = tuple(args.controllers)
     try:
         if args.which == "sensitivity":
-            sens = fair.write_sensitivity(Path(args.out), kw.get("workers", 2))
+            sens = fair.write_sensitivity(
+                Path(args.out), kw.get("workers", 2), kw.get("controllers", fair.CONTROLLERS)
+            )
             print(f"wrote {args.out}/sensitivity.json and sensitivity.png")
             for name, a in sens["axes"].items():
                 cells = ", ".join(
@@ -98,16 +109,24 @@ def _run_fair(args: argparse.Namespace) -> int:
         )
     except (fair.FairError, ValueError) as exc:
         raise CliError(str(exc)) from exc
-    imp = doc["improvement_pct"]
+    imp, a, b = doc["improvement_pct"], doc["a"], doc["b"]
     print(f"wrote {args.out}/results.json and report.md ({doc['wall_time_s']:.1f} s)")
     print(
-        f"  tuned: TVF-RISE vs RISE {imp['mean']:+.1f} % "
+        f"  tuned: {b} vs {a} {imp['mean']:+.1f} % "
         f"(95 % CI [{imp['ci95'][0]:+.1f}, {imp['ci95'][1]:+.1f}]),"
-        f" better in {imp['tvf_rise_wins']} of {imp['cases']} held-out cases; each tune pair: "
+        f" better in {imp['wins']} of {imp['cases']} held-out cases; each tune pair: "
         + ", ".join("failed" if m is None else f"{m:+.1f} %" for m in imp["by_tune"])
     )
+    print(f"  {fair.verdict(imp, a, b)}")
+    for law in (a, b):
+        c = doc["convergence"][law]
+        sp = "n/a" if c["spread_pct"] is None else f"{c['spread_pct']:.1f} %"
+        print(
+            f"  {law}: spread of the tunes' held-out RMSE_x {sp}"
+            f" ({'' if c['converged'] else 'not '}converged)"
+        )
     t2 = doc["table2"]["improvement_pct"]
-    print(f"  Table 2: {t2['mean']:+.1f} % (95 % CI [{t2['ci95'][0]:+.1f}, {t2['ci95'][1]:+.1f}])")
+    print(f"  defaults (Table 2): {t2['mean']:+.1f} % (95 % CI [{t2['ci95'][0]:+.1f}, {t2['ci95'][1]:+.1f}])")
     return 0
 
 

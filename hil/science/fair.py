@@ -1,29 +1,36 @@
-"""A fair comparison of RISE and TVF-RISE: both tuned by the same procedure (hil.science.tune,
-section 5.3) with the same trial budget on the same training scenarios, then evaluated on
-held-out scenarios they were not tuned on.
+"""A fair comparison of two laws (RISE and TVF-RISE by default: `--controllers A B`): both
+tuned by `hil tune` (each law's own procedure: section 5.3 for the paper's laws, the generic
+search for any other) with the same trial budget on the same training scenarios, then
+evaluated on held-out scenarios they were not tuned on.
 
 Held-out axes: other accelerations, payloads from 0 to 300 g, other path heights, and the
 forearm model of the plant (the lumped two-halves model the paper's dynamics assume, and
 uniform rods: PlantOptions.forearm = "rod"). Each held-out case is run over several seeds;
 a seed sets the measurement noise (2 counts of position, 1000 counts/s of velocity, the
 "noise" preset of the experiments) and the initial pose (each joint offset by a uniform
-draw in +-OFFSET_RAD from the path's first point). Both controllers meet the same seeds
-(common random numbers).
+draw in +-OFFSET_RAD from the path's first point). Both laws meet the same seeds (common
+random numbers).
 
-A tune is itself a random search: two tunes of one controller with other sampler seeds end
-at other gains, and one tune per controller once gave +68.5 % where another gave +0.5 %. So
-each controller is tuned `tunes` times, independently (Optuna sampler seeds 0, 1, ...), and
-every tune's gains are run on every held-out case.
+A tune is itself a random search: each law is tuned `tunes` times, independently (Optuna
+sampler seeds 0, 1, ...), and every tune's gains are run on every held-out case. Converged:
+`convergence[law]["spread_pct"]` = 100 (max - min) / min over the tunes of the held-out
+RMSE_x (mean over every case and seed); the tunes agree when it is <= CONVERGED_PCT.
 
-improvement_pct of a case = 100 (RMSE_x(RISE) - RMSE_x(TVF-RISE)) / RMSE_x(RISE), RMSE_x
-averaged over the case's seeds and over the tunes. The overall mean has a percentile bootstrap
-95 % interval (BOOTSTRAP resamples, fixed seed) that resamples both the tunes of each
-controller and the held-out cases, so it holds the spread of the tuning as well as that of
-the cases; each tune pair's own mean improvement is reported beside it.
+improvement_pct of a case = 100 (RMSE_x(A) - RMSE_x(B)) / RMSE_x(A) (positive: B better),
+RMSE_x averaged over the case's seeds and over the tunes. The overall mean has a percentile
+bootstrap 95 % interval (BOOTSTRAP resamples, fixed seed) that resamples the tunes of each
+law, the held-out cases and the seeds (the same seeds for both laws), so it holds the spread
+of the tuning, of the cases and of the noise; each axis value (G, payload, z, plant) gets its
+own interval the same way, over its cases.
+
+Reproducible: the tunes are `hil.science.tune`'s deterministic driver (fixed batches of asks,
+stopping on trial counts), and every evaluation is a pure function of its inputs whose results
+are collected in order: the same options give the same numbers with any `workers`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -35,14 +42,33 @@ from typing import Any
 
 import numpy as np
 
-from hil.science.tune import SCENARIO_SETS, Scenario, TuneOptions, evaluate, table2_gains, tune
+from hil.science.tune import (
+    SCENARIO_SETS,
+    EvalPool,
+    Scenario,
+    TuneError,
+    TuneOptions,
+    evaluate,
+    table2_gains,
+    tune,
+)
 
 __all__ = ["FairError", "FairOptions", "held_out_cases", "run_fair", "write_report"]
 
 OFFSET_RAD = 0.01
 NOISE = {"position_noise_counts": 2.0, "velocity_noise_counts_s": 1000.0}
 BOOTSTRAP = 10000
+CONVERGED_PCT = 5.0
+# The default pair: the paper's question. Any two laws compare (`--controllers A B`).
 CONTROLLERS = ("rise", "tvf_rise")
+# The ablation of law B, when B has these gains: the exponents of eq. 19a-19b at 1 make
+# TVF-RISE the RISE law (k_s = k_s0, alpha2 = alpha20): what the nonlinear gains add beyond
+# a better-tuned linear law.
+ABLATION = {"eps1": 1.0, "eps2": 1.0}
+# Scenario 2 of the paper (225 g at 7.5 G, two cycles after a 0.5 s hold, as `hil experiment
+# paper` and the sensitivity map run it) over the path heights the paper does not give.
+SCENARIO2 = Scenario(7.5, 0.225, cycles=2, hold_s=0.5)
+SCENARIO2_Z = (-0.36, -0.38, -0.40, -0.42, -0.44, -0.46)
 
 
 class FairError(ValueError):
@@ -61,6 +87,9 @@ class FairOptions:
     cycles: int = 2
     workers: int = 2
     train: tuple[Scenario, ...] = field(default_factory=lambda: SCENARIO_SETS["train"])
+    controllers: tuple[str, str] = CONTROLLERS
+    batch: int = 4  # asks per batch of every tune (the results depend on it, not on workers)
+    scenario2: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.budget_trials, int) or not 5 <= self.budget_trials <= 100000:
@@ -69,12 +98,33 @@ class FairOptions:
             raise FairError(f"seeds = {self.seeds!r}: an integer in [1, 100]")
         if isinstance(self.tunes, bool) or not isinstance(self.tunes, int) or not 1 <= self.tunes <= 20:
             raise FairError(f"tunes = {self.tunes!r}: an integer in [1, 20]")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or not 1 <= self.workers <= 64:
+            raise FairError(f"workers = {self.workers!r}: an integer in [1, 64]")
         for p in self.plants:
             if p not in ("lumped", "rod"):
                 raise FairError(f"plant {p!r}: lumped or rod")
         for name in ("accels_g", "payloads_kg", "z_m"):
             if not getattr(self, name):
                 raise FairError(f"{name} is empty")
+        if len(self.controllers) != 2:
+            raise FairError(f"controllers = {self.controllers!r}: two laws, A and B")
+        names = law_names(self.controllers)
+        if names[0] == names[1]:
+            raise FairError(f"controllers {self.controllers!r}: two laws of the same name {names[0]!r}")
+
+
+def law_names(specs: tuple[str, ...]) -> list[str]:
+    """The laws' own names (the keys of every result) of the specs; FairError if one is not found."""
+    from hil.control.laws import LawError, find_law
+    from hil.plugins import PluginError
+
+    out = []
+    for spec in specs:
+        try:
+            out.append(find_law(spec)[0].name)
+        except (PluginError, LawError) as exc:
+            raise FairError(f"controller {spec!r}: {exc}") from exc
+    return out
 
 
 def held_out_cases(opts: FairOptions) -> list[dict[str, Any]]:
@@ -98,34 +148,39 @@ def _case_scenario(case: dict[str, Any], seed: int, cycles: int) -> Scenario:
     )
 
 
-def _eval_case(item: tuple[dict[str, Any], dict[str, dict[str, float]], int, int]) -> dict[str, Any]:
-    case, gains, seeds, cycles = item
+def _eval_case(item: tuple) -> dict[str, Any]:
+    """One held-out case for both laws: item = (case, {name: (spec, gains)}, seeds, cycles)."""
+    case, laws, seeds, cycles = item
     out: dict[str, Any] = dict(case)
-    for c in CONTROLLERS:
-        runs = [evaluate(c, gains[c], _case_scenario(case, s, cycles)) for s in range(seeds)]
+    for name, (spec, gains) in laws.items():
+        runs = [evaluate(spec, gains, _case_scenario(case, s, cycles)) for s in range(seeds)]
         ok = [r for r in runs if not r.get("failed")]
         rm = [r["rmse_x_mm"] for r in ok]
-        out[c] = {
+        out[name] = {
             "rmse_x_mm": float(np.mean(rm)) if rm else None,
             "rmse_x_mm_std": float(np.std(rm, ddof=1)) if len(rm) > 1 else 0.0,
+            "rmse_x_mm_by_seed": [None if r.get("failed") else r["rmse_x_mm"] for r in runs],
             "energy_nm": float(np.mean([r["energy_nm"] for r in ok])) if ok else None,
             "saturated_fraction": float(np.mean([r["saturated_fraction"] for r in ok])) if ok else None,
             "failed_seeds": len(runs) - len(ok),
         }
-    r, t = out["rise"]["rmse_x_mm"], out["tvf_rise"]["rmse_x_mm"]
-    out["improvement_pct"] = None if r is None or t is None else 100.0 * (r - t) / r
+    a, b = (out[n]["rmse_x_mm"] for n in laws)
+    out["improvement_pct"] = None if a is None or b is None else 100.0 * (a - b) / a
     return out
 
 
-def _evaluate_all(opts: FairOptions, gains: dict[str, dict[str, float]]) -> list[dict[str, Any]]:
-    items = [(c, gains, opts.seeds, opts.cycles) for c in held_out_cases(opts)]
-    if opts.workers <= 1:
+def _evaluate_all(
+    opts: FairOptions, laws: dict[str, tuple[str, dict[str, float]]], pool: EvalPool | None = None
+) -> list[dict[str, Any]]:
+    items = [(c, laws, opts.seeds, opts.cycles) for c in held_out_cases(opts)]
+    if pool is None:
         return [_eval_case(i) for i in items]
-    import multiprocessing as mp
+    return pool.map(_eval_case, items)
 
-    ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
-    with ctx.Pool(min(opts.workers, os.cpu_count() or 1)) as pool:
-        return pool.map(_eval_case, items, chunksize=1)
+
+def _pair(row: dict[str, Any]) -> list[str]:
+    """The two laws of a result row, A first (the keys whose values are a law's results)."""
+    return [k for k, v in row.items() if isinstance(v, dict) and "rmse_x_mm" in v]
 
 
 def bootstrap_ci(x: np.ndarray, n: int = BOOTSTRAP, seed: int = 0) -> tuple[float, float]:
@@ -147,7 +202,7 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "ci95": [lo, hi],
         "ci_method": f"percentile bootstrap over the held-out cases ({BOOTSTRAP} resamples)",
         "cases": int(imp.size),
-        "tvf_rise_wins": int((imp > 0).sum()),
+        "wins": int((imp > 0).sum()),
     }
 
 
@@ -158,7 +213,7 @@ def pooled_rows(per_tune: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
     for i, case_rows in enumerate(zip(*per_tune, strict=True)):
         first = case_rows[0]
         row: dict[str, Any] = {k: first[k] for k in ("accel_g", "payload_kg", "z_m", "plant")}
-        for c in CONTROLLERS:
+        for c in _pair(first):
             vals = [r[c] for r in case_rows]
             rm = [v["rmse_x_mm"] for v in vals]
             ok = None not in rm
@@ -175,17 +230,51 @@ def pooled_rows(per_tune: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
                 "saturated_fraction": mean("saturated_fraction"),
                 "failed_seeds": int(sum(v["failed_seeds"] for v in vals)),
             }
-        r, t = row["rise"]["rmse_x_mm"], row["tvf_rise"]["rmse_x_mm"]
-        row["improvement_pct"] = None if r is None or t is None else 100.0 * (r - t) / r
+        a, b = (row[c]["rmse_x_mm"] for c in _pair(first))
+        row["improvement_pct"] = None if a is None or b is None else 100.0 * (a - b) / a
         row["case"] = i
         rows.append(row)
     return rows
 
 
+def _seed_cube(per_tune: list[list[dict[str, Any]]], law: str, keep: list[int]) -> np.ndarray:
+    """(tunes, cases, seeds) RMSE_x of one law; a case without per-seed values (older rows)
+    has its mean as its one seed."""
+    out = []
+    for rs in per_tune:
+        out.append([rs[i][law].get("rmse_x_mm_by_seed") or [rs[i][law]["rmse_x_mm"]] for i in keep])
+    return np.array(out, dtype=np.float64)
+
+
+def hierarchical_ci(
+    per_tune: list[list[dict[str, Any]]], keep: list[int], n: int = BOOTSTRAP, seed: int = 0
+) -> tuple[list[float], np.ndarray]:
+    """The percentile bootstrap 95 % interval of the mean improvement over the cases `keep`,
+    resampling the tunes of each law (independently), the cases and the seeds (the same seeds
+    for both laws: common random numbers). Returns the interval and the resampled means."""
+    la, lb = _pair(per_tune[0][0])
+    a, b = _seed_cube(per_tune, la, keep), _seed_cube(per_tune, lb, keep)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()) or len(keep) < 2:
+        return [math.nan, math.nan], np.array([])
+    t, m, ns = a.shape
+    rng = np.random.default_rng(seed)
+    means = np.empty(n)
+    for lo in range(0, n, 1000):  # in chunks: (chunk, tunes, cases, seeds) arrays stay small
+        k = min(1000, n - lo)
+        ta, tb = rng.integers(0, t, size=(k, t)), rng.integers(0, t, size=(k, t))
+        ss = rng.integers(0, ns, size=(k, ns))
+        cs = rng.integers(0, m, size=(k, m))
+        sa = np.take_along_axis(a[ta], ss[:, None, None, :], 3).mean(axis=(1, 3))  # (k, cases)
+        sb = np.take_along_axis(b[tb], ss[:, None, None, :], 3).mean(axis=(1, 3))
+        sa, sb = np.take_along_axis(sa, cs, 1), np.take_along_axis(sb, cs, 1)
+        means[lo : lo + k] = (100.0 * (sa - sb) / sa).mean(axis=1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))], means
+
+
 def pooled_summary(per_tune: list[list[dict[str, Any]]], n: int = BOOTSTRAP, seed: int = 0) -> dict[str, Any]:
     """The mean improvement over the held-out cases (RMSE_x averaged over the tunes), its 95 %
-    interval from a bootstrap over both the tunes of each controller and the cases, and each
-    tune pair's own mean."""
+    interval from a bootstrap over the tunes of each law, the cases and the seeds, its width,
+    and each tune pair's own mean."""
     rows = pooled_rows(per_tune)
     keep = [i for i, r in enumerate(rows) if r["improvement_pct"] is not None]
     out = _summary(rows)
@@ -196,64 +285,178 @@ def pooled_summary(per_tune: list[list[dict[str, Any]]], n: int = BOOTSTRAP, see
     out["tunes"] = len(per_tune)
     if len(keep) < 2:
         return out
-    a = np.array([[rs[i]["rise"]["rmse_x_mm"] for i in keep] for rs in per_tune])  # (tunes, cases)
-    b = np.array([[rs[i]["tvf_rise"]["rmse_x_mm"] for i in keep] for rs in per_tune])
-    t, m = a.shape
-    rng = np.random.default_rng(seed)
-    ra = a[rng.integers(0, t, size=(n, t))].mean(axis=1)  # (n, cases): resampled RISE tunes
-    rb = b[rng.integers(0, t, size=(n, t))].mean(axis=1)  # and TVF-RISE tunes, independently
-    cases = rng.integers(0, m, size=(n, m))
-    ra, rb = np.take_along_axis(ra, cases, 1), np.take_along_axis(rb, cases, 1)
-    means = (100.0 * (ra - rb) / ra).mean(axis=1)
-    out["ci95"] = [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
-    out["ci_method"] = (
-        f"percentile bootstrap over the {t} tune(s) of each controller and the {m} held-out cases"
-        f" ({n} resamples)"
-    )
+    ci, _ = hierarchical_ci(per_tune, keep, n, seed)
+    if math.isfinite(ci[0]):
+        out["ci95"] = ci
+        seeds = _seed_cube(per_tune, _pair(rows[0])[0], keep).shape[2]
+        out["ci_method"] = (
+            f"percentile bootstrap over the {len(per_tune)} tune(s) of each law, the {len(keep)} held-out"
+            f" cases and the {seeds} seed(s) ({n} resamples)"
+        )
+    out["ci_width"] = float(out["ci95"][1] - out["ci95"][0])
     return out
+
+
+AXES = ("accel_g", "payload_kg", "z_m", "plant")
+
+
+def by_axis(per_tune: list[list[dict[str, Any]]], n: int = BOOTSTRAP) -> dict[str, list[dict[str, Any]]]:
+    """Per axis (G, payload, z, plant) and value: the mean improvement over its cases and its
+    95 % interval (the same bootstrap, over those cases)."""
+    rows = pooled_rows(per_tune)
+    out: dict[str, list[dict[str, Any]]] = {}
+    for axis in AXES:
+        vals = sorted({r[axis] for r in rows}, key=str)
+        cells = []
+        for v in vals:
+            keep = [i for i, r in enumerate(rows) if r[axis] == v and r["improvement_pct"] is not None]
+            imp = [rows[i]["improvement_pct"] for i in keep]
+            ci, _ = hierarchical_ci(per_tune, keep, n) if len(keep) >= 2 else ([math.nan] * 2, None)
+            cells.append(
+                {
+                    "value": v,
+                    "mean": float(np.mean(imp)) if imp else None,
+                    "ci95": ci,
+                    "cases": len(keep),
+                    "wins": sum(1 for i in imp if i > 0),
+                }
+            )
+        out[axis] = cells
+    return out
+
+
+def convergence(per_tune: list[list[dict[str, Any]]]) -> dict[str, Any]:
+    """How far apart the independent tunes of each law end: the held-out RMSE_x of each tune
+    (mean over every case and seed) and spread_pct = 100 (max - min) / min over the tunes."""
+    out: dict[str, Any] = {"measure": "100 (max - min) / min over the tunes of the held-out mean RMSE_x"}
+    for law in _pair(per_tune[0][0]):
+        per = []
+        for rs in per_tune:
+            v = [r[law]["rmse_x_mm"] for r in rs]
+            per.append(None if None in v else float(np.mean(v)))
+        ok = [x for x in per if x is not None]
+        spread = 100.0 * (max(ok) - min(ok)) / min(ok) if len(ok) > 1 and len(ok) == len(per) else None
+        out[law] = {
+            "held_out_rmse_x_mm_by_tune": per,
+            "spread_pct": spread,
+            "converged": spread is not None and spread <= CONVERGED_PCT,
+        }
+    return out
+
+
+def _scenario2_item(item: tuple) -> dict[str, Any]:
+    z, laws = item
+    sc = dataclasses.replace(SCENARIO2, z_m=z)
+    out: dict[str, Any] = {"z_m": z}
+    for name, variants in laws.items():
+        vals = []
+        for spec, g in variants:
+            r = evaluate(spec, g, sc)
+            vals.append(None if r.get("failed") else r["rmse_x_mm"])
+        out[name] = vals
+    return out
+
+
+def scenario2(
+    specs: dict[str, str],
+    tuned: dict[str, list[dict[str, float]]],
+    defaults: dict[str, dict[str, float]],
+    pool: EvalPool | None,
+    zs: tuple[float, ...] = SCENARIO2_Z,
+) -> dict[str, Any]:
+    """Scenario 2 (225 g at 7.5 G) over the path height z: the improvement of B over A with the
+    default (Table 2) gains and with the tuned gains (RMSE_x averaged over the tunes, and per
+    tune pair)."""
+    la, lb = list(specs)
+    laws = {n: [(specs[n], defaults[n])] + [(specs[n], g) for g in tuned[n]] for n in specs}
+    items = [(z, laws) for z in zs]
+    pts = [_scenario2_item(i) for i in items] if pool is None else pool.map(_scenario2_item, items)
+    rows = []
+    for p in pts:
+        a, b = p[la], p[lb]
+
+        def imp(x: float | None, y: float | None) -> float | None:
+            return None if x is None or y is None else 100.0 * (x - y) / x
+
+        ta, tb = a[1:], b[1:]
+        ma = None if None in ta else float(np.mean(ta))
+        mb = None if None in tb else float(np.mean(tb))
+        rows.append(
+            {
+                "z_m": p["z_m"],
+                "default": {la: a[0], lb: b[0], "improvement_pct": imp(a[0], b[0])},
+                "tuned": {
+                    la: ma,
+                    lb: mb,
+                    "improvement_pct": imp(ma, mb),
+                    "by_tune_pair": [imp(x, y) for x, y in zip(ta, tb, strict=True)],
+                },
+            }
+        )
+    return {"scenario": SCENARIO2.as_dict(), "rows": rows}
 
 
 def run_fair(
     opts: FairOptions, out_dir: str | Path, *, progress: bool = True, sensitivity: bool = True
 ) -> dict[str, Any]:
-    """Tune both controllers `opts.tunes` times each (same budget, procedure and training set,
-    sampler seeds 0 ..), evaluate every tune's and the Table 2 gains on the held-out cases,
-    write results.json and report.md."""
+    """Tune both laws `opts.tunes` times each (same budget and training set, sampler seeds
+    0 ..), evaluate every tune's and the default gains on the held-out cases, write
+    results.json and report.md."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    names = law_names(opts.controllers)
+    specs = dict(zip(names, opts.controllers, strict=True))
+    la, lb = names
     tunes: list[dict[str, dict[str, Any]]] = []
-    for r in range(opts.tunes):
-        tuned: dict[str, dict[str, Any]] = {}
-        for c in CONTROLLERS:
-            topts = TuneOptions(
-                c, scenario="train", trials=opts.budget_trials, scenarios=opts.train, sampler_seed=r
-            )
-            tuned[c] = tune(topts, out / f"tune_{c}_seed{r}", workers=opts.workers, progress=progress)
-            if tuned[c]["best"] is None:
-                raise FairError(f"tune {r} of {c} found no successful trial")
-        tunes.append(tuned)
-    gains = [{c: t[c]["best"]["gains"] for c in CONTROLLERS} for t in tunes]
-    t2 = {c: table2_gains(c) for c in CONTROLLERS}
-    held_by_tune = [_evaluate_all(opts, g) for g in gains]
-    held_t2 = _evaluate_all(opts, t2)
-    # The ablation of each tuned TVF-RISE: its gains with eps1 = eps2 = 1, which is the RISE law
-    # (eq. 18-19 with both exponents 1 is eq. 9 with k_s = k_s0, alpha2 = alpha20): what the
-    # nonlinear gains add beyond a better-tuned linear RISE.
-    lin = [{**g["tvf_rise"], "eps1": 1.0, "eps2": 1.0} for g in gains]
-    held_lin = [
-        _evaluate_all(opts, {"rise": g["rise"], "tvf_rise": li}) for g, li in zip(gains, lin, strict=True)
-    ]
-    eps_one = [bool(g["tvf_rise"]["eps1"] == 1.0 and g["tvf_rise"]["eps2"] == 1.0) for g in gains]
+    with EvalPool(opts.workers) as pool:
+        for r in range(opts.tunes):
+            tuned: dict[str, dict[str, Any]] = {}
+            for c in names:
+                try:
+                    topts = TuneOptions(
+                        specs[c],
+                        scenario="train",
+                        trials=opts.budget_trials,
+                        scenarios=opts.train,
+                        sampler_seed=r,
+                        batch=opts.batch,
+                    )
+                    tuned[c] = tune(topts, out / f"tune_{c}_seed{r}", pool=pool, progress=progress)
+                except TuneError as exc:
+                    raise FairError(f"tune {r} of {c}: {exc}") from exc
+                if tuned[c]["best"] is None:
+                    raise FairError(f"tune {r} of {c} found no successful trial")
+            tunes.append(tuned)
+        gains = [{c: t[c]["best"]["gains"] for c in names} for t in tunes]
+        t2 = {c: table2_gains(specs[c]) for c in names}
+
+        def laws(g: dict[str, dict[str, float]]) -> dict[str, tuple[str, dict[str, float]]]:
+            return {c: (specs[c], g[c]) for c in names}
+
+        held_by_tune = [_evaluate_all(opts, laws(g), pool) for g in gains]
+        held_t2 = _evaluate_all(opts, laws(t2), pool)
+        # The ablation of each tuned B whose gains have ABLATION's: those gains reset (for
+        # TVF-RISE: eps1 = eps2 = 1, the RISE law), against the tuned A of the same tune.
+        ablate = set(ABLATION) <= set(t2[lb])
+        lin = [{**g[lb], **ABLATION} for g in gains] if ablate else []
+        held_lin = [
+            _evaluate_all(opts, laws({la: g[la], lb: li}), pool) for g, li in zip(gains, lin, strict=False)
+        ]
+        s2 = scenario2(specs, {c: [g[c] for g in gains] for c in names}, t2, pool) if opts.scenario2 else None
     doc = {
+        "controllers": {c: specs[c] for c in names},
+        "a": la,
+        "b": lb,
         "budget_trials": opts.budget_trials,
+        "batch": opts.batch,
         "tunes": opts.tunes,
         "train": [
             {
                 **sc.as_dict(),
                 **{
                     f"{c}_rmse_x_mm": [_nth(t[c]["best"].get("per_scenario_rmse_x_mm"), i) for t in tunes]
-                    for c in CONTROLLERS
+                    for c in names
                 },
             }
             for i, sc in enumerate(opts.train)
@@ -263,27 +466,33 @@ def run_fair(
                 {"sampler_seed": r, **{k: t[c]["best"][k] for k in ("gains", "rmse_x_mm", "objective")}}
                 for r, t in enumerate(tunes)
             ]
-            for c in CONTROLLERS
+            for c in names
         },
         "held_out": pooled_rows(held_by_tune),
         "held_out_by_tune": held_by_tune,
         "improvement_pct": pooled_summary(held_by_tune),
+        "by_axis": by_axis(held_by_tune),
+        "convergence": convergence(held_by_tune),
         "table2": {"gains": t2, "held_out": held_t2, "improvement_pct": _summary(held_t2)},
-        "tvf_linear": {
-            "gains": lin,
-            "tuned_eps_are_one": eps_one,
-            "meaning": "each tuned TVF-RISE with eps1 = eps2 = 1 (= RISE with k_s = k_s0, alpha2 = alpha20)"
-            " vs the tuned RISE of the same tune",
-            "improvement_pct": pooled_summary(held_lin),
-        },
         "seeds": opts.seeds,
         "seed_meaning": f"measurement noise {NOISE} and initial joint offset uniform in +-{OFFSET_RAD} rad",
         "plants": list(opts.plants),
-        "objective": tunes[0]["rise"]["objective"],
+        "objective": tunes[0][la]["objective"],
     }
+    if ablate:
+        doc["ablation"] = {
+            "law": lb,
+            "set": dict(ABLATION),
+            "gains": lin,
+            "tuned_already": [all(g[lb][k] == v for k, v in ABLATION.items()) for g in gains],
+            "meaning": f"each tuned {lb} with {ABLATION} vs the tuned {la} of the same tune",
+            "improvement_pct": pooled_summary(held_lin),
+        }
+    if s2 is not None:
+        doc["scenario2"] = s2
     sens = None
     if sensitivity:
-        sens = write_sensitivity(out, opts.workers)
+        sens = write_sensitivity(out, opts.workers, opts.controllers)
         doc["sensitivity"] = sens
     doc["wall_time_s"] = time.perf_counter() - t0
     _atomic_json(out / "results.json", doc)
@@ -291,12 +500,14 @@ def run_fair(
     return doc
 
 
-def write_sensitivity(out: Path, workers: int = 2) -> dict[str, Any]:
+def write_sensitivity(
+    out: Path, workers: int = 2, controllers: tuple[str, str] = CONTROLLERS
+) -> dict[str, Any]:
     """The sensitivity map (hil.science.sensitivity): sensitivity.json and sensitivity.png."""
     from hil.science.sensitivity import plot_sensitivity, run_sensitivity
 
     out.mkdir(parents=True, exist_ok=True)
-    sens = run_sensitivity(workers)
+    sens = run_sensitivity(workers, tuple(controllers))
     _atomic_json(out / "sensitivity.json", sens)
     plot_sensitivity(sens, out / "sensitivity.png")
     return sens
@@ -320,27 +531,36 @@ def _atomic_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _by_axis(rows: list[dict[str, Any]], axis: str) -> list[tuple[Any, float, int]]:
-    vals = sorted({r[axis] for r in rows}, key=str)
-    out = []
-    for v in vals:
-        imp = [r["improvement_pct"] for r in rows if r[axis] == v and r["improvement_pct"] is not None]
-        out.append((v, float(np.mean(imp)) if imp else math.nan, sum(1 for i in imp if i > 0)))
-    return out
-
-
 def _fmt(x: Any, f: str = ".3f") -> str:
     return "failed" if x is None else format(x, f)
 
 
+def _ci(c: list[float]) -> str:
+    return "[n/a]" if c is None or not all(math.isfinite(x) for x in c) else f"[{c[0]:+.1f}, {c[1]:+.1f}]"
+
+
+def verdict(imp: dict[str, Any], a: str, b: str) -> str:
+    """The answer in words, from the interval."""
+    lo, hi = imp["ci95"]
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "undecided: too few cases for an interval"
+    if lo > 0:
+        return f"{b} is better than {a}: the whole 95 % interval is above 0"
+    if hi < 0:
+        return f"{b} is NOT better than {a}: it is worse, the whole 95 % interval is below 0"
+    return f"{b} is NOT shown better than {a}: the 95 % interval contains 0 (undecided at this size)"
+
+
 def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | None = None) -> Path:
+    la, lb = doc.get("a", "rise"), doc.get("b", "tvf_rise")
     imp, imp2 = doc["improvement_pct"], doc["table2"]["improvement_pct"]
     lines = [
-        "# Fair comparison: RISE vs TVF-RISE, tuned alike",
+        f"# Fair comparison: {la} vs {lb}, tuned alike",
         "",
-        f"Both controllers tuned by `hil tune`'s staged procedure (section 5.3) with {doc['budget_trials']}"
-        f" trials each on the same training scenarios, {doc['tunes']} independent tune(s) per controller"
-        " (Optuna sampler seeds 0, 1, ...), then every tune's gains run on held-out scenarios.",
+        f"Both laws tuned by `hil tune` (each law's own procedure: section 5.3 for the paper's laws) with"
+        f" {doc['budget_trials']} trials each on the same training scenarios, {doc['tunes']} independent"
+        " tune(s) per law (Optuna sampler seeds 0, 1, ...), then every tune's gains run on held-out"
+        f" scenarios. improvement = 100 (RMSE_x({la}) - RMSE_x({lb})) / RMSE_x({la}): positive, {lb} better.",
         "",
         f"Objective: `{doc['objective']}`.",
         "",
@@ -349,66 +569,90 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
         "",
         "## Result",
         "",
-        f"- tuned gains: mean improvement of TVF-RISE over RISE in RMSE_x {_fmt(imp['mean'], '+.1f')} %"
+        f"**{verdict(imp, la, lb)}.**",
+        "",
+        f"- tuned gains: mean improvement of {lb} over {la} in RMSE_x {_fmt(imp['mean'], '+.1f')} %"
         f" ± {_fmt(imp['std'], '.1f')} % (std over cases),"
-        f" 95 % CI [{imp['ci95'][0]:+.1f}, {imp['ci95'][1]:+.1f}] %"
-        f" ({imp['ci_method']}); TVF-RISE better in {imp['tvf_rise_wins']} of {imp['cases']} cases",
-        "- each tune pair on its own (tune k of RISE vs tune k of TVF-RISE): "
+        f" 95 % CI {_ci(imp['ci95'])} % (width {imp.get('ci_width', math.nan):.1f} points;"
+        f" {imp['ci_method']}); {lb} better in {imp['wins']} of {imp['cases']} cases",
+        f"- each tune pair on its own (tune k of {la} vs tune k of {lb}): "
         + ", ".join(f"{_fmt(m, '+.1f')} %" for m in imp["by_tune"])
         + f"; spread between tunes {imp['spread_between_tunes_pct']:.1f} points",
-        f"- Table 2 gains, same cases: {_fmt(imp2['mean'], '+.1f')} % ± {_fmt(imp2['std'], '.1f')} %,"
-        f" 95 % CI [{imp2['ci95'][0]:+.1f}, {imp2['ci95'][1]:+.1f}] %; TVF-RISE better in"
-        f" {imp2['tvf_rise_wins']} of {imp2['cases']} cases",
+        f"- default (Table 2) gains, same cases: {_fmt(imp2['mean'], '+.1f')} %"
+        f" ± {_fmt(imp2['std'], '.1f')} %,"
+        f" 95 % CI {_ci(imp2['ci95'])} %; {lb} better in {imp2['wins']} of {imp2['cases']} cases",
     ]
-    lin = doc.get("tvf_linear")
-    if lin is not None:
-        il = lin["improvement_pct"]
+    conv = doc.get("convergence")
+    if conv:
+        lines += ["", f"## Convergence of the tuning ({conv['measure']})", ""]
+        for law in (la, lb):
+            c = conv[law]
+            per = ", ".join(_fmt(x, ".4f") for x in c["held_out_rmse_x_mm_by_tune"])
+            sp = "n/a" if c["spread_pct"] is None else f"{c['spread_pct']:.1f} %"
+            ok = "converged" if c["converged"] else f"NOT converged (> {CONVERGED_PCT:g} %)"
+            lines.append(f"- {law}: held-out RMSE_x per tune {per} mm; spread {sp}: {ok}")
+    abl = doc.get("ablation")
+    if abl is not None:
+        il = abl["improvement_pct"]
+        lines.append("")
         lines.append(
-            f"- ablation: the tuned TVF-RISE with eps1 = eps2 = 1 (the RISE law with k_s = k_s0, alpha2 ="
-            f" alpha20) vs the tuned RISE: {_fmt(il['mean'], '+.1f')} %, 95 % CI"
-            f" [{il['ci95'][0]:+.1f}, {il['ci95'][1]:+.1f}] %: the part of the improvement that is a better"
-            " linear tuning, not the nonlinear gains"
+            f"- ablation: each tuned {abl['law']} with {abl['set']} vs the tuned {la}:"
+            f" {_fmt(il['mean'], '+.1f')} %, 95 % CI {_ci(il['ci95'])} %: the part of the difference that"
+            " comes from the tuning procedures, not from the law's nonlinear gains"
         )
-        ones = [k for k, one in enumerate(lin["tuned_eps_are_one"]) if one]
+        ones = [k for k, one in enumerate(abl["tuned_already"]) if one]
         if ones:
             lines.append(
-                f"- tune(s) {', '.join(map(str, ones))} left eps1 = eps2 = 1: that tuned TVF-RISE *is* a RISE"
-                " controller; its difference to the tuned RISE comes from the search (the TVF-RISE"
-                " procedure has more stages that re-tune k_s0 and alpha20), not from the time-varying gains"
+                f"- tune(s) {', '.join(map(str, ones))} ended with {abl['set']}: that tuned {abl['law']} *is*"
+                f" the linear law; its difference to the tuned {la} comes from the search (the other"
+                " procedure), not from the time-varying gains"
             )
-    lines += [
-        "",
-        "## Gains",
-        "",
-    ]
+    lines += ["", "## Gains", ""]
     n_t = doc["tunes"]
-    cols = [("rise", None)] + [("rise", r) for r in range(n_t)]
-    cols += [("tvf_rise", None)] + [("tvf_rise", r) for r in range(n_t)]
-    names = {"rise": "RISE", "tvf_rise": "TVF-RISE"}
-    head = [f"{names[c]} Table 2" if r is None else f"{names[c]} tune {r}" for c, r in cols]
+    cols = [(la, None)] + [(la, r) for r in range(n_t)] + [(lb, None)] + [(lb, r) for r in range(n_t)]
+    head = [f"{c} default" if r is None else f"{c} tune {r}" for c, r in cols]
     lines += ["| gain | " + " | ".join(head) + " |", "|---|" + "---|" * len(cols)]
-    keys = list(
-        dict.fromkeys(list(doc["table2"]["gains"]["rise"]) + list(doc["table2"]["gains"]["tvf_rise"]))
-    )
+    keys = list(dict.fromkeys(list(doc["table2"]["gains"][la]) + list(doc["table2"]["gains"][lb])))
     for k in keys:
         cells = []
         for c, r in cols:
             g = doc["table2"]["gains"][c] if r is None else doc["tuned"][c][r]["gains"]
             cells.append(f"{g[k]:.4g}" if k in g else "")
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
-    lines += ["", "## Where TVF-RISE wins or loses (tuned gains, mean improvement per axis value)", ""]
-    for axis in ("accel_g", "payload_kg", "z_m", "plant"):
-        cells = [f"{v}: {m:+.1f} % ({w} wins)" for v, m, w in _by_axis(doc["held_out"], axis)]
-        lines.append(f"- {axis}: " + "; ".join(cells))
+    lines += ["", f"## Where {lb} wins or loses (tuned gains: mean improvement per axis value, 95 % CI)", ""]
+    for axis, cells in doc.get("by_axis", {}).items():
+        txt = [
+            f"{c['value']}: {_fmt(c['mean'], '+.1f')} % {_ci(c['ci95'])} ({c['wins']}/{c['cases']} wins)"
+            for c in cells
+        ]
+        lines.append(f"- {axis}: " + "; ".join(txt))
+    s2 = doc.get("scenario2")
+    if s2 is not None:
+        lines += [
+            "",
+            "## Scenario 2 (225 g at 7.5 G) against the path height z: default (Table 2) vs tuned gains",
+            "",
+            f"| z m | default: {la} | {lb} | improvement % | tuned: {la} | {lb} | improvement % |"
+            " per tune pair % |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in s2["rows"]:
+            d, t = r["default"], r["tuned"]
+            pairs = ", ".join(_fmt(x, "+.1f") for x in t["by_tune_pair"])
+            lines.append(
+                f"| {r['z_m']} | {_fmt(d[la], '.4f')} | {_fmt(d[lb], '.4f')} |"
+                f" {_fmt(d['improvement_pct'], '+.1f')} | {_fmt(t[la], '.4f')} | {_fmt(t[lb], '.4f')} |"
+                f" {_fmt(t['improvement_pct'], '+.1f')} | {pairs} |"
+            )
     lines += [
         "",
         "## Held-out cases (tuned gains; RMSE_x mean over tunes and seeds ± std over seeds [mm])",
         "",
-        "| G | payload kg | z m | plant | RISE | TVF-RISE | improvement % | Table 2 improvement % |",
+        f"| G | payload kg | z m | plant | {la} | {lb} | improvement % | default gains improvement % |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r, r2 in zip(doc["held_out"], doc["table2"]["held_out"], strict=True):
-        a, b = r["rise"], r["tvf_rise"]
+        a, b = r[la], r[lb]
         lines.append(
             f"| {r['accel_g']} | {r['payload_kg']} | {r['z_m']} | {r['plant']} | "
             f"{_fmt(a['rmse_x_mm'], '.4f')} ± {a['rmse_x_mm_std']:.4f} | {_fmt(b['rmse_x_mm'], '.4f')} ± "

@@ -23,6 +23,8 @@ from hil.science.tune import Scenario, evaluate, table2_gains
 __all__ = ["AXES", "BASE", "plot_sensitivity", "run_sensitivity"]
 
 BASE = Scenario(7.5, 0.225, cycles=2, hold_s=0.5)
+# The paper's claim is about its two laws with Table 2's gains; any two laws may be mapped.
+CONTROLLERS = ("rise", "tvf_rise")
 
 # axis -> (unit, values, how a value changes the scenario)
 AXES: dict[str, tuple[str, list[Any]]] = {
@@ -49,11 +51,12 @@ def _scenario(axis: str, v: Any) -> Scenario:
     raise KeyError(axis)
 
 
-def _point(item: tuple[str, Any]) -> dict[str, Any]:
-    axis, v = item
+def _point(item: tuple) -> dict[str, Any]:
+    axis, v = item[:2]
+    pair = item[2] if len(item) > 2 else CONTROLLERS
     sc = _scenario(axis, v)
     out: dict[str, Any] = {}
-    for c in ("rise", "tvf_rise"):
+    for c in pair:
         try:
             r = evaluate(c, table2_gains(c), sc)
         except Exception as exc:  # a geometry whose path leaves the workspace, say
@@ -62,24 +65,21 @@ def _point(item: tuple[str, Any]) -> dict[str, Any]:
         out[f"{c}_saturated_fraction"] = None if r.get("failed") else r["saturated_fraction"]
         if r.get("failed"):
             out[f"{c}_reason"] = r.get("reason")
-    a, b = out["rise"], out["tvf_rise"]
+    a, b = out[pair[0]], out[pair[1]]
     out["improvement_pct"] = None if a is None or b is None else 100.0 * (a - b) / a
     return out
 
 
-def run_sensitivity(workers: int = 2) -> dict[str, Any]:
-    items = [(axis, v) for axis, (_u, vals) in AXES.items() for v in vals]
-    if workers <= 1:
-        pts = [_point(i) for i in items]
-    else:
-        import multiprocessing as mp
+def run_sensitivity(workers: int = 2, controllers: tuple[str, str] = CONTROLLERS) -> dict[str, Any]:
+    from hil.science.tune import EvalPool
 
-        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers) as pool:
-            pts = pool.map(_point, items, chunksize=1)
+    items = [(axis, v, tuple(controllers)) for axis, (_u, vals) in AXES.items() for v in vals]
+    with EvalPool(workers) as pool:
+        pts = pool.map(_point, items)  # in order: the same map with any number of workers
     doc: dict[str, Any] = {
         "base": BASE.as_dict(),
-        "gains": {c: table2_gains(c) for c in ("rise", "tvf_rise")},
+        "controllers": list(controllers),
+        "gains": {c: table2_gains(c) for c in controllers},
     }
     axes: dict[str, Any] = {}
     for (axis, v), p in zip(items, pts, strict=True):
@@ -110,12 +110,14 @@ def plot_sensitivity(doc: dict[str, Any], path: str | Path) -> Path:
             ax.set_xlim(min(xs) - 0.08 * span, max(xs) + 0.08 * span)  # failed points stay in view
         for x, y, p in zip(xs, a["improvement_pct"], a["points"], strict=True):
             if y is None:
-                who = " and ".join(c.replace("_", "-").upper() for c in ("rise", "tvf_rise") if p[c] is None)
+                pair = doc.get("controllers", CONTROLLERS)
+                who = " and ".join(c.replace("_", "-").upper() for c in pair if p[c] is None)
                 ax.annotate(f"{who}\nfailed", (x, 0), ha="center", fontsize=7, color="r")
         ax.axhline(0, color="k", lw=0.6)
         ax.set_title(f"{name} [{a['unit']}]", fontsize=9)
         ax.set_ylabel("improvement %", fontsize=8)
-    fig.suptitle("scenario 2 (7.5 G, 225 g), Table 2 gains: TVF-RISE improvement over RISE in RMSE_x")
+    a, b = doc.get("controllers", CONTROLLERS)
+    fig.suptitle(f"scenario 2 (7.5 G, 225 g), default (Table 2) gains: {b} improvement over {a} in RMSE_x")
     fig.tight_layout()
     p = Path(path)
     fig.savefig(p, dpi=90)

@@ -152,13 +152,20 @@ def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
     r0 = evaluate("rise", g1, fair._case_scenario(case, 0, 1))
     r1 = evaluate("rise", g1, fair._case_scenario(case, 1, 1))
     assert case["rise"]["rmse_x_mm"] == pytest.approx((r0["rmse_x_mm"] + r1["rmse_x_mm"]) / 2)
-    lin = got["tvf_linear"]
+    lin = got["ablation"]
+    assert lin["law"] == "tvf_rise" and lin["set"] == {"eps1": 1.0, "eps2": 1.0}
     assert all(g["eps1"] == 1.0 and g["eps2"] == 1.0 for g in lin["gains"])
     for k, g in enumerate(doc["tuned"]["tvf_rise"]):
-        assert lin["tuned_eps_are_one"][k] == (g["gains"]["eps1"] == 1.0 and g["gains"]["eps2"] == 1.0)
+        assert lin["tuned_already"][k] == (g["gains"]["eps1"] == 1.0 and g["gains"]["eps2"] == 1.0)
+    # the interval holds the seeds as well; per axis, each value its own interval
+    assert "seed" in got["improvement_pct"]["ci_method"] and got["improvement_pct"]["ci_width"] > 0
+    assert {c["value"] for c in got["by_axis"]["payload_kg"]} == {0.0, 0.3}
+    for law in ("rise", "tvf_rise"):
+        assert len(got["convergence"][law]["held_out_rmse_x_mm_by_tune"]) == 2
+    assert [r["z_m"] for r in got["scenario2"]["rows"]] == list(fair.SCENARIO2_Z)
     text = (tmp_path / "report.md").read_text()
     assert "95 % CI" in text and "Table 2" in text and "| alpha1 |" in text
-    assert "RISE tune 1" in text and "spread between tunes" in text
+    assert "rise tune 1" in text and "spread between tunes" in text and "Scenario 2" in text
     assert not list(tmp_path.glob("*.tmp*"))  # written atomically, no temp file left
 
 
