@@ -26,6 +26,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=1, help="seed of the faults' random draws (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument(
+        "--controller",
+        metavar="SPEC",
+        help="the law in the loop: a built-in name, 'pkg.mod:Class', 'file.py:Class' or an entry point "
+        "(default: the rig config's, tvf_rise)",
+    )
+    parser.add_argument(
+        "--gains",
+        metavar="FILE",
+        help="its gains: a TOML file with [controller.gains] (hil tune's gains.toml)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,6 +56,27 @@ def run(args: argparse.Namespace) -> int:
     except fm.MatrixError as exc:
         raise CliError(str(exc)) from None
     out = check_out_dir(args.out)
+    gains = None
+    if args.gains:
+        import tomllib
+
+        try:
+            with open(args.gains, "rb") as f:
+                doc = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise CliError(f"--gains {args.gains}: {exc}") from None
+        gains = doc.get("controller", {}).get("gains")
+        if not isinstance(gains, dict):
+            raise CliError(f"--gains {args.gains}: no [controller.gains] table")
+        if args.controller is None:
+            args.controller = doc["controller"].get("kind")
+    if args.controller is not None:
+        from hil.config import ConfigError
+
+        try:  # a bad law or gains is an error before the first case, not in every case
+            fm._case_config(fm.CASES[0], args.seed, None, args.controller, gains)
+        except ConfigError as exc:
+            raise CliError(str(exc)) from None
 
     # Each case's "telemetry off" warning and the SDO client's errors of the refused bring-up
     # are expected here: the table says what happened.
@@ -60,11 +92,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {r.name}: {mark} ({r.wall_s:.1f} s)", file=sys.stderr, flush=True)
 
     try:
-        results = fm.run_matrix(cases, out, seed=args.seed, progress=progress)
+        results = fm.run_matrix(
+            cases, out, seed=args.seed, progress=progress, controller=args.controller, gains=gains
+        )
     except fm.MatrixError as exc:
         raise CliError(str(exc)) from None
     command = "hil faults " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["faults"] else "hil faults"
-    md, js = fm.write_outputs(results, out, command)
+    md, js = fm.write_outputs(results, out, command, controller=args.controller)
     print(fm.format_table(results))
     bad = [r for r in results if not r.ok]
     for r in bad:

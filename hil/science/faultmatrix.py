@@ -441,7 +441,15 @@ class _Hooks:
             self.fault_cycle = k
 
 
-def run_case(case: Case, out_dir: Path, *, seed: int = 1, channel: str | None = None) -> CaseResult:
+def run_case(
+    case: Case,
+    out_dir: Path,
+    *,
+    seed: int = 1,
+    channel: str | None = None,
+    controller: str | None = None,
+    gains: dict[str, Any] | None = None,
+) -> CaseResult:
     """Run one case and measure its reaction (never raises for the run's own failures).
 
     The realtime cross-process case runs on a machine that others share: when its run stops
@@ -449,7 +457,9 @@ def run_case(case: Case, out_dir: Path, *, seed: int = 1, channel: str | None = 
     case is run again, at most 3 attempts; the earlier ends are kept in `note`."""
     earlier: list[str] = []
     for attempt in range(3 if case.process else 1):
-        r = _run_case_once(case, out_dir, seed=seed, channel=channel, attempt=attempt)
+        r = _run_case_once(
+            case, out_dir, seed=seed, channel=channel, attempt=attempt, controller=controller, gains=gains
+        )
         if not case.process or r.fault_cycle is not None or r.refused:
             break
         earlier.append(r.end_reason)
@@ -462,10 +472,19 @@ def run_case(case: Case, out_dir: Path, *, seed: int = 1, channel: str | None = 
     return r
 
 
-def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None, attempt: int) -> CaseResult:
+def _run_case_once(
+    case: Case,
+    out_dir: Path,
+    *,
+    seed: int,
+    channel: str | None,
+    attempt: int,
+    controller: str | None = None,
+    gains: dict[str, Any] | None = None,
+) -> CaseResult:
     """One attempt of a case (see run_case): run it, read its record back, judge it."""
     res = CaseResult(case.name, case.fault, note=case.note, expected=_expected_text(case.expect))
-    cfg = _case_config(case, seed, channel)
+    cfg = _case_config(case, seed, channel, controller, gains)
     run_id = "".join(ch if ch.isalnum() else "-" for ch in case.name).strip("-") or "case"
     if attempt:
         run_id += f"-attempt{attempt + 1}"
@@ -479,8 +498,16 @@ def _run_case_once(case: Case, out_dir: Path, *, seed: int, channel: str | None,
     return res
 
 
-def _case_config(case: Case, seed: int, channel: str | None) -> rigconfig.RigConfig:
-    """MATRIX_CONFIG on the case's bus, with the case's overrides and faults."""
+def _case_config(
+    case: Case,
+    seed: int,
+    channel: str | None,
+    controller: str | None = None,
+    gains: dict[str, Any] | None = None,
+) -> rigconfig.RigConfig:
+    """MATRIX_CONFIG on the case's bus, with the case's overrides and faults, and the law
+    `controller` (any spec: a built-in, 'pkg.mod:Class', 'file.py:Class' relative to the
+    working directory, an entry point; None: the config's default) with `gains`."""
     if case.process:
         base = _table(
             MATRIX_CONFIG,
@@ -504,7 +531,9 @@ def _case_config(case: Case, seed: int, channel: str | None) -> rigconfig.RigCon
         base = _table(MATRIX_CONFIG, {"can": {"interface": "virtual", "channel": name}})
     table = _table(base, case.overrides)
     table.setdefault("emulator", {})["faults"] = {"inject": list(case.inject), "seed": seed}
-    return rigconfig.build(table, source=f"fault case {case.name!r}")
+    if controller is not None:
+        table["controller"] = {"kind": controller, **({"gains": dict(gains)} if gains else {})}
+    return rigconfig.build(table, source=f"fault case {case.name!r}", base_dir=Path.cwd())
 
 
 def _run(
@@ -639,8 +668,11 @@ def run_matrix(
     *,
     seed: int = 1,
     progress: Callable[[CaseResult], None] | None = None,
+    controller: str | None = None,
+    gains: dict[str, Any] | None = None,
 ) -> list[CaseResult]:
-    """Run the cases one after the other; run records go to OUT/runs/."""
+    """Run the cases one after the other with the law `controller` (any spec; None: the
+    config's default) and its `gains`; run records go to OUT/runs/."""
     runs = Path(out_dir) / "runs"
     try:
         runs.mkdir(parents=True, exist_ok=True)
@@ -651,7 +683,7 @@ def run_matrix(
             old.unlink()
     results = []
     for case in cases:
-        r = run_case(case, runs, seed=seed)
+        r = run_case(case, runs, seed=seed, controller=controller, gains=gains)
         results.append(r)
         if progress is not None:
             progress(r)
@@ -747,7 +779,10 @@ def format_markdown(results: Sequence[CaseResult], command: str = "hil faults") 
 
 
 def write_outputs(
-    results: Sequence[CaseResult], out_dir: str | os.PathLike, command: str = "hil faults"
+    results: Sequence[CaseResult],
+    out_dir: str | os.PathLike,
+    command: str = "hil faults",
+    controller: str | None = None,
 ) -> tuple[Path, Path]:
     d = Path(out_dir)
     md = d / "faults.md"
@@ -756,6 +791,7 @@ def write_outputs(
     doc = {
         "command": command,
         "config": MATRIX_CONFIG,
+        "controller": controller,
         "all_ok": all(r.ok for r in results),
         "cases": [r.as_dict() for r in results],
     }
