@@ -349,3 +349,48 @@ def test_frames_queued_before_the_deadline_are_not_missing(vchannel: str, tmp_pa
     records, _ = runlog.read_run(out.record_path)
     assert not buses[0].armed and not buses[0].late  # the late read happened
     assert records["fresh_mask"][900] == 0b111, out.result.counters
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [f"{ROOT}/examples/laws/computed_torque.py:ComputedTorque", "hil_super_twisting:SuperTwisting"],
+    ids=["computed_torque", "super_twisting"],
+)
+def test_fault_matrix_runs_on_a_law_not_in_the_paper(tmp_path: Path, monkeypatch, spec: str) -> None:
+    """`hil faults --controller SPEC`: the case's config runs that law; the reaction is the
+    supervisor's, whatever the law (a feedback loss stops in the same cycle count)."""
+    monkeypatch.syspath_prepend(str(ROOT / "examples" / "plugin_super_twisting" / "src"))
+    for name, cycles in (("baseline", None), ("tpdo1 burst at threshold", 2)):
+        (case,) = fm.select([name])
+        r = fm.run_case(case, tmp_path, controller=spec)
+        assert r.ok, r.problems
+        _check_record(r, tmp_path)
+        _, meta = runlog.read_run(r.record)
+        assert meta["law"]["name"] == ("computed_torque" if "computed" in spec else "super_twisting")
+        if cycles is None:
+            assert r.stop_cycle is None and r.exit_code == EXIT_OK, r.end_reason
+        else:
+            assert r.stop_flags & Reason.FEEDBACK_LOSS and r.cycles_to_stop == cycles
+
+
+def test_hil_faults_refuses_an_unknown_law_before_any_case(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil",
+            "faults",
+            "--out",
+            str(tmp_path),
+            "--only",
+            "baseline",
+            "--controller",
+            "nolaw",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "unknown controller 'nolaw'" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "runs").exists()
