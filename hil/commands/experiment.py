@@ -40,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="fair, sensitivity: the two laws compared, B against A (any law specs; default rise tvf_rise)",
     )
     parser.add_argument("--batch", type=int, help="fair: asks per batch of every tune (default 4)")
+    parser.add_argument(
+        "--restarts", type=int, help="fair: multi-start, each tune the best of N runs of the procedure"
+    )
+    parser.add_argument(
+        "--polish", type=float, help="fair: share of the budget for a last CMA-ES over every searched gain"
+    )
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
         "--accels", type=float, nargs="+", metavar="G", help="sweep accelerations in G (default 2.5 5 7.5 10)"
@@ -84,7 +90,7 @@ def _run_fair(args: argparse.Namespace) -> int:
     if args.quick:
         kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,))
         kw.update(seeds=2, tunes=2, cycles=1)
-    for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles", "batch"):
+    for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles", "batch", "restarts", "polish"):
         v = getattr(args, arg)
         if v is not None:
             kw[arg] = v

@@ -46,6 +46,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--batch", type=int, default=4, help="asks per batch (the result depends on it, not on --workers)"
     )
+    parser.add_argument(
+        "--restarts", type=int, default=1, help="multi-start: the best of N runs of the procedure"
+    )
+    parser.add_argument(
+        "--polish",
+        type=float,
+        default=0.0,
+        help="share of the budget for a last CMA-ES over every searched gain",
+    )
     parser.add_argument("--time-guard-s", type=float, default=60.0, help="per-trial wall time guard on a rig")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -66,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
             config=args.config,
             time_guard_s=args.time_guard_s,
             batch=args.batch,
+            restarts=args.restarts,
+            polish=args.polish,
         )
         doc = tune(opts, args.out, workers=args.workers, progress=not args.no_progress)
     except TuneError as exc:

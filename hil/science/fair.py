@@ -71,6 +71,9 @@ SCENARIO2 = Scenario(7.5, 0.225, cycles=2, hold_s=0.5)
 SCENARIO2_Z = (-0.36, -0.38, -0.40, -0.42, -0.44, -0.46)
 
 
+TRAIN_SEED = 1000
+
+
 class FairError(ValueError):
     """Bad options of the fair comparison."""
 
@@ -89,6 +92,13 @@ class FairOptions:
     train: tuple[Scenario, ...] = field(default_factory=lambda: SCENARIO_SETS["train"])
     controllers: tuple[str, str] = CONTROLLERS
     batch: int = 4  # asks per batch of every tune (the results depend on it, not on workers)
+    # The training runs meet the held-out cases' measurement noise (NOISE, seeds TRAIN_SEED + i,
+    # none of the held-out seeds): the sensors are the same robot's; G, payload, z and the
+    # forearm model stay held out. Without it a tune's training optimum (noise-free) is flat
+    # where the held-out RMSE_x is not: four RISE tunes within 2.3 % on training were 31 % apart held out.
+    train_noise: bool = True
+    restarts: int = 1  # multi-start tunes: each tune the best of this many runs of the procedure
+    polish: float = 0.0  # share of each run's budget for a last CMA-ES over every searched gain
     scenario2: bool = True
 
     def __post_init__(self) -> None:
@@ -111,6 +121,15 @@ class FairOptions:
         names = law_names(self.controllers)
         if names[0] == names[1]:
             raise FairError(f"controllers {self.controllers!r}: two laws of the same name {names[0]!r}")
+
+    def train_scenarios(self) -> tuple[Scenario, ...]:
+        """The training scenarios the tunes run (with the measurement noise if train_noise)."""
+        if not self.train_noise:
+            return tuple(self.train)
+        return tuple(
+            dataclasses.replace(sc, plant={**NOISE, **sc.plant}, seed=TRAIN_SEED + i)
+            for i, sc in enumerate(self.train)
+        )
 
 
 def law_names(specs: tuple[str, ...]) -> list[str]:
@@ -149,7 +168,8 @@ def _case_scenario(case: dict[str, Any], seed: int, cycles: int) -> Scenario:
 
 
 def _eval_case(item: tuple) -> dict[str, Any]:
-    """One held-out case for both laws: item = (case, {name: (spec, gains)}, seeds, cycles)."""
+    """One held-out case for each law (two: with the improvement of the second): item =
+    (case, {name: (spec, gains)}, seeds, cycles)."""
     case, laws, seeds, cycles = item
     out: dict[str, Any] = dict(case)
     for name, (spec, gains) in laws.items():
@@ -164,8 +184,9 @@ def _eval_case(item: tuple) -> dict[str, Any]:
             "saturated_fraction": float(np.mean([r["saturated_fraction"] for r in ok])) if ok else None,
             "failed_seeds": len(runs) - len(ok),
         }
-    a, b = (out[n]["rmse_x_mm"] for n in laws)
-    out["improvement_pct"] = None if a is None or b is None else 100.0 * (a - b) / a
+    if len(laws) == 2:
+        a, b = (out[n]["rmse_x_mm"] for n in laws)
+        out["improvement_pct"] = None if a is None or b is None else 100.0 * (a - b) / a
     return out
 
 
@@ -418,9 +439,11 @@ def run_fair(
                         specs[c],
                         scenario="train",
                         trials=opts.budget_trials,
-                        scenarios=opts.train,
+                        scenarios=opts.train_scenarios(),
                         sampler_seed=r,
                         batch=opts.batch,
+                        restarts=opts.restarts,
+                        polish=opts.polish,
                     )
                     tuned[c] = tune(topts, out / f"tune_{c}_seed{r}", pool=pool, progress=progress)
                 except TuneError as exc:
@@ -450,6 +473,9 @@ def run_fair(
         "b": lb,
         "budget_trials": opts.budget_trials,
         "batch": opts.batch,
+        "restarts": opts.restarts,
+        "polish": opts.polish,
+        "trials_per_tune": opts.budget_trials * opts.restarts,
         "tunes": opts.tunes,
         "train": [
             {
@@ -459,7 +485,7 @@ def run_fair(
                     for c in names
                 },
             }
-            for i, sc in enumerate(opts.train)
+            for i, sc in enumerate(opts.train_scenarios())
         ],
         "tuned": {
             c: [

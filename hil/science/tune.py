@@ -203,6 +203,24 @@ def stages_for(kind: str) -> list[Stage]:
     return generic_stages(law)
 
 
+def polish_stage(stages: list[Stage], share: float) -> Stage:
+    """A last stage after a law's procedure (TuneOptions.polish > 0): CMA-ES over every gain
+    any earlier stage searched (each in the interval of the last stage that moved it, log
+    gains within REFINE of their best), started at the best so far. `share`: of the budget."""
+    moves: dict[str, tuple[float, float, bool]] = {}
+    for st in stages:
+        moves.update(st.moves)
+    total = sum(st.share for st in stages if st.moves)
+    return Stage(
+        "polish",
+        "polish",
+        "CMA-ES over every searched gain at once, from the best so far",
+        moves=moves,
+        share=total * share / (1.0 - share),
+        sampler="cmaes",
+    )
+
+
 def table2_gains(kind: str) -> dict[str, float]:
     """The law's default gains (Table 2's for the paper's laws): the baseline of a tune."""
     from dataclasses import asdict
@@ -410,8 +428,19 @@ class TuneOptions:
     time_guard_s: float = 60.0
     scenarios: tuple[Scenario, ...] | None = None  # explicit scenarios (then `scenario` names them)
     batch: int = 4  # asks per batch (fixed: the trials do not depend on the number of workers)
+    polish: float = 0.0  # share of the budget for a last CMA-ES stage over every searched gain
+    restarts: int = 1  # multi-start: the whole procedure this many times (`trials` each), best kept
+    tag: str = ""  # appended to the study names (a restart's own studies in a shared storage)
 
     def __post_init__(self) -> None:
+        if (
+            isinstance(self.restarts, bool)
+            or not isinstance(self.restarts, int)
+            or not 1 <= self.restarts <= 50
+        ):
+            raise TuneError(f"restarts = {self.restarts!r}: an integer in [1, 50]")
+        if not (isinstance(self.polish, int | float) and 0.0 <= self.polish < 0.9):
+            raise TuneError(f"polish = {self.polish!r}: a share of the budget in [0, 0.9)")
         stages_for(self.controller)
         if self.config is None and self.scenarios is None:
             scenarios_for(self.scenario)
@@ -422,7 +451,7 @@ class TuneOptions:
             or not 1 <= self.trials <= 100000
         ):
             raise TuneError(f"trials = {self.trials!r}: an integer in [1, 100000]")
-        n_search = sum(1 for s in stages_for(self.controller) if s.moves)
+        n_search = sum(1 for s in self.stages() if s.moves)
         if self.trials < n_search:
             raise TuneError(
                 f"trials = {self.trials}: {self.controller} has {n_search} searching stages, "
@@ -432,6 +461,11 @@ class TuneOptions:
             raise TuneError(f"batch = {self.batch!r}: an integer in [1, 256]")
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise TuneError(f"patience = {self.patience!r}: an integer >= 1")
+
+    def stages(self) -> list[Stage]:
+        """The law's stages (`stages_for`), and the polish stage when `polish` > 0."""
+        st = stages_for(self.controller)
+        return [*st, polish_stage(st, self.polish)] if self.polish > 0 else st
 
     def scenario_list(self) -> tuple[Scenario, ...]:
         return self.scenarios if self.scenarios is not None else scenarios_for(self.scenario)
@@ -499,7 +533,7 @@ def _rdb(url: str, engine_kwargs: dict[str, Any] | None):
 
 
 def _study_name(opts: TuneOptions, stage: Stage) -> str:
-    return f"{opts.controller}:{opts.scenario}:{stage.name}"
+    return f"{opts.controller}:{opts.scenario}{opts.tag}:{stage.name}"
 
 
 def _stage_budget(opts: TuneOptions, stages: list[Stage]) -> dict[str, int]:
@@ -663,7 +697,7 @@ def run_worker(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     storage = open_storage(storage_url(opts, out))
-    stages = stages_for(opts.controller)
+    stages = opts.stages()
     budget = _stage_budget(opts, stages)
     ev = evaluator or evaluate_many
     sc = opts.scenario_list() if opts.config is None else ()
@@ -739,7 +773,9 @@ def _baseline(opts: TuneOptions, storage, ev, sc: Scenario) -> dict[str, Any]:
     import optuna
 
     study = optuna.create_study(
-        study_name=f"{opts.controller}:{opts.scenario}:baseline", storage=storage, load_if_exists=True
+        study_name=f"{opts.controller}:{opts.scenario}{opts.tag}:baseline",
+        storage=storage,
+        load_if_exists=True,
     )
     got = study.user_attrs.get("baseline")
     if got is None:
@@ -826,7 +862,7 @@ def run_study(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     storage = open_storage(storage_url(opts, out))
-    stages = stages_for(opts.controller)
+    stages = opts.stages()
     budget = _stage_budget(opts, stages)
     ev = evaluator or evaluate_many
     if evaluate_batch is None:
@@ -964,7 +1000,68 @@ def tune(
     """Run (or continue) the staged study (`run_study`: one driver, batches of asks evaluated
     by `workers` processes, or by `pool`), then write tune.json, gains.toml and the plots into
     `out_dir`. Returns the tune.json document. The same options give the same document with
-    any number of workers (the wall time and the worker count aside)."""
+    any number of workers (the wall time and the worker count aside).
+
+    With `opts.restarts` = R > 1 (multi-start), the procedure runs R times in out_dir/r<k>
+    (sampler seeds R seed + k: the restarts of two tunes never share a seed) and the restart
+    with the best training objective is the tune's result; tune.json lists every restart."""
+    if opts.restarts > 1:
+        return _tune_restarts(opts, out_dir, workers=workers, progress=progress, figures=figures, pool=pool)
+    return _tune_once(opts, out_dir, workers=workers, progress=progress, figures=figures, pool=pool)
+
+
+def _tune_restarts(
+    opts: TuneOptions, out_dir: str | Path, *, workers, progress, figures, pool
+) -> dict[str, Any]:
+    import dataclasses
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    own = pool is None
+    pl = EvalPool(workers) if own else pool
+    docs = []
+    try:
+        for k in range(opts.restarts):
+            sub = dataclasses.replace(
+                opts, restarts=1, sampler_seed=opts.restarts * opts.sampler_seed + k, tag=f"{opts.tag}:r{k}"
+            )
+            docs.append(_tune_once(sub, out / f"r{k}", progress=progress, figures=False, pool=pl))
+    finally:
+        if own:
+            pl.close()
+    ok = [d for d in docs if d["best"] is not None]
+    doc = dict(min(ok, key=lambda d: d["best"]["objective"]) if ok else docs[0])
+    doc["restarts"] = [
+        {
+            "restart": k,
+            "sampler_seed": opts.restarts * opts.sampler_seed + k,
+            "trials": d["trials"],
+            "best": None
+            if d["best"] is None
+            else {x: d["best"][x] for x in ("objective", "rmse_x_mm", "gains")},
+        }
+        for k, d in enumerate(docs)
+    ]
+    doc["best_restart"] = docs.index(min(ok, key=lambda d: d["best"]["objective"])) if ok else None
+    doc["trials"] = sum(d["trials"] for d in docs)
+    doc["budget_trials"] = opts.trials * opts.restarts
+    doc["sampler_seed"] = opts.sampler_seed
+    doc["wall_time_s"] = time.perf_counter() - t0
+    doc["workers"] = pl.workers
+    write_outputs(doc, out, figures=figures)
+    return doc
+
+
+def _tune_once(
+    opts: TuneOptions,
+    out_dir: str | Path,
+    *,
+    workers: int = 1,
+    progress: bool = True,
+    figures: bool = True,
+    pool: EvalPool | None = None,
+) -> dict[str, Any]:
     from hil.science import sim
 
     out = Path(out_dir)
@@ -1016,11 +1113,13 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
     out = Path(out_dir)
     url = storage_url(opts, out)
     storage = open_storage(url)
-    base = optuna.load_study(study_name=f"{opts.controller}:{opts.scenario}:baseline", storage=storage)
+    base = optuna.load_study(
+        study_name=f"{opts.controller}:{opts.scenario}{opts.tag}:baseline", storage=storage
+    )
     b0 = base.user_attrs["baseline"]
     stages_doc, history, overall = [], [], None
-    budget = _stage_budget(opts, stages_for(opts.controller))
-    for s in stages_for(opts.controller):
+    budget = _stage_budget(opts, opts.stages())
+    for s in opts.stages():
         entry: dict[str, Any] = {"name": s.name, "step": s.step, "text": s.text, "sets": s.sets}
         try:
             st = optuna.load_study(study_name=_study_name(opts, s), storage=storage)

@@ -1,0 +1,131 @@
+"""The convergence curve of `hil experiment fair`'s tuning: for each law and each trial budget,
+`--tunes` independent tunes (sampler seeds 0..), each tune's gains run on the held-out grid of
+`fair` (every case and seed), and the spread between the tunes' held-out RMSE_x:
+
+    spread_pct = 100 (max - min) / min over the tunes of the held-out mean RMSE_x
+
+(the measure of `hil.science.fair.convergence`; converged when <= 5 %). Writes
+OUT/convergence.json and OUT/convergence.png; every tune stays in OUT/<law>/b<budget>/s<seed>
+(resumable: a second run reuses the finished studies).
+
+    PYTHONPATH=. python scripts/fair_convergence.py --out /tmp/conv --budgets 50 100 200 400 \
+        --tunes 4 --workers 2 [--controllers rise tvf_rise] [--restarts 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.science import fair
+from hil.science import tune as tn
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--tunes", type=int, default=4)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--controllers", nargs="+", default=list(fair.CONTROLLERS))
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--seeds", type=int, default=3, help="seeds per held-out case")
+    ap.add_argument("--restarts", type=int, default=1, help="multi-start: each tune the best of N runs")
+    ap.add_argument("--polish", type=float, default=0.0, help="share of the budget for a last CMA-ES stage")
+    ap.add_argument("--no-train-noise", action="store_true", help="train without the measurement noise")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    opts = fair.FairOptions(
+        seeds=args.seeds,
+        workers=args.workers,
+        controllers=tuple(args.controllers[:2]) if len(args.controllers) > 1 else fair.CONTROLLERS,
+        train_noise=not args.no_train_noise,
+    )
+    names = fair.law_names(tuple(args.controllers))
+    doc: dict = {
+        "measure": fair.convergence.__doc__,
+        "budgets": args.budgets,
+        "tunes": args.tunes,
+        "laws": {},
+    }
+    t_all = time.perf_counter()
+    with tn.EvalPool(args.workers) as pool:
+        for spec, name in zip(args.controllers, names, strict=True):
+            law = doc["laws"].setdefault(name, {"spec": spec, "points": []})
+            for b in args.budgets:
+                t0 = time.perf_counter()
+                per, train, gains = [], [], []
+                for s in range(args.tunes):
+                    topts = tn.TuneOptions(
+                        spec,
+                        scenario="train",
+                        trials=b,
+                        scenarios=opts.train_scenarios(),
+                        sampler_seed=s,
+                        batch=args.batch,
+                    )
+                    d = tn.tune(
+                        topts, out / name / f"b{b}" / f"s{s}", pool=pool, progress=False, figures=False
+                    )
+                    g = d["best"]["gains"]
+                    rows = fair._evaluate_all(opts, {name: (spec, g)}, pool)
+                    v = [r[name]["rmse_x_mm"] for r in rows]
+                    per.append(None if None in v else float(np.mean(v)))
+                    train.append(d["best"]["objective"])
+                    gains.append(g)
+                ok = [x for x in per if x is not None]
+                spread = 100 * (max(ok) - min(ok)) / min(ok) if len(ok) == len(per) and len(ok) > 1 else None
+                pt = {
+                    "budget": b,
+                    "held_out_rmse_x_mm_by_tune": per,
+                    "spread_pct": spread,
+                    "train_objective_by_tune": train,
+                    "gains_by_tune": gains,
+                    "wall_s": time.perf_counter() - t0,
+                }
+                law["points"].append(pt)
+                print(
+                    f"{name} budget {b}: held-out RMSE_x "
+                    + ", ".join("failed" if x is None else f"{x:.4f}" for x in per)
+                    + f" mm; spread {'n/a' if spread is None else f'{spread:.1f} %'} ({pt['wall_s']:.0f} s)",
+                    flush=True,
+                )
+                (out / "convergence.json").write_text(json.dumps(doc, indent=1))
+    doc["wall_time_s"] = time.perf_counter() - t_all
+    (out / "convergence.json").write_text(json.dumps(doc, indent=1))
+    plot(doc, out / "convergence.png")
+
+
+def plot(doc: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4))
+    for name, law in doc["laws"].items():
+        bs = [p["budget"] for p in law["points"]]
+        sp = [np.nan if p["spread_pct"] is None else p["spread_pct"] for p in law["points"]]
+        axs[0].plot(bs, sp, "o-", label=name)
+        for p in law["points"]:
+            ys = [y for y in p["held_out_rmse_x_mm_by_tune"] if y is not None]
+            axs[1].scatter([p["budget"]] * len(ys), ys, s=12, label=None)
+        best = [np.nanmin([y or np.nan for y in p["held_out_rmse_x_mm_by_tune"]]) for p in law["points"]]
+        axs[1].plot(bs, best, "-", label=f"{name} best tune")
+    axs[0].axhline(fair.CONVERGED_PCT, color="r", ls="--", label="5 %")
+    axs[0].set(xscale="log", xlabel="trials per tune", ylabel="spread between tunes [%]", title="convergence")
+    axs[1].set(xscale="log", xlabel="trials per tune", ylabel="held-out RMSE_x [mm]", title="each tune")
+    axs[0].legend()
+    axs[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
