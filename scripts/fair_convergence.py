@@ -36,7 +36,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="seeds per held-out case")
     ap.add_argument("--restarts", type=int, default=1, help="multi-start: each tune the best of N runs")
     ap.add_argument("--polish", type=float, default=0.0, help="share of the budget for a last CMA-ES stage")
-    ap.add_argument("--no-train-noise", action="store_true", help="train without the measurement noise")
+    ap.add_argument(
+        "--unseeded-training", action="store_true", help="train without the noise and the initial offset"
+    )
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -44,7 +46,7 @@ def main() -> None:
         seeds=args.seeds,
         workers=args.workers,
         controllers=tuple(args.controllers[:2]) if len(args.controllers) > 1 else fair.CONTROLLERS,
-        train_noise=not args.no_train_noise,
+        train_seeded=not args.unseeded_training,
     )
     names = fair.law_names(tuple(args.controllers))
     doc: dict = {

@@ -92,11 +92,13 @@ class FairOptions:
     train: tuple[Scenario, ...] = field(default_factory=lambda: SCENARIO_SETS["train"])
     controllers: tuple[str, str] = CONTROLLERS
     batch: int = 4  # asks per batch of every tune (the results depend on it, not on workers)
-    # The training runs meet the held-out cases' measurement noise (NOISE, seeds TRAIN_SEED + i,
-    # none of the held-out seeds): the sensors are the same robot's; G, payload, z and the
-    # forearm model stay held out. Without it a tune's training optimum (noise-free) is flat
-    # where the held-out RMSE_x is not: four RISE tunes within 2.3 % on training were 31 % apart held out.
-    train_noise: bool = True
+    # The training runs meet the held-out cases' seeded conditions (the measurement noise NOISE
+    # and an initial pose offset in +-OFFSET_RAD, seeds TRAIN_SEED + i, none of the held-out
+    # seeds): the same robot's sensors and start; G, payload, z and the forearm model stay held
+    # out. Without them the training optimum is flat where the held-out RMSE_x is not (alpha2,
+    # which clears the initial offset): four RISE tunes within 2.3 % on training (noise-free,
+    # no offset) were 31 % apart held out.
+    train_seeded: bool = True
     restarts: int = 1  # multi-start tunes: each tune the best of this many runs of the procedure
     polish: float = 0.0  # share of each run's budget for a last CMA-ES over every searched gain
     scenario2: bool = True
@@ -123,13 +125,19 @@ class FairOptions:
             raise FairError(f"controllers {self.controllers!r}: two laws of the same name {names[0]!r}")
 
     def train_scenarios(self) -> tuple[Scenario, ...]:
-        """The training scenarios the tunes run (with the measurement noise if train_noise)."""
-        if not self.train_noise:
+        """The training scenarios the tunes run (seeded like a held-out case if train_seeded)."""
+        if not self.train_seeded:
             return tuple(self.train)
-        return tuple(
-            dataclasses.replace(sc, plant={**NOISE, **sc.plant}, seed=TRAIN_SEED + i)
-            for i, sc in enumerate(self.train)
-        )
+        out = []
+        for i, sc in enumerate(self.train):
+            seed = TRAIN_SEED + i
+            off = _case_scenario({"accel_g": 1.0, "payload_kg": 0.0, "z_m": -0.4, "plant": "lumped"}, seed, 1)
+            out.append(
+                dataclasses.replace(
+                    sc, plant={**NOISE, **sc.plant}, seed=seed, q0_offset_rad=off.q0_offset_rad
+                )
+            )
+        return tuple(out)
 
 
 def law_names(specs: tuple[str, ...]) -> list[str]:
