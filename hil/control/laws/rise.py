@@ -96,7 +96,7 @@ class RISE(Law):
             "s3",
             "5.3.1 (3)",
             "increase alpha2, modifying again alpha1 and k_s",
-            moves={"alpha2": (0.5, 300.0, True), "alpha1": (20.0, 3000.0, True), "ks": (0.01, 20.0, True)},
+            moves={"alpha2": (0.5, 30.0, True), "alpha1": (20.0, 3000.0, True), "ks": (0.01, 20.0, True)},
             share=0.40,
             start={"alpha2": 0.66},
         ),

@@ -159,7 +159,7 @@ _STEP5 = {  # the exponents within the paper's intervals, and the compromise wit
     "eps1": (0.5, 1.0, False),
     "eps2": (1.0, 1.5, False),
     "ks0": (0.01, 20.0, True),
-    "alpha20": (0.5, 300.0, True),
+    "alpha20": (0.5, 30.0, True),
 }
 
 
@@ -192,7 +192,7 @@ class TVFRISE(Law):
             "s3",
             "5.3.2 (3)",
             "increase alpha20, trade-off between alpha1, k_s0 and alpha20",
-            moves={"alpha20": (0.5, 300.0, True), "alpha1": (20.0, 3000.0, True), "ks0": (0.01, 20.0, True)},
+            moves={"alpha20": (0.5, 30.0, True), "alpha1": (20.0, 3000.0, True), "ks0": (0.01, 20.0, True)},
             share=0.2,
             start={"alpha20": 0.66},
         ),
