@@ -28,6 +28,7 @@ from hil.science import tune as tn
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
+    ap.add_argument("--plot-only", action="store_true", help="redraw OUT/convergence.png from its json")
     ap.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200, 400])
     ap.add_argument("--tunes", type=int, default=4)
     ap.add_argument("--workers", type=int, default=2)
@@ -42,6 +43,9 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.plot_only:
+        plot(json.loads((out / "convergence.json").read_text()), out / "convergence.png")
+        return
     opts = fair.FairOptions(
         seeds=args.seeds,
         workers=args.workers,
@@ -53,6 +57,10 @@ def main() -> None:
         "measure": fair.convergence.__doc__,
         "budgets": args.budgets,
         "tunes": args.tunes,
+        "restarts": args.restarts,
+        "polish": args.polish,
+        "train_seeded": opts.train_seeded,
+        "trials_per_tune": [b * args.restarts for b in args.budgets],
         "laws": {},
     }
     t_all = time.perf_counter()
@@ -70,6 +78,8 @@ def main() -> None:
                         scenarios=opts.train_scenarios(),
                         sampler_seed=s,
                         batch=args.batch,
+                        restarts=args.restarts,
+                        polish=args.polish,
                     )
                     d = tn.tune(
                         topts, out / name / f"b{b}" / f"s{s}", pool=pool, progress=False, figures=False
@@ -110,17 +120,19 @@ def plot(doc: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axs = plt.subplots(1, 2, figsize=(10, 4))
+    r = doc.get("restarts", 1)
     for name, law in doc["laws"].items():
-        bs = [p["budget"] for p in law["points"]]
+        bs = [p["budget"] * r for p in law["points"]]
         sp = [np.nan if p["spread_pct"] is None else p["spread_pct"] for p in law["points"]]
         axs[0].plot(bs, sp, "o-", label=name)
         for p in law["points"]:
             ys = [y for y in p["held_out_rmse_x_mm_by_tune"] if y is not None]
-            axs[1].scatter([p["budget"]] * len(ys), ys, s=12, label=None)
+            axs[1].scatter([p["budget"] * r] * len(ys), ys, s=12, label=None)
         best = [np.nanmin([y or np.nan for y in p["held_out_rmse_x_mm_by_tune"]]) for p in law["points"]]
         axs[1].plot(bs, best, "-", label=f"{name} best tune")
     axs[0].axhline(fair.CONVERGED_PCT, color="r", ls="--", label="5 %")
-    axs[0].set(xscale="log", xlabel="trials per tune", ylabel="spread between tunes [%]", title="convergence")
+    what = f"{doc['tunes']} tunes per law" + (f", each the best of {r} restarts" if r > 1 else "")
+    axs[0].set(xscale="log", xlabel="trials per tune", ylabel="spread between tunes [%]", title=what)
     axs[1].set(xscale="log", xlabel="trials per tune", ylabel="held-out RMSE_x [mm]", title="each tune")
     axs[0].legend()
     axs[1].legend(fontsize=7)
