@@ -188,3 +188,21 @@ def test_plugin_path_reaches_spawned_workers(tmp_path: Path) -> None:
     with tn.EvalPool(2) as pool:
         got = pool.evaluate_batch([(ST, tn.default_gains(ST), tn.SCENARIOS["nominal"])] * 2)
     assert got[0]["rmse_x_mm"] == got[1]["rmse_x_mm"] > 0
+
+
+def test_restarts_keep_the_best_and_polish_runs_last(tmp_path: Path) -> None:
+    opts = tn.TuneOptions(
+        "rise", scenario="nominal", trials=8, patience=100, restarts=2, polish=0.25, sampler_seed=1
+    )
+    stages = opts.stages()
+    assert stages[-1].name == "polish" and tn.sampler_name(stages[-1]) == "CMA-ES"
+    assert set(stages[-1].moves) == {"alpha1", "ks", "alpha2", "beta"}
+    assert tn._stage_budget(opts, stages)["polish"] == 2  # a quarter of the 8
+    doc = tn.tune(opts, tmp_path, progress=False, figures=False)
+    assert [r["sampler_seed"] for r in doc["restarts"]] == [2, 3]  # tune 1's own seeds: never tune 0's
+    objs = [r["best"]["objective"] for r in doc["restarts"]]
+    assert doc["best"]["objective"] == min(objs) and doc["best_restart"] == objs.index(min(objs))
+    assert doc["trials"] == 16 and doc["budget_trials"] == 16
+    assert doc["stages"][-1]["name"] == "polish" and doc["stages"][-1]["trials"] == 2
+    assert json.loads((tmp_path / "tune.json").read_text())["best"] == doc["best"]
+    assert (tmp_path / "r0" / "tune.json").exists() and (tmp_path / "r1" / "tune.json").exists()
