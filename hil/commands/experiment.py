@@ -28,10 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the experiment set (paper: section 5 of the paper; fair: both controllers tuned alike, "
         "then held-out scenarios; sensitivity: scenario 2 against the paper's unstated assumptions)",
     )
-    parser.add_argument("--budget-trials", type=int, help="fair: tuning trials per controller (default 200)")
+    parser.add_argument(
+        "--budget-trials", type=int, help="fair: trials per restart of each tune (default 300)"
+    )
     parser.add_argument("--seeds", type=int, help="fair: seeds per held-out case (default 3)")
     parser.add_argument(
-        "--tunes", type=int, help="fair: independent tunes per controller, sampler seeds 0.. (default 3)"
+        "--tunes", type=int, help="fair: independent tunes per controller, sampler seeds 0.. (default 4)"
     )
     parser.add_argument(
         "--controllers",
@@ -41,10 +43,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--batch", type=int, help="fair: asks per batch of every tune (default 4)")
     parser.add_argument(
-        "--restarts", type=int, help="fair: multi-start, each tune the best of N runs of the procedure"
+        "--restarts",
+        type=int,
+        help="fair: multi-start, each tune the best of N runs of the procedure (default 5)",
     )
     parser.add_argument(
-        "--polish", type=float, help="fair: share of the budget for a last CMA-ES over every searched gain"
+        "--polish",
+        type=float,
+        help="fair: share of the budget for a last CMA-ES over every searched gain (default 0.2)",
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
@@ -89,7 +95,7 @@ def _run_fair(args: argparse.Namespace) -> int:
     kw: dict = {}
     if args.quick:
         kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,))
-        kw.update(seeds=2, tunes=2, cycles=1)
+        kw.update(seeds=2, tunes=2, cycles=1, restarts=1)
     for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles", "batch", "restarts", "polish"):
         v = getattr(args, arg)
         if v is not None:

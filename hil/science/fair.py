@@ -80,13 +80,16 @@ class FairError(ValueError):
 
 @dataclass(frozen=True)
 class FairOptions:
-    budget_trials: int = 200
+    # The defaults are the strategy measured to converge best here (scripts/fair_convergence.py):
+    # each tune the best of 5 restarts of the law's procedure, 300 trials each, the last 20 %
+    # of each a CMA-ES polish over every searched gain: 1500 trials per tune.
+    budget_trials: int = 300
     accels_g: tuple[float, ...] = (3.5, 6.0, 9.0)
     payloads_kg: tuple[float, ...] = (0.0, 0.15, 0.30)
     z_m: tuple[float, ...] = (-0.38, -0.44)
     plants: tuple[str, ...] = ("lumped", "rod")
     seeds: int = 3
-    tunes: int = 3  # independent tunes per controller (sampler seeds 0 .. tunes-1)
+    tunes: int = 4  # independent tunes per controller (sampler seeds 0 .. tunes-1)
     cycles: int = 2
     workers: int = 2
     train: tuple[Scenario, ...] = field(default_factory=lambda: SCENARIO_SETS["train"])
@@ -99,8 +102,8 @@ class FairOptions:
     # which clears the initial offset): four RISE tunes within 2.3 % on training (noise-free,
     # no offset) were 31 % apart held out.
     train_seeded: bool = True
-    restarts: int = 1  # multi-start tunes: each tune the best of this many runs of the procedure
-    polish: float = 0.0  # share of each run's budget for a last CMA-ES over every searched gain
+    restarts: int = 5  # multi-start tunes: each tune the best of this many runs of the procedure
+    polish: float = 0.2  # share of each run's budget for a last CMA-ES over every searched gain
     scenario2: bool = True
 
     def __post_init__(self) -> None:

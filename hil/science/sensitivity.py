@@ -82,7 +82,7 @@ def run_sensitivity(workers: int = 2, controllers: tuple[str, str] = CONTROLLERS
         "gains": {c: table2_gains(c) for c in controllers},
     }
     axes: dict[str, Any] = {}
-    for (axis, v), p in zip(items, pts, strict=True):
+    for (axis, v, _pair), p in zip(items, pts, strict=True):
         a = axes.setdefault(axis, {"unit": AXES[axis][0], "values": [], "improvement_pct": [], "points": []})
         a["values"].append(v)
         a["improvement_pct"].append(p["improvement_pct"])

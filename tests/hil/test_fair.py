@@ -121,6 +121,8 @@ def test_fair_tiny_writes_results_and_report(tmp_path: Path) -> None:
         cycles=1,
         workers=1,
         train=(Scenario(2.5, 0.0), Scenario(7.5, 0.225)),
+        restarts=1,
+        polish=0.0,
     )
     doc = fair.run_fair(opts, tmp_path, progress=False, sensitivity=False)
     got = json.loads((tmp_path / "results.json").read_text())
@@ -177,3 +179,13 @@ def test_cli_tunes_flag_reaches_the_options(tmp_path: Path, capsys) -> None:
         == 2
     )
     assert "tunes = 0: an integer in [1, 20]" in capsys.readouterr().err
+
+
+def test_sensitivity_map_of_any_pair(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setattr(sensitivity, "AXES", {"z_m": ("m", [-0.40, -0.42])})
+    doc = sensitivity.run_sensitivity(1, ("rise", "pd"))
+    assert doc["controllers"] == ["rise", "pd"] and set(doc["gains"]) == {"rise", "pd"}
+    pts = doc["axes"]["z_m"]["points"]
+    assert [p["rise"] is not None for p in pts] == [True, True] and "pd" in pts[0]
+    sensitivity.plot_sensitivity(doc, tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 0

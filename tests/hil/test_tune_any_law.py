@@ -145,6 +145,8 @@ def _tiny(**kw) -> fair.FairOptions:
         "cycles": 1,
         "workers": 1,
         "train": (Scenario(2.5, 0.0),),
+        "restarts": 1,
+        "polish": 0.0,
     }
     return fair.FairOptions(**{**base, **kw})
 
