@@ -146,13 +146,12 @@ class FairOptions:
 def law_names(specs: tuple[str, ...]) -> list[str]:
     """The laws' own names (the keys of every result) of the specs; FairError if one is not found."""
     from hil.control.laws import LawError, find_law
-    from hil.plugins import PluginError
 
     out = []
     for spec in specs:
         try:
             out.append(find_law(spec)[0].name)
-        except (PluginError, LawError) as exc:
+        except (LookupError, LawError) as exc:  # PluginError is a LookupError
             raise FairError(f"controller {spec!r}: {exc}") from exc
     return out
 

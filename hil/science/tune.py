@@ -149,11 +149,10 @@ GENERIC_EXPLORE_SHARE = 0.5  # a law without its own procedure: TPE over the dec
 
 def _law(spec: str):
     from hil.control.laws import LawError, find_law
-    from hil.plugins import PluginError
 
     try:
         return find_law(spec)[0]
-    except (PluginError, LawError) as exc:
+    except (LookupError, LawError) as exc:  # PluginError is a LookupError
         raise TuneError(f"unknown controller {spec!r}: {exc}") from exc
 
 
