@@ -9,6 +9,9 @@ study lives in DIR/study.db (SQLite): running the same command again continues i
 tune with any K; --storage takes any Optuna storage URL
 (postgresql://..., sqlite:///..., or journal:///path/file.log for a journal file).
 --config RIG runs every trial as one run of that rig (lockstep CAN or real drives).
+A shared --storage also takes `hil.science.tune.run_worker` processes on other machines: every
+trial is stored once and the stage budgets hold, but which trials run then depends on timing
+(not reproducible); one `hil tune` driver with --workers is.
 """
 
 from __future__ import annotations
@@ -37,7 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="RIG", help="run the trials on this rig config instead")
     parser.add_argument("--trials", type=int, required=True, help="trial budget over all stages")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (holds the study)")
-    parser.add_argument("--workers", type=int, default=1, help="local processes sharing the study")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes evaluating each batch (the result does not depend on it)",
+    )
     parser.add_argument("--storage", metavar="URL", help="Optuna storage (default sqlite:///DIR/study.db)")
     parser.add_argument(
         "--patience", type=int, help="stop a stage after this many trials without improvement"
