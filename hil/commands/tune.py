@@ -1,11 +1,17 @@
-"""Tune RISE or TVF-RISE the paper's way (section 5.3, step by step) with Optuna.
+"""Tune any law whose gains declare ranges, with Optuna: RISE and TVF-RISE the paper's way
+(section 5.3, step by step, as the laws declare it), any other law by a search over its
+declared gain ranges (TPE, then CMA-ES near the best).
 
 `hil tune --controller rise --trials 200 --out DIR` runs the staged procedure on the direct
 loop (scenario 2 by default) and writes DIR/tune.json, DIR/gains.toml and the plots. The
 study lives in DIR/study.db (SQLite): running the same command again continues it.
---workers K shares the study between K processes; --storage takes any Optuna storage URL
+--workers K evaluates each batch of --batch asks on K processes: the same seed gives the same
+tune with any K; --storage takes any Optuna storage URL
 (postgresql://..., sqlite:///..., or journal:///path/file.log for a journal file).
 --config RIG runs every trial as one run of that rig (lockstep CAN or real drives).
+A shared --storage also takes `hil.science.tune.run_worker` processes on other machines: every
+trial is stored once and the stage budgets hold, but which trials run then depends on timing
+(not reproducible); one `hil tune` driver with --workers is.
 """
 
 from __future__ import annotations
@@ -13,12 +19,19 @@ from __future__ import annotations
 import argparse
 
 NAME = "tune"
-HELP = "tune a controller's gains the paper's way (section 5.3) with Optuna"
+HELP = "tune a law's gains with Optuna (the paper's laws: their section 5.3 steps)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--controller", required=True, choices=["rise", "tvf_rise"], help="control law")
+    parser.add_argument(
+        "--controller",
+        required=True,
+        metavar="SPEC",
+        help="the law: a built-in name, 'pkg.mod:Class', 'file.py:Class' or an entry point "
+        "(`hil controllers`); the paper's laws run their section 5.3 steps, any other law a "
+        "search over its declared gain ranges",
+    )
     parser.add_argument(
         "--scenario",
         default="payload_high_speed",
@@ -27,12 +40,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="RIG", help="run the trials on this rig config instead")
     parser.add_argument("--trials", type=int, required=True, help="trial budget over all stages")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (holds the study)")
-    parser.add_argument("--workers", type=int, default=1, help="local processes sharing the study")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes evaluating each batch (the result does not depend on it)",
+    )
     parser.add_argument("--storage", metavar="URL", help="Optuna storage (default sqlite:///DIR/study.db)")
     parser.add_argument(
         "--patience", type=int, help="stop a stage after this many trials without improvement"
     )
     parser.add_argument("--seed", type=int, default=0, help="sampler seed")
+    parser.add_argument(
+        "--batch", type=int, default=4, help="asks per batch (the result depends on it, not on --workers)"
+    )
+    parser.add_argument(
+        "--restarts", type=int, default=1, help="multi-start: the best of N runs of the procedure"
+    )
+    parser.add_argument(
+        "--polish",
+        type=float,
+        default=0.0,
+        help="share of the budget for a last CMA-ES over every searched gain",
+    )
     parser.add_argument("--time-guard-s", type=float, default=60.0, help="per-trial wall time guard on a rig")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -52,6 +82,9 @@ def run(args: argparse.Namespace) -> int:
             patience=args.patience,
             config=args.config,
             time_guard_s=args.time_guard_s,
+            batch=args.batch,
+            restarts=args.restarts,
+            polish=args.polish,
         )
         doc = tune(opts, args.out, workers=args.workers, progress=not args.no_progress)
     except TuneError as exc:
@@ -67,7 +100,10 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {args.out}/tune.json ({doc['trials']} trials, {doc['wall_time_s']:.1f} s, "
         f"storage {doc['storage']})"
     )
-    print(f"  Table 2: RMSE_x {b0['rmse_x_mm']:.4f} mm, E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}")
+    print(
+        f"  defaults (Table 2's for the paper's laws): RMSE_x {b0['rmse_x_mm']:.4f} mm, "
+        f"E {b0['energy_nm']:.4g} N m, J {b0['objective']:.4f}"
+    )
     if b is None:
         print("  no successful trial")
         return 1
