@@ -88,25 +88,34 @@ def main() -> None:
             )
             doc = tn.tune(opts, Path(tmp) / name, workers=1, progress=False, figures=False)
             tuned[name] = doc["best"]["gains"]
-            print(f"tuned on {name}: {doc['best']['value']:.4f} (objective on its own plant)")
+            print(f"tuned on {name}: RMSE_x {doc['best']['rmse_x_mm']:.4f} mm on its own plant")
     truth_params, truth_plant = plants["truth"]
-    results = {}
+    results: dict[str, float | None] = {}
+    failures: dict[str, str] = {}
     for name, gains in tuned.items():
         rmse = []
         for seed in range(101, 101 + args.seeds):
             r = tn.evaluate("tvf_rise", gains, scenario(truth_params, truth_plant, seed))
-            if r.get("failed"):
-                raise SystemExit(f"{name} gains fail on the true plant: {r.get('reason')}")
+            if r.get("failed"):  # a result too: these gains do not hold the true robot
+                failures[name] = str(r.get("reason"))
+                break
             rmse.append(r["rmse_x_mm"])
-        results[name] = statistics.mean(rmse)
-        print(f"gains tuned on {name:6s} -> on the true robot: RMSE_x {results[name]:.4f} mm")
+        results[name] = statistics.mean(rmse) if name not in failures else None
+        text = f"RMSE_x {results[name]:.4f} mm" if name not in failures else f"FAILS: {failures[name][:160]}"
+        print(f"gains tuned on {name:6s} -> on the true robot: {text}")
+
+    def ratio(name: str) -> float | None:
+        v = results.get(name)
+        return None if v is None or not results["truth"] else round(v / results["truth"], 4)
+
     out = {
         "trials": args.trials,
         "seeds": args.seeds,
-        "rmse_x_mm_on_truth": {k: round(v, 5) for k, v in results.items()},
-        "twin_over_truth": round(results["twin"] / results["truth"], 4),
-        "table1_over_truth": round(results["table1"] / results["truth"], 4),
-        "table2_over_truth": round(results["table2"] / results["truth"], 4),
+        "rmse_x_mm_on_truth": {k: (round(v, 5) if v is not None else None) for k, v in results.items()},
+        "fails_on_truth": failures,
+        "twin_over_truth": ratio("twin"),
+        "table1_over_truth": ratio("table1"),
+        "table2_over_truth": ratio("table2"),
         "identified": {k: found.parameters[k]["value"] for k in ("actuator_inertia_kgm2", "payload_kg")},
         "wall_s": round(time.perf_counter() - t0, 1),
     }
