@@ -39,6 +39,7 @@ float64 parameter vector and a float64 state array. The Python `step` stays the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 import warnings
@@ -176,8 +177,10 @@ class GainSpec:
         return self.search_range is not None
 
 
+@functools.lru_cache(maxsize=256)
 def gain_specs(gains_cls: type) -> tuple[GainSpec, ...]:
-    """The declared gains of a law's Gains dataclass, in order."""
+    """The declared gains of a law's Gains dataclass, in order (cached: a class's declaration
+    does not change; tuning builds a law per trial)."""
     out = []
     for f in dataclasses.fields(gains_cls):
         md = f.metadata
@@ -425,8 +428,18 @@ class Law:
         return f"{type(self).__name__}({self.gains!r})"
 
 
+_CHECKED: set[type] = set()  # classes that passed check_law_class (a declaration is fixed)
+
+
 def check_law_class(cls: type) -> None:
     """LawError naming what a law class gets wrong in its declaration."""
+    if cls in _CHECKED:
+        return
+    _check_law_class(cls)
+    _CHECKED.add(cls)
+
+
+def _check_law_class(cls: type) -> None:
     where = f"{cls.__module__}.{cls.__qualname__}"
     if not isinstance(cls, type) or not issubclass(cls, Law):
         raise LawError(f"{where} is not a subclass of hil.control.laws.Law")
