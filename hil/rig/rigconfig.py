@@ -173,6 +173,10 @@ def resolve_controller(opts: ControllerOptions, base_dir: Path | None = None) ->
         return dataclasses.replace(
             opts, kind=_resolvable(cls, info), law_origin=opts.law_origin or info.origin
         )
+    if opts.gains is not None and not isinstance(opts.gains, dict):
+        raise cfgmod.ConfigError(
+            f"controller.gains: expected a table [controller.gains] of {cls.name}'s gains, got {opts.gains!r}"
+        )
     problems: list[str] = []
     table = dict(opts.gains or {})
     path = "controller.gains"

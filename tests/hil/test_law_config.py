@@ -63,6 +63,8 @@ def test_another_built_ins_old_section_is_still_checked_but_not_used():
         ({"kind": "no.such.module:Law"}, r"cannot import module 'no\.such\.module'"),
         ({"kind": "hil.control.laws.api:gain"}, r"is a function, not a subclass of hil\.control\.laws\.Law"),
         ({"kind": "rise", "rise": {"beta": 1.0}, "gains": {"beta": 2.0}}, r"both set \['beta'\]"),
+        ({"kind": "rise", "gains": True}, r"controller\.gains: expected a table \[controller\.gains\]"),
+        ({"kind": 7}, r"controller\.kind: expected"),
     ],
 )
 def test_bad_controller_sections_are_refused_with_the_key(controller, message):
