@@ -261,25 +261,31 @@ def short_switch_interval():
     sys.setswitchinterval(old)
 
 
-def _post_deadline_cost_us(peer, cycles: int = 9) -> float:
+def _post_deadline_cost_us(peer, harness=None, cycles: int = 9) -> float:
     """What this bus and machine make a collect overshoot its deadline by when nothing in our
     code blocks past it, measured: the median lateness of a blocking recv's wake-up (the
     scheduler; the master's blocking wait ends 200 us before the deadline) plus the median
     cost of a collect called after its deadline (the bounded drain of what is queued, the
-    end of the cycle). ~100 us on a normal host; tens of times that on an emulated VM."""
+    end of the cycle). ~100 us on a normal host; tens of times that on an emulated VM.
+    `harness(bus) -> (bus, context)`: the test's own instrumentation (a recording bus proxy,
+    a recording clock), measured with the rest: in the software-emulated vcan guest its
+    Python cost per call is a good part of the overshoot, which a bare calibration missed."""
     wake_us = []
     for _ in range(cycles):
         t0 = time.monotonic_ns()
         assert peer.bus.recv(0.005) is None  # the peer is quiet: nothing arrives
         wake_us.append((time.monotonic_ns() - t0) / 1e3 - 5000)
-    cal = _master(peer.bus)
+    bus, ctx = harness(peer.bus) if harness is not None else (peer.bus, contextlib.nullcontext)
+    cal = _master(bus)
+    real_mono = time.monotonic_ns
     over_us = []
     for _ in range(cycles):
         cal.send_sync()
-        deadline = time.monotonic_ns()
-        cal.collect(deadline)
-        over_us.append((time.monotonic_ns() - deadline) / 1e3)
-        cal.collect(time.monotonic_ns() + round(max(0.040, 40 * peer.rtt_s) * 1e9))  # the rest
+        deadline = real_mono()
+        with ctx():
+            cal.collect(deadline)
+        over_us.append((real_mono() - deadline) / 1e3)
+        cal.collect(real_mono() + round(max(0.040, 40 * peer.rtt_s) * 1e9))  # the rest
     while peer.bus.recv(0.05) is not None:
         pass
     return max(0.0, statistics.median(wake_us)) + statistics.median(over_us)
@@ -287,8 +293,6 @@ def _post_deadline_cost_us(peer, cycles: int = 9) -> float:
 
 def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval, monkeypatch):
     peer.configure(cp.MODE_SKIP, node=2)
-    post_deadline_us = _post_deadline_cost_us(peer)
-    master = _master(peer.bus)
     calls = []  # (the master's clock reading before the recv, timeout asked) of every recv
     recv = peer.bus.recv
     # The master's own clock readings, recorded: the timeout it asks is computed from its
@@ -309,6 +313,20 @@ def test_collect_never_blocks_past_its_deadline(peer, short_switch_interval, mon
         calls.append((last_read[0], timeout))
         return recv(timeout)
 
+    @contextlib.contextmanager
+    def recording_clock():
+        monkeypatch.setattr(time, "monotonic_ns", recording_mono)
+        try:
+            yield
+        finally:
+            monkeypatch.setattr(time, "monotonic_ns", real_mono)
+
+    # The bound below is relative to what the machine and this very instrumentation cost.
+    post_deadline_us = _post_deadline_cost_us(
+        peer, lambda bus: (_Proxy(bus, recv=recording_recv), recording_clock)
+    )
+    calls.clear()
+    master = _master(peer.bus)
     master.bus = _Proxy(peer.bus, recv=recording_recv)
     # Deadlines 40 ms ahead on a normal host; on a slow machine 40 peer round trips, so that
     # the peer's two frames of each cycle are always in before it.
