@@ -218,11 +218,14 @@ def records_from_table(table: Any, diagnostics: list[dict]) -> np.ndarray:
     return rec
 
 
+def _v2_column(name: str) -> str:
+    """A schema-2 column's name in the diag_ layout (e2_0 -> diag_e2_0, ...; others as they are)."""
+    return f"diag_{name}" if name.split("_")[0] in ("e2", "int", "gain") else name
+
+
 def _legacy_v2_table(table: Any) -> Any:
     """A schema-2 table with its RISE diagnostic columns renamed to the diag_ layout."""
-    names = [f"diag_{c}" if c.split("_")[0] in ("e2", "int", "gain") and not c.startswith("e1") else c
-             for c in table.column_names]  # fmt: skip
-    return table.rename_columns(names)
+    return table.rename_columns([_v2_column(c) for c in table.column_names])
 
 
 def diagnostics_of(meta: dict) -> list[dict]:
@@ -518,7 +521,7 @@ def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     legacy = version == 2
     names = set(pf.schema_arrow.names)
     if legacy:
-        names = {f"diag_{c}" if c.split("_")[0] in ("e2", "int", "gain") else c for c in names}
+        names = {_v2_column(c) for c in names}
     wanted = column_names(diagnostics)
     missing = [c for c in wanted if c not in names]
     if missing:

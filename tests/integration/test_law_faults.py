@@ -15,22 +15,10 @@ from hil.control.laws.pd import PD
 from hil.control.safety import EXIT_CONTROLLED_STOP, Reason
 from hil.data import runlog
 from hil.data.record import RUN_STATE_DISABLE, RUN_STATE_STOPPING
-from hil.rig import rigconfig
 from hil.rig import runner as rig
+from tests.integration.test_can_loop_safety import config
 
 BROKEN_AT = 900  # the law's step that goes wrong (after the approach and settle)
-
-
-def config(vchannel, **sections):
-    base = {
-        "loop": {"mode": "lockstep", "settle_s": 0.3, "hold_s": 0.1},
-        "can": {"interface": "virtual", "channel": vchannel},
-        "trajectory": {"cycles": 1},
-        "telemetry": {"enabled": False},
-    }
-    for k, v in sections.items():
-        base.setdefault(k, {}).update(v)
-    return rigconfig.build(base)
 
 
 def run(cfg, tmp_path, law):

@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from hil.control.laws.api import Signal
+from hil.control.laws.api import Law, Signal
 
 # Rows of the per-joint state block (float64, shape (N_STATE, 3)).
 S_P0 = 0  # (K_s(t0)+1) e2(0): the initial-condition term of eq. 9 / 18
@@ -62,6 +62,16 @@ def sgn(x: float) -> float:
     if x < 0.0:
         return -1.0
     return 0.0
+
+
+class RISEFamily(Law):
+    """What RISE and TVF-RISE share: the (N_STATE, 3) state block of both forms."""
+
+    def setup(self) -> None:
+        self._state = np.zeros((N_STATE, 3))
+
+    def kernel_state(self) -> np.ndarray:
+        return self._state
 
 
 def reset_state(state: np.ndarray, p0: np.ndarray) -> None:

@@ -14,7 +14,7 @@ from numba import njit
 
 from hil.control.laws import _rise_common as rc
 from hil.control.laws._rise_common import sgn
-from hil.control.laws.api import Kernels, Law, TuningStage, check_gains_in_range, gain, warn_gain
+from hil.control.laws.api import Kernels, TuningStage, check_gains_in_range, gain, warn_gain
 
 __all__ = ["PAPER_RISE", "RISE", "RISEGains"]
 
@@ -73,7 +73,7 @@ def rise_step(p, state, t, q_d, qd_d, qdd_d, q, qd, dt, tau, diag):  # pragma: n
         diag[rc.D_GAIN_ALPHA, i] = g
 
 
-class RISE(Law):
+class RISE(rc.RISEFamily):
     """Standard RISE, eq. 9."""
 
     name = "rise"
@@ -108,12 +108,6 @@ class RISE(Law):
             share=0.25,
         ),
     )
-
-    def setup(self) -> None:
-        self._state = np.zeros((rc.N_STATE, 3))
-
-    def kernel_state(self) -> np.ndarray:
-        return self._state
 
     # The Python form (the reference the compiled one is tested against), vectorised per joint.
     def reset(self, t, q_d, qd_d, qdd_d, q, qd) -> None:

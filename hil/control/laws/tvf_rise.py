@@ -20,7 +20,6 @@ from hil.control.laws._rise_common import sgn
 from hil.control.laws.api import (
     GainError,
     Kernels,
-    Law,
     SetFromMeasured,
     TuningStage,
     check_gains_in_range,
@@ -163,7 +162,7 @@ _STEP5 = {  # the exponents within the paper's intervals, and the compromise wit
 }
 
 
-class TVFRISE(Law):
+class TVFRISE(rc.RISEFamily):
     """Time-varying feedback RISE, eq. 18 with the gains of eq. 19a-19b per joint."""
 
     name = "tvf_rise"
@@ -214,12 +213,6 @@ class TVFRISE(Law):
             share=0.2,
         ),
     )
-
-    def setup(self) -> None:
-        self._state = np.zeros((rc.N_STATE, 3))
-
-    def kernel_state(self) -> np.ndarray:
-        return self._state
 
     # The Python form (the reference the compiled one is tested against), vectorised per joint.
     def reset(self, t, q_d, qd_d, qdd_d, q, qd) -> None:

@@ -198,24 +198,31 @@ def smooth_step(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return sigma9(u)
 
 
-def reference_from_task(
-    params: DeltaParams, t: np.ndarray, x: np.ndarray, xd: np.ndarray, xdd: np.ndarray, dt: float
-) -> Reference:
-    """A Reference from a Cartesian path (N x 3, m, m/s, m/s^2), its joint side exact through
-    the model: q = IK(x), qd = J^-1 xd, qdd = J^-1 (xdd - Jdot qd). PathError at the first
-    sample the model cannot take (unreachable or a serial singularity), with its time."""
-    X = np.ascontiguousarray(x, dtype=np.float64)
-    XD = np.ascontiguousarray(xd, dtype=np.float64)
-    XDD = np.ascontiguousarray(xdd, dtype=np.float64)
+def _finite_rows(t: np.ndarray, *named: tuple[str, np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """t and the (N, 3) arrays as contiguous float64; PathError at the first row that has the
+    wrong shape or is not finite, with its time."""
     t = np.ascontiguousarray(t, dtype=np.float64)
     n = t.shape[0]
-    for name, a in (("x", X), ("xd", XD), ("xdd", XDD)):
+    out = []
+    for name, a in named:
+        a = np.ascontiguousarray(a, dtype=np.float64)
         if a.shape != (n, 3):
             raise PathError(f"{name} has shape {a.shape}, expected ({n}, 3)")
         bad = ~np.isfinite(a).all(axis=1)
         if bad.any():
             k = int(np.argmax(bad))
             raise PathError(f"at t = {t[k]:.3f} s {name} is not finite")
+        out.append(a)
+    return t, out
+
+
+def reference_from_task(
+    params: DeltaParams, t: np.ndarray, x: np.ndarray, xd: np.ndarray, xdd: np.ndarray, dt: float
+) -> Reference:
+    """A Reference from a Cartesian path (N x 3, m, m/s, m/s^2), its joint side exact through
+    the model: q = IK(x), qd = J^-1 xd, qdd = J^-1 (xdd - Jdot qd). PathError at the first
+    sample the model cannot take (unreachable or a serial singularity), with its time."""
+    t, (X, XD, XDD) = _finite_rows(t, ("x", x), ("xd", xd), ("xdd", xdd))
     Q = np.empty_like(X)
     QD = np.empty_like(X)
     QDD = np.empty_like(X)
@@ -235,18 +242,8 @@ def reference_from_joints(
     """A Reference from a joint path (N x 3, rad, rad/s, rad/s^2), its Cartesian side from the
     model: x = FK(q), xd = J qd, xdd = J qdd + Jdot qd. PathError at the first sample that
     cannot be assembled or is at a parallel singularity, with its time."""
-    Q = np.ascontiguousarray(q, dtype=np.float64)
-    QD = np.ascontiguousarray(qd, dtype=np.float64)
-    QDD = np.ascontiguousarray(qdd, dtype=np.float64)
-    t = np.ascontiguousarray(t, dtype=np.float64)
+    t, (Q, QD, QDD) = _finite_rows(t, ("q", q), ("qd", qd), ("qdd", qdd))
     n = t.shape[0]
-    for name, a in (("q", Q), ("qd", QD), ("qdd", QDD)):
-        if a.shape != (n, 3):
-            raise PathError(f"{name} has shape {a.shape}, expected ({n}, 3)")
-        bad = ~np.isfinite(a).all(axis=1)
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise PathError(f"at t = {t[k]:.3f} s {name} is not finite")
     x = np.empty((n, 3))
     xd = np.empty((n, 3))
     xdd = np.empty((n, 3))
