@@ -48,6 +48,7 @@ from hil.data.record import (
     RUN_STATE_DISABLE,
     RUN_STATE_ENABLE,
     RUN_STATE_HOLD,
+    RUN_STATE_IDLE,
     RUN_STATE_NAMES,
     RUN_STATE_RAMP_DOWN,
     RUN_STATE_STOPPING,
@@ -149,6 +150,7 @@ class ControlLoop:
         plan_builder: Callable[[np.ndarray], Plan],
         telemetry: Any = None,  # hil.telemetry.publisher.TelemetryPublisher or None
         on_event: Callable[[str, dict], None] | None = None,
+        service: Any = None,  # hil.control.service.Service: commands, schedules, jobs
     ) -> None:
         self.io = io
         self.clock = clock
@@ -161,6 +163,7 @@ class ControlLoop:
         self.plan_builder = plan_builder
         self.telemetry = telemetry
         self.on_event = on_event
+        self.service = service
         self._p = params.as_array()
         self.supervisor = safety.SafetySupervisor(limits, period_s=options.period_s, params=self._p)
         self.fb = hio.Feedback()
@@ -174,9 +177,20 @@ class ControlLoop:
         self._sums = np.zeros(3)  # tracking: sum |x_d - x|^2, sum |e1|^2, cycles
         no_ref = np.zeros((1, 3))  # the kernel's reference arrays before a plan exists
         self._ref_q_d = self._ref_qd_d = self._ref_qdd_d = self._ref_x_d = no_ref
-        record.warmup(len(controller.diagnostics))
+        n_diag_w, n_gains_w = record.widths(rows.dtype)
+        record.warmup(n_diag_w, n_gains_w)
+        # The gains in force, recorded every cycle (a live rig changes them: hil.control.service).
+        self._gains_row = np.full(n_gains_w, math.nan)
+        self._gains_view = self._gains_row[:0]
+        self._row0 = 0  # cycle of row 0 of the current record (a service swaps records)
+        self.job = 0  # the service's job of this cycle (0: none, or a plain run)
         self.stop_requested = False
         self.stop_detail = ""
+        self.stop_category_asked = 1  # an operator's stop: 1 (hold, ramp) or 0 (torque off now)
+        self._blend_j = -1  # cycles into a bumpless blend into a new law (-1: none)
+        self._blend_cycles = max(1, round(limits.blend_s / options.period_s))
+        self._blend_offset = np.zeros(3)
+        self._blend_scratch = np.zeros(3)
         self.state = RUN_STATE_ENABLE
         self.k = 0
         self.max_cycles = len(rows)
@@ -203,6 +217,7 @@ class ControlLoop:
             RUN_STATE_STOPPING: self._stop_law,
             RUN_STATE_RAMP_DOWN: self._stop_law,
             RUN_STATE_DISABLE: self._disable,
+            RUN_STATE_IDLE: self._idle,
         }
         n_states = len(RUN_STATE_NAMES)
         if sorted(handlers) != list(range(n_states)):
@@ -219,6 +234,16 @@ class ControlLoop:
         self._law_diag = law.diag
         self._law_file = inspect.getsourcefile(type(law)) or ""
         self._budget_s = self.limits.law_budget_s or 0.5 * self.opt.period_s
+        n = len(law.live_gains())
+        if n > len(self._gains_row):
+            raise ValueError(f"control law {law.name} has {n} gains, the record holds {len(self._gains_row)}")
+        self._gains_row[:] = math.nan
+        self._gains_view = self._gains_row[:n]
+        law.gain_vector(self._gains_view)
+
+    def gains_changed(self) -> None:
+        """The law's gains were changed (a live command, a schedule): record them from now on."""
+        self.controller.gain_vector(self._gains_view)
 
     def _law_error(self, exc: BaseException, where: str) -> str:
         """'control law NAME: TYPE: message (in step, at file:line)': the innermost frame in
@@ -249,10 +274,13 @@ class ControlLoop:
         return self.supervisor.law_fault(k, f"control law {law.name} gave {what}")
 
     # ------------------------------------------------------------------ public
-    def request_stop(self, detail: str = "operator stop") -> None:
-        """Ask for a controlled stop (signal handlers call this; it only sets a flag)."""
+    def request_stop(self, detail: str = "operator stop", category: int = 1) -> None:
+        """Ask for an operator stop (signal handlers call this; it only sets flags): category 1
+        holds and ramps the torque down, 0 takes it off now (an emergency stop)."""
+        if not self.stop_requested or category < self.stop_category_asked:
+            self.stop_detail = detail
+            self.stop_category_asked = category
         self.stop_requested = True
-        self.stop_detail = detail
 
     def status(self) -> dict[str, Any]:
         """What `hil/<rig>/status` answers: cheap, built on demand."""
@@ -268,6 +296,9 @@ class ControlLoop:
             "statusword": [int(s) for s in self.fb.statusword],
             "enabled_mask": int(self.fb.enabled_mask),
             "stop_flags": safety.describe(int(self.supervisor.latched)),
+            "controller": self.controller.name,
+            "gains": self.controller.gains_dict(),
+            **(self.service.status() if self.service is not None else {}),
         }
 
     def run(self) -> RunResult:
@@ -277,7 +308,6 @@ class ControlLoop:
         io = self.io
         fb = self.fb
         sup = self.supervisor
-        plain = self._plain
         sums = self._sums
         p = self._p
         x = self._x
@@ -303,8 +333,9 @@ class ControlLoop:
         end_reason = "completed"
         k = 0
         silent = 0  # consecutive cycles without a fresh sample from any drive, in disable
+        svc = self.service
         while True:
-            if k >= self.max_cycles:
+            if k - self._row0 >= self.max_cycles:
                 end_reason = "record full"
                 sup.latch(k, Reason.OPERATOR_STOP, f"cycle {k}: run record full")
                 break
@@ -335,8 +366,13 @@ class ControlLoop:
             )
             if self.stop_requested:
                 flags |= _OPERATOR_STOP
+                if self.stop_category_asked == 0 and sup.category == 1:  # an emergency stop now
+                    state = self._stop(k, flags, state)
             if flags & sup.stop_mask:
                 state = self._stop(k, flags, state)
+            if svc is not None:  # commands and schedules take effect at this cycle's boundary
+                svc.on_cycle(self, k)
+                state = self.state
             self._ref_row = -1
             self._track = False
             flags = phase[state](k, flags)
@@ -346,21 +382,22 @@ class ControlLoop:
             t1 = time.monotonic_ns()
 
             # ---------------- record (row k), off the critical path: one kernel call
+            row = k - self._row0
             record.store_row_kernel(
-                plain, k, k * period, self._row_state, self._ref_row,
+                self._plain, row, k, k * period, self._row_state, self._ref_row,
                 self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d, self._law_diag,
-                fb.q, fb.qd, x, tau_cmd, tau, fb.statusword,
+                self._gains_view, self.job, fb.q, fb.qd, x, tau_cmd, tau, fb.statusword,
                 dt_meas, late_ns * 1e-9, (t1 - t_read) * 1e-9, (t_read - t0) * 1e-9,
                 1 if clock.missed else 0, int(fb.fresh_mask), int(flags) | int(sup.latched),
                 self._track, sums,
             )  # fmt: skip
-            self.commit(k)
+            self.commit(row)
             prev_wake_ns = now_ns
             state = self.state
             self.k = k
             tel = self.telemetry
             if tel is not None:
-                tel.publish_cycle(self.rows, k)
+                tel.publish_cycle(self.rows, row)
                 tel.poll(self.status)
             k += 1
             if state == RUN_STATE_DISABLE:
@@ -407,7 +444,10 @@ class ControlLoop:
         sup = self.supervisor
         detail = self.stop_detail if flags & _OPERATOR_STOP else ""
         if sup.category is None:
-            category = sup.start_stop(k, flags, detail, can_hold=state != RUN_STATE_ENABLE)
+            can_hold = state != RUN_STATE_ENABLE and not (
+                flags & _OPERATOR_STOP and self.stop_category_asked == 0
+            )
+            category = sup.start_stop(k, flags, detail, can_hold=can_hold)
         else:
             category = sup.escalate(k, flags, detail)
         if category == 0:
@@ -435,6 +475,9 @@ class ControlLoop:
         (the controller's u(0) = 0); if they are not in time, stop with torque off."""
         self._tau[:] = 0.0
         fb = self.fb
+        if fb.enabled_mask == self._all_enabled and self.service is not None and self.service.serving:
+            self.enter_idle(k, fb.q)  # a service holds the robot where it is, between jobs
+            return self._idle(k, flags)
         if fb.enabled_mask == self._all_enabled:
             plan = self.plan = self.plan_builder(fb.q.copy())
             self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d = (
@@ -490,8 +533,16 @@ class ControlLoop:
                 flags |= self._check_law_buffers(k)
             if not flags & _STOP:
                 tau_c = self._law_tau
-                tau[:] = tau_c
-                self._tau_cmd[:] = tau_c
+                j = self._blend_j
+                if j >= 0:  # a bumpless hand-over into this law: blend from the torque last sent
+                    if j == 0:
+                        np.subtract(tau, tau_c, out=self._blend_offset)
+                    np.multiply(self._blend_offset, 1.0 - j / self._blend_cycles, out=self._blend_scratch)
+                    np.add(tau_c, self._blend_scratch, out=tau)
+                    self._blend_j = j + 1 if j + 1 < self._blend_cycles else -1
+                else:
+                    tau[:] = tau_c
+                self._tau_cmd[:] = tau
         np.subtract(q_d, fb.q, out=self._e1)
         flags |= sup.check_command(k, self._e1, tau, state == RUN_STATE_TRACK)
         self._row_state = state
@@ -504,13 +555,82 @@ class ControlLoop:
         i += 1
         self._plan_i = i
         if i >= self._plan_n:
-            self.state = RUN_STATE_RAMP_DOWN
-            self.supervisor.stop_law.start(self._plan_q_d[-1], stop=False)
-            self._emit("state", state="ramp_down", cycle=k)
+            if self.service is not None and self.service.serving:
+                self.service.job_done(self, k, "completed")
+            else:
+                self.state = RUN_STATE_RAMP_DOWN
+                self.supervisor.stop_law.start(self._plan_q_d[-1], stop=False)
+                self._emit("state", state="ramp_down", cycle=k)
         elif self._plan_states[i] != state:
             state = self.state = int(self._plan_states[i])
             self._emit("state", state=RUN_STATE_NAMES[state], cycle=k)
         return flags
+
+    # ------------------------------------------------------------------ service (jobs)
+    def enter_idle(self, k: int, q_hold: np.ndarray) -> None:
+        """Hold `q_hold` with the supervisor's hold law (blended in from the torque last sent,
+        no ramp) until the service starts a job or shuts down."""
+        self.supervisor.stop_law.start_hold(q_hold)
+        self.state = RUN_STATE_IDLE
+        self._blend_j = -1
+        self._emit("state", state="idle", cycle=k)
+
+    def _idle(self, k: int, flags: int) -> int:
+        """Between jobs: the hold law at the pose where the robot was left."""
+        self._row_state = RUN_STATE_IDLE
+        self.supervisor.stop_law.step(k, self.fb.q, self.fb.qd, self._tau_cmd, self._tau)
+        return flags
+
+    def start_job(self, k: int, law: Any, plan: Plan, job: int) -> str:
+        """Hand the robot over to `law` on `plan` at this cycle's boundary (the service calls
+        this from `on_cycle`, with its record already swapped in): reset at the current sample,
+        then a bumpless start: the law starts its integral from the torque last sent if it can
+        (`Law.start_from`), else the loop blends from that torque over `safety.blend_s`.
+        Returns "" or the law's error (nothing changed then)."""
+        fb = self.fb
+        t = k * self._period
+        try:
+            law.reset(t, plan.q_d[0], plan.qd_d[0], plan.qdd_d[0], fb.q, fb.qd)
+            bumpless = bool(law.start_from(self._tau.copy()))
+        except Exception as exc:  # the user's code: refused, the robot stays held
+            return f"control law {law.name} raised {type(exc).__name__} in reset: {exc}"
+        self.controller = law
+        self._bind_law()
+        self.plan = plan
+        self._ref_q_d, self._ref_qd_d, self._ref_qdd_d, self._ref_x_d = (
+            _kernel_array(a) for a in (plan.q_d, plan.qd_d, plan.qdd_d, plan.x_d)
+        )
+        self._plan_n = plan.n
+        self._plan_q_d = plan.q_d
+        self._plan_qd_d = plan.qd_d
+        self._plan_qdd_d = plan.qdd_d
+        self._plan_states = plan.run_state
+        self._plan_i = 0
+        self._sums[:] = 0.0
+        self.job = job
+        self._blend_j = -1 if bumpless else 0
+        self.state = int(plan.run_state[0])
+        self._emit("state", state=RUN_STATE_NAMES[self.state], cycle=k)
+        return ""
+
+    def swap_record(self, k: int, rows: np.ndarray, commit: Callable[[int], None]) -> None:
+        """From cycle k on, rows go to `rows` (row 0 = cycle k); the telemetry's partial batch
+        of the old record is sent first."""
+        if self.telemetry is not None:
+            self.telemetry.flush()
+        self.rows = rows
+        self._plain = rows.view(np.ndarray)
+        self.commit = commit
+        self.max_cycles = len(rows)
+        self._row0 = k
+
+    def begin_shutdown(self, k: int) -> None:
+        """End the service: from where the robot is, blend into the hold law and ramp the
+        torque down, then disable (the end of a run's own path)."""
+        self.supervisor.stop_law.start(self.fb.q, stop=False)
+        self.state = RUN_STATE_RAMP_DOWN
+        self._blend_j = -1
+        self._emit("state", state="ramp_down", cycle=k)
 
     def _stop_law(self, k: int, flags: int) -> int:
         """stopping, ramp down: the supervisor's stop law (hold, then ramp); disable the drives

@@ -462,6 +462,13 @@ class StopLaw:
         self._pending = True
         self._rest = max(self.hold_cycles, self.blend_cycles) if stop else self.blend_cycles
 
+    def start_hold(self, q_hold: np.ndarray) -> None:
+        """Hold `q_hold` from the next `step` on, blended in as `start` does, with no ramp: a
+        service between jobs (`hil.control.service`)."""
+        self.q_hold[:] = q_hold
+        self._pending = True
+        self._rest = 1 << 62
+
     def step(self, k: int, q: np.ndarray, qd: np.ndarray, tau_cmd: np.ndarray, tau: np.ndarray) -> float:
         """The torque of cycle k. On entry `tau` holds the torque last sent (the blend starts
         from it in the first cycle); on return the law's torque is in `tau_cmd`, and in `tau`

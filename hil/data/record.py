@@ -11,8 +11,10 @@ can store into), which no reader shows.
 
 Version it: a change of fields bumps RECORD_SCHEMA_VERSION. Telemetry publishes
 `schema_json(...)` so that another tool can decode the raw batches with
-`np.frombuffer(payload, dtype=dtype_from_json(...))`. Version 2 (the fields e2, int_e2,
-gain_ks, gain_alpha of the RISE laws in place of `diag`) still reads (`hil.data.runlog`).
+`np.frombuffer(payload, dtype=dtype_from_json(...))`. Version 4 added `gains` (the law's gains
+in force at each cycle: a live rig changes them mid-run) and `job` (a service's job number);
+versions 3 (without them) and 2 (the fields e2, int_e2, gain_ks, gain_alpha of the RISE laws
+in place of `diag`) still read (`hil.data.runlog`).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any
 import numba
 import numpy as np
 
-RECORD_SCHEMA_VERSION = 3
+RECORD_SCHEMA_VERSION = 4
 
 # Drive/run state codes stored in `run_state`.
 RUN_STATE_APPROACH = 0
@@ -35,6 +37,7 @@ RUN_STATE_RAMP_DOWN = 3
 RUN_STATE_STOPPING = 4  # category 1 safety stop in progress (hold, then ramp)
 RUN_STATE_ENABLE = 5  # walking the drives to Operation enabled, zero torque
 RUN_STATE_DISABLE = 6  # torque off, drives being disabled (end of run or category 0 stop)
+RUN_STATE_IDLE = 7  # a service between jobs: the hold law at the pose where the last job left
 RUN_STATE_NAMES = {
     RUN_STATE_APPROACH: "approach",
     RUN_STATE_TRACK: "track",
@@ -43,6 +46,7 @@ RUN_STATE_NAMES = {
     RUN_STATE_STOPPING: "stopping",
     RUN_STATE_ENABLE: "enable",
     RUN_STATE_DISABLE: "disable",
+    RUN_STATE_IDLE: "idle",
 }
 
 _V3 = (np.float64, (3,))
@@ -81,11 +85,33 @@ BASE_UNITS = {
 }  # fmt: skip
 
 
-def cycle_dtype(n_diag: int) -> np.dtype:
-    """The record dtype of a run whose law declares `n_diag` diagnostics."""
-    if isinstance(n_diag, bool) or not isinstance(n_diag, int | np.integer) or not 0 <= n_diag <= 64:
-        raise ValueError(f"n_diag must be an integer in [0, 64], got {n_diag!r}")
-    return np.dtype([*BASE_FIELDS, ("diag", np.float64, (max(int(n_diag), 1), 3))])
+def cycle_dtype(n_diag: int, n_gains: int = 0) -> np.dtype:
+    """The record dtype of a run whose law declares `n_diag` diagnostics and `n_gains` gains:
+    the base fields, `diag` (n_diag, 3), `gains` (n_gains,): the gains in force at each cycle
+    in the declaration's order (a live rig changes them mid-run), and `job`: the job of a
+    service this cycle belongs to (0: the hold law between jobs, or a plain run)."""
+    for what, n in (("n_diag", n_diag), ("n_gains", n_gains)):
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 0 <= n <= 64:
+            raise ValueError(f"{what} must be an integer in [0, 64], got {n!r}")
+    return np.dtype(
+        [
+            *BASE_FIELDS,
+            ("diag", np.float64, (max(int(n_diag), 1), 3)),
+            ("gains", np.float64, (max(int(n_gains), 1),)),
+            ("job", np.int32),
+        ]
+    )
+
+
+def gain_names(law: dict[str, Any] | None) -> list[str]:
+    """The names of a law declaration's gains, in the record's `gains` order."""
+    return [g["name"] if isinstance(g, dict) else str(g) for g in (law or {}).get("gains", [])]
+
+
+def widths(dtype: np.dtype) -> tuple[int, int]:
+    """(n_diag, n_gains) that `cycle_dtype` was given for `dtype` (a schema-3 dtype: no gains)."""
+    n_gains = dtype["gains"].shape[0] if "gains" in dtype.names else 0
+    return dtype["diag"].shape[0], n_gains
 
 
 def diagnostics_decl(diagnostics: Sequence[Any]) -> list[dict[str, str]]:
@@ -109,6 +135,7 @@ def schema_dict(dtype: np.dtype, law: dict[str, Any] | None = None) -> dict[str,
         "descr": [[n, dtype[n].base.str, list(dtype[n].shape)] for n in dtype.names],
         "units": BASE_UNITS,
         "diagnostics": diagnostics_decl(law.get("diagnostics", [])),
+        "gain_names": gain_names(law),
         "law": {k: v for k, v in law.items() if k != "diagnostics"},
     }
 
@@ -124,9 +151,9 @@ def dtype_from_json(text: str | dict) -> np.dtype:
     return np.dtype([(n, s, tuple(shape)) if shape else (n, s) for n, s, shape in doc["descr"]])
 
 
-def allocate(n_cycles: int, n_diag: int) -> np.ndarray:
+def allocate(n_cycles: int, n_diag: int, n_gains: int = 0) -> np.ndarray:
     """A zeroed record buffer for n cycles, allocated before the loop starts."""
-    return np.zeros(n_cycles, dtype=cycle_dtype(n_diag))
+    return np.zeros(n_cycles, dtype=cycle_dtype(n_diag, n_gains))
 
 
 def diag_names(diagnostics: Sequence[Any]) -> list[str]:
@@ -151,9 +178,10 @@ def named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
     """A copy of record rows with one (3,) field `diag_<name>` per declared diagnostic in place
     of `diag` (the Parquet file's layout, for code that reads a diagnostic by name)."""
     names = diag_names(diagnostics)
-    dt = np.dtype([*BASE_FIELDS, *((f"diag_{n}", np.float64, (3,)) for n in names)])
+    extra = [(f, rows.dtype[f].base, rows.dtype[f].shape) for f in ("gains", "job") if f in rows.dtype.names]
+    dt = np.dtype([*BASE_FIELDS, *((f"diag_{n}", np.float64, (3,)) for n in names), *extra])
     out = np.zeros(rows.shape[0], dtype=dt)
-    for f in BASE_NAMES:
+    for f in (*BASE_NAMES, *(e[0] for e in extra)):
         out[f] = rows[f]
     for i, n in enumerate(names):
         out[f"diag_{n}"] = rows["diag"][:, i]
@@ -163,9 +191,12 @@ def named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
 def from_named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
     """The inverse of `named`: rows in the record's own layout (`diag` field)."""
     names = diag_names(diagnostics)
-    out = np.zeros(rows.shape[0], dtype=cycle_dtype(len(names)))
-    for f in BASE_NAMES:
-        out[f] = rows[f]
+    n_gains = rows.dtype["gains"].shape[0] if "gains" in rows.dtype.names else 0
+    out = np.zeros(rows.shape[0], dtype=cycle_dtype(len(names), n_gains))
+    out["gains"] = np.nan
+    for f in (*BASE_NAMES, "gains", "job"):
+        if f in rows.dtype.names:
+            out[f] = rows[f]
     if not names:
         out["diag"] = np.nan
     for i, n in enumerate(names):
@@ -175,18 +206,25 @@ def from_named(rows: np.ndarray, diagnostics: Sequence[Any]) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def store_row_kernel(
-    rows, k, t_s, run_state, ref_row, q_d, qd_d, qdd_d, x_d, diag, q, qd, x, tau_cmd, tau, statusword,
-    period_s, lateness_s, compute_s, read_s, missed, fresh_mask, safety_flags, track, sums,
+    rows, k, cycle, t_s, run_state, ref_row, q_d, qd_d, qdd_d, x_d, diag, gains, job, q, qd, x, tau_cmd,
+    tau, statusword, period_s, lateness_s, compute_s, read_s, missed, fresh_mask, safety_flags, track,
+    sums,
 ):  # fmt: skip  # pragma: no cover - numba
     """Row k of the record in one call (one store each from Python costs more than the
     stores). `ref_row` < 0: no law ran this cycle (q_d, x_d, e_x, e1 and every diagnostic
     NaN: a gain is drawn only where the law ran). `track`: add this cycle to the running
     tracking sums: sums[0] += |x_d - x|^2, sums[1] += |e1|^2, sums[2] += 1. e1 = q_d - q is
-    the loop's own (eq. 42), not the law's."""
+    the loop's own (eq. 42), not the law's. `k` is the row, `cycle` the master's cycle index (a
+    service's records each start at row 0); `gains` the law's gains in force (its first
+    gains.shape[0] entries; the rest of the field NaN), `job` the service job."""
     r = rows[k]
-    r.cycle = k
+    r.cycle = cycle
     r.t_s = t_s
     r.run_state = run_state
+    r.job = job
+    ng = gains.shape[0] if ref_row >= 0 else 0
+    for i in range(r.gains.shape[0]):
+        r.gains[i] = gains[i] if i < ng else math.nan
     if ref_row >= 0:
         ssx = 0.0
         ssj = 0.0
@@ -232,15 +270,15 @@ def store_row_kernel(
     r.safety_flags = safety_flags
 
 
-def warmup(n_diag: int) -> None:
+def warmup(n_diag: int, n_gains: int = 0) -> None:
     """Compile (or load from the numba cache) `store_row_kernel` for the loop's argument
-    types (the record dtype of a law with `n_diag` diagnostics), so that no cycle pays for it."""
-    rows = allocate(1, n_diag)
+    types (the record dtype of `cycle_dtype(n_diag, n_gains)`), so that no cycle pays for it."""
+    rows = allocate(1, n_diag, n_gains)
     ref = np.zeros((1, 3))
     v = np.zeros(3)
     sw = np.zeros(3, dtype=np.uint16)
     for ref_row, track in ((0, True), (-1, False)):
         store_row_kernel(
-            rows, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((n_diag, 3)), v, v, v, v, v, sw,
-            0.0, 0.0, 0.0, 0.0, 0, 0, 0, track, np.zeros(3),
+            rows, 0, 0, 0.0, 0, ref_row, ref, ref, ref, ref, np.zeros((n_diag, 3)), np.zeros(n_gains), 0,
+            v, v, v, v, v, sw, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, track, np.zeros(3),
         )  # fmt: skip

@@ -60,6 +60,8 @@ from hil.data.record import (
 RUN_FORMAT = "delta-hil.run"
 RUN_FORMAT_VERSION = 1
 META_KEY = b"delta_hil.run"
+EVENTS_SUFFIX = ".events.jsonl"  # the record's events (commands and their outcomes), one JSON a line
+READABLE_SCHEMA_VERSIONS = (2, 3, RECORD_SCHEMA_VERSION)  # 3: no gains/job fields; 2: see below
 TRAILER_MAGIC = 0x31544E43_4C494844  # b"DHILCNT1" little-endian
 TRAILER_BYTES = 16
 LIVE_SUFFIX = ".live.npy"
@@ -180,16 +182,22 @@ def _base_columns() -> list[tuple[str, str, int | None]]:
     return out
 
 
-def column_names(diagnostics: list[dict] | None = None) -> list[str]:
+def column_names(diagnostics: list[dict] | None = None, gains: list[str] | None = None) -> list[str]:
     """The Parquet columns of a run record, in order: the base fields (vectors as name_0..
-    name_2), then every declared diagnostic as diag_<name>_0.. _2."""
+    name_2), every declared diagnostic as diag_<name>_0.. _2, then (schema 4) `job` and every
+    declared gain in force as gain_<name>."""
     names = [c for c, _, _ in _base_columns()]
     for d in diag_names(diagnostics or []):
         names.extend(f"diag_{d}_{j}" for j in range(3))
+    if gains is not None:
+        names.append("job")
+        names.extend(f"gain_{g}" for g in gains)
     return names
 
 
-def _flatten(records: np.ndarray, diagnostics: list[dict]) -> dict[str, np.ndarray]:
+def _flatten(
+    records: np.ndarray, diagnostics: list[dict], gains: list[str] | None = None
+) -> dict[str, np.ndarray]:
     """Columns of a record array (see `column_names`)."""
     cols: dict[str, np.ndarray] = {}
     for col, name, i in _base_columns():
@@ -197,13 +205,31 @@ def _flatten(records: np.ndarray, diagnostics: list[dict]) -> dict[str, np.ndarr
     for row, d in enumerate(diag_names(diagnostics)):
         for j in range(3):
             cols[f"diag_{d}_{j}"] = np.ascontiguousarray(records["diag"][:, row, j])
+    if "job" in records.dtype.names:
+        cols["job"] = np.ascontiguousarray(records["job"])
+        for i, g in enumerate(gains or []):
+            cols[f"gain_{g}"] = np.ascontiguousarray(records["gains"][:, i])
     return cols
 
 
-def records_from_table(table: Any, diagnostics: list[dict]) -> np.ndarray:
+def gains_of(meta: dict) -> list[str] | None:
+    """The names of the gains a run's record holds per cycle (None: a schema-3 record, none)."""
+    rd = meta.get("record_dtype") or {}
+    if "gain_names" not in rd:
+        return None
+    return [str(g) for g in rd["gain_names"]]
+
+
+def records_from_table(table: Any, diagnostics: list[dict], gains: list[str] | None = None) -> np.ndarray:
     """The record rows of a pyarrow table in the Parquet layout (the inverse of `_flatten`).
-    Raises what pyarrow/numpy raise for a column of the wrong type: callers name the file."""
-    rec = np.zeros(table.num_rows, dtype=cycle_dtype(len(diagnostics)))
+    Raises what pyarrow/numpy raise for a column of the wrong type: callers name the file.
+    `gains` None (a schema-3 file): the gains field is NaN and `job` 0."""
+    rec = np.zeros(table.num_rows, dtype=cycle_dtype(len(diagnostics), len(gains or [])))
+    rec["gains"] = np.nan
+    if gains is not None:
+        rec["job"] = table.column("job").to_numpy()
+        for i, g in enumerate(gains):
+            rec["gains"][:, i] = table.column(f"gain_{g}").to_numpy()
     for col, name, i in _base_columns():
         values = table.column(col).to_numpy()
         if i is None:
@@ -263,11 +289,14 @@ class RunLog:
         metadata: dict | None = None,
         *,
         law: dict | None = None,
+        widths: tuple[int, int] | None = None,
     ) -> RunLog:
         """Allocate the live file for up to `n_max` cycles and write the JSON sidecar.
 
         `law`: the run's law declaration (`Law.declaration()`: name, gains, diagnostics); the
         record's dtype holds its diagnostics. None: a record without a law (no diagnostics).
+        `widths`: (n_diag, n_gains) of the dtype when they are not the law's own (a service's
+        records share one dtype for every law, NaN-padded: `hil.control.service`).
 
         `metadata` keys with a meaning: `config_toml` (the config text; parsed into `config`
         if that is not given), `config` (parsed, JSON-able). Anything else JSON-able is kept
@@ -295,7 +324,8 @@ class RunLog:
             except tomllib.TOMLDecodeError as exc:
                 raise RunLogError(f"metadata['config_toml'] is not valid TOML: {exc}") from exc
         law = dict(law or {})
-        dtype = cycle_dtype(len(law.get("diagnostics", [])))
+        n_diag, n_gains = widths or (len(law.get("diagnostics", [])), len(_record.gain_names(law)))
+        dtype = cycle_dtype(n_diag, n_gains)
         doc = {
             "format": RUN_FORMAT,
             "run_format_version": RUN_FORMAT_VERSION,
@@ -357,6 +387,7 @@ class RunLog:
         self.path_live = live
         self.path_sidecar = sidecar
         self.path_final = final
+        self.path_events = final.with_name(self.run_id + EVENTS_SUFFIX)  # a service's commands, jobs
         self.doc = doc
         self.n_max = n_max
         self._header = header
@@ -429,12 +460,27 @@ class RunLog:
         meta_text = _dumps(doc)
         self.rows.flush()
         self._trailer.flush()
-        _write_parquet(self.path_final, np.asarray(self.rows[: self._count]), meta_text, self.diagnostics)
+        _write_parquet(
+            self.path_final,
+            np.asarray(self.rows[: self._count]),
+            meta_text,
+            self.diagnostics,
+            gains_of(self.doc),
+        )
         self._finalized = True
         self.close()
         for p in (self.path_live, self.path_sidecar):
             p.unlink(missing_ok=True)
         return self.path_final
+
+    def discard(self) -> None:
+        """Remove a record that never held a row (a service's spare): its live files go."""
+        if self._count:
+            raise RunLogError(f"{self.path_live}: {self._count} rows committed, finalize it instead")
+        self.close()
+        for p in (self.path_live, self.path_sidecar):
+            p.unlink(missing_ok=True)
+        self._finalized = True
 
     def close(self) -> None:
         """Flush and release the maps (if not finalized the live files stay: `recover` them)."""
@@ -455,11 +501,13 @@ class RunLog:
             self.finalize(reason)
 
 
-def _write_parquet(path: Path, records: np.ndarray, meta_text: str, diagnostics: list[dict]) -> None:
+def _write_parquet(
+    path: Path, records: np.ndarray, meta_text: str, diagnostics: list[dict], gains: list[str] | None = None
+) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    cols = _flatten(records, diagnostics)
+    cols = _flatten(records, diagnostics, gains)
     units = {f"diag_{d['name']}_{j}": d["unit"] for d in diagnostics for j in range(3)}
     for col, name, _ in _base_columns():
         if name in BASE_UNITS:
@@ -512,17 +560,18 @@ def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             f"version {RUN_FORMAT_VERSION}"
         )
     version = meta.get("record_schema_version")
-    if version not in (2, RECORD_SCHEMA_VERSION):
+    if version not in READABLE_SCHEMA_VERSIONS:
         raise RunLogError(
-            f"{p}: record schema version {version!r}, this software reads versions 2 and "
-            f"{RECORD_SCHEMA_VERSION}"
+            f"{p}: record schema version {version!r}, this software reads versions "
+            f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}"
         )
     diagnostics = diagnostics_of(meta)
     legacy = version == 2
     names = set(pf.schema_arrow.names)
     if legacy:
         names = {_v2_column(c) for c in names}
-    wanted = column_names(diagnostics)
+    gains = gains_of(meta)
+    wanted = column_names(diagnostics, gains)
     missing = [c for c in wanted if c not in names]
     if missing:
         raise RunLogError(f"{p}: columns missing from the run record: {', '.join(missing[:8])}")
@@ -539,7 +588,7 @@ def read_run(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     if isinstance(meta.get("n_cycles"), int) and meta["n_cycles"] != n:
         raise RunLogError(f"{p}: {n} rows but the metadata says {meta['n_cycles']} cycles")
     try:
-        rec = records_from_table(table.select(wanted), diagnostics)
+        rec = records_from_table(table.select(wanted), diagnostics, gains)
     except (pa.ArrowException, ValueError, TypeError) as exc:
         raise RunLogError(f"{p}: a column has the wrong type: {exc}") from exc
     return rec, meta
@@ -559,10 +608,10 @@ def read_live(live_path: str | os.PathLike) -> tuple[np.ndarray, dict]:
         raise RunLogError(f"{sidecar}: unreadable metadata sidecar: {exc}") from exc
     if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
         raise RunLogError(f"{sidecar}: not a Delta HIL run sidecar")
-    if doc.get("record_schema_version") != RECORD_SCHEMA_VERSION:
+    if doc.get("record_schema_version") not in (3, RECORD_SCHEMA_VERSION):
         raise RunLogError(
             f"{sidecar}: record schema version {doc.get('record_schema_version')!r}, this "
-            f"software reads version {RECORD_SCHEMA_VERSION}"
+            f"software reads versions 3 and {RECORD_SCHEMA_VERSION}"
         )
     try:
         dtype = dtype_from_json(doc["record_dtype"])
@@ -615,7 +664,7 @@ def recover(live_path: str | os.PathLike, *, force: bool = False) -> Path:
     doc["recovered_time_utc"] = _utc_now_iso()
     doc["n_cycles"] = int(records.shape[0])
     doc["summary"] = {}
-    _write_parquet(final, records, _dumps(doc), doc["record_dtype"].get("diagnostics", []))
+    _write_parquet(final, records, _dumps(doc), doc["record_dtype"].get("diagnostics", []), gains_of(doc))
     live.unlink(missing_ok=True)
     sidecar.unlink(missing_ok=True)
     return final

@@ -26,6 +26,7 @@ from hil.control.laws.feedforward import FEEDFORWARDS
 from hil.control.loop import LoopOptions
 from hil.control.rt import RtOptions
 from hil.control.safety import SafetyLimits
+from hil.control.service import CommandError, ScheduleEntry, ServiceOptions, parse_schedule
 from hil.robot import paths
 from hil.robot.model import DeltaParams
 from hil.robot.paths import DEFAULT_KIND
@@ -233,6 +234,7 @@ SCHEMA: dict[str, type] = {
     "safety": SafetyLimits,
     "telemetry": ZenohOptions,
     "record": RecordOptions,
+    "service": ServiceOptions,
 }
 
 
@@ -250,6 +252,8 @@ class RigConfig:
     safety: SafetyLimits
     telemetry: ZenohOptions
     record: RecordOptions
+    service: ServiceOptions = field(default_factory=ServiceOptions)
+    schedule: tuple[ScheduleEntry, ...] = ()  # [[schedule]]: commands replayed at given cycles
     source: str = "<defaults>"
     text: str = ""  # the TOML text as read, kept in the run record
 
@@ -367,6 +371,12 @@ def build(
     `base_dir`: the folder relative file names (a trajectory's CSV) are taken from; None: the
     working directory."""
     problems: list[str] = []
+    table = dict(table)
+    try:
+        schedule = parse_schedule(table.pop("schedule", None))
+    except CommandError as exc:
+        problems.append(str(exc))
+        schedule = ()
     table, traj_options = _trajectory_options(
         table, Path(base_dir) if base_dir is not None else None, problems
     )
@@ -400,7 +410,7 @@ def build(
     tel = sections["telemetry"]
     if tel.rig != sections["rig"].name:
         sections["telemetry"] = dataclasses.replace(tel, rig=sections["rig"].name)
-    return RigConfig(**sections, source=source, text=text)
+    return RigConfig(**sections, schedule=schedule, source=source, text=text)
 
 
 def load(path: str | Path) -> RigConfig:

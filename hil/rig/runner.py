@@ -377,9 +377,12 @@ def run_rig(
     can_log: str | Path | None = None,
     cycle_hook: CycleHook | None = None,
     wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None,
+    serving: bool = False,
 ) -> RunOutcome:
-    """One complete run. Raises RigError (nothing moved) or returns the outcome; the run
-    record is finalized whatever happens once the loop has started.
+    """One complete run (`serving`: a service, `hil serve`: hold the robot and run the jobs the
+    control plane and [[schedule]] ask for until shutdown; hil.control.service). Raises
+    RigError (nothing moved) or returns the outcome; the run record (a service's last) is
+    finalized whatever happens once the loop has started.
 
     The seams for harnesses (tests, the fault matrix, benchmarks), each optional:
     - `controller` replaces the one of the config (a `hil.control.laws.Law` built in code);
@@ -412,6 +415,7 @@ def run_rig(
             can_log,
             cycle_hook,
             wrap_bus,
+            serving,
         )
         first_run.record(cfg, outcome.result.exit_code)
         return outcome
@@ -462,6 +466,7 @@ def _run_rig(
     can_log: str | Path | None,
     cycle_hook: CycleHook | None,
     wrap_bus: Callable[[can.BusABC], can.BusABC] | None,
+    serving: bool = False,
 ) -> RunOutcome:
     ref = reference_for(cfg)
     load_text = busload_text(cfg)
@@ -474,8 +479,14 @@ def _run_rig(
         )
     model.warmup()
     _warm_up_law(controller)  # numba kernels compiled (or loaded) now, not in the first cycle
+    if serving:
+        check_fits_service(cfg, controller)
     out = Path(out_dir or cfg.record.out_dir)
-    rid = run_id or cfg.record.run_id or default_run_id(cfg, controller.name.replace("+", "-"))
+    rid = (
+        run_id
+        or cfg.record.run_id
+        or default_run_id(cfg, "serve" if serving else controller.name.replace("+", "-"))
+    )
 
     bus = _open_bus(cfg, can_log, wrap_bus)
     try:
@@ -490,12 +501,18 @@ def _run_rig(
                 on_target(target)
             infos = _bring_up(bus, cfg, log)
             law_decl = _law_declaration(controller)
-            record = _create_record(cfg, out, rid, ref, load_text, law_decl)
-            telemetry = _open_telemetry(cfg, log, wait_for_subscriber_s, record.dtype, law_decl)
+            if serving:
+                record = _create_idle_record(cfg, out, f"{rid}-idle-0001", load_text)
+            else:
+                record = _create_record(cfg, out, rid, ref, load_text, law_decl)
+            tel_decl = SERVICE_LAW if serving else law_decl
+            telemetry = _open_telemetry(cfg, log, wait_for_subscriber_s, record.dtype, tel_decl)
             # The cyclic master arms the heartbeat consumer: built after the slow set-up above
             # (telemetry, record file), so that no heartbeat goes unread for its timeout.
             master = _build_master(bus, cfg, infos, record, telemetry)
             io = CanRobotIO(master) if cycle_hook is None else CycleHookedIO(master, cycle_hook)
+            service = _make_service(cfg, serving, telemetry, out, rid, load_text, log)
+            service.start(record)
             loop = ControlLoop(
                 io=io,
                 clock=_clock(cfg),
@@ -507,6 +524,7 @@ def _run_rig(
                 commit=record.commit,
                 plan_builder=_plan_builder(cfg, ref, io),
                 telemetry=telemetry,
+                service=service,
             )
             if on_loop is not None:
                 on_loop(loop)
@@ -518,7 +536,10 @@ def _run_rig(
             rt_warnings: list[str] = []
             aborted: str | None = None
             try:
-                with _signals_stop(loop, install_signals), _realtime(cfg, log, rt_warnings):
+                with (
+                    _signals_stop(loop, install_signals, service if serving else None),
+                    _realtime(cfg, log, rt_warnings),
+                ):
                     if take_pump is not None:
                         io.set_pump(take_pump())
                     with gc_paused():
@@ -528,10 +549,161 @@ def _run_rig(
                 aborted = f"aborted by an error: {type(exc).__name__}: {exc}"
                 raise
             finally:
-                path, summary, tel_stats = _finalize(record, telemetry, master, result, rt_warnings, aborted)
+                service.close()  # the worker finalizes the records handed to it before
+                last = service.record
+                if serving and result is not None and not result.stop_flags:
+                    rest = result.end_reason.removeprefix("completed")  # e.g. "; drives did not ..."
+                    result.end_reason = service.end_reason_of_current() + rest
+                path, summary, tel_stats = _finalize(last, telemetry, master, result, rt_warnings, aborted)
+                summary["service"] = service.status()["service"]
             return RunOutcome(result, path, summary, tel_stats, rt_warnings, load_text)
     finally:
         bus.shutdown()
+
+
+# ----------------------------------------------------------------------------- service
+# The record and telemetry schema of a service: no law between jobs; each job's law is named
+# by its job_start event and its own record (hil.control.service).
+SERVICE_LAW: dict[str, Any] = {"name": "service", "gains": [], "diagnostics": []}
+
+
+def check_fits_service(cfg: RigConfig, law: Law) -> None:
+    """RigError (exit 2) when a law declares more diagnostics or gains than a service's record
+    holds ([service] max_diagnostics, max_gains)."""
+    n_diag, n_gains = len(law.diagnostics), len(law.live_gains())
+    so = cfg.service
+    if n_diag > so.max_diagnostics or n_gains > so.max_gains:
+        raise RigError(
+            f"controller {law.name}: {n_diag} diagnostics and {n_gains} gains; a service's record holds "
+            f"{so.max_diagnostics} and {so.max_gains} (raise service.max_diagnostics / max_gains)",
+            2,
+        )
+
+
+def _service_widths(cfg: RigConfig) -> tuple[int, int]:
+    return cfg.service.max_diagnostics, cfg.service.max_gains
+
+
+def _tail_cycles(cfg: RigConfig) -> int:
+    """Cycles a record must keep after its last planned one: a stop's hold and ramp, the
+    disable, the record's margin."""
+    lo, lim = cfg.loop, cfg.safety
+    seconds = max(lim.hold_s, lim.blend_s) + lim.ramp_s + 10 * lo.disable_timeout_s + cfg.record.margin_s
+    return math.ceil(seconds / lo.period_s) + 16
+
+
+def _create_idle_record(cfg: RigConfig, out: Path, rid: str, load_text: str) -> Any:
+    """A record of the hold law between a service's jobs (rotated every service.idle_record_s;
+    room for the enable at the start and a shutdown's ramp at the end)."""
+    from hil.data import runlog
+
+    n = math.ceil((cfg.service.idle_record_s + cfg.loop.enable_timeout_s) / cfg.loop.period_s)
+    return runlog.RunLog.create(
+        out,
+        rid,
+        n + _tail_cycles(cfg),
+        metadata={"config_toml": cfg.text or None, "config": _jsonable_config(cfg), "rig": cfg.rig.name,
+                  "controller": "service", "busload": load_text, "service_record": "idle"},
+        law=SERVICE_LAW,
+        widths=_service_widths(cfg),
+    )  # fmt: skip
+
+
+def job_config(cfg: RigConfig, spec: dict[str, Any]) -> RigConfig:
+    """The config of a service job: `spec` ("controller", "gains", "trajectory", "cycles", as
+    a `run` command gives them) over the service's config. ConfigError naming the key."""
+    from hil.config import ConfigError
+    from hil.rig import rigconfig
+
+    jcfg = cfg
+    traj = spec.get("trajectory")
+    if traj:
+        import tomllib
+
+        table = tomllib.loads(cfg.text) if cfg.text else {}
+        table["trajectory"] = dict(traj)
+        base = Path(cfg.source).parent if cfg.source and not cfg.source.startswith("<") else None
+        fresh = rigconfig.build(table, source=f"{cfg.source} + run trajectory", text=cfg.text, base_dir=base)
+        jcfg = cfg.replace(trajectory=fresh.trajectory)
+    if spec.get("controller") or spec.get("gains") is not None:
+        jcfg = rigconfig.with_controller(
+            jcfg, spec.get("controller") or cfg.controller.kind, spec.get("gains")
+        )
+    cycles = spec.get("cycles")
+    if cycles is not None:
+        if jcfg.trajectory.options is not None:
+            raise ConfigError(f"cycles: only for the pick_and_place, not kind {jcfg.trajectory.kind!r}")
+        jcfg = jcfg.replace(trajectory=dataclasses.replace(jcfg.trajectory, cycles=int(cycles)))
+    return jcfg
+
+
+def _make_service(
+    cfg: RigConfig,
+    serving: bool,
+    telemetry: Any,
+    out: Path,
+    rid: str,
+    load_text: str,
+    log: Callable[[str], None],
+) -> Any:
+    """The loop's command processor: a service's jobs (`serving`), or the one run of `hil
+    run`, which takes the control plane's gains, stop and shutdown and the [[schedule]]."""
+    from hil.config import ConfigError
+    from hil.control.service import PreparedJob, Service
+    from hil.data import runlog
+
+    idle_n = itertools.count(2)
+
+    def new_idle() -> Any:
+        return _create_idle_record(cfg, out, f"{rid}-idle-{next(idle_n):04d}", load_text)
+
+    def preload(spec: dict[str, Any]) -> Any:
+        """The heavy part of a job: its config, reference (checked), law (compiled)."""
+        try:
+            jcfg = job_config(cfg, spec)
+            ref = reference_for(jcfg)
+            law = make_controller(jcfg)
+            _warm_up_law(law)
+            check_fits_service(jcfg, law)
+        except (ConfigError, RigError) as exc:
+            return str(exc)
+        return jcfg, ref, law
+
+    def prepare(job: int, spec: dict[str, Any], q_now: np.ndarray, preloaded: Any = None) -> PreparedJob:
+        loaded = preloaded if preloaded is not None else preload(spec)
+        if isinstance(loaded, str):
+            raise RuntimeError(loaded)
+        jcfg, ref, law = loaded
+        builder = _plan_builder_of(jcfg, ref)
+        record = runlog.RunLog.create(
+            out,
+            f"{rid}-job{job:04d}-{law.name.replace('+', '-')}",
+            _n_max(jcfg, ref),
+            metadata={"config_toml": jcfg.text or None, "config": _jsonable_config(jcfg), "rig": cfg.rig.name,
+                      "controller": law.name, "busload": load_text, "service_record": "job", "job": job,
+                      "job_spec": spec},
+            law=_law_declaration(law),
+            widths=_service_widths(cfg),
+        )  # fmt: skip
+        return PreparedJob(job, law, record, builder, spec, plan=builder(q_now), q_prepared=q_now)
+
+    def finalize(record: Any, end_reason: str) -> None:
+        summary = runlog.summarize(np.asarray(record.rows[: record.count]))
+        record.finalize(end_reason, summary)
+
+    return Service(
+        options=cfg.service,
+        period_s=cfg.loop.period_s,
+        serving=serving,
+        schedule=cfg.schedule,
+        telemetry=telemetry if hasattr(telemetry, "take_command") else None,
+        prepare=prepare if serving else None,
+        preload=preload if serving else None,
+        new_idle_record=new_idle if serving else None,
+        finalize=finalize,
+        lockstep=cfg.loop.mode == "lockstep",
+        log=log,
+    )
 
 
 # ----------------------------------------------------------------------------- run steps
@@ -768,6 +940,21 @@ def _plan_builder(
     return plan_builder
 
 
+def _plan_builder_of(cfg: RigConfig, ref: trajectory.Reference) -> Callable[[np.ndarray], plan.Plan]:
+    def build(q_start: np.ndarray) -> plan.Plan:
+        return plan.build_plan(
+            cfg.robot,
+            ref,
+            q_start,
+            cfg.loop.period_s,
+            settle_s=cfg.loop.settle_s,
+            hold_s=cfg.loop.hold_s,
+            approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
+        )
+
+    return build
+
+
 def _pumped(cfg: RigConfig) -> bool:
     """Whether the loop runs the emulator itself (see run_rig): always for the emulator in
     this process. Lockstep: one thread, a run deterministic to the bit. Realtime too: as a
@@ -781,14 +968,21 @@ def _pumped(cfg: RigConfig) -> bool:
 
 
 @contextlib.contextmanager
-def _signals_stop(loop: ControlLoop, install: bool) -> Iterator[None]:
-    """SIGINT and SIGTERM request a controlled stop of the loop while the block runs."""
+def _signals_stop(loop: ControlLoop, install: bool, service: Any = None) -> Iterator[None]:
+    """SIGINT and SIGTERM request a controlled stop of the loop while the block runs; of a
+    service, its shutdown (ramp down, disable, exit 0)."""
     old_handlers = {}
+
+    def on_signal(s: int, _f: Any) -> None:
+        name = f"{signal.Signals(s).name} received"
+        if service is not None:
+            service.request_shutdown(name)
+        else:
+            loop.request_stop(name)
+
     if install:
         for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(
-                sig, lambda s, _f: loop.request_stop(f"{signal.Signals(s).name} received")
-            )
+            old_handlers[sig] = signal.signal(sig, on_signal)
     try:
         yield
     finally:

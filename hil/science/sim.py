@@ -262,6 +262,7 @@ def _fill(params, reference, run_state, q_m, qd_m, tau_cmd, tau_sent, diag, dt, 
     """Assemble the record rows 0..n-1 from the loop's buffers (vectorised, after the loop)."""
     n_diag = diag.shape[1]
     rec = np.zeros(n, dtype=cycle_dtype(n_diag))
+    rec["gains"] = np.nan  # the direct loop does not record the gains per cycle (fixed: the law's)
     if n == 0:
         return rec
     rec["cycle"] = np.arange(n)

@@ -350,22 +350,30 @@ def test_the_diagnostics_rows_reach_the_record_by_name():
     law.reset(0.0, q_d[0], qd_d[0], z3, q, qd)
     law.step(0.0, q_d[0], qd_d[0], z3, q, qd, DT)
     law.step(DT, q_d[0], qd_d[0], z3, 0.5 * q, qd, DT)
-    rows = record.allocate(1, len(law.diagnostics))
+    n_gains = len(law.live_gains())
+    rows = record.allocate(1, len(law.diagnostics), n_gains + 2)  # wider than the law: NaN-padded
     z = np.zeros((1, 3))
     sw = np.zeros(3, dtype=np.uint16)
+    gains = np.zeros(n_gains)
+    law.gain_vector(gains)
     record.store_row_kernel(
-        rows, 0, 0.0, 1, 0, q_d, qd_d, z, z, law.diag, 0.5 * q, qd, z[0], law.tau, law.tau, sw,
-        DT, 0.0, 0.0, 0.0, 0, 7, 0, True, np.zeros(3),
+        rows, 0, 41, 0.0, 1, 0, q_d, qd_d, z, z, law.diag, gains, 3, 0.5 * q, qd, z[0], law.tau, law.tau,
+        sw, DT, 0.0, 0.0, 0.0, 0, 7, 0, True, np.zeros(3),
     )  # fmt: skip
     for i, name in enumerate(law.diagnostic_names()):
         np.testing.assert_array_equal(record.diag_field(rows, law.diagnostics, name)[0], law.diag[i])
     np.testing.assert_allclose(rows["e1"][0], q_d[0] - 0.5 * q)  # eq. 42, the loop's own
-    # a row where no law ran: every diagnostic NaN (a gain is drawn only where the law ran)
+    assert rows["cycle"][0] == 41 and rows["job"][0] == 3  # the master's cycle, not the row
+    np.testing.assert_array_equal(
+        rows["gains"][0][:n_gains], [getattr(law.gains, s.name) for s in law.live_gains()]
+    )
+    assert np.isnan(rows["gains"][0][n_gains:]).all()
+    # a row where no law ran: every diagnostic and gain NaN (a gain is drawn only where the law ran)
     record.store_row_kernel(
-        rows, 0, 0.0, 6, -1, q_d, qd_d, z, z, law.diag, q, qd, z[0], law.tau, law.tau, sw,
-        DT, 0.0, 0.0, 0.0, 0, 7, 0, False, np.zeros(3),
+        rows, 0, 42, 0.0, 6, -1, q_d, qd_d, z, z, law.diag, gains, 0, q, qd, z[0], law.tau, law.tau,
+        sw, DT, 0.0, 0.0, 0.0, 0, 7, 0, False, np.zeros(3),
     )  # fmt: skip
-    assert np.isnan(rows["diag"][0]).all()
+    assert np.isnan(rows["diag"][0]).all() and np.isnan(rows["gains"][0]).all()
 
 
 def test_the_built_ins_are_found_like_plugins():

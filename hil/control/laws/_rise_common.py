@@ -73,6 +73,13 @@ class RISEFamily(Law):
     def kernel_state(self) -> np.ndarray:
         return self._state
 
+    def start_from(self, tau_now: np.ndarray) -> bool:
+        """Bumpless: the initial-condition term (K_s(t0)+1) e2(0) of eq. 9 / 18 is the
+        constant of the integral action; lowered by `tau_now`, the law's first torque u(t0) is
+        `tau_now` instead of 0, and its integrals go on from there."""
+        self._state[S_P0] -= tau_now
+        return True
+
 
 def reset_state(state: np.ndarray, p0: np.ndarray) -> None:
     """Python form: zero the integrals, latch the initial-condition term."""

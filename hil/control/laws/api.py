@@ -370,16 +370,74 @@ class Law:
         """What a loop calls every cycle, `step`'s signature: the compiled form bound to this
         object's buffers when the law has one (one numba call, about a microsecond), else
         `step` itself. Bind it after `reset`-independent set-up; the state is shared, so
-        `reset` (Python) and the compiled step may be mixed."""
+        `reset` (Python) and the compiled step may be mixed. The parameter vector it binds is
+        this object's own (`_kernel_p`): `set_gains` rewrites it in place."""
         k = self.kernels
         if k is None:
             return self.step
-        kstep, p, state, tau, diag = k.step, self.kernel_params(), self.kernel_state(), self.tau, self.diag
+        p = self.__dict__.get("_kernel_p")
+        if p is None:
+            p = self._kernel_p = np.array(self.kernel_params(), dtype=np.float64)
+        kstep, state, tau, diag = k.step, self.kernel_state(), self.tau, self.diag
 
         def step(t: float, q_d: Any, qd_d: Any, qdd_d: Any, q: Any, qd: Any, dt: float) -> None:
             kstep(p, state, t, q_d, qd_d, qdd_d, q, qd, dt, tau, diag)
 
         return step
+
+    # ------------------------------------------------------------------ live changes
+    def live_gains(self) -> tuple[GainSpec, ...]:
+        """The numeric gains of this law object, in the record's `gains` order (a wrapper's are
+        its inner law's): what a live rig may change."""
+        return tuple(
+            s
+            for s in gain_specs(type(self.gains))
+            if isinstance(s.default, int | float) and not isinstance(s.default, bool)
+        )
+
+    def gain_vector(self, out: np.ndarray) -> None:
+        """Write the numeric gains in force into out[: len(live_gains())] (no allocation)."""
+        g = self.gains
+        for i, s in enumerate(self.live_gains()):
+            out[i] = getattr(g, s.name)
+
+    def with_gains(self, changes: dict[str, float]) -> Any:
+        """The Gains object of the gains in force with `changes` applied, validated as the
+        config validates them (declared ranges, the Gains' own checks); GainError naming the
+        gain otherwise. Changes nothing."""
+        specs = {s.name: s for s in self.live_gains()}
+        for name, v in changes.items():
+            if name not in specs:
+                raise GainError(f"{self.name} has no gain {name!r} (its gains: {', '.join(specs)})")
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise GainError(f"{name}: {v!r} is not a finite number")
+            sp = specs[name]
+            if (sp.lo is not None and v < sp.lo) or (sp.hi is not None and v > sp.hi):
+                raise GainError(f"{name}: {v!r} is out of range, accepted a number in [{sp.lo}, {sp.hi}]")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", GainWarning)  # the caller reports conditions
+                return dataclasses.replace(self.gains, **{k: float(v) for k, v in changes.items()})
+        except (TypeError, ValueError) as exc:  # the Gains' own __post_init__ checks
+            raise GainError(f"{self.name}: {exc}") from exc
+
+    def set_gains(self, gains: Any) -> None:
+        """Make `gains` (a validated Gains object, `with_gains`) the gains in force from the next
+        step on, keeping the law's state (its integrals go on: a live change is not a reset).
+        The compiled form's bound parameter vector is rewritten in place."""
+        if not isinstance(gains, type(self.gains)):
+            raise GainError(f"{self.name} needs {type(self.gains).__name__}, got {type(gains).__name__}")
+        self.gains = gains
+        p = self.__dict__.get("_kernel_p")
+        if p is not None:
+            p[:] = self.kernel_params()
+
+    def start_from(self, tau_now: np.ndarray) -> bool:
+        """Called right after `reset` when a live rig hands the robot over to this law while a
+        torque `tau_now` is applied: a law with an integral state may start it so that its first
+        torque is `tau_now` (a bumpless transfer) and return True. The default returns False:
+        the loop then blends from `tau_now` into the law's torque (`hil.control.service`)."""
+        return False
 
     def warmup(self) -> None:
         """Compile (or load from numba's cache) the compiled form for the loop's argument types,

@@ -94,6 +94,10 @@ class ModelFeedforward(Law):
     def gains_dict(self) -> dict[str, Any]:
         return self.inner.gains_dict()
 
+    def set_gains(self, gains: Any) -> None:
+        self.inner.set_gains(gains)
+        self.gains = self.inner.gains
+
     def declaration(self) -> dict[str, Any]:
         doc = self.inner.declaration()
         doc.update(name=self.name, wraps=self.inner.name, feedforward=self.terms, compiled=False)

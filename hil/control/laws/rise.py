@@ -21,12 +21,22 @@ __all__ = ["PAPER_RISE", "RISE", "RISEGains"]
 
 @dataclass(frozen=True)
 class RISEGains:
-    """Gains of the standard RISE law, eq. 9 (Table 2 defaults)."""
+    """Gains of the standard RISE law, eq. 9 (Table 2 defaults). `max_rate`: how fast a live
+    rig changes each (hil.control.service ramps a change at it): a step of alpha1 is a step
+    (k_s+1) Δalpha1 e1 of the torque, 0.28 N m for 450 -> 400 in the middle of a 2.5 G run."""
 
-    alpha1: float = gain(360.0, 0.0, 1e5, "e2 = e1dot + alpha1 e1 (eq. 5a)", scale="log", unit="1/s")
-    ks: float = gain(0.35, 0.0, 1e3, "proportional gain on e2, (k_s+1) e2 (eq. 9)", scale="log")
-    alpha2: float = gain(0.66, 0.0, 1e3, "integral gain, (k_s+1) alpha2 ∫e2 (eq. 9)", scale="log", unit="1/s")
-    beta: float = gain(1.5, 0.0, 1e3, "robust term beta ∫sgn(e2) (eq. 9)", scale="log", unit="N m/s")
+    alpha1: float = gain(
+        360.0, 0.0, 1e5, "e2 = e1dot + alpha1 e1 (eq. 5a)", scale="log", unit="1/s", max_rate=2000.0
+    )
+    ks: float = gain(
+        0.35, 0.0, 1e3, "proportional gain on e2, (k_s+1) e2 (eq. 9)", scale="log", max_rate=20.0
+    )
+    alpha2: float = gain(
+        0.66, 0.0, 1e3, "integral gain, (k_s+1) alpha2 ∫e2 (eq. 9)", scale="log", unit="1/s", max_rate=20.0
+    )
+    beta: float = gain(
+        1.5, 0.0, 1e3, "robust term beta ∫sgn(e2) (eq. 9)", scale="log", unit="N m/s", max_rate=50.0
+    )
 
     def __post_init__(self) -> None:
         check_gains_in_range(self)  # types and declared ranges first: the checks below compare

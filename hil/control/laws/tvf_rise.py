@@ -32,16 +32,31 @@ __all__ = ["PAPER_TVF_RISE", "TVFRISE", "TVFRISEGains", "alpha2_gain", "ks_gain"
 
 @dataclass(frozen=True)
 class TVFRISEGains:
-    """Gains of the time-varying feedback RISE law, eq. 18-19 (Table 2 defaults)."""
+    """Gains of the time-varying feedback RISE law, eq. 18-19 (Table 2 defaults); `max_rate`
+    as for RISE (`hil.control.laws.rise.RISEGains`)."""
 
-    alpha1: float = gain(450.0, 0.0, 1e5, "e2 = e1dot + alpha1 e1 (eq. 5a)", scale="log", unit="1/s")
-    ks0: float = gain(0.35, 0.0, 1e3, "k_s0 of K_s(.) (eq. 19a)", scale="log")
-    alpha20: float = gain(0.66, 0.0, 1e3, "alpha_20 of alpha_2(.) (eq. 19b)", scale="log", unit="1/s")
-    beta: float = gain(2.0, 0.0, 1e3, "robust term beta ∫sgn(e2) (eq. 18)", scale="log", unit="N m/s")
-    eps1: float = gain(0.65, 0.0, 2.0, "exponent of K_s(.), in [0.5, 1] (eq. 19a)", search=(0.5, 1.0))
-    delta1: float = gain(0.05, 0.0, 1e3, "|e2| threshold of K_s(.) (eq. 19a)", scale="log", unit="rad/s")
-    eps2: float = gain(1.45, 0.0, 2.0, "exponent of alpha_2(.), in [1, 1.5] (eq. 19b)", search=(1.0, 1.5))
-    delta2: float = gain(0.12, 0.0, 1e3, "|∫e2| threshold of alpha_2(.) (eq. 19b)", scale="log", unit="rad")
+    alpha1: float = gain(
+        450.0, 0.0, 1e5, "e2 = e1dot + alpha1 e1 (eq. 5a)", scale="log", unit="1/s", max_rate=2000.0
+    )
+    ks0: float = gain(0.35, 0.0, 1e3, "k_s0 of K_s(.) (eq. 19a)", scale="log", max_rate=20.0)
+    alpha20: float = gain(
+        0.66, 0.0, 1e3, "alpha_20 of alpha_2(.) (eq. 19b)", scale="log", unit="1/s", max_rate=20.0
+    )
+    beta: float = gain(
+        2.0, 0.0, 1e3, "robust term beta ∫sgn(e2) (eq. 18)", scale="log", unit="N m/s", max_rate=50.0
+    )
+    eps1: float = gain(
+        0.65, 0.0, 2.0, "exponent of K_s(.), in [0.5, 1] (eq. 19a)", search=(0.5, 1.0), max_rate=5.0
+    )
+    delta1: float = gain(
+        0.05, 0.0, 1e3, "|e2| threshold of K_s(.) (eq. 19a)", scale="log", unit="rad/s", max_rate=1.0
+    )
+    eps2: float = gain(
+        1.45, 0.0, 2.0, "exponent of alpha_2(.), in [1, 1.5] (eq. 19b)", search=(1.0, 1.5), max_rate=5.0
+    )
+    delta2: float = gain(
+        0.12, 0.0, 1e3, "|∫e2| threshold of alpha_2(.) (eq. 19b)", scale="log", unit="rad", max_rate=1.0
+    )
 
     def __post_init__(self) -> None:
         check_gains_in_range(self)  # types and declared ranges first: the checks below compare
