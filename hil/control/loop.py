@@ -364,15 +364,15 @@ class ControlLoop:
             flags |= sup.check_cycle(
                 k, clock.missed, fb.enabled_mask == all_enabled, fb.statusword, torque_phase[state]
             )
+            if svc is not None:  # commands and schedules take effect at this cycle's boundary
+                svc.on_cycle(self, k)
+                state = self.state
             if self.stop_requested:
                 flags |= _OPERATOR_STOP
                 if self.stop_category_asked == 0 and sup.category == 1:  # an emergency stop now
                     state = self._stop(k, flags, state)
             if flags & sup.stop_mask:
                 state = self._stop(k, flags, state)
-            if svc is not None:  # commands and schedules take effect at this cycle's boundary
-                svc.on_cycle(self, k)
-                state = self.state
             self._ref_row = -1
             self._track = False
             flags = phase[state](k, flags)

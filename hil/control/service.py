@@ -458,7 +458,7 @@ class Service:
                 if self.job:
                     self._end_job(loop, k, f"shutdown by {source} command")
                 self.state = "shutting_down"
-                self.shutdown_reason = f"shutdown by {source} command at cycle {k}"
+                self.shutdown_reason = f"shutdown at cycle {k} ({source})"
                 loop.begin_shutdown(k)
                 self.event(loop, "service", state=self.state, job=None)
                 return self._answer(loop, k, seq, doc, ok=True, source=source)
