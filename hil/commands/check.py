@@ -78,8 +78,46 @@ def resolved(cfg: Any) -> dict[str, dict[str, Any]]:
     return {
         f.name: as_jsonable(getattr(cfg, f.name))
         for f in dataclasses.fields(cfg)
-        if f.name not in ("source", "text")
+        if f.name not in ("source", "text", "schedule")
     }
+
+
+def schedule_toml(cfg: Any) -> str:
+    """The [[schedule]] entries as TOML (each command at its cycle or time)."""
+    out = []
+    for e in cfg.schedule:
+        out.append("[[schedule]]")
+        out.append(f"at_cycle = {e.at_cycle}" if e.at_cycle is not None else f"at_s = {_value(e.at_s)}")
+        out += [f"{_key(k)} = {_value(v)}" for k, v in e.command.items()]
+        out.append("")
+    return "\n".join(out)
+
+
+def check_schedule(cfg: Any) -> list[str]:
+    """Each scheduled job (run) resolved as the service will: its law found, its gains and
+    trajectory checked (CliError naming the entry otherwise); one line per entry."""
+    from hil.cli import CliError
+    from hil.config import ConfigError
+    from hil.control.laws import find_law
+    from hil.rig import runner
+
+    lines = []
+    for i, e in enumerate(cfg.schedule):
+        at = f"cycle {e.at_cycle}" if e.at_cycle is not None else f"{e.at_s} s"
+        cmd = e.command
+        if cmd["op"] == "run":
+            spec = {k: v for k, v in cmd.items() if k not in ("op", "id")}
+            try:
+                jcfg = runner.job_config(cfg, spec)
+                runner.reference_for(jcfg)
+                cls, _ = find_law(jcfg.controller.kind)
+            except (ConfigError, runner.RigError, LookupError) as exc:
+                raise CliError(f"schedule[{i}] (run at {at}): {exc}") from None
+            lines.append(f"schedule[{i}]: at {at}: run {cls.name}, trajectory {jcfg.trajectory.kind}: checked")
+        else:
+            args = {k: v for k, v in cmd.items() if k != "op"}
+            lines.append(f"schedule[{i}]: at {at}: {cmd['op']} {json.dumps(args) if args else ''}".rstrip())
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,14 +131,20 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     doc = resolved(cfg)
     doc["trajectory"], traj_note = _trajectory(cfg)
+    sched_lines = check_schedule(cfg)
     if args.json:
+        doc["schedule"] = [{"at_cycle": e.at_cycle, "at_s": e.at_s, **e.command} for e in cfg.schedule]
         print(json.dumps(doc, indent=2, allow_nan=True))
     else:
         print(f"# {args.config}: valid. The resolved config (defaults filled in), as `hil run` uses it:")
         for line in law_lines(cfg):
             print(f"# {line}")
         print(f"# {traj_note}")
+        for line in sched_lines:
+            print(f"# {line}")
         print(to_toml(doc))
+        if cfg.schedule:
+            print(schedule_toml(cfg))
     return 0
 
 

@@ -578,7 +578,11 @@ class Service:
             return
         q = loop.fb.q
         plan = pj.plan
-        if plan is None or pj.q_prepared is None or float(np.abs(q - pj.q_prepared).max()) > 1e-3:
+        # Lockstep (no deadline) builds the plan from the pose of this very cycle, so that a
+        # replay gives the same run; realtime keeps the one built off the loop unless the robot
+        # moved since (a plan costs about a millisecond).
+        moved = pj.q_prepared is None or float(np.abs(q - pj.q_prepared).max()) > 1e-3
+        if plan is None or self.lockstep or moved:
             plan = pj.build_plan(q.copy())
         previous = self.job
         sums = loop._sums.tolist()  # the job that runs: its RMSE so far (start_job resets them)
