@@ -18,6 +18,19 @@ The loop's side of the contract (hil/control/loop.py):
     on change:  pub.event("state", state="track")
     at the end: pub.close()
 
+The control plane (`[control] enabled`, relay mode only; hil.telemetry.control): the relay
+serves `hil/<rig>/control/<op>` and leaves each command in the ring's command channel; the
+loop takes them at a cycle boundary and answers each, in order:
+
+    pub = TelemetryPublisher.open(options, rig, control=control_options)
+    per cycle:  got = pub.take_command()            # None, or (seq, raw JSON), oldest first
+                if got: pub.answer_command(got[0], reply_json)
+    pub.control_enabled                             # the relay serves the control plane
+
+Neither call blocks, makes a syscall, or allocates beyond the command's bytes (and the tuple
+that carries them); with telemetry off, `relay = false` or control off, take_command()
+returns None.
+
 Two ways to reach Zenoh, both without any Python callback of Zenoh:
 
 - `relay = true` (the default): the control process does not touch Zenoh at all and does not
@@ -63,13 +76,18 @@ import numpy as np
 
 from hil.data.record import RECORD_SCHEMA_VERSION, cycle_dtype, dtype_from_json, schema_json
 from hil.procs import child_popen_kwargs
+from hil.telemetry.control import ControlOptions
 from hil.telemetry.shm import (
     C_BATCH_W,
     C_CLOSING,
+    C_CMD_R,
+    C_CMD_W,
+    C_CTL_ON,
     C_LINKS,
     C_REQ,
     C_STATE,
     C_SUBS,
+    CMD_TEXT_BYTES,
     RELAY_EVENT_BYTES,
     RELAY_REPLY_BYTES,
     RELAY_SLOTS,
@@ -101,16 +119,28 @@ RELAY_START_TIMEOUT_S = 20.0
 RELAY_CLOSE_TIMEOUT_S = 5.0
 RELAY_CHECK_EVERY = 1000  # poll() calls between liveness checks of the relay (one waitpid)
 RELAY_MODULE = "hil.telemetry.relay"  # run as `python -m` in the relay process
+TORN_COMMAND_REPLY = b'{"ok":false,"cycle":null,"error":"the command slot was torn in shared memory"}'
 ROOT = Path(__file__).resolve().parents[2]  # the folder that holds `hil/`, for the relay's PYTHONPATH
 
 
 class TelemetryPublisher:
     """Publishes a run's records, events and status; see the module docstring."""
 
-    def __init__(self, rig: str, options: ZenohOptions, schema: str | None = None) -> None:
+    def __init__(
+        self,
+        rig: str,
+        options: ZenohOptions,
+        schema: str | None = None,
+        control: ControlOptions | None = None,
+    ) -> None:
         # use TelemetryPublisher.open(); __init__ only sets up the "off" state
         self.rig = rig
         self.options = options
+        self.control = control if control is not None else ControlOptions()
+        self._ctl_on = False  # the relay serves the control plane (read once, at open)
+        self._cmd_next = 0  # the next command seq to take (>= ctrl[C_CMD_R])
+        self.commands_taken = 0
+        self.commands_answered = 0
         self.keys = keys_for(rig) if rig != "invalid" else {}
         # The schema (hil.data.record.schema_json: the run's dtype and its law's declaration);
         # without one, a record of no law (no diagnostics).
@@ -159,18 +189,24 @@ class TelemetryPublisher:
     # ------------------------------------------------------------------ opening
     @classmethod
     def open(
-        cls, options: ZenohOptions | None = None, rig: str | None = None, *, schema: str | None = None
+        cls,
+        options: ZenohOptions | None = None,
+        rig: str | None = None,
+        *,
+        schema: str | None = None,
+        control: ControlOptions | None = None,
     ) -> TelemetryPublisher:
         """Open Zenoh (here or in the relay) and declare everything; never raises for a Zenoh or
-        option problem: the publisher is then off and says why."""
+        option problem: the publisher is then off and says why. `control` ([control] of the
+        rig config): its Zenoh security always, its control plane when enabled (relay only)."""
         options = options if options is not None else ZenohOptions()
         try:
             rig_name = validate_rig_name(rig if rig is not None else options.rig)
         except ZenohConfigError as exc:
-            self = cls("invalid", options, schema)
+            self = cls("invalid", options, schema, control)
             self._go_off(str(exc))
             return self
-        self = cls(rig_name, options, schema)
+        self = cls(rig_name, options, schema, control)
         if not options.enabled:
             self._go_off("disabled in the configuration (enabled = false)")
             return self
@@ -184,6 +220,13 @@ class TelemetryPublisher:
         self.enabled = True
         self.off_reason = None
         self._off = False
+        if self._relay:
+            self._ctl_on = bool(self._shm.ctrl[C_CTL_ON])
+            self._cmd_next = int(self._shm.ctrl[C_CMD_R])
+        elif self.control.enabled:
+            log.warning("control plane off: it is served by the relay only (telemetry.relay = true)")
+        if self._ctl_on:
+            log.info("control plane on: hil/%s/control/* (auth %s)", rig_name, self.control.auth)
         where = f"listening on {', '.join(options.listen)}" if options.listen else ""
         if options.connect:
             where += ("; " if where else "") + f"connecting to {', '.join(options.connect)}"
@@ -201,7 +244,7 @@ class TelemetryPublisher:
         except ImportError as exc:
             return f"cannot import zenoh in the control process: {short_error(exc)}"
         try:
-            self._link = ZenohLink(self.options, self.keys, self._schema_text)
+            self._link = ZenohLink(self.options, self.keys, self._schema_text, self.control)
         except Exception as exc:  # ZError and friends: the loop must go on without telemetry
             return open_failure_reason(self.options, exc)
         return None
@@ -215,7 +258,7 @@ class TelemetryPublisher:
         opts = dataclasses.asdict(self.options)
         opts.update(rig=self.rig, relay=False)
         argv = [sys.executable, "-m", RELAY_MODULE, str(self._shm.path), json.dumps(opts)]
-        argv.append(self._schema_text)
+        argv += [self._schema_text, json.dumps(dataclasses.asdict(self.control))]
         env = dict(os.environ)
         env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
@@ -371,6 +414,59 @@ class TelemetryPublisher:
         self.queries_answered += answered
         return answered
 
+    # ------------------------------------------------------------------ commands
+    @property
+    def control_enabled(self) -> bool:
+        """Whether commands can arrive: [control] enabled, telemetry on through the relay, and
+        the relay serving hil/<rig>/control/*."""
+        return self._ctl_on and not self._off
+
+    def take_command(self) -> tuple[int, bytes] | None:
+        """The oldest command not taken yet, (seq, its JSON text: {"op": ..., ...}), or None.
+        Answer each with `answer_command(seq, ...)`, in the order taken. A command whose slot
+        was torn (it cannot be while the relay keeps the protocol) is answered here with a
+        refusal and skipped."""
+        if not self._ctl_on or self._off:
+            return None
+        shm = self._shm
+        while True:
+            seq = self._cmd_next
+            if shm.ctrl[C_CMD_W] <= seq:
+                return None
+            self._cmd_next = seq + 1
+            raw = shm.read_command(seq)
+            if raw is not None:
+                self.commands_taken += 1
+                return seq, raw
+            shm.write_command_reply(
+                seq, b'{"ok":false,"cycle":null,"error":"command slot torn in shared memory"}'
+            )
+
+    def answer_command(self, seq: int, reply_json: bytes) -> None:
+        """The reply (JSON text, at most shm.CMD_TEXT_BYTES) to command `seq`, taken by
+        take_command. ValueError for a seq not taken or already answered, TypeError for a
+        reply that is not bytes; a reply too long is replaced by a refusal that says so."""
+        if not self._ctl_on or self._off:
+            return
+        if not isinstance(reply_json, (bytes, bytearray)):
+            raise TypeError(f"answer_command: reply_json must be bytes, not {type(reply_json).__name__}")
+        shm = self._shm
+        if not int(shm.ctrl[C_CMD_R]) <= seq < self._cmd_next:
+            raise ValueError(
+                f"answer_command: command {seq} was not taken or is answered already "
+                f"(waiting: {int(shm.ctrl[C_CMD_R])}..{self._cmd_next - 1})"
+            )
+        if len(reply_json) > CMD_TEXT_BYTES:
+            reply_json = json.dumps(
+                {
+                    "ok": False,
+                    "cycle": None,
+                    "error": f"reply of {len(reply_json)} bytes: at most {CMD_TEXT_BYTES}",
+                }
+            ).encode()
+        shm.write_command_reply(seq, bytes(reply_json))
+        self.commands_answered += 1
+
     def _status_text(self, status_provider: Callable[[], dict] | None) -> tuple[str | None, str | None]:
         try:
             doc: dict[str, Any] = {}
@@ -461,6 +557,9 @@ class TelemetryPublisher:
             "links": self._n_links() if self.enabled else 0,
             "subscribers": self.has_subscribers(),
             "last_error": self.last_error,
+            "control_enabled": self.control_enabled,
+            "commands_taken": self.commands_taken,
+            "commands_answered": self.commands_answered,
         }
         if self._relay and self._shm is not None:
             out["relay_process"] = {**self._shm.relay_counters(), "events_too_long": self.events_too_long}
@@ -480,6 +579,7 @@ class TelemetryPublisher:
                 self.flush()
             finally:
                 self._off = True
+                self._ctl_on = False
                 self.enabled = False
                 self.off_reason = "closed"
                 if self._relay:
