@@ -30,6 +30,7 @@ from hil.robot import paths
 from hil.robot.model import DeltaParams
 from hil.robot.paths import DEFAULT_KIND
 from hil.robot.paths.pick_and_place import PickAndPlaceOptions
+from hil.telemetry.control import ControlOptions, check_with_telemetry
 from hil.telemetry.zenoh_config import ZenohOptions
 from sim_target.options import EmulatorOptions
 
@@ -233,6 +234,7 @@ SCHEMA: dict[str, type] = {
     "safety": SafetyLimits,
     "telemetry": ZenohOptions,
     "record": RecordOptions,
+    "control": ControlOptions,
 }
 
 
@@ -250,6 +252,7 @@ class RigConfig:
     safety: SafetyLimits
     telemetry: ZenohOptions
     record: RecordOptions
+    control: ControlOptions = field(default_factory=ControlOptions)  # [control]: off by default
     source: str = "<defaults>"
     text: str = ""  # the TOML text as read, kept in the run record
 
@@ -277,6 +280,7 @@ def _cross_checks(c: dict[str, Any]) -> list[str]:
             "the port; give the port they use, or leave can.port unset for the one derived from "
             "rig.name"
         )
+    problems += check_with_telemetry(c["control"], tel)  # what [control] needs of [telemetry]
     if tel.rig not in ("delta", rig.name):
         problems.append(
             f"telemetry.rig ({tel.rig!r}) differs from rig.name ({rig.name!r}): set rig.name only"

@@ -660,7 +660,9 @@ def _open_telemetry(
     from hil.data.record import schema_json
     from hil.telemetry.publisher import TelemetryPublisher
 
-    telemetry = TelemetryPublisher.open(cfg.telemetry, cfg.rig.name, schema=schema_json(dtype, law))
+    telemetry = TelemetryPublisher.open(
+        cfg.telemetry, cfg.rig.name, schema=schema_json(dtype, law), control=cfg.control
+    )
     if not telemetry.enabled:
         log(f"telemetry off: {telemetry.off_reason}")
         return telemetry

@@ -476,14 +476,65 @@ def session_config_json5(options: ZenohOptions, control: ControlOptions | None =
     return json.dumps(doc)
 
 
-def client_config_json5(endpoint: str, control: ControlOptions) -> str:
-    """A client session to `endpoint` with `control`'s credentials (`hil ctl`, the tests)."""
-    ep = parse_endpoint(endpoint, "--connect")
+def client_config_json5(
+    endpoint: str,
+    *,
+    allow_non_loopback: bool = False,
+    user: str | None = None,
+    password: str | None = None,
+    password_file: str | None = None,
+    ca: str | None = None,
+    cert: str | None = None,
+    key: str | None = None,
+) -> str:
+    """A client session to `endpoint` (`hil ctl`, the tests) that logs in with a Zenoh user
+    and password (given, or the first line of `password_file`, mode 600), or with a TLS client
+    certificate (`cert`, `key`, signed by `ca`). ZenohConfigError for what does not fit."""
+    ep = parse_endpoint(endpoint, "connect")
+    if not ep.is_loopback and not allow_non_loopback:
+        raise ZenohConfigError(
+            f"connect {endpoint}: not a loopback address; allow it explicitly (--allow-non-loopback) "
+            "and authenticate"
+        )
+    if (password is not None or password_file) and not user:
+        raise ZenohConfigError("a password needs a user (--user)")
+    if password is not None and password_file:
+        raise ZenohConfigError("give the password or its file, not both")
+    if user:
+        _check_name("user", user)
+        if password is None and not password_file:
+            raise ZenohConfigError(f"user {user!r}: give its password file (--password-file)")
+        if password_file:
+            _check_secret_file("password_file", password_file)
+            password = read_password(password_file)
+    if (cert or key) and not (cert and key and ca):
+        raise ZenohConfigError("a client certificate needs --cert, --key and --ca")
+    if cert and user:
+        raise ZenohConfigError("give a user/password or a client certificate, not both")
+    if ep.proto in ("tls", "quic") and not ca:
+        raise ZenohConfigError(f"connect {endpoint}: a TLS endpoint needs the CA certificate (--ca)")
+    if ca and ep.proto not in ("tls", "quic"):
+        raise ZenohConfigError(f"--ca with connect {endpoint}: TLS needs a tls/ endpoint")
+    if allow_non_loopback and not (user or cert):
+        raise ZenohConfigError("a control plane off loopback needs credentials (a user or a certificate)")
     options = ZenohOptions(
-        mode="client", listen=(), connect=(str(ep),), allow_non_loopback=control.allow_non_loopback
+        mode="client", listen=(), connect=(str(ep),), allow_non_loopback=allow_non_loopback
     )
     doc = json.loads(build_config_json5(options))
-    _security(doc, control, listening=False, connecting=True)
+    transport = doc.setdefault("transport", {})
+    if user:
+        transport["auth"] = {"usrpwd": {"user": user, "password": password}}
+    if ca:
+        _check_file("ca", ca)
+        tls: dict[str, Any] = {"root_ca_certificate": str(Path(ca).resolve()), "enable_mtls": bool(cert)}
+        if cert:
+            _check_file("cert", cert)
+            _check_secret_file("key", key or "")
+            tls.update(
+                connect_certificate=str(Path(cert).resolve()),
+                connect_private_key=str(Path(key or "").resolve()),
+            )
+        transport.setdefault("link", {})["tls"] = tls
     return json.dumps(doc)
 
 
