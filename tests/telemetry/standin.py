@@ -30,6 +30,10 @@ class StandIn:
     control: ControlOptions
     answer: bool = True  # False: take the commands and never answer (the relay's timeout)
     period_s: float = 0.001
+    # set: the commands are taken and kept, their answers wait (in order) until it is cleared
+    hold_answers: threading.Event = field(default_factory=threading.Event)
+    _unanswered: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    _events: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     received: list[dict[str, Any]] = field(default_factory=list)
     cycle: int = 0
     pub: TelemetryPublisher | None = None
@@ -55,6 +59,11 @@ class StandIn:
         with self._lock:
             return list(self.received)
 
+    def emit(self, kind: str, **fields: Any) -> None:
+        """An event, published by the loop's thread (the publisher has a single writer)."""
+        with self._lock:
+            self._events.append((kind, fields))
+
     def _loop(self) -> None:
         pub = self.pub
         assert pub is not None
@@ -66,9 +75,16 @@ class StandIn:
                 cmd = json.loads(raw)
                 with self._lock:
                     self.received.append(cmd)
-                if self.answer:
-                    pub.answer_command(seq, json.dumps(self._reply(cmd)).encode())
+                self._unanswered.append((seq, cmd))
                 got = pub.take_command()
+            if self.answer and not self.hold_answers.is_set():
+                for seq, cmd in self._unanswered:
+                    pub.answer_command(seq, json.dumps(self._reply(cmd)).encode())
+                self._unanswered.clear()
+            with self._lock:
+                events, self._events = self._events, []
+            for kind, fields in events:
+                pub.event(kind, **fields)
             pub.poll(lambda: {"state": "holding", "cycle": self.cycle})
             time.sleep(self.period_s)
 
