@@ -284,3 +284,17 @@ def test_the_relay_answers_for_a_control_process_that_does_not_answer_and_when_b
     assert sum("did not answer within 2 s" in e for e in errors) == 64
     assert len(rig.commands()) == 64
     assert 2.0 <= waited_s < 6.0
+
+
+def test_no_socket_of_the_relay_serving_the_control_plane_is_bound_to_a_wildcard_address(lab):
+    """Issue 21 point 5 for the control plane (the CAN side: tests/drivers/test_bus_binding.py):
+    the relay, with its queryables declared and an operator connected, listens on loopback only."""
+    from tests.drivers.test_bus_binding import _inet_sockets
+
+    relay_pid = lab["rig"].pub.stats()["relay_process"]["pid"]
+    with client(lab, "alice") as ctl:
+        assert ctl.status()["ok"]
+        sockets = _inet_sockets({relay_pid})
+    assert sockets, "the relay has no IP socket: nothing was checked"
+    assert not [s for s in sockets if set(s[2]) == {"0"}], sockets
+    assert all(s[2] in ("0100007F", "00000000000000000000000001000000") for s in sockets), sockets
