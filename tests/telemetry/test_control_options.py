@@ -133,3 +133,24 @@ def test_router_security_flags_are_checked(tmp_path, capsys):
     assert "access control needs authentication" in capsys.readouterr().err
     assert hil_main(["router", "--users-file", str(tmp_path / "none.txt"), "--duration", "0.1"]) == 2
     assert "--users-file: " in capsys.readouterr().err
+
+
+def test_hil_ctl_run_builds_the_spec_command(tmp_path):
+    from hil.cli import build_parser
+    from hil.commands.ctl import build_command
+
+    traj = tmp_path / "move.toml"
+    traj.write_text('[trajectory]\nkind = "hold"\n\n[trajectory.hold]\nduration_s = 2.0\n')
+    argv = ["ctl", "--rig", "r", "--id", "j1", "run", "--controller", "rise", "--trajectory", str(traj),
+            "--cycles", "3", "--gains", "alpha1=400", "ks0=0.5"]  # fmt: skip
+    op, cmd = build_command(build_parser().parse_args(argv))
+    assert op == "run"
+    assert cmd == {
+        "controller": "rise",
+        "trajectory": {"kind": "hold", "hold": {"duration_s": 2.0}},
+        "cycles": 3,
+        "gains": {"alpha1": 400.0, "ks0": 0.5},
+        "id": "j1",
+    }
+    op, cmd = build_command(build_parser().parse_args(["ctl", "--rig", "r", "stop", "--category", "0"]))
+    assert (op, cmd) == ("stop", {"category": 0})
