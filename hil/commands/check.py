@@ -113,7 +113,9 @@ def check_schedule(cfg: Any) -> list[str]:
                 cls, _ = find_law(jcfg.controller.kind)
             except (ConfigError, runner.RigError, LookupError) as exc:
                 raise CliError(f"schedule[{i}] (run at {at}): {exc}") from None
-            lines.append(f"schedule[{i}]: at {at}: run {cls.name}, trajectory {jcfg.trajectory.kind}: checked")
+            lines.append(
+                f"schedule[{i}]: at {at}: run {cls.name}, trajectory {jcfg.trajectory.kind}: checked"
+            )
         else:
             args = {k: v for k, v in cmd.items() if k != "op"}
             lines.append(f"schedule[{i}]: at {at}: {cmd['op']} {json.dumps(args) if args else ''}".rstrip())

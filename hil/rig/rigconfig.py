@@ -31,6 +31,7 @@ from hil.robot import paths
 from hil.robot.model import DeltaParams
 from hil.robot.paths import DEFAULT_KIND
 from hil.robot.paths.pick_and_place import PickAndPlaceOptions
+from hil.telemetry.control import ControlOptions, check_with_telemetry
 from hil.telemetry.zenoh_config import ZenohOptions
 from sim_target.options import EmulatorOptions
 
@@ -235,6 +236,7 @@ SCHEMA: dict[str, type] = {
     "telemetry": ZenohOptions,
     "record": RecordOptions,
     "service": ServiceOptions,
+    "control": ControlOptions,
 }
 
 
@@ -254,6 +256,7 @@ class RigConfig:
     record: RecordOptions
     service: ServiceOptions = field(default_factory=ServiceOptions)
     schedule: tuple[ScheduleEntry, ...] = ()  # [[schedule]]: commands replayed at given cycles
+    control: ControlOptions = field(default_factory=ControlOptions)  # [control]: off by default
     source: str = "<defaults>"
     text: str = ""  # the TOML text as read, kept in the run record
 
@@ -281,6 +284,7 @@ def _cross_checks(c: dict[str, Any]) -> list[str]:
             "the port; give the port they use, or leave can.port unset for the one derived from "
             "rig.name"
         )
+    problems += check_with_telemetry(c["control"], tel)  # what [control] needs of [telemetry]
     if tel.rig not in ("delta", rig.name):
         problems.append(
             f"telemetry.rig ({tel.rig!r}) differs from rig.name ({rig.name!r}): set rig.name only"
