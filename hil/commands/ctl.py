@@ -52,9 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     run = sub.add_parser("run", help="start a job")
     run.add_argument(
         "--controller",
-        required=True,
         metavar="SPEC",
-        help="a law: built-in name, pkg.mod:Class, file.py:Class",
+        help="a law: built-in name, pkg.mod:Class, file.py:Class (default: the rig config's)",
     )
     run.add_argument(
         "--trajectory",
@@ -127,7 +126,8 @@ def build_command(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     op = args.op
     cmd: dict[str, Any] = {}
     if op == "run":
-        cmd["controller"] = args.controller
+        if args.controller:
+            cmd["controller"] = args.controller
         if args.trajectory:
             cmd["trajectory"] = trajectory_arg(args.trajectory)
         if args.cycles is not None:

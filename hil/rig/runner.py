@@ -507,6 +507,7 @@ def _run_rig(
                 record = _create_record(cfg, out, rid, ref, load_text, law_decl)
             tel_decl = SERVICE_LAW if serving else law_decl
             telemetry = _open_telemetry(cfg, log, wait_for_subscriber_s, record.dtype, tel_decl)
+            _check_control_plane(cfg, telemetry, record, serving, log)
             # The cyclic master arms the heartbeat consumer: built after the slow set-up above
             # (telemetry, record file), so that no heartbeat goes unread for its timeout.
             master = _build_master(bus, cfg, infos, record, telemetry)
@@ -846,6 +847,24 @@ def _open_telemetry(
             break
         time.sleep(0.05)
     return telemetry
+
+
+def _check_control_plane(
+    cfg: RigConfig, telemetry: Any, record: Any, serving: bool, log: Callable[[str], None]
+) -> None:
+    """[control] enabled: the relay must serve the control plane. A service that nobody can
+    reach is refused (RigError, nothing moved); a run goes on, logged."""
+    if not cfg.control.enabled:
+        return
+    if telemetry.control_enabled:
+        log(f"control plane: on, hil/{cfg.rig.name}/control/* (auth {cfg.control.auth})")
+        return
+    why = telemetry.off_reason if not telemetry.enabled else "the relay does not serve it"
+    if serving:
+        record.finalize(f"not started: control plane unavailable: {why}")
+        telemetry.close()
+        raise RigError(f"[control] enabled = true but the control plane is unavailable: {why}")
+    log(f"control plane: off ({why}); the run goes on without it")
 
 
 def _law_declaration(law: Law) -> dict[str, Any]:

@@ -139,14 +139,16 @@ class ControlClient:
 
     def run(
         self,
-        controller: str,
+        controller: str | None = None,
         *,
         gains: dict[str, float] | None = None,
         trajectory: dict[str, Any] | None = None,
         cycles: int | None = None,
         command_id: str | None = None,
     ) -> dict[str, Any]:
-        args: dict[str, Any] = {"controller": controller}
+        """A job: `controller` (None: the rig config's law), its gains, a [trajectory] table, a
+        number of path cycles (the pick-and-place)."""
+        args: dict[str, Any] = {} if controller is None else {"controller": controller}
         if gains:
             args["gains"] = dict(gains)
         if trajectory is not None:
