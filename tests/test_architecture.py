@@ -30,7 +30,7 @@ ALLOWED: dict[str, set[str]] = {
     "hil.procs": set(),
     "hil.plugins": set(),
     "hil.robot": {"hil.plugins"},
-    "hil.data": {"hil"},
+    "hil.data": {"hil", "hil.procs"},  # hil.procs: the finalizer child dies with its parent
     "hil.control": {"hil.robot", "hil.data", "hil.plugins"},
     "hil.telemetry": {"hil.data", "hil", "hil.procs"},
     "hil.rig": {

@@ -9,6 +9,19 @@ loop on a developer's laptop. What was changed is remembered so that `RtReport.r
 
 Scheduler, affinity and timer slack are per thread on Linux: call this from the thread that
 runs the loop.
+
+Locked memory: by default `mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)` (Linux >= 4.4),
+which locks the pages the process has touched and every page it touches later, but faults in
+nothing else. Without MCL_ONFAULT, mlockall populates and locks every page of every mapping:
+the whole 152 MB text of libllvmlite (numba) where the loop runs ~68 MB of it, the two 64 MB
+OpenBLAS buffers of numpy and scipy that a 3x3 loop never touches, 8 MB of stack per thread,
+the record's memory map for the whole run, and the 1 GB that pyarrow's allocator reserves once
+a run record has been written in the process. Measured (docs/performance.md, "Footprint";
+benchmarks/bench_footprint.py): a control process at ~600 MB resident with one run, ~1.8 GB
+after a first record was written in it, against ~200-290 MB with MCL_ONFAULT. The price: a
+page the loop touches for the first time after the lock still faults once (a minor fault,
+counted by the benchmark), as it would without locking; a page once touched is never paged
+out. `lock_on_fault = false` gives the populate-everything behaviour back.
 """
 
 from __future__ import annotations
@@ -29,6 +42,7 @@ log = logging.getLogger("hil.control.rt")
 # <sys/mman.h>, <linux/prctl.h>
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+MCL_ONFAULT = 4  # Linux >= 4.4: lock pages as they are faulted in, populate nothing
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
 
@@ -50,7 +64,16 @@ class RtOptions:
         metadata={"range": (0, 1023), "help": "pin the loop thread to this CPU (none: no pin)"},
     )
     lock_memory: bool = field(
-        default=True, metadata={"help": "mlockall(MCL_CURRENT | MCL_FUTURE): no page faults"}
+        default=True,
+        metadata={"help": "mlockall(MCL_CURRENT | MCL_FUTURE): what the process touches is never paged out"},
+    )
+    lock_on_fault: bool = field(
+        default=True,
+        metadata={
+            "help": "with lock_memory: add MCL_ONFAULT, lock the pages the process touches and "
+            "populate no others (false: fault in and lock every mapped page, the whole of "
+            "every library and reserved heap: ~3x the resident memory)"
+        },
     )
     timer_slack_ns: int = field(
         default=1, metadata={"range": (1, 50_000_000), "help": "prctl(PR_SET_TIMERSLACK) [ns]"}
@@ -71,7 +94,9 @@ class RtReport:
     priority: int = 0
     cpus: tuple[int, ...] = ()
     memory_locked: bool = False
-    vm_locked_kb: int | None = None
+    lock_flags: str = ""  # the mlockall flags in force, e.g. "MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT"
+    vm_locked_kb: int | None = None  # VmLck: the size of the locked mappings (MCL_ONFAULT: not all resident)
+    locked_resident_kb: int | None = None  # pages actually locked in memory (smaps_rollup "Locked")
     timer_slack_ns: int | None = None
     switch_interval_s: float = 0.0
     # previous state, for restore()
@@ -96,7 +121,9 @@ class RtReport:
             "priority": self.priority,
             "cpus": list(self.cpus),
             "memory_locked": self.memory_locked,
+            "lock_flags": self.lock_flags,
             "vm_locked_kb": self.vm_locked_kb,
+            "locked_resident_kb": self.locked_resident_kb,
             "timer_slack_ns": self.timer_slack_ns,
             "switch_interval_s": self.switch_interval_s,
         }
@@ -172,16 +199,34 @@ def get_timer_slack_ns() -> int | None:
     return None if rc < 0 else int(rc)
 
 
-def vm_locked_kb() -> int | None:
-    """VmLck of this process from /proc/self/status [kB]."""
+def _proc_kb(path: str, key: str) -> int | None:
+    """The `key:` line of a /proc file in kB, None where unavailable."""
     try:
-        with open("/proc/self/status") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("VmLck:"):
+                if line.startswith(key):
                     return int(line.split()[1])
-    except OSError:
+    except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+def vm_locked_kb() -> int | None:
+    """VmLck of this process from /proc/self/status [kB]: the size of its locked mappings.
+    Under MCL_ONFAULT that counts pages not faulted in yet: see `locked_resident_kb`."""
+    return _proc_kb("/proc/self/status", "VmLck:")
+
+
+def locked_resident_kb() -> int | None:
+    """The memory this process has locked and resident [kB] (/proc/self/smaps_rollup, Linux
+    >= 4.14): what mlockall actually holds, with or without MCL_ONFAULT."""
+    return _proc_kb("/proc/self/smaps_rollup", "Locked:")
+
+
+def lock_flag_names(flags: int) -> str:
+    """'MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT' for the bits of `flags`."""
+    names = (("MCL_CURRENT", MCL_CURRENT), ("MCL_FUTURE", MCL_FUTURE), ("MCL_ONFAULT", MCL_ONFAULT))
+    return "|".join(n for n, bit in names if flags & bit)
 
 
 _POLICY_NAMES = {
@@ -197,12 +242,15 @@ def configure_realtime(
     lock_memory: bool = True,
     timer_slack_ns: int | None = 1,
     switch_interval_s: float | None = 100e-6,
+    lock_on_fault: bool = True,
 ) -> RtReport:
     """Apply the realtime settings to the calling thread/process; never raises for refusals.
 
     priority: SCHED_FIFO priority (None: leave the policy alone). cpu: pin to this CPU.
-    lock_memory: mlockall(MCL_CURRENT | MCL_FUTURE). timer_slack_ns: prctl timer slack
-    (None: leave). switch_interval_s: sys.setswitchinterval (None: leave).
+    lock_memory: mlockall(MCL_CURRENT | MCL_FUTURE), with MCL_ONFAULT if `lock_on_fault`
+    (see the module's docstring; a kernel without it gets the flags without it, and a
+    warning). timer_slack_ns: prctl timer slack (None: leave). switch_interval_s:
+    sys.setswitchinterval (None: leave).
     """
     rep = RtReport()
 
@@ -237,14 +285,24 @@ def configure_realtime(
     # 3. memory locking: no page fault in the loop (first touch of a page costs us)
     if lock_memory:
         libc = _libc()
+        flags = MCL_CURRENT | MCL_FUTURE | (MCL_ONFAULT if lock_on_fault else 0)
         if libc is None:
             refuse("mlockall", OSError(errno.ENOSYS, "libc not found"))
-        elif libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-            err = ctypes.get_errno()
-            refuse("mlockall(MCL_CURRENT|MCL_FUTURE)", OSError(err, os.strerror(err)))
         else:
-            rep._locked = True
-            rep.applied.append("mlockall(MCL_CURRENT|MCL_FUTURE)")
+            rc = libc.mlockall(flags)
+            err = ctypes.get_errno() if rc != 0 else 0
+            if rc != 0 and err == errno.EINVAL and flags & MCL_ONFAULT:
+                # a kernel before 4.4: lock every mapped page (the ~3x footprint), and say so
+                refuse("MCL_ONFAULT (every mapped page locked instead)", OSError(err, os.strerror(err)))
+                flags &= ~MCL_ONFAULT
+                rc = libc.mlockall(flags)
+                err = ctypes.get_errno() if rc != 0 else 0
+            if rc != 0:
+                refuse(f"mlockall({lock_flag_names(flags)})", OSError(err, os.strerror(err)))
+            else:
+                rep._locked = True
+                rep.lock_flags = lock_flag_names(flags)
+                rep.applied.append(f"mlockall({rep.lock_flags})")
     # 4. timer slack: the kernel may otherwise delay our wake-up by up to 50 us to coalesce
     if timer_slack_ns is not None:
         prev_slack = get_timer_slack_ns()
@@ -276,6 +334,7 @@ def configure_realtime(
         rep.cpus = tuple(sorted(os.sched_getaffinity(0)))
     rep.memory_locked = rep._locked
     rep.vm_locked_kb = vm_locked_kb()
+    rep.locked_resident_kb = locked_resident_kb()
     rep.timer_slack_ns = get_timer_slack_ns()
     rep.switch_interval_s = sys.getswitchinterval()
     return rep
@@ -289,6 +348,7 @@ def configure_from(options: RtOptions) -> RtReport:
         lock_memory=options.lock_memory,
         timer_slack_ns=options.timer_slack_ns,
         switch_interval_s=options.switch_interval_s,
+        lock_on_fault=options.lock_on_fault,
     )
 
 

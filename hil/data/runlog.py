@@ -18,6 +18,16 @@ in the field's metadata, the run metadata as JSON in the schema metadata under
 reason "recovered". `read_run` reads a Parquet run back into records and refuses, with
 `RunLogError`, a file that is not one of ours.
 
+Finalizing in another process (a long-lived control process, `hil serve`): `hand_off()`
+releases the writer's maps and leaves the live files as they are; `finalize_live(live_path,
+end_reason, summary_extra)` then writes the same RUN.parquet from them (the summary of
+`summarize` with `summary_extra` on top, as `hil run` builds it) in whatever process calls
+it: `hil.data.finalizer.Finalizer` runs it in a child process. The writer then never imports
+pyarrow. This module imports it only inside the functions that read or write Parquet, so a
+writer that hands off its records stays without it (checked by tests/data/test_finalizer.py):
+under mlockall pyarrow's allocator made a control process's locked memory grow from ~600 MB
+to ~1.8 GB (docs/performance.md, "Footprint").
+
 Hot path, measured (benchmarks/bench_runlog.py): `append(scratch)` of a 0-d record that the
 loop filled in place (the out= buffers of controller and plant being views of its fields)
 costs ~0.3 us a cycle; `commit` alone ~0.1 us. Filling the row view field by field (`r[name] =
@@ -411,11 +421,15 @@ class RunLog:
     def finalize(self, end_reason: str, summary: dict | None = None) -> Path:
         """Write RUN.parquet with the committed rows, remove the live files; return the path.
 
-        Call it after leaving `hil.control.rt.realtime()`: while mlockall(MCL_FUTURE) is in force every
-        page pyarrow allocates is locked and pre-faulted (measured ~3 s instead of ~0.2 s for
-        a 60 s run). Measured VmLck under mlockall: ~140 MB with numpy, ~330 MB once pyarrow
-        is imported, ~1.4 GB once it has written a file: keep pyarrow out of the loop process
-        until the loop is over (this module imports it lazily).
+        This imports pyarrow into the calling process and allocates there. Call it after
+        leaving `hil.control.rt.realtime()`, and not at all in a process that keeps running
+        loops (a service): there, `hand_off()` the record to `hil.data.finalizer`. Measured
+        (benchmarks/bench_footprint.py, docs/performance.md "Footprint"): pyarrow's allocator
+        reserves ~1.1 GB of address space at the first file written; a later
+        mlockall(MCL_CURRENT) without MCL_ONFAULT faults all of it in and locks it (a control
+        process at ~1.8 GB resident from its second run on, against ~0.6 GB), and while
+        mlockall(MCL_FUTURE) is in force every page pyarrow allocates is locked and
+        pre-faulted (~3 s instead of ~0.2 s for a 60 s run).
         """
         if self._finalized:
             raise RunLogError(f"run {self.run_id} is already finalized ({self.path_final})")
@@ -435,6 +449,22 @@ class RunLog:
         for p in (self.path_live, self.path_sidecar):
             p.unlink(missing_ok=True)
         return self.path_final
+
+    def hand_off(self) -> Path:
+        """Release this writer's maps and leave the live files for another process to
+        finalize (`finalize_live`, `hil.data.finalizer`); returns the live file's path.
+
+        Nothing is copied or flushed: the rows are in the page cache, which every process
+        mapping the file sees (msync would only make the kernel write them back now, an I/O
+        wait for nothing). No pyarrow, no allocation beyond the path. After it the log takes
+        no rows and `__exit__` no longer finalizes it."""
+        if self._finalized:
+            raise RunLogError(f"run {self.run_id} is already finalized or handed off")
+        self._finalized = True
+        self._count_c = None  # drop the ctypes export first, then the maps
+        self.rows = None
+        self._trailer = None
+        return self.path_live
 
     def close(self) -> None:
         """Flush and release the maps (if not finalized the live files stay: `recover` them)."""
@@ -619,6 +649,41 @@ def recover(live_path: str | os.PathLike, *, force: bool = False) -> Path:
     live.unlink(missing_ok=True)
     sidecar.unlink(missing_ok=True)
     return final
+
+
+def finalize_live(
+    live_path: str | os.PathLike, end_reason: str, summary_extra: dict | None = None
+) -> tuple[Path, dict]:
+    """Finalize a handed-off live record (`RunLog.hand_off`) in this process: RUN.parquet with
+    its committed rows, end reason `end_reason`, and the summary `summarize(rows)` updated with
+    `summary_extra` (the caller's counters, exit code, telemetry...: what `hil run` adds); the
+    live files are removed. Returns (path, summary).
+
+    The same file as `RunLog.finalize(end_reason, summarize(rows) | summary_extra)` in the
+    writer (tests/data/test_finalizer.py compares them). RunLogError, naming the file, for a
+    path that is not a live record, a file already finalized, or a Parquet file that cannot
+    be written (full disk): then the live files stay, for `recover` or another try."""
+    if not isinstance(end_reason, str) or not end_reason:
+        raise RunLogError("end_reason must be a non-empty string")
+    if summary_extra is not None and not isinstance(summary_extra, dict):
+        raise RunLogError(f"summary_extra must be a dict, got {type(summary_extra).__name__}")
+    live_path = Path(live_path)
+    run_id, live, sidecar = _live_paths(live_path)
+    final = live.with_name(run_id + ".parquet")
+    if final.exists():
+        raise RunLogError(f"{final} already exists: {live.name} was finalized before (never overwrite a run)")
+    records, doc = read_live(live)
+    summary = summarize(records)
+    summary.update(summary_extra or {})
+    doc = dict(doc)
+    doc["end_reason"] = end_reason
+    doc["end_time_utc"] = _utc_now_iso()
+    doc["n_cycles"] = int(records.shape[0])
+    doc["summary"] = summary
+    _write_parquet(final, records, _dumps(doc), doc["record_dtype"].get("diagnostics", []))
+    live.unlink(missing_ok=True)
+    sidecar.unlink(missing_ok=True)
+    return final, summary
 
 
 def live_writer_pid(live_path: str | os.PathLike) -> int | None:

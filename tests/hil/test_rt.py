@@ -110,7 +110,7 @@ def test_refusals_are_warnings_naming_step_and_errno():
     warnings = "\n".join(rep["warnings"])
     assert "SCHED_FIFO priority 80 refused: EPERM" in warnings
     assert f"CPU affinity {{{bad_cpu}}} refused: EINVAL" in warnings
-    assert "mlockall(MCL_CURRENT|MCL_FUTURE) refused: EPERM" in warnings
+    assert "mlockall(MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT) refused: EPERM" in warnings
     assert rep["policy"] == "SCHED_OTHER" and not rep["memory_locked"]
     # what is allowed was still applied, and restore undoes it
     assert "timer slack 1 ns" in rep["applied"]
