@@ -805,7 +805,9 @@ def _realtime(cfg: RigConfig, log: Callable[[str], None], warnings: list[str]) -
         return
     r = cfg.realtime
     priority = r.priority or None  # 0: leave the scheduling alone
-    report = configure_realtime(priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s)
+    report = configure_realtime(
+        priority, r.cpu, r.lock_memory, r.timer_slack_ns, r.switch_interval_s, lock_on_fault=r.lock_on_fault
+    )
     warnings.extend(report.warnings)
     for w in report.warnings:
         log(f"realtime: {w}")
@@ -825,27 +827,50 @@ def _finalize(
 ) -> tuple[Path, dict[str, Any], dict[str, Any]]:
     """Whatever ended the run: the record finalized with its summary and end reason,
     telemetry closed, the drives left without torque. Returns (record path, summary,
-    telemetry stats)."""
-    from hil.data import runlog
+    telemetry stats).
+
+    With a finalizer installed (hil.data.finalizer.install: a process that runs one run after
+    another) the record is finalized by its child process, pyarrow never imported here; a
+    finalizer that died is replaced by finalizing here, so no record is lost."""
+    from hil.data import finalizer, runlog
 
     telemetry.flush()
-    summary = runlog.summarize(np.asarray(record.rows[: record.count]))
+    extra: dict[str, Any] = {}
     if result is not None:
-        summary["counters"] = result.counters
-        summary["exit_code"] = result.exit_code
+        extra["counters"] = result.counters
+        extra["exit_code"] = result.exit_code
         end_reason = result.end_reason
     else:
         end_reason = aborted or "aborted by an error"
-    summary["end_reason"] = end_reason  # a law's fault: its exception and file:line are here
-    summary["telemetry"] = telemetry.stats()
-    summary["rt_warnings"] = rt_warnings
-    path = record.finalize(end_reason, summary)
+    extra["end_reason"] = end_reason  # a law's fault: its exception and file:line are here
+    extra["telemetry"] = telemetry.stats()
+    extra["rt_warnings"] = rt_warnings
+    fin = finalizer.installed()
+    live: Path | None = None
+    if fin is not None:
+        try:
+            ticket = fin.submit(record, end_reason, extra)
+            live = record.path_live
+            done = fin.wait(ticket, FINALIZE_TIMEOUT_S)
+            path, summary = done.path, done.summary
+        except finalizer.FinalizeTimeoutError:
+            raise  # still being written by the child: the live files stay for `hil recover`
+        except finalizer.FinalizeError:
+            fin = None  # the child is gone: finalized here below, from the live files if handed off
+    if fin is None and live is not None:
+        path, summary = runlog.finalize_live(live, end_reason, extra)
+    elif fin is None:
+        summary = runlog.summarize(np.asarray(record.rows[: record.count])) | extra
+        path = record.finalize(end_reason, summary)
     tel_stats = telemetry.stats()
     telemetry.close()
     # Leave the drives without torque whatever happened (idempotent on a clean end).
     with contextlib.suppress(Exception):
         master.send_torques(np.zeros(master.n))
     return path, summary, tel_stats
+
+
+FINALIZE_TIMEOUT_S = 600.0  # the finalizer child's time for one record: FinalizeTimeoutError after it
 
 
 def _jsonable_config(cfg: RigConfig) -> dict:
