@@ -96,7 +96,7 @@ class RtReport:
     memory_locked: bool = False
     lock_flags: str = ""  # the mlockall flags in force, e.g. "MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT"
     vm_locked_kb: int | None = None  # VmLck: the size of the locked mappings (MCL_ONFAULT: not all resident)
-    locked_resident_kb: int | None = None  # pages actually locked in memory (smaps_rollup "Locked")
+    locked_resident_kb: int | None = None  # resident memory of the locked mappings (locked_resident_kb())
     timer_slack_ns: int | None = None
     switch_interval_s: float = 0.0
     # previous state, for restore()
@@ -217,10 +217,23 @@ def vm_locked_kb() -> int | None:
     return _proc_kb("/proc/self/status", "VmLck:")
 
 
-def locked_resident_kb() -> int | None:
-    """The memory this process has locked and resident [kB] (/proc/self/smaps_rollup, Linux
-    >= 4.14): what mlockall actually holds, with or without MCL_ONFAULT."""
-    return _proc_kb("/proc/self/smaps_rollup", "Locked:")
+def locked_resident_kb(pid: int | str = "self") -> int | None:
+    """The resident memory of a process's locked mappings [kB]: what mlockall actually holds,
+    with or without MCL_ONFAULT (the Rss of every mapping flagged "lo" in /proc/PID/smaps;
+    the "Locked" line of smaps_rollup is a proportional share of pages shared with other
+    processes, not this). None where unavailable. Reads every mapping: milliseconds, never
+    for a loop's cycle."""
+    total, rss = 0, 0
+    try:
+        with open(f"/proc/{pid}/smaps") as f:
+            for line in f:
+                if line.startswith("Rss:"):
+                    rss = int(line.split()[1])
+                elif line.startswith("VmFlags:") and " lo" in line:  # the last line of a mapping
+                    total += rss
+    except (OSError, ValueError, IndexError):
+        return None
+    return total
 
 
 def lock_flag_names(flags: int) -> str:

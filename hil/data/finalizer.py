@@ -357,7 +357,8 @@ class Finalizer:
     def _fail_pending(self) -> None:
         if not self._pending:
             return
-        self._proc.poll()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._proc.wait(timeout=2.0)  # its stdout closed: it is exiting; its exit code says how
         note = self._death_note()
         for ticket in list(self._pending):
             live = self._pending[ticket]
@@ -411,9 +412,20 @@ def _serve(stdin: Any, stdout: Any) -> int:
     pa.set_cpu_count(1)
     pa.set_io_thread_count(1)
 
+    parent_gone = False
+
     def say(doc: dict) -> None:
-        stdout.write(json.dumps(doc, default=runlog._json_default, allow_nan=True).encode() + b"\n")
-        stdout.flush()
+        # A parent that died no longer reads the answers: the records are finalized anyway.
+        nonlocal parent_gone
+        if parent_gone:
+            return
+        try:
+            stdout.write(json.dumps(doc, default=runlog._json_default, allow_nan=True).encode() + b"\n")
+            stdout.flush()
+        except BrokenPipeError:
+            parent_gone = True
+            with contextlib.suppress(OSError):  # nor at exit, when Python flushes stdout
+                os.dup2(os.open(os.devnull, os.O_WRONLY), stdout.fileno())
 
     say({"ready": True, "pid": os.getpid(), "pyarrow": pa.__version__})
     for raw in stdin:
@@ -455,10 +467,7 @@ def main(argv: list[str] | None = None) -> int:
 
     watch_parent(on_orphaned=orphaned)
     _lower_priority(max(0, min(19, args.nice)))
-    try:
-        return _serve(sys.stdin.buffer, sys.stdout.buffer)
-    except BrokenPipeError:  # the parent went away while we answered
-        return 0
+    return _serve(sys.stdin.buffer, sys.stdout.buffer)
 
 
 if __name__ == "__main__":

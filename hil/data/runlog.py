@@ -24,7 +24,7 @@ end_reason, summary_extra)` then writes the same RUN.parquet from them (the summ
 `summarize` with `summary_extra` on top, as `hil run` builds it) in whatever process calls
 it: `hil.data.finalizer.Finalizer` runs it in a child process. The writer then never imports
 pyarrow. This module imports it only inside the functions that read or write Parquet, so a
-writer that hands off its records stays without it (checked by tests/data/test_finalizer.py):
+writer that hands off its records stays without it (checked by tests/hil/test_finalizer.py):
 under mlockall pyarrow's allocator made a control process's locked memory grow from ~600 MB
 to ~1.8 GB (docs/performance.md, "Footprint").
 
@@ -660,7 +660,7 @@ def finalize_live(
     live files are removed. Returns (path, summary).
 
     The same file as `RunLog.finalize(end_reason, summarize(rows) | summary_extra)` in the
-    writer (tests/data/test_finalizer.py compares them). RunLogError, naming the file, for a
+    writer (tests/hil/test_finalizer.py compares them). RunLogError, naming the file, for a
     path that is not a live record, a file already finalized, or a Parquet file that cannot
     be written (full disk): then the live files stay, for `recover` or another try."""
     if not isinstance(end_reason, str) or not end_reason:

@@ -222,3 +222,52 @@ def test_priority_out_of_range_is_a_config_error():
 
     with pytest.raises(ConfigError, match="priority"):
         rigconfig.default(realtime={"priority": -1})
+
+
+_LOCK_PROBE = textwrap.dedent(
+    """
+    import json, sys
+    sys.path.insert(0, {root!r})
+    import numba, numpy as np  # large mappings (libllvmlite, OpenBLAS buffers), mostly untouched
+    from hil.control.rt import configure_realtime, locked_resident_kb
+    def rss_kb():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    before = rss_kb()
+    rep = configure_realtime(priority=None, lock_memory=True, timer_slack_ns=None,
+                             switch_interval_s=None, lock_on_fault={on_fault})
+    locked = rss_kb()
+    touched = np.ones(8 << 20)  # 64 MB touched after the lock: locked as it is faulted in
+    print(json.dumps({{"before": before, "locked": locked, "report": rep.as_dict(),
+                       "resident_after_touch": locked_resident_kb(), "rss_after_touch": rss_kb()}}))
+    """
+)
+
+
+def _can_lock() -> bool:
+    import resource
+
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] == resource.RLIM_INFINITY
+
+
+@pytest.mark.skipif(not _can_lock(), reason="needs root or an unlimited RLIMIT_MEMLOCK")
+def test_lock_on_fault_locks_what_is_touched_and_populates_nothing_else():
+    out = {}
+    for on_fault in (True, False):
+        code = _LOCK_PROBE.format(root=str(ROOT), on_fault=on_fault)
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             timeout=60, check=False)  # fmt: skip
+        assert res.returncode == 0, res.stderr
+        out[on_fault] = json.loads(res.stdout.strip().splitlines()[-1])
+    onfault, everything = out[True], out[False]
+    assert onfault["report"]["lock_flags"] == "MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT"
+    assert everything["report"]["lock_flags"] == "MCL_CURRENT|MCL_FUTURE"
+    # without MCL_ONFAULT the lock faults in every mapped page: numba's and numpy's libraries
+    # and buffers, >100 MB that the process never touched; with it, the resident set stays
+    assert everything["locked"] - everything["before"] > 100_000
+    assert onfault["locked"] - onfault["before"] < 10_000
+    # what was resident is locked, and so is what is touched after the lock
+    assert onfault["report"]["locked_resident_kb"] >= 0.9 * onfault["locked"]
+    assert onfault["resident_after_touch"] >= onfault["report"]["locked_resident_kb"] + 60_000
+    # VmLck counts the locked mappings' size, not what is resident: the report has both
+    assert onfault["report"]["vm_locked_kb"] > 2 * onfault["report"]["locked_resident_kb"]
