@@ -2,7 +2,7 @@
 N minutes; reports memory growth, missed deadlines and dropped telemetry. Not part of CI.
 
     python benchmarks/soak.py [--minutes 10] [--run-cycles 10] [--out DIR] [--keep-runs]
-                              [--feedback-loss-cycles N]
+                              [--feedback-loss-cycles N] [--finalize child|in-process]
     python benchmarks/soak.py --router-probe [--sessions 9] [--session-s 4]
 
 Processes (all on loopback): this monitor; `hil router` (Zenoh, tcp/127.0.0.1); `hil dashboard
@@ -10,10 +10,14 @@ Processes (all on loopback): this monitor; `hil router` (Zenoh, tcp/127.0.0.1); 
 which does `hil.rig.runner.run_rig` again and again with `rig.target = "sim-target"` (a new emulator
 process per run, udp_multicast on the interface-local group, its own port), realtime 1 kHz,
 telemetry as a client of the router (relay process). The first run of the control process is
-the baseline: the same run with telemetry off. Each run's record is read back (every cycle
-must be there) and then deleted unless --keep-runs.
+the baseline: the same run with telemetry off. Each run's record is finalized by a
+`hil.data.finalizer` child of the control process (`--finalize child`, the default: what a
+long-lived control process does; `in-process`: as `hil run` does, pyarrow imported into the
+control process), read back by this monitor (every cycle must be there; never by the control
+process, which would import pyarrow) and then deleted unless --keep-runs.
 
-Measured: RSS (VmRSS) of every process of a run: the control process at the end of every run,
+Measured: RSS (VmRSS) of every process of a run: the control process at the end of every run
+(with its VmHWM, and the finalizer child's RSS),
 the dashboard and the router every `--sample-s` (growth: least-squares slope after the first
 runs / first minute, in MB per hour), and the sim-target and relay of each run (children of
 the control process, a new pair per run) every `--sample-s`: each one's slope after the first
@@ -50,11 +54,11 @@ from hil.ports import free_tcp_port
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def rss_mb(pid: int) -> float | None:
+def rss_mb(pid: int, key: str = "VmRSS:") -> float | None:
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(key):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         return None
@@ -137,11 +141,13 @@ def per_process_slopes(series: dict[int, list[tuple[float, float]]], warm_frac: 
 # ------------------------------------------------------------------------------- child
 def child(args: argparse.Namespace) -> int:
     """The control process: run after run until the time is up; one JSON line per run."""
-    from hil.data import runlog
+    from hil.data import finalizer
     from hil.rig import rigconfig
     from hil.rig import runner as rig
 
     end = time.monotonic() + args.minutes * 60.0
+    fin = finalizer.Finalizer.start() if args.finalize == "child" else None
+    finalizer.install(fin)
 
     def table(telemetry: bool) -> dict:
         return {
@@ -193,16 +199,14 @@ def child(args: argparse.Namespace) -> int:
             i += 1
             continue
         r, s, tel = out.result, out.summary, out.telemetry
-        records, meta = runlog.read_run(out.record_path)
         t = s.get("timing", {})
         relay = tel.get("relay_process") or {}
         line.update(
             exit_code=r.exit_code,
             end_reason=r.end_reason[:160],
+            full_end_reason=r.end_reason,
             cycles=r.cycles,
-            rows=len(records),
-            samples_lost=r.cycles - len(records),
-            record_says_why=meta.get("end_reason") == r.end_reason,
+            record=str(out.record_path),
             missed=t.get("missed"),
             missed_pct=t.get("missed_pct"),
             lateness_p99_us=(t.get("lateness_s") or {}).get("p99_us"),
@@ -215,13 +219,14 @@ def child(args: argparse.Namespace) -> int:
             slots_lost=relay.get("slots_lost"),
             rt_warnings=len(out.rt_warnings),
             rss_mb=rss_mb(os.getpid()),
+            hwm_mb=rss_mb(os.getpid(), "VmHWM:"),
+            finalizer_rss_mb=rss_mb(fin.pid) if fin is not None else None,
             wall_s=round(time.monotonic() - t0, 2),
         )
         print(json.dumps(line), flush=True)
-        if not args.keep_runs:
-            with contextlib.suppress(OSError):
-                Path(out.record_path).unlink()
         i += 1
+    if fin is not None:
+        fin.close()
     return 0
 
 
@@ -245,6 +250,8 @@ def _wait_line(stream, needle: str, timeout: float) -> str:
 
 
 def monitor(args: argparse.Namespace) -> int:
+    from hil.data import runlog
+
     out = Path(args.out or tempfile.mkdtemp(prefix="hil-soak-"))
     out.mkdir(parents=True, exist_ok=True)
     router_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -277,6 +284,7 @@ def monitor(args: argparse.Namespace) -> int:
                 "--out", str(out), "--router", router_ep, "--can-port", str(can_port),
             ]
             + (["--keep-runs"] if args.keep_runs else [])
+            + ["--finalize", args.finalize]
             + loss_arg,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -296,6 +304,7 @@ def monitor(args: argparse.Namespace) -> int:
                         if not dash_box:
                             start_dashboard()
                         continue
+                    check_record(d)
                     runs.append(d)
                     print(
                         f"  run {d['run']} ({d['phase']}): exit {d.get('exit_code')}, "
@@ -306,6 +315,18 @@ def monitor(args: argparse.Namespace) -> int:
                         file=sys.stderr,
                         flush=True,
                     )
+
+        def check_record(d: dict) -> None:
+            # The record is read here, not in the control process: pyarrow stays out of it.
+            if not d.get("record"):
+                return
+            records, meta = runlog.read_run(d["record"])
+            d["rows"] = len(records)
+            d["samples_lost"] = d["cycles"] - len(records)
+            d["record_says_why"] = meta.get("end_reason") == d.pop("full_end_reason", None)
+            if not args.keep_runs:
+                with contextlib.suppress(OSError):
+                    Path(d["record"]).unlink()
 
         reader = threading.Thread(target=read_runs, daemon=True)
         reader.start()
@@ -403,8 +424,13 @@ def monitor(args: argparse.Namespace) -> int:
             "lateness_p99_us": stats_of(base, "lateness_p99_us"),
             "exit_code": base[0]["exit_code"] if base else None,
         },
+        "finalize": args.finalize,
         "control_rss": mem(ctl_t[warm:], [v for _, v in ctl_pts][warm:])
-        | {"per_run_mb": [round(v, 1) for _, v in ctl_pts]},
+        | {
+            "per_run_mb": [round(v, 1) for _, v in ctl_pts],
+            "hwm_mb": max((r.get("hwm_mb") or 0 for r in soak), default=None),
+        },
+        "finalizer_rss_mb": [r.get("finalizer_rss_mb") for r in soak if r.get("finalizer_rss_mb")],
         "dashboard_rss": mem([t for t, _ in dash_pts], [v for _, v in dash_pts]),
         "router_rss": mem([t for t, _ in samples["router"]], [v for _, v in samples["router"]]),
         "sim_target_rss": per_process_slopes(per_run["sim_target"]),
@@ -529,6 +555,13 @@ def main() -> int:
         default=None,
         help="safety.feedback_loss_cycles of the runs (default: the product's, 3); a shared VM "
         "makes a few late samples in a row, which 3 turns into stops",
+    )
+    p.add_argument(
+        "--finalize",
+        choices=("child", "in-process"),
+        default="child",
+        help="who writes each run's Parquet record: a hil.data.finalizer child of the control "
+        "process (default, as a long-lived service does) or the control process itself (as hil run)",
     )
     p.add_argument(
         "--router-probe",
