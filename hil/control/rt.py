@@ -17,11 +17,12 @@ the whole 152 MB text of libllvmlite (numba) where the loop runs ~68 MB of it, t
 OpenBLAS buffers of numpy and scipy that a 3x3 loop never touches, 8 MB of stack per thread,
 the record's memory map for the whole run, and the 1 GB that pyarrow's allocator reserves once
 a run record has been written in the process. Measured (docs/performance.md, "Footprint";
-benchmarks/bench_footprint.py): a control process at ~600 MB resident with one run, ~1.8 GB
-after a first record was written in it, against ~200-290 MB with MCL_ONFAULT. The price: a
-page the loop touches for the first time after the lock still faults once (a minor fault,
-counted by the benchmark), as it would without locking; a page once touched is never paged
-out. `lock_on_fault = false` gives the populate-everything behaviour back.
+benchmarks/bench_footprint.py): a control process at 540 MB resident in its first run and
+1720 MB once a record was written in it (pyarrow in-process), against 201 MB with
+MCL_ONFAULT and the records finalized by `hil.data.finalizer` (288 MB with MCL_ONFAULT
+alone). The price: a page the loop touches for the first time after the lock faults once (a
+minor fault, counted by the benchmark), as it would without locking; a page once touched is
+never paged out. `lock_on_fault = false` gives the populate-everything behaviour back.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ imports pyarrow.
 Why: a control process that writes a Parquet file imports pyarrow (~50 MB of libraries), and
 pyarrow's allocator reserves ~1.1 GB of address space at the first file. Under mlockall
 without MCL_ONFAULT a later run locks and faults in all of it: `benchmarks/soak.py` saw a
-control process flat at ~1.75 GB resident after its first run, against ~0.6 GB for a single
+control process flat at ~1.75 GB resident after its first run, against 540 MB for a single
 run (docs/performance.md, "Footprint"). Finalizing a record also costs CPU (the summary's
 masks and percentiles, the flattening, zstd): tens of milliseconds holding the GIL, which a
 service's 1 kHz loop cannot give while it holds the robot between jobs.

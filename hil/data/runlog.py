@@ -25,8 +25,8 @@ end_reason, summary_extra)` then writes the same RUN.parquet from them (the summ
 it: `hil.data.finalizer.Finalizer` runs it in a child process. The writer then never imports
 pyarrow. This module imports it only inside the functions that read or write Parquet, so a
 writer that hands off its records stays without it (checked by tests/hil/test_finalizer.py):
-under mlockall pyarrow's allocator made a control process's locked memory grow from ~600 MB
-to ~1.8 GB (docs/performance.md, "Footprint").
+under mlockall pyarrow's allocator made a control process's locked memory grow from 540 MB
+to 1720 MB (docs/performance.md, "Footprint").
 
 Hot path, measured (benchmarks/bench_runlog.py): `append(scratch)` of a 0-d record that the
 loop filled in place (the out= buffers of controller and plant being views of its fields)
@@ -427,7 +427,7 @@ class RunLog:
         (benchmarks/bench_footprint.py, docs/performance.md "Footprint"): pyarrow's allocator
         reserves ~1.1 GB of address space at the first file written; a later
         mlockall(MCL_CURRENT) without MCL_ONFAULT faults all of it in and locks it (a control
-        process at ~1.8 GB resident from its second run on, against ~0.6 GB), and while
+        process at 1720 MB resident from its second run on, against 540 MB), and while
         mlockall(MCL_FUTURE) is in force every page pyarrow allocates is locked and
         pre-faulted (~3 s instead of ~0.2 s for a 60 s run).
         """
