@@ -46,13 +46,44 @@ PATH_ACTUAL = "robot/path/actual"  # x per cycle
 
 EVENTS = "events"  # rr.TextLog
 
+# the law's declared gains, the values in force per cycle (the record's `gains` field, schema
+# 4): one scalar series each, gains_in_force/<name>, in a panel of its own (their magnitudes
+# differ by orders: alpha1 ~ 400 beside ks0 ~ 0.4); the commands that asked for a value of it
+# are points on the same panel, gains_in_force/<name>/<outcome> (`COMMAND_OUTCOMES`)
+GAINS_IN_FORCE = "gains_in_force"
+
+# a service (`hil serve`): its state and job, the commands it was given, its jobs
+SERVICE = "service"
+SERVICE_STATE = "service/state"  # the state's code (SERVICE_STATES) as a step line
+SERVICE_JOB = "service/job"  # the record's `job` per cycle (0: the hold law between jobs)
+COMMAND_MARKS = "commands/marks"  # commands/marks/<outcome>: a point per command on the time axis
+COMMANDS_LOG = "commands/log"  # rr.TextLog: op, id, from, outcome, reason, args
+JOBS_LOG = "jobs/log"  # rr.TextLog: each job's start and end
+JOBS_TABLE = "jobs/table"  # rr.TextDocument (markdown): the latest jobs as a table
+
+SERVICE_STATES = ("starting", "holding", "running", "stopping", "stopped", "shutting_down")
+# outcome of a command -> (the y of its marker on COMMAND_MARKS, color)
+COMMAND_OUTCOMES = {
+    "accepted": (1.0, (60, 170, 80)),
+    "rate_limited": (0.0, (230, 150, 40)),
+    "refused": (-1.0, (220, 50, 50)),
+}
+SERVICE_ENTITIES = (
+    SERVICE_STATE,
+    SERVICE_JOB,
+    *(f"{COMMAND_MARKS}/{o}" for o in COMMAND_OUTCOMES),
+    COMMANDS_LOG,
+    JOBS_LOG,
+    JOBS_TABLE,
+)
+
 TIME_SERIES = (JOINT_ERRORS, CART_ERRORS, TAU_CMD, TAU_APPLIED, TAU_LIMIT, TIMING)
 ROBOT_POSE = (ROBOT_ARMS, ROBOT_FOREARMS, ROBOT_PLATE)
 PATHS = (PATH_DESIRED, PATH_ACTUAL)
 # every entity of every run that the blueprint shows and that carries per-cycle (or per-pose)
 # data; the law's diagnostics add theirs (`DiagPanel.entities`)
 DATA_ENTITIES = (*TIME_SERIES, *ROBOT_POSE, *PATHS)
-ALL_ENTITIES = (*DATA_ENTITIES, ROBOT_BASE, EVENTS, LOST_ROWS)
+ALL_ENTITIES = (*DATA_ENTITIES, ROBOT_BASE, EVENTS, LOST_ROWS, *SERVICE_ENTITIES)
 
 JOINT_NAMES = ("joint 1", "joint 2", "joint 3")
 AXIS_NAMES = ("x", "y", "z")
@@ -86,6 +117,43 @@ class DiagPanel:
 
     def series_names(self) -> list[str]:
         return [f"{self.name} {j}" + (f" ({self.unit})" if self.unit else "") for j in JOINT_NAMES]
+
+
+@dataclass(frozen=True)
+class GainPanel:
+    """The panel of one declared gain: entry `index` of the record's `gains` field."""
+
+    index: int
+    name: str
+    unit: str
+    help: str
+    path: str  # its time series entity, gains_in_force/<name>
+    title: str  # the panel's name (with the unit)
+
+    def marker_path(self, outcome: str) -> str:
+        """Where the commands that asked for a value of this gain are drawn."""
+        return f"{self.path}/{outcome}"
+
+    @property
+    def entities(self) -> tuple[str, ...]:
+        return (self.path, *(self.marker_path(o) for o in COMMAND_OUTCOMES))
+
+    def series_name(self) -> str:
+        return self.name + (f" ({self.unit})" if self.unit else "")
+
+
+def gain_panels(gains: Iterable[Any]) -> list[GainPanel]:
+    """One `GainPanel` per declared gain, in declaration order ({name, unit, help} dicts)."""
+    out = []
+    for i, g in enumerate(gains):
+        name, unit = str(g["name"]), str(g.get("unit", "") or "")
+        out.append(
+            GainPanel(
+                index=i, name=name, unit=unit, help=str(g.get("help", "") or ""),
+                path=f"{GAINS_IN_FORCE}/{name}", title=f"{name}{_unit(unit)} in force",
+            )
+        )  # fmt: skip
+    return out
 
 
 def _unit(unit: str) -> str:
@@ -170,9 +238,50 @@ def _diagnostic_views(panels: Sequence[DiagPanel]) -> list:
     return groups
 
 
-def build_blueprint(diagnostics: Iterable[Any] = (), path_history_s: float = PATH_HISTORY_S) -> Any:
+def _gains_in_force_views(gains: Sequence[GainPanel]) -> list:
+    """One small time series per declared gain: a live change is a step of its line."""
+    import rerun.blueprint as rrb
+
+    if not gains:
+        return []
+    views = [rrb.TimeSeriesView(origin=g.path, name=g.title, axis_x=_whole_run()) for g in gains]
+    return [rrb.Grid(*views, name="Gains in force", grid_columns=2 if len(views) > 3 else 1)]
+
+
+def _service_views() -> Any:
+    """The service's column: state and job, the commands on the time axis, their log, the jobs."""
+    import rerun.blueprint as rrb
+
+    return rrb.Vertical(
+        rrb.TimeSeriesView(origin=SERVICE, name=service_state_title(), axis_x=_whole_run()),
+        rrb.TimeSeriesView(
+            origin=COMMAND_MARKS,
+            name="Commands (accepted 1, rate-limited 0, refused -1)",
+            axis_x=_whole_run(),
+        ),
+        rrb.TextLogView(origin=COMMANDS_LOG, name="Commands"),
+        rrb.TextLogView(origin=JOBS_LOG, name="Jobs"),
+        rrb.TextDocumentView(origin=JOBS_TABLE, name="Job history"),
+        row_shares=[2, 1, 2, 2, 2],
+        name="Service",
+    )
+
+
+def service_state_title() -> str:
+    codes = ", ".join(f"{i} {s}" for i, s in enumerate(SERVICE_STATES))
+    return f"Service state ({codes}) and job"
+
+
+def build_blueprint(
+    diagnostics: Iterable[Any] = (),
+    path_history_s: float = PATH_HISTORY_S,
+    gains: Iterable[Any] = (),
+    service: bool = False,
+) -> Any:
     """The dashboard layout: errors and torques | the law's diagnostics and gains (from its
-    declaration) | robot, events and timing. Every time series view shows the whole run."""
+    declaration: `diagnostics`, and `gains` for the values in force of a record that has
+    them) | robot, events and timing | with `service`, the service's state, commands and jobs.
+    Every time series view shows the whole run."""
     import rerun.blueprint as rrb
 
     trail = rrb.VisibleTimeRanges(
@@ -210,8 +319,10 @@ def build_blueprint(diagnostics: Iterable[Any] = (), path_history_s: float = PAT
         series(origin=LOST_ROWS, name="Telemetry rows lost in transit"),
         row_shares=[3, 2, 2, 1],
     )
-    middle = _diagnostic_views(diagnostic_panels(diagnostics))
+    middle = _diagnostic_views(diagnostic_panels(diagnostics)) + _gains_in_force_views(gain_panels(gains))
     columns = [left, rrb.Vertical(*middle), right] if middle else [left, right]
+    if service:
+        columns.append(_service_views())
     return rrb.Blueprint(
         rrb.Horizontal(*columns, column_shares=[3] * len(columns)),
         rrb.TimePanel(timeline="t"),

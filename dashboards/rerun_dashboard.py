@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,12 +21,23 @@ import numpy as np
 
 from dashboards import blueprint as bp
 from dashboards.robot3d import DeltaDrawing
-from dashboards.telemetry_decode import BatchDecoder, TelemetryDecodeError, keys_for
+from dashboards.telemetry_decode import (
+    PADDED_SCHEMA_VERSION,
+    BatchDecoder,
+    LawPanels,
+    TelemetryDecodeError,
+    keys_for,
+    parse_law,
+)
 from hil.robot.model import DeltaParams
 
 APP_ID = "delta-hil"
 SCHEMA_RETRY_S = 0.5
 OPEN_RETRY_S = 0.5
+# rows of a job whose job_start has not come wait this long before they are drawn with the
+# schema's law (events and telemetry are separate keys: their order between them is not kept)
+JOB_LABEL_WAIT_S = 1.0
+LAWS_LISTED = 64  # the summary's "laws": the latest changes of law
 
 
 class DashboardError(Exception):
@@ -35,6 +46,35 @@ class DashboardError(Exception):
 
 # --------------------------------------------------------------------------------------
 # Rerun side
+JOB_LAWS_KEPT = 64  # declarations of the latest jobs kept (a service runs for days)
+JOB_TABLE_ROWS = 50  # the job history table shows the latest jobs
+TEXT_MAX = 600  # characters of a log line: a command may carry 3900 bytes of arguments
+_EVENT_BASE_KEYS = ("kind", "seq", "k", "t_s", "wall_time")
+
+
+def _int(v: Any) -> int | None:
+    return int(v) if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def _num(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    f = float(v)
+    return f if np.isfinite(f) else None
+
+
+def _text(v: Any, limit: int = 64) -> str:
+    """A field of an event as one short line of text (events come from the network)."""
+    s = v if isinstance(v, str) else json.dumps(v, default=str)
+    s = " ".join(s.split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _cell(v: Any) -> str:
+    """A markdown table cell."""
+    return "" if v is None else _text(v, 48).replace("|", "\\|")
+
+
 class RerunLogger:
     """Logs record rows, events and link statistics to one Rerun recording stream.
 
@@ -46,6 +86,15 @@ class RerunLogger:
     of each such stretch gets an `rr.Clear` on the entity, which the viewer's time series draw
     as a break in the line (not a line to 0, nor one across the gap). The same holds for every
     time series (e1 and e_x are NaN there too) and for the 3D paths and the scatter panels.
+
+    A record with a `gains` field (schema 4) also has its law's gains in force drawn, one
+    series each (`blueprint.gain_panels`), so a live change is a step of the line. A record
+    with a `job` field (a service: jobs one after another, each with its law) is drawn with
+    the law of each row's job: the declaration a job_start event brought (`log_event`), or
+    else the schema's (`set_law`), which a service re-puts at each job; rows of job 0 (the
+    hold law between jobs) draw no law panels. Where the law changes, the previous law's
+    lines end (an `rr.Clear`) and the new law's begin; `law_key()` changes, and the caller
+    sends the blueprint of the new law (`blueprint()`).
     """
 
     def __init__(
@@ -62,25 +111,133 @@ class RerunLogger:
         self.events_logged = 0
         self.poses_logged = 0
         self.gaps_logged = 0
+        self.commands_logged = 0
+        self.jobs_started = 0
+        self.jobs_ended = 0
+        self.bad_events = 0  # events with a field the dashboard cannot use (logged as a warning)
+        self.law_switches = 0
         self.diagnostics: list[dict] = []
         self.panels: list[bp.DiagPanel] = []
+        self.gains: list[dict] = []
+        self.gain_panels: list[bp.GainPanel] = []
+        self.law_name = ""
+        self.service = False  # a service's record or events: the blueprint gets its column
+        self.fallback: LawPanels | None = None  # the schema's (or record's) law
+        self.job_laws: OrderedDict[int, LawPanels] = OrderedDict()
+        self.jobs: OrderedDict[int, dict] = OrderedDict()  # the job history table's rows
+        self.record_dtype: np.dtype | None = None  # to check a job's law against (live)
+        self.record_version = PADDED_SCHEMA_VERSION
         self._ran: dict[str, bool] = {}  # per time series: its last row had a finite value
+        self._styled: set[str] = set()  # marker entities whose style is logged
+        self._state: int | None = None  # the service state's code last drawn
+        self._job_drawn: int | None = None
+        self._dt_s = 1e-3  # the cycle period seen in the rows (places events given by cycle)
         self._static_done = False
+        self._shown = LawPanels("", [], [])
         self.set_diagnostics(diagnostics, log=False)
 
+    # -- the law in force ------------------------------------------------------------------
     def set_diagnostics(self, diagnostics: Any, log: bool = True) -> bool:
         """Take the law's declaration ({name, unit, help, role, against} each); log the static
         parts of its panels (when `log` and the static entities are already logged). True if
         it changed."""
         decl = [d if isinstance(d, dict) else d.as_dict() for d in (diagnostics or ())]
-        if decl == self.diagnostics:
+        return self.set_law(LawPanels(self.law_name, decl, self.gains), log=log)
+
+    def set_law(self, law: LawPanels | None, log: bool = True, switch: bool = True) -> bool:
+        """The law of the schema (live) or of the record (replay): drawn for rows without a
+        `job` field, and for a job whose own declaration has not come. `switch`: draw the
+        next rows with it now (False for a service's record: its rows say their job, and the
+        switch is made at the first row of the job). True if the panels changed."""
+        self.fallback = law
+        if switch:
+            return self._use(law, log=log)
+        if law is not None and not (self._shown.diagnostics or self._shown.gains):
+            self._shown = law  # nothing drawn yet: the blueprint shows the schema's law
+        return False
+
+    def set_job_law(self, job: int, law: LawPanels) -> None:
+        """The law of job `job` (its job_start event, or its record in a replay)."""
+        self.job_laws[job] = law
+        self.job_laws.move_to_end(job)
+        while len(self.job_laws) > JOB_LAWS_KEPT:
+            self.job_laws.popitem(last=False)
+
+    def law_of_job(self, job: int) -> LawPanels | None:
+        if job in self.job_laws:
+            return self.job_laws[job]
+        return None if job == 0 else self.fallback
+
+    def first_unlabelled(self, rows: np.ndarray) -> int | None:
+        """Index of the first row of a job (not 0) whose declaration has not come, or None.
+        The live loop holds such rows back a moment: the job_start event may be on its way."""
+        if "job" not in (rows.dtype.names or ()) or len(rows) == 0:
+            return None
+        job = rows["job"]
+        known = np.isin(job, np.fromiter(self.job_laws, dtype=np.int64, count=len(self.job_laws)))
+        bad = np.flatnonzero(~known & (job != 0))
+        return int(bad[0]) if bad.size else None
+
+    def adopt_fallback(self, job: int) -> None:
+        """Draw job `job` with the schema's law: its job_start never came (a late start)."""
+        self.set_job_law(job, self.fallback if self.fallback is not None else LawPanels("", [], []))
+
+    @property
+    def shown(self) -> LawPanels:
+        """The law the blueprint shows: the last one drawn (the hold between jobs, job 0,
+        draws none, and its panels stay up meanwhile)."""
+        return self._shown
+
+    def law_key(self) -> tuple:
+        """What the blueprint is built from: changes when a new law's panels are drawn."""
+        law = self._shown
+        return (
+            tuple((d["name"], d["unit"], d["role"], d["against"]) for d in law.diagnostics),
+            tuple((g["name"], g["unit"]) for g in law.gains),
+            self.service,
+        )
+
+    def blueprint(self, diagnostics: Any = None, gains: Any = None) -> Any:
+        """The blueprint of the law shown (or of the given declarations)."""
+        return bp.build_blueprint(
+            self._shown.diagnostics if diagnostics is None else diagnostics,
+            gains=self._shown.gains if gains is None else gains,
+            service=self.service,
+        )
+
+    def _use(
+        self, law: LawPanels | None, t_s: float | None = None, cycle: int | None = None, log: bool = True
+    ) -> bool:
+        """Draw the next rows with `law`'s panels; the lines of the law before end at
+        (t_s, cycle) when given (a switch inside the record)."""
+        diagnostics = list(law.diagnostics) if law else []
+        gains = list(law.gains) if law else []
+        name = law.name if law else ""
+        if diagnostics == self.diagnostics and gains == self.gains:
+            self.law_name = name or self.law_name
             return False
-        self.diagnostics = decl
-        self.panels = bp.diagnostic_panels(decl)
+        if cycle is not None:
+            ended = [p.path for p in self.panels] + [g.path for g in self.gain_panels]
+            ended = [p for p in ended if self._ran.get(p)]
+            if ended:
+                import rerun as rr
+
+                idx = self._index(np.array([t_s]), np.array([cycle]))
+                for path in ended:
+                    self.rec.send_columns(path, indexes=idx, columns=rr.Clear.columns(is_recursive=[False]))
+                    self._ran[path] = False
+                self.gaps_logged += len(ended)
+            self.law_switches += 1
+        self.diagnostics, self.gains, self.law_name = diagnostics, gains, name
+        if law is not None:
+            self._shown = LawPanels(name, diagnostics, gains)
+        self.panels = bp.diagnostic_panels(diagnostics)
+        self.gain_panels = bp.gain_panels(gains)
         if log and self._static_done:
             self._log_diag_static()
         return True
 
+    # -- static ----------------------------------------------------------------------------
     def log_static(self) -> None:
         import rerun as rr
 
@@ -112,8 +269,29 @@ class RerunLogger:
             static=True,
         )
         rec.log(bp.LOST_ROWS, rr.SeriesLines(names=["rows lost"], colors=[[230, 60, 60]]), static=True)
+        # the service's (harmless when there is none: nothing is logged on them then)
+        step = rr.components.InterpolationMode.StepAfter
+        rec.log(
+            bp.SERVICE_STATE,
+            rr.SeriesLines(names=["state"], colors=[[90, 90, 230]], interpolation_mode=step),
+            static=True,
+        )
+        rec.log(
+            bp.SERVICE_JOB,
+            rr.SeriesLines(names=["job"], colors=[[230, 120, 40]], interpolation_mode=step),
+            static=True,
+        )
+        for outcome, (_, color) in bp.COMMAND_OUTCOMES.items():
+            rec.log(
+                f"{bp.COMMAND_MARKS}/{outcome}",
+                rr.SeriesPoints(
+                    names=[outcome], colors=[list(color)], markers=["Diamond"], marker_sizes=[5.0]
+                ),
+                static=True,
+            )
         self.drawing.log_static(rec)
         self._static_done = True
+        self._styled.clear()  # a new segment has its own static entities
         self._log_diag_static()
 
     def _log_diag_static(self) -> None:
@@ -127,7 +305,15 @@ class RerunLogger:
                 # the 2D views draw y downwards: mirror so that a larger value is drawn higher
                 rec.log(p.scatter_path, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
                 rec.log(p.scatter_path, rr.Points2D.from_fields(colors=colors, radii=[-2.0]), static=True)
+        step = rr.components.InterpolationMode.StepAfter
+        for g in self.gain_panels:
+            rec.log(
+                g.path,
+                rr.SeriesLines(names=[g.series_name()], colors=[[90, 90, 230]], interpolation_mode=step),
+                static=True,
+            )
 
+    # -- rows ------------------------------------------------------------------------------
     @staticmethod
     def _index(t: np.ndarray, cyc: np.ndarray, sel: Any = slice(None)) -> list:
         import rerun as rr
@@ -189,6 +375,10 @@ class RerunLogger:
         names = set(rows.dtype.names or ())
         t = np.ascontiguousarray(rows["t_s"], dtype=np.float64)
         cyc = np.ascontiguousarray(rows["cycle"], dtype=np.int64)
+        if n > 1 and cyc[-1] > cyc[0]:
+            dt = (t[-1] - t[0]) / (cyc[-1] - cyc[0])
+            if np.isfinite(dt) and dt > 0:
+                self._dt_s = float(dt)
 
         def have(*fields: str) -> bool:
             return all(f in names for f in fields)
@@ -209,7 +399,35 @@ class RerunLogger:
         self._series(
             bp.TAU_LIMIT, t[ends], cyc[ends], np.tile([self.limit_nm, -self.limit_nm], (len(ends), 1))
         )
-        if have("diag") and self.panels:
+        if have("job"):
+            # a service: each stretch of one job with that job's law
+            self.service = True
+            job = rows["job"].astype(np.int64)
+            starts = np.concatenate([[0], np.flatnonzero(np.diff(job)) + 1])
+            for a, b in zip(starts, [*starts[1:], n], strict=True):
+                self._use(self.law_of_job(int(job[a])), float(t[a]), int(cyc[a]))
+                self._log_law(rows[a:b], t[a:b], cyc[a:b])
+            # the job as a step line: a point where it changes, and the block's last row
+            marks = starts[1:] if self._job_drawn == int(job[0]) else starts
+            marks = np.unique(np.concatenate([marks, [n - 1]]))
+            self._series(bp.SERVICE_JOB, t[marks], cyc[marks], job[marks, None].astype(np.float64))
+            self._job_drawn = int(job[-1])
+        else:
+            self._log_law(rows, t, cyc)
+        if have("x_d"):
+            self._points(rr.Points3D, bp.PATH_DESIRED, t, cyc, rows["x_d"][:, None, :])
+        if have("x"):
+            self._points(rr.Points3D, bp.PATH_ACTUAL, t, cyc, rows["x"][:, None, :])
+        if have("q", "x"):
+            self._log_poses(rows, t, cyc)
+        self.rows_logged += n
+
+    def _log_law(self, rows: np.ndarray, t: np.ndarray, cyc: np.ndarray) -> None:
+        """The diagnostics (and gains in force) of the law in force, by their declaration."""
+        import rerun as rr
+
+        names = rows.dtype.names or ()
+        if "diag" in names and self.panels:
             diag = rows["diag"]
             for p in self.panels:
                 if p.index >= diag.shape[1]:
@@ -218,13 +436,11 @@ class RerunLogger:
                 if p.scatter_path and p.against_index < diag.shape[1]:
                     pts = np.stack([diag[:, p.against_index], diag[:, p.index]], axis=-1)  # (n, 3, 2)
                     self._points(rr.Points2D, p.scatter_path, t, cyc, pts)
-        if have("x_d"):
-            self._points(rr.Points3D, bp.PATH_DESIRED, t, cyc, rows["x_d"][:, None, :])
-        if have("x"):
-            self._points(rr.Points3D, bp.PATH_ACTUAL, t, cyc, rows["x"][:, None, :])
-        if have("q", "x"):
-            self._log_poses(rows, t, cyc)
-        self.rows_logged += n
+        if "gains" in names and self.gain_panels:
+            gains = rows["gains"].reshape(len(rows), -1)
+            for g in self.gain_panels:
+                if g.index < gains.shape[1]:
+                    self._series(g.path, t, cyc, gains[:, g.index : g.index + 1])
 
     def _log_poses(self, rows: np.ndarray, t: np.ndarray, cyc: np.ndarray) -> None:
         import rerun as rr
@@ -259,28 +475,211 @@ class RerunLogger:
         ):
             self.rec.log(path, rr.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True)
 
+    # -- events ----------------------------------------------------------------------------
+    def _at(self, doc: dict) -> tuple[float | None, int | None]:
+        """(t_s, cycle) of an event: its `cycle` (where a command or job took effect) when it
+        has one, else its `k`; the time follows the cycle at the period seen in the rows."""
+        k, t_s = _int(doc.get("k")), _num(doc.get("t_s"))
+        cycle = _int(doc.get("cycle"))
+        if cycle is not None and cycle >= 0 and cycle != k:
+            t_s = t_s + (cycle - k) * self._dt_s if (t_s is not None and k is not None) else None
+            return t_s, cycle
+        return t_s, (k if k is not None and k >= 0 else None)
+
+    def _log_at(self, when: tuple[float | None, int | None], path: str, archetype: Any) -> None:
+        rec = self.rec
+        rec.reset_time()
+        t_s, cycle = when
+        if t_s is not None:
+            rec.set_time("t", duration=t_s)
+        if cycle is not None:
+            rec.set_time("cycle", sequence=cycle)
+        rec.log(path, archetype)
+        rec.reset_time()
+
     def log_event(self, doc: dict) -> None:
-        """One event (the JSON of hil/<rig>/events) as a text log line at its cycle/time."""
+        """One event (the JSON of hil/<rig>/events) as a text log line at its cycle/time; a
+        service's (service, job_start, job_end, command, gains) on its panels too."""
         import rerun as rr
 
         kind = str(doc.get("kind", "event"))
-        rest = {k: v for k, v in doc.items() if k not in ("kind", "seq", "k", "t_s", "wall_time")}
-        text = kind + (": " + json.dumps(rest, separators=(", ", "=")) if rest else "")
+        rest = {k: v for k, v in doc.items() if k not in _EVENT_BASE_KEYS}
+        if kind == "job_start" and isinstance(rest.get("law"), dict):
+            rest["law"] = rest["law"].get("name")  # the declaration goes to the panels, not here
+        text = kind + (": " + json.dumps(rest, separators=(", ", "="), default=str) if rest else "")
+        if len(text) > TEXT_MAX:
+            text = text[: TEXT_MAX - 3] + "..."
         level = rr.TextLogLevel.INFO
         lowered = kind.lower()
         if any(w in lowered for w in ("fault", "error", "emcy")):
             level = rr.TextLogLevel.ERROR
-        elif lowered == "io" or any(w in lowered for w in ("safety", "stop", "warn", "limit", "overrun")):
+        elif (
+            lowered == "io"
+            or any(w in lowered for w in ("safety", "stop", "warn", "limit", "overrun"))
+            or (kind == "command" and doc.get("outcome") != "accepted")
+        ):
             level = rr.TextLogLevel.WARN
-        rec = self.rec
-        rec.reset_time()
-        if isinstance(doc.get("t_s"), (int, float)):
-            rec.set_time("t", duration=float(doc["t_s"]))
-        if isinstance(doc.get("k"), int) and doc["k"] >= 0:
-            rec.set_time("cycle", sequence=int(doc["k"]))
-        rec.log(bp.EVENTS, rr.TextLog(text, level=level))
-        rec.reset_time()
+        when = (
+            self._at(doc) if kind in _SERVICE_KINDS else self._at({"k": doc.get("k"), "t_s": doc.get("t_s")})
+        )
+        self._log_at(when, bp.EVENTS, rr.TextLog(text, level=level))
         self.events_logged += 1
+        handler = _SERVICE_KINDS.get(kind)
+        if handler is not None:
+            self.service = True
+            getattr(self, handler)(doc, when)
+
+    def _warn(self, when: tuple, path: str, text: str) -> None:
+        import rerun as rr
+
+        self.bad_events += 1
+        self._log_at(when, path, rr.TextLog(text[:TEXT_MAX], level=rr.TextLogLevel.WARN))
+
+    def _on_service(self, doc: dict, when: tuple) -> None:
+        import rerun as rr
+
+        state, job = doc.get("state"), _int(doc.get("job"))
+        if state not in bp.SERVICE_STATES:
+            self._warn(when, bp.JOBS_LOG, f"service: unknown state {_text(state)}")
+            return
+        code = bp.SERVICE_STATES.index(state)
+        self._log_at(when, bp.JOBS_LOG, rr.TextLog(f"service {state}" + (f" (job {job})" if job else "")))
+        if code != self._state:
+            self._log_at(when, bp.SERVICE_STATE, rr.Scalars([float(code)]))
+            self._state = code
+
+    def _on_job_start(self, doc: dict, when: tuple) -> None:
+        import rerun as rr
+
+        job = _int(doc.get("job"))
+        if job is None:
+            self._warn(when, bp.JOBS_LOG, f"job_start without a job number: {_text(doc.get('job'))}")
+            return
+        try:
+            law = parse_law(doc.get("law"), self.record_dtype, self.record_version)
+        except TelemetryDecodeError as exc:
+            self._warn(when, bp.JOBS_LOG, f"job {job}: its law's declaration is unusable, not drawn: {exc}")
+        else:
+            self.set_job_law(job, law)
+        controller = doc.get("controller")
+        self.jobs_started += 1
+        line = f"job {job} started at cycle {when[1]}: {_text(controller)}"
+        if doc.get("trajectory") is not None:
+            line += f" on {_text(doc.get('trajectory'))}"
+        if doc.get("record") is not None:
+            line += f", record {_text(doc.get('record'), 200)}"
+        self._log_at(when, bp.JOBS_LOG, rr.TextLog(line))
+        self._job_row(job, controller=controller, trajectory=doc.get("trajectory"), start=when[1])
+        self._log_table(when)
+
+    def _on_job_end(self, doc: dict, when: tuple) -> None:
+        import rerun as rr
+
+        job = _int(doc.get("job"))
+        if job is None:
+            self._warn(when, bp.JOBS_LOG, f"job_end without a job number: {_text(doc.get('job'))}")
+            return
+        rmse = _num(doc.get("rmse_x_mm"))
+        reason = doc.get("end_reason")
+        self.jobs_ended += 1
+        line = f"job {job} ended at cycle {when[1]}: {_text(reason)}"
+        line += f", RMSE_x {rmse:.4g} mm" if rmse is not None else ", no RMSE_x"
+        level = rr.TextLogLevel.INFO if reason == "completed" else rr.TextLogLevel.WARN
+        self._log_at(when, bp.JOBS_LOG, rr.TextLog(line, level=level))
+        self._job_row(job, end=when[1], end_reason=reason, rmse_x_mm=rmse)
+        self._log_table(when)
+
+    def _job_row(self, job: int, **fields: Any) -> None:
+        row = self.jobs.setdefault(job, {"job": job})
+        row.update({k: v for k, v in fields.items() if v is not None})
+        self.jobs.move_to_end(job)
+        while len(self.jobs) > JOB_TABLE_ROWS:
+            self.jobs.popitem(last=False)
+
+    def job_table(self) -> str:
+        """The latest jobs as a markdown table (what JOBS_TABLE shows)."""
+        head = "| job | controller | trajectory | start cycle | end cycle | end reason | RMSE_x [mm] |"
+        lines = [head, "|---:|---|---|---:|---:|---|---:|"]
+        for r in self.jobs.values():
+            rmse = r.get("rmse_x_mm")
+            cells = [
+                r["job"], r.get("controller"), r.get("trajectory"), r.get("start"), r.get("end"),
+                r.get("end_reason"), None if rmse is None else f"{rmse:.4g}",
+            ]  # fmt: skip
+            lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")
+        return "\n".join(lines)
+
+    def _log_table(self, when: tuple) -> None:
+        import rerun as rr
+
+        self._log_at(when, bp.JOBS_TABLE, rr.TextDocument(self.job_table(), media_type=rr.MediaType.MARKDOWN))
+
+    def _on_command(self, doc: dict, when: tuple) -> None:
+        import rerun as rr
+
+        op, outcome = doc.get("op"), doc.get("outcome")
+        args = doc.get("args") if isinstance(doc.get("args"), dict) else {}
+        who = f" #{_text(doc.get('id'))}" if doc.get("id") is not None else ""
+        who += f" from {_text(doc.get('from'))}" if doc.get("from") is not None else ""
+        line = f"{_text(op)}{who}: {_text(outcome)} at cycle {when[1]}"
+        if doc.get("reason"):
+            line += f": {_text(doc.get('reason'), 300)}"
+        if args:
+            line += f" {_text(args, 300)}"
+        levels = {"accepted": rr.TextLogLevel.INFO, "rate_limited": rr.TextLogLevel.WARN}
+        self.commands_logged += 1
+        self._log_at(
+            when, bp.COMMANDS_LOG, rr.TextLog(line, level=levels.get(outcome, rr.TextLogLevel.ERROR))
+        )
+        if outcome not in bp.COMMAND_OUTCOMES:
+            self._warn(when, bp.COMMANDS_LOG, f"command {_text(op)}: unknown outcome {_text(outcome)}")
+            return
+        y, _ = bp.COMMAND_OUTCOMES[outcome]
+        self._log_at(when, f"{bp.COMMAND_MARKS}/{outcome}", rr.Scalars([y]))
+        asked = args.get("set") if op == "gains" else None
+        if isinstance(asked, dict):
+            for name, value in list(asked.items())[:64]:
+                panel = self._gain_panel(name)
+                v = _num(value)
+                if panel is not None and v is not None:
+                    self._mark(panel, outcome, when, v)
+
+    def _gain_panel(self, name: Any) -> bp.GainPanel | None:
+        """The panel of a declared gain `name`: of the law drawn, else of the latest job's."""
+        if not isinstance(name, str):
+            return None
+        laws = [self.gain_panels]
+        if self.job_laws:
+            laws.append(bp.gain_panels(next(reversed(self.job_laws.values())).gains))
+        for panels in laws:
+            for g in panels:
+                if g.name == name:
+                    return g
+        return None
+
+    def _mark(self, panel: bp.GainPanel, outcome: str, when: tuple, value: float) -> None:
+        """A point on the gain's panel at the value a command asked for."""
+        import rerun as rr
+
+        path = panel.marker_path(outcome)
+        if path not in self._styled and len(self._styled) < 1024:
+            _, color = bp.COMMAND_OUTCOMES[outcome]
+            style = rr.SeriesPoints(
+                names=[f"{outcome} command"], colors=[list(color)], markers=["Diamond"], marker_sizes=[6.0]
+            )
+            self.rec.log(path, style, static=True)
+            self._styled.add(path)
+        self._log_at(when, path, rr.Scalars([value]))
+
+    def _on_gains(self, doc: dict, when: tuple) -> None:
+        import rerun as rr
+
+        gains = doc.get("gains")
+        if not isinstance(gains, dict):
+            self._warn(when, bp.COMMANDS_LOG, f"gains event without a gains object: {_text(gains)}")
+            return
+        shown = ", ".join(f"{_text(k, 32)}={_text(v, 24)}" for k, v in list(gains.items())[:32])
+        self._log_at(when, bp.COMMANDS_LOG, rr.TextLog(f"gains in force from cycle {when[1]}: {shown}"))
 
     def log_lost(self, t_s: float, cycle: int, lost_rows: int) -> None:
         import rerun as rr
@@ -290,6 +689,16 @@ class RerunLogger:
             indexes=[rr.TimeColumn("t", duration=[t_s]), rr.TimeColumn("cycle", sequence=[cycle])],
             columns=rr.Scalars.columns(scalars=[float(lost_rows)]),
         )
+
+
+# event kind -> its handler (a service's events also go to their own panels)
+_SERVICE_KINDS = {
+    "service": "_on_service",
+    "job_start": "_on_job_start",
+    "job_end": "_on_job_end",
+    "command": "_on_command",
+    "gains": "_on_gains",
+}
 
 
 # --------------------------------------------------------------------------------------
@@ -380,10 +789,12 @@ def display_available() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def send_blueprint(rec: Any, diagnostics: Any) -> None:
-    """The dashboard's blueprint for a law declaring `diagnostics`, sent on `rec` (and made the
-    active and default one): live, once the schema has said what the diagnostics are."""
-    rec.send_blueprint(bp.build_blueprint(diagnostics), make_active=True, make_default=True)
+def send_blueprint(rec: Any, diagnostics: Any = (), blueprint: Any = None) -> None:
+    """The dashboard's blueprint for a law declaring `diagnostics` (or `blueprint` as it is),
+    sent on `rec` (and made the active and default one): live, once the schema has said what
+    the diagnostics are, and again at each change of law."""
+    blueprint = bp.build_blueprint(diagnostics) if blueprint is None else blueprint
+    rec.send_blueprint(blueprint, make_active=True, make_default=True)
 
 
 def open_recording(opts: SinkOptions, recording_name: str, diagnostics: Any = None) -> Any:
@@ -592,8 +1003,45 @@ def _live_loop(
     next_silent = t_open + opts.silent_s
     said_rigs: list[str] | None = None
     rigs_seen: list[str] = []
-    blueprint_for: list | None = None  # the declaration the blueprint sent was built from
-    laws_seen: list = []
+    blueprint_for: tuple | None = None  # the law key (RerunLogger.law_key) of the blueprint sent
+    laws_seen: deque = deque(maxlen=LAWS_LISTED)
+    unknown_since: dict[int, float] = {}  # job -> when its first row came without its declaration
+
+    def maybe_blueprint() -> None:
+        nonlocal blueprint_for
+        key = logger.law_key()
+        if decoder.schema is None or key == blueprint_for:
+            return
+        if blueprint_for is None or key[:2] != blueprint_for[:2]:
+            laws_seen.append(logger.shown.name or None)
+        send_blueprint(logger.rec, blueprint=logger.blueprint())  # the panels of this law
+        blueprint_for = key
+
+    def flush(now: float, final: bool = False) -> np.ndarray | None:
+        """Log the pending rows; rows of a job whose declaration has not come wait up to
+        JOB_LABEL_WAIT_S (its job_start event may come after them), then take the schema's."""
+        if not pending:
+            return None
+        rows = pending[0] if len(pending) == 1 else np.concatenate(pending)
+        pending.clear()
+        while (cut := logger.first_unlabelled(rows)) is not None:
+            job = int(rows["job"][cut])
+            since = unknown_since.setdefault(job, now)
+            if final or now - since >= JOB_LABEL_WAIT_S:
+                logger.adopt_fallback(job)
+                unknown_since.pop(job, None)
+                continue
+            pending.append(rows[cut:])
+            rows = rows[:cut]
+            break
+        if len(unknown_since) > JOB_LAWS_KEPT:
+            unknown_since.clear()
+        if len(rows) == 0:
+            return None
+        logger.log_rows(rows)
+        maybe_blueprint()
+        return rows
+
     while not stop.flag:
         now = time.monotonic()
         if t_end is not None and now >= t_end:
@@ -616,21 +1064,22 @@ def _live_loop(
                 schema_query = None
             s = r.ok if r is not None else None
         if s is not None:
+            before = decoder.schema
             try:
                 schema = decoder.set_schema(s.payload.to_bytes())
                 schema_query = None
             except TelemetryDecodeError as exc:
                 _say(f"ignoring a schema: {exc}", opts.quiet)
             else:
-                if blueprint_for is None or schema.diagnostics != logger.diagnostics:
-                    # the rows so far were decoded with the law before: log them with its panels
-                    if pending:
-                        logger.log_rows(pending[0] if len(pending) == 1 else np.concatenate(pending))
-                        pending.clear()
-                    logger.set_diagnostics(schema.diagnostics)
-                    send_blueprint(logger.rec, schema.diagnostics)  # the panels of this law
-                    blueprint_for = schema.diagnostics
-                    laws_seen.append(schema.law.get("name"))
+                if not schema.has_jobs or (before is not None and before.dtype != schema.dtype):
+                    # the rows so far were decoded with the schema before: log them with its law
+                    flush(now, final=True)
+                logger.record_dtype, logger.record_version = schema.dtype, schema.version
+                law = LawPanels(str(schema.law.get("name", "") or ""), schema.diagnostics, schema.gains)
+                # a service's rows say their job: its law is taken at its first row
+                logger.set_law(law, switch=not schema.has_jobs)
+                logger.service = logger.service or schema.has_jobs
+                maybe_blueprint()
         if decoder.schema is None and now >= next_query:
             schema_query = session.get(keys["schema"], zenoh.handlers.FifoChannel(4), timeout=SCHEMA_RETRY_S)
             next_query = now + SCHEMA_RETRY_S
@@ -659,25 +1108,27 @@ def _live_loop(
             busy = True
             try:
                 doc = json.loads(ev.payload.to_bytes())
-                if isinstance(doc, dict):
-                    logger.log_event(doc)
             except ValueError:
                 decoder.bad_samples += 1
+                continue
+            if isinstance(doc, dict):
+                logger.log_event(doc)
+                maybe_blueprint()
+            else:
+                decoder.bad_samples += 1
         if pending and now - last_flush >= opts.flush_s:
-            rows = pending[0] if len(pending) == 1 else np.concatenate(pending)
-            pending.clear()
-            logger.log_rows(rows)
-            last_t, last_cycle = float(rows["t_s"][-1]), int(rows["cycle"][-1])
             last_flush = now
-            if decoder.lost_rows != last_lost:
-                last_lost = decoder.lost_rows
-                logger.log_lost(last_t, last_cycle, last_lost)
-            if segmenter is not None and segmenter.after(logger, len(rows)):
-                last_lost = -1  # the new segment gets the count too
+            rows = flush(now)
+            if rows is not None:
+                last_t, last_cycle = float(rows["t_s"][-1]), int(rows["cycle"][-1])
+                if decoder.lost_rows != last_lost:
+                    last_lost = decoder.lost_rows
+                    logger.log_lost(last_t, last_cycle, last_lost)
+                if segmenter is not None and segmenter.after(logger, len(rows)):
+                    last_lost = -1  # the new segment gets the count too
         if not busy:
             time.sleep(0.002)
-    if pending:
-        logger.log_rows(np.concatenate(pending))
+    flush(time.monotonic(), final=True)
     if decoder.batches == 0:
         rigs_seen = publishing_rigs(session)
         waited = time.monotonic() - t_open
@@ -686,8 +1137,14 @@ def _live_loop(
     return {
         "schema_version": decoder.schema.version if decoder.schema else None,
         "rigs_publishing": rigs_seen if decoder.batches == 0 else None,
-        "laws": laws_seen,
-        "diagnostics": [d["name"] for d in logger.diagnostics],
+        "laws": list(laws_seen),
+        "diagnostics": [d["name"] for d in logger.shown.diagnostics],
+        "gains": [g["name"] for g in logger.shown.gains],
+        "jobs_started": logger.jobs_started,
+        "jobs_ended": logger.jobs_ended,
+        "commands": logger.commands_logged,
+        "law_switches": logger.law_switches,
+        "bad_events": logger.bad_events,
     }
 
 

@@ -8,8 +8,10 @@ this reader shows up in the tests (the golden header bytes are pinned on both si
 from __future__ import annotations
 
 import json
+import re
 import struct
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +32,12 @@ def keys_for(rig: str) -> dict[str, str]:
     return {n: f"{base}/{n}" for n in ("telemetry", "schema", "events", "status")}
 
 
+# From this schema version on, a record's `diag` and `gains` fields may hold more rows than
+# the law declares (a service fixes its dtype for its whole life and pads with NaN); the
+# declaration names the first n. Before it, `diag` held exactly the declared diagnostics.
+PADDED_SCHEMA_VERSION = 4
+
+
 @dataclass
 class Schema:
     version: int
@@ -39,27 +47,105 @@ class Schema:
     # help, role, against} each ([] for a schema without them, as version 2's)
     diagnostics: list[dict] = field(default_factory=list)
     law: dict = field(default_factory=dict)  # the law's name, gains in force, ...
+    # the law's declared gains, the entries of the `gains` field in order: {name, unit, help}
+    # each ([] before schema version 4, whose rows have no `gains` field)
+    gains: list[dict] = field(default_factory=list)
+
+    @property
+    def has_gains(self) -> bool:
+        return "gains" in (self.dtype.names or ())
+
+    @property
+    def has_jobs(self) -> bool:
+        return "job" in (self.dtype.names or ())
 
 
 _DIAG_KEYS = ("name", "unit", "help", "role", "against")
+_GAIN_KEYS = ("name", "unit", "help")
+# a name becomes an entity path segment: one segment, no separator, nothing to escape
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")
 
 
-def _diagnostics(doc: dict, dtype: np.dtype) -> list[dict]:
-    raw = doc.get("diagnostics", [])
+def _slots(dtype: np.dtype | None, name: str) -> int | None:
+    """Rows of the field `name` (diag: its first axis; gains: its length), None if no dtype."""
+    if dtype is None:
+        return None
+    if name not in (dtype.names or ()):
+        return 0
+    shape = dtype[name].shape
+    return int(shape[0]) if shape else 1
+
+
+def parse_diagnostics(raw: Any, rows: int | None = None, padded: bool = True) -> list[dict]:
+    """A law declaration's `diagnostics` -> [{name, unit, help, role, against}]; checked
+    against the `diag` field's `rows` (None: not checked). `padded`: the field may have more
+    rows than declared (schema 4), else exactly as many (schema 3)."""
+    if raw is None:
+        raw = []
     if not isinstance(raw, list) or not all(
         isinstance(d, dict) and isinstance(d.get("name"), str) for d in raw
     ):
-        raise TelemetryDecodeError("schema 'diagnostics' is not a list of {name, unit, ...} objects")
+        raise TelemetryDecodeError("'diagnostics' is not a list of {name, unit, ...} objects")
     out = [{k: str(d.get(k, "") or "") for k in _DIAG_KEYS} for d in raw]
-    names = [d["name"] for d in out]
-    if len(set(names)) != len(names):
-        raise TelemetryDecodeError(f"schema diagnostics repeat a name: {names}")
-    rows = dtype["diag"].shape[0] if "diag" in (dtype.names or ()) else 0
-    if out and len(out) != rows:
-        raise TelemetryDecodeError(
-            f"schema declares {len(out)} diagnostics but its 'diag' field has {rows} rows"
-        )
+    _check_names("diagnostic", [d["name"] for d in out])
+    if rows is not None and out and (len(out) > rows or (not padded and len(out) != rows)):
+        raise TelemetryDecodeError(f"{len(out)} diagnostics declared but the 'diag' field has {rows} rows")
     return out
+
+
+def parse_gains(raw: Any, slots: int | None = None) -> list[dict]:
+    """A law declaration's `gains` -> [{name, unit, help}], in the declared order (the order
+    of the record's `gains` field); at most `slots` of them (None: not checked). Accepts the
+    law API's list of {name, unit, help, lo, hi, ...} and a plain list of names."""
+    if raw is None:
+        raw = []
+    if not isinstance(raw, list) or not all(
+        isinstance(g, str) or (isinstance(g, dict) and isinstance(g.get("name"), str)) for g in raw
+    ):
+        raise TelemetryDecodeError("'gains' is not a list of {name, unit, ...} objects")
+    out = [
+        {"name": g, "unit": "", "help": ""}
+        if isinstance(g, str)
+        else {k: str(g.get(k, "") or "") for k in _GAIN_KEYS}
+        for g in raw
+    ]
+    _check_names("gain", [g["name"] for g in out])
+    if slots is not None and len(out) > slots:
+        raise TelemetryDecodeError(f"{len(out)} gains declared but the 'gains' field has {slots}")
+    return out
+
+
+def _check_names(what: str, names: list[str]) -> None:
+    bad = [n for n in names if not _NAME.match(n)]
+    if bad:
+        raise TelemetryDecodeError(
+            f"{what} names {bad!r}: a name is a letter or '_' then letters, digits, '_', '.', '-'"
+        )
+    if len(set(names)) != len(names):
+        raise TelemetryDecodeError(f"{what}s repeat a name: {names}")
+
+
+@dataclass(frozen=True)
+class LawPanels:
+    """What the dashboard draws of one law: its name, diagnostics and gains, checked."""
+
+    name: str
+    diagnostics: list[dict]
+    gains: list[dict]
+
+
+def parse_law(law: Any, dtype: np.dtype | None = None, version: int = PADDED_SCHEMA_VERSION) -> LawPanels:
+    """A law declaration (a job_start event's "law", a schema's, a record's) -> LawPanels,
+    checked against the record `dtype` when given: TelemetryDecodeError if unusable."""
+    if not isinstance(law, dict):
+        raise TelemetryDecodeError(f"a law declaration is a JSON object, got {type(law).__name__}")
+    name = law.get("name", "")
+    if not isinstance(name, str):
+        raise TelemetryDecodeError("the law's 'name' is not a string")
+    padded = version >= PADDED_SCHEMA_VERSION
+    diagnostics = parse_diagnostics(law.get("diagnostics"), _slots(dtype, "diag"), padded)
+    gains = parse_gains(law.get("gains"), _slots(dtype, "gains") if padded else None)
+    return LawPanels(name[:128], diagnostics, gains)
 
 
 def parse_schema(text: str | bytes) -> Schema:
@@ -82,7 +168,17 @@ def parse_schema(text: str | bytes) -> Schema:
             f"schema itemsize {doc.get('itemsize')} disagrees with its fields ({dtype.itemsize} bytes)"
         )
     law = doc.get("law") if isinstance(doc.get("law"), dict) else {}
-    return Schema(int(doc["version"]), dtype, text, _diagnostics(doc, dtype), law)
+    version = doc.get("version")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise TelemetryDecodeError(f"schema version {version!r} is not an integer")
+    padded = version >= PADDED_SCHEMA_VERSION
+    try:
+        diagnostics = parse_diagnostics(doc.get("diagnostics", []), _slots(dtype, "diag"), padded)
+        # a schema before version 4 has no `gains` field: its law's gains are not drawn
+        gains = parse_gains(law.get("gains"), _slots(dtype, "gains")) if "gains" in dtype.names else []
+    except TelemetryDecodeError as exc:
+        raise TelemetryDecodeError(f"schema: {exc}") from exc
+    return Schema(version, dtype, text, diagnostics, law, gains)
 
 
 def parse_header(buf: bytes | None) -> tuple[int, int, int, int, int]:

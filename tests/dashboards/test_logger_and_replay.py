@@ -193,9 +193,10 @@ def _write_runlog(tmp_path, rec, law: dict | None = None) -> str:
 def test_replay_through_the_cli(tmp_path, capsys):
     rec = synthetic_run(N, seed=3, idle=50)
     run = _write_runlog(tmp_path, rec)
-    back, meta, reader, diagnostics = load_run(run)
+    loaded = load_run(run)
+    back, meta, reader, diagnostics = loaded.records, loaded.meta, loaded.reader, loaded.diagnostics
     assert reader == "hil.data.runlog" and back.tobytes() == rec.tobytes() and meta["run_id"] == "run-test"
-    assert diagnostics == LAW["diagnostics"]
+    assert diagnostics == LAW["diagnostics"] and list(loaded.gains) == []  # schema 3: no gains field
     out = tmp_path / "replay.rrd"
     assert hil_main(["dashboard", "--replay", run, "--save", str(out), "--quiet"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
