@@ -232,7 +232,9 @@ def load_run(path: str | Path) -> LoadedRun | LoadedService:
     try:
         rec, meta = read_run(path)
         rec = _only_where_the_law_ran(rec, meta)
-        return LoadedRun(rec, meta, "hil.data.runlog", diagnostics_of(meta), _gains(path, meta, rec), str(path))
+        return LoadedRun(
+            rec, meta, "hil.data.runlog", diagnostics_of(meta), _gains(path, meta, rec), str(path)
+        )
     except RunLogError as exc:
         # files with our columns but not our metadata still replay; anything else is refused
         try:
@@ -444,7 +446,11 @@ def replay_service(service: LoadedService, logger: Any, chunk_rows: int = CHUNK_
             k0, t0 = int(run.records["cycle"][0]), float(run.records["t_s"][0])
             info = {k: run.meta[k] for k in _META_SHOWN if k in run.meta}
             info.update(law=run.law.name, record=run.path)
-            logger._log_at((t0, k0), bp.JOBS_LOG, rr.TextLog("record: " + json.dumps(info, default=str)))
+            logger._log_at(
+                (t0, k0),
+                bp.JOBS_LOG,
+                rr.TextLog("record: " + json.dumps(info, default=str), level=rr.TextLogLevel.INFO),
+            )
         n_events += _replay_part(run, logger, chunk_rows)
     logger.rec.send_blueprint(
         logger.blueprint(service.diagnostics, service.gains), make_active=True, make_default=True

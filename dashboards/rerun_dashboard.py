@@ -543,7 +543,8 @@ class RerunLogger:
             self._warn(when, bp.JOBS_LOG, f"service: unknown state {_text(state)}")
             return
         code = bp.SERVICE_STATES.index(state)
-        self._log_at(when, bp.JOBS_LOG, rr.TextLog(f"service {state}" + (f" (job {job})" if job else "")))
+        line = f"service {state}" + (f" (job {job})" if job else "")
+        self._log_at(when, bp.JOBS_LOG, rr.TextLog(line, level=rr.TextLogLevel.INFO))
         if code != self._state:
             self._log_at(when, bp.SERVICE_STATE, rr.Scalars([float(code)]))
             self._state = code
@@ -568,7 +569,7 @@ class RerunLogger:
             line += f" on {_text(doc.get('trajectory'))}"
         if doc.get("record") is not None:
             line += f", record {_text(doc.get('record'), 200)}"
-        self._log_at(when, bp.JOBS_LOG, rr.TextLog(line))
+        self._log_at(when, bp.JOBS_LOG, rr.TextLog(line, level=rr.TextLogLevel.INFO))
         self._job_row(job, controller=controller, trajectory=doc.get("trajectory"), start=when[1])
         self._log_table(when)
 
@@ -679,7 +680,8 @@ class RerunLogger:
             self._warn(when, bp.COMMANDS_LOG, f"gains event without a gains object: {_text(gains)}")
             return
         shown = ", ".join(f"{_text(k, 32)}={_text(v, 24)}" for k, v in list(gains.items())[:32])
-        self._log_at(when, bp.COMMANDS_LOG, rr.TextLog(f"gains in force from cycle {when[1]}: {shown}"))
+        line = f"gains in force from cycle {when[1]}: {shown}"
+        self._log_at(when, bp.COMMANDS_LOG, rr.TextLog(line, level=rr.TextLogLevel.INFO))
 
     def log_lost(self, t_s: float, cycle: int, lost_rows: int) -> None:
         import rerun as rr
