@@ -47,8 +47,8 @@ PATH_ACTUAL = "robot/path/actual"  # x per cycle
 EVENTS = "events"  # rr.TextLog
 
 # the law's declared gains, the values in force per cycle (the record's `gains` field, schema
-# 4): one scalar series each, gains_in_force/<name>, in a panel of its own (their magnitudes
-# differ by orders: alpha1 ~ 400 beside ks0 ~ 0.4); the commands that asked for a value of it
+# 4): one scalar series each, gains_in_force/<name>, in a panel of its own (their scales
+# differ by orders of magnitude within one law); the commands that asked for a value of it
 # are points on the same panel, gains_in_force/<name>/<outcome> (`COMMAND_OUTCOMES`)
 GAINS_IN_FORCE = "gains_in_force"
 
