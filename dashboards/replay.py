@@ -14,14 +14,15 @@ The dashboard's panels of the law's diagnostics come from that declaration
 (`LoadedRun.diagnostics`), as live ones come from the telemetry schema.
 
 Schema 4 (issue 21, a service's record) adds the law's gains in force per cycle (the `gains`
-field, in the order of the declaration's `gains`; `LoadedRun.gains`) and the job number (`job`).
-Our own reader takes them from the columns `gains_<name>` (or the raw slots `gains_<i>`) and
-`job`. A service writes one record per job: `load_run(DIRECTORY)` (or `load_service(paths)`)
-takes every record of a directory and `replay` logs them one after the other in cycle order,
-each with its own law's panels (the blueprint shows every law's), the job history and the
-commands. Records that overlap in cycles are not one service's: refused.
+field, in the order of the metadata's `record_dtype.gain_names`; `LoadedRun.gains`) and the job
+number (`job`). Our own reader takes them from the columns `gain_<name>` (or raw slots
+`gain_<i>`) and `job`; the record's events from RUN.events.jsonl next to it. A service
+writes one record per job: `load_run(DIRECTORY)` (or `load_service(paths)`) takes every
+record of a directory and `replay` logs them one after the other in cycle order, each with its
+own law's panels (the blueprint shows every law's), the job history and the commands. Records
+that overlap in cycles are not one service's: refused.
 
-Events: those kept in the record (the metadata's `events`: service, job_start, job_end,
+Events: those kept in the record (its events file or the metadata's `events`: service, job_start, job_end,
 command, gains, ...) are logged as they were; the replay also derives events from the rows
 (run-state changes, safety flags raised and cleared, missed deadlines), of the kinds the record
 does not keep. A job record without job events gets its job's start and end from its rows and
@@ -47,9 +48,10 @@ from hil.data.runlog import column_names, records_from_table
 META_KEY = b"delta_hil.run"
 RUN_INFO = "events/run"
 CHUNK_ROWS = 2000
-# TODO(issue 21): align with hil.data.runlog's schema-4 Parquet layout once it lands
-GAIN_COLUMN = "gains_{}"  # the gain named {} (or, for raw slots, numbered {})
+GAIN_COLUMN = "gain_{}"  # the gain named {} (hil.data.runlog's schema-4 layout)
 JOB_COLUMN = "job"
+EVENTS_SUFFIX = ".events.jsonl"  # next to RUN.parquet: RUN.events.jsonl, the record's events
+EVENTS_MAX = 1_000_000  # lines read of an events file
 # run state 7 (schema 4): the hold law between a service's jobs
 _STATE_NAMES = {7: "idle", **RUN_STATE_NAMES}
 _SERVICE_EVENT_KINDS = ("service", "job_start", "job_end", "command", "gains")
@@ -66,6 +68,7 @@ class LoadedRun(NamedTuple):
     diagnostics: list[dict]  # the law's declared diagnostics, the rows of records["diag"]
     gains: Sequence[dict] = ()  # the law's declared gains, the entries of records["gains"]
     path: str = ""
+    kept_events: Sequence[dict] = ()  # the record's events file (RUN.events.jsonl)
 
     @property
     def law(self) -> LawPanels:
@@ -74,9 +77,11 @@ class LoadedRun(NamedTuple):
 
     @property
     def events(self) -> list[dict]:
-        """The events the record keeps (schema 4), oldest first."""
+        """The events the record keeps (schema 4: its events file, or its metadata's
+        `events`), oldest first."""
         raw = self.meta.get("events")
-        return [e for e in raw if isinstance(e, dict)] if isinstance(raw, list) else []
+        kept = [e for e in raw if isinstance(e, dict)] if isinstance(raw, list) else []
+        return kept + list(self.kept_events)
 
 
 class LoadedService(NamedTuple):
@@ -119,14 +124,21 @@ def diagnostics_from_columns(schema: Any) -> list[dict]:
 
 
 def gains_of(meta: dict) -> list[dict]:
-    """The gains a run's law declares ({name, unit, help}, in the order of the `gains`
-    field), from its metadata; [] for a record that has none. ReplayError if unusable."""
+    """The gains a run's record holds per cycle ({name, unit, help}, in the order of the
+    `gains` field: its `record_dtype.gain_names`, the units of the law's declaration), from
+    its metadata; [] for a record that has none (schema 3). ReplayError if unusable."""
     dt = meta.get("record_dtype") if isinstance(meta.get("record_dtype"), dict) else {}
     law = dt.get("law") if isinstance(dt.get("law"), dict) else meta.get("law")
     try:
-        return parse_gains(law.get("gains") if isinstance(law, dict) else None)
+        if "gain_names" not in dt:
+            return []  # before schema 4: no gains per cycle
+        declared = parse_gains(law.get("gains") if isinstance(law, dict) else None)
+        # the record's own list of its gains fields, in order; units from the declaration
+        names = parse_gains(dt["gain_names"])
     except TelemetryDecodeError as exc:
         raise ReplayError(f"the run metadata's law: {exc}") from exc
+    units = {g["name"]: g for g in declared}
+    return [units.get(g["name"], g) for g in names]
 
 
 def _with_service_fields(rec: np.ndarray, pf: Any, gains: list[dict]) -> np.ndarray:
@@ -228,12 +240,20 @@ def load_run(path: str | Path) -> LoadedRun | LoadedService:
         from hil.data.runlog import RunLogError, diagnostics_of, read_run
     except ImportError:
         rec, meta, diagnostics = read_parquet_records(path)
-        return LoadedRun(rec, meta, "dashboards.replay", diagnostics, _gains(path, meta, rec), str(path))
+        return LoadedRun(
+            rec, meta, "dashboards.replay", diagnostics, _gains(path, meta, rec), str(path), read_events(path)
+        )
     try:
         rec, meta = read_run(path)
         rec = _only_where_the_law_ran(rec, meta)
         return LoadedRun(
-            rec, meta, "hil.data.runlog", diagnostics_of(meta), _gains(path, meta, rec), str(path)
+            rec,
+            meta,
+            "hil.data.runlog",
+            diagnostics_of(meta),
+            _gains(path, meta, rec),
+            str(path),
+            read_events(path),
         )
     except RunLogError as exc:
         # files with our columns but not our metadata still replay; anything else is refused
@@ -241,7 +261,33 @@ def load_run(path: str | Path) -> LoadedRun | LoadedService:
             rec, meta, diagnostics = read_parquet_records(path)
         except ReplayError:
             raise ReplayError(str(exc)) from exc
-        return LoadedRun(rec, meta, "dashboards.replay", diagnostics, _gains(path, meta, rec), str(path))
+        return LoadedRun(
+            rec, meta, "dashboards.replay", diagnostics, _gains(path, meta, rec), str(path), read_events(path)
+        )
+
+
+def read_events(path: str | Path) -> list[dict]:
+    """The events file next to a record (RUN.events.jsonl: one JSON object a line); [] if
+    there is none. Lines that are not a JSON object are skipped (a torn last line)."""
+    p = Path(path)
+    ev = p.with_name(p.stem + EVENTS_SUFFIX)
+    if not ev.is_file():
+        return []
+    out = []
+    try:
+        with open(ev, encoding="utf-8", errors="replace") as f:
+            for i, line in enumerate(f):
+                if i >= EVENTS_MAX:
+                    break
+                try:
+                    doc = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(doc, dict):
+                    out.append(doc)
+    except OSError as exc:
+        raise ReplayError(f"{ev}: cannot be read: {exc}") from exc
+    return out
 
 
 def _gains(path: str | Path, meta: dict, rec: np.ndarray) -> list[dict]:

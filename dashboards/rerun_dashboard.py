@@ -91,8 +91,8 @@ class RerunLogger:
     series each (`blueprint.gain_panels`), so a live change is a step of the line. A record
     with a `job` field (a service: jobs one after another, each with its law) is drawn with
     the law of each row's job: the declaration a job_start event brought (`log_event`), or
-    else the schema's (`set_law`), which a service re-puts at each job; rows of job 0 (the
-    hold law between jobs) draw no law panels. Where the law changes, the previous law's
+    else the schema's (`set_law`), which a service re-puts at each job (also for job 0: a plain
+    run, or the hold law between jobs, NaN in the law's fields). Where the law changes, the previous law's
     lines end (an `rr.Clear`) and the new law's begin; `law_key()` changes, and the caller
     sends the blueprint of the new law (`blueprint()`).
     """
@@ -164,9 +164,11 @@ class RerunLogger:
             self.job_laws.popitem(last=False)
 
     def law_of_job(self, job: int) -> LawPanels | None:
+        """Job 0 (a plain run, or the hold law between a service's jobs, whose rows hold NaN
+        in the law's fields) and a job whose start is unknown: the schema's (record's) law."""
         if job in self.job_laws:
             return self.job_laws[job]
-        return None if job == 0 else self.fallback
+        return self.fallback
 
     def first_unlabelled(self, rows: np.ndarray) -> int | None:
         """Index of the first row of a job (not 0) whose declaration has not come, or None.
@@ -399,10 +401,10 @@ class RerunLogger:
         self._series(
             bp.TAU_LIMIT, t[ends], cyc[ends], np.tile([self.limit_nm, -self.limit_nm], (len(ends), 1))
         )
-        if have("job"):
-            # a service: each stretch of one job with that job's law
+        job = rows["job"].astype(np.int64) if have("job") else None
+        if job is not None and (self.service or bool(job.any())):
+            # a service (a job other than 0): each stretch of one job with that job's law
             self.service = True
-            job = rows["job"].astype(np.int64)
             starts = np.concatenate([[0], np.flatnonzero(np.diff(job)) + 1])
             for a, b in zip(starts, [*starts[1:], n], strict=True):
                 self._use(self.law_of_job(int(job[a])), float(t[a]), int(cyc[a]))

@@ -175,10 +175,21 @@ def parse_schema(text: str | bytes) -> Schema:
     try:
         diagnostics = parse_diagnostics(doc.get("diagnostics", []), _slots(dtype, "diag"), padded)
         # a schema before version 4 has no `gains` field: its law's gains are not drawn
-        gains = parse_gains(law.get("gains"), _slots(dtype, "gains")) if "gains" in dtype.names else []
+        gains = _schema_gains(doc, law, dtype) if "gains" in dtype.names else []
     except TelemetryDecodeError as exc:
         raise TelemetryDecodeError(f"schema: {exc}") from exc
     return Schema(version, dtype, text, diagnostics, law, gains)
+
+
+def _schema_gains(doc: dict, law: dict, dtype: np.dtype) -> list[dict]:
+    """The gains of the `gains` field: the schema's `gain_names` in order (schema 4), with the
+    units and help of the law's declaration; the declaration alone if it has no such list."""
+    declared = parse_gains(law.get("gains"), _slots(dtype, "gains"))
+    if "gain_names" not in doc:
+        return declared
+    names = parse_gains(doc["gain_names"], _slots(dtype, "gains"))
+    by_name = {g["name"]: g for g in declared}
+    return [by_name.get(g["name"], g) for g in names]
 
 
 def parse_header(buf: bytes | None) -> tuple[int, int, int, int, int]:

@@ -41,6 +41,8 @@ def service_schema(dtype: np.dtype, law: dict | None) -> str:
     """The schema JSON of a service's record (version 4) whose current law is `law`."""
     doc = schema_dict(dtype, law)
     doc["version"] = SERVICE_SCHEMA_VERSION
+    gains = (law or {}).get("gains", [])  # as hil.data.record.gain_names reads them
+    doc["gain_names"] = [g["name"] if isinstance(g, dict) else str(g) for g in gains]
     return json.dumps(doc, default=str)
 
 

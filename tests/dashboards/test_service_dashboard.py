@@ -364,8 +364,9 @@ def test_malformed_events_are_warnings_not_crashes(tmp_path):
 # ------------------------------------------------------------------------------ replay
 def _write_job_records(directory, run, with_events: bool) -> list:
     """One record per job, as a service writes them (rows of the job and of the hold after
-    it), in our own reader's layout of schema 4: the base columns, diag_<name>_<j> of the
-    job's law, gains_<name>, job; the law in the metadata (and the job's events)."""
+    it), in hil.data.runlog's layout of schema 4: the base columns, diag_<name>_<j> of the
+    job's law, gain_<name>, job; the law in the metadata, the job's events in
+    job-N.events.jsonl. TODO(issue 21): write them with hil.data.runlog.RunLog once merged."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -386,20 +387,22 @@ def _write_job_records(directory, run, with_events: bool) -> list:
             for j in range(3):
                 cols[f"diag_{d['name']}_{j}"] = np.ascontiguousarray(rows["diag"][:, r, j])
         for r, g in enumerate(law["gains"]):
-            cols[f"gains_{g['name']}"] = np.ascontiguousarray(rows["gains"][:, r])
+            cols[f"gain_{g['name']}"] = np.ascontiguousarray(rows["gains"][:, r])
         cols["job"] = rows["job"]
         doc = schema_dict(service_dtype(), law)
         doc["version"] = 4
+        doc["gain_names"] = [g["name"] for g in law["gains"]]  # as hil.data.record writes it
         meta = {
             "format": RUN_FORMAT, "run_format_version": RUN_FORMAT_VERSION, "record_schema_version": 4,
             "record_dtype": doc, "law": {k: v for k, v in law.items() if k != "diagnostics"},
             "run_id": f"job-{job}", "end_reason": "completed", "n_cycles": len(rows),
             "summary": {"rmse_x_mm": 0.1 * job}, "config": {"trajectory": {"kind": "waypoints"}},
         }  # fmt: skip
-        if with_events:
-            meta["events"] = [e for e in run.events if k0 <= e["k"] < k1]
         table = pa.table(cols).replace_schema_metadata({META_KEY: json.dumps(meta, default=str).encode()})
         p = directory / f"job-{job}.parquet"
+        if with_events:  # the record's events file, RUN.events.jsonl, and a torn last line
+            lines = [json.dumps(e) for e in run.events if k0 <= e["k"] < k1]
+            (directory / f"job-{job}.events.jsonl").write_text("\n".join(lines) + '\n{"kind": "comm')
         pq.write_table(table, p)
         paths.append(p)
     return paths
