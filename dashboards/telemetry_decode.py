@@ -95,7 +95,7 @@ def parse_diagnostics(raw: Any, rows: int | None = None, padded: bool = True) ->
 
 def parse_gains(raw: Any, slots: int | None = None) -> list[dict]:
     """A law declaration's `gains` -> [{name, unit, help}], in the declared order (the order
-    of the record's `gains` field); at most `slots` of them (None: not checked). Accepts the
+    of the record's `gains` field); the first `slots` of them (None: all). Accepts the
     law API's list of {name, unit, help, lo, hi, ...} and a plain list of names."""
     if raw is None:
         raw = []
@@ -110,9 +110,9 @@ def parse_gains(raw: Any, slots: int | None = None) -> list[dict]:
         for g in raw
     ]
     _check_names("gain", [g["name"] for g in out])
-    if slots is not None and len(out) > slots:
-        raise TelemetryDecodeError(f"{len(out)} gains declared but the 'gains' field has {slots}")
-    return out
+    # a record holds the first `slots` of them (hil.data.record: a dtype made with fewer gains
+    # slots than the law declares keeps those); the others have no values to draw
+    return out if slots is None else out[:slots]
 
 
 def _check_names(what: str, names: list[str]) -> None:
