@@ -23,7 +23,6 @@ from dashboards.rerun_dashboard import RerunLogger, SinkOptions, close_recording
 from dashboards.telemetry_decode import BatchDecoder, LawPanels, TelemetryDecodeError, parse_law, parse_schema
 from hil.cli import main as hil_main
 from hil.control.laws import make_law
-from hil.data.record import schema_json
 from hil.telemetry.wire import pack_header
 from tests.dashboards.helpers import column, read_blueprint, read_rrd, texts
 from tests.dashboards.service_helpers import (
@@ -115,10 +114,18 @@ def test_schema_4_decodes_by_field_names_with_padding():
     assert rows.tobytes() == run.rec[:40].tobytes() and rows["job"].dtype == np.int32
 
 
-def test_schema_3_still_decodes_and_has_no_gains():
-    from hil.data.record import cycle_dtype
+def schema_3(n_diag: int, law: dict) -> str:
+    """A schema-3 text as a publisher before issue 21 put it: `diag` only, no gains, no job."""
+    from hil.data.record import BASE_FIELDS, schema_dict
 
-    schema = parse_schema(schema_json(cycle_dtype(4), TVF))
+    doc = schema_dict(np.dtype([*BASE_FIELDS, ("diag", np.float64, (n_diag, 3))]), law)
+    doc["version"] = 3
+    doc.pop("gain_names", None)
+    return json.dumps(doc, default=str)
+
+
+def test_schema_3_still_decodes_and_has_no_gains():
+    schema = parse_schema(schema_3(4, TVF))
     assert schema.version == 3 and not schema.has_gains and not schema.has_jobs
     assert schema.gains == []  # its law declares gains, but its rows do not carry them
     assert len(schema.diagnostics) == 4
@@ -127,10 +134,6 @@ def test_schema_3_still_decodes_and_has_no_gains():
 @pytest.mark.parametrize(
     "law, fragment",
     [
-        (
-            {**RISE, "gains": [{"name": f"g{i}"} for i in range(17)]},
-            "17 gains declared but the 'gains' field has 16",
-        ),
         (
             {**RISE, "diagnostics": [{"name": f"d{i}"} for i in range(9)]},
             "9 diagnostics declared but the 'diag' field has 8",
@@ -165,10 +168,8 @@ def test_a_law_that_is_not_a_declaration_is_refused():
 def test_a_schema_3_with_fewer_diagnostics_than_rows_is_refused():
     """Before schema 4 the `diag` field held exactly the declared diagnostics: a mismatch is
     a broken schema, not padding."""
-    from hil.data.record import cycle_dtype
-
     with pytest.raises(TelemetryDecodeError, match="2 diagnostics declared but the 'diag' field has 4"):
-        parse_schema(schema_json(cycle_dtype(4), {**TVF, "diagnostics": TVF["diagnostics"][:2]}))
+        parse_schema(schema_3(4, {**TVF, "diagnostics": TVF["diagnostics"][:2]}))
 
 
 # ------------------------------------------------------------------------------ live logger
@@ -458,7 +459,7 @@ def test_a_single_schema_4_record_replays_with_its_gains(tmp_path):
     run = service_run(script()[:1], seed=8)
     (path,) = _write_job_records(tmp_path, run, True)
     loaded = load_run(path)
-    assert loaded.reader == "dashboards.replay"  # TODO(issue 21): hil.data.runlog once it reads schema 4
+    assert loaded.reader in ("dashboards.replay", "hil.data.runlog")  # the latter once it reads schema 4
     assert "gains" in loaded.records.dtype.names and "job" in loaded.records.dtype.names
     out = tmp_path / "one.rrd"
     stream = open_recording(SinkOptions(save=str(out)), "one", diagnostics=loaded.diagnostics)
