@@ -153,6 +153,14 @@ def test_bad_declarations_are_refused_with_the_reason(law, fragment):
     assert fragment in str(exc.value)
 
 
+def test_gains_beyond_the_fields_slots_are_not_drawn():
+    """A record keeps the first n_gains of its law's gains (hil.data.record): the others
+    have no values, and no panel."""
+    law = {**RISE, "gains": [{"name": f"g{i}", "unit": "1/s"} for i in range(17)]}
+    assert [g["name"] for g in parse_law(law, service_dtype()).gains] == [f"g{i}" for i in range(16)]
+    assert len(parse_schema(service_schema(service_dtype(n_gains=2), law)).gains) == 2
+
+
 def test_a_law_that_is_not_a_declaration_is_refused():
     for law, fragment in (
         ("rise", "a law declaration is a JSON object, got str"),
