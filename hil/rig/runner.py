@@ -400,6 +400,7 @@ def run_rig(
     # once the census below has heard a quiet bus); ended here if it never gets it.
     early = spawn_sim_target() if cfg.rig.target == "sim-target" else None
     cfg, seat = _take_spin_seat(cfg, log)
+    own_finalizer = _start_finalizer(log) if serving else None
     try:
         outcome = _run_rig(
             cfg,
@@ -424,6 +425,11 @@ def run_rig(
             stop_child(early)
         if seat is not None:
             seat.release()
+        if own_finalizer is not None:
+            from hil.data import finalizer
+
+            finalizer.install(None)
+            own_finalizer.close()
 
 
 def _take_spin_seat(cfg: RigConfig, log: Callable[[str], None]) -> tuple[RigConfig, Any]:
@@ -568,6 +574,24 @@ def _run_rig(
 SERVICE_LAW: dict[str, Any] = {"name": "service", "gains": [], "diagnostics": []}
 
 
+def _start_finalizer(log: Callable[[str], None]) -> Any:
+    """A service's records are finalized by a child process (hil.data.finalizer: pyarrow never
+    in the control process, no Parquet writing in its cycle); started here, before the
+    realtime set-up, installed for `_finalize`. None (records finalized in-process, logged)
+    if one is installed already or it cannot start."""
+    from hil.data import finalizer
+
+    if finalizer.installed() is not None:
+        return None
+    try:
+        fin = finalizer.Finalizer.start()
+    except finalizer.FinalizeError as exc:
+        log(f"service: no finalizer process ({exc}); records are finalized in this process")
+        return None
+    finalizer.install(fin)
+    return fin
+
+
 def check_fits_service(cfg: RigConfig, law: Law) -> None:
     """RigError (exit 2) when a law declares more diagnostics or gains than a service's record
     holds ([service] max_diagnostics, max_gains)."""
@@ -608,6 +632,32 @@ def _create_idle_record(cfg: RigConfig, out: Path, rid: str, load_text: str) -> 
         law=SERVICE_LAW,
         widths=_service_widths(cfg),
     )  # fmt: skip
+
+
+_WARM: set[type] = set()  # law classes whose compiled form this process has loaded
+
+
+def _warm_in_process(law: Law) -> bool:
+    """Whether `law` can be warmed up here without compiling: no compiled form, or its class
+    (a wrapper's inner class) loaded already."""
+    inner = getattr(law, "inner", law)
+    return inner.kernels is None or type(inner) in _WARM
+
+
+def compile_law_elsewhere(kind: str, timeout_s: float = 600.0) -> None:
+    """Compile the law `kind`'s kernels in a child process (numba's on-disk cache keeps them):
+    RigError with the child's error if they do not compile."""
+    code = "import sys; from hil.control.laws import find_law; cls, _ = find_law(sys.argv[1]); cls().warmup()"
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", code, kind], capture_output=True, text=True, timeout=timeout_s,
+            **child_popen_kwargs(),
+        )  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise RigError(f"controller {kind}: its compiled form could not be built: {exc}", 2) from exc
+    if done.returncode != 0:
+        tail = (done.stderr or "").strip().splitlines()[-1:] or ["no message"]
+        raise RigError(f"controller {kind}: its compiled form fails: {tail[0]}", 2)
 
 
 def job_config(cfg: RigConfig, spec: dict[str, Any]) -> RigConfig:
@@ -659,12 +709,17 @@ def _make_service(
         return _create_idle_record(cfg, out, f"{rid}-idle-{next(idle_n):04d}", load_text)
 
     def preload(spec: dict[str, Any]) -> Any:
-        """The heavy part of a job: its config, reference (checked), law (compiled)."""
+        """The heavy part of a job: its config, reference (checked), law (compiled: a law
+        class not loaded yet is compiled by a child process first, into numba's cache, so that
+        this process only loads it; a compilation here would hold the GIL for seconds)."""
         try:
             jcfg = job_config(cfg, spec)
             ref = reference_for(jcfg)
             law = make_controller(jcfg)
+            if not _warm_in_process(law):
+                compile_law_elsewhere(jcfg.controller.kind)
             _warm_up_law(law)
+            _WARM.add(type(getattr(law, "inner", law)))
             check_fits_service(jcfg, law)
         except (ConfigError, RigError) as exc:
             return str(exc)
@@ -689,9 +744,26 @@ def _make_service(
         return PreparedJob(job, law, record, builder, spec, plan=builder(q_now), q_prepared=q_now)
 
     def finalize(record: Any, end_reason: str) -> None:
+        """A record the loop left (the worker thread): by the finalizer process if there is
+        one (the worker waits for it in a select, without the GIL), else here."""
+        from hil.data import finalizer
+
+        fin = finalizer.installed()
+        if fin is not None and fin.alive:
+            ticket = fin.submit(record, end_reason, {"end_reason": end_reason})
+            fin.wait(ticket, FINALIZE_TIMEOUT_S)
+            return
         summary = runlog.summarize(np.asarray(record.rows[: record.count]))
         record.finalize(end_reason, summary)
 
+    if serving:  # the built-in laws loaded now (a few ms each from numba's cache)
+        from hil.control.laws.registry import BUILTIN_LAWS
+
+        for name in BUILTIN_LAWS:
+            with contextlib.suppress(Exception):
+                law = find_law(name)[0]()
+                _warm_up_law(law)
+                _WARM.add(type(law))
     return Service(
         options=cfg.service,
         period_s=cfg.loop.period_s,
