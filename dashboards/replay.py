@@ -147,10 +147,9 @@ def _with_service_fields(rec: np.ndarray, pf: Any, gains: list[dict]) -> np.ndar
     names = set(pf.schema_arrow.names)
     cols = [GAIN_COLUMN.format(g["name"]) for g in gains]
     if not cols or not all(c in names for c in cols):
-        slots = []
-        while GAIN_COLUMN.format(len(slots)) in names:
-            slots.append(GAIN_COLUMN.format(len(slots)))
-        cols = slots
+        # no declaration (another tool's export): the gain_<name> columns in the file's order
+        prefix = GAIN_COLUMN.format("")
+        cols = [c for c in pf.schema_arrow.names if c.startswith(prefix)]
     has_job = JOB_COLUMN in names
     if not cols and not has_job:
         return rec
@@ -159,8 +158,9 @@ def _with_service_fields(rec: np.ndarray, pf: Any, gains: list[dict]) -> np.ndar
         extra.append(("gains", np.float64, (len(cols),)))
     if has_job:
         extra.append(("job", np.int32))
-    out = np.zeros(len(rec), dtype=np.dtype([*((n, rec.dtype[n]) for n in rec.dtype.names), *extra]))
-    for n in rec.dtype.names:
+    own = [n for n in rec.dtype.names if n not in ("gains", "job")]  # hil.data's placeholders
+    out = np.zeros(len(rec), dtype=np.dtype([*((n, rec.dtype[n]) for n in own), *extra]))
+    for n in own:
         out[n] = rec[n]
     table = pf.read(columns=cols + ([JOB_COLUMN] if has_job else []))
     for i, c in enumerate(cols):

@@ -618,6 +618,7 @@ class ControlLoop:
         of the old record is sent first."""
         if self.telemetry is not None:
             self.telemetry.flush()
+            self.telemetry.cycle_base = k
         self.rows = rows
         self._plain = rows.view(np.ndarray)
         self.commit = commit

@@ -414,7 +414,7 @@ class Service:
                 "id": doc.get("id"),
                 "from": doc.get("from"),
                 "source": source,
-                "seq": seq,
+                "cmd_seq": seq,  # the control plane's sequence number (-1: a schedule entry)
                 "cycle": k,
                 "outcome": outcome,
                 "args": args,

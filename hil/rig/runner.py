@@ -664,7 +664,7 @@ def job_config(cfg: RigConfig, spec: dict[str, Any]) -> RigConfig:
     """The config of a service job: `spec` ("controller", "gains", "trajectory", "cycles", as
     a `run` command gives them) over the service's config. ConfigError naming the key."""
     from hil.config import ConfigError
-    from hil.rig import rigconfig
+    import hil.rig.rigconfig as rigconfig
 
     jcfg = cfg
     traj = spec.get("trajectory")

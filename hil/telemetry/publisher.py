@@ -137,6 +137,9 @@ class TelemetryPublisher:
         self.rig = rig
         self.options = options
         self.control = control if control is not None else ControlOptions()
+        # cycle of row 0 of the record published now: a service swaps records (one per job) and
+        # the header's first_k counts on across them (hil.control.loop.ControlLoop.swap_record)
+        self.cycle_base = 0
         self._ctl_on = False  # the relay serves the control plane (read once, at open)
         self._cmd_next = 0  # the next command seq to take (>= ctrl[C_CMD_R])
         self.commands_taken = 0
@@ -356,7 +359,7 @@ class TelemetryPublisher:
         self._last_t = float(self._src_t[(k1 - 1) % n]) if self._src_t is not None else float(k1 - 1)
         if self._relay:
             hdr[1] = rows
-            hdr[2] = k0
+            hdr[2] = k0 + self.cycle_base
             hdr[0] = seq
             shm.ctrl[C_BATCH_W] = seq + 1
             self.batches_sent += 1
@@ -364,7 +367,7 @@ class TelemetryPublisher:
         else:
             HEADER.pack_into(
                 self._att, 0, HEADER_MAGIC, HEADER_VERSION, RECORD_SCHEMA_VERSION,
-                self.dtype.itemsize, rows, seq, k0,
+                self.dtype.itemsize, rows, seq, k0 + self.cycle_base,
             )  # fmt: skip
             if rows == self._batch:
                 payload: bytes | bytearray = self._buf

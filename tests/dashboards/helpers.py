@@ -47,7 +47,12 @@ def synthetic_run(n: int, seed: int = 0, law: dict | None = None, idle: int = 0)
     decl = law.get("diagnostics", [])
     rng = np.random.default_rng(seed)
     p = DeltaParams()
-    rec = allocate(n, len(decl))
+    gains = [g["name"] for g in law.get("gains", [])]
+    rec = allocate(n, len(decl), len(gains))
+    rec["gains"] = np.nan
+    in_force = law.get("gains_in_force", {})
+    for i, g in enumerate(gains):
+        rec["gains"][:, i] = float(in_force.get(g, np.nan))
     k = np.arange(n)
     rec["cycle"] = k
     rec["t_s"] = k * 1e-3
@@ -84,7 +89,7 @@ def synthetic_run(n: int, seed: int = 0, law: dict | None = None, idle: int = 0)
         rec["run_state"][n - idle :] = RUN_STATE_RAMP_DOWN
         rec["run_state"][n - idle // 2 :] = RUN_STATE_DISABLE
         for rows in (slice(0, idle), slice(n - idle, n)):
-            for f in ("q_d", "x_d", "e1", "e_x", "diag"):
+            for f in ("q_d", "x_d", "e1", "e_x", "diag", "gains"):
                 rec[f][rows] = np.nan
     return rec
 
@@ -94,7 +99,8 @@ def open_publisher(options: Any, rig: str, law: dict | None = None, n_diag: int 
     from hil.telemetry.publisher import TelemetryPublisher
 
     law = LAW if law is None else law
-    dtype = allocate(1, len(law.get("diagnostics", [])) if n_diag is None else n_diag).dtype
+    n = len(law.get("diagnostics", [])) if n_diag is None else n_diag
+    dtype = allocate(1, n, len(law.get("gains", []))).dtype
     return TelemetryPublisher.open(options, rig, schema=schema_json(dtype, law))
 
 

@@ -39,7 +39,8 @@ def test_example_is_about_ten_lines_and_uses_no_code_of_ours():
 
 def test_documented_golden_bytes_and_schema_match_the_code():
     text = DOC.read_text()
-    dtype = cycle_dtype(len(LAW["diagnostics"]))  # the documented example: a TVF-RISE run
+    n_gains = len(LAW["gains"])
+    dtype = cycle_dtype(len(LAW["diagnostics"]), n_gains)  # the documented example: a TVF-RISE run
     golden = re.search(r"`((?:[0-9a-f]+ ){6}[0-9a-f]+)` \(hex\)", text).group(1)
     assert bytes.fromhex(golden.replace(" ", "")) == pack_header(
         RECORD_SCHEMA_VERSION, dtype.itemsize, 20, 7, 140
@@ -49,10 +50,14 @@ def test_documented_golden_bytes_and_schema_match_the_code():
     assert (
         f'"itemsize": {dtype.itemsize}' in text and f'["diag", "<f8", [{len(LAW["diagnostics"])}, 3]]' in text
     )
-    # the documented row sizes: 349 + 24 (n - 1) for n >= 1 diagnostics, 349 for none
-    assert cycle_dtype(0).itemsize == 349 and all(
-        cycle_dtype(n).itemsize == 349 + 24 * (n - 1) for n in range(1, 9)
+    assert f'["gains", "<f8", [{n_gains}]]' in text
+    # the documented row sizes: 361 + 24 (n - 1) + 8 (g - 1) for n, g >= 1, 361 for neither
+    assert cycle_dtype(0).itemsize == 361 and all(
+        cycle_dtype(n, g).itemsize == 361 + 24 * (n - 1) + 8 * (g - 1)
+        for n in range(1, 9)
+        for g in range(1, 17)
     )
+    assert cycle_dtype(8, 16).itemsize == 649 and "649 bytes" in text
     doc = json.loads(schema_json(dtype, LAW))
     schema = parse_schema(json.dumps(doc))
     assert schema.dtype == dtype and schema.law["name"] == LAW["name"]

@@ -169,7 +169,7 @@ def _boundary_kinds(col) -> list[tuple[str, str]]:
 
 
 def test_blueprint_is_the_declarations_and_shows_the_whole_run(replayed):
-    rec, _, diagnostics, _, out = replayed
+    rec, meta, diagnostics, _, out = replayed
     assert len(rec) > 2000  # the viewer's own default would show the cursor +- 1000 cycles
     views = _views(read_blueprint(out))
     series = {v["display_name"]: v for v in views.values() if v["class_identifier"] == "TimeSeries"}
@@ -179,7 +179,9 @@ def test_blueprint_is_the_declarations_and_shows_the_whole_run(replayed):
         assert v["space_origin"] == p.path and (f"[{p.unit}]" in p.title) == bool(p.unit)
         if p.scatter_path:
             assert scatters[p.scatter_title]["space_origin"] == p.scatter_view
-    assert len(series) == 6 + len(diagnostics)  # errors x2, torques x2, timing, lost rows
+    n_gains = len(meta["record_dtype"]["gain_names"])  # a panel per gain in force (schema 4)
+    assert n_gains == len(meta["law"]["gains"]) > 0
+    assert len(series) == 6 + len(diagnostics) + n_gains  # errors x2, torques x2, timing, lost rows
     for name, v in series.items():
         axis = v["time_axis"]
         assert axis, f"{name}: no TimeAxis: the viewer would pick its own (partial) range"

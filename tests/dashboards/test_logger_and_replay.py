@@ -196,7 +196,8 @@ def test_replay_through_the_cli(tmp_path, capsys):
     loaded = load_run(run)
     back, meta, reader, diagnostics = loaded.records, loaded.meta, loaded.reader, loaded.diagnostics
     assert reader == "hil.data.runlog" and back.tobytes() == rec.tobytes() and meta["run_id"] == "run-test"
-    assert diagnostics == LAW["diagnostics"] and list(loaded.gains) == []  # schema 3: no gains field
+    assert diagnostics == LAW["diagnostics"]
+    assert [g["name"] for g in loaded.gains] == [g["name"] for g in LAW["gains"]]  # schema 4
     out = tmp_path / "replay.rrd"
     assert hil_main(["dashboard", "--replay", run, "--save", str(out), "--quiet"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -227,6 +228,10 @@ def test_own_reader_matches_the_documented_layout(tmp_path):
                     fields.append(
                         pa.field(f"diag_{d['name']}_{j}", pa.float64(), metadata={"unit": d["unit"]})
                     )
+        elif name == "gains":  # schema 4: a column per gain in force, gain_<name>
+            for i, g in enumerate(LAW["gains"]):
+                cols[f"gain_{g['name']}"] = np.ascontiguousarray(rec["gains"][:, i])
+                fields.append(pa.field(f"gain_{g['name']}", pa.float64()))
         elif rec.dtype[name].shape == ():
             cols[name] = rec[name]
             fields.append(pa.field(name, pa.from_numpy_dtype(rec.dtype[name])))

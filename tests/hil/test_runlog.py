@@ -46,12 +46,13 @@ CYCLE_DTYPE = cycle_dtype(0)  # the record of a run without a law: no diagnostic
 LAW = {
     "name": "toy",
     "gains_in_force": {"k": 2.0},
+    "gains": [{"name": "k", "default": 2.0, "lo": 0.0, "hi": 10.0}],
     "diagnostics": [
         {"name": "s", "unit": "rad/s", "help": "sliding variable", "role": "signal", "against": ""},
         {"name": "k_eff", "unit": "1", "help": "effective gain", "role": "gain", "against": "s"},
     ],
 }
-LAW_DTYPE = cycle_dtype(2)
+LAW_DTYPE = cycle_dtype(2, 1)  # its diagnostics and its gain in force at every cycle
 CONFIG_TOML = '[controller]\nkind = "tvf_rise"\nalpha1 = 1.5\n\n[trajectory]\naccel_g = 2.5\n'
 
 
@@ -71,6 +72,7 @@ def random_records(n: int, seed: int = 0, dtype: np.dtype = CYCLE_DTYPE) -> np.n
     rec["t_s"][5] = np.nan  # NaN survives (a diverged run must be recorded as it was)
     if dtype == CYCLE_DTYPE:
         rec["diag"] = np.nan  # no diagnostics declared: the placeholder row, never stored
+        rec["gains"] = np.nan  # no gains declared: the placeholder, never stored
     return rec
 
 
@@ -431,6 +433,9 @@ def test_a_laws_diagnostics_round_trip_by_name_with_their_units(tmp_path):
     # an independent reader: pandas/pyarrow see plain named columns
     table = pq.read_table(path)
     np.testing.assert_array_equal(table.column("diag_k_eff_0").to_numpy(), rec["diag"][:, 1, 0])
+    # the gains in force, a column per declared gain (schema 4), and the service's job
+    np.testing.assert_array_equal(table.column("gain_k").to_numpy(), rec["gains"][:, 0])
+    np.testing.assert_array_equal(table.column("job").to_numpy(), rec["job"])
 
 
 def test_a_schema_2_record_still_reads_its_rise_diagnostics(tmp_path):
