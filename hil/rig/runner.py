@@ -663,8 +663,8 @@ def compile_law_elsewhere(kind: str, timeout_s: float = 600.0) -> None:
 def job_config(cfg: RigConfig, spec: dict[str, Any]) -> RigConfig:
     """The config of a service job: `spec` ("controller", "gains", "trajectory", "cycles", as
     a `run` command gives them) over the service's config. ConfigError naming the key."""
-    from hil.config import ConfigError
     import hil.rig.rigconfig as rigconfig
+    from hil.config import ConfigError
 
     jcfg = cfg
     traj = spec.get("trajectory")
