@@ -4,6 +4,8 @@ N minutes; reports memory growth, missed deadlines and dropped telemetry. Not pa
     python benchmarks/soak.py [--minutes 10] [--run-cycles 10] [--out DIR] [--keep-runs]
                               [--feedback-loss-cycles N] [--finalize child|in-process]
     python benchmarks/soak.py --router-probe [--sessions 9] [--session-s 4]
+    python benchmarks/soak.py --service [--minutes 30] [--commands-per-s 10] (one `hil serve`
+        driven over its control plane: jobs, live gain changes, switches; benchmarks/_soak_service.py)
 
 Processes (all on loopback): this monitor; `hil router` (Zenoh, tcp/127.0.0.1); `hil dashboard
 --save soak.rrd` (a client of the router); and the control process (this script with --child),
@@ -570,6 +572,16 @@ def main() -> int:
     )
     p.add_argument("--sessions", type=int, default=9, help="--router-probe: short sessions (default 9)")
     p.add_argument("--session-s", type=float, default=4.0, help="--router-probe: seconds each (default 4)")
+    p.add_argument(
+        "--service",
+        action="store_true",
+        help="instead: one long-lived `hil serve` with jobs and live commands (benchmarks/_soak_service.py)",
+    )
+    p.add_argument("--commands-per-s", type=float, default=10.0, help="--service: gain changes per second")
+    p.add_argument(
+        "--idle-record-s", type=float, default=10.0, help="--service: hold-law record rotation [s]"
+    )
+    p.add_argument("--warm-min", type=float, default=2.0, help="--service: RSS slope after this [min]")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--router", help=argparse.SUPPRESS)
     p.add_argument("--can-port", type=int, help=argparse.SUPPRESS)
@@ -582,6 +594,11 @@ def main() -> int:
         p.error(f"--feedback-loss-cycles {args.feedback_loss_cycles}: give 1..1000")
     if args.router_probe:
         return router_probe(args)
+    if args.service:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import _soak_service
+
+        return _soak_service.run(args, rss_mb, slope_per_hour, children_of, FLAT_MB_PER_H)
     return child(args) if args.child else monitor(args)
 
 
