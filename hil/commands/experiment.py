@@ -52,6 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         help="fair: share of the budget for a last CMA-ES over every searched gain (default 0.2)",
     )
+    parser.add_argument(
+        "--final-polish",
+        type=int,
+        help="fair: trials of each tune's last CMA-ES, started at its best restart (default 0)",
+    )
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(
         "--accels", type=float, nargs="+", metavar="G", help="sweep accelerations in G (default 2.5 5 7.5 10)"
@@ -96,7 +101,17 @@ def _run_fair(args: argparse.Namespace) -> int:
     if args.quick:
         kw.update(budget_trials=10, accels_g=(6.0,), payloads_kg=(0.0, 0.3), z_m=(-0.42,))
         kw.update(seeds=2, tunes=2, cycles=1, restarts=1)
-    for arg in ("budget_trials", "seeds", "tunes", "workers", "cycles", "batch", "restarts", "polish"):
+    for arg in (
+        "budget_trials",
+        "seeds",
+        "tunes",
+        "workers",
+        "cycles",
+        "batch",
+        "restarts",
+        "polish",
+        "final_polish",
+    ):
         v = getattr(args, arg)
         if v is not None:
             kw[arg] = v

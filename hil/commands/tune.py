@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="share of the budget for a last CMA-ES over every searched gain",
     )
+    parser.add_argument(
+        "--final-polish",
+        type=int,
+        default=0,
+        help="with --restarts: this many more trials of one CMA-ES from the best restart's gains",
+    )
     parser.add_argument("--time-guard-s", type=float, default=60.0, help="per-trial wall time guard on a rig")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -85,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
             batch=args.batch,
             restarts=args.restarts,
             polish=args.polish,
+            final_polish=args.final_polish,
         )
         doc = tune(opts, args.out, workers=args.workers, progress=not args.no_progress)
     except TuneError as exc:

@@ -53,7 +53,15 @@ from hil.science.tune import (
     tune,
 )
 
-__all__ = ["FairError", "FairOptions", "held_out_cases", "run_fair", "write_report"]
+__all__ = [
+    "FairError",
+    "FairOptions",
+    "RigTunedOptions",
+    "held_out_cases",
+    "run_fair",
+    "run_rig_tuned",
+    "write_report",
+]
 
 OFFSET_RAD = 0.01
 NOISE = {"position_noise_counts": 2.0, "velocity_noise_counts_s": 1000.0}
@@ -104,6 +112,7 @@ class FairOptions:
     train_seeded: bool = True
     restarts: int = 5  # multi-start tunes: each tune the best of this many runs of the procedure
     polish: float = 0.2  # share of each run's budget for a last CMA-ES over every searched gain
+    final_polish: int = 0  # trials of each tune's last CMA-ES from its best restart (tune.TuneOptions)
     scenario2: bool = True
 
     def __post_init__(self) -> None:
@@ -439,6 +448,7 @@ def run_fair(
     names = law_names(opts.controllers)
     specs = dict(zip(names, opts.controllers, strict=True))
     la, lb = names
+    final = opts.final_polish if opts.restarts > 1 else 0  # a final polish needs restarts
     tunes: list[dict[str, dict[str, Any]]] = []
     with EvalPool(opts.workers) as pool:
         for r in range(opts.tunes):
@@ -454,6 +464,7 @@ def run_fair(
                         batch=opts.batch,
                         restarts=opts.restarts,
                         polish=opts.polish,
+                        final_polish=final,
                     )
                     tuned[c] = tune(topts, out / f"tune_{c}_seed{r}", pool=pool, progress=progress)
                 except TuneError as exc:
@@ -485,7 +496,8 @@ def run_fair(
         "batch": opts.batch,
         "restarts": opts.restarts,
         "polish": opts.polish,
-        "trials_per_tune": opts.budget_trials * opts.restarts,
+        "final_polish": final,
+        "trials_per_tune": opts.budget_trials * opts.restarts + final,
         "tunes": opts.tunes,
         "train": [
             {
@@ -533,6 +545,174 @@ def run_fair(
     doc["wall_time_s"] = time.perf_counter() - t0
     _atomic_json(out / "results.json", doc)
     write_report(doc, out, sens)
+    return doc
+
+
+# ---------------------------------------------------------------------------- tuned on the rig
+
+# The subset of cases of the rig-tuned comparison: scenario 2, the hardest held-out corner and
+# the easiest held-out case (where the tuned tvf_rise wins on the direct loop).
+RIG_CASES: tuple[dict[str, float], ...] = (
+    {"accel_g": 7.5, "payload_kg": 0.225, "z_m": -0.40},
+    {"accel_g": 9.0, "payload_kg": 0.30, "z_m": -0.44},
+    {"accel_g": 3.5, "payload_kg": 0.0, "z_m": -0.38},
+)
+RIG_TRAIN_CYCLES = 1  # a tuning trial: one pick-and-place cycle, as the direct loop's training runs
+RIG_EVAL_CYCLES = 2  # the tuned gains' evaluation: two cycles on both loops
+
+
+@dataclass(frozen=True)
+class RigTunedOptions:
+    """The comparison tuned on the robot (issue 19, point 4): per case, both laws tuned by
+    `hil tune` twice with the same budget and seed, once on the direct loop and once with every
+    trial a whole `run_rig` run on a lockstep virtual-CAN rig (configs/lockstep-virtual.toml's
+    rig: the embedded emulator, CANopen PDOs on a python-can virtual bus), then every tuned gain
+    set evaluated on both loops."""
+
+    cases: tuple[dict[str, float], ...] = RIG_CASES
+    trials: int = 60  # per tune (a lockstep rig trial costs about 0.7 s here)
+    controllers: tuple[str, str] = CONTROLLERS
+    sampler_seed: int = 0
+    batch: int = 4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or not 1 <= self.trials <= 10000:
+            raise FairError(f"trials = {self.trials!r}: an integer in [1, 10000]")
+        if not self.cases:
+            raise FairError("cases is empty")
+        for c in self.cases:
+            if set(c) != {"accel_g", "payload_kg", "z_m"}:
+                raise FairError(f"case {c!r}: the keys accel_g, payload_kg and z_m")
+        if len(self.controllers) != 2:
+            raise FairError(f"controllers = {self.controllers!r}: two laws, A and B")
+
+
+def rig_case_config(case: dict[str, float], path: Path, cycles: int) -> Path:
+    """A lockstep virtual-CAN rig config of one case (the rig of configs/lockstep-virtual.toml:
+    embedded emulator, lockstep, telemetry off), the payload on the emulated plate and in the
+    master's model alike; a channel of its own (python-can's virtual channels are global)."""
+    channel = f"fair-rig-{os.getpid()}-{time.monotonic_ns()}"
+    text = f"""# written by hil.science.fair.rig_case_config
+[rig]
+name = "fair-rig-tuned"
+target = "embedded"
+
+[loop]
+mode = "lockstep"
+
+[can]
+interface = "virtual"
+channel = "{channel}"
+
+[controller]
+kind = "rise"
+
+[trajectory]
+accel_g = {float(case["accel_g"])!r}
+z_m = {float(case["z_m"])!r}
+cycles = {int(cycles)}
+
+[robot]
+payload_kg = {float(case["payload_kg"])!r}
+
+[emulator]
+payload_kg = {float(case["payload_kg"])!r}
+
+[telemetry]
+enabled = false
+"""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_text(path, text)
+    return path
+
+
+def _improvement(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else 100.0 * (a - b) / a
+
+
+def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
+    """Per case and law: a direct-loop tune and a rig tune (same budget, seed and batches), each
+    tuned gain set run on both loops (RMSE_x of the tracking, RIG_EVAL_CYCLES cycles); the
+    ranking of the laws (the sign of the improvement of B over A) per case and on the mean over
+    the cases, for the direct-tuned gains on the direct loop and the rig-tuned gains on the rig.
+    Writes rig_tuned.json. One process: a rig is one robot (its trials run one at a time)."""
+    from hil.science.tune import rig_evaluator
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    names = law_names(opts.controllers)
+    specs = dict(zip(names, opts.controllers, strict=True))
+    la, lb = names
+    rows = []
+    for i, case in enumerate(opts.cases):
+        cdir = out / f"case{i}"
+        train_cfg = rig_case_config(case, cdir / "rig_train.toml", RIG_TRAIN_CYCLES)
+        eval_cfg = rig_case_config(case, cdir / "rig_eval.toml", RIG_EVAL_CYCLES)
+        rig_ev, _ = rig_evaluator(str(eval_cfg), cdir / "eval", time_guard_s=120.0)
+        train_sc = Scenario(case["accel_g"], case["payload_kg"], z_m=case["z_m"], cycles=RIG_TRAIN_CYCLES)
+        eval_sc = Scenario(case["accel_g"], case["payload_kg"], z_m=case["z_m"], cycles=RIG_EVAL_CYCLES)
+        row: dict[str, Any] = {**case, "case": i}
+        for c in names:
+            for where in ("direct", "rig"):
+                try:
+                    topts = TuneOptions(
+                        specs[c],
+                        scenario=f"case{i}",
+                        trials=opts.trials,
+                        scenarios=(train_sc,) if where == "direct" else None,
+                        config=str(train_cfg) if where == "rig" else None,
+                        sampler_seed=opts.sampler_seed,
+                        batch=opts.batch,
+                    )
+                    doc = tune(topts, cdir / f"{where}_{c}", progress=progress, figures=False)
+                except TuneError as exc:
+                    raise FairError(f"case {i}, {where} tune of {c}: {exc}") from exc
+                if doc["best"] is None:
+                    raise FairError(f"case {i}, {where} tune of {c} found no successful trial")
+                g = doc["best"]["gains"]
+                on_direct = evaluate(specs[c], g, eval_sc)
+                on_rig = rig_ev(specs[c], g, ())
+                row[f"{where}_tuned_{c}"] = {
+                    "gains": g,
+                    "train_objective": doc["best"]["objective"],
+                    "trials": doc["trials"],
+                    "wall_time_s": doc["wall_time_s"],
+                    "rmse_x_mm_direct": None if on_direct.get("failed") else on_direct["rmse_x_mm"],
+                    "rmse_x_mm_rig": None if on_rig.get("failed") else on_rig["rmse_x_mm"],
+                }
+        for where in ("direct", "rig"):
+            for loop in ("direct", "rig"):
+                a = row[f"{where}_tuned_{la}"][f"rmse_x_mm_{loop}"]
+                b = row[f"{where}_tuned_{lb}"][f"rmse_x_mm_{loop}"]
+                row[f"{where}_tuned_on_{loop}_improvement_pct"] = _improvement(a, b)
+        d, r = row["direct_tuned_on_direct_improvement_pct"], row["rig_tuned_on_rig_improvement_pct"]
+        row["same_ranking"] = d is not None and r is not None and (d > 0) == (r > 0)
+        rows.append(row)
+
+    def mean(key: str) -> float | None:
+        v = [r[key] for r in rows]
+        return None if None in v else float(np.mean(v))
+
+    md, mr = mean("direct_tuned_on_direct_improvement_pct"), mean("rig_tuned_on_rig_improvement_pct")
+    doc = {
+        "a": la,
+        "b": lb,
+        "controllers": specs,
+        "trials_per_tune": opts.trials,
+        "sampler_seed": opts.sampler_seed,
+        "batch": opts.batch,
+        "train_cycles": RIG_TRAIN_CYCLES,
+        "eval_cycles": RIG_EVAL_CYCLES,
+        "improvement": f"100 (RMSE_x({la}) - RMSE_x({lb})) / RMSE_x({la}): positive, {lb} better",
+        "rows": rows,
+        "mean_direct_tuned_on_direct_pct": md,
+        "mean_rig_tuned_on_rig_pct": mr,
+        "same_ranking_cases": sum(r["same_ranking"] for r in rows),
+        "same_ranking_on_mean": md is not None and mr is not None and (md > 0) == (mr > 0),
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    _atomic_json(out / "rig_tuned.json", doc)
     return doc
 
 

@@ -38,6 +38,7 @@ measured max of a diagnostic on the best gains so far (delta1, delta2 = halves o
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -72,6 +73,7 @@ W_SAT = 10.0
 REST_QD_RAD_S = 0.05  # a rig trial ends "at rest" below this joint speed
 SETTLE_S = 2.0  # else wait this long before the next trial
 REFINE = 3.0  # a gain tuned again moves within [best / REFINE, best * REFINE]
+FINAL_SEED_BASE = 1_000_000  # the final polish of tune s: seed FINAL_SEED_BASE + s (no restart's)
 OBJECTIVE_FORMULA = (
     f"J = RMSE_x_mm * (1 + {W_CHATTER} * C / C0 + {W_SAT} * s); C = sum_joints sum_k |tau_k - tau_k-1| / T "
     "[N m/s] over the tracking cycles (total variation of the applied torque per second), C0 = C of "
@@ -345,7 +347,6 @@ def rig_evaluator(config_path: str, out_dir: Path, time_guard_s: float, margin_m
     plus `margin_m`; a cycle hook stops a trial past `time_guard_s` of wall time. A trial
     that does not end "completed" (supervisor stop, guard) is a failure. run_rig ends every
     run with the drives at rest: its end-of-run ramp to zero torque, then disable."""
-    import dataclasses
 
     from hil.control.laws import make_law
     from hil.data import runlog
@@ -430,6 +431,19 @@ class TuneOptions:
     polish: float = 0.0  # share of the budget for a last CMA-ES stage over every searched gain
     restarts: int = 1  # multi-start: the whole procedure this many times (`trials` each), best kept
     tag: str = ""  # appended to the study names (a restart's own studies in a shared storage)
+    # Multi-start only: this many more trials of one CMA-ES over every searched gain, started at
+    # the best restart's gains (log gains within REFINE of them): the restarts find the basin,
+    # the final polish its bottom. 0: none.
+    final_polish: int = 0
+    # The gains the procedure starts from instead of the law's defaults (the final polish starts
+    # from the best restart); a gain given here counts as tuned: a log gain is searched within
+    # REFINE of it.
+    start_gains: dict[str, float] | None = None
+    polish_only: bool = False  # the polish stage alone (share 1: the final polish of a tune)
+    # CMA-ES's initial step in the final polish (and any polish_only run), a share of each
+    # searched gain's interval (Optuna's normalised space). Optuna's default, 1/6, samples a
+    # REFINE box so widely that the median trial is ~2.5x the start's J: a search, no polish.
+    final_sigma0: float = 0.05
 
     def __post_init__(self) -> None:
         if (
@@ -440,7 +454,25 @@ class TuneOptions:
             raise TuneError(f"restarts = {self.restarts!r}: an integer in [1, 50]")
         if not (isinstance(self.polish, int | float) and 0.0 <= self.polish < 0.9):
             raise TuneError(f"polish = {self.polish!r}: a share of the budget in [0, 0.9)")
+        if (
+            isinstance(self.final_polish, bool)
+            or not isinstance(self.final_polish, int)
+            or not 0 <= self.final_polish <= 100000
+        ):
+            raise TuneError(f"final_polish = {self.final_polish!r}: an integer in [0, 100000]")
+        if self.final_polish and self.restarts < 2:
+            raise TuneError("final_polish polishes the best of the restarts: it needs restarts >= 2")
         stages_for(self.controller)
+        if not (isinstance(self.final_sigma0, int | float) and 0.0 < self.final_sigma0 <= 0.5):
+            raise TuneError(f"final_sigma0 = {self.final_sigma0!r}: a share of the interval in (0, 0.5]")
+        if self.start_gains is not None:
+            known = table2_gains(self.controller)
+            bad = sorted(set(self.start_gains) - set(known))
+            if bad:
+                raise TuneError(f"start_gains: {self.controller} has no gain {', '.join(bad)}")
+            for k, v in self.start_gains.items():
+                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                    raise TuneError(f"start_gains[{k!r}] = {v!r}: a finite number")
         if self.config is None and self.scenarios is None:
             scenarios_for(self.scenario)
 
@@ -462,9 +494,21 @@ class TuneOptions:
             raise TuneError(f"patience = {self.patience!r}: an integer >= 1")
 
     def stages(self) -> list[Stage]:
-        """The law's stages (`stages_for`), and the polish stage when `polish` > 0."""
+        """The law's stages (`stages_for`), and the polish stage when `polish` > 0; with
+        `polish_only`, the polish stage alone (the whole budget)."""
         st = stages_for(self.controller)
+        if self.polish_only:
+            return [dataclasses.replace(polish_stage(st, 0.5), share=1.0)]
         return [*st, polish_stage(st, self.polish)] if self.polish > 0 else st
+
+    def initial_gains(self) -> tuple[dict[str, float], set[str]]:
+        """The gains the first stage starts from (the law's defaults, overridden by
+        `start_gains`) and the set of gains that count as tuned already."""
+        gains = table2_gains(self.controller)
+        if self.start_gains is None:
+            return gains, set()
+        gains.update({k: float(v) for k, v in self.start_gains.items()})
+        return gains, set(self.start_gains)
 
     def scenario_list(self) -> tuple[Scenario, ...]:
         return self.scenarios if self.scenarios is not None else scenarios_for(self.scenario)
@@ -664,15 +708,17 @@ def sampler_name(stage: Stage) -> str:
     return "CMA-ES" if len(stage.moves) >= 3 else "TPE"
 
 
-def _sampler(stage: Stage, seed: int, x0: dict[str, float] | None = None):
+def _sampler(stage: Stage, seed: int, x0: dict[str, float] | None = None, sigma0: float | None = None):
     """The stage's sampler (`sampler_name`); CMA-ES starts at `x0`, the stage's start point
-    (evaluated as its first trial)."""
+    (evaluated as its first trial), with the initial step `sigma0` (None: Optuna's default)."""
     import optuna
 
     if sampler_name(stage) == "CMA-ES":
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # x0: deprecated since Optuna 4.9, kept until 6.0
-            return optuna.samplers.CmaEsSampler(x0=x0, seed=seed, warn_independent_sampling=False)
+            warnings.simplefilter("ignore")  # x0, sigma0: deprecated since Optuna 4.9, kept until 6.0
+            return optuna.samplers.CmaEsSampler(
+                x0=x0, sigma0=sigma0, seed=seed, warn_independent_sampling=False
+            )
     return optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(5, max(2, len(stage.moves) * 2)))
 
 
@@ -701,9 +747,8 @@ def run_worker(
     ev = evaluator or evaluate_many
     sc = opts.scenario_list() if opts.config is None else ()
     chatter0 = _baseline(opts, storage, ev, sc)["chatter_nm_s"]
-    gains = table2_gains(opts.controller)
+    gains, tuned = opts.initial_gains()  # tuned: gains moved by an earlier stage
     mine: list[str] = []
-    tuned: set[str] = set()  # gains moved by an earlier stage
     for stage in stages:
         gains.update(stage.sets)
         name = _study_name(opts, stage)
@@ -733,7 +778,11 @@ def run_worker(
                 on_trial({"stage": stage.name, **info})
         moves = {k: tuple(v) for k, v in study.user_attrs["moves"].items()}
         fixed = dict(study.user_attrs["fixed"])
-        study.sampler = _sampler(stage, opts.sampler_seed + 1000 * worker + len(study.trials))
+        study.sampler = _sampler(
+            stage,
+            opts.sampler_seed + 1000 * worker + len(study.trials),
+            sigma0=opts.final_sigma0 if opts.polish_only else None,
+        )
         patience = opts.patience or max(8, budget[stage.name] // 3)
         while True:
             done, _why = _stage_done(study, budget[stage.name], patience)
@@ -871,8 +920,7 @@ def run_study(
 
     sc = opts.scenario_list() if opts.config is None else ()
     chatter0 = _baseline(opts, storage, ev, sc)["chatter_nm_s"]
-    gains = table2_gains(opts.controller)
-    tuned: set[str] = set()
+    gains, tuned = opts.initial_gains()
     running = optuna.trial.TrialState.RUNNING
     for index, stage in enumerate(stages):
         gains.update(stage.sets)
@@ -901,7 +949,8 @@ def run_study(
                 n_told = len(_finished(study.get_trials(deepcopy=False)))
                 n_started = len([t for t in study.get_trials(deepcopy=False)])
                 k = min(opts.batch, budget[stage.name] - n_started)
-                study.sampler = _sampler(stage, _batch_seed(opts.sampler_seed, index, n_told), x0)
+                sigma0 = opts.final_sigma0 if opts.polish_only else None
+                study.sampler = _sampler(stage, _batch_seed(opts.sampler_seed, index, n_told), x0, sigma0)
                 left = []
                 for _ in range(k):
                     trial = study.ask()
@@ -1003,7 +1052,10 @@ def tune(
 
     With `opts.restarts` = R > 1 (multi-start), the procedure runs R times in out_dir/r<k>
     (sampler seeds R seed + k: the restarts of two tunes never share a seed) and the restart
-    with the best training objective is the tune's result; tune.json lists every restart."""
+    with the best training objective is the tune's result; tune.json lists every restart.
+    With `opts.final_polish` = F > 0 as well, F more trials of one CMA-ES over every searched
+    gain start at that best restart's gains (out_dir/final, seed FINAL_SEED_BASE + seed; its
+    first trial is those gains, so it ends no worse) and its best is the tune's result."""
     if opts.restarts > 1:
         return _tune_restarts(opts, out_dir, workers=workers, progress=progress, figures=figures, pool=pool)
     return _tune_once(opts, out_dir, workers=workers, progress=progress, figures=figures, pool=pool)
@@ -1012,25 +1064,53 @@ def tune(
 def _tune_restarts(
     opts: TuneOptions, out_dir: str | Path, *, workers, progress, figures, pool
 ) -> dict[str, Any]:
-    import dataclasses
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     own = pool is None
     pl = EvalPool(workers) if own else pool
     docs = []
+    final = None
     try:
         for k in range(opts.restarts):
             sub = dataclasses.replace(
-                opts, restarts=1, sampler_seed=opts.restarts * opts.sampler_seed + k, tag=f"{opts.tag}:r{k}"
+                opts,
+                restarts=1,
+                final_polish=0,
+                sampler_seed=opts.restarts * opts.sampler_seed + k,
+                tag=f"{opts.tag}:r{k}",
             )
             docs.append(_tune_once(sub, out / f"r{k}", progress=progress, figures=False, pool=pl))
+        ok = [d for d in docs if d["best"] is not None]
+        if ok and opts.final_polish:
+            top = min(ok, key=lambda d: d["best"]["objective"])
+            sub = dataclasses.replace(
+                opts,
+                restarts=1,
+                final_polish=0,
+                trials=opts.final_polish,
+                polish=0.0,
+                polish_only=True,
+                start_gains=dict(top["best"]["gains"]),
+                sampler_seed=FINAL_SEED_BASE + opts.sampler_seed,
+                tag=f"{opts.tag}:final",
+            )
+            final = _tune_once(sub, out / "final", progress=progress, figures=False, pool=pl)
     finally:
         if own:
             pl.close()
-    ok = [d for d in docs if d["best"] is not None]
-    doc = dict(min(ok, key=lambda d: d["best"]["objective"]) if ok else docs[0])
+    best_k = docs.index(min(ok, key=lambda d: d["best"]["objective"])) if ok else None
+    doc = dict(docs[best_k] if best_k is not None else docs[0])
+    if final is not None and final["best"] is not None:
+        # its first trial is the best restart's gains: never worse than that restart
+        doc = dict(final)
+        doc["final_polish"] = {
+            "trials": final["trials"],
+            "sampler_seed": FINAL_SEED_BASE + opts.sampler_seed,
+            "start_objective": docs[best_k]["best"]["objective"],
+            "objective": final["best"]["objective"],
+            "stopped_by": final["stages"][0].get("stopped_by"),
+        }
     doc["restarts"] = [
         {
             "restart": k,
@@ -1042,9 +1122,9 @@ def _tune_restarts(
         }
         for k, d in enumerate(docs)
     ]
-    doc["best_restart"] = docs.index(min(ok, key=lambda d: d["best"]["objective"])) if ok else None
-    doc["trials"] = sum(d["trials"] for d in docs)
-    doc["budget_trials"] = opts.trials * opts.restarts
+    doc["best_restart"] = best_k
+    doc["trials"] = sum(d["trials"] for d in docs) + (final["trials"] if final is not None else 0)
+    doc["budget_trials"] = opts.trials * opts.restarts + opts.final_polish
     doc["sampler_seed"] = opts.sampler_seed
     doc["wall_time_s"] = time.perf_counter() - t0
     doc["workers"] = pl.workers

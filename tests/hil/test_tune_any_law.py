@@ -6,6 +6,7 @@ tune and the same fair numbers with 1 and 2 workers. Small budgets."""
 from __future__ import annotations
 
 import json
+import math
 import sys
 import tomllib
 from pathlib import Path
@@ -208,3 +209,56 @@ def test_restarts_keep_the_best_and_polish_runs_last(tmp_path: Path) -> None:
     assert doc["stages"][-1]["name"] == "polish" and doc["stages"][-1]["trials"] == 2
     assert json.loads((tmp_path / "tune.json").read_text())["best"] == doc["best"]
     assert (tmp_path / "r0" / "tune.json").exists() and (tmp_path / "r1" / "tune.json").exists()
+
+
+def test_final_polish_starts_at_the_best_restart_with_small_steps(tmp_path: Path) -> None:
+    opts = tn.TuneOptions(
+        "rise", scenario="nominal", trials=8, patience=100, restarts=2, final_polish=6, sampler_seed=1
+    )
+    doc = tn.tune(opts, tmp_path / "a", progress=False, figures=False)
+    objs = [r["best"]["objective"] for r in doc["restarts"]]
+    top = doc["restarts"][objs.index(min(objs))]["best"]
+    assert doc["final_polish"]["start_objective"] == min(objs)
+    assert doc["final_polish"]["sampler_seed"] == tn.FINAL_SEED_BASE + 1
+    assert doc["best"]["objective"] <= min(objs)
+    assert doc["trials"] == doc["budget_trials"] == 2 * 8 + 6
+    final = json.loads((tmp_path / "a" / "final" / "tune.json").read_text())
+    assert [s["name"] for s in final["stages"]] == ["polish"] and final["trials"] == 6
+    assert final["history"][0]["gains"] == top["gains"]  # its first trial: the best restart's gains
+    for k, (lo, hi, log) in final["stages"][0]["moves"].items():  # log gains: within REFINE of it
+        if log:
+            assert lo == pytest.approx(max(lo, top["gains"][k] / tn.REFINE))
+            assert hi == pytest.approx(min(hi, top["gains"][k] * tn.REFINE))
+            assert lo < top["gains"][k] < hi
+
+    # final_sigma0 is CMA-ES's first step: a tiny one keeps the polish's trials near the start
+    def reach(sigma0: float, sub: str) -> float:
+        o = tn.TuneOptions(
+            "rise", scenario="nominal", trials=8, patience=100, restarts=2, final_polish=6,
+            sampler_seed=1, final_sigma0=sigma0,
+        )  # fmt: skip
+        tn.tune(o, tmp_path / sub, progress=False, figures=False)
+        h = json.loads((tmp_path / sub / "final" / "tune.json").read_text())["history"]
+        return max(abs(math.log(t["gains"]["alpha1"] / top["gains"]["alpha1"])) for t in h[1:])
+
+    assert reach(0.005, "near") < 0.05 < reach(0.5, "far")
+    with pytest.raises(tn.TuneError, match="restarts >= 2"):
+        tn.TuneOptions("rise", trials=8, final_polish=4)
+    with pytest.raises(tn.TuneError, match="no gain nope"):
+        tn.TuneOptions("rise", trials=8, start_gains={"nope": 1.0})
+    with pytest.raises(tn.TuneError, match="final_sigma0"):
+        tn.TuneOptions("rise", trials=8, restarts=2, final_polish=4, final_sigma0=0.0)
+
+
+def test_final_polish_is_the_same_with_one_or_two_workers(tmp_path: Path) -> None:
+    docs = []
+    for w in (1, 2):
+        opts = tn.TuneOptions(
+            "tvf_rise", scenario="nominal", trials=6, patience=100, restarts=2, final_polish=8
+        )
+        docs.append(tn.tune(opts, tmp_path / f"w{w}", workers=w, progress=False, figures=False))
+    assert docs[0]["final_polish"]["trials"] == 8
+    assert _strip(docs[0]) == _strip(docs[1])
+    a = json.loads((tmp_path / "w1" / "final" / "tune.json").read_text())
+    b = json.loads((tmp_path / "w2" / "final" / "tune.json").read_text())
+    assert _strip(a) == _strip(b)

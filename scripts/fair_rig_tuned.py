@@ -1,0 +1,79 @@
+"""`hil experiment fair`'s question tuned on the robot (issue 19, point 4): on a few cases, both
+laws tuned by `hil tune` with every trial a whole `run_rig` run on a lockstep virtual-CAN rig
+(the embedded emulator behind CANopen PDOs on a python-can virtual bus: bring-up, approach,
+settle, track, ramp-down), beside the same tunes (budget, seed, batches) on the direct loop;
+every tuned gain set then run on both loops. The question: do both give the same ranking of
+the two laws (the sign of the improvement of B over A), per case and on the mean?
+
+    PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/rig_tuned [--trials 80] \
+        [--seeds 0 1] [--controllers rise tvf_rise]
+
+Writes OUT/s<seed>/rig_tuned.json and OUT/rig_tuned.md (the table). One process: a rig is one
+robot, its trials run one at a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from hil.science import fair
+
+
+def _f(x: float | None, fmt: str) -> str:
+    return "failed" if x is None else format(x, fmt)
+
+
+def table(docs: list[dict]) -> str:
+    la, lb = docs[0]["a"], docs[0]["b"]
+    lines = [
+        f"| seed | G | payload kg | z m | direct-tuned {la} | {lb} | improvement % |"
+        f" rig-tuned {la} | {lb} | improvement % | same ranking |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for d in docs:
+        for r in d["rows"]:
+            da, db = r[f"direct_tuned_{la}"]["rmse_x_mm_direct"], r[f"direct_tuned_{lb}"]["rmse_x_mm_direct"]
+            ra, rb = r[f"rig_tuned_{la}"]["rmse_x_mm_rig"], r[f"rig_tuned_{lb}"]["rmse_x_mm_rig"]
+            lines.append(
+                f"| {d['sampler_seed']} | {r['accel_g']} | {r['payload_kg']} | {r['z_m']} | {_f(da, '.4f')} |"
+                f" {_f(db, '.4f')} | {_f(r['direct_tuned_on_direct_improvement_pct'], '+.1f')} |"
+                f" {_f(ra, '.4f')} | {_f(rb, '.4f')} | {_f(r['rig_tuned_on_rig_improvement_pct'], '+.1f')} |"
+                f" {'yes' if r['same_ranking'] else 'NO'} |"
+            )
+        lines.append(
+            f"| {d['sampler_seed']} | mean | | | | | {_f(d['mean_direct_tuned_on_direct_pct'], '+.1f')} |"
+            f" | | {_f(d['mean_rig_tuned_on_rig_pct'], '+.1f')} |"
+            f" {'yes' if d['same_ranking_on_mean'] else 'NO'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--trials", type=int, default=fair.RigTunedOptions.trials, help="per tune")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="sampler seeds (one comparison each)")
+    ap.add_argument("--controllers", nargs=2, default=list(fair.CONTROLLERS))
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args()
+    out = Path(args.out)
+    docs = []
+    for s in args.seeds:
+        opts = fair.RigTunedOptions(trials=args.trials, controllers=tuple(args.controllers), sampler_seed=s)
+        d = fair.run_rig_tuned(opts, out / f"s{s}", progress=not args.no_progress)
+        docs.append(d)
+        print(
+            f"seed {s}: direct-tuned {d['mean_direct_tuned_on_direct_pct']:+.1f} %, rig-tuned"
+            f" {d['mean_rig_tuned_on_rig_pct']:+.1f} %; same ranking in {d['same_ranking_cases']} of"
+            f" {len(d['rows'])} cases ({d['wall_time_s']:.0f} s)",
+            flush=True,
+        )
+    (out / "rig_tuned.md").write_text(table(docs))
+    print(table(docs))
+    print(json.dumps({"wall_time_s": [d["wall_time_s"] for d in docs]}))
+
+
+if __name__ == "__main__":
+    main()

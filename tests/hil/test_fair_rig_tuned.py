@@ -1,0 +1,64 @@
+"""The fair comparison tuned on the robot (issue 19, point 4) at a tiny budget: every trial of
+the rig tunes is a whole run_rig run on a lockstep virtual-CAN rig (its run records are there),
+the direct tunes ran none, and the table's ranking is computed from the evaluations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.data import metrics, runlog
+from hil.data.record import RUN_STATE_TRACK
+from hil.rig import rigconfig
+from hil.science import fair
+
+
+def _rig_rmse(path: Path) -> float:
+    rows, _ = runlog.read_run(path)
+    return float(metrics.rmse_x_mm(rows[rows["run_state"] == RUN_STATE_TRACK]["e_x"]))
+
+
+def test_rig_case_config_puts_the_payload_on_the_emulated_plate(tmp_path: Path) -> None:
+    p = fair.rig_case_config({"accel_g": 9.0, "payload_kg": 0.3, "z_m": -0.44}, tmp_path / "c.toml", 1)
+    cfg = rigconfig.load(p)
+    assert cfg.loop.mode == "lockstep" and cfg.rig.target == "embedded" and cfg.can.interface == "virtual"
+    assert cfg.emulator.payload_kg == cfg.robot.payload_kg == 0.3  # the plant carries it, not only the model
+    assert (cfg.trajectory.accel_g, cfg.trajectory.z_m, cfg.trajectory.cycles) == (9.0, -0.44, 1)
+    other = rigconfig.load(
+        fair.rig_case_config({"accel_g": 9.0, "payload_kg": 0.3, "z_m": -0.44}, tmp_path / "d.toml", 1)
+    )
+    assert other.can.channel != cfg.can.channel
+
+
+def test_tuning_trials_run_on_the_lockstep_rig(tmp_path: Path) -> None:
+    case = {"accel_g": 3.5, "payload_kg": 0.0, "z_m": -0.38}
+    doc = fair.run_rig_tuned(fair.RigTunedOptions(cases=(case,), trials=5), tmp_path, progress=False)
+    assert json.loads((tmp_path / "rig_tuned.json").read_text())["rows"] == json.loads(
+        json.dumps(doc["rows"])
+    )
+    row = doc["rows"][0]
+    for law, extra in (("rise", 1), ("tvf_rise", 3)):  # + the baseline run (+ tvf_rise's two step-4 runs)
+        rig = json.loads((tmp_path / "case0" / f"rig_{law}" / "tune.json").read_text())
+        assert rig["trials"] == 5 and rig["scenario"].startswith("config:")
+        records = sorted((tmp_path / "case0" / f"rig_{law}" / "runs").glob("*.parquet"))
+        assert len(records) == rig["trials"] + extra
+        # the tune's best is one of those rig runs, computed from its record
+        assert min(abs(_rig_rmse(p) - rig["best"]["rmse_x_mm"]) for p in records) < 1e-9
+        assert not (tmp_path / "case0" / f"direct_{law}" / "runs").exists()  # the direct loop: no rig
+        assert row[f"rig_tuned_{law}"]["gains"] == rig["best"]["gains"]
+    for where in ("direct", "rig"):
+        for loop in ("direct", "rig"):
+            a = row[f"{where}_tuned_rise"][f"rmse_x_mm_{loop}"]
+            b = row[f"{where}_tuned_tvf_rise"][f"rmse_x_mm_{loop}"]
+            got = row[f"{where}_tuned_on_{loop}_improvement_pct"]
+            assert got is None if None in (a, b) else got == pytest.approx(100 * (a - b) / a)
+    d, r = row["direct_tuned_on_direct_improvement_pct"], row["rig_tuned_on_rig_improvement_pct"]
+    assert row["same_ranking"] == (d is not None and r is not None and (d > 0) == (r > 0))
+    assert doc["mean_rig_tuned_on_rig_pct"] == (None if r is None else pytest.approx(np.mean([r])))
+    with pytest.raises(fair.FairError, match="trials"):
+        fair.RigTunedOptions(trials=0)
+    with pytest.raises(fair.FairError, match="keys"):
+        fair.RigTunedOptions(cases=({"accel_g": 3.5},))
