@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--final-polish",
         type=int,
-        help="fair: trials of each tune's last CMA-ES, started at its best restart (default 0)",
+        help="fair: trials of each tune's last CMA-ES, started at its best restart (default 200)",
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument(

@@ -88,9 +88,11 @@ class FairError(ValueError):
 
 @dataclass(frozen=True)
 class FairOptions:
-    # The defaults are the strategy measured to converge best here (scripts/fair_convergence.py):
-    # each tune the best of 5 restarts of the law's procedure, 300 trials each, the last 20 %
-    # of each a CMA-ES polish over every searched gain: 1500 trials per tune.
+    # The defaults are the smallest budget measured to converge for both laws here
+    # (scripts/fair_convergence.py, docs/fair-comparison.md): each tune the best of 5 restarts
+    # of the law's procedure, 300 trials each, the last 20 % of each a CMA-ES polish over every
+    # searched gain, then 200 trials of a final CMA-ES polish from the best restart (small first
+    # steps, tune.TuneOptions.final_sigma0): 1700 trials per tune.
     budget_trials: int = 300
     accels_g: tuple[float, ...] = (3.5, 6.0, 9.0)
     payloads_kg: tuple[float, ...] = (0.0, 0.15, 0.30)
@@ -112,7 +114,7 @@ class FairOptions:
     train_seeded: bool = True
     restarts: int = 5  # multi-start tunes: each tune the best of this many runs of the procedure
     polish: float = 0.2  # share of each run's budget for a last CMA-ES over every searched gain
-    final_polish: int = 0  # trials of each tune's last CMA-ES from its best restart (tune.TuneOptions)
+    final_polish: int = 200  # trials of each tune's last CMA-ES from its best restart (tune.TuneOptions)
     scenario2: bool = True
 
     def __post_init__(self) -> None:
@@ -550,11 +552,13 @@ def run_fair(
 
 # ---------------------------------------------------------------------------- tuned on the rig
 
-# The subset of cases of the rig-tuned comparison: scenario 2, the hardest held-out corner and
-# the easiest held-out case (where the tuned tvf_rise wins on the direct loop).
+# The subset of cases of the rig-tuned comparison: scenario 2, a heavy held-out case and the
+# easiest held-out case (where the tuned tvf_rise wins on the direct loop). Not the hardest
+# corner (9 G, 300 g, z = -0.44 m): there Table 2's rise, every tune's baseline, leaves the
+# rig's workspace guard (the path's box + 3 cm) and the supervisor stops it.
 RIG_CASES: tuple[dict[str, float], ...] = (
     {"accel_g": 7.5, "payload_kg": 0.225, "z_m": -0.40},
-    {"accel_g": 9.0, "payload_kg": 0.30, "z_m": -0.44},
+    {"accel_g": 6.0, "payload_kg": 0.30, "z_m": -0.44},
     {"accel_g": 3.5, "payload_kg": 0.0, "z_m": -0.38},
 )
 RIG_TRAIN_CYCLES = 1  # a tuning trial: one pick-and-place cycle, as the direct loop's training runs
@@ -767,6 +771,20 @@ def verdict(imp: dict[str, Any], a: str, b: str) -> str:
     return f"{b} is NOT shown better than {a}: the 95 % interval contains 0 (undecided at this size)"
 
 
+def _budget_text(doc: dict[str, Any]) -> str:
+    """The tuning budget of a results document in words."""
+    b, r = doc["budget_trials"], doc.get("restarts", 1)
+    f, p = doc.get("final_polish", 0), doc.get("polish", 0.0)
+    if r <= 1:
+        return f"{b} trials per tune"
+    txt = f"{doc.get('trials_per_tune', b * r + f)} trials per tune (the best of {r} restarts of {b} trials"
+    if p:
+        txt += f", the last {100 * p:g} % of each a CMA-ES polish"
+    if f:
+        txt += f"; then a final CMA-ES polish of {f} trials from the best restart"
+    return txt + ")"
+
+
 def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | None = None) -> Path:
     la, lb = doc.get("a", "rise"), doc.get("b", "tvf_rise")
     imp, imp2 = doc["improvement_pct"], doc["table2"]["improvement_pct"]
@@ -774,7 +792,7 @@ def write_report(doc: dict[str, Any], out: Path, sensitivity: dict[str, Any] | N
         f"# Fair comparison: {la} vs {lb}, tuned alike",
         "",
         f"Both laws tuned by `hil tune` (each law's own procedure: section 5.3 for the paper's laws) with"
-        f" {doc['budget_trials']} trials each on the same training scenarios, {doc['tunes']} independent"
+        f" {_budget_text(doc)} on the same training scenarios, {doc['tunes']} independent"
         " tune(s) per law (Optuna sampler seeds 0, 1, ...), then every tune's gains run on held-out"
         f" scenarios. improvement = 100 (RMSE_x({la}) - RMSE_x({lb})) / RMSE_x({la}): positive, {lb} better.",
         "",

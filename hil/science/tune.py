@@ -1157,7 +1157,7 @@ def _tune_once(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=opts.trials, desc=f"tune {opts.controller}", unit="trial")
+        bar = tqdm(total=opts.trials, desc=f"tune {opts.controller}{opts.tag}", unit="trial")
     best = [math.inf]
 
     def tick(info: dict[str, Any]) -> None:
