@@ -29,8 +29,9 @@ def table(docs: list[dict]) -> str:
     la, lb = docs[0]["a"], docs[0]["b"]
     lines = [
         f"| seed | G | payload kg | z m | direct-tuned {la} | {lb} | improvement % |"
-        f" rig-tuned {la} | {lb} | improvement % | same ranking |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f" rig-tuned {la} | {lb} | improvement % | same ranking | rig vs direct, max % |"
+        " each pair ranked alike on both loops |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in docs:
         for r in d["rows"]:
@@ -40,12 +41,13 @@ def table(docs: list[dict]) -> str:
                 f"| {d['sampler_seed']} | {r['accel_g']} | {r['payload_kg']} | {r['z_m']} | {_f(da, '.4f')} |"
                 f" {_f(db, '.4f')} | {_f(r['direct_tuned_on_direct_improvement_pct'], '+.1f')} |"
                 f" {_f(ra, '.4f')} | {_f(rb, '.4f')} | {_f(r['rig_tuned_on_rig_improvement_pct'], '+.1f')} |"
-                f" {'yes' if r['same_ranking'] else 'NO'} |"
+                f" {'yes' if r['same_ranking'] else 'NO'} | {_f(r.get('rig_vs_direct_max_abs_pct'), '.2f')} |"
+                f" {'yes' if r.get('loops_rank_each_pair_alike') else 'NO'} |"
             )
         lines.append(
             f"| {d['sampler_seed']} | mean | | | | | {_f(d['mean_direct_tuned_on_direct_pct'], '+.1f')} |"
             f" | | {_f(d['mean_rig_tuned_on_rig_pct'], '+.1f')} |"
-            f" {'yes' if d['same_ranking_on_mean'] else 'NO'} |"
+            f" {'yes' if d['same_ranking_on_mean'] else 'NO'} | | |"
         )
     return "\n".join(lines) + "\n"
 

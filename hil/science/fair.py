@@ -692,6 +692,22 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
                 row[f"{where}_tuned_on_{loop}_improvement_pct"] = _improvement(a, b)
         d, r = row["direct_tuned_on_direct_improvement_pct"], row["rig_tuned_on_rig_improvement_pct"]
         row["same_ranking"] = d is not None and r is not None and (d > 0) == (r > 0)
+        # The loops themselves: each tuned gain set's RMSE_x on the rig against the direct loop,
+        # and whether each pair of tuned gains ranks the laws alike on both loops.
+        devs = []
+        for c in names:
+            for where in ("direct", "rig"):
+                v = row[f"{where}_tuned_{c}"]
+                if v["rmse_x_mm_direct"] is not None and v["rmse_x_mm_rig"] is not None:
+                    devs.append(100.0 * (v["rmse_x_mm_rig"] - v["rmse_x_mm_direct"]) / v["rmse_x_mm_direct"])
+        row["rig_vs_direct_max_abs_pct"] = float(max(abs(x) for x in devs)) if devs else None
+        pairs = [
+            (row[f"{w}_tuned_on_direct_improvement_pct"], row[f"{w}_tuned_on_rig_improvement_pct"])
+            for w in ("direct", "rig")
+        ]
+        row["loops_rank_each_pair_alike"] = all(
+            x is not None and y is not None and (x > 0) == (y > 0) for x, y in pairs
+        )
         rows.append(row)
 
     def mean(key: str) -> float | None:

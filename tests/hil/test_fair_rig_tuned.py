@@ -57,6 +57,13 @@ def test_tuning_trials_run_on_the_lockstep_rig(tmp_path: Path) -> None:
             assert got is None if None in (a, b) else got == pytest.approx(100 * (a - b) / a)
     d, r = row["direct_tuned_on_direct_improvement_pct"], row["rig_tuned_on_rig_improvement_pct"]
     assert row["same_ranking"] == (d is not None and r is not None and (d > 0) == (r > 0))
+    alike = [
+        (row[f"{w}_tuned_on_direct_improvement_pct"], row[f"{w}_tuned_on_rig_improvement_pct"])
+        for w in ("direct", "rig")
+    ]
+    assert row["loops_rank_each_pair_alike"] == all(
+        x is not None and y is not None and (x > 0) == (y > 0) for x, y in alike
+    )
     assert doc["mean_rig_tuned_on_rig_pct"] == (None if r is None else pytest.approx(np.mean([r])))
     with pytest.raises(fair.FairError, match="trials"):
         fair.RigTunedOptions(trials=0)
