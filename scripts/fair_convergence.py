@@ -106,6 +106,12 @@ def _point(args, opts, spec: str, name: str, b: int, fp: int, out: Path, pool) -
             final_polish=fp,
         )
         d = tn.tune(topts, out / name / f"b{b}" / f"s{s}", pool=pool, progress=False, figures=False)
+        fin = d.get("final_polish") or {"trials": 0}
+        if fin["trials"] > fp:  # a stored final study is only ever extended: a point of fewer trials
+            raise SystemExit(
+                f"{out / name / f'b{b}' / f's{s}'}: its final polish has {fin['trials']} trials already,"
+                f" more than {fp}: use a fresh --out for smaller --final-polish values"
+            )
         g = d["best"]["gains"]
         rows = fair._evaluate_all(opts, {name: (spec, g)}, pool)
         v = [r[name]["rmse_x_mm"] for r in rows]
