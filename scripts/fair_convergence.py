@@ -8,8 +8,9 @@
 OUT/convergence.json and OUT/convergence.png; every tune stays in OUT/<law>/b<budget>/s<seed>
 (resumable: a second run reuses the finished studies). With `--final-polish F1 F2 ...` (and
 `--restarts` >= 2) each budget's tunes get a final CMA-ES of F1, then F2, ... trials from their
-best restart: one point per F (the final study is extended, the same trials a fresh run of F
-asks: its batches depend on the trials told, never on the budget).
+best restart: one point per F (the final study is extended: the same trials as a fresh run of
+F except the last batch the smaller budget cut, e.g. 97 + 3; so a point can differ a little from a
+fresh tune of that budget, which is what `hil experiment fair` runs).
 
     PYTHONPATH=. python scripts/fair_convergence.py --out /tmp/conv --budgets 50 100 200 400 \
         --tunes 4 --workers 1 [--controllers rise tvf_rise] [--restarts 5 --polish 0.2] \
