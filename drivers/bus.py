@@ -35,7 +35,9 @@ import os
 import socket
 import struct
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -240,7 +242,11 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
             )
     kwargs = bus_kwargs(cfg)
     try:
-        bus = can.Bus(**kwargs)
+        if cfg.interface == "udp_multicast":
+            with _python_can_binds_to_the_group():
+                bus = can.Bus(**kwargs)
+        else:
+            bus = can.Bus(**kwargs)
     except Exception as exc:  # python-can raises CanError, OSError, even NameError (kvaser)
         raise BusOpenError(cfg.interface, channel, _hint(cfg, channel, exc)) from exc
     if cfg.interface == "udp_multicast":
@@ -338,29 +344,25 @@ def group_interface(group: str) -> int:
         return 0
 
 
-def group_address(multicast: Any) -> tuple:
+def group_address(multicast: Any, family: socket.AddressFamily | None = None) -> tuple:
     """The group's socket address: (group, port) for IPv4, (group, port, 0, interface) for
-    IPv6, whose scoped groups (interface-local, link-local) need the interface to bind to."""
-    if multicast._socket.family == socket.AF_INET6:
+    IPv6, whose scoped groups (interface-local, link-local) need the interface to bind to.
+    `family`: of the socket to bind (default: the bus's own socket's)."""
+    if (family or multicast._socket.family) == socket.AF_INET6:
         return (multicast.group, multicast.port, 0, group_interface(multicast.group))
     return (multicast.group, multicast.port)
 
 
-def bind_to_group(bus: can.BusABC) -> None:
-    """Make a python-can udp_multicast bus receive only its group: python-can binds its socket
-    to the wildcard address (`("", port)`), so a unicast datagram from anywhere to that port
-    reaches the bus. This replaces that socket by one configured as python-can configures its
-    own (`GeneralPurposeUdpMulticastBus._create_socket`: hop limit, SO_REUSEADDR/PORT,
+def group_socket(multicast: Any, family: socket.AddressFamily) -> socket.socket:
+    """A socket configured as python-can configures its own
+    (`GeneralPurposeUdpMulticastBus._create_socket`: hop limit, SO_REUSEADDR/PORT,
     SO_TIMESTAMPNS, the group joined) but bound to the group's address, on the interface the
-    kernel joins the group on by default: it is what python-can's `_create_socket` could do
-    itself (`sock.bind(group address)` instead of `sock.bind(("", port))`, on the systems that
-    allow binding to a multicast address, Linux and the BSDs)."""
-    multicast = getattr(bus, "_multicast", None)
-    old = getattr(multicast, "_socket", None)
-    if not isinstance(old, socket.socket):
-        raise OSError(errno.ENOTSUP, f"{type(bus).__name__} has no python-can multicast socket")
-    family = old.family
-    address = group_address(multicast)
+    kernel joins the group on by default, instead of the wildcard (`("", port)`): a unicast
+    datagram from the network to the port does not reach it. It is what python-can's
+    `_create_socket` could do itself (`sock.bind(group address)` instead of
+    `sock.bind(("", port))`, on the systems that allow binding to a multicast address, Linux
+    and the BSDs)."""
+    address = group_address(multicast, family)
     sock = socket.socket(family, socket.SOCK_DGRAM)
     try:
         hops = struct.pack("@I", multicast.hop_limit)
@@ -371,8 +373,11 @@ def bind_to_group(bus: can.BusABC) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         if hasattr(socket, "SO_REUSEPORT"):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-        if multicast.timestamp_nanosecond:  # python-can reads the stamps its recv asked for
+        try:
             sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            multicast.timestamp_nanosecond = True  # python-can reads the stamps its recv asked for
+        except OSError:
+            multicast.timestamp_nanosecond = False
         sock.bind(address)
         group = socket.inet_pton(family, multicast.group)
         if family == socket.AF_INET6:
@@ -384,6 +389,39 @@ def bind_to_group(bus: can.BusABC) -> None:
     except OSError:
         sock.close()
         raise
+    return sock
+
+
+_GROUP_BIND_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _python_can_binds_to_the_group() -> Iterator[None]:
+    """While a udp_multicast bus opens: python-can's `_create_socket` is `group_socket`, so its
+    socket is never bound to the wildcard address, not even for the moment before
+    `bind_to_group` could replace it (a window in which a forged datagram would reach it)."""
+    from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus as General
+
+    with _GROUP_BIND_LOCK:
+        original = General.__dict__.get("_create_socket")
+        General._create_socket = lambda self, family: group_socket(self, family)  # type: ignore[method-assign]
+        try:
+            yield
+        finally:
+            General._create_socket = original  # type: ignore[method-assign]
+
+
+def bind_to_group(bus: can.BusABC) -> None:
+    """Make a python-can udp_multicast bus receive only its group (`group_socket`): its socket
+    replaced by one bound to the group's address, unless it is bound there already (a bus
+    opened by `open_bus`)."""
+    multicast = getattr(bus, "_multicast", None)
+    old = getattr(multicast, "_socket", None)
+    if not isinstance(old, socket.socket):
+        raise OSError(errno.ENOTSUP, f"{type(bus).__name__} has no python-can multicast socket")
+    if old.getsockname()[0] == multicast.group:
+        return
+    sock = group_socket(multicast, old.family)
     multicast._socket = sock
     multicast._last_send_timeout = None  # python-can's send sets the new socket's timeout
     old.close()
