@@ -259,9 +259,7 @@ def check_records(runs: Path) -> dict[str, Any]:
         jobs.update(int(j) for j in np.unique(t.column("job").to_numpy()) if j)
     firsts.sort()
     contiguous = (
-        bool(firsts)
-        and firsts[0][0] == 0
-        and all(b[0] == a[1] + 1 for a, b in itertools.pairwise(firsts))
+        bool(firsts) and firsts[0][0] == 0 and all(b[0] == a[1] + 1 for a, b in itertools.pairwise(firsts))
     )
     events = {"command": 0, "job_start": 0}
     for p in runs.glob("*.events.jsonl"):
