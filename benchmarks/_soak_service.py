@@ -143,8 +143,16 @@ def run(args: Any, rss_mb, slope_per_hour, children_of, flat_mb_per_h: float) ->
 
             def send(op: str, **kw: Any) -> dict:
                 nonlocal sent, answered, refused
+                if serve.poll() is not None:  # the service ended (a safety stop): reported below
+                    raise ServiceEndedError
                 sent += 1
-                reply = c.command(op, **kw)
+                try:
+                    reply = c.command(op, **kw)
+                except Exception:
+                    if serve.poll() is not None:
+                        sent -= 1  # sent to a service that had just ended: not a lost command
+                        raise ServiceEndedError from None
+                    raise
                 answered += 1
                 counts[op] = counts.get(op, 0) + 1
                 if reply.get("ok"):
@@ -156,25 +164,8 @@ def run(args: Any, rss_mb, slope_per_hour, children_of, flat_mb_per_h: float) ->
 
             law = "rise"
             period = 1.0 / args.commands_per_s
-            while time.monotonic() < deadline and serve.poll() is None:
-                law = "tvf_rise" if law == "rise" else "rise"
-                send("run", controller=law, cycles=2)
-                t_job = time.monotonic()
-                switched = False
-                while time.monotonic() - t_job < 3.2 and time.monotonic() < deadline:
-                    send("gains", set={"alpha1": round(rng.uniform(380.0, 450.0), 1)})
-                    if rng.random() < 0.05:
-                        send("status")
-                    if not switched and rng.random() < 0.01:  # a switch of law mid-job
-                        law = "tvf_rise" if law == "rise" else "rise"
-                        send("run", controller=law, cycles=2)
-                        switched = True
-                    time.sleep(period)
-                if rng.random() < 0.2:
-                    send("hold")
-                    time.sleep(0.3)
-                    send("resume")
-                    time.sleep(3.0)
+            with contextlib.suppress(ServiceEndedError):
+                drive(send, law, period, deadline, rng)
             if serve.poll() is None:
                 send("shutdown")
         serve.wait(timeout=120)
@@ -187,11 +178,72 @@ def run(args: Any, rss_mb, slope_per_hour, children_of, flat_mb_per_h: float) ->
         if serve.poll() is None:
             serve.terminate()
             serve.wait(60)
+    return report_of(
+        args,
+        out,
+        t_start,
+        serve,
+        sent,
+        answered,
+        refused,
+        counts,
+        accepted_seqs,
+        samples,
+        serve_out,
+        flat_mb_per_h,
+        slope_per_hour,
+    )
+
+
+class ServiceEndedError(Exception):
+    """The service under soak ended (its own safety stop): the soak reports what it saw."""
+
+
+def drive(send: Any, law: str, period: float, deadline: float, rng: random.Random) -> None:
+    """The operator: jobs, live gain changes, switches, hold and resume, until `deadline`."""
+    while time.monotonic() < deadline:
+        law = "tvf_rise" if law == "rise" else "rise"
+        send("run", controller=law, cycles=2)
+        t_job = time.monotonic()
+        switched = False
+        while time.monotonic() - t_job < 3.2 and time.monotonic() < deadline:
+            send("gains", set={"alpha1": round(rng.uniform(380.0, 450.0), 1)})
+            if rng.random() < 0.05:
+                send("status")
+            if not switched and rng.random() < 0.01:  # a switch of law mid-job
+                law = "tvf_rise" if law == "rise" else "rise"
+                send("run", controller=law, cycles=2)
+                switched = True
+            time.sleep(period)
+        if rng.random() < 0.2:
+            send("hold")
+            time.sleep(0.3)
+            send("resume")
+            time.sleep(3.0)
+
+
+def report_of(
+    args,
+    out,
+    t_start,
+    serve,
+    sent,
+    answered,
+    refused,
+    counts,
+    accepted_seqs,
+    samples,
+    serve_out,
+    flat_mb_per_h,
+    slope_per_hour,
+) -> int:
+    tail = [line for line in serve_out if line.startswith("end:")]
     elapsed_min = (time.monotonic() - t_start) / 60.0
     report = check_records(out / "runs")
     report.update(
         minutes=round(elapsed_min, 1),
         serve_exit=serve.returncode,
+        serve_end=tail[-1].strip() if tail else None,
         commands_sent=sent,
         commands_answered=answered,
         commands_refused=refused,

@@ -4,6 +4,7 @@ the live run and its replay are equal sample for sample (issue 21, point 4)."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -114,3 +115,62 @@ def _running_job(c: ControlClient):
     svc = c.status()["status"]["service"]
     jobs = [j for j in svc["jobs"] if j.get("start_cycle") is not None]
     return jobs[-1] if svc["job"] and jobs else None
+
+
+def test_a_flood_of_commands_from_two_clients_is_answered_and_recorded(tmp_path, vchannel):
+    """Two clients command the running loop as fast as they can (issue 21 point 6: far above
+    1000 commands per second in lockstep): every command gets exactly one reply; each one the
+    loop answered (a cycle in the reply) is an event in the records; the relay's own refusals
+    ("busy", cycle null) never reached the loop; the run is unharmed."""
+    port = free_tcp_port()
+    out = tmp_path / "flood"
+    outcome: dict = {}
+
+    def serve() -> None:
+        outcome["o"] = rig.run_rig(
+            config(vchannel, port, []), out_dir=out, run_id="f", log=lambda s: None,
+            install_signals=False, serving=True,
+        )  # fmt: skip
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    replies: list[list[dict]] = [[], []]
+    with ControlClient(RIG, f"tcp/127.0.0.1:{port}", timeout_s=20.0) as c:
+        wait_for(lambda: _reachable(c), 60.0, 0.05)
+        assert c.run()["ok"]
+        wait_for(lambda: _running_job(c))
+
+        def flood(i: int) -> None:
+            with ControlClient(RIG, f"tcp/127.0.0.1:{port}", timeout_s=20.0) as ci:
+                end = time.monotonic() + 1.5
+                n = 0
+                while time.monotonic() < end:
+                    n += 1
+                    if n % 10 == 0:
+                        replies[i].append(ci.status())
+                    else:
+                        replies[i].append(ci.gains_set(alpha1=440.0 + (n % 2) * 10.0))
+
+        floods = [threading.Thread(target=flood, args=(i,)) for i in range(2)]
+        t_flood = time.monotonic()
+        for f in floods:
+            f.start()
+        for f in floods:
+            f.join(60.0)
+        flood_s = time.monotonic() - t_flood
+        assert c.shutdown()["ok"]
+    t.join(120.0)
+    assert outcome["o"].result.exit_code == 0, outcome["o"].result.end_reason
+    every = replies[0] + replies[1]
+    assert len(every) / flood_s > 200  # what two clients of one host send, one at a time each
+    by_loop = [r for r in every if r.get("cycle") is not None]
+    assert all("ok" in r for r in every)
+    assert all(r["ok"] for r in by_loop if r["op"] == "gains")  # within max_rate: applied at once
+    events = []
+    for p in out.glob("*.events.jsonl"):
+        events += [json.loads(line) for line in p.read_text().splitlines()]
+    gains_events = [e for e in events if e["kind"] == "command" and e["op"] == "gains"]
+    assert len(gains_events) == sum(1 for r in by_loop if r["op"] == "gains")
+    assert sorted(e["cycle"] for e in gains_events) == sorted(
+        r["cycle"] for r in by_loop if r["op"] == "gains"
+    )
