@@ -270,6 +270,7 @@ class Service:
         self.last_error = ""
         self.state = "starting"
         self._spare: Any = None
+        self._spare_asked = False
         self._work: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._worker = threading.Thread(target=self._work_loop, name="hil-service-worker", daemon=True)
         self._worker_started = False
@@ -324,12 +325,19 @@ class Service:
                 self.log(f"service: background task failed: {self.last_error}")
 
     def _ask_spare(self) -> None:
-        if self._new_idle is not None and self._spare is None:
+        """The worker makes the next hold-law record ahead of its need (one at a time: a spare
+        made twice would leave a live file nobody finalizes)."""
+        if self._new_idle is None or self._spare is not None or self._spare_asked:
+            return
+        self._spare_asked = True
 
-            def make() -> None:
+        def make() -> None:
+            try:
                 self._spare = self._new_idle()
+            finally:
+                self._spare_asked = False
 
-            self._work.put(make)
+        self._work.put(make)
 
     def _retire(self, record: Any, end_reason: str) -> None:
         """A record the loop no longer writes: finalized by the worker (off the loop)."""
@@ -646,7 +654,7 @@ class Service:
         spare, self._spare = self._spare, None
         if spare is None and self._new_idle is not None:
             spare = self._new_idle()  # the worker was late: made now (a file and a map, ~1 ms)
-        self._ask_spare()
+        self._ask_spare()  # (if the late one is still being made, it becomes the next spare)
         return spare
 
     def _swap(self, loop: Any, k: int, record: Any, kind: str) -> None:
