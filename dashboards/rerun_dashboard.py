@@ -1011,15 +1011,33 @@ def _live_loop(
     laws_seen: deque = deque(maxlen=LAWS_LISTED)
     unknown_since: dict[int, float] = {}  # job -> when its first row came without its declaration
 
+    union_diag: dict[str, dict] = {}  # every diagnostic and gain any law of this run has drawn
+    union_gains: dict[str, dict] = {}
+    sent = {"n": 0, "service": None}
+
     def maybe_blueprint() -> None:
+        """The blueprint shows every law's panels seen so far, and is sent again only when a
+        law brings a panel it does not have: a service alternating laws for days sends it a
+        few times, not at each job (each send kept about 1 MB in the dashboard process:
+        1.5 GB over a 31-minute soak of 706 jobs, benchmarks/soak.py --service)."""
         nonlocal blueprint_for
         key = logger.law_key()
         if decoder.schema is None or key == blueprint_for:
             return
         if blueprint_for is None or key[:2] != blueprint_for[:2]:
             laws_seen.append(logger.shown.name or None)
-        send_blueprint(logger.rec, blueprint=logger.blueprint())  # the panels of this law
         blueprint_for = key
+        grew = sent["n"] == 0 or sent["service"] != logger.service
+        for union, decls in ((union_diag, logger.shown.diagnostics), (union_gains, logger.shown.gains)):
+            for d in decls:
+                if d["name"] not in union:
+                    union[d["name"]] = d
+                    grew = True
+        if grew:
+            bp_all = logger.blueprint(list(union_diag.values()), list(union_gains.values()))
+            send_blueprint(logger.rec, blueprint=bp_all)
+            sent["n"] += 1
+            sent["service"] = logger.service
 
     def flush(now: float, final: bool = False) -> np.ndarray | None:
         """Log the pending rows; rows of a job whose declaration has not come wait up to
