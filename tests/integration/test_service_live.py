@@ -5,6 +5,8 @@ the live run and its replay are equal sample for sample (issue 21, point 4)."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -117,60 +119,66 @@ def _running_job(c: ControlClient):
     return jobs[-1] if svc["job"] and jobs else None
 
 
-def test_a_flood_of_commands_from_two_clients_is_answered_and_recorded(tmp_path, vchannel):
-    """Two clients command the running loop as fast as they can (issue 21 point 6: far above
-    1000 commands per second in lockstep): every command gets exactly one reply; each one the
-    loop answered (a cycle in the reply) is an event in the records; the relay's own refusals
-    ("busy", cycle null) never reached the loop; the run is unharmed."""
+def test_a_thousand_commands_a_second_reach_the_running_loop_and_its_record(tmp_path, vchannel):
+    """1000 gain changes a second for 2 s into the running loop (issue 21, point 6), sent as a
+    client does without waiting for each reply (a raw Zenoh session's gets): every command gets
+    exactly one reply; those the loop answered (a cycle in the reply) are each an event of the
+    record at that cycle, in order; the relay's own refusals ("busy") never reached the loop;
+    the run is unharmed."""
+    import zenoh
+
+    from hil.telemetry.control import client_config_json5
+
     port = free_tcp_port()
     out = tmp_path / "flood"
-    outcome: dict = {}
-
-    def serve() -> None:
-        outcome["o"] = rig.run_rig(
-            config(vchannel, port, []), out_dir=out, run_id="f", log=lambda s: None,
-            install_signals=False, serving=True,
-        )  # fmt: skip
-
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    replies: list[list[dict]] = [[], []]
-    with ControlClient(RIG, f"tcp/127.0.0.1:{port}", timeout_s=20.0) as c:
-        wait_for(lambda: _reachable(c), 60.0, 0.05)
-        assert c.run()["ok"]
-        wait_for(lambda: _running_job(c))
-
-        def flood(i: int) -> None:
-            with ControlClient(RIG, f"tcp/127.0.0.1:{port}", timeout_s=20.0) as ci:
-                end = time.monotonic() + 1.5
-                n = 0
-                while time.monotonic() < end:
-                    n += 1
-                    if n % 10 == 0:
-                        replies[i].append(ci.status())
-                    else:
-                        replies[i].append(ci.gains_set(alpha1=440.0 + (n % 2) * 10.0))
-
-        floods = [threading.Thread(target=flood, args=(i,)) for i in range(2)]
-        t_flood = time.monotonic()
-        for f in floods:
-            f.start()
-        for f in floods:
-            f.join(60.0)
-        flood_s = time.monotonic() - t_flood
-        assert c.shutdown()["ok"]
-    t.join(120.0)
-    assert outcome["o"].result.exit_code == 0, outcome["o"].result.end_reason
-    every = replies[0] + replies[1]
-    assert len(every) / flood_s > 200  # what two clients of one host send, one at a time each
-    by_loop = [r for r in every if r.get("cycle") is not None]
-    assert all("ok" in r for r in every)
-    assert all(r["ok"] for r in by_loop if r["op"] == "gains")  # within max_rate: applied at once
-    events = []
-    for p in out.glob("*.events.jsonl"):
-        events += [json.loads(line) for line in p.read_text().splitlines()]
-    gains_events = [e for e in events if e["kind"] == "command" and e["op"] == "gains"]
-    assert len(gains_events) == sum(1 for r in by_loop if r["op"] == "gains")
-    assert sorted(e["cycle"] for e in gains_events) == sorted(
-        r["cycle"] for r in by_loop if r["op"] == "gains"
+    cfg = tmp_path / "flood.toml"
+    # the service as its own process (as `hil serve` runs): the sender here shares no GIL with it
+    cfg.write_text(
+        f'[rig]\nname = "{RIG}"\ntarget = "embedded"\n[loop]\nmode = "lockstep"\nsettle_s = 0.2\n'
+        f'[can]\ninterface = "virtual"\nchannel = "{vchannel}"\n[trajectory]\ncycles = 60\n'
+        f'[telemetry]\nlisten = ["tcp/127.0.0.1:{port}"]\n[control]\nenabled = true\n'
+        f'[record]\nout_dir = "{out}"\n'
     )
+    serve = subprocess.Popen(
+        [sys.executable, "-m", "hil", "serve", "--config", str(cfg)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        with ControlClient(RIG, f"tcp/127.0.0.1:{port}", timeout_s=20.0) as c:
+            wait_for(lambda: _reachable(c), 90.0, 0.1)
+            assert c.run()["ok"]
+            wait_for(lambda: _running_job(c))
+            session = zenoh.open(zenoh.Config.from_json5(client_config_json5(f"tcp/127.0.0.1:{port}")))
+            try:
+                rate_hz, n = 1000, 2000
+                pending = []
+                t0 = time.monotonic()
+                for i in range(n):
+                    while time.monotonic() < t0 + i / rate_hz:
+                        time.sleep(0.0002)
+                    payload = json.dumps({"set": {"alpha1": 440.0 + (i % 2) * 10.0}, "id": f"f{i}"}).encode()
+                    pending.append(session.get(f"hil/{RIG}/control/gains", payload=payload, timeout=20.0))
+                sent_s = time.monotonic() - t0
+                replies = [[json.loads(r.ok.payload.to_bytes()) for r in h if r.ok] for h in pending]
+            finally:
+                session.close()
+            assert c.shutdown()["ok"]
+        text, _ = serve.communicate(timeout=120)
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+            serve.wait()
+    assert serve.returncode == 0, text[-2000:]
+    assert sent_s < 3.0, sent_s  # the rate held, roughly
+    assert all(len(r) == 1 for r in replies), "a command without exactly one reply"
+    every = [r[0] for r in replies]
+    by_loop = [r for r in every if r.get("cycle") is not None]
+    by_relay = [r for r in every if r.get("cycle") is None]
+    assert all(r["error"].startswith("busy") for r in by_relay), by_relay[:3]
+    assert all(r["ok"] for r in by_loop), [r for r in by_loop if not r["ok"]][:3]
+    assert len(by_loop) > n / 2  # most of them reached the loop
+    events = []
+    for p in sorted(out.glob("*.events.jsonl")):
+        events += [json.loads(line) for line in p.read_text().splitlines()]
+    recorded = [(e["id"], e["cycle"]) for e in events if e["kind"] == "command" and e["op"] == "gains"]
+    assert recorded == [(r["id"], r["cycle"]) for r in by_loop]  # each one, at its cycle, in order
