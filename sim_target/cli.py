@@ -42,7 +42,7 @@ EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
 # Sections of a rig config (hil.rig.rigconfig.SCHEMA) that sim-target does not use; rig and
 # loop it reads one key of each (see the module docstring).
 RIG_SECTIONS_IGNORED = frozenset(
-    {"robot", "trajectory", "controller", "drives", "safety", "telemetry", "record"}
+    {"robot", "trajectory", "controller", "drives", "safety", "telemetry", "record", "service", "control"}
 )
 RT_PRIORITY_BELOW_LOOP = 10
 LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".mf4", ".txt")
@@ -132,7 +132,8 @@ def _load(path: Path):
         problems.append(f"rig.name: expected a non-empty string, got {name!r}")
     if mode is not None and mode not in TIMING_CHOICES:
         problems.append(f"loop.mode: {mode!r} is not one of {', '.join(TIMING_CHOICES)}")
-    used = {k: v for k, v in table.items() if k not in RIG_SECTIONS_IGNORED | {"rig", "loop"}}
+    # [[schedule]] too: the master's commands (an array of tables, not a section of options)
+    used = {k: v for k, v in table.items() if k not in RIG_SECTIONS_IGNORED | {"rig", "loop", "schedule"}}
     try:
         cfg = load_config(used, {"can": BusConfig, "emulator": EmulatorOptions, "realtime": RtOptions})
     except ConfigError as exc:

@@ -234,16 +234,19 @@ class ControlLoop:
         self._law_diag = law.diag
         self._law_file = inspect.getsourcefile(type(law)) or ""
         self._budget_s = self.limits.law_budget_s or 0.5 * self.opt.period_s
+        # A record narrower than the law's gains (one built by hand with record.allocate(n, n_diag):
+        # hil.rig always sizes it) keeps the first ones that fit, NaN-free, as many as it holds.
         n = len(law.live_gains())
-        if n > len(self._gains_row):
-            raise ValueError(f"control law {law.name} has {n} gains, the record holds {len(self._gains_row)}")
+        self._gains_all = np.zeros(n)
         self._gains_row[:] = math.nan
-        self._gains_view = self._gains_row[:n]
-        law.gain_vector(self._gains_view)
+        self._gains_view = self._gains_row[: min(n, len(self._gains_row))]
+        self.gains_changed()
 
     def gains_changed(self) -> None:
         """The law's gains were changed (a live command, a schedule): record them from now on."""
-        self.controller.gain_vector(self._gains_view)
+        self.controller.gain_vector(self._gains_all)
+        m = len(self._gains_view)
+        self._gains_view[:] = self._gains_all[:m]
 
     def _law_error(self, exc: BaseException, where: str) -> str:
         """'control law NAME: TYPE: message (in step, at file:line)': the innermost frame in
