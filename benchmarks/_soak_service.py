@@ -77,6 +77,22 @@ out_dir = "{out}"
 """
 
 
+def wait_for_service(
+    client: Any, serve: subprocess.Popen, serve_out: list[str], timeout_s: float = 120.0
+) -> None:
+    """Until the service answers `status` (RuntimeError with its last output if it never does)."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            if client.status().get("ok"):
+                return
+        except Exception:
+            pass
+        if time.monotonic() - t0 > timeout_s or serve.poll() is not None:
+            raise RuntimeError("hil serve did not come up:\n" + "".join(serve_out[-20:]))
+        time.sleep(0.5)
+
+
 def run(args: Any, rss_mb, slope_per_hour, children_of, flat_mb_per_h: float) -> int:
     from hil.ports import free_tcp_port
     from hil.telemetry.control_client import ControlClient
@@ -130,16 +146,7 @@ def run(args: Any, rss_mb, slope_per_hour, children_of, flat_mb_per_h: float) ->
     deadline = t_start + 60.0 * args.minutes
     try:
         with ControlClient(rig, f"tcp/127.0.0.1:{port}", timeout_s=10.0) as c:
-            t0 = time.monotonic()
-            while True:
-                try:
-                    if c.status().get("ok"):
-                        break
-                except Exception:
-                    pass
-                if time.monotonic() - t0 > 120 or serve.poll() is not None:
-                    raise RuntimeError("hil serve did not come up:\n" + "".join(serve_out[-20:]))
-                time.sleep(0.5)
+            wait_for_service(c, serve, serve_out)
 
             def send(op: str, **kw: Any) -> dict:
                 nonlocal sent, answered, refused

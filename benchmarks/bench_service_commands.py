@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _soak_service import config_text  # noqa: E402
+from _soak_service import config_text, wait_for_service  # noqa: E402
 
 
 def main() -> int:
@@ -57,17 +57,7 @@ def main() -> int:
     threading.Thread(target=lambda: lines.extend(serve.stdout), daemon=True).start()
     windows: list[tuple[str, int, int, int]] = []  # kind, first cycle, last cycle, commands
     with ControlClient("benchcmd", f"tcp/127.0.0.1:{port}", timeout_s=10.0) as c:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if c.status().get("ok"):
-                    break
-            except Exception:
-                pass
-            if time.monotonic() - t0 > 120 or serve.poll() is not None:
-                print("".join(lines[-20:]), file=sys.stderr)
-                return 1
-            time.sleep(0.5)
+        wait_for_service(c, serve, lines)
         assert c.run(controller="tvf_rise")["ok"]
         while c.status()["status"]["state"] != "track":
             time.sleep(0.05)

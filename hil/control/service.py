@@ -253,6 +253,7 @@ class Service:
         self._new_idle = new_idle_record
         self._finalize = finalize
         self._schedule = sorted(schedule, key=lambda e: e.cycle(period_s))
+        self._sched_cycles = [e.cycle(period_s) for e in self._schedule]  # not recomputed per cycle
         self._sched_i = 0
         self._idle_rows = max(16, round(options.idle_record_s / period_s))
         self.record: Any = None  # the record the loop writes now
@@ -383,7 +384,7 @@ class Service:
         if self._shutdown_asked and not self.shutdown_reason:
             self._handle(loop, k, {"op": "shutdown"}, source=self._shutdown_asked, seq=-1)
         sched = self._schedule
-        while self._sched_i < len(sched) and sched[self._sched_i].cycle(self.period_s) <= k:
+        while self._sched_i < len(sched) and self._sched_cycles[self._sched_i] <= k:
             entry = sched[self._sched_i]
             pre = self._preloaded.pop(self._sched_i, None)
             self._sched_i += 1

@@ -1010,18 +1010,7 @@ def _plan_builder(
     """The loop's plan builder. The plan is built now, from the pose the drives report before
     the loop (a 1 kHz cycle has no time for it); the loop rebuilds it only if the robot moved
     in between."""
-
-    def build(q_start: np.ndarray) -> plan.Plan:
-        return plan.build_plan(
-            cfg.robot,
-            ref,
-            q_start,
-            cfg.loop.period_s,
-            settle_s=cfg.loop.settle_s,
-            hold_s=cfg.loop.hold_s,
-            approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
-        )
-
+    build = _plan_builder_of(cfg, ref)
     q_pre = io.read_pose()
     prebuilt = build(q_pre) if q_pre is not None else None
 
@@ -1034,6 +1023,8 @@ def _plan_builder(
 
 
 def _plan_builder_of(cfg: RigConfig, ref: trajectory.Reference) -> Callable[[np.ndarray], plan.Plan]:
+    """q_start -> the plan of `ref` on this rig (approach from q_start, settle, track, hold)."""
+
     def build(q_start: np.ndarray) -> plan.Plan:
         return plan.build_plan(
             cfg.robot,
