@@ -1,12 +1,14 @@
 """`hil experiment fair`'s question tuned on the robot (issue 19, point 4): on a few cases, both
-laws tuned by `hil tune` with every trial a whole `run_rig` run on a lockstep virtual-CAN rig
-(the embedded emulator behind CANopen PDOs on a python-can virtual bus: bring-up, approach,
-settle, track, ramp-down), beside the same tunes (budget, seed, batches) on the direct loop;
+laws tuned by `hil tune` with every trial on a lockstep virtual-CAN rig (the embedded emulator
+behind CANopen PDOs on a python-can virtual bus): by default a job of the case's `hil serve`
+(brought up once, held between trials; `--trials-as run`: a whole `run_rig` per trial), beside
+the same tunes (budget, seed, batches) on the direct loop and more direct tunes of other seeds;
 every tuned gain set then run on both loops. The question: do both give the same ranking of
 the two laws (the sign of the improvement of B over A), per case and on the mean?
 
-    PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/rig_tuned [--trials 80] \
-        [--seeds 0 1] [--controllers rise tvf_rise]
+    PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/rig_tuned     # the fair's budget
+    PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/rig_tuned --trials 80 --restarts 1 \
+        [--seeds 0 1] [--controllers rise tvf_rise] [--trials-as run]
 
 Writes OUT/s<seed>/rig_tuned.json and OUT/rig_tuned.md (the table). One process: a rig is one
 robot, its trials run one at a time.
@@ -58,12 +60,24 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=fair.RigTunedOptions.trials, help="per tune")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="sampler seeds (one comparison each)")
     ap.add_argument("--controllers", nargs=2, default=list(fair.CONTROLLERS))
+    ap.add_argument("--restarts", type=int, default=fair.RigTunedOptions.restarts)
+    ap.add_argument("--final-polish", type=int, default=fair.RigTunedOptions.final_polish)
+    ap.add_argument("--trials-as", choices=("job", "run"), default=fair.RigTunedOptions.trials_as)
+    ap.add_argument("--direct-seeds", type=int, nargs="*", default=list(fair.RigTunedOptions.direct_seeds))
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     out = Path(args.out)
     docs = []
     for s in args.seeds:
-        opts = fair.RigTunedOptions(trials=args.trials, controllers=tuple(args.controllers), sampler_seed=s)
+        opts = fair.RigTunedOptions(
+            trials=args.trials,
+            controllers=tuple(args.controllers),
+            sampler_seed=s,
+            restarts=args.restarts,
+            final_polish=args.final_polish,
+            trials_as=args.trials_as,
+            direct_seeds=tuple(x for x in args.direct_seeds if x != s),
+        )
         d = fair.run_rig_tuned(opts, out / f"s{s}", progress=not args.no_progress)
         docs.append(d)
         print(

@@ -54,6 +54,7 @@ from hil.data.record import (
 __all__ = [
     "OPS",
     "CommandError",
+    "JobGuard",
     "PreparedJob",
     "ScheduleEntry",
     "Service",
@@ -63,6 +64,8 @@ __all__ = [
 
 OPS = ("status", "run", "gains", "hold", "resume", "stop", "estop", "shutdown")
 MAX_COMMAND_BYTES = 3900
+# A lockstep loop waits this long (wall time) for a job's preparation before it goes on cycling
+LOCKSTEP_PREPARE_WAIT_S = 0.3
 _JOB_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
 
 
@@ -176,6 +179,10 @@ def parse_command(doc: Any) -> dict[str, Any]:
         for name, v in changes.items():
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise CommandError(f"gains: {name} = {v!r} is not a finite number")
+    elif op == "status":
+        job = doc.get("job")
+        if job is not None and (isinstance(job, bool) or not isinstance(job, int) or job < 1):
+            raise CommandError(f"status: job {job!r} is not a job number >= 1")
     elif op == "stop":
         cat = doc.get("category", 1)
         if cat not in (0, 1) or isinstance(cat, bool):
@@ -191,7 +198,67 @@ def parse_command(doc: Any) -> dict[str, Any]:
         cyc = doc.get("cycles")
         if cyc is not None and (isinstance(cyc, bool) or not isinstance(cyc, int) or cyc < 1):
             raise CommandError(f"run: cycles {cyc!r} is not a positive integer")
+        if doc.get("guard") is not None:
+            JobGuard.parse(doc["guard"])
     return doc
+
+
+@dataclass(frozen=True)
+class JobGuard:
+    """A job's own envelope, narrower than the supervisor's (a tuning trial, a first run of a
+    new law): leaving it ends the job and the hold law takes the robot where it is, bumpless,
+    instead of a safety stop that ends the service. `workspace_margin_m`: the box of the job's
+    plan (every x_d, approach included) grown by this margin; `tracking_error_rad`: the largest
+    |q_d - q| of a joint in any phase of the job. The supervisor's limits still apply."""
+
+    workspace_margin_m: float | None = None
+    tracking_error_rad: float | None = None
+
+    @staticmethod
+    def parse(doc: Any) -> JobGuard:
+        if not isinstance(doc, dict):
+            raise CommandError("run: guard must be a table {workspace_margin_m, tracking_error_rad}")
+        unknown = set(doc) - {"workspace_margin_m", "tracking_error_rad"}
+        if unknown:
+            raise CommandError(
+                f"run: guard has no {', '.join(sorted(unknown))}: give workspace_margin_m, tracking_error_rad"
+            )
+        vals = {}
+        for name, v in doc.items():
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
+                raise CommandError(f"run: guard {name} = {v!r} is not a positive number")
+            vals[name] = float(v)
+        return JobGuard(**vals)
+
+
+class _ArmedGuard:
+    """A JobGuard bound to one job's plan: the box and limit as plain floats, checked every
+    cycle of the job (a few float comparisons: nothing allocated)."""
+
+    __slots__ = ("box", "e_max", "from_k")
+
+    def __init__(self, guard: JobGuard, x_d: np.ndarray, k: int) -> None:
+        self.box = None
+        if guard.workspace_margin_m is not None:
+            m = guard.workspace_margin_m
+            lo, hi = x_d.min(axis=0) - m, x_d.max(axis=0) + m
+            self.box = (*(float(v) for v in lo), *(float(v) for v in hi))
+        self.e_max = guard.tracking_error_rad
+        self.from_k = k + 1  # the loop's e1 is of the cycle before: the job's own from k + 1
+
+    def violated(self, k: int, x: np.ndarray, e1: np.ndarray) -> str:
+        if k < self.from_k:
+            return ""
+        b = self.box
+        if b is not None:
+            x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
+            if not (b[0] <= x0 <= b[3] and b[1] <= x1 <= b[4] and b[2] <= x2 <= b[5]):
+                return f"x = [{x0:.4f}, {x1:.4f}, {x2:.4f}] m left the job's box"
+        if self.e_max is not None:
+            e = max(abs(float(e1[0])), abs(float(e1[1])), abs(float(e1[2])))
+            if e > self.e_max:
+                return f"tracking error {e:.4f} rad > {self.e_max:g}"
+        return ""
 
 
 @dataclass
@@ -238,6 +305,7 @@ class Service:
         preload: Callable[[dict[str, Any]], Any] | None = None,
         new_idle_record: Callable[[], Any] | None = None,
         finalize: Callable[[Any, str], None] | None = None,
+        summarize: Callable[[Any, Any], dict[str, Any]] | None = None,
         lockstep: bool = False,
         log: Callable[[str], None] = print,
     ) -> None:
@@ -252,6 +320,7 @@ class Service:
         self._preloaded: dict[int, Any] = {}
         self._new_idle = new_idle_record
         self._finalize = finalize
+        self._summarize = summarize
         self._schedule = sorted(schedule, key=lambda e: e.cycle(period_s))
         self._sched_cycles = [e.cycle(period_s) for e in self._schedule]  # not recomputed per cycle
         self._sched_i = 0
@@ -265,6 +334,10 @@ class Service:
         self._preparing: dict[str, Any] | None = None  # the run command whose job is prepared
         self._ready: queue.Queue[PreparedJob] = queue.Queue()
         self._ramp: _Ramp | None = None
+        self._guard: _ArmedGuard | None = None
+        self._record_job = 0  # the job whose record the loop writes now (0: the hold law's)
+        self._record_law: Any = None
+        self._results: queue.Queue[tuple[int, dict[str, Any]]] = queue.Queue()  # from the worker
         self.jobs: collections.deque[dict[str, Any]] = collections.deque(maxlen=options.history)
         self.commands: collections.deque[dict[str, Any]] = collections.deque(maxlen=options.history)
         self.counts = collections.Counter()
@@ -340,14 +413,35 @@ class Service:
 
         self._work.put(make)
 
-    def _retire(self, record: Any, end_reason: str) -> None:
-        """A record the loop no longer writes: finalized by the worker (off the loop)."""
+    def _retire(self, record: Any, end_reason: str, job: int = 0, law: Any = None) -> None:
+        """A record the loop no longer writes: finalized by the worker (off the loop); a job's
+        is first scored (`summarize`: the indices of its tracking rows), and the result goes
+        back to the loop, which reports it at a cycle boundary (`job_result`)."""
         if record is None or self._finalize is None:
             return
-        if self._worker_started:
-            self._work.put(lambda: self._finalize(record, end_reason))
-        else:
+        summarize = self._summarize if job and self._worker_started else None
+        if summarize is not None and self.lockstep:
+            # No deadline: scored here (~1 ms), where a worker thread would wait for the GIL
+            # the lockstep loop hardly lets go of (a tenth of a second and more).
+            self._results.put((job, self._score(summarize, record, law)))
+            summarize = None
+
+        def task() -> None:
+            if summarize is not None:
+                self._results.put((job, self._score(summarize, record, law)))
             self._finalize(record, end_reason)
+
+        if self._worker_started:
+            self._work.put(task)
+        else:
+            task()
+
+    @staticmethod
+    def _score(summarize: Callable[[Any, Any], dict[str, Any]], record: Any, law: Any) -> dict[str, Any]:
+        try:
+            return summarize(record, law)
+        except Exception as exc:  # a result that says why, never a job left without one
+            return {"failed": True, "reason": f"scoring failed: {type(exc).__name__}: {exc}"}
 
     # ------------------------------------------------------------------ events
     def _open_events(self, record: Any) -> None:
@@ -381,6 +475,13 @@ class Service:
             self._rotate_idle(loop, k)
         if self._ramp is not None:
             self._ramp_step(loop, k)
+        if self._guard is not None and self.job and loop.state in _JOB_STATES:
+            why = self._guard.violated(k, loop._x, loop._e1)
+            if why:
+                self._end_job(loop, k, f"aborted by its guard: {why}")
+                loop.enter_idle(k, loop.fb.q)
+        while not self._results.empty():
+            self._report_result(loop, *self._results.get_nowait())
         if self._shutdown_asked and not self.shutdown_reason:
             self._handle(loop, k, {"op": "shutdown"}, source=self._shutdown_asked, seq=-1)
         sched = self._schedule
@@ -445,6 +546,10 @@ class Service:
         sup = loop.supervisor
         try:
             if op == "status":
+                if doc.get("job") is not None:  # one job's entry: small, whatever the history holds
+                    return self._answer(
+                        loop, k, seq, doc, ok=True, source=source, job=self.job_entry(doc["job"])
+                    )
                 return self._answer(loop, k, seq, doc, ok=True, source=source, status=loop.status())
             if op == "estop":
                 loop.request_stop(f"emergency stop by {source} command", category=0)
@@ -574,6 +679,20 @@ class Service:
             self._start_ready(loop, k)
             return reply
         self._work.put(prep)
+        if self.lockstep:
+            # No deadline: the loop waits for the job (a law already loaded takes ~10 ms, with
+            # the GIL to itself), so that it starts at this very boundary, as a replay does.
+            # Bounded well under the lockstep drives' 1 s SYNC-loss timeout: a law compiled
+            # first (seconds) starts at a later boundary.
+            try:
+                pj = self._ready.get(timeout=LOCKSTEP_PREPARE_WAIT_S)
+            except queue.Empty:
+                pj = None
+            if pj is not None:
+                self._ready.put(pj)
+                reply = self._answer(loop, k, seq, doc, ok=True, source=source, job=job)
+                self._start_ready(loop, k)
+                return reply
         return self._answer(loop, k, seq, doc, ok=True, source=source, job=job, preparing=True)
 
     def _start_ready(self, loop: Any, k: int) -> None:
@@ -604,6 +723,9 @@ class Service:
             loop.job = pj.job
         self._pending_swap = None
         self._swap(loop, k, pj.record, "job")
+        self._record_job, self._record_law = pj.job, pj.law
+        guard = pj.spec.get("guard")
+        self._guard = None if guard is None else _ArmedGuard(JobGuard.parse(guard), plan.x_d, k)
         self.job = pj.job
         self.last_spec = pj.spec
         self.state = "running"
@@ -644,12 +766,31 @@ class Service:
         self.event(loop, "job_end", job=job, cycle=k, end_reason=end_reason, rmse_x_mm=rmse)
         self.job = 0
         self._ramp = None
+        self._guard = None
         self.state = "holding"
         self._record_end = end_reason
         if swap:
             self._pending_swap = self._take_spare()
             self.event(loop, "service", state=self.state, job=None)
         loop.job = 0
+
+    def _report_result(self, loop: Any, job: int, result: dict[str, Any]) -> None:
+        """A job's scored record (see `_retire`): in its history entry and a `job_result`
+        event, which the `status` op's `job` query returns."""
+        for j in reversed(self.jobs):
+            if j.get("job") == job:
+                j["result"] = result
+                break
+        self.event(loop, "job_result", job=job, result=result)
+
+    def job_entry(self, job: int) -> dict[str, Any] | None:
+        """The history entry of `job` (None: unknown, or older than the history keeps)."""
+        for j in reversed(self.jobs):
+            if j.get("job") == job:
+                return dict(j)
+        if self._preparing is not None and self._preparing.get("job") == job:
+            return {"job": job, "start_cycle": None, "end_reason": None, "preparing": True}
+        return None
 
     def _take_spare(self) -> Any:
         spare, self._spare = self._spare, None
@@ -660,11 +801,12 @@ class Service:
 
     def _swap(self, loop: Any, k: int, record: Any, kind: str) -> None:
         """From cycle k on the loop writes `record`; the one before is finalized off the loop."""
-        old = self.record
+        old, old_job, old_law = self.record, self._record_job, self._record_law
         loop.swap_record(k, record.rows, record.commit)
         self.record, self.record_kind = record, kind
+        self._record_job, self._record_law = 0, None
         self._open_events(record)
-        self._retire(old, self._record_end)
+        self._retire(old, self._record_end, old_job, old_law)
         self._record_end = "idle" if kind == "idle" else "completed"
 
     def _rotate_idle(self, loop: Any, k: int) -> None:

@@ -8,6 +8,8 @@ run length and the sample rate; `energy_per_s_nm` gives the rate-independent fig
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 __all__ = [
@@ -18,6 +20,7 @@ __all__ = [
     "rmse_j_deg",
     "rmse_x_mm",
     "saturated_fraction",
+    "tracking_indices",
 ]
 
 
@@ -75,3 +78,31 @@ def saturated_fraction(tau_cmd: np.ndarray, limit_nm: float) -> float:
         raise MetricsError(f"limit_nm must be > 0, got {limit_nm!r}")
     t = _as_n3(tau_cmd, "tau_cmd")
     return float(np.mean(np.any(np.abs(t) > limit_nm, axis=1)))
+
+
+def tracking_indices(
+    track: np.ndarray, limit_nm: float, dt_s: float, diagnostics: Any = ()
+) -> dict[str, Any]:
+    """The indices a tune scores, of a record's tracking rows (`hil.data.record` rows whose
+    run state is track): RMSE_x, E_Gamma, chattering (sum |dtau| per second), saturation, and
+    the largest |value| of each of the law's diagnostics as `<name>_max` (the (e2)max and
+    (int e2)max of section 5.3.2). `{"failed": True, "reason": ...}` without two finite rows.
+    One function for the direct loop, a rig run and a service's job, so that they score alike."""
+    from hil.data.record import diag_field, diag_names
+
+    if track.shape[0] < 2 or not np.all(np.isfinite(track["e_x"])):
+        return {"failed": True, "reason": "no finite tracking samples"}
+    tau = track["tau_applied_nm"]
+    dur = track.shape[0] * dt_s
+    out: dict[str, Any] = {
+        "failed": False,
+        "rmse_x_mm": rmse_x_mm(track["e_x"]),
+        "energy_nm": energy_nm(tau),
+        "chatter_nm_s": float(np.abs(np.diff(tau, axis=0)).sum() / dur),
+        "saturated_fraction": saturated_fraction(track["tau_cmd_nm"], limit_nm),
+    }
+    for name in diag_names(diagnostics):
+        v = np.abs(np.asarray(diag_field(track, diagnostics, name), dtype=np.float64))
+        if np.isfinite(v).any():
+            out[f"{name}_max"] = float(np.nanmax(v))
+    return out

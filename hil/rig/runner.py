@@ -756,6 +756,20 @@ def _make_service(
         summary = runlog.summarize(np.asarray(record.rows[: record.count]))
         record.finalize(end_reason, summary)
 
+    def summarize(record: Any, law: Any) -> dict[str, Any]:
+        """A job's score (the worker thread, before its record is finalized): the indices a
+        tune scores, of its tracking rows (hil.data.metrics.tracking_indices)."""
+        from hil.data.metrics import tracking_indices
+        from hil.data.record import RUN_STATE_TRACK
+
+        rows = np.asarray(record.rows[: record.count])
+        track = rows[rows["run_state"] == RUN_STATE_TRACK]
+        res = tracking_indices(
+            track, cfg.robot.torque_limit_nm, cfg.loop.period_s, getattr(law, "diagnostics", ())
+        )
+        res["track_cycles"] = int(track.shape[0])
+        return res
+
     if serving:  # the built-in laws loaded now (a few ms each from numba's cache)
         from hil.control.laws.registry import BUILTIN_LAWS
 
@@ -774,6 +788,7 @@ def _make_service(
         preload=preload if serving else None,
         new_idle_record=new_idle if serving else None,
         finalize=finalize,
+        summarize=summarize if serving else None,
         lockstep=cfg.loop.mode == "lockstep",
         log=log,
     )

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.science.serve_trials import ServeTarget
 from hil.science.tune import (
     SCENARIO_SETS,
     EvalPool,
@@ -574,14 +575,32 @@ class RigTunedOptions:
     set evaluated on both loops."""
 
     cases: tuple[dict[str, float], ...] = RIG_CASES
-    trials: int = 60  # per tune (a lockstep rig trial costs about 0.7 s here)
+    # The fair's converged budget by default (FairOptions): the best of 5 restarts of 300
+    # trials (the last 20 % a CMA-ES polish), then a final 200-trial polish: 1700 trials a tune.
+    trials: int = 300  # per restart
     controllers: tuple[str, str] = CONTROLLERS
     sampler_seed: int = 0
     batch: int = 4
+    restarts: int = 5
+    polish: float = 0.2
+    final_polish: int = 200
+    # "job": every rig trial a job of a lockstep `hil serve` (the robot brought up once and
+    # held between trials; ~0.16 s a trial here); "run": a whole run_rig per trial (bring-up,
+    # approach, settle, track, ramp-down; ~0.9 s).
+    trials_as: str = "job"
+    # More direct-loop tunes of each law per case (these sampler seeds, the same budget): is the
+    # direct loop's own ranking decided, tune for tune?
+    direct_seeds: tuple[int, ...] = (1, 2, 3)
 
     def __post_init__(self) -> None:
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or not 1 <= self.trials <= 10000:
             raise FairError(f"trials = {self.trials!r}: an integer in [1, 10000]")
+        if self.trials_as not in ("job", "run"):
+            raise FairError(
+                f"trials_as = {self.trials_as!r}: job (a hil serve's jobs) or run (a run_rig each)"
+            )
+        if self.sampler_seed in self.direct_seeds:
+            raise FairError(f"direct_seeds {self.direct_seeds!r} repeat the sampler seed {self.sampler_seed}")
         if not self.cases:
             raise FairError("cases is empty")
         for c in self.cases:
@@ -591,14 +610,20 @@ class RigTunedOptions:
             raise FairError(f"controllers = {self.controllers!r}: two laws, A and B")
 
 
-def rig_case_config(case: dict[str, float], path: Path, cycles: int) -> Path:
+def rig_case_config(case: dict[str, float], path: Path, cycles: int, serve_port: int | None = None) -> Path:
     """A lockstep virtual-CAN rig config of one case (the rig of configs/lockstep-virtual.toml:
     embedded emulator, lockstep, telemetry off), the payload on the emulated plate and in the
-    master's model alike; a channel of its own (python-can's virtual channels are global)."""
+    master's model alike; a channel of its own (python-can's virtual channels are global).
+    `serve_port`: a live rig's (`hil serve`), its control plane on tcp/127.0.0.1:serve_port."""
     channel = f"fair-rig-{os.getpid()}-{time.monotonic_ns()}"
+    telemetry = "[telemetry]\nenabled = false\n"
+    if serve_port is not None:
+        listen = f'listen = ["tcp/127.0.0.1:{int(serve_port)}"]'
+        telemetry = f'[telemetry]\nmode = "peer"\n{listen}\n\n[control]\nenabled = true\n'
+    name = "fair-rig-tuned" if serve_port is None else f"fair-rig-{int(serve_port)}"
     text = f"""# written by hil.science.fair.rig_case_config
 [rig]
-name = "fair-rig-tuned"
+name = "{name}"
 target = "embedded"
 
 [loop]
@@ -622,12 +647,38 @@ payload_kg = {float(case["payload_kg"])!r}
 [emulator]
 payload_kg = {float(case["payload_kg"])!r}
 
-[telemetry]
-enabled = false
-"""
+{telemetry}"""
     path.parent.mkdir(parents=True, exist_ok=True)
     _atomic_text(path, text)
     return path
+
+
+def _rig_tuned_options(
+    opts: RigTunedOptions,
+    spec: str,
+    scenario: str,
+    where: str,
+    seed: int,
+    train_sc: Scenario,
+    train_cfg: Path,
+) -> TuneOptions:
+    """One tune of the comparison: on the direct loop (the case's scenario), or on the rig (a
+    run_rig per trial, or a job of the case's `hil serve` per trial), the same budget."""
+    rig = where == "rig"
+    as_job = rig and opts.trials_as == "job"
+    return TuneOptions(
+        spec,
+        scenario=scenario,
+        trials=opts.trials,
+        scenarios=None if rig else (train_sc,),
+        config=str(train_cfg) if rig and not as_job else None,
+        serve=ServeTarget(config=str(train_cfg), cycles=RIG_TRAIN_CYCLES) if as_job else None,
+        sampler_seed=seed,
+        batch=opts.batch,
+        restarts=opts.restarts,
+        polish=opts.polish,
+        final_polish=opts.final_polish if opts.restarts > 1 else 0,
+    )
 
 
 def _improvement(a: float | None, b: float | None) -> float | None:
@@ -640,6 +691,7 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
     ranking of the laws (the sign of the improvement of B over A) per case and on the mean over
     the cases, for the direct-tuned gains on the direct loop and the rig-tuned gains on the rig.
     Writes rig_tuned.json. One process: a rig is one robot (its trials run one at a time)."""
+    from hil.ports import free_tcp_port
     from hil.science.tune import rig_evaluator
 
     out = Path(out_dir)
@@ -651,24 +703,46 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
     rows = []
     for i, case in enumerate(opts.cases):
         cdir = out / f"case{i}"
-        train_cfg = rig_case_config(case, cdir / "rig_train.toml", RIG_TRAIN_CYCLES)
+        if opts.trials_as == "job":
+            train_cfg = rig_case_config(
+                case, cdir / "rig_serve.toml", RIG_TRAIN_CYCLES, serve_port=free_tcp_port()
+            )
+        else:
+            train_cfg = rig_case_config(case, cdir / "rig_train.toml", RIG_TRAIN_CYCLES)
         eval_cfg = rig_case_config(case, cdir / "rig_eval.toml", RIG_EVAL_CYCLES)
         rig_ev, _ = rig_evaluator(str(eval_cfg), cdir / "eval", time_guard_s=120.0)
         train_sc = Scenario(case["accel_g"], case["payload_kg"], z_m=case["z_m"], cycles=RIG_TRAIN_CYCLES)
         eval_sc = Scenario(case["accel_g"], case["payload_kg"], z_m=case["z_m"], cycles=RIG_EVAL_CYCLES)
         row: dict[str, Any] = {**case, "case": i}
+
+        def topts_of(
+            c: str, where: str, seed: int, i=i, train_sc=train_sc, train_cfg=train_cfg
+        ) -> TuneOptions:
+            return _rig_tuned_options(opts, specs[c], f"case{i}", where, seed, train_sc, train_cfg)
+
+        # the direct loop's own ranking, tune for tune: more direct tunes (other seeds)
+        extra = []
+        for seed in opts.direct_seeds:
+            got = {}
+            for c in names:
+                try:
+                    d = tune(
+                        topts_of(c, "direct", seed),
+                        cdir / f"direct_{c}_seed{seed}",
+                        progress=progress,
+                        figures=False,
+                    )
+                except TuneError as exc:
+                    raise FairError(f"case {i}, direct tune {seed} of {c}: {exc}") from exc
+                ev_d = None if d["best"] is None else evaluate(specs[c], d["best"]["gains"], eval_sc)
+                got[c] = None if ev_d is None or ev_d.get("failed") else ev_d["rmse_x_mm"]
+            extra.append({"sampler_seed": seed, **{f"rmse_x_mm_{c}": got[c] for c in names},
+                          "improvement_pct": _improvement(got[la], got[lb])})  # fmt: skip
+        row["direct_other_seeds"] = extra
         for c in names:
             for where in ("direct", "rig"):
                 try:
-                    topts = TuneOptions(
-                        specs[c],
-                        scenario=f"case{i}",
-                        trials=opts.trials,
-                        scenarios=(train_sc,) if where == "direct" else None,
-                        config=str(train_cfg) if where == "rig" else None,
-                        sampler_seed=opts.sampler_seed,
-                        batch=opts.batch,
-                    )
+                    topts = topts_of(c, where, opts.sampler_seed)
                     doc = tune(topts, cdir / f"{where}_{c}", progress=progress, figures=False)
                 except TuneError as exc:
                     raise FairError(f"case {i}, {where} tune of {c}: {exc}") from exc
@@ -682,6 +756,7 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
                     "train_objective": doc["best"]["objective"],
                     "trials": doc["trials"],
                     "wall_time_s": doc["wall_time_s"],
+                    "serve": doc.get("serve"),
                     "rmse_x_mm_direct": None if on_direct.get("failed") else on_direct["rmse_x_mm"],
                     "rmse_x_mm_rig": None if on_rig.get("failed") else on_rig["rmse_x_mm"],
                 }
@@ -692,6 +767,12 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
                 row[f"{where}_tuned_on_{loop}_improvement_pct"] = _improvement(a, b)
         d, r = row["direct_tuned_on_direct_improvement_pct"], row["rig_tuned_on_rig_improvement_pct"]
         row["same_ranking"] = d is not None and r is not None and (d > 0) == (r > 0)
+        # Decided on the direct loop: every direct tune (this seed's and the others') ranks the
+        # laws the same way; else the case's ranking is within the tunes' own spread.
+        signs = [x > 0 for x in [d, *(e["improvement_pct"] for e in extra)] if x is not None]
+        row["direct_ranking_decided"] = bool(signs) and len(signs) == 1 + len(extra) and len(set(signs)) == 1
+        imps = [x for x in [d, *(e["improvement_pct"] for e in extra)] if x is not None]
+        row["direct_improvement_range_pct"] = [float(min(imps)), float(max(imps))] if imps else None
         # The loops themselves: each tuned gain set's RMSE_x on the rig against the direct loop,
         # and whether each pair of tuned gains ranks the laws alike on both loops.
         devs = []
@@ -719,7 +800,12 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
         "a": la,
         "b": lb,
         "controllers": specs,
-        "trials_per_tune": opts.trials,
+        "trials_per_tune": opts.trials * opts.restarts + (opts.final_polish if opts.restarts > 1 else 0),
+        "restarts": opts.restarts,
+        "trials_per_restart": opts.trials,
+        "final_polish": opts.final_polish if opts.restarts > 1 else 0,
+        "trials_as": opts.trials_as,
+        "direct_seeds": list(opts.direct_seeds),
         "sampler_seed": opts.sampler_seed,
         "batch": opts.batch,
         "train_cycles": RIG_TRAIN_CYCLES,

@@ -306,29 +306,10 @@ def evaluate_many(kind: str, gains: dict[str, float], scs: tuple[Scenario, ...] 
 def indices(
     track: np.ndarray, limit_nm: float, dt_s: float, metrics: Any = None, diagnostics: Any = ()
 ) -> dict[str, Any]:
-    """RMSE_x, E_Gamma, chattering, saturation of tracking rows, and the largest |value| of
-    each of the law's diagnostics, as `<name>_max` (a `SetFromMeasured` step reads them: the
-    (e2)max and (∫e2)max of section 5.3.2)."""
-    if metrics is None:
-        from hil.data import metrics
-    if track.shape[0] < 2 or not np.all(np.isfinite(track["e_x"])):
-        return {"failed": True, "reason": "no finite tracking samples"}
-    from hil.data.record import diag_field, diag_names
+    """`hil.data.metrics.tracking_indices` (`metrics`: kept for the callers that pass it)."""
+    from hil.data.metrics import tracking_indices
 
-    tau = track["tau_applied_nm"]
-    dur = track.shape[0] * dt_s
-    out = {
-        "failed": False,
-        "rmse_x_mm": metrics.rmse_x_mm(track["e_x"]),
-        "energy_nm": metrics.energy_nm(tau),
-        "chatter_nm_s": float(np.abs(np.diff(tau, axis=0)).sum() / dur),
-        "saturated_fraction": metrics.saturated_fraction(track["tau_cmd_nm"], limit_nm),
-    }
-    for name in diag_names(diagnostics):
-        v = np.abs(np.asarray(diag_field(track, diagnostics, name), dtype=np.float64))
-        if np.isfinite(v).any():
-            out[f"{name}_max"] = float(np.nanmax(v))
-    return out
+    return tracking_indices(track, limit_nm, dt_s, diagnostics)
 
 
 def objective_value(res: dict[str, Any], chatter0: float) -> float:
@@ -426,6 +407,9 @@ class TuneOptions:
     patience: int | None = None  # None: max(8, a third of the stage's budget)
     config: str | None = None
     time_guard_s: float = 60.0
+    # Trials as jobs of a live rig (hil.science.serve_trials.ServeTarget): a running `hil serve`,
+    # or a rig config started as one; the robot is brought up once, not per trial.
+    serve: Any = None
     scenarios: tuple[Scenario, ...] | None = None  # explicit scenarios (then `scenario` names them)
     batch: int = 4  # asks per batch (fixed: the trials do not depend on the number of workers)
     polish: float = 0.0  # share of the budget for a last CMA-ES stage over every searched gain
@@ -473,7 +457,9 @@ class TuneOptions:
             for k, v in self.start_gains.items():
                 if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                     raise TuneError(f"start_gains[{k!r}] = {v!r}: a finite number")
-        if self.config is None and self.scenarios is None:
+        if self.config is not None and self.serve is not None:
+            raise TuneError("config (a run_rig per trial) or serve (jobs of a live rig): not both")
+        if not self.on_rig and self.scenarios is None:
             scenarios_for(self.scenario)
 
         if (
@@ -492,6 +478,11 @@ class TuneOptions:
             raise TuneError(f"batch = {self.batch!r}: an integer in [1, 256]")
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise TuneError(f"patience = {self.patience!r}: an integer >= 1")
+
+    @property
+    def on_rig(self) -> bool:
+        """The trials run on a rig (one robot: one trial at a time), not on the direct loop."""
+        return self.config is not None or self.serve is not None
 
     def stages(self) -> list[Stage]:
         """The law's stages (`stages_for`), and the polish stage when `polish` > 0; with
@@ -745,7 +736,7 @@ def run_worker(
     stages = opts.stages()
     budget = _stage_budget(opts, stages)
     ev = evaluator or evaluate_many
-    sc = opts.scenario_list() if opts.config is None else ()
+    sc = opts.scenario_list() if not opts.on_rig else ()
     chatter0 = _baseline(opts, storage, ev, sc)["chatter_nm_s"]
     gains, tuned = opts.initial_gains()  # tuned: gains moved by an earlier stage
     mine: list[str] = []
@@ -918,7 +909,7 @@ def run_study(
         def evaluate_batch(items):
             return [ev(*it) for it in items]
 
-    sc = opts.scenario_list() if opts.config is None else ()
+    sc = opts.scenario_list() if not opts.on_rig else ()
     chatter0 = _baseline(opts, storage, ev, sc)["chatter_nm_s"]
     gains, tuned = opts.initial_gains()
     running = optuna.trial.TrialState.RUNNING
@@ -978,6 +969,13 @@ def run_study(
 
 
 def _proc_evaluator(opts: TuneOptions, out_dir: str):
+    if opts.serve is not None:
+        from hil.science.serve_trials import ServeEvaluator, ServeTrialError
+
+        try:
+            return ServeEvaluator(opts.serve, Path(out_dir) / "serve")
+        except (ServeTrialError, ValueError) as exc:
+            raise TuneError(str(exc)) from exc
     if opts.config is None:
         return None
     return rig_evaluator(opts.config, Path(out_dir), opts.time_guard_s)[0]
@@ -1071,6 +1069,7 @@ def _tune_restarts(
     pl = EvalPool(workers) if own else pool
     docs = []
     final = None
+    ev = _proc_evaluator(opts, str(out)) if opts.serve is not None else None  # one rig for all
     try:
         for k in range(opts.restarts):
             sub = dataclasses.replace(
@@ -1080,7 +1079,9 @@ def _tune_restarts(
                 sampler_seed=opts.restarts * opts.sampler_seed + k,
                 tag=f"{opts.tag}:r{k}",
             )
-            docs.append(_tune_once(sub, out / f"r{k}", progress=progress, figures=False, pool=pl))
+            docs.append(
+                _tune_once(sub, out / f"r{k}", progress=progress, figures=False, pool=pl, evaluator=ev)
+            )
         ok = [d for d in docs if d["best"] is not None]
         if ok and opts.final_polish:
             top = min(ok, key=lambda d: d["best"]["objective"])
@@ -1095,10 +1096,12 @@ def _tune_restarts(
                 sampler_seed=FINAL_SEED_BASE + opts.sampler_seed,
                 tag=f"{opts.tag}:final",
             )
-            final = _tune_once(sub, out / "final", progress=progress, figures=False, pool=pl)
+            final = _tune_once(sub, out / "final", progress=progress, figures=False, pool=pl, evaluator=ev)
     finally:
         if own:
             pl.close()
+        if ev is not None:
+            ev.close()
     best_k = docs.index(min(ok, key=lambda d: d["best"]["objective"])) if ok else None
     doc = dict(docs[best_k] if best_k is not None else docs[0])
     if final is not None and final["best"] is not None:
@@ -1128,6 +1131,8 @@ def _tune_restarts(
     doc["sampler_seed"] = opts.sampler_seed
     doc["wall_time_s"] = time.perf_counter() - t0
     doc["workers"] = pl.workers
+    if ev is not None:
+        doc["serve"] = {"trials": ev.trials, "rig_restarts": ev.restarts, "trial_wall_s": ev.trial_wall_s}
     write_outputs(doc, out, figures=figures)
     return doc
 
@@ -1140,6 +1145,7 @@ def _tune_once(
     progress: bool = True,
     figures: bool = True,
     pool: EvalPool | None = None,
+    evaluator: Any = None,
 ) -> dict[str, Any]:
     from hil.science import sim
 
@@ -1147,12 +1153,13 @@ def _tune_once(
     out.mkdir(parents=True, exist_ok=True)
     if not isinstance(workers, int) or not 1 <= workers <= 64:
         raise TuneError(f"workers = {workers!r}: an integer in [1, 64]")
-    if opts.config is not None and (workers > 1 or (pool is not None and pool.workers > 1)):
-        raise TuneError("a rig is one robot: --config runs its trials one at a time (--workers 1)")
+    if opts.on_rig and (workers > 1 or (pool is not None and pool.workers > 1)):
+        raise TuneError("a rig is one robot: its trials run one at a time (--workers 1)")
     sim.warmup()
     url = storage_url(opts, out)
     open_storage(url)  # fail early on a bad URL
-    ev = _proc_evaluator(opts, str(out))  # and on a bad rig config
+    own_ev = evaluator is None
+    ev = _proc_evaluator(opts, str(out)) if own_ev else evaluator  # and on a bad rig config
     bar = None
     if progress:
         from tqdm import tqdm
@@ -1171,18 +1178,34 @@ def _tune_once(
     own = pool is None
     pl = EvalPool(workers) if own else pool
     try:
-        batch = None if opts.config is not None else pl.evaluate_batch
+        batch = None if opts.on_rig else pl.evaluate_batch
         run_study(opts, out, evaluate_batch=batch, evaluator=ev, on_trial=tick)
+    except Exception as exc:
+        from hil.science.serve_trials import ServeTrialError
+
+        if isinstance(exc, ServeTrialError):
+            raise TuneError(str(exc)) from exc
+        raise
     finally:
         if own:
             pl.close()
+        if own_ev and hasattr(ev, "close"):
+            ev.close()
     if bar is not None:
         bar.close()
     doc = summarize(opts, out)
     doc["wall_time_s"] = time.perf_counter() - t0
     doc["workers"] = pl.workers
+    if hasattr(ev, "restarts"):
+        doc["serve"] = {"trials": ev.trials, "rig_restarts": ev.restarts, "trial_wall_s": ev.trial_wall_s}
     write_outputs(doc, out, figures=figures)
     return doc
+
+
+def _scenario_label(opts: TuneOptions) -> str:
+    if opts.config:
+        return f"config:{opts.config}"
+    return opts.serve.label() if opts.serve is not None else opts.scenario
 
 
 def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
@@ -1270,8 +1293,12 @@ def summarize(opts: TuneOptions, out_dir: str | Path) -> dict[str, Any]:
         }
     return {
         "controller": opts.controller,
-        "scenario": opts.scenario if opts.config is None else f"config:{opts.config}",
-        "scenario_def": None if opts.config else [x.as_dict() for x in opts.scenario_list()],
+        "scenario": f"config:{opts.config}"
+        if opts.config
+        else opts.serve.label()
+        if opts.serve
+        else opts.scenario,
+        "scenario_def": None if opts.on_rig else [x.as_dict() for x in opts.scenario_list()],
         "trials": len(history),
         "budget_trials": opts.trials,
         "storage": url,
