@@ -66,6 +66,7 @@ OPS = ("status", "run", "gains", "hold", "resume", "stop", "estop", "shutdown")
 MAX_COMMAND_BYTES = 3900
 # A lockstep loop waits this long (wall time) for a job's preparation before it goes on cycling
 LOCKSTEP_PREPARE_WAIT_S = 0.3
+AT_REST_TIMEOUT_S = 5.0  # a job that asks to start at rest is refused if the robot is not by then
 _JOB_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
 
 
@@ -200,6 +201,13 @@ def parse_command(doc: Any) -> dict[str, Any]:
             raise CommandError(f"run: cycles {cyc!r} is not a positive integer")
         if doc.get("guard") is not None:
             JobGuard.parse(doc["guard"])
+        rest = doc.get("at_rest_rad_s")
+        if rest is not None and (
+            isinstance(rest, bool)
+            or not isinstance(rest, int | float)
+            or not (math.isfinite(rest) and rest > 0)
+        ):
+            raise CommandError(f"run: at_rest_rad_s {rest!r} is not a positive joint speed [rad/s]")
     return doc
 
 
@@ -333,6 +341,8 @@ class Service:
         self._pending_swap: Any = None  # an idle record to swap in at the next boundary
         self._preparing: dict[str, Any] | None = None  # the run command whose job is prepared
         self._ready: queue.Queue[PreparedJob] = queue.Queue()
+        self._waiting: PreparedJob | None = None  # prepared, waiting for the robot to be at rest
+        self._waiting_since = 0
         self._ramp: _Ramp | None = None
         self._guard: _ArmedGuard | None = None
         self._record_job = 0  # the job whose record the loop writes now (0: the hold law's)
@@ -490,7 +500,7 @@ class Service:
             pre = self._preloaded.pop(self._sched_i, None)
             self._sched_i += 1
             self._handle(loop, k, entry.command, source="schedule", seq=-1, preloaded=pre)
-        if not self._ready.empty():
+        if self._waiting is not None or not self._ready.empty():
             self._start_ready(loop, k)
         tel = self.telemetry
         if tel is not None:
@@ -579,6 +589,9 @@ class Service:
             if not self.serving:
                 raise CommandError(f"{op}: `hil run` runs one job; use `hil serve` for jobs, hold and resume")
             if op == "hold":
+                if self._waiting is not None:
+                    pj, self._waiting, self._preparing = self._waiting, None, None
+                    self._refuse_job(loop, k, pj, f"cancelled by {source} hold")
                 if self.job:
                     self._end_job(loop, k, f"held by {source} command")
                     loop.enter_idle(k, loop.fb.q)
@@ -696,14 +709,31 @@ class Service:
         return self._answer(loop, k, seq, doc, ok=True, source=source, job=job, preparing=True)
 
     def _start_ready(self, loop: Any, k: int) -> None:
-        pj = self._ready.get_nowait()
-        self._preparing = None
+        pj = self._waiting if self._waiting is not None else self._ready.get_nowait()
         if pj.error:
+            self._preparing = self._waiting = None
             self._refuse_job(loop, k, pj, pj.error)
             return
         if loop.supervisor.category is not None or loop.state not in (*_JOB_STATES, RUN_STATE_IDLE):
+            self._preparing = self._waiting = None
             self._refuse_job(loop, k, pj, "the service was stopping")
             return
+        rest = pj.spec.get("at_rest_rad_s")
+        if rest is not None and float(np.abs(loop.fb.qd).max()) > rest:
+            # A trial starts from rest, as one on a real robot: the hold law brings it there
+            # (after a trial its guard aborted at speed, that takes a few hundred cycles).
+            if self._waiting is None:
+                self._waiting, self._waiting_since = pj, k
+            elif (k - self._waiting_since) * self.period_s > AT_REST_TIMEOUT_S:
+                self._preparing = self._waiting = None
+                self._refuse_job(
+                    loop,
+                    k,
+                    pj,
+                    f"the robot did not come to rest (|qd| <= {rest:g} rad/s) in {AT_REST_TIMEOUT_S:g} s",
+                )
+            return
+        self._preparing = self._waiting = None
         q = loop.fb.q
         plan = pj.plan
         # Lockstep (no deadline) builds the plan from the pose of this very cycle, so that a

@@ -8,11 +8,12 @@ itself (issue 19, point 4: "the paper tuned on the robot").
     ...
     ev.close()
 
-A trial is `{"controller", "gains", "trajectory", "cycles", "guard"}`; the service prepares it
-off its loop, starts it bumpless from the hold law, scores its tracking rows when its record is
-finalized (the same `hil.data.metrics.tracking_indices` as the direct loop and `run_rig`), and
-holds the robot where the job left it until the next one. The job's guard (the path's box plus
-a margin, a tracking error) ends a diverging trial to the hold law before the supervisor's
+A trial is `{"controller", "gains", "trajectory", "cycles", "guard", "at_rest_rad_s"}`; the
+service prepares it, starts it bumpless from the hold law once the robot is at rest, scores
+its tracking rows when its record is finalized (the same `hil.data.metrics.tracking_indices`
+as the direct loop and `run_rig`), and holds the robot where the job left it until the next
+one. The job's guard (the path's box plus a margin, a tracking error) ends a diverging trial
+to the hold law before the supervisor's
 limits are reached: the rig goes on to the next trial.
 
 If the supervisor stops the service anyway, a rig commanded by address (`rig=`) ends the tune
@@ -43,6 +44,7 @@ __all__ = ["ServeEvaluator", "ServeTarget", "ServeTrialError"]
 # rig tuner of `run_rig` trials narrowed the workspace to), and a tracking error under the
 # supervisor's default 0.15 rad so that the hold law takes a diverging trial first.
 DEFAULT_GUARD = {"workspace_margin_m": 0.03, "tracking_error_rad": 0.10}
+AT_REST_RAD_S = 0.01  # a trial starts when every joint is this slow (the hold law brings it there)
 POLL_S = 0.005  # the job's status is asked this often (each ask is a command of the loop)
 START_TIMEOUT_S = 120.0  # a started rig answers its control plane within this
 
@@ -57,7 +59,8 @@ class ServeTarget:
     config this process starts as `hil serve` (`config`: its [rig] name and [telemetry] listen
     endpoint are the ones commanded). `trajectory` (a [trajectory] table) and `cycles` (path
     cycles) make every trial's path: None keeps the service's own; `guard` is the trial's
-    JobGuard table (None: none); `trial_timeout_s` bounds one trial's wall time."""
+    JobGuard table (None: none); `at_rest_rad_s`: the trial starts once every joint is at most
+    this fast (None: at once); `trial_timeout_s` bounds one trial's wall time."""
 
     rig: str | None = None
     connect: str | None = None
@@ -70,6 +73,7 @@ class ServeTarget:
     trajectory: dict[str, Any] | None = None
     cycles: int | None = 1
     guard: dict[str, float] | None = dataclasses.field(default_factory=lambda: dict(DEFAULT_GUARD))
+    at_rest_rad_s: float | None = AT_REST_RAD_S
     trial_timeout_s: float = 120.0
 
     def __post_init__(self) -> None:
@@ -114,6 +118,7 @@ class ServeEvaluator:
         self.client: Any = None
         self.trials = 0
         self.restarts = 0
+        self._starts = 0
         self.trial_wall_s = 0.0
         if target.config is not None:
             from hil.rig import rigconfig
@@ -143,7 +148,8 @@ class ServeEvaluator:
     def _start(self) -> None:
         """`hil serve` of the target's config, its output in out_dir/serve-<n>.log; returns
         once its control plane answers."""
-        n = self.restarts + (1 if self.proc is not None else 0)
+        n = self._starts
+        self._starts += 1
         log = open(self.out / f"serve-{n}.log", "w")  # noqa: SIM115 - the child's, closed with it
         cmd = [sys.executable, "-m", "hil", "serve", "--config", str(self.target.config), "--out",
                str(self.out / f"serve-{n}")]  # fmt: skip
@@ -223,6 +229,8 @@ class ServeEvaluator:
             args["cycles"] = t.cycles
         if t.guard is not None:
             args["guard"] = dict(t.guard)
+        if t.at_rest_rad_s is not None:
+            args["at_rest_rad_s"] = t.at_rest_rad_s
         t0 = time.perf_counter()
         self.trials += 1
         try:
