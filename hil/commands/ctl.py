@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", metavar="S", type=float, default=None, help="seconds to wait for the answer")
     p.add_argument("--id", dest="command_id", metavar="ID", help="an id echoed in the reply and the event")
     sub = p.add_subparsers(dest="op", metavar="OP", required=True)
-    sub.add_parser("status", help="state, job, cycle, the gains in force")
+    status = sub.add_parser("status", help="state, job, cycle, the gains in force")
+    status.add_argument("--job", type=int, help="only this job's entry: its end and its score")
     run = sub.add_parser("run", help="start a job")
     run.add_argument(
         "--controller",
@@ -62,6 +63,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     run.add_argument("--cycles", type=int, help="cycles to run (default: the whole trajectory)")
     run.add_argument("--gains", nargs="+", metavar="K=V", default=[], help="the law's gains")
+    run.add_argument(
+        "--guard-tracking-rad",
+        type=float,
+        metavar="RAD",
+        help="abort the job to hold past this tracking error",
+    )
+    run.add_argument(
+        "--guard-margin-m",
+        type=float,
+        metavar="M",
+        help="abort the job to hold if it leaves its path's box + M",
+    )
+    run.add_argument(
+        "--at-rest-rad-s", type=float, metavar="RAD_S", help="start once every joint is at most this fast"
+    )
     gains = sub.add_parser("gains", help="change gains of the running law")
     gsub = gains.add_subparsers(dest="gains_op", metavar="set", required=True)
     gset = gsub.add_parser("set", help="set gains: K=V ...")
@@ -136,10 +152,21 @@ def build_command(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
             cmd["cycles"] = args.cycles
         if args.gains:
             cmd["gains"] = parse_gains("--gains", args.gains)
+        guard = {}
+        if args.guard_tracking_rad is not None:
+            guard["tracking_error_rad"] = args.guard_tracking_rad
+        if args.guard_margin_m is not None:
+            guard["workspace_margin_m"] = args.guard_margin_m
+        if guard:
+            cmd["guard"] = guard
+        if args.at_rest_rad_s is not None:
+            cmd["at_rest_rad_s"] = args.at_rest_rad_s
     elif op == "gains":
         cmd["set"] = parse_gains("gains set", args.assignments)
     elif op == "stop":
         cmd["category"] = args.category
+    elif op == "status" and args.job is not None:
+        cmd["job"] = args.job
     if args.command_id is not None:
         cmd["id"] = args.command_id
     return op, cmd

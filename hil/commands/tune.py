@@ -8,7 +8,12 @@ study lives in DIR/study.db (SQLite): running the same command again continues i
 --workers K evaluates each batch of --batch asks on K processes: the same seed gives the same
 tune with any K; --storage takes any Optuna storage URL
 (postgresql://..., sqlite:///..., or journal:///path/file.log for a journal file).
---config RIG runs every trial as one run of that rig (lockstep CAN or real drives).
+--config RIG runs every trial as one run of that rig (lockstep CAN or real drives): bring-up,
+approach, settle, track, ramp-down per trial.
+--serve RIG --connect ENDPOINT runs every trial as a job of that running `hil serve` (the robot
+brought up once and held between trials; each trial starts at rest, its guard aborts it to the
+hold law if it diverges; a safety stop ends the tune). --serve-config FILE starts such a rig
+itself (a lockstep rig of this host), and starts it again after a safety stop.
 A shared --storage also takes `hil.science.tune.run_worker` processes on other machines: every
 trial is stored once and the stage budgets hold, but which trials run then depends on timing
 (not reproducible); one `hil tune` driver with --workers is.
@@ -38,6 +43,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="nominal (2.5 G, no payload) or payload_high_speed (7.5 G, 225 g; default)",
     )
     parser.add_argument("--config", metavar="RIG", help="run the trials on this rig config instead")
+    parser.add_argument("--serve", metavar="RIG", help="run the trials as jobs of this running hil serve")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="with --serve: the rig's Zenoh endpoint (default tcp/127.0.0.1:7448)",
+    )
+    parser.add_argument("--user", help="with --serve: the control plane's user name")
+    parser.add_argument("--password-file", metavar="FILE", help="with --serve: that user's password file")
+    parser.add_argument("--ca", metavar="PEM", help="with --serve: TLS CA certificate")
+    parser.add_argument("--cert", metavar="PEM", help="with --serve: TLS client certificate")
+    parser.add_argument("--key", metavar="PEM", help="with --serve: TLS client key")
+    parser.add_argument(
+        "--serve-config",
+        metavar="FILE",
+        help="run the trials as jobs of a hil serve of this rig config, started here (again after a stop)",
+    )
+    parser.add_argument(
+        "--serve-cycles", type=int, default=1, help="with --serve/--serve-config: path cycles of a trial"
+    )
+    parser.add_argument(
+        "--guard-tracking-rad",
+        type=float,
+        default=0.10,
+        help="with --serve/--serve-config: a trial past this joint tracking error is aborted to the hold law",
+    )
+    parser.add_argument(
+        "--guard-margin-m",
+        type=float,
+        default=0.03,
+        help="with --serve/--serve-config: ... and one that leaves its path's box grown by this margin",
+    )
     parser.add_argument("--trials", type=int, required=True, help="trial budget over all stages")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (holds the study)")
     parser.add_argument(
@@ -78,6 +114,23 @@ def run(args: argparse.Namespace) -> int:
     from hil.science.tune import TuneError, TuneOptions, tune
 
     check_out_dir(args.out)  # before the first trial, not at the end of a long study
+    serve = None
+    if args.serve or args.serve_config:
+        from hil.science.serve_trials import ServeTarget
+
+        if args.serve and args.serve_config:
+            raise CliError("--serve (a running rig) or --serve-config (a rig started here): not both")
+        try:
+            serve = ServeTarget(
+                rig=args.serve, connect=args.connect, config=args.serve_config, user=args.user,
+                password_file=args.password_file, ca=args.ca, cert=args.cert, key=args.key,
+                cycles=args.serve_cycles,
+                guard={"tracking_error_rad": args.guard_tracking_rad,
+                       "workspace_margin_m": args.guard_margin_m},
+                trial_timeout_s=max(args.time_guard_s, 1.0),
+            )  # fmt: skip
+        except ValueError as exc:
+            raise CliError(str(exc)) from exc
     try:
         opts = TuneOptions(
             controller=args.controller,
@@ -87,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
             sampler_seed=args.seed,
             patience=args.patience,
             config=args.config,
+            serve=serve,
             time_guard_s=args.time_guard_s,
             batch=args.batch,
             restarts=args.restarts,

@@ -35,7 +35,10 @@ def test_rig_case_config_puts_the_payload_on_the_emulated_plate(tmp_path: Path) 
 
 def test_tuning_trials_run_on_the_lockstep_rig(tmp_path: Path) -> None:
     case = {"accel_g": 3.5, "payload_kg": 0.0, "z_m": -0.38}
-    doc = fair.run_rig_tuned(fair.RigTunedOptions(cases=(case,), trials=5), tmp_path, progress=False)
+    opts = fair.RigTunedOptions(
+        cases=(case,), trials=5, restarts=1, polish=0.0, final_polish=0, direct_seeds=(), trials_as="run"
+    )
+    doc = fair.run_rig_tuned(opts, tmp_path, progress=False)
     assert json.loads((tmp_path / "rig_tuned.json").read_text())["rows"] == json.loads(
         json.dumps(doc["rows"])
     )
@@ -67,5 +70,37 @@ def test_tuning_trials_run_on_the_lockstep_rig(tmp_path: Path) -> None:
     assert doc["mean_rig_tuned_on_rig_pct"] == (None if r is None else pytest.approx(np.mean([r])))
     with pytest.raises(fair.FairError, match="trials"):
         fair.RigTunedOptions(trials=0)
+    with pytest.raises(fair.FairError, match="trials_as"):
+        fair.RigTunedOptions(trials_as="both")
+    with pytest.raises(fair.FairError, match="repeat the sampler seed"):
+        fair.RigTunedOptions(sampler_seed=1, direct_seeds=(1, 2))
     with pytest.raises(fair.FairError, match="keys"):
         fair.RigTunedOptions(cases=({"accel_g": 3.5},))
+
+
+def test_tuning_trials_run_as_jobs_of_a_lockstep_hil_serve(tmp_path: Path) -> None:
+    case = {"accel_g": 3.5, "payload_kg": 0.0, "z_m": -0.38}
+    opts = fair.RigTunedOptions(
+        cases=(case,), trials=5, restarts=1, polish=0.0, final_polish=0, direct_seeds=(1,)
+    )
+    doc = fair.run_rig_tuned(opts, tmp_path, progress=False)
+    assert doc["trials_as"] == "job" and doc["trials_per_tune"] == 5
+    row = doc["rows"][0]
+    for law, extra in (("rise", 1), ("tvf_rise", 3)):  # + the baseline (+ tvf_rise's two step-4 runs)
+        rig = json.loads((tmp_path / "case0" / f"rig_{law}" / "tune.json").read_text())
+        assert rig["trials"] == 5 and rig["scenario"].startswith("serve-config:")
+        assert rig["serve"]["trials"] == 5 + extra and rig["serve"]["rig_restarts"] == 0
+        # every trial a job of one hil serve (brought up once), each with its own record
+        (serve_dir,) = (tmp_path / "case0" / f"rig_{law}" / "serve").glob("serve-*/")
+        jobs = [p for p in serve_dir.glob("*-job*.parquet")]
+        assert len(jobs) == 5 + extra
+        assert min(abs(_rig_rmse(p) - rig["best"]["rmse_x_mm"]) for p in jobs) < 1e-9
+        assert row[f"rig_tuned_{law}"]["gains"] == rig["best"]["gains"]
+    (other,) = row["direct_other_seeds"]
+    assert other["sampler_seed"] == 1
+    a, b = other["rmse_x_mm_rise"], other["rmse_x_mm_tvf_rise"]
+    assert other["improvement_pct"] == (None if None in (a, b) else pytest.approx(100 * (a - b) / a))
+    imps = [
+        x for x in (row["direct_tuned_on_direct_improvement_pct"], other["improvement_pct"]) if x is not None
+    ]
+    assert row["direct_ranking_decided"] == (len(imps) == 2 and len({x > 0 for x in imps}) == 1)

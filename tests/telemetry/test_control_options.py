@@ -154,3 +154,22 @@ def test_hil_ctl_run_builds_the_spec_command(tmp_path):
     }
     op, cmd = build_command(build_parser().parse_args(["ctl", "--rig", "r", "stop", "--category", "0"]))
     assert (op, cmd) == ("stop", {"category": 0})
+
+
+def test_hil_ctl_run_builds_a_trial_with_its_guard_and_status_asks_for_one_job():
+    from hil.cli import build_parser
+    from hil.commands.ctl import build_command
+    from hil.control.service import parse_command
+
+    argv = ["ctl", "--rig", "r", "run", "--guard-tracking-rad", "0.1", "--guard-margin-m", "0.03",
+            "--at-rest-rad-s", "0.01"]  # fmt: skip
+    op, cmd = build_command(build_parser().parse_args(argv))
+    assert (op, cmd) == (
+        "run",
+        {"guard": {"tracking_error_rad": 0.1, "workspace_margin_m": 0.03}, "at_rest_rad_s": 0.01},
+    )
+    assert parse_command({"op": op, **cmd})["guard"] == cmd["guard"]  # the service takes it as it is
+    op, cmd = build_command(build_parser().parse_args(["ctl", "--rig", "r", "status", "--job", "7"]))
+    assert (op, cmd) == ("status", {"job": 7})
+    op, cmd = build_command(build_parser().parse_args(["ctl", "--rig", "r", "status"]))
+    assert (op, cmd) == ("status", {})
