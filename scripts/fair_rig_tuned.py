@@ -9,6 +9,11 @@ the two laws (the sign of the improvement of B over A), per case and on the mean
     PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/rig_tuned     # the fair's budget
     PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/rig_tuned --trials 80 --restarts 1 \
         [--seeds 0 1] [--controllers rise tvf_rise] [--trials-as run]
+    PYTHONPATH=. python scripts/fair_rig_tuned.py --out /tmp/summary --summarize /tmp/rt0 /tmp/rt1 ...
+
+`--summarize` reads the rig_tuned.json of earlier runs (one per seed, OUT/s<seed>/) and writes
+OUT/rig_tuned_summary.json and .md: per case and loop the best of the k tunes by training
+objective (a multi-start over seeds), the rankings, the tunes' spread.
 
 Writes OUT/s<seed>/rig_tuned.json and OUT/rig_tuned.md (the table). One process: a rig is one
 robot, its trials run one at a time.
@@ -65,8 +70,22 @@ def main() -> None:
     ap.add_argument("--trials-as", choices=("job", "run"), default=fair.RigTunedOptions.trials_as)
     ap.add_argument("--direct-seeds", type=int, nargs="*", default=list(fair.RigTunedOptions.direct_seeds))
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--summarize", nargs="+", metavar="DIR", help="summarize the runs in these folders")
     args = ap.parse_args()
     out = Path(args.out)
+    if args.summarize:
+        docs = [
+            json.loads(p.read_text())
+            for d in args.summarize
+            for p in sorted(Path(d).glob("s*/rig_tuned.json"))
+        ]
+        summary = fair.rig_tuned_summary(sorted(docs, key=lambda d: d["sampler_seed"]))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "rig_tuned_summary.json").write_text(json.dumps(summary, indent=1))
+        md = fair.rig_tuned_summary_markdown(summary)
+        (out / "rig_tuned_summary.md").write_text(md)
+        print(md)
+        return
     docs = []
     for s in args.seeds:
         opts = fair.RigTunedOptions(

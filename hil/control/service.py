@@ -12,6 +12,10 @@ effect there, at the boundary of cycle k, and the reply says k:
   (law import and compilation, the reference and its checks, the record file), then started
   at the first boundary after it is ready, bumpless (`ControlLoop.start_job`): from the hold
   law, or from the job that runs (a switch of law).
+  A job may carry a `guard` (JobGuard: a tracking error, a margin around its plan's box) that
+  ends it to the hold law instead of a safety stop, and `at_rest_rad_s` (it starts once every
+  joint is that slow). Every job is scored off the loop from its record (the indices a tune
+  scores), reported as a `job_result` event and in its history entry (`status` with `job`).
 - `hold`: the job ends; the supervisor's hold law takes the robot at its current pose,
   blended in from the torque last sent. `resume`: the last job again, from where the robot
   is, with the gains in force when it was held.

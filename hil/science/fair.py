@@ -822,6 +822,114 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
     return doc
 
 
+def rig_tuned_summary(docs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The rig-tuned comparison over several runs of `run_rig_tuned` (one per sampler seed, the
+    same cases and laws): per case, loop (direct, rig) and law, every tune (its seed, training
+    objective, RMSE_x on its own loop), and the multi-start answer: the tune with the lowest
+    training objective of each loop (the best of k independent tunes, as the fair's restarts
+    pick theirs). Per case the ranking of the laws on each loop from those best tunes (the sign
+    of the improvement of B over A), whether the loops agree, and how many of the k seed pairs
+    rank alike; the same on the mean over the cases."""
+    if not docs:
+        raise FairError("rig_tuned_summary: no run")
+    la, lb = docs[0]["a"], docs[0]["b"]
+    n_cases = len(docs[0]["rows"])
+    for d in docs:
+        if (d["a"], d["b"]) != (la, lb) or len(d["rows"]) != n_cases:
+            raise FairError("rig_tuned_summary: the runs compare other laws or cases")
+    seeds = [d["sampler_seed"] for d in docs]
+    if len(set(seeds)) != len(seeds):
+        raise FairError(f"rig_tuned_summary: a sampler seed twice in {seeds}")
+    cases = []
+    for i in range(n_cases):
+        row0 = docs[0]["rows"][i]
+        case: dict[str, Any] = {k: row0[k] for k in ("accel_g", "payload_kg", "z_m")}
+        for d in docs:
+            if any(d["rows"][i][k] != case[k] for k in case):
+                raise FairError(f"rig_tuned_summary: case {i} differs between the runs")
+        for loop in ("direct", "rig"):
+            per_law = {}
+            for c in (la, lb):
+                tunes = []
+                for d in docs:
+                    v = d["rows"][i][f"{loop}_tuned_{c}"]
+                    tunes.append(
+                        {"sampler_seed": d["sampler_seed"], "train_objective": v["train_objective"],
+                         "rmse_x_mm": v[f"rmse_x_mm_{loop}"]}
+                    )  # fmt: skip
+                ok = [t for t in tunes if t["rmse_x_mm"] is not None]
+                best = min(ok, key=lambda t: t["train_objective"]) if ok else None
+                rm = [t["rmse_x_mm"] for t in ok]
+                per_law[c] = {
+                    "tunes": tunes,
+                    "best": best,
+                    "spread_pct": 100.0 * (max(rm) - min(rm)) / min(rm) if rm else None,
+                }
+            imp = _improvement(
+                (per_law[la]["best"] or {}).get("rmse_x_mm"), (per_law[lb]["best"] or {}).get("rmse_x_mm")
+            )
+            pair_imps = [d["rows"][i][f"{loop}_tuned_on_{loop}_improvement_pct"] for d in docs]
+            case[loop] = {**per_law, "improvement_pct": imp, "per_seed_improvement_pct": pair_imps}
+        d_imp, r_imp = case["direct"]["improvement_pct"], case["rig"]["improvement_pct"]
+        case["same_ranking"] = d_imp is not None and r_imp is not None and (d_imp > 0) == (r_imp > 0)
+        pairs = zip(
+            case["direct"]["per_seed_improvement_pct"], case["rig"]["per_seed_improvement_pct"], strict=True
+        )
+        case["seed_pairs_ranked_alike"] = sum(
+            1 for x, y in pairs if x is not None and y is not None and (x > 0) == (y > 0)
+        )
+        cases.append(case)
+
+    def mean(loop: str) -> float | None:
+        v = [c[loop]["improvement_pct"] for c in cases]
+        return None if None in v else float(np.mean(v))
+
+    md, mr = mean("direct"), mean("rig")
+    return {
+        "a": la,
+        "b": lb,
+        "sampler_seeds": seeds,
+        "improvement": f"100 (RMSE_x({la}) - RMSE_x({lb})) / RMSE_x({la}): positive, {lb} better",
+        "best_of": "per loop and law, the tune with the lowest training objective of the k seeds",
+        "cases": cases,
+        "mean_direct_pct": md,
+        "mean_rig_pct": mr,
+        "same_ranking_cases": sum(c["same_ranking"] for c in cases),
+        "same_ranking_on_mean": md is not None and mr is not None and (md > 0) == (mr > 0),
+    }
+
+
+def rig_tuned_summary_markdown(summary: dict[str, Any]) -> str:
+    """The summary's table: per case, the best-of-k RMSE_x of each law on each loop, the
+    improvements, the ranking, the tunes' spread."""
+    la, lb, k = summary["a"], summary["b"], len(summary["sampler_seeds"])
+    lines = [
+        f"| G | payload kg | z m | direct: {la} | {lb} | improvement % | rig: {la} | {lb} | improvement % |"
+        f" same ranking | seed pairs ranked alike (of {k}) | spread of the {k} tunes %, direct {la} / {lb},"
+        f" rig {la} / {lb} |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in summary["cases"]:
+        d, r = c["direct"], c["rig"]
+
+        def b(x: dict[str, Any]) -> str:
+            return _fmt((x["best"] or {}).get("rmse_x_mm"), ".4f")
+
+        spreads = " / ".join(_fmt(x["spread_pct"], ".1f") for x in (d[la], d[lb], r[la], r[lb]))
+        lines.append(
+            f"| {c['accel_g']} | {c['payload_kg']} | {c['z_m']} | {b(d[la])} | {b(d[lb])} |"
+            f" {_fmt(d['improvement_pct'], '+.1f')} | {b(r[la])} | {b(r[lb])} |"
+            f" {_fmt(r['improvement_pct'], '+.1f')} |"
+            f" {'yes' if c['same_ranking'] else 'NO'} | {c['seed_pairs_ranked_alike']} | {spreads} |"
+        )
+    lines.append(
+        f"| mean | | | | | {_fmt(summary['mean_direct_pct'], '+.1f')} | | |"
+        f" {_fmt(summary['mean_rig_pct'], '+.1f')} |"
+        f" {'yes' if summary['same_ranking_on_mean'] else 'NO'} | | |"
+    )
+    return "\n".join(lines) + "\n"
+
+
 def write_sensitivity(
     out: Path, workers: int = 2, controllers: tuple[str, str] = CONTROLLERS
 ) -> dict[str, Any]:

@@ -104,3 +104,47 @@ def test_tuning_trials_run_as_jobs_of_a_lockstep_hil_serve(tmp_path: Path) -> No
         x for x in (row["direct_tuned_on_direct_improvement_pct"], other["improvement_pct"]) if x is not None
     ]
     assert row["direct_ranking_decided"] == (len(imps) == 2 and len({x > 0 for x in imps}) == 1)
+
+
+def _doc(seed: int, tunes: dict) -> dict:
+    """A run_rig_tuned document of one case: tunes[(loop, law)] = (train objective, RMSE_x)."""
+    row = {"accel_g": 7.5, "payload_kg": 0.225, "z_m": -0.4}
+    for (loop, law), (obj, rmse) in tunes.items():
+        row[f"{loop}_tuned_{law}"] = {"train_objective": obj, f"rmse_x_mm_{loop}": rmse}
+    for loop in ("direct", "rig"):
+        a, b = (
+            row[f"{loop}_tuned_rise"][f"rmse_x_mm_{loop}"],
+            row[f"{loop}_tuned_tvf_rise"][f"rmse_x_mm_{loop}"],
+        )
+        row[f"{loop}_tuned_on_{loop}_improvement_pct"] = 100 * (a - b) / a
+    return {"a": "rise", "b": "tvf_rise", "sampler_seed": seed, "rows": [row]}
+
+
+def test_the_summary_takes_each_loops_best_tune_by_training_objective() -> None:
+    docs = [
+        # seed 0: rise in its worse basin on both loops (tvf_rise better in this pair)
+        _doc(0, {("direct", "rise"): (0.29, 0.27), ("direct", "tvf_rise"): (0.28, 0.26),
+                 ("rig", "rise"): (0.30, 0.28), ("rig", "tvf_rise"): (0.28, 0.265)}),
+        # seed 1: rise finds the better basin on both loops
+        _doc(1, {("direct", "rise"): (0.25, 0.235), ("direct", "tvf_rise"): (0.281, 0.2655),
+                 ("rig", "rise"): (0.26, 0.24), ("rig", "tvf_rise"): (0.279, 0.266)}),
+    ]  # fmt: skip
+    s = fair.rig_tuned_summary(docs)
+    (c,) = s["cases"]
+    assert c["direct"]["rise"]["best"] == {"sampler_seed": 1, "train_objective": 0.25, "rmse_x_mm": 0.235}
+    assert c["direct"]["tvf_rise"]["best"]["sampler_seed"] == 0  # its lower training objective
+    assert c["rig"]["tvf_rise"]["best"]["sampler_seed"] == 1
+    assert c["direct"]["improvement_pct"] == pytest.approx(100 * (0.235 - 0.26) / 0.235)
+    assert c["rig"]["improvement_pct"] == pytest.approx(100 * (0.24 - 0.266) / 0.24)
+    assert c["same_ranking"] and s["same_ranking_cases"] == 1 and s["same_ranking_on_mean"]
+    assert c["seed_pairs_ranked_alike"] == 2
+    assert c["direct"]["rise"]["spread_pct"] == pytest.approx(100 * (0.27 - 0.235) / 0.235)
+    assert "| 7.5 | 0.225 | -0.4 | 0.2350 | 0.2600 | -10.6 |" in fair.rig_tuned_summary_markdown(s)
+    # a rig best that ranks the other way is not the same ranking
+    flipped = [_doc(0, {("direct", "rise"): (0.25, 0.235), ("direct", "tvf_rise"): (0.28, 0.26),
+                        ("rig", "rise"): (0.30, 0.28), ("rig", "tvf_rise"): (0.28, 0.265)})]  # fmt: skip
+    assert not fair.rig_tuned_summary(flipped)["cases"][0]["same_ranking"]
+    with pytest.raises(fair.FairError, match="twice"):
+        fair.rig_tuned_summary([docs[0], docs[0]])
+    with pytest.raises(fair.FairError, match="no run"):
+        fair.rig_tuned_summary([])
