@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--guard-tracking-rad",
         type=float,
-        default=0.10,
+        default=0.05,
         help="with --serve/--serve-config: a trial past this joint tracking error is aborted to the hold law",
     )
     parser.add_argument(

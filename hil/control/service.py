@@ -69,7 +69,7 @@ __all__ = [
 OPS = ("status", "run", "gains", "hold", "resume", "stop", "estop", "shutdown")
 MAX_COMMAND_BYTES = 3900
 # A lockstep loop waits this long (wall time) for a job's preparation before it goes on cycling
-LOCKSTEP_PREPARE_WAIT_S = 0.3
+LOCKSTEP_PREPARE_WAIT_S = 0.1
 AT_REST_TIMEOUT_S = 5.0  # a job that asks to start at rest is refused if the robot is not by then
 _JOB_STATES = (RUN_STATE_APPROACH, RUN_STATE_TRACK, RUN_STATE_HOLD)
 
@@ -699,8 +699,10 @@ class Service:
         if self.lockstep:
             # No deadline: the loop waits for the job (a law already loaded takes ~10 ms, with
             # the GIL to itself), so that it starts at this very boundary, as a replay does.
-            # Bounded well under the lockstep drives' 1 s SYNC-loss timeout: a law compiled
-            # first (seconds) starts at a later boundary.
+            # Bounded well under the heartbeat consumer time (300 ms by default, wall time: the
+            # lockstep loop pumps the emulated drives, which send no heartbeat while it waits;
+            # 0.3 s here lost heartbeats under load) and the lockstep drives' 1 s SYNC-loss
+            # timeout: a law compiled first (seconds) starts at a later boundary.
             try:
                 pj = self._ready.get(timeout=LOCKSTEP_PREPARE_WAIT_S)
             except queue.Empty:

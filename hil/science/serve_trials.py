@@ -41,12 +41,17 @@ from typing import Any
 __all__ = ["ServeEvaluator", "ServeTarget", "ServeTrialError"]
 
 # The job's own envelope of a tuning trial: the margin of the path's box (the envelope the
-# rig tuner of `run_rig` trials narrowed the workspace to), and a tracking error under the
-# supervisor's default 0.15 rad so that the hold law takes a diverging trial first.
-DEFAULT_GUARD = {"workspace_margin_m": 0.03, "tracking_error_rad": 0.10}
+# rig tuner of `run_rig` trials narrowed the workspace to), and a tracking error of a third of
+# the supervisor's default 0.15 rad: the hold law takes a diverging trial early enough that its
+# braking (kp 120 N m/rad) rarely carries the arm into the joint range. 0.05 rad at a rear arm
+# is ~15 mm at the plate: no gain set near an optimum comes close.
+DEFAULT_GUARD = {"workspace_margin_m": 0.03, "tracking_error_rad": 0.05}
 AT_REST_RAD_S = 0.01  # a trial starts when every joint is this slow (the hold law brings it there)
 POLL_S = 0.005  # the job's status is asked this often (each ask is a command of the loop)
 START_TIMEOUT_S = 120.0  # a started rig answers its control plane within this
+
+
+_NOT_STARTED = object()  # a trial the rig stopped before it began: asked again
 
 
 class ServeTrialError(RuntimeError):
@@ -219,7 +224,6 @@ class ServeEvaluator:
 
     # ------------------------------------------------------------------ one trial
     def __call__(self, kind: str, gains: dict[str, float], _scenario: Any = None) -> dict[str, Any]:
-        from hil.telemetry.control_client import ControlError
 
         t = self.target
         args: dict[str, Any] = {"controller": kind, "gains": dict(gains)}
@@ -234,43 +238,62 @@ class ServeEvaluator:
         t0 = time.perf_counter()
         self.trials += 1
         try:
-            try:
-                reply = self._client().command("run", **args)
-            except ControlError as exc:
-                return self._stopped(f"no answer to run: {exc}")
-            if not reply.get("ok"):
-                err = str(reply.get("error", ""))
-                if "safety stop" in err or "loop is in" in err:
-                    return self._stopped(err)
-                return {"failed": True, "reason": f"refused: {err}"}
-            job = int(reply["job"])
-            deadline = time.monotonic() + t.trial_timeout_s
-            while True:
-                try:
-                    got = self._client().command("status", job=job)
-                except ControlError as exc:
-                    return self._stopped(f"no answer during job {job}: {exc}")
-                entry = got.get("job") or {}
-                end = entry.get("end_reason")
-                if end is not None and end != "completed" and "result" not in entry:
-                    if end.startswith("refused"):
-                        return {"failed": True, "reason": end}
-                    if end.startswith("aborted"):
-                        return {"failed": True, "reason": end}
-                if "result" in entry:
-                    res = dict(entry["result"])
-                    if end != "completed" and not res.get("failed"):
-                        res = {"failed": True, "reason": str(end)}
+            # A stop before the job started (in the hold after an earlier trial, or while this
+            # one waited for the robot to rest) is not this trial's: the rig is started again
+            # and the trial asked once more.
+            for _attempt in range(2):
+                res = self._one_trial(args)
+                if res is not _NOT_STARTED:
                     return res
-                if got.get("state") in ("stopping", "disable"):  # the supervisor stopped the service
-                    return self._stopped(self._stop_text())
-                if time.monotonic() > deadline:
-                    with contextlib.suppress(ControlError):
-                        self._client().command("hold")
-                    return {"failed": True, "reason": f"trial time guard: {t.trial_timeout_s:g} s"}
-                time.sleep(POLL_S)
+            return {"failed": True, "reason": "the rig stopped twice before the trial could start"}
         finally:
             self.trial_wall_s += time.perf_counter() - t0
+
+    def _one_trial(self, args: dict[str, Any]) -> Any:
+        from hil.telemetry.control_client import ControlError
+
+        t = self.target
+        try:
+            reply = self._client().command("run", **args)
+        except ControlError as exc:
+            self._stopped(f"no answer to run: {exc}")
+            return _NOT_STARTED
+        if not reply.get("ok"):
+            err = str(reply.get("error", ""))
+            if "safety stop" in err or "loop is in" in err:
+                self._stopped(err)
+                return _NOT_STARTED
+            return {"failed": True, "reason": f"refused: {err}"}
+        job = int(reply["job"])
+        deadline = time.monotonic() + t.trial_timeout_s
+        while True:
+            try:
+                got = self._client().command("status", job=job)
+            except ControlError as exc:  # the rig is gone: counted as this trial's stop
+                return self._stopped(f"no answer during job {job}: {exc}")
+            entry = got.get("job") or {}
+            end = entry.get("end_reason")
+            if end is not None and "result" not in entry:
+                if end == "refused: the service was stopping":
+                    self._stopped(self._stop_text())
+                    return _NOT_STARTED
+                if end.startswith(("refused", "aborted")):
+                    return {"failed": True, "reason": end}
+            if "result" in entry:
+                res = dict(entry["result"])
+                if end != "completed" and not res.get("failed"):
+                    res = {"failed": True, "reason": str(end)}
+                return res
+            if got.get("state") in ("stopping", "disable"):  # the supervisor stopped the service
+                if entry.get("start_cycle") is None:  # while the job waited: not this trial's
+                    self._stopped(self._stop_text())
+                    return _NOT_STARTED
+                return self._stopped(self._stop_text())
+            if time.monotonic() > deadline:
+                with contextlib.suppress(ControlError):
+                    self._client().command("hold")
+                return {"failed": True, "reason": f"trial time guard: {t.trial_timeout_s:g} s"}
+            time.sleep(POLL_S)
 
     def close(self) -> None:
         """Shut a rig this process started down (exit 0 expected); a commanded one keeps running."""

@@ -42,7 +42,7 @@ def test_trials_are_jobs_scored_from_their_records_and_a_bad_one_is_aborted(tmp_
         ev.close()
     assert ev.proc.returncode == 0 and ev.restarts == 0  # shut down, never stopped
     assert not good["failed"] and not again["failed"]
-    assert bad["failed"] and bad["reason"].startswith("aborted by its guard: tracking error")
+    assert bad["failed"] and bad["reason"].startswith("aborted by its guard: tracking error"), bad
     assert unknown["failed"] and "no_such_law" in unknown["reason"]
     # the result of the first trial is the score of the first job's record
     jobs = {}
@@ -66,10 +66,15 @@ def test_a_safety_stop_restarts_an_owned_rig_and_ends_a_commanded_one(tmp_path: 
     try:
         stopped = ev("rise", BAD_RISE)  # no guard: the supervisor's tracking error limit stops it
         after = ev("rise", table2_gains("rise"))
+        # a stop before a trial begins (here an operator's estop between two trials) is not the
+        # trial's: the rig is started again and the trial runs
+        assert ev.client.estop()["ok"]
+        retried = ev("rise", table2_gains("rise"))
     finally:
         ev.close()
     assert stopped["failed"] and stopped["reason"].startswith("supervisor:"), stopped
-    assert ev.restarts == 1 and not after["failed"]
+    assert not after["failed"] and not retried["failed"], retried
+    assert ev.restarts == 2 and ev.trials == 3
 
     c = rigconfig.load(cfg)
     out = tmp_path / "theirs"
