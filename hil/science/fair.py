@@ -790,6 +790,11 @@ def run_rig_tuned(opts: RigTunedOptions, out_dir: str | Path, *, progress: bool 
             x is not None and y is not None and (x > 0) == (y > 0) for x, y in pairs
         )
         rows.append(row)
+        # an hour-long run keeps what it has: the cases done so far
+        _atomic_json(
+            out / "rig_tuned.partial.json",
+            {"a": la, "b": lb, "sampler_seed": opts.sampler_seed, "rows": rows},
+        )
 
     def mean(key: str) -> float | None:
         v = [r[key] for r in rows]
