@@ -1,5 +1,5 @@
 """Benchmark of a tuning trial on the lockstep CAN rig: as a job of a live rig (`hil serve`,
-`hil.science.serve_trials.ServeEvaluator`: the robot brought up once, each trial from rest, its
+`hil.rig.serve_trials.ServeEvaluator`: the robot brought up once, each trial from rest, its
 status asked over the control plane) against the baseline, a whole `run_rig` per trial
 (`hil.science.tune.rig_evaluator`: bring-up, approach, settle, track, ramp-down, disable), and
 the direct loop's trial of the same case for scale. The same case and gains for all: scenario 2
@@ -33,8 +33,8 @@ def main() -> int:
     args = ap.parse_args()
 
     from hil.ports import free_tcp_port
+    from hil.rig.serve_trials import ServeEvaluator, ServeTarget
     from hil.science import fair
-    from hil.science.serve_trials import ServeEvaluator, ServeTarget
     from hil.science.tune import Scenario, evaluate, rig_evaluator, table2_gains
 
     case = {"accel_g": 7.5, "payload_kg": 0.225, "z_m": -0.40}

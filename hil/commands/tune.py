@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     check_out_dir(args.out)  # before the first trial, not at the end of a long study
     serve = None
     if args.serve or args.serve_config:
-        from hil.science.serve_trials import ServeTarget
+        from hil.rig.serve_trials import ServeTarget
 
         if args.serve and args.serve_config:
             raise CliError("--serve (a running rig) or --serve-config (a rig started here): not both")

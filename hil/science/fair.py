@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.science.serve_trials import ServeTarget
+from hil.rig.serve_trials import ServeTarget
 from hil.science.tune import (
     SCENARIO_SETS,
     EvalPool,

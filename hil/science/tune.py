@@ -407,7 +407,7 @@ class TuneOptions:
     patience: int | None = None  # None: max(8, a third of the stage's budget)
     config: str | None = None
     time_guard_s: float = 60.0
-    # Trials as jobs of a live rig (hil.science.serve_trials.ServeTarget): a running `hil serve`,
+    # Trials as jobs of a live rig (hil.rig.serve_trials.ServeTarget): a running `hil serve`,
     # or a rig config started as one; the robot is brought up once, not per trial.
     serve: Any = None
     scenarios: tuple[Scenario, ...] | None = None  # explicit scenarios (then `scenario` names them)
@@ -556,7 +556,7 @@ def _rdb(url: str, engine_kwargs: dict[str, Any] | None):
     for attempt in range(6):
         try:
             return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
-        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as exc:
+        except sqlalchemy.exc.DatabaseError as exc:  # PostgreSQL's DuplicateTable: ProgrammingError
             racing = ("already exists", "duplicate key", "UNIQUE constraint", "locked")
             if attempt == 5 or not any(m in str(exc) for m in racing):
                 raise TuneError(f"cannot open the storage {url!r}: {exc}") from exc
@@ -970,7 +970,7 @@ def run_study(
 
 def _proc_evaluator(opts: TuneOptions, out_dir: str):
     if opts.serve is not None:
-        from hil.science.serve_trials import ServeEvaluator, ServeTrialError
+        from hil.rig.serve_trials import ServeEvaluator, ServeTrialError
 
         try:
             return ServeEvaluator(opts.serve, Path(out_dir) / "serve")
@@ -1181,7 +1181,7 @@ def _tune_once(
         batch = None if opts.on_rig else pl.evaluate_batch
         run_study(opts, out, evaluate_batch=batch, evaluator=ev, on_trial=tick)
     except Exception as exc:
-        from hil.science.serve_trials import ServeTrialError
+        from hil.rig.serve_trials import ServeTrialError
 
         if isinstance(exc, ServeTrialError):
             raise TuneError(str(exc)) from exc

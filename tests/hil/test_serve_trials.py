@@ -1,6 +1,6 @@
 """Tuning trials as jobs of a live rig over its real control plane (issue 19, point 4): a
 `hil serve` process in lockstep (embedded emulator behind CANopen on a virtual bus), commanded
-by `hil.science.serve_trials.ServeEvaluator` through Zenoh and the relay: each trial's result is
+by `hil.rig.serve_trials.ServeEvaluator` through Zenoh and the relay: each trial's result is
 the service's score of that job's record; a diverging trial is aborted by its guard and the rig
 goes on; a safety stop restarts a rig the tuner owns and ends a tune of a rig it only commands;
 `hil tune` runs its whole procedure on such a rig."""
@@ -19,8 +19,8 @@ from hil.data import metrics, runlog
 from hil.data.record import RUN_STATE_TRACK
 from hil.ports import free_tcp_port
 from hil.rig import rigconfig
+from hil.rig.serve_trials import ServeEvaluator, ServeTarget, ServeTrialError
 from hil.science import fair
-from hil.science.serve_trials import ServeEvaluator, ServeTarget, ServeTrialError
 from hil.science.tune import TuneError, TuneOptions, table2_gains, tune
 
 CASE = {"accel_g": 7.5, "payload_kg": 0.225, "z_m": -0.40}
