@@ -37,11 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=f"tcp/127.0.0.1:{DEFAULT_PEER_PORT}",
         help=f"the rig's listener or a hil router (default tcp/127.0.0.1:{DEFAULT_PEER_PORT})",
     )
-    p.add_argument("--user", help="Zenoh user name (user/password authentication)")
-    p.add_argument("--password-file", metavar="F", help="the file holding that user's password (mode 600)")
-    p.add_argument("--cert", metavar="PEM", help="TLS client certificate (mutual TLS)")
-    p.add_argument("--key", metavar="PEM", help="its private key (mode 600)")
-    p.add_argument("--ca", metavar="PEM", help="the CA certificate of the rig's (or router's) certificate")
+    add_credential_arguments(p)
     p.add_argument(
         "--allow-non-loopback", action="store_true", help="connect off this host (needs credentials)"
     )
@@ -133,6 +129,15 @@ def trajectory_arg(text: str) -> dict[str, Any]:
     if not text.strip():
         raise CliError("--trajectory: give a kind (e.g. pick_and_place) or a TOML file")
     return {"kind": text}
+
+
+def add_credential_arguments(p: argparse.ArgumentParser) -> None:
+    """The control plane's credentials (`hil ctl`, `hil tune --serve`)."""
+    p.add_argument("--user", help="Zenoh user name (user/password authentication)")
+    p.add_argument("--password-file", metavar="F", help="the file holding that user's password (mode 600)")
+    p.add_argument("--cert", metavar="PEM", help="TLS client certificate (mutual TLS)")
+    p.add_argument("--key", metavar="PEM", help="its private key (mode 600)")
+    p.add_argument("--ca", metavar="PEM", help="the CA certificate of the rig's (or router's) certificate")
 
 
 def build_command(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:

@@ -28,6 +28,8 @@ HELP = "tune a law's gains with Optuna (the paper's laws: their section 5.3 step
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hil.commands.ctl import add_credential_arguments
+
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument(
         "--controller",
@@ -49,11 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="with --serve: the rig's Zenoh endpoint (default tcp/127.0.0.1:7448)",
     )
-    parser.add_argument("--user", help="with --serve: the control plane's user name")
-    parser.add_argument("--password-file", metavar="FILE", help="with --serve: that user's password file")
-    parser.add_argument("--ca", metavar="PEM", help="with --serve: TLS CA certificate")
-    parser.add_argument("--cert", metavar="PEM", help="with --serve: TLS client certificate")
-    parser.add_argument("--key", metavar="PEM", help="with --serve: TLS client key")
+    add_credential_arguments(parser)  # with --serve
     parser.add_argument(
         "--serve-config",
         metavar="FILE",

@@ -351,7 +351,8 @@ class Service:
         self._guard: _ArmedGuard | None = None
         self._record_job = 0  # the job whose record the loop writes now (0: the hold law's)
         self._record_law: Any = None
-        self._results: queue.Queue[tuple[int, dict[str, Any]]] = queue.Queue()  # from the worker
+        # scores from the worker: a deque (append and popleft are atomic), tested without a lock
+        self._results: collections.deque[tuple[int, dict[str, Any]]] = collections.deque()
         self.jobs: collections.deque[dict[str, Any]] = collections.deque(maxlen=options.history)
         self.commands: collections.deque[dict[str, Any]] = collections.deque(maxlen=options.history)
         self.counts = collections.Counter()
@@ -437,12 +438,12 @@ class Service:
         if summarize is not None and self.lockstep:
             # No deadline: scored here (~1 ms), where a worker thread would wait for the GIL
             # the lockstep loop hardly lets go of (a tenth of a second and more).
-            self._results.put((job, self._score(summarize, record, law)))
+            self._results.append((job, self._score(summarize, record, law)))
             summarize = None
 
         def task() -> None:
             if summarize is not None:
-                self._results.put((job, self._score(summarize, record, law)))
+                self._results.append((job, self._score(summarize, record, law)))
             self._finalize(record, end_reason)
 
         if self._worker_started:
@@ -494,8 +495,8 @@ class Service:
             if why:
                 self._end_job(loop, k, f"aborted by its guard: {why}")
                 loop.enter_idle(k, loop.fb.q)
-        while not self._results.empty():
-            self._report_result(loop, *self._results.get_nowait())
+        while self._results:
+            self._report_result(loop, *self._results.popleft())
         if self._shutdown_asked and not self.shutdown_reason:
             self._handle(loop, k, {"op": "shutdown"}, source=self._shutdown_asked, seq=-1)
         sched = self._schedule

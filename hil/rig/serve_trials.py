@@ -13,8 +13,7 @@ service prepares it, starts it bumpless from the hold law once the robot is at r
 its tracking rows when its record is finalized (the same `hil.data.metrics.tracking_indices`
 as the direct loop and `run_rig`), and holds the robot where the job left it until the next
 one. The job's guard (the path's box plus a margin, a tracking error) ends a diverging trial
-to the hold law before the supervisor's
-limits are reached: the rig goes on to the next trial.
+to the hold law before the supervisor's limits are reached: the rig goes on to the next trial.
 
 If the supervisor stops the service anyway, a rig commanded by address (`rig=`) ends the tune
 (re-arming a real robot after a safety stop is the operator's decision), while a rig this
@@ -30,13 +29,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from hil.procs import child_popen_kwargs, stop_child
 
 __all__ = ["ServeEvaluator", "ServeTarget", "ServeTrialError"]
 
@@ -158,7 +158,8 @@ class ServeEvaluator:
         log = open(self.out / f"serve-{n}.log", "w")  # noqa: SIM115 - the child's, closed with it
         cmd = [sys.executable, "-m", "hil", "serve", "--config", str(self.target.config), "--out",
                str(self.out / f"serve-{n}")]  # fmt: skip
-        self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+        # a child of this process: it ends with the tuner, never left holding the robot alone
+        self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, **child_popen_kwargs())
         log.close()
         deadline = time.monotonic() + START_TIMEOUT_S
         from hil.telemetry.control_client import ControlError
@@ -176,26 +177,17 @@ class ServeEvaluator:
             except ControlError:
                 pass
             if time.monotonic() > deadline:
-                self._kill()
+                stop_child(self.proc, timeout_s=30.0)
                 raise ServeTrialError(
                     f"hil serve --config {self.target.config}: no answer in {START_TIMEOUT_S:g} s"
                 )
             time.sleep(0.1)
 
-    def _kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-
-    def _status(self, **args: Any) -> dict[str, Any]:
+    def _status(self) -> dict[str, Any]:
         from hil.telemetry.control_client import ControlError
 
         try:
-            return self._client().command("status", **args)
+            return self._client().status()
         except ControlError as exc:
             raise ServeTrialError(f"the rig {self._rig!r} does not answer: {exc}") from None
 
@@ -206,9 +198,9 @@ class ServeEvaluator:
             raise ServeTrialError(f"the rig {self._rig!r} stopped during a trial ({why}): tuning ends here")
         if self.proc is not None:
             try:
-                self.proc.wait(timeout=60)
+                self.proc.wait(timeout=60)  # it ramps down and disables on its own
             except subprocess.TimeoutExpired:
-                self._kill()
+                stop_child(self.proc, timeout_s=30.0)
         self.restarts += 1
         self._start()
         return {"failed": True, "reason": f"supervisor: {why}"}
@@ -285,10 +277,9 @@ class ServeEvaluator:
                     res = {"failed": True, "reason": str(end)}
                 return res
             if got.get("state") in ("stopping", "disable"):  # the supervisor stopped the service
-                if entry.get("start_cycle") is None:  # while the job waited: not this trial's
-                    self._stopped(self._stop_text())
-                    return _NOT_STARTED
-                return self._stopped(self._stop_text())
+                failed = self._stopped(self._stop_text())
+                # while the job still waited for rest: not this trial's stop
+                return _NOT_STARTED if entry.get("start_cycle") is None else failed
             if time.monotonic() > deadline:
                 with contextlib.suppress(ControlError):
                     self._client().command("hold")
@@ -305,7 +296,7 @@ class ServeEvaluator:
             try:
                 self.proc.wait(timeout=60)
             except subprocess.TimeoutExpired:
-                self._kill()
+                stop_child(self.proc, timeout_s=30.0)
         if self.client is not None:
             self.client.close()
             self.client = None

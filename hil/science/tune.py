@@ -981,6 +981,11 @@ def _proc_evaluator(opts: TuneOptions, out_dir: str):
     return rig_evaluator(opts.config, Path(out_dir), opts.time_guard_s)[0]
 
 
+def _serve_stats(ev: Any) -> dict[str, Any]:
+    """What a live rig's evaluator counted (tune.json's `serve`)."""
+    return {"trials": ev.trials, "rig_restarts": ev.restarts, "trial_wall_s": ev.trial_wall_s}
+
+
 def _pool_init() -> None:
     import warnings as _w
 
@@ -1132,7 +1137,7 @@ def _tune_restarts(
     doc["wall_time_s"] = time.perf_counter() - t0
     doc["workers"] = pl.workers
     if ev is not None:
-        doc["serve"] = {"trials": ev.trials, "rig_restarts": ev.restarts, "trial_wall_s": ev.trial_wall_s}
+        doc["serve"] = _serve_stats(ev)
     write_outputs(doc, out, figures=figures)
     return doc
 
@@ -1196,8 +1201,8 @@ def _tune_once(
     doc = summarize(opts, out)
     doc["wall_time_s"] = time.perf_counter() - t0
     doc["workers"] = pl.workers
-    if hasattr(ev, "restarts"):
-        doc["serve"] = {"trials": ev.trials, "rig_restarts": ev.restarts, "trial_wall_s": ev.trial_wall_s}
+    if opts.serve is not None:
+        doc["serve"] = _serve_stats(ev)
     write_outputs(doc, out, figures=figures)
     return doc
 
